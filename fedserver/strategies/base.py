@@ -44,8 +44,10 @@ class ClientUpdate:
 
     client_id: str
     """Stable identity of the client that sent it (for logs and per-client rules)."""
+    weights: Weights
+    """The client's full model after local training, one array per tensor (global order)."""
     delta: Weights
-    """Client weights minus the global weights at ``base_version``, one array per tensor."""
+    """``weights`` minus the global weights at the client's base version."""
     num_samples: int
     """Local samples (environment steps) behind the update; used by sample-weighted rules."""
     staleness: int = 0
