@@ -1,0 +1,187 @@
+"""Named numpy arrays <-> the chunked byte payload of a model transfer.
+
+A payload is the raw bytes of each tensor (C order, explicit little-endian dtype), concatenated
+in a fixed tensor order, described by a ``PayloadMeta`` (names, dtypes, shapes, total size and
+SHA-256). The sender cuts it into chunks of at most ``chunk_bytes``; the receiver copies chunks
+into one preallocated buffer and checks size and checksum before any array is handed out.
+No pickle anywhere: only numeric dtypes are allowed, so nothing executable can travel.
+
+This module knows nothing about protobuf; each side's transport maps ``PayloadMeta`` to and from
+the wire messages.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+DEFAULT_CHUNK_BYTES = 1 << 20
+_ALLOWED_KINDS = frozenset("fiub")  # float, signed, unsigned, bool
+_MAX_NDIM = 32
+
+NDArray = npt.NDArray[np.generic]
+
+
+class PayloadError(ValueError):
+    """A payload or its description is malformed, truncated, oversized or corrupted."""
+
+
+@dataclass(frozen=True, slots=True)
+class TensorMeta:
+    """Name, dtype string (e.g. ``"<f4"``) and shape of one tensor."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+
+    @property
+    def nbytes(self) -> int:
+        return math.prod(self.shape) * np.dtype(self.dtype).itemsize
+
+
+@dataclass(frozen=True, slots=True)
+class PayloadMeta:
+    """Everything a receiver needs to check and decode a payload."""
+
+    tensors: tuple[TensorMeta, ...]
+    total_bytes: int
+    sha256: bytes
+
+    def signature(self) -> tuple[tuple[str, str, tuple[int, ...]], ...]:
+        """The (name, dtype, shape) list, for comparing two models' layouts."""
+        return tuple((t.name, t.dtype, t.shape) for t in self.tensors)
+
+
+def _wire_array(name: str, array: NDArray) -> NDArray:
+    """The C-contiguous little-endian form of ``array`` (a copy only when needed)."""
+    if not isinstance(array, np.ndarray):
+        raise PayloadError(f"tensor {name!r}: expected a numpy array, got {type(array).__name__}")
+    if array.dtype.kind not in _ALLOWED_KINDS:
+        raise PayloadError(f"tensor {name!r}: dtype {array.dtype} is not numeric")
+    dtype = array.dtype.newbyteorder("<") if array.dtype.byteorder == ">" else array.dtype
+    return np.ascontiguousarray(array, dtype=dtype)
+
+
+def _as_bytes(array: NDArray) -> memoryview:
+    return array.reshape(-1).view(np.uint8).data
+
+
+def prepare(arrays: Mapping[str, NDArray]) -> tuple[PayloadMeta, list[memoryview]]:
+    """Describe ``arrays`` (in mapping order) and return their byte views for sending."""
+    if not arrays:
+        raise PayloadError("a model needs at least one tensor")
+    metas: list[TensorMeta] = []
+    views: list[memoryview] = []
+    digest = hashlib.sha256()
+    for name, raw in arrays.items():
+        array = _wire_array(name, raw)
+        metas.append(TensorMeta(name, array.dtype.str, tuple(int(d) for d in array.shape)))
+        view = _as_bytes(array)
+        digest.update(view)
+        views.append(view)
+    total = sum(v.nbytes for v in views)
+    return PayloadMeta(tuple(metas), total, digest.digest()), views
+
+
+def iter_chunks(views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> Iterator[bytes]:
+    """Cut the concatenation of ``views`` into chunks of at most ``chunk_bytes``.
+
+    Small tensors are coalesced so a model of many tiny layers still moves in few messages.
+    """
+    if chunk_bytes <= 0:
+        raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
+    pending = bytearray()
+    for view in views:
+        offset = 0
+        while offset < view.nbytes:
+            room = chunk_bytes - len(pending)
+            piece = view[offset : offset + room]
+            offset += piece.nbytes
+            if not pending and piece.nbytes == chunk_bytes:
+                yield bytes(piece)
+                continue
+            pending += piece
+            if len(pending) == chunk_bytes:
+                yield bytes(pending)
+                pending = bytearray()
+    if pending:
+        yield bytes(pending)
+
+
+def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
+    """Reject descriptions that are inconsistent or larger than ``max_bytes``."""
+    if not meta.tensors:
+        raise PayloadError("the payload describes no tensors")
+    seen: set[str] = set()
+    expected = 0
+    for t in meta.tensors:
+        if not t.name or t.name in seen:
+            raise PayloadError(f"tensor names must be unique and non-empty, got {t.name!r}")
+        seen.add(t.name)
+        try:
+            dtype = np.dtype(t.dtype)
+        except TypeError as exc:
+            raise PayloadError(f"tensor {t.name!r}: unknown dtype {t.dtype!r}") from exc
+        if dtype.kind not in _ALLOWED_KINDS or dtype.byteorder == ">":
+            raise PayloadError(f"tensor {t.name!r}: dtype {t.dtype!r} is not little-endian numeric")
+        if len(t.shape) > _MAX_NDIM or any(d < 0 for d in t.shape):
+            raise PayloadError(f"tensor {t.name!r}: invalid shape {list(t.shape)}")
+        expected += t.nbytes
+    if expected != meta.total_bytes:
+        raise PayloadError(
+            f"header says {meta.total_bytes} bytes but its tensors need {expected} bytes"
+        )
+    if meta.total_bytes > max_bytes:
+        raise PayloadError(f"payload of {meta.total_bytes} bytes exceeds the limit of {max_bytes}")
+    if len(meta.sha256) != hashlib.sha256().digest_size:
+        raise PayloadError("the payload checksum is not a SHA-256 digest")
+
+
+class Assembler:
+    """Collects the chunks of one payload into a preallocated buffer and decodes it."""
+
+    def __init__(self, meta: PayloadMeta, *, max_bytes: int) -> None:
+        validate_meta(meta, max_bytes=max_bytes)
+        self.meta = meta
+        self._buffer = bytearray(meta.total_bytes)
+        self._view = memoryview(self._buffer)
+        self._filled = 0
+
+    @property
+    def received(self) -> int:
+        return self._filled
+
+    def feed(self, chunk: bytes) -> None:
+        end = self._filled + len(chunk)
+        if end > self.meta.total_bytes:
+            raise PayloadError(f"received more than the announced {self.meta.total_bytes} bytes")
+        self._view[self._filled : end] = chunk
+        self._filled = end
+
+    def finish(self) -> dict[str, NDArray]:
+        """Check completeness and checksum, then return the arrays (views of one buffer)."""
+        if self._filled != self.meta.total_bytes:
+            raise PayloadError(
+                f"transfer truncated: got {self._filled} of {self.meta.total_bytes} bytes"
+            )
+        if hashlib.sha256(self._view).digest() != self.meta.sha256:
+            raise PayloadError("checksum mismatch: the payload was corrupted in transit")
+        return decode(self.meta, self._buffer)
+
+
+def decode(meta: PayloadMeta, buffer: bytes | bytearray | memoryview) -> dict[str, NDArray]:
+    """Split a verified buffer into named arrays (no copy; writable if ``buffer`` is)."""
+    out: dict[str, NDArray] = {}
+    offset = 0
+    for t in meta.tensors:
+        dtype = np.dtype(t.dtype)
+        count = math.prod(t.shape)
+        array = np.frombuffer(buffer, dtype=dtype, count=count, offset=offset)
+        out[t.name] = array.reshape(t.shape)
+        offset += t.nbytes
+    return out
