@@ -1,0 +1,165 @@
+"""``fedserver``: run the federation server.
+
+Every flag has a TOML equivalent (``--config FILE``, see ``fedserver.config``); flags win.
+Stops gracefully on SIGINT/SIGTERM: the health service turns NOT_SERVING, in-flight calls get
+a grace period, and the state directory is left consistent (it always is, even after SIGKILL).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from fedserver.config import ServerConfig, build_config
+from fedserver.coordinator import Coordinator
+from fedserver.logfmt import configure, log_event
+from fedserver.store import StateStore
+from fedserver.strategies import describe_strategies, make_strategy
+
+log = logging.getLogger("fedserver")
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key.strip(), value.strip()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fedserver",
+        description="Federation server for fleets of Double-DQN robots (gRPC, asyncio).",
+    )
+    p.add_argument("--config", type=Path, help="TOML file with [server] and [strategy] sections")
+    p.add_argument("--listen", help="HOST:PORT to bind (default 127.0.0.1:50051; port 0 = any)")
+    p.add_argument(
+        "--strategy", help="aggregation strategy (default fedavg; see --list-strategies)"
+    )
+    p.add_argument(
+        "-S",
+        "--strategy-param",
+        action="append",
+        type=_key_value,
+        default=[],
+        metavar="KEY=VALUE",
+        help="a strategy parameter, e.g. -S weighted=true (repeatable)",
+    )
+    p.add_argument("--min-clients", type=int, help="updates a round needs to close (default 1)")
+    p.add_argument("--rounds", type=int, help="global versions to produce (default 4)")
+    p.add_argument("--round-deadline", type=float, help="seconds per round (default 600)")
+    p.add_argument("--state-dir", type=Path, help="durable state directory (default ./state)")
+    p.add_argument("--initial-model", type=Path, help=".npz of the initial global model")
+    p.add_argument("--max-upload-mb", type=float, help="largest accepted update (default 1024)")
+    p.add_argument("--clip-norm", type=float, help="L2 bound applied to every update's delta")
+    p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on 127.0.0.1:PORT")
+    p.add_argument("--log-format", choices=["text", "json"], help="log line format (stderr)")
+    p.add_argument("--port-file", type=Path, help="write the bound port here once serving")
+    p.add_argument(
+        "--exit-when-done",
+        action="store_true",
+        help="exit once the run is complete and every client has left",
+    )
+    p.add_argument("--list-strategies", action="store_true", help="print strategies and exit")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    overrides: dict[str, Any] = {
+        "listen": args.listen,
+        "strategy": args.strategy,
+        "min_clients": args.min_clients,
+        "rounds": args.rounds,
+        "round_deadline": args.round_deadline,
+        "state_dir": args.state_dir,
+        "initial_model": args.initial_model,
+        "max_upload_bytes": None if args.max_upload_mb is None else int(args.max_upload_mb * 2**20),
+        "clip_norm": args.clip_norm,
+        "metrics_port": args.metrics_port,
+        "log_format": args.log_format,
+        "strategy_params": dict(args.strategy_param),
+    }
+    return build_config(args.config, overrides)
+
+
+async def run(
+    config: ServerConfig, *, port_file: Path | None = None, exit_when_done: bool = False
+) -> None:
+    """Serve until SIGINT/SIGTERM (or, with ``exit_when_done``, until the run is finished)."""
+    from fedserver.metrics import Metrics
+    from fedserver.transport import serve
+
+    strategy = make_strategy(config.strategy, config.strategy_params)
+    metrics = Metrics(config.metrics_port) if config.metrics_port is not None else None
+    store = StateStore(config.state_dir)
+    coordinator = Coordinator(config, strategy, store, metrics=metrics)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await coordinator.start()
+
+    def ready(port: int) -> None:
+        log_event(
+            log,
+            "serving",
+            listen=config.listen,
+            port=port,
+            strategy=strategy.name,
+            rounds=config.rounds,
+            min_clients=config.min_clients,
+            metrics_port=metrics.port if metrics else "-",
+        )
+        if port_file is not None:
+            tmp = port_file.with_suffix(".tmp")
+            tmp.write_text(f"{port}\n")
+            tmp.replace(port_file)
+
+    server = await serve(coordinator, config.listen, metrics=metrics, on_ready=ready)
+    try:
+        while not stop.is_set():
+            if (
+                exit_when_done
+                and coordinator.run_complete
+                and coordinator.status().registered_clients == 0
+            ):
+                log_event(log, "run_finished", version=coordinator.version)
+                break
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), timeout=0.5)
+    finally:
+        log_event(log, "stopping", version=coordinator.version)
+        await server.stop(grace=3.0)
+        await coordinator.close()
+        store.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.list_strategies:
+        for name, text in describe_strategies().items():
+            print(f"{name:14s} {text}")
+        return 0
+    try:
+        config = config_from_args(args)
+        make_strategy(config.strategy, config.strategy_params)  # fail fast on bad parameters
+    except ValueError as exc:
+        print(f"fedserver: error: {exc}", file=sys.stderr)
+        return 2
+    configure(config.log_format)
+    try:
+        asyncio.run(run(config, port_file=args.port_file, exit_when_done=args.exit_when_done))
+    except OSError as exc:
+        print(f"fedserver: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

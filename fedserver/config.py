@@ -1,0 +1,149 @@
+"""Server configuration: one frozen dataclass, built from a TOML file and/or command-line flags.
+
+TOML layout (every key optional; flags given on the command line win)::
+
+    [server]
+    listen = "127.0.0.1:50051"
+    min_clients = 2
+    rounds = 4
+    round_deadline = 600.0      # seconds
+    state_dir = "state"
+    initial_model = "init.npz"  # optional; otherwise the first client uploads it
+    max_upload_mb = 1024
+    clip_norm = 10.0            # optional L2 bound on every update's delta
+    metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
+    log_format = "text"         # or "json"
+
+    [strategy]
+    name = "fedavg"
+    weighted = true             # every other key is a parameter of the strategy
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+_MB = 1 << 20
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServerConfig:
+    """Everything the server needs to run; validated on construction."""
+
+    listen: str = "127.0.0.1:50051"
+    """``HOST:PORT`` to bind; port 0 picks a free port (the bound port is logged)."""
+    strategy: str = "fedavg"
+    """Strategy name (``fedserver --list-strategies`` shows them all)."""
+    strategy_params: Mapping[str, Any] = field(default_factory=dict)
+    """Strategy parameters, as TOML values or ``key=value`` strings from the command line."""
+    min_clients: int = 1
+    """Updates a synchronous round needs before it may close at its deadline."""
+    rounds: int = 4
+    """Global versions to produce (synchronous rounds, or async aggregations); then complete."""
+    round_deadline: float = 600.0
+    """Seconds a synchronous round waits for all registered clients before closing with at
+    least ``min_clients`` updates (it keeps waiting, past the deadline, until it has them)."""
+    state_dir: Path = Path("state")
+    """Directory of the durable state (SQLite + model files); created if missing."""
+    initial_model: Path | None = None
+    """An ``.npz`` of named float arrays to start from; without it the first client's initial
+    model becomes version 0."""
+    max_upload_bytes: int = 1024 * _MB
+    """Largest update payload accepted."""
+    chunk_bytes: int = _MB
+    """Size of the data chunks the server streams (clients are told to use the same)."""
+    clip_norm: float | None = None
+    """If set, every update's delta is scaled down to at most this global L2 norm."""
+    max_wait: float = 30.0
+    """Longest a download long-poll is held before answering NotModified."""
+    keep_versions: int = 8
+    """Model files kept on disk (older ones are pruned; their metadata stays)."""
+    metrics_port: int | None = None
+    """Serve Prometheus metrics on 127.0.0.1:PORT when set."""
+    log_format: str = "text"
+    """``text`` (key=value) or ``json`` log lines."""
+
+    def __post_init__(self) -> None:
+        host, sep, port = self.listen.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(f"listen must be HOST:PORT, got {self.listen!r}")
+        _positive_int("min_clients", self.min_clients)
+        _positive_int("rounds", self.rounds)
+        _positive_int("max_upload_bytes", self.max_upload_bytes)
+        _positive_int("chunk_bytes", self.chunk_bytes)
+        _positive_int("keep_versions", self.keep_versions)
+        for name in ("round_deadline", "max_wait"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        if self.clip_norm is not None and not self.clip_norm > 0:
+            raise ValueError(f"clip_norm must be positive, got {self.clip_norm!r}")
+        if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
+            raise ValueError(f"metrics_port must be 0..65535, got {self.metrics_port!r}")
+        if self.log_format not in ("text", "json"):
+            raise ValueError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
+
+
+def _positive_int(name: str, value: object) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params"}
+_TOML_ALIASES = {"max_upload_mb": "max_upload_bytes"}
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    """Read a server TOML file into ``ServerConfig`` keyword arguments (errors name the key)."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read config file: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: {exc}") from exc
+    unknown_sections = set(data) - {"server", "strategy"}
+    if unknown_sections:
+        raise ValueError(
+            f"{path}: unknown section(s) {sorted(unknown_sections)}; "
+            "expected [server] and [strategy]"
+        )
+    kwargs: dict[str, Any] = {}
+    for key, value in data.get("server", {}).items():
+        target = _TOML_ALIASES.get(key, key)
+        if target not in _SERVER_KEYS:
+            raise ValueError(
+                f"{path}: unknown key [server].{key}; valid keys: "
+                f"{sorted((_SERVER_KEYS - set(_TOML_ALIASES.values())) | set(_TOML_ALIASES))}"
+            )
+        if key == "max_upload_mb":
+            value = int(value * _MB) if isinstance(value, int | float) else value
+        if target in ("state_dir", "initial_model") and isinstance(value, str):
+            value = (
+                (path.parent / value).resolve() if not Path(value).is_absolute() else Path(value)
+            )
+        kwargs[target] = value
+    strategy = dict(data.get("strategy", {}))
+    if "name" in strategy:
+        kwargs["strategy"] = strategy.pop("name")
+    kwargs["strategy_params"] = strategy
+    return kwargs
+
+
+def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfig:
+    """TOML values (if a file is given) overridden by explicit flag values (not None)."""
+    kwargs: dict[str, Any] = load_toml(path) if path is not None else {}
+    params = dict(kwargs.pop("strategy_params", {}))
+    params.update(overrides.get("strategy_params") or {})
+    for key, value in overrides.items():
+        if key != "strategy_params" and value is not None:
+            kwargs[key] = value
+    try:
+        return ServerConfig(**kwargs, strategy_params=params)
+    except (TypeError, ValueError) as exc:
+        where = f"{path}: " if path is not None else ""
+        raise ValueError(f"{where}{exc}") from exc

@@ -1,0 +1,350 @@
+"""Durable server state: SQLite for metadata, atomically written ``.npz`` files for tensors.
+
+Layout of a state directory::
+
+    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta
+    models/v00000012.npz     global model version 12 (tensor order = the model's order)
+    models/v00000012.opt.npz the strategy's optimiser state after producing version 12
+    updates/<update_id>.npz  an accepted update not yet folded into a version
+
+Crash safety comes from ordering: a tensor file is written to a temporary name, fsynced and
+renamed into place *before* the SQLite transaction that refers to it commits. A SIGKILL at any
+moment therefore leaves either the old state (plus an unreferenced file, removed on the next
+start) or the new one; an update is acknowledged to its client only after its row committed,
+and the global version only moves forward.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+Arrays = dict[str, npt.NDArray[np.generic]]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS versions (
+    version INTEGER PRIMARY KEY,
+    round INTEGER NOT NULL,
+    created REAL NOT NULL,
+    num_updates INTEGER NOT NULL,
+    has_state INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS clients (
+    client_id TEXT PRIMARY KEY,
+    capabilities TEXT NOT NULL,
+    joined REAL NOT NULL,
+    last_seen REAL NOT NULL,
+    active INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS updates (
+    update_id TEXT PRIMARY KEY,
+    client_id TEXT NOT NULL,
+    round INTEGER NOT NULL,
+    base_version INTEGER NOT NULL,
+    num_samples INTEGER NOT NULL,
+    metrics TEXT NOT NULL,
+    received REAL NOT NULL,
+    applied_version INTEGER
+);
+CREATE INDEX IF NOT EXISTS updates_pending ON updates (applied_version);
+CREATE TABLE IF NOT EXISTS missed (
+    client_id TEXT NOT NULL,
+    round INTEGER NOT NULL,
+    PRIMARY KEY (client_id, round)
+);
+"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class UpdateRecord:
+    """Metadata of one accepted update (its tensors live in ``updates/<update_id>.npz``)."""
+
+    update_id: str
+    client_id: str
+    round: int
+    base_version: int
+    num_samples: int
+    metrics: dict[str, float]
+    received: float
+    applied_version: int | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClientRecord:
+    client_id: str
+    capabilities: dict[str, str]
+    joined: float
+    last_seen: float
+    active: bool
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_npz_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic]]) -> None:
+    """Write ``arrays`` to ``path`` so that a crash leaves either no file or the whole file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def read_npz(path: Path, order: Iterable[str] | None = None) -> Arrays:
+    """Read an ``.npz`` written by this module (never unpickles), in ``order`` if given."""
+    with np.load(path, allow_pickle=False) as data:
+        names = list(order) if order is not None else list(data.files)
+        return {name: data[name] for name in names}
+
+
+class StateStore:
+    """The server's state directory. Methods are synchronous and short; not thread-safe."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.root = Path(state_dir)
+        self.models = self.root / "models"
+        self.updates = self.root / "updates"
+        for d in (self.root, self.models, self.updates):
+            d.mkdir(parents=True, exist_ok=True)
+        # Worker threads (asyncio.to_thread) share this connection; the coordinator serialises
+        # writes under its lock and SQLite itself runs in serialized threading mode.
+        self._db = sqlite3.connect(
+            self.root / "state.db", isolation_level=None, check_same_thread=False
+        )
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+        self._remove_orphans()
+
+    def close(self) -> None:
+        self._db.close()
+
+    # -- meta ---------------------------------------------------------------------------------
+    def get_meta(self, key: str) -> str | None:
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return None if row is None else str(row[0])
+
+    def set_meta(self, key: str, value: str) -> None:
+        self._db.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+    # -- global model versions ----------------------------------------------------------------
+    def model_path(self, version: int) -> Path:
+        return self.models / f"v{version:08d}.npz"
+
+    def _state_path(self, version: int) -> Path:
+        return self.models / f"v{version:08d}.opt.npz"
+
+    def latest_version(self) -> int | None:
+        row = self._db.execute("SELECT MAX(version) FROM versions").fetchone()
+        return None if row is None or row[0] is None else int(row[0])
+
+    def load_model(self, version: int) -> Arrays:
+        order = self.get_meta("tensor_order")
+        names = json.loads(order) if order is not None else None
+        return read_npz(self.model_path(version), names)
+
+    def load_strategy_state(self, version: int) -> Arrays:
+        row = self._db.execute(
+            "SELECT has_state FROM versions WHERE version = ?", (version,)
+        ).fetchone()
+        if row is None or not row[0]:
+            return {}
+        return read_npz(self._state_path(version))
+
+    def commit_version(
+        self,
+        version: int,
+        arrays: Mapping[str, npt.NDArray[np.generic]],
+        *,
+        round_number: int,
+        applied: Iterable[str] = (),
+        strategy_state: Mapping[str, npt.NDArray[np.generic]] | None = None,
+    ) -> None:
+        """Persist a new global version and mark the updates folded into it, atomically."""
+        latest = self.latest_version()
+        if latest is not None and version <= latest:
+            raise ValueError(f"version {version} would not advance past {latest}")
+        write_npz_atomic(self.model_path(version), arrays)
+        if strategy_state:
+            write_npz_atomic(self._state_path(version), strategy_state)
+        applied = list(applied)
+        with self._transaction():
+            if latest is None:
+                self.set_meta("tensor_order", json.dumps(list(arrays)))
+            self._db.execute(
+                "INSERT INTO versions VALUES (?, ?, ?, ?, ?)",
+                (version, round_number, time.time(), len(applied), int(bool(strategy_state))),
+            )
+            self._db.executemany(
+                "UPDATE updates SET applied_version = ? WHERE update_id = ?",
+                [(version, u) for u in applied],
+            )
+        for update_id in applied:
+            self._update_path(update_id).unlink(missing_ok=True)
+
+    def prune_models(self, keep_from: int) -> None:
+        """Delete tensor files of versions older than ``keep_from`` (rows stay, for history)."""
+        for path in self.models.glob("v*.npz"):
+            stem = path.name.split(".")[0]
+            if stem[1:].isdigit() and int(stem[1:]) < keep_from:
+                path.unlink(missing_ok=True)
+
+    # -- clients ------------------------------------------------------------------------------
+    def upsert_client(self, client_id: str, capabilities: Mapping[str, str]) -> bool:
+        """Register or re-activate a client; returns True if it was known before."""
+        now = time.time()
+        caps = json.dumps(dict(capabilities), sort_keys=True)
+        with self._transaction():
+            known = self._db.execute(
+                "SELECT 1 FROM clients WHERE client_id = ?", (client_id,)
+            ).fetchone()
+            if known:
+                self._db.execute(
+                    "UPDATE clients SET capabilities = ?, last_seen = ?, active = 1 "
+                    "WHERE client_id = ?",
+                    (caps, now, client_id),
+                )
+            else:
+                self._db.execute(
+                    "INSERT INTO clients VALUES (?, ?, ?, ?, 1)", (client_id, caps, now, now)
+                )
+        return known is not None
+
+    def deactivate_client(self, client_id: str) -> None:
+        self._db.execute("UPDATE clients SET active = 0 WHERE client_id = ?", (client_id,))
+
+    def touch_client(self, client_id: str) -> None:
+        self._db.execute(
+            "UPDATE clients SET last_seen = ? WHERE client_id = ?", (time.time(), client_id)
+        )
+
+    def clients(self) -> list[ClientRecord]:
+        rows = self._db.execute("SELECT * FROM clients ORDER BY client_id").fetchall()
+        return [
+            ClientRecord(
+                client_id=r[0],
+                capabilities=json.loads(r[1]),
+                joined=r[2],
+                last_seen=r[3],
+                active=bool(r[4]),
+            )
+            for r in rows
+        ]
+
+    # -- updates ------------------------------------------------------------------------------
+    def _update_path(self, update_id: str) -> Path:
+        return self.updates / f"{update_id}.npz"
+
+    def save_update(
+        self, record: UpdateRecord, arrays: Mapping[str, npt.NDArray[np.generic]]
+    ) -> None:
+        """Persist an accepted update; once this returns it survives any crash."""
+        write_npz_atomic(self._update_path(record.update_id), arrays)
+        self._db.execute(
+            "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
+            (
+                record.update_id,
+                record.client_id,
+                record.round,
+                record.base_version,
+                record.num_samples,
+                json.dumps(record.metrics, sort_keys=True),
+                record.received,
+            ),
+        )
+
+    def find_update(self, update_id: str) -> UpdateRecord | None:
+        row = self._db.execute("SELECT * FROM updates WHERE update_id = ?", (update_id,)).fetchone()
+        return None if row is None else self._record(row)
+
+    def pending_updates(self) -> list[UpdateRecord]:
+        rows = self._db.execute(
+            "SELECT * FROM updates WHERE applied_version IS NULL ORDER BY received, update_id"
+        ).fetchall()
+        return [self._record(r) for r in rows]
+
+    def load_update(self, record: UpdateRecord) -> Arrays:
+        order = self.get_meta("tensor_order")
+        return read_npz(self._update_path(record.update_id), json.loads(order) if order else None)
+
+    def discard_updates(self, update_ids: Iterable[str]) -> None:
+        """Drop pending updates that can no longer be used (marked applied to version -1)."""
+        ids = list(update_ids)
+        self._db.executemany(
+            "UPDATE updates SET applied_version = -1 WHERE update_id = ?", [(u,) for u in ids]
+        )
+        for update_id in ids:
+            self._update_path(update_id).unlink(missing_ok=True)
+
+    # -- missed rounds ------------------------------------------------------------------------
+    def record_missed(self, round_number: int, client_ids: Iterable[str]) -> None:
+        self._db.executemany(
+            "INSERT OR IGNORE INTO missed VALUES (?, ?)", [(c, round_number) for c in client_ids]
+        )
+
+    def missed_rounds(self, client_id: str) -> list[int]:
+        rows = self._db.execute(
+            "SELECT round FROM missed WHERE client_id = ? ORDER BY round", (client_id,)
+        ).fetchall()
+        return [int(r[0]) for r in rows]
+
+    # -- internals ----------------------------------------------------------------------------
+    @staticmethod
+    def _record(row: tuple[object, ...]) -> UpdateRecord:
+        applied = row[7]
+        return UpdateRecord(
+            update_id=str(row[0]),
+            client_id=str(row[1]),
+            round=int(row[2]),  # type: ignore[call-overload]
+            base_version=int(row[3]),  # type: ignore[call-overload]
+            num_samples=int(row[4]),  # type: ignore[call-overload]
+            metrics=json.loads(str(row[5])),
+            received=float(row[6]),  # type: ignore[arg-type]
+            applied_version=None if applied is None else int(applied),  # type: ignore[call-overload]
+        )
+
+    def _transaction(self) -> _Transaction:
+        return _Transaction(self._db)
+
+    def _remove_orphans(self) -> None:
+        """Delete temp files and tensor files no committed row refers to (crash leftovers)."""
+        for tmp in [*self.models.glob(".*.tmp"), *self.updates.glob(".*.tmp")]:
+            tmp.unlink(missing_ok=True)
+        versions = {int(r[0]) for r in self._db.execute("SELECT version FROM versions")}
+        for path in self.models.glob("v*.npz"):
+            stem = path.name.split(".")[0]
+            if stem[1:].isdigit() and int(stem[1:]) not in versions:
+                path.unlink(missing_ok=True)
+        pending = {u.update_id for u in self.pending_updates()}
+        for path in self.updates.glob("*.npz"):
+            if path.stem not in pending:
+                path.unlink(missing_ok=True)
+
+
+class _Transaction:
+    """``with`` block = one SQLite transaction (BEGIN IMMEDIATE ... COMMIT / ROLLBACK)."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self._db = db
+
+    def __enter__(self) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self._db.execute("COMMIT" if exc_type is None else "ROLLBACK")

@@ -1,0 +1,253 @@
+"""The gRPC face of the server: the only server module that imports the generated code.
+
+Handlers translate wire messages to the coordinator's domain types and back. Domain errors are
+mapped to gRPC status codes in one table (``_STATUS``), so every refusal reaches the client as
+a status with a message a person can act on, and the global model stays untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, TypeVar
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import aio as health_aio
+
+from fedrl.codec import Assembler, PayloadError, iter_chunks
+from fedrl.v1 import federation_pb2 as pb
+from fedrl.v1 import federation_pb2_grpc as pb_grpc
+from fedrl.wire import ERROR_METADATA_KEY, meta_from_pb, meta_to_pb
+from fedserver import errors
+from fedserver.coordinator import Coordinator, Status, UpdateHeader
+from fedserver.logfmt import log_event
+from fedserver.metrics import Metrics
+
+log = logging.getLogger("fedserver")
+
+SERVICE_NAME = "fedrl.v1.Federation"
+_MAX_MESSAGE = 16 << 20  # chunks are ~1 MiB; leaves room for large headers
+
+_STATUS: dict[type[errors.FederationError], grpc.StatusCode] = {
+    errors.InvalidUpdateError: grpc.StatusCode.INVALID_ARGUMENT,
+    errors.PayloadTooLargeError: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    errors.CorruptTransferError: grpc.StatusCode.DATA_LOSS,
+    errors.StaleUpdateError: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.DuplicateUpdateError: grpc.StatusCode.ALREADY_EXISTS,
+    errors.UnknownClientError: grpc.StatusCode.NOT_FOUND,
+    errors.OutOfOrderError: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.RunCompleteError: grpc.StatusCode.FAILED_PRECONDITION,
+}
+
+_ROUND_STATE = {
+    "waiting_for_model": pb.ROUND_STATE_WAITING_FOR_MODEL,
+    "open": pb.ROUND_STATE_OPEN,
+    "complete": pb.ROUND_STATE_COMPLETE,
+}
+
+R = TypeVar("R")
+
+
+class FederationServicer(pb_grpc.FederationServicer):
+    """Implements ``fedrl.v1.Federation`` on top of a ``Coordinator``."""
+
+    def __init__(self, coordinator: Coordinator, metrics: Metrics | None = None) -> None:
+        self.coord = coordinator
+        self.metrics = metrics
+
+    async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
+        try:
+            return await call
+        except errors.FederationError as exc:
+            await self._abort(context, exc)
+            raise AssertionError("unreachable") from exc  # abort() always raises
+
+    async def _abort(
+        self, context: grpc.aio.ServicerContext[Any, Any], exc: errors.FederationError
+    ) -> None:
+        code = _STATUS.get(type(exc), grpc.StatusCode.FAILED_PRECONDITION)
+        if self.metrics:
+            self.metrics.rejected_request(code.name)
+        log_event(
+            log,
+            "request_rejected",
+            level=logging.WARNING,
+            code=code.name,
+            error=type(exc).__name__,
+            message=str(exc),
+        )
+        await context.abort(
+            code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, type(exc).__name__),)
+        )
+
+    async def Join(
+        self, request: pb.JoinRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> pb.JoinResponse:
+        result = await self._guard(
+            context, self.coord.join(request.client_id, dict(request.capabilities))
+        )
+        cfg = self.coord.config
+        strategy = self.coord.strategy
+        return pb.JoinResponse(
+            config=pb.RunConfig(
+                strategy=strategy.name,
+                mode=pb.MODE_SYNCHRONOUS if strategy.synchronous else pb.MODE_ASYNCHRONOUS,
+                min_clients=cfg.min_clients,
+                rounds=cfg.rounds,
+                round_deadline_seconds=cfg.round_deadline,
+                strategy_config=strategy.client_config(),
+                max_upload_bytes=cfg.max_upload_bytes,
+                chunk_bytes=cfg.chunk_bytes,
+            ),
+            global_version=result.global_version,
+            rejoined=result.rejoined,
+        )
+
+    async def DownloadModel(
+        self, request: pb.DownloadRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> AsyncIterator[pb.ModelChunk]:
+        snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
+        if snapshot is None:
+            yield pb.ModelChunk(
+                not_modified=pb.NotModified(
+                    current_version=self.coord.version, run_complete=self.coord.run_complete
+                )
+            )
+            return
+        yield pb.ModelChunk(
+            header=pb.ModelHeader(
+                version=snapshot.version,
+                round=snapshot.round,
+                payload=meta_to_pb(snapshot.meta),
+                run_complete=snapshot.run_complete,
+            )
+        )
+        for chunk in iter_chunks(snapshot.views, self.coord.config.chunk_bytes):
+            yield pb.ModelChunk(data=chunk)
+        if self.metrics:
+            self.metrics.model_sent(snapshot.meta.total_bytes)
+
+    async def UploadUpdate(
+        self,
+        request_iterator: AsyncIterator[pb.UpdateChunk],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> pb.UploadResponse:
+        async def run() -> pb.UploadResponse:
+            header = await self._read_header(request_iterator)
+            early = self.coord.check_header(header)
+            if early is not None:  # a retry of an accepted update: do not read it again
+                return _upload_response(early.round, early.global_version, True, early.message)
+            try:
+                assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
+            except PayloadError as exc:
+                raise errors.InvalidUpdateError(str(exc)) from exc
+            try:
+                async for message in request_iterator:
+                    if message.WhichOneof("kind") != "data":
+                        raise errors.CorruptTransferError("a second header arrived mid-transfer")
+                    assembler.feed(message.data)
+                arrays = assembler.finish()
+            except PayloadError as exc:
+                raise errors.CorruptTransferError(str(exc)) from exc
+            result = await self.coord.submit(header, arrays)
+            return _upload_response(
+                result.round, result.global_version, result.duplicate, result.message
+            )
+
+        return await self._guard(context, run())
+
+    async def _read_header(self, request_iterator: AsyncIterator[pb.UpdateChunk]) -> UpdateHeader:
+        first = None
+        async for message in request_iterator:
+            first = message
+            break
+        if first is None or first.WhichOneof("kind") != "header":
+            raise errors.InvalidUpdateError("an upload must start with an UpdateHeader message")
+        h = first.header
+        kinds = {pb.UPDATE_KIND_TRAINED: "trained", pb.UPDATE_KIND_INITIAL: "initial"}
+        if h.kind not in kinds:
+            raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
+        return UpdateHeader(
+            client_id=h.client_id,
+            update_id=h.update_id,
+            kind="trained" if h.kind == pb.UPDATE_KIND_TRAINED else "initial",
+            base_version=h.base_version,
+            num_samples=h.num_samples,
+            metrics=dict(h.metrics),
+            meta=meta_from_pb(h.payload),
+        )
+
+    async def GetStatus(
+        self, request: pb.StatusRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> pb.StatusResponse:
+        return _status_to_pb(self.coord.status(request.client_id))
+
+    async def Leave(
+        self, request: pb.LeaveRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> pb.LeaveResponse:
+        await self._guard(context, self.coord.leave(request.client_id, request.reason))
+        return pb.LeaveResponse()
+
+
+def _upload_response(round_: int, version: int, duplicate: bool, message: str) -> pb.UploadResponse:
+    return pb.UploadResponse(
+        round=round_, global_version=version, duplicate=duplicate, message=message
+    )
+
+
+def _status_to_pb(s: Status) -> pb.StatusResponse:
+    return pb.StatusResponse(
+        global_version=s.global_version,
+        round=s.round,
+        state=_ROUND_STATE[s.state],
+        registered_clients=s.registered_clients,
+        pending_updates=s.pending_updates,
+        seconds_to_deadline=s.seconds_to_deadline,
+        rounds_total=s.rounds_total,
+        missed_rounds=s.missed_rounds,
+        reported_this_round=s.reported_this_round,
+        registered=s.registered,
+    )
+
+
+class RunningServer:
+    """A started gRPC server with its health service; ``await stop()`` shuts it down."""
+
+    def __init__(self, server: grpc.aio.Server, port: int, health: health_aio.HealthServicer):
+        self.server = server
+        self.port = port
+        self.health = health
+
+    async def stop(self, grace: float = 5.0) -> None:
+        await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace)
+
+
+async def serve(
+    coordinator: Coordinator,
+    listen: str,
+    *,
+    metrics: Metrics | None = None,
+    on_ready: Callable[[int], None] | None = None,
+) -> RunningServer:
+    """Bind ``listen``, start serving, and mark the health service SERVING."""
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", _MAX_MESSAGE),
+            ("grpc.max_send_message_length", _MAX_MESSAGE),
+        ]
+    )
+    servicer = FederationServicer(coordinator, metrics)
+    pb_grpc.add_FederationServicer_to_server(servicer, server)  # type: ignore[no-untyped-call]
+    health = health_aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
+    port = server.add_insecure_port(listen)
+    if port == 0:
+        raise OSError(f"cannot listen on {listen} (address in use or not available)")
+    await server.start()
+    for name in ("", SERVICE_NAME):
+        await health.set(name, health_pb2.HealthCheckResponse.SERVING)
+    if on_ready is not None:
+        on_ready(port)
+    return RunningServer(server, port, health)
