@@ -1,0 +1,237 @@
+"""``FederationClient``: join, pull the global model, push updates, leave — robustly.
+
+Every call retries transport failures (server restarting, connection dropped, deadline) with
+bounded exponential backoff and jitter, up to ``RetryPolicy.max_elapsed`` seconds, then raises
+``TransportError``. Uploads carry a client-chosen ``update_id``; a retry re-sends the same id,
+and the server answers a repeat with the original acknowledgement, so an update is never
+counted twice even when the first reply was lost. If the server answers that it does not know
+this client (its registry was reset), the client joins again once and retries.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import random
+import time
+import uuid
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from fedclient.transport import (
+    DuplicateUpdateError,
+    FederationClientError,
+    GlobalModel,
+    InvalidRequestError,
+    NotModified,
+    OutOfOrderError,
+    PushResult,
+    RejectedError,
+    RunCompleteError,
+    RunInfo,
+    StaleUpdateError,
+    StatusInfo,
+    Transport,
+    TransportError,
+    UnknownClientError,
+)
+
+__all__ = [
+    "DuplicateUpdateError",
+    "FederationClient",
+    "FederationClientError",
+    "GlobalModel",
+    "InvalidRequestError",
+    "OutOfOrderError",
+    "PushResult",
+    "RejectedError",
+    "RetryPolicy",
+    "RunCompleteError",
+    "RunInfo",
+    "StaleUpdateError",
+    "StatusInfo",
+    "TransportError",
+    "UnknownClientError",
+]
+
+log = logging.getLogger("fedclient")
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RetryPolicy:
+    """Bounded exponential backoff for transport failures."""
+
+    initial: float = 0.2
+    """First delay in seconds."""
+    factor: float = 2.0
+    """Multiplier per attempt."""
+    max_delay: float = 5.0
+    """Cap on one delay."""
+    max_elapsed: float = 120.0
+    """Give up (raise ``TransportError``) after retrying this long."""
+    jitter: float = 0.2
+    """Each delay is scaled by a random factor in [1 - jitter, 1 + jitter]."""
+
+    def __post_init__(self) -> None:
+        if self.initial <= 0 or self.max_delay < self.initial:
+            raise ValueError("RetryPolicy needs 0 < initial <= max_delay")
+        if self.factor < 1:
+            raise ValueError(f"RetryPolicy.factor must be >= 1, got {self.factor}")
+        if self.max_elapsed < 0:
+            raise ValueError(f"RetryPolicy.max_elapsed must be >= 0, got {self.max_elapsed}")
+        if not 0 <= self.jitter < 1:
+            raise ValueError(f"RetryPolicy.jitter must be in [0, 1), got {self.jitter}")
+
+
+class FederationClient:
+    """An asyncio client of one federation server (use as ``async with``)."""
+
+    def __init__(
+        self,
+        target: str,
+        client_id: str,
+        *,
+        capabilities: Mapping[str, str] | None = None,
+        retry: RetryPolicy | None = None,
+        call_timeout: float = 60.0,
+    ) -> None:
+        self.target = target
+        self.client_id = client_id
+        self.capabilities = dict(capabilities or {})
+        self.retry = retry or RetryPolicy()
+        self.call_timeout = call_timeout
+        self.run: RunInfo | None = None
+        self._transport = Transport(target)
+        self._rng = random.Random()
+
+    async def __aenter__(self) -> FederationClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self._transport.close()
+
+    # -- calls --------------------------------------------------------------------------------
+    async def join(self) -> RunInfo:
+        """Register with the server (idempotent) and learn the run's configuration."""
+        self.run = await self._retrying(
+            "join",
+            lambda: self._transport.join(self.client_id, self.capabilities, self.call_timeout),
+        )
+        self._transport.chunk_bytes = self.run.chunk_bytes
+        return self.run
+
+    async def pull(self, after_version: int = -1, wait: float = 0.0) -> GlobalModel | None:
+        """The global model if a version newer than ``after_version`` exists (long-polls up to
+        ``wait`` seconds on the server); None if none appeared in time."""
+        result = await self._retrying(
+            "download",
+            lambda: self._transport.download(
+                self.client_id,
+                after_version,
+                wait,
+                timeout=wait + self.call_timeout,
+                max_bytes=1 << 40,
+            ),
+        )
+        return None if isinstance(result, NotModified) else result
+
+    async def wait_for_model(
+        self, after_version: int = -1, *, timeout: float | None = None, poll: float = 20.0
+    ) -> GlobalModel:
+        """Long-poll until a version newer than ``after_version`` (or the final model) exists.
+
+        Raises ``TimeoutError`` after ``timeout`` seconds (None: wait as long as it takes, in
+        bounded long-polls, so the server is never held by one call).
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = poll if deadline is None else max(0.0, min(poll, deadline - time.monotonic()))
+            model = await self.pull(after_version, wait=wait)
+            if model is not None:
+                return model
+            if deadline is not None and time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"no global model newer than version {after_version} within {timeout} s"
+                )
+
+    async def push(
+        self,
+        weights: Mapping[str, npt.NDArray[np.generic]],
+        *,
+        base_version: int,
+        num_samples: int,
+        metrics: Mapping[str, float] | None = None,
+        update_id: str | None = None,
+        initial: bool = False,
+    ) -> PushResult:
+        """Upload a trained model built on ``base_version`` (or, with ``initial``, the first
+        global model). Safe to retry: the same ``update_id`` is never counted twice."""
+        uid = update_id or uuid.uuid4().hex
+        return await self._retrying(
+            "upload",
+            lambda: self._transport.upload(
+                client_id=self.client_id,
+                update_id=uid,
+                weights=weights,
+                base_version=base_version,
+                num_samples=num_samples,
+                metrics=metrics or {},
+                initial=initial,
+                timeout=self.call_timeout,
+            ),
+        )
+
+    async def status(self) -> StatusInfo:
+        return await self._retrying(
+            "status", lambda: self._transport.status(self.client_id, self.call_timeout)
+        )
+
+    async def leave(self, reason: str = "") -> None:
+        """Deregister; the open round stops waiting for this client. Unknown client is fine."""
+        with contextlib.suppress(UnknownClientError):
+            await self._retrying(
+                "leave",
+                lambda: self._transport.leave(self.client_id, reason, self.call_timeout),
+                rejoin=False,
+            )
+
+    # -- retry loop ---------------------------------------------------------------------------
+    async def _retrying(
+        self, what: str, call: Callable[[], Awaitable[T]], *, rejoin: bool = True
+    ) -> T:
+        started = time.monotonic()
+        delay = self.retry.initial
+        rejoined = False
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return await call()
+            except UnknownClientError:
+                if not rejoin or rejoined or what == "join":
+                    raise
+                rejoined = True
+                log.warning("%s: server does not know %s; joining again", what, self.client_id)
+                await self.join()
+                continue
+            except TransportError as exc:
+                elapsed = time.monotonic() - started
+                if elapsed + delay > self.retry.max_elapsed:
+                    raise TransportError(
+                        exc.code,
+                        f"{what} to {self.target} failed after {attempt} attempts "
+                        f"over {elapsed:.1f} s: {exc}",
+                    ) from exc
+                sleep = delay * self._rng.uniform(1 - self.retry.jitter, 1 + self.retry.jitter)
+                log.info("%s failed (%s); retry %d in %.2f s", what, exc.code.name, attempt, sleep)
+                await asyncio.sleep(sleep)
+                delay = min(delay * self.retry.factor, self.retry.max_delay)

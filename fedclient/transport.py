@@ -1,0 +1,300 @@
+"""The gRPC face of the client: the only client module that imports the generated code.
+
+One call per RPC, no retries (``fedclient.client`` owns those). Server refusals arrive as
+``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets,
+so callers can tell a stale update from a bad one without parsing messages.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Mapping
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+import numpy.typing as npt
+
+from fedrl.codec import Assembler, PayloadError, iter_chunks, prepare
+from fedrl.v1 import federation_pb2 as pb
+from fedrl.v1 import federation_pb2_grpc as pb_grpc
+from fedrl.wire import ERROR_METADATA_KEY, meta_from_pb, meta_to_pb
+
+Arrays = dict[str, npt.NDArray[np.generic]]
+_MAX_MESSAGE = 16 << 20
+
+
+class FederationClientError(Exception):
+    """Base class of everything the client library raises."""
+
+
+class TransportError(FederationClientError):
+    """The call failed in transit (server down, connection lost, deadline): retryable."""
+
+    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+        super().__init__(f"{code.name}: {message}")
+        self.code = code
+
+
+class RejectedError(FederationClientError):
+    """The server refused the request; the message says why and what to do."""
+
+    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class InvalidRequestError(RejectedError):
+    """Bad input: wrong tensors, NaN/Inf, bad ids, oversized or corrupted payload."""
+
+
+class StaleUpdateError(RejectedError):
+    """The update's base version is too old: download the current model and train again."""
+
+
+class DuplicateUpdateError(RejectedError):
+    """This client already contributed to the round (a different update_id)."""
+
+
+class UnknownClientError(RejectedError):
+    """The server does not know this client (never joined, or left): join again."""
+
+
+class OutOfOrderError(RejectedError):
+    """The call does not fit the run's state (e.g. no global model yet)."""
+
+
+class RunCompleteError(RejectedError):
+    """The run is finished; download the final model."""
+
+
+_BY_NAME: dict[str, type[RejectedError]] = {
+    "InvalidUpdateError": InvalidRequestError,
+    "PayloadTooLargeError": InvalidRequestError,
+    "CorruptTransferError": InvalidRequestError,
+    "StaleUpdateError": StaleUpdateError,
+    "DuplicateUpdateError": DuplicateUpdateError,
+    "UnknownClientError": UnknownClientError,
+    "OutOfOrderError": OutOfOrderError,
+    "RunCompleteError": RunCompleteError,
+}
+_RETRYABLE = {
+    grpc.StatusCode.UNAVAILABLE,
+    grpc.StatusCode.DEADLINE_EXCEEDED,
+    grpc.StatusCode.ABORTED,
+    grpc.StatusCode.CANCELLED,
+    grpc.StatusCode.UNKNOWN,
+    grpc.StatusCode.INTERNAL,
+}
+
+
+def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
+    code = exc.code()
+    details = exc.details() or ""
+    if code in _RETRYABLE:
+        return TransportError(code, details)
+    trailing = exc.trailing_metadata() or ()
+    name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
+    return _BY_NAME.get(name, RejectedError)(code, details)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunInfo:
+    """The run's configuration, as the server announced it at join."""
+
+    strategy: str
+    synchronous: bool
+    min_clients: int
+    rounds: int
+    round_deadline: float
+    strategy_config: dict[str, float]
+    max_upload_bytes: int
+    chunk_bytes: int
+    global_version: int
+    rejoined: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class GlobalModel:
+    version: int
+    round: int
+    weights: Arrays
+    run_complete: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class NotModified:
+    current_version: int
+    run_complete: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class PushResult:
+    round: int
+    global_version: int
+    duplicate: bool
+    message: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class StatusInfo:
+    global_version: int
+    round: int
+    state: str
+    registered_clients: int
+    pending_updates: int
+    seconds_to_deadline: float
+    rounds_total: int
+    registered: bool
+    reported_this_round: bool
+    missed_rounds: list[int] = field(default_factory=list)
+
+
+_STATE_NAMES = {
+    pb.ROUND_STATE_WAITING_FOR_MODEL: "waiting_for_model",
+    pb.ROUND_STATE_OPEN: "open",
+    pb.ROUND_STATE_COMPLETE: "complete",
+}
+
+
+class Transport:
+    """An open channel to one server."""
+
+    def __init__(self, target: str, *, chunk_bytes: int = 1 << 20) -> None:
+        self.target = target
+        self.chunk_bytes = chunk_bytes
+        self._channel = grpc.aio.insecure_channel(
+            target,
+            options=[
+                ("grpc.max_receive_message_length", _MAX_MESSAGE),
+                ("grpc.max_send_message_length", _MAX_MESSAGE),
+            ],
+        )
+        self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]
+
+    async def close(self) -> None:
+        await self._channel.close()
+
+    async def join(
+        self, client_id: str, capabilities: Mapping[str, str], timeout: float
+    ) -> RunInfo:
+        try:
+            r = await self._stub.Join(
+                pb.JoinRequest(client_id=client_id, capabilities=dict(capabilities)),
+                timeout=timeout,
+            )
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
+        c = r.config
+        return RunInfo(
+            strategy=c.strategy,
+            synchronous=c.mode != pb.MODE_ASYNCHRONOUS,
+            min_clients=c.min_clients,
+            rounds=c.rounds,
+            round_deadline=c.round_deadline_seconds,
+            strategy_config=dict(c.strategy_config),
+            max_upload_bytes=c.max_upload_bytes,
+            chunk_bytes=c.chunk_bytes or self.chunk_bytes,
+            global_version=r.global_version,
+            rejoined=r.rejoined,
+        )
+
+    async def download(
+        self, client_id: str, after_version: int, wait: float, timeout: float, max_bytes: int
+    ) -> GlobalModel | NotModified:
+        request = pb.DownloadRequest(
+            client_id=client_id, after_version=after_version, wait_seconds=wait
+        )
+        try:
+            call = self._stub.DownloadModel(request, timeout=timeout)
+            header: pb.ModelHeader | None = None
+            assembler: Assembler | None = None
+            async for chunk in call:
+                kind = chunk.WhichOneof("kind")
+                if kind == "not_modified":
+                    nm = chunk.not_modified
+                    return NotModified(
+                        current_version=nm.current_version, run_complete=nm.run_complete
+                    )
+                if kind == "header":
+                    header = chunk.header
+                    assembler = Assembler(meta_from_pb(header.payload), max_bytes=max_bytes)
+                elif assembler is not None:
+                    assembler.feed(chunk.data)
+            if header is None or assembler is None:
+                raise TransportError(grpc.StatusCode.DATA_LOSS, "download ended without a model")
+            weights = assembler.finish()
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
+        except PayloadError as exc:
+            raise TransportError(grpc.StatusCode.DATA_LOSS, f"download corrupted: {exc}") from exc
+        return GlobalModel(
+            version=header.version,
+            round=header.round,
+            weights=weights,
+            run_complete=header.run_complete,
+        )
+
+    async def upload(
+        self,
+        *,
+        client_id: str,
+        update_id: str,
+        weights: Mapping[str, npt.NDArray[np.generic]],
+        base_version: int,
+        num_samples: int,
+        metrics: Mapping[str, float],
+        initial: bool,
+        timeout: float,
+    ) -> PushResult:
+        meta, views = prepare(weights)
+        header = pb.UpdateHeader(
+            client_id=client_id,
+            update_id=update_id,
+            kind=pb.UPDATE_KIND_INITIAL if initial else pb.UPDATE_KIND_TRAINED,
+            base_version=base_version,
+            num_samples=num_samples,
+            metrics={k: float(v) for k, v in metrics.items()},
+            payload=meta_to_pb(meta),
+        )
+
+        async def messages() -> AsyncIterator[pb.UpdateChunk]:
+            yield pb.UpdateChunk(header=header)
+            for chunk in iter_chunks(views, self.chunk_bytes):
+                yield pb.UpdateChunk(data=chunk)
+
+        try:
+            r = await self._stub.UploadUpdate(messages(), timeout=timeout)
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
+        return PushResult(
+            round=r.round,
+            global_version=r.global_version,
+            duplicate=r.duplicate,
+            message=r.message,
+        )
+
+    async def status(self, client_id: str, timeout: float) -> StatusInfo:
+        try:
+            r = await self._stub.GetStatus(pb.StatusRequest(client_id=client_id), timeout=timeout)
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
+        return StatusInfo(
+            global_version=r.global_version,
+            round=r.round,
+            state=_STATE_NAMES.get(r.state, "unknown"),
+            registered_clients=r.registered_clients,
+            pending_updates=r.pending_updates,
+            seconds_to_deadline=r.seconds_to_deadline,
+            rounds_total=r.rounds_total,
+            registered=r.registered,
+            reported_this_round=r.reported_this_round,
+            missed_rounds=list(r.missed_rounds),
+        )
+
+    async def leave(self, client_id: str, reason: str, timeout: float) -> None:
+        try:
+            await self._stub.Leave(
+                pb.LeaveRequest(client_id=client_id, reason=reason), timeout=timeout
+            )
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
