@@ -1,0 +1,168 @@
+"""Benchmark of the federation core; prints its figures (it asserts nothing).
+
+1. FedAvg of K updates of N float32 parameters vs a memory-bandwidth baseline on the same
+   arrays (an in-place ``acc += a`` over the K arrays). Target: within 2x of the baseline.
+2. Upload and download throughput of a 10M-parameter model over loopback gRPC, with the server
+   in its own process (uploads include the server's durable write + fsync). Target >= 500 MB/s.
+3. Per-round overhead of a no-compute synchronous round: 10 clients, a 1M-parameter model.
+
+Run: ``python bench/bench_federation.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fedclient.client import FederationClient
+from fedserver.strategies import ClientUpdate, make_strategy
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _model(params: int, tensors: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    size = params // tensors
+    return {f"layer{i}.weight": rng.standard_normal(size, dtype=np.float32) for i in range(tensors)}
+
+
+def bench_fedavg(k: int, n: int, repeats: int) -> None:
+    rng = np.random.default_rng(0)
+    deltas = [rng.standard_normal(n, dtype=np.float32) for _ in range(k)]
+    base = [np.zeros(n, np.float32)]
+    updates = [
+        ClientUpdate(client_id=str(i), weights=[d], delta=[d], num_samples=i + 1)
+        for i, d in enumerate(deltas)
+    ]
+
+    def baseline() -> None:
+        acc = np.zeros(n, np.float32)
+        for d in deltas:
+            acc += d
+
+    timings: dict[str, float] = {}
+    for label, fn in [
+        ("baseline in-place sum", baseline),
+        ("fedavg uniform", lambda: make_strategy("fedavg", {}).aggregate(base, updates)),
+        ("fedavg weighted", lambda: make_strategy("fedavg", {"weighted": True}).aggregate(
+            base, updates)),
+    ]:
+        fn()  # warm up
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        timings[label] = (time.perf_counter() - t0) / repeats
+    ref = timings["baseline in-place sum"]
+    print(f"\n[1] FedAvg of K={k} updates x {n:,} float32 ({k * n * 4 / 2**20:.0f} MiB read)")
+    for label, seconds in timings.items():
+        print(f"    {label:24s} {seconds * 1e3:8.2f} ms   {seconds / ref:5.2f}x baseline")
+
+
+class _Server:
+    def __init__(self, workdir: Path, *args: str) -> None:
+        port_file = workdir / "port"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "fedserver.cli", "--listen", "127.0.0.1:0",
+             "--state-dir", str(workdir / "state"), "--port-file", str(port_file),
+             "--log-format", "json", *args],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        for _ in range(400):
+            if port_file.exists():
+                self.target = f"127.0.0.1:{int(port_file.read_text())}"
+                return
+            time.sleep(0.05)
+        self.proc.kill()
+        raise RuntimeError("server did not start")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=20)
+
+
+async def bench_transfer(params: int, repeats: int) -> None:
+    model = _model(params)
+    nbytes = sum(a.nbytes for a in model.values())
+    with tempfile.TemporaryDirectory() as tmp:
+        server = _Server(Path(tmp), "--rounds", "1000", "--min-clients", str(repeats + 2),
+                         "--max-upload-mb", "4096")
+        try:
+            clients = [FederationClient(server.target, f"c{i}") for i in range(repeats + 1)]
+            for c in clients:
+                await c.join()
+            await clients[0].push(model, base_version=-1, num_samples=0, initial=True)
+            await clients[0].pull(-1)  # warm up the channel
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                got = await clients[0].pull(-1)
+                assert got is not None
+            down = (time.perf_counter() - t0) / repeats
+            t0 = time.perf_counter()
+            for c in clients[1:]:
+                await c.push(model, base_version=0, num_samples=1)
+            up = (time.perf_counter() - t0) / repeats
+            for c in clients:
+                await c.close()
+        finally:
+            server.stop()
+    mb = nbytes / 1e6
+    print(f"\n[2] Transfer of a {params:,}-parameter model ({mb:.0f} MB) over loopback")
+    print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
+    print(f"    upload (durable)    {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
+    print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
+
+
+async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:
+    model = _model(params)
+    with tempfile.TemporaryDirectory() as tmp:
+        server = _Server(Path(tmp), "--rounds", str(rounds + 1), "--min-clients", str(clients_n))
+        try:
+            clients = [FederationClient(server.target, f"r{i}") for i in range(clients_n)]
+            for c in clients:
+                await c.join()
+            await clients[0].push(model, base_version=-1, num_samples=0, initial=True)
+
+            async def one_round(c: FederationClient, after: int) -> int:
+                m = await c.wait_for_model(after, timeout=60)
+                await c.push(m.weights, base_version=m.version, num_samples=1)
+                return m.version
+
+            version = -1
+            version = (await asyncio.gather(*(one_round(c, version) for c in clients)))[0]
+            t0 = time.perf_counter()
+            for _ in range(rounds):
+                version = (await asyncio.gather(*(one_round(c, version) for c in clients)))[0]
+            per_round = (time.perf_counter() - t0) / rounds
+            for c in clients:
+                await c.close()
+        finally:
+            server.stop()
+    print(f"\n[3] No-compute synchronous round: {clients_n} clients, {params:,}-parameter model")
+    print(f"    per-round overhead  {per_round * 1e3:8.1f} ms  (pull + push by every client, "
+          "FedAvg, durable commit)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    args = parser.parse_args()
+    q = args.quick
+    print(f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
+          f", numpy {np.__version__}; {time.strftime('%Y-%m-%d')}")
+    bench_fedavg(k=10 if q else 100, n=100_000 if q else 1_000_000, repeats=3 if q else 10)
+    asyncio.run(bench_transfer(params=1_000_000 if q else 10_000_000, repeats=2 if q else 5))
+    asyncio.run(bench_rounds(clients_n=10, params=100_000 if q else 1_000_000,
+                             rounds=3 if q else 10))
+
+
+if __name__ == "__main__":
+    main()

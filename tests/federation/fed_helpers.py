@@ -1,0 +1,119 @@
+"""Helpers for the federation tests: small models, an in-process server, a server process."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fedclient.client import FederationClient, RetryPolicy
+from fedserver.config import ServerConfig
+from fedserver.coordinator import Coordinator
+from fedserver.store import StateStore
+from fedserver.strategies import make_strategy
+from fedserver.transport import RunningServer, serve
+
+Model = dict[str, np.ndarray]
+
+FAST_RETRY = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=20.0)
+
+
+def make_model(seed: int = 0, scale: float = 1.0) -> Model:
+    """A small two-layer model with deterministic float32 values."""
+    rng = np.random.default_rng(seed)
+    return {
+        "fc1.weight": (rng.standard_normal((8, 4)) * scale).astype(np.float32),
+        "fc1.bias": (rng.standard_normal(8) * scale).astype(np.float32),
+        "fc2.weight": (rng.standard_normal((3, 8)) * scale).astype(np.float32),
+    }
+
+
+class LiveServer:
+    """An in-process server: coordinator + gRPC transport on an ephemeral port."""
+
+    def __init__(self, config: ServerConfig) -> None:
+        self.config = config
+        self.store = StateStore(config.state_dir)
+        self.coordinator = Coordinator(
+            config, make_strategy(config.strategy, config.strategy_params), self.store
+        )
+        self.server: RunningServer | None = None
+
+    @property
+    def target(self) -> str:
+        assert self.server is not None
+        return f"127.0.0.1:{self.server.port}"
+
+    async def start(self) -> None:
+        await self.coordinator.start()
+        self.server = await serve(self.coordinator, self.config.listen)
+
+    async def stop(self) -> None:
+        if self.server is not None:
+            await self.server.stop(grace=0.5)
+        await self.coordinator.close()
+        self.store.close()
+
+    def client(self, client_id: str, **kwargs: Any) -> FederationClient:
+        kwargs.setdefault("retry", FAST_RETRY)
+        kwargs.setdefault("call_timeout", 10.0)
+        return FederationClient(self.target, client_id, **kwargs)
+
+
+class ServerProcess:
+    """``fedserver`` run as a real subprocess (for SIGKILL / restart tests)."""
+
+    def __init__(self, args: list[str], workdir: Path) -> None:
+        self.args = args
+        self.workdir = workdir
+        self.port_file = workdir / "port"
+        self.log = workdir / "server.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.port = 0
+
+    def start(self, timeout: float = 20.0) -> None:
+        self.port_file.unlink(missing_ok=True)
+        cmd = [
+            sys.executable,
+            "-m",
+            "fedserver.cli",
+            *self.args,
+            "--port-file",
+            str(self.port_file),
+        ]
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(
+                cmd,
+                stdout=log,
+                stderr=log,
+                cwd=self.workdir,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.port_file.exists():
+                self.port = int(self.port_file.read_text())
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"fedserver exited early:\n{self.log.read_text()}")
+            time.sleep(0.05)
+        raise TimeoutError(f"fedserver did not become ready:\n{self.log.read_text()}")
+
+    @property
+    def target(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+    def terminate(self) -> int:
+        assert self.proc is not None
+        self.proc.terminate()
+        return self.proc.wait(timeout=15)
