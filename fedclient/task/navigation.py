@@ -1,0 +1,379 @@
+"""The paper's navigation task as a Gymnasium environment, on top of any robot bridge.
+
+Gutierrez, Rincon and Julian (Electronics 2025, 14, 1323), sections 4.1 and 4.2: a mobile robot
+must reach a target without colliding. By default this module implements exactly that:
+
+* **Observation** (7 values, float32): agent x, agent z (the bridge's ``y``: the ground plane),
+  target x, target z, angle to target, distance to target, goal-reached flag. The angle is the
+  signed heading error ``wrap(bearing_to_target - yaw)`` in radians, positive when the target is
+  to the robot's left, so a policy knows which way to turn (the paper's observation carries no
+  heading otherwise).
+* **Actions** (``Discrete(3)``): 0 forward at ``forward_speed``, 1 rotate left and 2 rotate right
+  at ``turn_speed``, each held for one control period.
+* **Reward**: ``+1`` when the goal is reached (distance <= ``goal_radius``), ``-1`` on a
+  collision (contact with anything but the floor and the target), ``+0.1`` when the distance
+  AND the absolute angle are both below their values at the episode's first step,
+  ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
+  paper's piecewise definition).
+* **Termination** on goal or collision; **truncation** after ``max_steps`` steps.
+
+Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
+(``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
+shaping the paper compared against (distance compared with the previous step's, not the first).
+
+Robot and target spawn at random collision-free places drawn from the environment's seeded
+``np_random``, so an episode is reproducible from ``reset(seed=...)``. On a bridge that cannot
+reset (a real robot) only the target is re-sampled around wherever the robot is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+from bridges import Arena, Pose2D, RobotBridge, RobotState, make_bridge, wrap_angle
+from bridges.options import (
+    build_options,
+    check_field_types,
+    require,
+    require_choice,
+    require_positive,
+)
+
+FORWARD, LEFT, RIGHT = 0, 1, 2
+"""The three actions."""
+
+Observation = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True, kw_only=True)
+class NavigationConfig:
+    """Every constant of the task (the ``[task]`` TOML section). Defaults are paper-like.
+
+    The paper leaves its Unity constants unstated; the defaults make a 4 m arena in which a
+    straight run between random spawn points takes ~20 forward steps and a half turn ~10
+    rotations, so a 200-step episode is never hopeless and a DDQN learns it within a few
+    hundred episodes.
+    """
+
+    control_period: float = 0.2
+    """Seconds each action is held (the bridge's period must match)."""
+    forward_speed: float = 0.5
+    """Speed of the forward action, m/s (0.1 m per default period)."""
+    turn_speed: float = 1.5
+    """Yaw rate of the rotate actions, rad/s (~17 degrees per default period)."""
+    goal_radius: float = 0.3
+    """The goal is reached when the robot's centre is this close to the target, metres."""
+    arena_size: float = 4.0
+    """Side of the square arena, metres (passed to the sim bridge; on a bridge without a world
+    model, the square around the origin where targets are placed)."""
+    max_steps: int = 200
+    """Steps after which an episode is truncated (the paper's evaluation limit)."""
+    min_target_distance: float = 0.8
+    """Smallest spawn distance between robot and target, metres."""
+    spawn_margin: float = 0.05
+    """Clearance kept between spawn places and obstacles beyond the robot's radius, metres."""
+    goal_reward: float = 1.0
+    """Reward for reaching the goal (the paper: +1)."""
+    collision_reward: float = -1.0
+    """Reward for a collision (the paper: -1)."""
+    progress_reward: float = 0.1
+    """Reward when distance and angle are both below their reference values (the paper: +0.1)."""
+    step_reward: float = -0.01
+    """Reward otherwise (the paper: -0.01)."""
+    progress_reference: str = "initial"
+    """``initial``: compare the distance with its value at the first step (the paper's choice);
+    ``previous``: with the previous step's (the variant the paper compared against)."""
+    normalize_observations: bool = False
+    """Scale positions by the arena half side, the angle by pi, the distance by the arena
+    diagonal and ranges by ``range_max``, so every value lies in about [-1, 1]."""
+    range_rays: int = 0
+    """Append this many range readings to the observation (0: the paper's 7 values only)."""
+    range_max: float = 2.0
+    """Range of the rays, metres."""
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        for key in ("control_period", "forward_speed", "turn_speed", "goal_radius", "arena_size"):
+            require_positive(key, getattr(self, key))
+        require_positive("range_max", self.range_max)
+        require(self.max_steps >= 1, "max_steps", "must be >= 1", self.max_steps)
+        require(self.range_rays >= 0, "range_rays", "must be >= 0", self.range_rays)
+        for key in ("min_target_distance", "spawn_margin"):
+            value = getattr(self, key)
+            require(math.isfinite(value) and value >= 0, key, "must be a finite number >= 0", value)
+        for key in ("goal_reward", "collision_reward", "progress_reward", "step_reward"):
+            require(math.isfinite(getattr(self, key)), key, "must be finite", getattr(self, key))
+        require_choice("progress_reference", self.progress_reference, ("initial", "previous"))
+        require(
+            self.min_target_distance > self.goal_radius,
+            "min_target_distance",
+            f"must exceed goal_radius ({self.goal_radius})",
+            self.min_target_distance,
+        )
+
+    @classmethod
+    def from_mapping(cls, section: Mapping[str, object]) -> NavigationConfig:
+        """Build from a ``[task]`` section; an unknown key is a ``ValueError`` naming it."""
+        return build_options(cls, section, owner="task config")
+
+
+# Bridge options the task sets itself when it builds its own sim bridge.
+_TASK_OWNED = {
+    "period": "control_period",
+    "rays": "range_rays",
+    "ray_length": "range_max",
+    "arena_size": "arena_size",
+}
+
+
+class NavigationEnv(gym.Env[Observation, np.int64]):
+    """The navigation task (see the module docstring) on ``bridge``.
+
+    ``bridge=None`` builds a PyBullet bridge (``make_bridge("sim", **bridge_options)``) that the
+    environment owns and closes; a bridge passed in is left open for its owner. ``config`` is a
+    :class:`NavigationConfig` or a mapping of its fields.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 5}  # noqa: RUF012
+
+    def __init__(
+        self,
+        bridge: RobotBridge | None = None,
+        config: NavigationConfig | Mapping[str, object] | None = None,
+        *,
+        bridge_options: Mapping[str, object] | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if config is None:
+            config = NavigationConfig()
+        elif not isinstance(config, NavigationConfig):
+            config = NavigationConfig.from_mapping(config)
+        self.config = config
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self._owns_bridge = bridge is None
+        if bridge is None:
+            bridge = self._make_sim_bridge(dict(bridge_options or {}))
+        elif bridge_options:
+            raise ValueError("pass either a bridge or bridge_options, not both")
+        try:
+            _check_bridge(bridge, config)
+        except ValueError:
+            if self._owns_bridge:
+                bridge.close()
+            raise
+        self.bridge = bridge
+        self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_period}
+        arena = bridge.arena
+        self.arena = arena if arena is not None else Arena(name="open", size=config.arena_size)
+        self._twists = {
+            FORWARD: (config.forward_speed, 0.0),
+            LEFT: (0.0, config.turn_speed),
+            RIGHT: (0.0, -config.turn_speed),
+        }
+        self.action_space = gym.spaces.Discrete(3)
+        self._low, self._high, self._scale = self._bounds()
+        self.observation_space = gym.spaces.Box(self._low, self._high, dtype=np.float32)
+        self._state: RobotState | None = None
+        self._target = (0.0, 0.0)
+        self._done = True
+        self._steps = 0
+        self._d0 = self._a0 = self._d_prev = 0.0
+
+    def _make_sim_bridge(self, options: dict[str, object]) -> RobotBridge:
+        cfg = self.config
+        clash = sorted(set(options) & set(_TASK_OWNED))
+        if clash:
+            raise ValueError(
+                f"bridge option(s) {', '.join(clash)} are set by the task config "
+                f"({', '.join(_TASK_OWNED[k] for k in clash)}); set them there"
+            )
+        options.update(
+            period=cfg.control_period,
+            rays=cfg.range_rays,
+            ray_length=cfg.range_max,
+            arena_size=cfg.arena_size,
+        )
+        if self.render_mode == "human":
+            options.setdefault("gui", True)
+            options.setdefault("realtime", True)
+        return make_bridge("sim", **options)
+
+    def _bounds(self) -> tuple[Observation, Observation, Observation]:
+        cfg = self.config
+        half = self.arena.half
+        diagonal = self.arena.size * math.sqrt(2.0)
+        pos = half + 0.5
+        low = [-pos, -pos, -half, -half, -math.pi, 0.0, 0.0] + [0.0] * cfg.range_rays
+        high = [pos, pos, half, half, math.pi, diagonal + 1.0, 1.0]
+        high += [cfg.range_max] * cfg.range_rays
+        scale = [half] * 4 + [math.pi, diagonal, 1.0] + [cfg.range_max] * cfg.range_rays
+        lo, hi, sc = (np.asarray(v, dtype=np.float32) for v in (low, high, scale))
+        if cfg.normalize_observations:
+            lo, hi = lo / sc, hi / sc
+        else:
+            sc = np.ones_like(sc)
+        return lo, hi, sc
+
+    # -- gymnasium API ---------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]:
+        """Start an episode: respawn the robot (where the bridge can) and place a new target.
+
+        ``options`` may fix ``"robot_pose"`` ``(x, y, yaw)`` and/or ``"target"`` ``(x, y)``
+        instead of sampling them (scripted tests, fixed evaluation sets).
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"robot_pose", "target"})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; known: robot_pose, target")
+        rng = self.np_random
+        clearance = self.bridge.robot_radius + self.config.spawn_margin
+        if self.bridge.can_reset:
+            if "robot_pose" in options:
+                pose = Pose2D(*(float(v) for v in options["robot_pose"]))
+            else:
+                x, y = self.arena.sample_free(rng, clearance)
+                pose = Pose2D(x, y, float(rng.uniform(-math.pi, math.pi)))
+            state = self.bridge.reset(pose)
+        else:
+            if "robot_pose" in options:
+                raise ValueError(f"bridge {self.bridge.name!r} cannot reset the robot's pose")
+            state = self.bridge.state()
+        if "target" in options:
+            tx, ty = (float(v) for v in options["target"])
+        else:
+            away = [(state.x, state.y, self.config.min_target_distance)]
+            tx, ty = self.arena.sample_free(rng, clearance, away_from=away)
+        self._target = (tx, ty)
+        self.bridge.show_marker(tx, ty)
+        self._state = state
+        self._steps = 0
+        self._done = False
+        distance, angle = self._relative(state)
+        self._d0 = self._d_prev = distance
+        self._a0 = abs(angle)
+        return self._observe(state, distance, angle, False), self._info(
+            distance, angle, False, False
+        )
+
+    def step(
+        self, action: np.int64 | int
+    ) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Hold ``action`` for one control period; returns the Gymnasium 5-tuple."""
+        if self._state is None or self._done:
+            raise RuntimeError("call reset() before step() (the episode is over or not started)")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be 0 (forward), 1 (left) or 2 (right), got {action!r}")
+        cfg = self.config
+        state = self.bridge.step(*self._twists[int(action)])
+        self._state = state
+        self._steps += 1
+        distance, angle = self._relative(state)
+        goal = distance <= cfg.goal_radius
+        collided = state.collided
+        reward = self._reward(goal, collided, distance, abs(angle))
+        self._d_prev = distance
+        terminated = goal or collided
+        truncated = not terminated and self._steps >= cfg.max_steps
+        self._done = terminated or truncated
+        obs = self._observe(state, distance, angle, goal)
+        return obs, reward, terminated, truncated, self._info(distance, angle, goal, collided)
+
+    def render(self) -> npt.NDArray[np.uint8] | None:
+        """``rgb_array``: a top-down picture from the bridge; ``human``: the GUI shows it."""
+        if self.render_mode == "rgb_array":
+            return self.bridge.render_rgb()
+        return None
+
+    def close(self) -> None:
+        """Close the bridge if this environment built it; safe to call twice."""
+        if self._owns_bridge:
+            self.bridge.close()
+        super().close()
+
+    # -- the paper's quantities ----------------------------------------------------------------
+
+    def _reward(self, goal: bool, collided: bool, distance: float, angle: float) -> float:
+        cfg = self.config
+        if goal:
+            return cfg.goal_reward
+        if collided:
+            return cfg.collision_reward
+        reference = self._d0 if cfg.progress_reference == "initial" else self._d_prev
+        if distance < reference and angle < self._a0:
+            return cfg.progress_reward
+        return cfg.step_reward
+
+    def _relative(self, state: RobotState) -> tuple[float, float]:
+        dx, dy = self._target[0] - state.x, self._target[1] - state.y
+        return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - state.yaw)
+
+    def _observe(self, state: RobotState, distance: float, angle: float, goal: bool) -> Observation:
+        values = [state.x, state.y, *self._target, angle, distance, 1.0 if goal else 0.0]
+        if self.config.range_rays:
+            values.extend(state.ranges or ())
+        obs: Observation = np.clip(
+            np.asarray(values, dtype=np.float32) / self._scale, self._low, self._high
+        )
+        return obs
+
+    def _info(self, distance: float, angle: float, goal: bool, collided: bool) -> dict[str, Any]:
+        return {
+            "distance": distance,
+            "angle": angle,
+            "is_success": goal,
+            "collision": collided,
+            "steps": self._steps,
+            "target": self._target,
+        }
+
+    @property
+    def target(self) -> tuple[float, float]:
+        """The current target position ``(x, y)``."""
+        return self._target
+
+    def describe(self) -> dict[str, Any]:
+        """The configuration and world, for logs."""
+        return {"config": asdict(self.config), "arena": self.arena.name, "bridge": self.bridge.name}
+
+
+def _check_bridge(bridge: RobotBridge, cfg: NavigationConfig) -> None:
+    """The bridge's world must agree with the task's configuration."""
+    problems = []
+    if abs(bridge.period - cfg.control_period) > 1e-9:
+        problems.append(
+            f"control_period={cfg.control_period} but the bridge's period is {bridge.period}"
+        )
+    if len(bridge.range_angles) != cfg.range_rays:
+        problems.append(
+            f"range_rays={cfg.range_rays} but the bridge has "
+            f"{len(bridge.range_angles)} range readings"
+        )
+    elif cfg.range_rays and abs(bridge.range_max - cfg.range_max) > 1e-9:
+        problems.append(f"range_max={cfg.range_max} but the bridge's is {bridge.range_max}")
+    if bridge.arena is not None and abs(bridge.arena.size - cfg.arena_size) > 1e-9:
+        problems.append(
+            f"arena_size={cfg.arena_size} but the bridge's arena is {bridge.arena.size} m"
+        )
+    if cfg.forward_speed > bridge.max_linear:
+        problems.append(
+            f"forward_speed={cfg.forward_speed} exceeds the bridge's max_linear {bridge.max_linear}"
+        )
+    if cfg.turn_speed > bridge.max_angular:
+        problems.append(
+            f"turn_speed={cfg.turn_speed} exceeds the bridge's max_angular {bridge.max_angular}"
+        )
+    if problems:
+        raise ValueError("task config and bridge disagree: " + "; ".join(problems))
