@@ -53,8 +53,10 @@ def bench_fedavg(k: int, n: int, repeats: int) -> None:
     for label, fn in [
         ("baseline in-place sum", baseline),
         ("fedavg uniform", lambda: make_strategy("fedavg", {}).aggregate(base, updates)),
-        ("fedavg weighted", lambda: make_strategy("fedavg", {"weighted": True}).aggregate(
-            base, updates)),
+        (
+            "fedavg weighted",
+            lambda: make_strategy("fedavg", {"weighted": True}).aggregate(base, updates),
+        ),
     ]:
         fn()  # warm up
         t0 = time.perf_counter()
@@ -68,13 +70,25 @@ def bench_fedavg(k: int, n: int, repeats: int) -> None:
 
 
 class _Server:
-    def __init__(self, workdir: Path, *args: str) -> None:
+    def __init__(self, workdir: Path, *args: str, state_dir: Path | None = None) -> None:
         port_file = workdir / "port"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fedserver.cli", "--listen", "127.0.0.1:0",
-             "--state-dir", str(workdir / "state"), "--port-file", str(port_file),
-             "--log-format", "json", *args],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            [
+                sys.executable,
+                "-m",
+                "fedserver.cli",
+                "--listen",
+                "127.0.0.1:0",
+                "--state-dir",
+                str(state_dir or workdir / "state"),
+                "--port-file",
+                str(port_file),
+                "--log-format",
+                "json",
+                *args,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
         for _ in range(400):
             if port_file.exists():
@@ -89,12 +103,20 @@ class _Server:
         self.proc.wait(timeout=20)
 
 
-async def bench_transfer(params: int, repeats: int) -> None:
+async def bench_transfer(params: int, repeats: int, state_root: str | None, label: str) -> None:
     model = _model(params)
     nbytes = sum(a.nbytes for a in model.values())
-    with tempfile.TemporaryDirectory() as tmp:
-        server = _Server(Path(tmp), "--rounds", "1000", "--min-clients", str(repeats + 2),
-                         "--max-upload-mb", "4096")
+    with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory(dir=state_root) as st:
+        server = _Server(
+            Path(tmp),
+            "--rounds",
+            "1000",
+            "--min-clients",
+            str(repeats + 2),
+            "--max-upload-mb",
+            "4096",
+            state_dir=Path(st),
+        )
         try:
             clients = [FederationClient(server.target, f"c{i}") for i in range(repeats + 1)]
             for c in clients:
@@ -115,7 +137,7 @@ async def bench_transfer(params: int, repeats: int) -> None:
         finally:
             server.stop()
     mb = nbytes / 1e6
-    print(f"\n[2] Transfer of a {params:,}-parameter model ({mb:.0f} MB) over loopback")
+    print(f"\n[2] Transfer of a {params:,}-parameter model ({mb:.0f} MB) over loopback, {label}")
     print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
     print(f"    upload (durable)    {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
     print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
@@ -147,8 +169,10 @@ async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:
         finally:
             server.stop()
     print(f"\n[3] No-compute synchronous round: {clients_n} clients, {params:,}-parameter model")
-    print(f"    per-round overhead  {per_round * 1e3:8.1f} ms  (pull + push by every client, "
-          "FedAvg, durable commit)")
+    print(
+        f"    per-round overhead  {per_round * 1e3:8.1f} ms  (pull + push by every client, "
+        "FedAvg, durable commit)"
+    )
 
 
 def main() -> None:
@@ -156,12 +180,19 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     args = parser.parse_args()
     q = args.quick
-    print(f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
-          f", numpy {np.__version__}; {time.strftime('%Y-%m-%d')}")
+    print(
+        f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
+        f", numpy {np.__version__}; {time.strftime('%Y-%m-%d')}"
+    )
     bench_fedavg(k=10 if q else 100, n=100_000 if q else 1_000_000, repeats=3 if q else 10)
-    asyncio.run(bench_transfer(params=1_000_000 if q else 10_000_000, repeats=2 if q else 5))
-    asyncio.run(bench_rounds(clients_n=10, params=100_000 if q else 1_000_000,
-                             rounds=3 if q else 10))
+    params = 1_000_000 if q else 10_000_000
+    repeats = 2 if q else 5
+    asyncio.run(bench_transfer(params, repeats, None, "state dir on disk (fsync per update)"))
+    if Path("/dev/shm").is_dir():
+        asyncio.run(bench_transfer(params, repeats, "/dev/shm", "state dir on tmpfs (transport)"))
+    asyncio.run(
+        bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
+    )
 
 
 if __name__ == "__main__":

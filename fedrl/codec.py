@@ -2,8 +2,8 @@
 
 A payload is the raw bytes of each tensor (C order, explicit little-endian dtype), concatenated
 in a fixed tensor order, described by a ``PayloadMeta`` (names, dtypes, shapes, total size and
-SHA-256). The sender cuts it into chunks of at most ``chunk_bytes``; the receiver copies chunks
-into one preallocated buffer and checks size and checksum before any array is handed out.
+XXH3-128 checksum). The sender cuts it into chunks of at most ``chunk_bytes``; the receiver
+copies chunks into one preallocated buffer and checks size and checksum before any array is handed out.
 No pickle anywhere: only numeric dtypes are allowed, so nothing executable can travel.
 
 This module knows nothing about protobuf; each side's transport maps ``PayloadMeta`` to and from
@@ -12,15 +12,17 @@ the wire messages.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import xxhash
 
 DEFAULT_CHUNK_BYTES = 1 << 20
+CHECKSUM_ALGORITHM = "xxh3-128"
+_DIGEST_BYTES = 16
 _ALLOWED_KINDS = frozenset("fiub")  # float, signed, unsigned, bool
 _MAX_NDIM = 32
 
@@ -50,7 +52,8 @@ class PayloadMeta:
 
     tensors: tuple[TensorMeta, ...]
     total_bytes: int
-    sha256: bytes
+    checksum: bytes
+    algorithm: str = CHECKSUM_ALGORITHM
 
     def signature(self) -> tuple[tuple[str, str, tuple[int, ...]], ...]:
         """The (name, dtype, shape) list, for comparing two models' layouts."""
@@ -77,7 +80,7 @@ def prepare(arrays: Mapping[str, NDArray]) -> tuple[PayloadMeta, list[memoryview
         raise PayloadError("a model needs at least one tensor")
     metas: list[TensorMeta] = []
     views: list[memoryview] = []
-    digest = hashlib.sha256()
+    digest = xxhash.xxh3_128()
     for name, raw in arrays.items():
         array = _wire_array(name, raw)
         metas.append(TensorMeta(name, array.dtype.str, tuple(int(d) for d in array.shape)))
@@ -138,8 +141,12 @@ def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
         )
     if meta.total_bytes > max_bytes:
         raise PayloadError(f"payload of {meta.total_bytes} bytes exceeds the limit of {max_bytes}")
-    if len(meta.sha256) != hashlib.sha256().digest_size:
-        raise PayloadError("the payload checksum is not a SHA-256 digest")
+    if meta.algorithm != CHECKSUM_ALGORITHM:
+        raise PayloadError(
+            f"checksum algorithm {meta.algorithm!r} is not supported (use {CHECKSUM_ALGORITHM!r})"
+        )
+    if len(meta.checksum) != _DIGEST_BYTES:
+        raise PayloadError(f"the payload checksum must be {_DIGEST_BYTES} bytes")
 
 
 class Assembler:
@@ -148,9 +155,11 @@ class Assembler:
     def __init__(self, meta: PayloadMeta, *, max_bytes: int) -> None:
         validate_meta(meta, max_bytes=max_bytes)
         self.meta = meta
-        self._buffer = bytearray(meta.total_bytes)
-        self._view = memoryview(self._buffer)
+        # np.empty, not bytearray: no zero-fill pass over a buffer about to be overwritten
+        self._buffer = np.empty(meta.total_bytes, dtype=np.uint8)
+        self._view = self._buffer.data
         self._filled = 0
+        self._digest = xxhash.xxh3_128()  # updated per chunk: hashing overlaps the transfer
 
     @property
     def received(self) -> int:
@@ -161,6 +170,7 @@ class Assembler:
         if end > self.meta.total_bytes:
             raise PayloadError(f"received more than the announced {self.meta.total_bytes} bytes")
         self._view[self._filled : end] = chunk
+        self._digest.update(chunk)
         self._filled = end
 
     def finish(self) -> dict[str, NDArray]:
@@ -169,12 +179,14 @@ class Assembler:
             raise PayloadError(
                 f"transfer truncated: got {self._filled} of {self.meta.total_bytes} bytes"
             )
-        if hashlib.sha256(self._view).digest() != self.meta.sha256:
+        if self._digest.digest() != self.meta.checksum:
             raise PayloadError("checksum mismatch: the payload was corrupted in transit")
         return decode(self.meta, self._buffer)
 
 
-def decode(meta: PayloadMeta, buffer: bytes | bytearray | memoryview) -> dict[str, NDArray]:
+def decode(
+    meta: PayloadMeta, buffer: bytes | bytearray | memoryview | npt.NDArray[np.uint8]
+) -> dict[str, NDArray]:
     """Split a verified buffer into named arrays (no copy; writable if ``buffer`` is)."""
     out: dict[str, NDArray] = {}
     offset = 0

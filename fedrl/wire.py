@@ -17,7 +17,8 @@ def meta_to_pb(meta: PayloadMeta) -> pb.Payload:
     return pb.Payload(
         tensors=[pb.TensorSpec(name=t.name, dtype=t.dtype, shape=t.shape) for t in meta.tensors],
         total_bytes=meta.total_bytes,
-        sha256=meta.sha256,
+        checksum=meta.checksum,
+        checksum_algorithm=meta.algorithm,
     )
 
 
@@ -25,5 +26,6 @@ def meta_from_pb(payload: pb.Payload) -> PayloadMeta:
     return PayloadMeta(
         tensors=tuple(TensorMeta(t.name, t.dtype, tuple(t.shape)) for t in payload.tensors),
         total_bytes=payload.total_bytes,
-        sha256=payload.sha256,
+        checksum=payload.checksum,
+        algorithm=payload.checksum_algorithm,
     )

@@ -102,8 +102,10 @@ class Status:
 
 @dataclass
 class _Pending:
+    """An accepted update waiting for aggregation (its delta is computed only then)."""
+
     record: UpdateRecord
-    update: ClientUpdate
+    weights: list[npt.NDArray[np.floating]]
 
 
 class Coordinator:
@@ -195,8 +197,8 @@ class Coordinator:
             except StaleUpdateError:
                 self.store.discard_updates([record.update_id])
                 continue
-            weights = self._ordered(self.store.load_update(record))
-            self._pending.append(_Pending(record, self._client_update(record, weights, base)))
+            del base  # loaded to check it is still available
+            self._pending.append(_Pending(record, self._ordered(self.store.load_update(record))))
         self._round_opened = time.monotonic()
         log_event(
             log,
@@ -240,6 +242,8 @@ class Coordinator:
                 self._snapshot.version > after_version or self.run_complete
             )
 
+        if ready():
+            return self._snapshot
         async with self._changed:
             try:
                 await asyncio.wait_for(self._changed.wait_for(ready), timeout)
@@ -277,8 +281,9 @@ class Coordinator:
                 return early
             if header.kind == "initial":
                 return await self._submit_initial(header, arrays)
-            record, update = await asyncio.to_thread(self._accept, header, arrays)
-            self._pending.append(_Pending(record, update))
+            pending = await asyncio.to_thread(self._accept, header, arrays)
+            self._pending.append(pending)
+            record = pending.record
             if self.metrics:
                 self.metrics.update_accepted(header.meta.total_bytes)
             metrics: dict[str, Any] = {f"m_{k}": v for k, v in header.metrics.items()}
@@ -288,7 +293,7 @@ class Coordinator:
                 client=header.client_id,
                 round=record.round,
                 base=header.base_version,
-                staleness=update.staleness,
+                staleness=self._version - header.base_version,
                 samples=header.num_samples,
                 bytes=header.meta.total_bytes,
                 pending=len(self._pending),
@@ -373,13 +378,13 @@ class Coordinator:
             if not np.isfinite(array).all():
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf")
 
-    def _accept(self, header: UpdateHeader, arrays: Arrays) -> tuple[UpdateRecord, ClientUpdate]:
+    def _accept(self, header: UpdateHeader, arrays: Arrays) -> _Pending:
         """Worker-thread part of submit: finiteness, delta, clipping, persistence."""
         weights = self._ordered(arrays)
         for name, w in zip(self._names, weights, strict=True):
             if not np.isfinite(w).all():
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
-        base = self._base_weights(header.base_version)
+        base = self._base_weights(header.base_version)  # raises if no longer kept
         if self.config.clip_norm is not None:
             delta = [w - b for w, b in zip(weights, base, strict=True)]
             clipped = clip_update_norm(delta, self.config.clip_norm)
@@ -394,7 +399,7 @@ class Coordinator:
             received=time.time(),
         )
         self.store.save_update(record, dict(zip(self._names, weights, strict=True)))
-        return record, self._client_update(record, weights, base)
+        return _Pending(record, weights)
 
     async def _submit_initial(self, header: UpdateHeader, arrays: Arrays) -> UploadResult:
         self._check_initial(arrays)
@@ -495,17 +500,8 @@ class Coordinator:
 
     def _aggregate(self, batch: list[_Pending]) -> tuple[list[npt.NDArray[np.floating]], str]:
         """Run the strategy; on failure keep the global weights and return the reason."""
-        updates = [
-            ClientUpdate(
-                client_id=p.update.client_id,
-                weights=p.update.weights,
-                delta=p.update.delta,
-                num_samples=p.update.num_samples,
-                staleness=self._version - p.record.base_version,
-            )
-            for p in batch
-        ]
         try:
+            updates = [self._client_update(p.record, p.weights) for p in batch]
             result = self.strategy.aggregate(self._weights, updates)
         except AggregationError as exc:
             log_event(log, "aggregation_failed", level=logging.ERROR, reason=str(exc))
@@ -575,11 +571,9 @@ class Coordinator:
         return [np.asarray(arrays[n]) for n in self._names]
 
     def _client_update(
-        self,
-        record: UpdateRecord,
-        weights: list[npt.NDArray[np.floating]],
-        base: list[npt.NDArray[np.floating]],
+        self, record: UpdateRecord, weights: list[npt.NDArray[np.floating]]
     ) -> ClientUpdate:
+        base = self._base_weights(record.base_version)
         return ClientUpdate(
             client_id=record.client_id,
             weights=weights,

@@ -1,11 +1,11 @@
-"""Durable server state: SQLite for metadata, atomically written ``.npz`` files for tensors.
+"""Durable server state: SQLite for metadata, atomically written raw tensor files.
 
 Layout of a state directory::
 
     state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta
-    models/v00000012.npz     global model version 12 (tensor order = the model's order)
-    models/v00000012.opt.npz the strategy's optimiser state after producing version 12
-    updates/<update_id>.npz  an accepted update not yet folded into a version
+    models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
+    models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
+    updates/<update_id>.fedrlt  an accepted update not yet folded into a version
 
 Crash safety comes from ordering: a tensor file is written to a temporary name, fsynced and
 renamed into place *before* the SQLite transaction that refers to it commits. A SIGKILL at any
@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import struct
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -26,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
+from fedrl.codec import PayloadMeta, TensorMeta, decode, prepare
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 
@@ -66,7 +69,7 @@ CREATE TABLE IF NOT EXISTS missed (
 
 @dataclass(frozen=True, kw_only=True)
 class UpdateRecord:
-    """Metadata of one accepted update (its tensors live in ``updates/<update_id>.npz``)."""
+    """Metadata of one accepted update (its tensors live in ``updates/<update_id>.fedrlt``)."""
 
     update_id: str
     client_id: str
@@ -95,22 +98,51 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_npz_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic]]) -> None:
-    """Write ``arrays`` to ``path`` so that a crash leaves either no file or the whole file."""
+_MAGIC = b"FEDRLT1\n"
+
+
+def write_tensors_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic]]) -> None:
+    """Write ``arrays`` to ``path`` so that a crash leaves either no file or the whole file.
+
+    Format: ``FEDRLT1\\n``, an 8-byte little-endian header length, a JSON header listing
+    (name, dtype, shape) in order, then the raw C-order bytes of each tensor. Raw bytes make
+    the durable write about twice as fast as ``.npz`` (no zip framing, no CRC pass).
+    """
+    meta, views = prepare(arrays)
+    header = json.dumps([[t.name, t.dtype, list(t.shape)] for t in meta.tensors]).encode()
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)  # type: ignore[arg-type]
+        fh.write(_MAGIC + struct.pack("<Q", len(header)) + header)
+        for view in views:
+            fh.write(view)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
     _fsync_dir(path.parent)
 
 
-def read_npz(path: Path, order: Iterable[str] | None = None) -> Arrays:
-    """Read an ``.npz`` written by this module (never unpickles), in ``order`` if given."""
+def read_tensors(path: Path) -> Arrays:
+    """Read a file written by ``write_tensors_atomic`` (tensor order preserved)."""
+    data = path.read_bytes()
+    if not data.startswith(_MAGIC):
+        raise ValueError(f"{path}: not a fedrl tensor file")
+    (length,) = struct.unpack_from("<Q", data, len(_MAGIC))
+    start = len(_MAGIC) + 8
+    specs = json.loads(data[start : start + length])
+    meta = PayloadMeta(
+        tuple(TensorMeta(name, dtype, tuple(shape)) for name, dtype, shape in specs),
+        len(data) - start - length,
+        b"",
+    )
+    if sum(t.nbytes for t in meta.tensors) != meta.total_bytes:
+        raise ValueError(f"{path}: size does not match its header (truncated file?)")
+    return decode(meta, bytearray(memoryview(data)[start + length :]))
+
+
+def read_npz(path: Path) -> Arrays:
+    """Read a user-supplied ``.npz`` of named arrays (never unpickles; order preserved)."""
     with np.load(path, allow_pickle=False) as data:
-        names = list(order) if order is not None else list(data.files)
-        return {name: data[name] for name in names}
+        return {name: data[name] for name in data.files}
 
 
 class StateStore:
@@ -145,19 +177,17 @@ class StateStore:
 
     # -- global model versions ----------------------------------------------------------------
     def model_path(self, version: int) -> Path:
-        return self.models / f"v{version:08d}.npz"
+        return self.models / f"v{version:08d}.fedrlt"
 
     def _state_path(self, version: int) -> Path:
-        return self.models / f"v{version:08d}.opt.npz"
+        return self.models / f"v{version:08d}.opt.fedrlt"
 
     def latest_version(self) -> int | None:
         row = self._db.execute("SELECT MAX(version) FROM versions").fetchone()
         return None if row is None or row[0] is None else int(row[0])
 
     def load_model(self, version: int) -> Arrays:
-        order = self.get_meta("tensor_order")
-        names = json.loads(order) if order is not None else None
-        return read_npz(self.model_path(version), names)
+        return read_tensors(self.model_path(version))
 
     def load_strategy_state(self, version: int) -> Arrays:
         row = self._db.execute(
@@ -165,7 +195,7 @@ class StateStore:
         ).fetchone()
         if row is None or not row[0]:
             return {}
-        return read_npz(self._state_path(version))
+        return read_tensors(self._state_path(version))
 
     def commit_version(
         self,
@@ -180,13 +210,11 @@ class StateStore:
         latest = self.latest_version()
         if latest is not None and version <= latest:
             raise ValueError(f"version {version} would not advance past {latest}")
-        write_npz_atomic(self.model_path(version), arrays)
+        write_tensors_atomic(self.model_path(version), arrays)
         if strategy_state:
-            write_npz_atomic(self._state_path(version), strategy_state)
+            write_tensors_atomic(self._state_path(version), strategy_state)
         applied = list(applied)
         with self._transaction():
-            if latest is None:
-                self.set_meta("tensor_order", json.dumps(list(arrays)))
             self._db.execute(
                 "INSERT INTO versions VALUES (?, ?, ?, ?, ?)",
                 (version, round_number, time.time(), len(applied), int(bool(strategy_state))),
@@ -200,7 +228,7 @@ class StateStore:
 
     def prune_models(self, keep_from: int) -> None:
         """Delete tensor files of versions older than ``keep_from`` (rows stay, for history)."""
-        for path in self.models.glob("v*.npz"):
+        for path in self.models.glob("v*.fedrlt"):
             stem = path.name.split(".")[0]
             if stem[1:].isdigit() and int(stem[1:]) < keep_from:
                 path.unlink(missing_ok=True)
@@ -249,13 +277,13 @@ class StateStore:
 
     # -- updates ------------------------------------------------------------------------------
     def _update_path(self, update_id: str) -> Path:
-        return self.updates / f"{update_id}.npz"
+        return self.updates / f"{update_id}.fedrlt"
 
     def save_update(
         self, record: UpdateRecord, arrays: Mapping[str, npt.NDArray[np.generic]]
     ) -> None:
         """Persist an accepted update; once this returns it survives any crash."""
-        write_npz_atomic(self._update_path(record.update_id), arrays)
+        write_tensors_atomic(self._update_path(record.update_id), arrays)
         self._db.execute(
             "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
             (
@@ -280,8 +308,7 @@ class StateStore:
         return [self._record(r) for r in rows]
 
     def load_update(self, record: UpdateRecord) -> Arrays:
-        order = self.get_meta("tensor_order")
-        return read_npz(self._update_path(record.update_id), json.loads(order) if order else None)
+        return read_tensors(self._update_path(record.update_id))
 
     def discard_updates(self, update_ids: Iterable[str]) -> None:
         """Drop pending updates that can no longer be used (marked applied to version -1)."""
@@ -327,12 +354,12 @@ class StateStore:
         for tmp in [*self.models.glob(".*.tmp"), *self.updates.glob(".*.tmp")]:
             tmp.unlink(missing_ok=True)
         versions = {int(r[0]) for r in self._db.execute("SELECT version FROM versions")}
-        for path in self.models.glob("v*.npz"):
+        for path in self.models.glob("v*.fedrlt"):
             stem = path.name.split(".")[0]
             if stem[1:].isdigit() and int(stem[1:]) not in versions:
                 path.unlink(missing_ok=True)
         pending = {u.update_id for u in self.pending_updates()}
-        for path in self.updates.glob("*.npz"):
+        for path in self.updates.glob("*.fedrlt"):
             if path.stem not in pending:
                 path.unlink(missing_ok=True)
 

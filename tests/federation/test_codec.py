@@ -88,13 +88,13 @@ def test_corrupted_byte_fails_the_checksum() -> None:
 def test_inconsistent_descriptions_are_rejected(
     tensors: tuple[TensorMeta, ...], total: int, message: str
 ) -> None:
-    meta = PayloadMeta(tensors, total, b"\0" * 32)
+    meta = PayloadMeta(tensors, total, b"\0" * 16)
     with pytest.raises(PayloadError, match=message):
         Assembler(meta, max_bytes=1 << 20)
 
 
 def test_oversized_payload_is_rejected_before_allocation() -> None:
-    meta = PayloadMeta((TensorMeta("w", "<f4", (1 << 28,)),), 1 << 30, b"\0" * 32)
+    meta = PayloadMeta((TensorMeta("w", "<f4", (1 << 28,)),), 1 << 30, b"\0" * 16)
     with pytest.raises(PayloadError, match="exceeds the limit"):
         Assembler(meta, max_bytes=1 << 20)
 

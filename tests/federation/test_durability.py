@@ -142,7 +142,7 @@ async def test_repeated_sigkill_at_random_moments_never_goes_backwards(
         assert status.global_version >= max(seen, default=0) >= highest
         highest = status.global_version
         # A model file exists for the current version and loads cleanly
-        assert (state / "models" / f"v{status.global_version:08d}.npz").exists()
+        assert (state / "models" / f"v{status.global_version:08d}.fedrlt").exists()
     assert highest > 0
 
 
