@@ -1,0 +1,386 @@
+"""What the ``fedclient`` commands do: local training, the federated loop, evaluation.
+
+Output directory of a robot (``[robot].out`` or ``--out``)::
+
+    model.npz          the final model (named float32 arrays; np.load(..., allow_pickle=False))
+    train.jsonl        one line per training episode: round, episode, return, steps, outcome, eps
+    eval.jsonl         one line per evaluation episode: episode, reward, steps, outcome
+    eval_summary.json  mean return / steps, success, collision and timeout rates
+    checkpoint/        the learner and the robot's place in the federation (resume after a crash)
+
+The federated loop (``run_federated``): join, pull the global model, train E local episodes,
+push the update, wait for the next global version, until the server says the run is complete;
+then evaluate the final global model. A checkpoint is written after each round's training and
+before the push, with the update's id, so a robot that restarts re-sends the same update (the
+server counts it once) instead of training the round again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fedclient.client import (
+    FederationClient,
+    OutOfOrderError,
+    RetryPolicy,
+    RunCompleteError,
+    StaleUpdateError,
+)
+from fedclient.config import RobotConfig
+from fedclient.learner import (
+    DQNAgent,
+    EpisodeRecord,
+    checkpoint_exists,
+    evaluate,
+    load_checkpoint,
+    save_checkpoint,
+    train,
+)
+from fedclient.progress import Progress
+
+log = logging.getLogger("fedclient")
+Weights = dict[str, npt.NDArray[np.float32]]
+EVAL_SEED_OFFSET = 1_000_003
+"""Evaluation episodes are seeded away from training so the two never share a start."""
+
+
+def make_env(cfg: RobotConfig) -> Any:
+    """The navigation task on the configured bridge."""
+    from fedclient.task import NavigationEnv
+
+    if cfg.bridge_type == "sim":
+        return NavigationEnv(config=cfg.task, bridge_options=dict(cfg.bridge_options))
+    from bridges import make_bridge
+
+    return NavigationEnv(make_bridge(cfg.bridge_type, **cfg.bridge_options), config=cfg.task)
+
+
+def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:
+    """Write named arrays as ``.npz`` atomically (temp file + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **weights)  # type: ignore[arg-type]
+    tmp.replace(path)
+
+
+def load_model(path: Path) -> Weights:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: np.asarray(data[name], dtype=np.float32) for name in data.files}
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read model: {exc}") from exc
+
+
+def _append_jsonl(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        for row in rows:
+            fh.write(json.dumps(row) + "\n")
+
+
+def _train_rows(records: Sequence[EpisodeRecord], round_: int) -> list[dict[str, Any]]:
+    return [
+        {
+            "round": round_,
+            "episode": r.episode,
+            "return": r.total_return,
+            "steps": r.steps,
+            "outcome": r.outcome,
+            "epsilon": r.epsilon,
+        }
+        for r in records
+    ]
+
+
+def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
+    """Mean return and steps, and the rate of each outcome (goal / collision / timeout)."""
+    n = max(len(records), 1)
+    out = {
+        "episodes": float(len(records)),
+        "mean_return": sum(r.total_return for r in records) / n,
+        "mean_steps": sum(r.steps for r in records) / n,
+    }
+    outcomes = [_outcome(r) for r in records]
+    for outcome, key in (("goal", "success"), ("collision", "collision"), ("timeout", "timeout")):
+        out[f"{key}_rate"] = outcomes.count(outcome) / n
+    return out
+
+
+def _outcome(record: EpisodeRecord) -> str:
+    """The episode's outcome; an episode cut by a step limit without one is a timeout."""
+    return record.outcome or "timeout"
+
+
+def run_evaluation(
+    cfg: RobotConfig, agent: DQNAgent, out: Path, episodes: int, env: Any | None = None
+) -> dict[str, float]:
+    """Greedy evaluation; writes eval.jsonl and eval_summary.json; returns the summary."""
+    own = env is None
+    env = make_env(cfg) if env is None else env
+    try:
+        records = evaluate(
+            env,
+            agent,
+            episodes,
+            max_steps=cfg.train.eval_max_steps,
+            seed=cfg.robot.seed + EVAL_SEED_OFFSET,
+        )
+    finally:
+        if own:
+            env.close()
+    (out / "eval.jsonl").unlink(missing_ok=True)
+    _append_jsonl(
+        out / "eval.jsonl",
+        [
+            {
+                "agent": cfg.robot.id,
+                "episode": r.episode,
+                "reward": r.total_return,
+                "steps": r.steps,
+                "outcome": _outcome(r),
+            }
+            for r in records
+        ],
+    )
+    summary = summarize(records)
+    (out / "eval_summary.json").write_text(json.dumps({"agent": cfg.robot.id, **summary}, indent=2))
+    return summary
+
+
+def _delay(cfg: RobotConfig, progress: Progress) -> Any:
+    """Episode callback adding the configured straggler delay, then reporting progress."""
+    delay = cfg.robot.episode_delay
+
+    def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
+        if delay:
+            time.sleep(delay)
+        progress.on_episode(record, records)
+
+    return on_episode
+
+
+def train_local(
+    cfg: RobotConfig,
+    out: Path,
+    *,
+    env: Any,
+    episodes: int | None,
+    steps: int | None,
+    eval_episodes: int,
+) -> dict[str, float]:
+    """``fedclient train``: train without a server, save the model, evaluate it."""
+    agent = DQNAgent.for_env(env, cfg.learner)
+    progress = Progress(cfg.robot.id, episodes, every=cfg.train.progress_every)
+    (out / "train.jsonl").unlink(missing_ok=True)
+    try:
+        records = train(
+            env,
+            agent,
+            episodes=episodes,
+            steps=steps,
+            seed=cfg.robot.seed,
+            on_episode=_delay(cfg, progress),
+        )
+    finally:
+        progress.close()
+    _append_jsonl(out / "train.jsonl", _train_rows(records, 0))
+    save_model(out / "model.npz", agent.get_weights())
+    return run_evaluation(cfg, agent, out, eval_episodes, env=env)
+
+
+def _attack(
+    cfg: RobotConfig, weights: Weights, base: Weights, rng: np.random.Generator, fresh: Weights
+) -> Weights:
+    """The update a Byzantine robot sends instead of its honest ``weights``."""
+    kind, scale = cfg.robot.attack, cfg.robot.attack_scale
+    if kind == "none":
+        return weights
+    out: Weights = {}
+    for name, w in weights.items():
+        delta = w - base[name]
+        if kind == "sign_flip":
+            out[name] = base[name] - delta
+        elif kind == "scale":
+            out[name] = base[name] + scale * delta
+        elif kind == "noise":
+            std = float(np.std(delta)) or 1e-3
+            out[name] = w + rng.normal(0.0, scale * std, size=w.shape).astype(np.float32)
+        elif kind == "nan":
+            out[name] = np.full_like(w, np.nan)
+        else:  # "random": a freshly initialised network
+            out[name] = fresh[name]
+    return out
+
+
+class FederatedRun:
+    """State of one robot's federated run (see the module docstring)."""
+
+    def __init__(self, cfg: RobotConfig, out: Path, env: Any) -> None:
+        self.cfg = cfg
+        self.out = out
+        self.env = env
+        self.ckpt = out / "checkpoint"
+        self.rng = np.random.default_rng(cfg.robot.seed)
+        if checkpoint_exists(self.ckpt):
+            restored = load_checkpoint(self.ckpt)
+            self.agent = restored.agent
+            self.meta: dict[str, Any] = dict(restored.metadata.get("federation", {}))
+            log.info("resuming from %s: %s", self.ckpt, self.meta)
+        else:
+            self.agent = DQNAgent.for_env(env, cfg.learner)
+            self.meta = {"held_version": -1, "round": 0, "pending": None}
+            (out / "train.jsonl").unlink(missing_ok=True)
+        self.fresh = DQNAgent.for_env(env, cfg.learner).get_weights()
+
+    def client(self) -> FederationClient:
+        s = self.cfg.server
+        return FederationClient(
+            s.address,
+            self.cfg.robot.id,
+            capabilities={
+                "bridge": self.cfg.bridge_type,
+                "learner": "ddqn",
+                "attack": self.cfg.robot.attack,
+            },
+            retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
+            call_timeout=s.call_timeout,
+        )
+
+    def _checkpoint(self) -> None:
+        save_checkpoint(self.agent, self.ckpt, metadata={"federation": self.meta})
+
+    async def _push_pending(self, client: FederationClient) -> bool:
+        """Send the update recorded in the checkpoint; False once the run is complete."""
+        pending = self.meta["pending"]
+        if pending is None:
+            return True
+        weights = load_model(self.out / "pending_update.npz")
+        try:
+            result = await client.push(
+                weights,
+                base_version=pending["base"],
+                num_samples=pending["samples"],
+                metrics=pending["metrics"],
+                update_id=pending["id"],
+            )
+            log.info(
+                "round %d: pushed update on version %d (%s)",
+                result.round,
+                pending["base"],
+                result.message,
+            )
+        except StaleUpdateError as exc:
+            log.warning("update on version %d missed its round: %s", pending["base"], exc)
+        except RunCompleteError:
+            return False
+        finally:
+            self.meta["pending"] = None
+        return True
+
+    async def run(self) -> Weights:
+        """The federated loop; returns the final global weights."""
+        async with self.client() as client:
+            info = await client.join()
+            log.info(
+                "joined %s: strategy=%s rounds=%d mode=%s",
+                self.cfg.server.address,
+                info.strategy,
+                info.rounds,
+                "sync" if info.synchronous else "async",
+            )
+            if info.global_version < 0:
+                try:
+                    await client.push(
+                        self.agent.get_weights(), base_version=-1, num_samples=0, initial=True
+                    )
+                except OutOfOrderError:
+                    pass  # another robot's initial model won the race
+            mu = info.strategy_config.get("proximal_mu", 0.0)
+            while await self._push_pending(client):
+                after = self.meta["held_version"] if info.synchronous else -1
+                model = await client.wait_for_model(after)
+                if model.run_complete:
+                    await client.leave("run complete")
+                    return model.weights
+                if not info.synchronous and model.version == self.meta.get("trained_on"):
+                    model = await client.wait_for_model(model.version, timeout=None)
+                    if model.run_complete:
+                        await client.leave("run complete")
+                        return model.weights
+                await asyncio.to_thread(self._train_round, model.version, model.weights, mu)
+            final = await client.wait_for_model(-1)
+            await client.leave("run complete")
+            return final.weights
+
+    def _train_round(self, version: int, weights: Weights, mu: float) -> None:
+        """Train E episodes from the global model and record the update (checkpointed)."""
+        cfg = self.cfg
+        self.agent.set_weights(weights)
+        self.agent.set_proximal_anchor(weights if mu > 0 else None, mu)
+        self.meta["round"] += 1
+        progress = Progress(
+            cfg.robot.id, cfg.train.episodes_per_round, every=cfg.train.progress_every
+        )
+        progress.context = f"round={self.meta['round']} base=v{version}"
+        first = self.meta["round"] == 1
+        try:
+            records = train(
+                self.env,
+                self.agent,
+                episodes=cfg.train.episodes_per_round,
+                seed=cfg.robot.seed if first else None,
+                on_episode=_delay(cfg, progress),
+            )
+        finally:
+            progress.close()
+        _append_jsonl(self.out / "train.jsonl", _train_rows(records, self.meta["round"]))
+        stats = summarize(records)
+        sent = _attack(cfg, self.agent.get_weights(), weights, self.rng, self.fresh)
+        save_model(self.out / "pending_update.npz", sent)
+        self.meta.update(
+            held_version=version,
+            trained_on=version,
+            pending={
+                "id": uuid.uuid4().hex,
+                "base": version,
+                "samples": int(sum(r.steps for r in records)),
+                "metrics": {
+                    "mean_return": stats["mean_return"],
+                    "success_rate": stats["success_rate"],
+                    "epsilon": self.agent.epsilon,
+                },
+            },
+        )
+        self._checkpoint()
+
+
+def run_federated(cfg: RobotConfig, out: Path, eval_episodes: int) -> dict[str, float]:
+    """``fedclient run``: the federated loop, then a greedy evaluation of the final model."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run_config.json").write_text(
+        json.dumps(
+            {"robot": asdict(cfg.robot), "learner": cfg.learner.to_dict()}, indent=2, default=str
+        )
+    )
+    env = make_env(cfg)
+    try:
+        runner = FederatedRun(cfg, out, env)
+        final = asyncio.run(runner.run())
+        runner.agent.set_weights(final)
+        save_model(out / "model.npz", final)
+        (out / "pending_update.npz").unlink(missing_ok=True)
+        return run_evaluation(cfg, runner.agent, out, eval_episodes, env=env)
+    finally:
+        env.close()
