@@ -1,0 +1,222 @@
+"""Learner configuration: one frozen dataclass, its validation, the paper's preset and epsilon.
+
+The defaults are chosen so that a run of the paper's size (800 episodes of at most 200 steps,
+i.e. at most 160,000 environment steps) actually learns. Where they differ from the paper's
+public code (available as ``DQNConfig.paper()``) the field docstring says so and why. The short
+version: that code waits 10,000 steps before its first update, syncs the target network every
+10,000 steps and decays epsilon by x0.9992 per episode, so after 800 episodes a robot still
+explores about half of the time (0.9992**800 = 0.53) and its target network has been refreshed
+at most 16 times. Our defaults start learning after 1,000 steps, refresh the target every
+1,000 steps and reach the exploration floor after roughly 600 episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+EpsilonSchedule = Literal["episode", "linear"]
+LossName = Literal["mse", "huber"]
+
+PAPER_HIDDEN_SIZES: tuple[int, ...] = (128, 128, 64, 64, 32, 32)
+"""The paper's hidden layers (section 5.1), each followed by a ReLU."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class DQNConfig:
+    """Everything that shapes a Double-DQN learner. Validated on construction.
+
+    Step counts (``burn_in``, ``learn_every``, ``target_sync_every``, ``epsilon_decay_steps``) are
+    counted in environment steps the agent has observed, as in the paper's code and CleanRL.
+    """
+
+    hidden_sizes: tuple[int, ...] = PAPER_HIDDEN_SIZES
+    """Widths of the hidden layers, each followed by a ReLU. Default: the paper's six layers."""
+
+    gamma: float = 0.99
+    """Discount factor in [0, 1]. The paper's code uses 0.9, a horizon of about 10 steps; with
+    episodes of up to 200 steps 0.99 (about 100 steps) lets the terminal +1 of reaching a goal
+    tens of steps away reach the first state. Note that with a per-step shaping reward r the
+    value of never finishing is about r / (1 - gamma): a task's shaping must stay small next to
+    its terminal reward for the chosen gamma."""
+
+    learning_rate: float = 1e-3
+    """Adam step size (the paper's 1e-3)."""
+
+    batch_size: int = 32
+    """Transitions per gradient step (the paper's 32)."""
+
+    buffer_size: int = 50_000
+    """Replay capacity in transitions. The paper's code keeps 10,000 (50 full episodes); 50,000
+    keeps a third of a 160,000-step run, so early exploration is not forgotten too soon."""
+
+    burn_in: int = 1_000
+    """Transitions collected before the first gradient step (>= ``batch_size``). The paper's code
+    waits 10,000 steps, about 6% of a whole run, with no learning at all."""
+
+    learn_every: int = 2
+    """One gradient step every this many environment steps. The paper's code uses 3; 2 doubles
+    the updates per sample at half the speed of 1 (the gradient step is the hot path)."""
+
+    target_sync_every: int = 1_000
+    """Update the target network every this many environment steps. The paper's code syncs every
+    10,000 steps, at most 16 times in a run of 160,000 steps; 1,000 keeps the bootstrap target
+    fresh enough to propagate rewards within a few hundred episodes."""
+
+    tau: float = 1.0
+    """Target update coefficient in (0, 1]: ``target <- tau * online + (1 - tau) * target`` at
+    every sync. 1.0 is the paper's hard copy; a small value (e.g. 0.005 with
+    ``target_sync_every=1``) is a Polyak average."""
+
+    double_dqn: bool = True
+    """Double-DQN target (next action chosen by the online net, valued by the target net), as in
+    the paper. False gives the plain DQN target (max of the target net)."""
+
+    loss: LossName = "mse"
+    """TD loss: "mse" (the paper's) or "huber" (smooth L1 with delta 1, robust to large errors)."""
+
+    max_grad_norm: float | None = 10.0
+    """Clip the gradient's global L2 norm to this value before each Adam step; None disables it.
+    The paper does not clip; 10 only bites on rare large early TD errors."""
+
+    epsilon_schedule: EpsilonSchedule = "episode"
+    """"episode": multiply epsilon by ``epsilon_decay`` after every episode (the paper's kind);
+    "linear": go from ``epsilon_start`` to ``epsilon_end`` over ``epsilon_decay_steps`` steps."""
+
+    epsilon_start: float = 1.0
+    """Exploration rate before any decay, in [0, 1]."""
+
+    epsilon_end: float = 0.05
+    """Exploration floor, in [0, ``epsilon_start``]. The paper's code uses 0.1."""
+
+    epsilon_decay: float = 0.995
+    """Per-episode factor of the "episode" schedule, in (0, 1]. The paper's code uses 0.9992,
+    which leaves epsilon at 0.53 after 800 episodes; 0.995 reaches 0.05 after about 600."""
+
+    epsilon_decay_steps: int = 100_000
+    """Length in steps of the "linear" schedule's ramp (ignored by the "episode" schedule)."""
+
+    target_follows_global: bool = True
+    """When a federated global model is set with ``set_weights``, also hard-copy it into the
+    target network. Otherwise the target network would keep bootstrapping from the robot's own
+    pre-round model, pulling the global model back toward it until the next sync."""
+
+    seed: int = 0
+    """Seed of the network initialisation, exploration and replay sampling (not of the env)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", _int_tuple("hidden_sizes", self.hidden_sizes))
+        _check_real("gamma", self.gamma, low=0.0, high=1.0)
+        _check_real("learning_rate", self.learning_rate, low=0.0, low_open=True)
+        _check_int("batch_size", self.batch_size, low=1)
+        _check_int("buffer_size", self.buffer_size, low=self.batch_size, low_name="batch_size")
+        _check_int("burn_in", self.burn_in, low=self.batch_size, low_name="batch_size")
+        _check_int("learn_every", self.learn_every, low=1)
+        _check_int("target_sync_every", self.target_sync_every, low=1)
+        _check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
+        _check_bool("double_dqn", self.double_dqn)
+        _check_choice("loss", self.loss, ("mse", "huber"))
+        if self.max_grad_norm is not None:
+            _check_real("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
+        _check_choice("epsilon_schedule", self.epsilon_schedule, ("episode", "linear"))
+        _check_real("epsilon_start", self.epsilon_start, low=0.0, high=1.0)
+        _check_real("epsilon_end", self.epsilon_end, low=0.0, high=self.epsilon_start)
+        _check_real("epsilon_decay", self.epsilon_decay, low=0.0, high=1.0, low_open=True)
+        _check_int("epsilon_decay_steps", self.epsilon_decay_steps, low=1)
+        _check_bool("target_follows_global", self.target_follows_global)
+        _check_int("seed", self.seed, low=0)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> DQNConfig:
+        """The hyperparameters of the paper's public code, optionally with some fields changed."""
+        values: dict[str, Any] = {
+            "hidden_sizes": PAPER_HIDDEN_SIZES,
+            "gamma": 0.9,
+            "learning_rate": 1e-3,
+            "batch_size": 32,
+            "buffer_size": 10_000,
+            "burn_in": 10_000,
+            "learn_every": 3,
+            "target_sync_every": 10_000,
+            "tau": 1.0,
+            "double_dqn": True,
+            "loss": "mse",
+            "max_grad_norm": None,
+            "epsilon_schedule": "episode",
+            "epsilon_start": 1.0,
+            "epsilon_end": 0.1,
+            "epsilon_decay": 0.9992,
+        }
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> DQNConfig:
+        """Build a config from plain data (a TOML table, JSON): lists become tuples.
+
+        Unknown keys raise ``ValueError`` naming them, so a typo in a config file is not ignored.
+        """
+        known = {f.name for f in dataclasses.fields(cls) if f.init}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown DQNConfig field(s): {', '.join(unknown)}")
+        return cls(**dict(values))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON/TOML-ready data that ``from_mapping`` turns back into an equal config."""
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        data["hidden_sizes"] = list(self.hidden_sizes)
+        return data
+
+
+def epsilon_at(config: DQNConfig, *, steps: int, episodes: int) -> float:
+    """Exploration rate after ``steps`` observed steps and ``episodes`` finished episodes."""
+    if config.epsilon_schedule == "episode":
+        return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
+    fraction = min(1.0, steps / config.epsilon_decay_steps)
+    return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+
+
+def _int_tuple(name: str, value: object) -> tuple[int, ...]:
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence):
+        raise ValueError(f"{name} must be a sequence of positive integers, got {value!r}")
+    for item in value:
+        _check_int(name, item, low=1)
+    return tuple(value)
+
+
+def _check_int(name: str, value: object, *, low: int, low_name: str | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < low:
+        bound = f"{low_name} ({low})" if low_name else str(low)
+        raise ValueError(f"{name} must be >= {bound}, got {value}")
+
+
+def _check_real(
+    name: str,
+    value: object,
+    *,
+    low: float,
+    high: float = math.inf,
+    low_open: bool = False,
+) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if value < low or (low_open and value == low) or value > high:
+        lower = f"({low}" if low_open else f"[{low}"
+        upper = "inf)" if high == math.inf else f"{high}]"
+        raise ValueError(f"{name} must be in {lower}, {upper}, got {value}")
+
+
+def _check_bool(name: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def _check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
