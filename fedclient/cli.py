@@ -154,10 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    from bridges import BridgeError
+
     commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
     try:
         mean = commands[args.command](args)
-    except ValueError as exc:
+    except (ValueError, BridgeError) as exc:
         print(f"fedclient: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,99 @@
+"""The ``fedclient`` command as a user runs it (subprocesses, real torch and PyBullet)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+
+
+def fedclient(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fedclient.cli", *args],
+        cwd=cwd,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def _robot(tmp_path: Path, extra: str = "") -> Path:
+    path = tmp_path / "robot.toml"
+    path.write_text(
+        '[robot]\nid = "cli-robot"\nseed = 3\nout = "out"\n'
+        "[train]\nepisodes = 4\neval_episodes = 3\neval_max_steps = 50\n"
+        "[learner]\nburn_in = 64\n" + extra
+    )
+    return path
+
+
+def test_train_on_any_gymnasium_env_prints_mean_return_last(tmp_path: Path) -> None:
+    result = fedclient(
+        "train",
+        "--env",
+        "CartPole-v1",
+        "--steps",
+        "300",
+        "--eval-episodes",
+        "2",
+        "--out",
+        str(tmp_path / "cp"),
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr
+    mean = float(result.stdout.strip().splitlines()[-1])
+    rows = [json.loads(line) for line in (tmp_path / "cp" / "eval.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and mean == sum(r["reward"] for r in rows) / 2
+    with np.load(tmp_path / "cp" / "model.npz") as model:
+        assert model["hidden1.weight"].shape == (128, 4)
+
+
+def test_train_then_eval_on_the_navigation_task(tmp_path: Path) -> None:
+    config = _robot(tmp_path)
+    trained = fedclient("train", "--config", str(config), cwd=tmp_path)
+    assert trained.returncode == 0, trained.stderr
+    train_rows = (tmp_path / "out" / "train.jsonl").read_text().splitlines()
+    assert len(train_rows) == 4
+    evaluated = fedclient(
+        "eval",
+        "--config",
+        str(config),
+        "--model",
+        str(tmp_path / "out" / "model.npz"),
+        "--episodes",
+        "5",
+        "--out",
+        str(tmp_path / "ev"),
+        cwd=tmp_path,
+    )
+    assert evaluated.returncode == 0, evaluated.stderr
+    rows = [json.loads(line) for line in (tmp_path / "ev" / "eval.jsonl").read_text().splitlines()]
+    summary = json.loads((tmp_path / "ev" / "eval_summary.json").read_text())
+    assert len(rows) == 5
+    assert {r["outcome"] for r in rows} <= {"goal", "collision", "timeout"}
+    assert all(1 <= r["steps"] <= 50 for r in rows)
+    rates = summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"]
+    assert abs(rates - 1.0) < 1e-9
+    assert float(evaluated.stdout.strip().splitlines()[-1]) == round(summary["mean_return"], 6)
+
+
+def test_bad_config_exits_2_naming_the_key(tmp_path: Path) -> None:
+    config = _robot(tmp_path, "[task]\nturn_sped = 1.0\n")
+    result = fedclient("train", "--config", str(config), cwd=tmp_path)
+    assert result.returncode == 2
+    assert "turn_sped" in result.stderr and str(config) in result.stderr
+    assert result.stdout == ""
+
+
+def test_unknown_bridge_names_what_is_missing(tmp_path: Path) -> None:
+    config = _robot(tmp_path, '[bridge]\ntype = "ros2"\n')
+    result = fedclient("train", "--config", str(config), cwd=tmp_path)
+    assert result.returncode == 2
+    assert "ros2" in result.stderr

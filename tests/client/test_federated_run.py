@@ -1,0 +1,167 @@
+"""The federated loop for real: fedserver + fedclient processes on the PyBullet task over gRPC,
+and a robot that crashes after pushing and resumes from its checkpoint."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fedclient.client import FederationClient, RetryPolicy
+from fedclient.config import parse_robot_config
+from fedclient.runner import FederatedRun, load_model, make_env
+from fedserver.config import ServerConfig
+from fedserver.coordinator import Coordinator
+from fedserver.store import StateStore
+from fedserver.strategies import make_strategy
+from fedserver.transport import serve
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+
+
+def _robot_toml(path: Path, rid: str, seed: int, port: int) -> None:
+    path.write_text(
+        f'[robot]\nid = "{rid}"\nseed = {seed}\nout = "out/{rid}"\n'
+        f'[server]\naddress = "127.0.0.1:{port}"\n'
+        "[train]\nepisodes_per_round = 3\neval_episodes = 2\neval_max_steps = 40\n"
+        f"[learner]\nseed = {seed}\nburn_in = 64\n"
+        '[bridge]\ntype = "sim"\nlayout = "default"\n'
+    )
+
+
+@pytest.mark.slow
+def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
+    # Prepare: a fedserver process for 3 rounds of 2 robots
+    port_file = tmp_path / "port"
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fedserver.cli",
+            "--listen",
+            "127.0.0.1:0",
+            "--rounds",
+            "3",
+            "--min-clients",
+            "2",
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--port-file",
+            str(port_file),
+            "--exit-when-done",
+        ],
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=open(tmp_path / "server.log", "wb"),
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not port_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = int(port_file.read_text())
+        robots = []
+        for i, rid in enumerate(["alpha", "beta"]):
+            _robot_toml(tmp_path / f"{rid}.toml", rid, i + 1, port)
+            robots.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "fedclient.cli",
+                        "run",
+                        "--config",
+                        str(tmp_path / f"{rid}.toml"),
+                    ],
+                    env=ENV,
+                    cwd=tmp_path,
+                    stdout=subprocess.PIPE,
+                    stderr=open(tmp_path / f"{rid}.log", "wb"),
+                )
+            )
+        # Execute
+        codes = [r.wait(timeout=300) for r in robots]
+        server_code = server.wait(timeout=60)
+    finally:
+        for p in [server, *locals().get("robots", [])]:
+            if p.poll() is None:
+                p.kill()
+    # Assert: both finished, the server produced 3 versions, both hold the same final model
+    assert codes == [0, 0], (tmp_path / "alpha.log").read_text()[-2000:]
+    assert server_code == 0
+    store = StateStore(tmp_path / "state")
+    assert store.latest_version() == 3
+    final = store.load_model(3)
+    store.close()
+    a = load_model(tmp_path / "out" / "alpha" / "model.npz")
+    b = load_model(tmp_path / "out" / "beta" / "model.npz")
+    for name, array in final.items():
+        np.testing.assert_array_equal(a[name], array)
+        np.testing.assert_array_equal(b[name], array)
+    log = (tmp_path / "server.log").read_text()
+    assert log.count("event=aggregated") == 3 and "missed=-" in log
+    assert (tmp_path / "out" / "alpha" / "eval.jsonl").read_text().count("\n") == 2
+
+
+@pytest.mark.asyncio
+async def test_robot_crashing_after_push_resumes_without_double_submitting(
+    tmp_path: Path,
+) -> None:
+    # Prepare: an in-process server (1 round, 2 robots); robot "a" runs the real loop
+    config = ServerConfig(
+        listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1, min_clients=2
+    )
+    store = StateStore(config.state_dir)
+    coord = Coordinator(config, make_strategy("fedavg", {}), store)
+    await coord.start()
+    server = await serve(coord, config.listen)
+    cfg = parse_robot_config(
+        {
+            "robot": {"id": "a", "seed": 1, "out": str(tmp_path / "a")},
+            "server": {"address": f"127.0.0.1:{server.port}", "retry_max_elapsed": 10.0},
+            "train": {"episodes_per_round": 2, "eval_episodes": 1},
+            "learner": {"burn_in": 64},
+        }
+    )
+    b = FederationClient(f"127.0.0.1:{server.port}", "b", retry=RetryPolicy(max_elapsed=10))
+    await b.join()
+    env: Any = make_env(cfg)
+    try:
+        first = FederatedRun(cfg, tmp_path / "a", env)
+        task = asyncio.create_task(first.run())
+        for _ in range(600):  # until a's update is accepted (bounded: 60 s)
+            if coord.status().pending_updates == 1:
+                break
+            await asyncio.sleep(0.1)
+        # Execute: "crash" robot a after its push, before anything else is saved
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        pushed = load_model(tmp_path / "a" / "pending_update.npz")
+        resumed = FederatedRun(cfg, tmp_path / "a", env)
+        assert resumed.meta["pending"] is not None and resumed.meta["held_version"] == 0
+        resumed_task = asyncio.create_task(resumed.run())
+        await asyncio.sleep(0.5)
+        g0 = await b.wait_for_model(-1, timeout=10)
+        b_weights = {k: v + np.float32(1.0) for k, v in g0.weights.items()}
+        await b.push(b_weights, base_version=0, num_samples=10)
+        final = await asyncio.wait_for(resumed_task, 60)
+    finally:
+        env.close()
+        await b.close()
+        await server.stop(0.5)
+        await coord.close()
+    # Assert: a counted once; version 1 is the mean of a's one update and b's
+    rows = store._db.execute("SELECT client_id FROM updates WHERE applied_version = 1").fetchall()
+    store.close()
+    assert sorted(r[0] for r in rows) == ["a", "b"]
+    for name in final:
+        np.testing.assert_allclose(
+            final[name], (pushed[name] + b_weights[name]) / 2, rtol=1e-5, atol=1e-6
+        )

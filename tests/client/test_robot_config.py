@@ -1,0 +1,63 @@
+"""Robot TOML validation: errors name the file, the section and the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fedclient.config import load_robot_config, parse_robot_config
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    return path
+
+
+def test_minimal_file_gets_documented_defaults(tmp_path: Path) -> None:
+    cfg = load_robot_config(_write(tmp_path, '[robot]\nid = "r1"\nout = "o"\n'))
+    assert cfg.robot.id == "r1"
+    assert cfg.out_dir == tmp_path / "o"  # relative to the file
+    assert cfg.train.episodes == 800 and cfg.train.episodes_per_round == 200
+    assert cfg.bridge_type == "sim" and dict(cfg.bridge_options) == {}
+    assert cfg.learner.hidden_sizes == (128, 128, 64, 64, 32, 32)
+
+
+def test_bridge_section_is_type_plus_options(tmp_path: Path) -> None:
+    cfg = load_robot_config(_write(tmp_path, '[bridge]\ntype = "sim"\nlayout = "maze"\n'))
+    assert cfg.bridge_type == "sim" and dict(cfg.bridge_options) == {"layout": "maze"}
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[robots]\nid = 'x'\n", r"unknown section\(s\) \['robots'\]"),
+        ("[robot]\nname = 'x'\n", r"\[robot\]: unknown key\(s\) \['name'\]"),
+        ("[robot]\nseed = 'one'\n", r"\[robot\].seed: expected int, got str"),
+        ("[train]\nepisodes = 0\n", r"\[train\]: episodes must be a positive integer"),
+        ("[server]\naddress = 'nowhere'\n", r"\[server\]: address must be HOST:PORT"),
+        ("[robot]\nattack = 'evil'\n", r"\[robot\]: attack must be one of"),
+        ("[learner]\ngamma = 1.5\n", r"\[learner\]: .*gamma"),
+        ("[learner]\nwidth = 3\n", r"\[learner\]: .*width"),
+        ("[task]\nforward_speed = -1.0\n", r"\[task\]: .*forward_speed"),
+        ("[bridge]\ntype = 3\n", r"\[bridge\].type must be a string"),
+        ("robot = 3\n", r"\[robot\] must be a table"),
+        ("[robot\n", "invalid TOML"),
+    ],
+)
+def test_errors_name_file_section_and_key(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(ValueError, match=message) as info:
+        load_robot_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="cannot read config file"):
+        load_robot_config(tmp_path / "nope.toml")
+
+
+def test_parse_without_a_file_has_no_prefix() -> None:
+    with pytest.raises(ValueError, match=r"^\[train\]: eval_episodes"):
+        parse_robot_config({"train": {"eval_episodes": -3}})
