@@ -289,7 +289,10 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         truncated = not terminated and self._steps >= cfg.max_steps
         self._done = terminated or truncated
         obs = self._observe(state, distance, angle, goal)
-        return obs, reward, terminated, truncated, self._info(distance, angle, goal, collided)
+        info = self._info(distance, angle, goal, collided)
+        if self._done:  # how the episode ended, for logs and success rates
+            info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
+        return obs, reward, terminated, truncated, info
 
     def render(self) -> npt.NDArray[np.uint8] | None:
         """``rgb_array``: a top-down picture from the bridge; ``human``: the GUI shows it."""
