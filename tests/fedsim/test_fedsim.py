@@ -1,0 +1,106 @@
+"""A short fedsim run end to end: processes, results directory, summary fields, figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fedclient.fedsim import FleetSpec, robot_toml
+from fedclient.report import moving_average, wilson
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+
+
+@pytest.mark.slow
+def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fedclient.fedsim",
+            "--agents",
+            "2",
+            "--episodes",
+            "4",
+            "--round-every",
+            "2",
+            "--eval-episodes",
+            "3",
+            "--eval-max-steps",
+            "60",
+            "--learner",
+            "burn_in=64",
+            "--layouts",
+            "default,corridor",
+            "--out",
+            str(out),
+        ],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.strip().splitlines()[-1] == str(out / "report.md")
+    summary = json.loads((out / "summary.json").read_text())
+    (config,) = summary["configurations"].values()
+    assert config["agents"] == 2 and config["federated"] and config["strategy"] == "fedavg"
+    assert config["eval_episodes"] == 6
+    rates = sum(config["outcomes"][o]["rate"] for o in ("goal", "collision", "timeout"))
+    assert abs(rates - 1.0) < 1e-9
+    assert set(config["per_agent"]) == {"agent-1", "agent-2"}
+    assert all(a["train_episodes"] == 4 for a in config["per_agent"].values())
+    assert 0.0 <= config["normalised_reward_variance"] <= 0.25
+    for fig in (
+        "training_curves",
+        "fig4_eval_rewards",
+        "fig5_reward_distribution",
+        "fig6_steps_vs_reward",
+    ):
+        data = (out / "figures" / f"{fig}.png").read_bytes()
+        assert data.startswith(b"\x89PNG") and len(data) > 5000
+    report = (out / "report.md").read_text()
+    assert "Table 1" in report and "Wilson" in report
+    # the server produced episodes / round_every = 2 versions and every process is gone
+    assert "event=aggregated version=2" in (out / "server" / "server.log").read_text()
+    configs = sorted(p.name for p in (out / "configs").iterdir())
+    assert configs == ["agent-1.toml", "agent-2.toml"]
+    assert 'layout = "corridor"' in (out / "configs" / "agent-2.toml").read_text()
+
+
+def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> None:
+    spec = FleetSpec(
+        name="x",
+        agents=3,
+        episodes=4,
+        round_every=2,
+        layouts=("a", "b"),
+        delays=(0.0, 0.5),
+        malicious=1,
+        attack="scale",
+    )
+    texts = [robot_toml(spec, i, tmp_path, 1234) for i in range(3)]
+    assert ['layout = "a"' in t for t in texts] == [True, False, True]
+    assert ["episode_delay = 0.5" in t for t in texts] == [False, True, False]
+    assert ['attack = "scale"' in t for t in texts] == [False, False, True]
+    assert all('address = "127.0.0.1:1234"' in t for t in texts)
+
+
+def test_fleet_spec_validation() -> None:
+    with pytest.raises(ValueError, match="multiple of --round-every"):
+        FleetSpec(name="x", episodes=10, round_every=3)
+    with pytest.raises(ValueError, match="--malicious must be in 0..2"):
+        FleetSpec(name="x", agents=2, malicious=3)
+
+
+def test_wilson_interval_and_moving_average() -> None:
+    lo, hi = wilson(90, 100)
+    assert 0.82 < lo < 0.83 and 0.94 < hi < 0.95  # textbook values 0.8256, 0.9448
+    assert wilson(0, 0) == (0.0, 0.0)
+    assert moving_average([1, 2, 3, 4], window=2).tolist() == [1.0, 1.5, 2.5, 3.5]
