@@ -95,7 +95,10 @@ def save_checkpoint(
 
 
 def load_checkpoint(directory: str | os.PathLike[str]) -> Checkpoint:
-    """Rebuild the agent saved in ``directory``, exactly as it was (same config as saved)."""
+    """Rebuild the agent saved in ``directory``, exactly as it was (same config as saved).
+
+    Raises ``CheckpointError`` if the directory holds no checkpoint or an incomplete one.
+    """
     root = Path(directory)
     try:
         manifest = json.loads((root / MANIFEST).read_text())
@@ -103,6 +106,13 @@ def load_checkpoint(directory: str | os.PathLike[str]) -> Checkpoint:
         raise CheckpointError(f"no checkpoint in {root} ({MANIFEST} not found)") from None
     if manifest.get("format") != FORMAT_VERSION:
         raise CheckpointError(f"unknown checkpoint format {manifest.get('format')!r} in {root}")
+    try:
+        return _restore(root, manifest)
+    except (FileNotFoundError, KeyError) as exc:
+        raise CheckpointError(f"incomplete checkpoint in {root}: {exc!r}") from exc
+
+
+def _restore(root: Path, manifest: dict[str, Any]) -> Checkpoint:
     config = DQNConfig.from_mapping(manifest["config"])
     agent = DQNAgent(tuple(manifest["obs_shape"]), manifest["n_actions"], config)
     tensors = torch.load(root / manifest["networks"], weights_only=True)

@@ -133,3 +133,10 @@ def test_unknown_format_is_rejected(tmp_path: Path) -> None:
     manifest.write_text(manifest.read_text().replace('"format": 1', '"format": 99'))
     with pytest.raises(CheckpointError, match="format 99"):
         load_checkpoint(tmp_path)
+
+
+def test_a_missing_data_file_is_reported(tmp_path: Path) -> None:
+    save_checkpoint(DQNAgent((4,), 3, CONFIG), tmp_path)
+    next(tmp_path.glob("replay-*.npz")).unlink()
+    with pytest.raises(CheckpointError, match="incomplete checkpoint"):
+        load_checkpoint(tmp_path)

@@ -179,3 +179,23 @@ def test_observe_learns_after_burn_in_every_learn_every_steps_and_syncs_the_targ
             )
     assert updates == [0, 0, 0, 1, 1, 2]
     assert agent.last_loss is not None
+
+
+def test_acting_explores_with_probability_epsilon_else_takes_the_argmax() -> None:
+    greedy = _agent(epsilon_start=0.0, epsilon_end=0.0)
+    # Q(s) = s: the larger coordinate wins.
+    assert [greedy.act(np.array(s, np.float32)) for s in ([1, 0], [0, 1])] == [0, 1]
+    explorer = _agent(epsilon_start=1.0, epsilon_end=1.0)
+    counts = np.bincount([explorer.act(np.array([1.0, 0.0])) for _ in range(1_000)], minlength=2)
+    assert counts.min() > 400  # uniform over both actions despite the argmax being 0
+    assert explorer.act(np.array([0.0, 1.0]), greedy=True) == 1
+
+
+def test_multidimensional_box_observations_are_flattened() -> None:
+    config = DQNConfig(hidden_sizes=(8,), batch_size=4, burn_in=4, learn_every=1)
+    agent = DQNAgent((2, 3), 4, config)
+    obs = np.arange(6, dtype=np.float32).reshape(2, 3)
+    for _ in range(6):
+        agent.observe(obs, agent.act(obs), 1.0, obs, terminated=False)
+    assert agent.updates == 3
+    assert agent.get_weights()["hidden1.weight"].shape == (8, 6)
