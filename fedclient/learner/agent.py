@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
+from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
@@ -73,8 +74,6 @@ class DQNAgent:
     @classmethod
     def for_env(cls, env: Any, config: DQNConfig | None = None) -> DQNAgent:
         """An agent sized for a Gymnasium env with a Box observation and Discrete action space."""
-        from gymnasium import spaces
-
         if not isinstance(env.observation_space, spaces.Box):
             raise ValueError(f"observation space must be Box, got {env.observation_space}")
         if not isinstance(env.action_space, spaces.Discrete) or env.action_space.start != 0:
