@@ -1,0 +1,150 @@
+"""Strategies built from an aggregator and a server optimiser; synchronous FedAvg.
+
+``PseudoGradientStrategy`` is the composition shared by synchronous rounds (``FedAvg``) and
+buffered asynchronous aggregation (``FedBuff``, in ``asynchronous``):
+
+    g     = aggregator([s(staleness_i) * delta_i for each update i], num_samples)
+    w_new = optimiser.step(w, g)
+
+It owns the optimiser state and, for history-using aggregators (centered clipping), the previous
+aggregate, and exposes both through ``state_dict``. State changes only when ``aggregate``
+succeeds, so a failed batch leaves the strategy exactly as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from fedserver.strategies.base import AggregationError, Array, ClientUpdate, Strategy, Weights
+from fedserver.strategies.optimisers import SGD, OptState, ServerOptimiser
+from fedserver.strategies.rules import Aggregator, Mean
+from fedserver.strategies.staleness import ConstantStaleness, StalenessFunction
+
+OPT_PREFIX = "opt."
+PREVIOUS_PREFIX = "agg.previous."
+
+
+def check_proximal_mu(mu: float) -> None:
+    """FedProx's mu: finite and >= 0 (0 disables the proximal term)."""
+    if not (math.isfinite(mu) and mu >= 0):
+        raise ValueError(f"proximal_mu must be >= 0, got {mu}")
+
+
+def proximal_config(mu: float) -> dict[str, float]:
+    """What a strategy announces to clients for FedProx: ``{"proximal_mu": mu}`` when mu > 0.
+
+    The client's learner adds ``(mu / 2) * ||w - w_global||^2`` to its loss (Li et al. 2020).
+    """
+    return {"proximal_mu": mu} if mu > 0 else {}
+
+
+def _scaled(delta: Weights, factor: float) -> Weights:
+    if factor == 1.0:
+        return delta
+    return [np.multiply(t, factor).astype(t.dtype, copy=False) for t in delta]
+
+
+class PseudoGradientStrategy(Strategy):
+    """Aggregator + server optimiser + staleness scaling (see the module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        aggregator: Aggregator,
+        optimiser: ServerOptimiser,
+        staleness: StalenessFunction,
+        proximal_mu: float,
+    ) -> None:
+        self.aggregator = aggregator
+        self.optimiser = optimiser
+        self.staleness = staleness
+        self.proximal_mu = proximal_mu
+        self._opt_state: OptState = {}
+        self._previous: Weights | None = None
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(aggregator={self.aggregator!r}, optimiser={self.optimiser!r}, "
+            f"staleness={self.staleness!r}, proximal_mu={self.proximal_mu})"
+        )
+
+    def aggregate(self, global_weights: Weights, updates: Sequence[ClientUpdate]) -> Weights:
+        if not updates:
+            raise AggregationError("no updates to aggregate")
+        for update in updates:
+            if not self.accepts_staleness(update.staleness):
+                raise AggregationError(
+                    f"update from {update.client_id!r} is {update.staleness} versions stale; "
+                    f"{self.name} accepts at most {self.max_staleness}"
+                )
+        deltas = [_scaled(u.delta, self.staleness(u.staleness)) for u in updates]
+        pseudo_grad = self.aggregator(deltas, [u.num_samples for u in updates], self._previous)
+        new_weights, new_state = self.optimiser.step(global_weights, pseudo_grad, self._opt_state)
+        self._opt_state = new_state
+        if self.aggregator.uses_history:
+            self._previous = pseudo_grad
+        return new_weights
+
+    def state_dict(self) -> dict[str, Array]:
+        state = {OPT_PREFIX + key: value.copy() for key, value in self._opt_state.items()}
+        for i, tensor in enumerate(self._previous or []):
+            state[f"{PREVIOUS_PREFIX}{i}"] = tensor.copy()
+        return state
+
+    def load_state_dict(self, state: dict[str, Array]) -> None:
+        unknown = [k for k in state if not k.startswith((OPT_PREFIX, PREVIOUS_PREFIX))]
+        if unknown:
+            raise ValueError(f"unknown state keys for strategy {self.name!r}: {sorted(unknown)}")
+        opt_state = {k[len(OPT_PREFIX) :]: v for k, v in state.items() if k.startswith(OPT_PREFIX)}
+        self.optimiser.validate_state(opt_state)
+        previous = {k: v for k, v in state.items() if k.startswith(PREVIOUS_PREFIX)}
+        if previous and not self.aggregator.uses_history:
+            raise ValueError(f"aggregator {self.aggregator.name!r} keeps no previous aggregate")
+        expected = {f"{PREVIOUS_PREFIX}{i}" for i in range(len(previous))}
+        if set(previous) != expected:
+            raise ValueError(f"previous-aggregate keys must be {sorted(expected)}")
+        self._opt_state = {k: np.array(v) for k, v in opt_state.items()}
+        ordered = [np.array(previous[f"{PREVIOUS_PREFIX}{i}"]) for i in range(len(previous))]
+        self._previous = ordered or None
+
+    def client_config(self) -> dict[str, float]:
+        return proximal_config(self.proximal_mu)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FedAvgConfig:
+    """Synchronous rounds: one aggregation per round of staleness-0 updates."""
+
+    aggregator: Aggregator = field(default_factory=Mean)
+    """Batch rule (default: uniform mean, as in the seed paper)."""
+    optimiser: ServerOptimiser = field(default_factory=SGD)
+    """Server optimiser (default: SGD with lr 1, i.e. plain FedAvg)."""
+    proximal_mu: float = 0.0
+    """FedProx mu announced to clients (0: no proximal term)."""
+
+    def __post_init__(self) -> None:
+        check_proximal_mu(self.proximal_mu)
+
+
+class FedAvg(PseudoGradientStrategy):
+    """Synchronous FedAvg and its variants: FedAvgM, FedAdam, FedYogi, FedAdagrad, FedProx,
+    and robust rounds (median, trimmed mean, Krum, Bulyan, geometric median, centered clip)."""
+
+    name: ClassVar[str] = "fedavg"
+    synchronous: ClassVar[bool] = True
+
+    def __init__(self, config: FedAvgConfig | None = None) -> None:
+        self.config = config or FedAvgConfig()
+        super().__init__(
+            aggregator=self.config.aggregator,
+            optimiser=self.config.optimiser,
+            staleness=ConstantStaleness(),
+            proximal_mu=self.config.proximal_mu,
+        )
+        self.buffer_size = 1
+        self.max_staleness = 0
