@@ -1,0 +1,80 @@
+"""fedserver configuration: TOML file, flags that override it, and clear errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fedserver.cli import build_parser, config_from_args
+from fedserver.config import ServerConfig, build_config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _toml(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "server.toml"
+    path.write_text(text)
+    return path
+
+
+def test_shipped_example_config_is_valid() -> None:
+    cfg = build_config(ROOT / "examples" / "server.toml", {})
+    assert cfg.min_clients == 2 and cfg.rounds == 4 and cfg.strategy == "fedavg"
+    assert cfg.strategy_params == {"weighted": False}
+    assert cfg.state_dir == (ROOT / "state").resolve()  # relative to the file
+
+
+def test_flags_override_the_file(tmp_path: Path) -> None:
+    path = _toml(
+        tmp_path,
+        '[server]\nrounds = 9\nmin_clients = 3\n[strategy]\nname = "fedavg"\nweighted = true\n',
+    )
+    args = build_parser().parse_args(
+        ["--config", str(path), "--rounds", "2", "-S", "weighted=false", "--listen", "127.0.0.1:0"]
+    )
+    cfg = config_from_args(args)
+    assert cfg.rounds == 2 and cfg.min_clients == 3
+    assert cfg.strategy_params == {"weighted": "false"}
+    assert cfg.listen == "127.0.0.1:0"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[server]\nround = 3\n", r"unknown key \[server\].round"),
+        ("[serve]\n", r"unknown section\(s\) \['serve'\]"),
+        ("[server]\nrounds = 0\n", "rounds must be a positive integer"),
+        ("[server]\nlisten = 'localhost'\n", "listen must be HOST:PORT"),
+        ("[server]\nround_deadline = -1\n", "round_deadline must be a positive number"),
+        ("[server]\nlog_format = 'xml'\n", "log_format must be"),
+        ("[server\n", "invalid TOML"),
+    ],
+)
+def test_bad_files_name_the_problem(tmp_path: Path, text: str, message: str) -> None:
+    path = _toml(tmp_path, text)
+    with pytest.raises(ValueError, match=message) as info:
+        build_config(path, {})
+    assert str(path) in str(info.value)
+
+
+def test_invalid_values_are_rejected_directly() -> None:
+    with pytest.raises(ValueError, match="clip_norm must be positive"):
+        ServerConfig(clip_norm=0.0)
+
+
+def _fedserver(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fedserver.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_cli_lists_strategies_and_rejects_bad_parameters(tmp_path: Path) -> None:
+    listed = _fedserver("--list-strategies")
+    assert listed.returncode == 0 and "fedavg" in listed.stdout and "krum" in listed.stdout
+    bad = _fedserver("--strategy", "krum", "-S", "f=-1", "--state-dir", str(tmp_path))
+    assert bad.returncode == 2 and "f" in bad.stderr and "error" in bad.stderr
+    unknown = _fedserver("--strategy", "nope", "--state-dir", str(tmp_path))
+    assert unknown.returncode == 2 and "nope" in unknown.stderr
