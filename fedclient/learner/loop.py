@@ -12,6 +12,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from fedclient.learner.agent import DQNAgent
 
 
@@ -37,7 +39,7 @@ class EpisodeRecord:
     is_success: bool | None
     """``info.get("is_success")`` of the last step (Gymnasium's convention), if reported."""
     epsilon: float
-    """Exploration rate the episode ended with (0.0 in evaluation)."""
+    """Exploration rate the episode ended with (in evaluation: the ``epsilon`` it used)."""
 
 
 EpisodeCallback = Callable[[EpisodeRecord, Sequence[EpisodeRecord]], None]
@@ -70,7 +72,7 @@ def train(
     budget = steps
     while (episodes is None or len(records) < episodes) and (budget is None or budget > 0):
         limit = _min_limit(max_steps, budget)
-        record = _run_episode(env, agent, learn=True, max_steps=limit, seed=seed)
+        record = _run_episode(env, agent.act, learner=agent, max_steps=limit, seed=seed)
         seed = None
         records.append(record)
         if budget is not None:
@@ -86,16 +88,31 @@ def evaluate(
     episodes: int,
     max_steps: int | None = None,
     *,
+    epsilon: float = 0.0,
     seed: int | None = None,
     on_episode: EpisodeCallback | None = None,
 ) -> list[EpisodeRecord]:
-    """Run ``episodes`` greedy episodes without learning; the agent's state is not changed."""
+    """Run ``episodes`` episodes without learning; the agent's state is not changed.
+
+    The policy is greedy, or epsilon-greedy with its own RNG (seeded by ``seed``) when
+    ``epsilon > 0``: the DQN literature evaluates at 0.05 so that a deterministic policy cannot
+    stall in a loop of ties for the whole episode.
+    """
     _check_positive("episodes", episodes)
     _check_positive("max_steps", max_steps)
+    if isinstance(epsilon, bool) or not isinstance(epsilon, int | float) or not 0 <= epsilon <= 1:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+    rng = np.random.default_rng(seed)
+
+    def act(obs: Any) -> int:
+        if epsilon > 0 and rng.random() < epsilon:
+            return int(rng.integers(agent.n_actions))
+        return agent.act(obs, greedy=True)
+
     records: list[EpisodeRecord] = []
     for _ in range(episodes):
-        record = _run_episode(env, agent, learn=False, max_steps=max_steps, seed=seed)
-        record = dataclasses.replace(record, episode=len(records))
+        record = _run_episode(env, act, learner=None, max_steps=max_steps, seed=seed)
+        record = dataclasses.replace(record, episode=len(records), epsilon=float(epsilon))
         seed = None
         records.append(record)
         if on_episode is not None:
@@ -117,32 +134,38 @@ def success_rate(records: Sequence[EpisodeRecord], success: str = "goal") -> flo
 
 
 def _run_episode(
-    env: Any, agent: DQNAgent, *, learn: bool, max_steps: int | None, seed: int | None
+    env: Any,
+    act: Callable[[Any], int],
+    *,
+    learner: DQNAgent | None,
+    max_steps: int | None,
+    seed: int | None,
 ) -> EpisodeRecord:
+    """One episode with policy ``act``; ``learner`` (if any) observes every step."""
     obs, info = env.reset(seed=seed)
     total, steps = 0.0, 0
     terminated = truncated = False
     while not (terminated or truncated):
-        action = agent.act(obs, greedy=not learn)
+        action = act(obs)
         next_obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         total += float(reward)
-        if learn:
-            agent.observe(obs, action, float(reward), next_obs, bool(terminated))
+        if learner is not None:
+            learner.observe(obs, action, float(reward), next_obs, bool(terminated))
         obs = next_obs
         if max_steps is not None and steps >= max_steps and not terminated:
             truncated = True
-    if learn:
-        agent.end_episode()
+    if learner is not None:
+        learner.end_episode()
     return EpisodeRecord(
-        episode=agent.episodes,
+        episode=0 if learner is None else learner.episodes,
         total_return=total,
         steps=steps,
         terminated=bool(terminated),
         truncated=bool(truncated),
         outcome=info.get("outcome"),
         is_success=None if "is_success" not in info else bool(info["is_success"]),
-        epsilon=agent.epsilon if learn else 0.0,
+        epsilon=0.0 if learner is None else learner.epsilon,
     )
 
 

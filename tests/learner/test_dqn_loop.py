@@ -131,3 +131,18 @@ def test_summaries() -> None:
     assert success_rate([_record(1.0, None)]) is None
     assert success_rate([_record(1.0, None, True), _record(1.0, None, False)]) == 0.5
     assert mean_return([]) == 0.0
+
+
+def test_evaluation_epsilon_explores_with_its_own_rng(corridor: Any) -> None:
+    agent = _always(0, DQNAgent.for_env(corridor, SCRIPTED))  # greedy: walks into the wall
+    state = agent.rng.bit_generator.state
+    assert success_rate(evaluate(corridor, agent, 5)) == 0.0
+    records = evaluate(corridor, agent, 20, epsilon=1.0, seed=5)
+    success = success_rate(records)
+    assert success is not None and success > 0.2  # a random walk reaches the goal ~60% of runs
+    assert all(r.epsilon == 1.0 for r in records)
+    assert agent.rng.bit_generator.state == state
+    again = evaluate(corridor, agent, 20, epsilon=1.0, seed=5)
+    assert [r.steps for r in again] == [r.steps for r in records]
+    with pytest.raises(ValueError, match="epsilon"):
+        evaluate(corridor, agent, 1, epsilon=1.5)
