@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 WINDOW = 20
 OUTCOMES = ("goal", "collision", "timeout")
@@ -93,7 +94,9 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def moving_average(values: Sequence[float], window: int = WINDOW) -> np.ndarray:
+def moving_average(
+    values: Sequence[float] | npt.NDArray[np.float64], window: int = WINDOW
+) -> npt.NDArray[np.float64]:
     """Trailing mean over up to ``window`` points (shorter at the start)."""
     x = np.asarray(values, dtype=float)
     if x.size == 0:
@@ -101,7 +104,7 @@ def moving_average(values: Sequence[float], window: int = WINDOW) -> np.ndarray:
     c = np.cumsum(np.insert(x, 0, 0.0))
     idx = np.arange(1, x.size + 1)
     lo = np.maximum(idx - window, 0)
-    return (c[idx] - c[lo]) / (idx - lo)
+    return np.asarray((c[idx] - c[lo]) / (idx - lo), dtype=np.float64)
 
 
 def outcome_rates(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -254,8 +257,8 @@ def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -
         "## Table 1: variance of normalised evaluation rewards",
         "",
         "The paper reports 0.0887, 0.0781 and 0.0429 for 1, 2 and 3 agents. Rewards are "
-        f"min-max normalised over all configurations here (min {summary['normalisation']['min']:.3f},"
-        f" max {summary['normalisation']['max']:.3f}).",
+        "min-max normalised over all configurations here "
+        f"(min {summary['normalisation']['min']:.3f}, max {summary['normalisation']['max']:.3f}).",
         "",
         "| configuration | agents | federated | mean reward | mean steps | variance |",
         "|---|---|---|---|---|---|",

@@ -18,6 +18,7 @@ server counts it once) instead of training the round again.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import time
@@ -73,6 +74,11 @@ def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:
     with open(tmp, "wb") as fh:
         np.savez(fh, **weights)  # type: ignore[arg-type]
     tmp.replace(path)
+
+
+def as_weights(arrays: Mapping[str, npt.NDArray[Any]]) -> Weights:
+    """Named float32 arrays (what the learner takes) from any received mapping."""
+    return {name: np.asarray(a, dtype=np.float32) for name, a in arrays.items()}
 
 
 def load_model(path: Path) -> Weights:
@@ -301,28 +307,28 @@ class FederatedRun:
                 "sync" if info.synchronous else "async",
             )
             if info.global_version < 0:
-                try:
+                with contextlib.suppress(OutOfOrderError):  # another robot's initial model won
                     await client.push(
                         self.agent.get_weights(), base_version=-1, num_samples=0, initial=True
                     )
-                except OutOfOrderError:
-                    pass  # another robot's initial model won the race
             mu = info.strategy_config.get("proximal_mu", 0.0)
             while await self._push_pending(client):
                 after = self.meta["held_version"] if info.synchronous else -1
                 model = await client.wait_for_model(after)
                 if model.run_complete:
                     await client.leave("run complete")
-                    return model.weights
+                    return as_weights(model.weights)
                 if not info.synchronous and model.version == self.meta.get("trained_on"):
                     model = await client.wait_for_model(model.version, timeout=None)
                     if model.run_complete:
                         await client.leave("run complete")
-                        return model.weights
-                await asyncio.to_thread(self._train_round, model.version, model.weights, mu)
+                        return as_weights(model.weights)
+                await asyncio.to_thread(
+                    self._train_round, model.version, as_weights(model.weights), mu
+                )
             final = await client.wait_for_model(-1)
             await client.leave("run complete")
-            return final.weights
+            return as_weights(final.weights)
 
     def _train_round(self, version: int, weights: Weights, mu: float) -> None:
         """Train E episodes from the global model and record the update (checkpointed)."""

@@ -3,7 +3,8 @@
 A payload is the raw bytes of each tensor (C order, explicit little-endian dtype), concatenated
 in a fixed tensor order, described by a ``PayloadMeta`` (names, dtypes, shapes, total size and
 XXH3-128 checksum). The sender cuts it into chunks of at most ``chunk_bytes``; the receiver
-copies chunks into one preallocated buffer and checks size and checksum before any array is handed out.
+copies chunks into one preallocated buffer and checks size and checksum before any array is
+handed out.
 No pickle anywhere: only numeric dtypes are allowed, so nothing executable can travel.
 
 This module knows nothing about protobuf; each side's transport maps ``PayloadMeta`` to and from

@@ -22,7 +22,7 @@ import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -187,7 +187,8 @@ class Coordinator:
         if latest is not None:
             arrays = self.store.load_model(latest)
             self._install(latest, arrays)
-            self.strategy.load_state_dict(self.store.load_strategy_state(latest))
+            state = self.store.load_strategy_state(latest)
+            self.strategy.load_state_dict(cast("dict[str, npt.NDArray[np.floating]]", state))
         self._active = {c.client_id for c in self.store.clients() if c.active}
         for client in self.store.clients():
             self._missed[client.client_id] = self.store.missed_rounds(client.client_id)

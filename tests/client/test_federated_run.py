@@ -4,6 +4,7 @@ and a robot that crashes after pushing and resumes from its checkpoint."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import subprocess
 import sys
@@ -40,6 +41,7 @@ def _robot_toml(path: Path, rid: str, seed: int, port: int) -> None:
 def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
     # Prepare: a fedserver process for 3 rounds of 2 robots
     port_file = tmp_path / "port"
+    logs = contextlib.ExitStack()
     server = subprocess.Popen(
         [
             sys.executable,
@@ -59,7 +61,7 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
         ],
         env=ENV,
         stdout=subprocess.DEVNULL,
-        stderr=open(tmp_path / "server.log", "wb"),
+        stderr=logs.enter_context(open(tmp_path / "server.log", "wb")),  # noqa: SIM115
     )
     try:
         deadline = time.monotonic() + 60
@@ -82,7 +84,7 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
                     env=ENV,
                     cwd=tmp_path,
                     stdout=subprocess.PIPE,
-                    stderr=open(tmp_path / f"{rid}.log", "wb"),
+                    stderr=logs.enter_context(open(tmp_path / f"{rid}.log", "wb")),  # noqa: SIM115
                 )
             )
         # Execute
@@ -92,6 +94,7 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
         for p in [server, *locals().get("robots", [])]:
             if p.poll() is None:
                 p.kill()
+        logs.close()
     # Assert: both finished, the server produced 3 versions, both hold the same final model
     assert codes == [0, 0], (tmp_path / "alpha.log").read_text()[-2000:]
     assert server_code == 0

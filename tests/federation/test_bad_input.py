@@ -216,7 +216,7 @@ async def test_calls_out_of_order(server_factory: Any) -> None:
 async def test_bad_client_id_is_invalid(server_factory: Any) -> None:
     async with server_factory() as srv:
         client = srv.client("../../etc")
-        with pytest.raises(InvalidRequestError, match="client_id '../../etc' is invalid"):
+        with pytest.raises(InvalidRequestError, match=r"client_id '\.\./\.\./etc' is invalid"):
             await client.join()
         await client.close()
 

@@ -95,7 +95,7 @@ def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> 
 def test_fleet_spec_validation() -> None:
     with pytest.raises(ValueError, match="multiple of --round-every"):
         FleetSpec(name="x", episodes=10, round_every=3)
-    with pytest.raises(ValueError, match="--malicious must be in 0..2"):
+    with pytest.raises(ValueError, match=r"--malicious must be in 0\.\.2"):
         FleetSpec(name="x", agents=2, malicious=3)
 
 
