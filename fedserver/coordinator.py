@@ -45,6 +45,7 @@ from fedserver.strategies import AggregationError, ClientUpdate, Strategy, clip_
 
 log = logging.getLogger("fedserver")
 
+_BASES_IN_MEMORY = 4
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:@-]{0,127}$")
 
 
@@ -137,6 +138,9 @@ class Coordinator:
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         self._timer: asyncio.Task[None] | None = None
+        # Base versions an accepted update may be built on must stay loadable.
+        staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
+        self._keep = max(config.keep_versions, staleness + 2)
 
     # -- lifecycle ----------------------------------------------------------------------------
     @property
@@ -472,7 +476,7 @@ class Coordinator:
             )
             if missed:
                 self.store.record_missed(self.round, missed)
-            self.store.prune_models(new_version - self.config.keep_versions + 1)
+            self.store.prune_models(new_version - self._keep + 1)
 
         await asyncio.to_thread(persist)
         closed_round = self.round
@@ -551,7 +555,8 @@ class Coordinator:
         self._signature = meta.signature()
         self._snapshot = ModelSnapshot(version, self.round, meta, views, self.run_complete)
         self._bases[version] = self._weights
-        for old in [v for v in self._bases if v <= version - self.config.keep_versions]:
+        # A few recent bases stay in memory; older ones are read back from disk when needed.
+        for old in [v for v in self._bases if v <= version - _BASES_IN_MEMORY]:
             del self._bases[old]
         if self.metrics:
             self.metrics.set_version(version)
