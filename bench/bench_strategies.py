@@ -9,11 +9,17 @@ inflates both rather than skewing the ratio. Also times each robust aggregator f
     python bench/bench_strategies.py --ks 10 --repeats 1 --n 100000    # quick look
 
 ``measure_fedavg`` is importable for a combined benchmark.
+
+Krum, Bulyan, geometric median and centered clipping spend their time in one float64 Gram
+matrix (a BLAS ``syrk`` per column block). On a machine whose cores are already busy, OpenBLAS's
+worker threads make those calls several times slower than a single thread; compare runs with
+``OPENBLAS_NUM_THREADS=1`` (the header prints the setting in force).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
@@ -118,9 +124,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--k", type=int, default=100, help="updates for the FedAvg comparison")
     parser.add_argument("--n", type=int, default=1_000_000, help="parameters per update")
     parser.add_argument("--ks", type=int, nargs="+", default=[10, 25, 50, 100])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
 
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    print(f"numpy {np.__version__}, {os.cpu_count()} CPUs, OPENBLAS_NUM_THREADS={threads}")
     fed = measure_fedavg(args.k, args.n, repeats=max(args.repeats, 3))
     print(f"FedAvg of K={args.k} x {args.n:,} float32 (best of {max(args.repeats, 3)}):")
     print(f"  baseline acc += a        {fed['baseline_s'] * 1e3:8.1f} ms")

@@ -19,7 +19,8 @@ numbers; parameter errors raise ``ValueError``.
 
 * ``fedavg(deltas, weights=None)``: ``g = sum_i p_i x_i`` with ``p_i = 1/n`` (McMahan et al. 2017,
   the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked in-place
-  accumulation: within ~1.5x of a bare ``acc += x_i`` loop (see ``bench/bench_strategies.py``).
+  accumulation keeps it at memory bandwidth: for 100 x 1M float32, about 0.9x (uniform) and
+  1.4x (weighted) the time of a bare ``acc += x_i`` loop (``bench/bench_strategies.py``).
 * ``coordinate_median(deltas)``: per coordinate, the median; the mean of the two middle values for
   even n. Any ``f < n/2`` faulty values leave every coordinate within the honest values' range
   (Yin et al. 2018).
@@ -44,8 +45,12 @@ numbers; parameter errors raise ``ValueError``.
   strategies use the previous aggregate as center. ``||v - center|| <= iters * tau`` always.
 
 Krum, Bulyan, geometric median and centered clipping get every distance from one float64 Gram
-matrix of the batch (``||x_i - x_j||^2 = G_ii + G_jj - 2 G_ij``), so iterations cost O(n^2), not
-O(n d). Exact score ties in Krum go to the delta closer to all others, then to the earlier one.
+matrix of the batch (``||x_i - x_j||^2 = G_ii + G_jj - 2 G_ij``, centred on the coordinate median
+to keep rounding small next to far outliers), so iterations cost O(n^2), not O(n d). Building it
+is a BLAS ``syrk`` per column block: on a host whose cores are busy, run the server with
+``OPENBLAS_NUM_THREADS=1`` (worker threads that wait for a core made it 5-15x slower in our
+benchmark). Exact score ties in Krum go to the delta closer to all others, then to the earlier
+one.
 
 Server optimisers: ``w_new = w + step(g)`` (Reddi et al. 2021, Algorithm 2; Hsu et al. 2019)
 -----------------------------------------------------------------------------------------

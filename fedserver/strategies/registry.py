@@ -139,7 +139,8 @@ class Param:
             hi = ")" if self.high_open else "]"
             low = "-inf" if self.low is None else f"{self.low:g}"
             high = "inf" if self.high is None else f"{self.high:g}"
-            raise ValueError(self._bad(value, f"in {lo}{low}, {high}{hi}"))
+            extra = " or none" if self.nullable else ""
+            raise ValueError(self._bad(value, f"in {lo}{low}, {high}{hi}{extra}"))
 
     def _bad(self, raw: object, expected: str) -> str:
         return f"parameter {self.name!r} must be {expected}, got {raw!r}"
@@ -367,17 +368,20 @@ class StrategySpec:
     def default(self, name: str) -> Value:
         return self.defaults[name] if name in self.defaults else PARAMS[name].default
 
+    def param(self, name: str) -> Param:
+        """Parameter ``name`` as this strategy presents it (its defaults, its fixed values)."""
+        param = PARAMS[name]
+        if name in self.defaults:
+            param = replace(param, default=self.defaults[name], default_text=None)
+        if name in self.default_texts:
+            param = replace(param, default_text=self.default_texts[name])
+        if param.when is not None and param.when[0] in self.fixed:
+            param = replace(param, when=None)
+        return param
+
     def describe(self) -> str:
-        shown = []
-        for name in self.params:
-            param = PARAMS[name]
-            if name in self.defaults:
-                param = replace(param, default=self.defaults[name], default_text=None)
-            if name in self.default_texts:
-                param = replace(param, default_text=self.default_texts[name])
-            if param.when is not None and param.when[0] in self.fixed:
-                param = replace(param, when=None)
-            shown.append(param.describe())
+        """One line: summary, fixed values, then every parameter with its default."""
+        shown = [self.param(name).describe() for name in self.params]
         fixed = "".join(f" {k}={v!r} fixed;" for k, v in self.fixed.items())
         return f"{self.summary};{fixed} params: {', '.join(shown)}"
 
@@ -507,4 +511,4 @@ def describe_strategies() -> dict[str, str]:
 def describe_parameters(name: str) -> dict[str, str]:
     """Parameter -> help text for one strategy (for ``--help``-style listings)."""
     spec = _lookup(name)
-    return {p: f"{PARAMS[p].help} (default {PARAMS[p].describe()})" for p in spec.params}
+    return {p: f"{PARAMS[p].help}; {spec.param(p).describe()}" for p in spec.params}

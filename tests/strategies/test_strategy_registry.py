@@ -209,6 +209,8 @@ def test_bad_async_values() -> None:
         make_strategy("fedasync", {"b": 3})
     with pytest.raises(ValueError, match=r"'max_staleness' must be an integer or none"):
         make_strategy("fedbuff", {"max_staleness": "never"})
+    with pytest.raises(ValueError, match=r"'max_staleness' must be in \[0, inf\] or none"):
+        make_strategy("fedbuff", {"max_staleness": -1})
 
 
 def test_cross_parameter_error_names_buffer_size() -> None:
@@ -218,5 +220,6 @@ def test_cross_parameter_error_names_buffer_size() -> None:
 
 def test_describe_parameters() -> None:
     described = describe_parameters("fedbuff")
-    assert "buffer_size" in described and "10" in described["buffer_size"]
-    assert "f" in described and "krum" in described["f"]
+    assert "buffer_size=10" in described["buffer_size"]
+    assert "krum" in described["f"]
+    assert "proximal_mu=0.01" in describe_parameters("fedprox")["proximal_mu"]
