@@ -7,6 +7,12 @@ a grace period, and the state directory is left consistent (it always is, even a
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread, set before numpy loads: on a host whose cores are busy (robots, other
+# services) OpenBLAS worker threads made Krum / Bulyan / geometric median 5-15x slower.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import asyncio
 import contextlib
@@ -111,7 +117,7 @@ async def run(
             "serving",
             listen=config.listen,
             port=port,
-            strategy=strategy.name,
+            strategy=config.strategy,
             rounds=config.rounds,
             min_clients=config.min_clients,
             metrics_port=metrics.port if metrics else "-",

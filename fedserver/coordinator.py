@@ -361,7 +361,7 @@ class Coordinator:
         if not self.strategy.accepts_staleness(staleness):
             raise StaleUpdateError(
                 f"update is {staleness} versions stale (base {base}, global {self._version}); "
-                f"strategy {self.strategy.name!r} accepts at most {self.strategy.max_staleness}"
+                f"strategy {self.config.strategy!r} accepts at most {self.strategy.max_staleness}"
             )
         for p in self._pending:
             if p.record.client_id == header.client_id and (
@@ -493,7 +493,7 @@ class Coordinator:
             "aggregated",
             version=new_version,
             round=closed_round if self.synchronous else 0,
-            strategy=self.strategy.name,
+            strategy=self.config.strategy,
             updates=len(batch),
             reported=",".join(sorted(reported)),
             missed=",".join(missed) or "-",
@@ -513,7 +513,7 @@ class Coordinator:
             return self._weights, str(exc)
         out = [np.asarray(r, dtype=g.dtype) for r, g in zip(result, self._weights, strict=True)]
         if not all(np.isfinite(a).all() for a in out):
-            reason = f"strategy {self.strategy.name!r} produced NaN/Inf; model kept"
+            reason = f"strategy {self.config.strategy!r} produced NaN/Inf; model kept"
             log_event(log, "aggregation_failed", level=logging.ERROR, reason=reason)
             return self._weights, reason
         return out, ""

@@ -91,7 +91,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         strategy = self.coord.strategy
         return pb.JoinResponse(
             config=pb.RunConfig(
-                strategy=strategy.name,
+                strategy=cfg.strategy,
                 mode=pb.MODE_SYNCHRONOUS if strategy.synchronous else pb.MODE_ASYNCHRONOUS,
                 min_clients=cfg.min_clients,
                 rounds=cfg.rounds,
