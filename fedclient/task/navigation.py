@@ -22,8 +22,11 @@ Optional extensions, all off by default: ``normalize_observations``, range-senso
 shaping the paper compared against (distance compared with the previous step's, not the first).
 
 Robot and target spawn at random collision-free places drawn from the environment's seeded
-``np_random``, so an episode is reproducible from ``reset(seed=...)``. On a bridge that cannot
-reset (a real robot) only the target is re-sampled around wherever the robot is.
+``np_random``, so an episode is reproducible from ``reset(seed=...)``. By default the target is
+placed where the straight way from the robot is free (``spawn_clear_path``): the paper's
+observation cannot perceive obstacles, and in an arena with obstacles about half of all random
+pairs would otherwise need a memorised detour. On a bridge that cannot reset (a real robot) only
+the target is re-sampled around wherever the robot is.
 """
 
 from __future__ import annotations
@@ -50,6 +53,9 @@ FORWARD, LEFT, RIGHT = 0, 1, 2
 """The three actions."""
 
 Observation = npt.NDArray[np.float32]
+
+_SPAWN_ATTEMPTS = 200
+"""Draws before a spawn that meets every rule is given up (the last draw is used)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,6 +85,14 @@ class NavigationConfig:
     """Smallest spawn distance between robot and target, metres."""
     spawn_margin: float = 0.05
     """Clearance kept between spawn places and obstacles beyond the robot's radius, metres."""
+    spawn_clear_path: bool = True
+    """Place the target where the straight way from the robot is free of obstacles. The
+    paper's observation cannot perceive obstacles, so a target hidden behind one can only be
+    reached by memorising the map (about half of all random pairs in the default arena);
+    ``false`` places robot and target independently (then consider ``range_rays``)."""
+    path_margin: float = 0.15
+    """With ``spawn_clear_path``: free width kept on each side of the robot's footprint along
+    the straight way, metres (room for the heading error of a discrete rotation step)."""
     goal_reward: float = 1.0
     """Reward for reaching the goal (the paper: +1)."""
     collision_reward: float = -1.0
@@ -105,7 +119,7 @@ class NavigationConfig:
         require_positive("range_max", self.range_max)
         require(self.max_steps >= 1, "max_steps", "must be >= 1", self.max_steps)
         require(self.range_rays >= 0, "range_rays", "must be >= 0", self.range_rays)
-        for key in ("min_target_distance", "spawn_margin"):
+        for key in ("min_target_distance", "spawn_margin", "path_margin"):
             value = getattr(self, key)
             require(math.isfinite(value) and value >= 0, key, "must be a finite number >= 0", value)
         for key in ("goal_reward", "collision_reward", "progress_reward", "step_reward"):
@@ -238,24 +252,13 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         unknown = sorted(set(options) - {"robot_pose", "target"})
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; known: robot_pose, target")
-        rng = self.np_random
-        clearance = self.bridge.robot_radius + self.config.spawn_margin
-        if self.bridge.can_reset:
-            if "robot_pose" in options:
-                pose = Pose2D(*(float(v) for v in options["robot_pose"]))
-            else:
-                x, y = self.arena.sample_free(rng, clearance)
-                pose = Pose2D(x, y, float(rng.uniform(-math.pi, math.pi)))
-            state = self.bridge.reset(pose)
-        else:
-            if "robot_pose" in options:
-                raise ValueError(f"bridge {self.bridge.name!r} cannot reset the robot's pose")
-            state = self.bridge.state()
-        if "target" in options:
-            tx, ty = (float(v) for v in options["target"])
-        else:
-            away = [(state.x, state.y, self.config.min_target_distance)]
-            tx, ty = self.arena.sample_free(rng, clearance, away_from=away)
+        if "robot_pose" in options and not self.bridge.can_reset:
+            raise ValueError(f"bridge {self.bridge.name!r} cannot reset the robot's pose")
+        pose, target = self._spawn(options)
+        state = self.bridge.reset(pose) if pose is not None else self.bridge.state()
+        if target is None:  # a robot that stays where it is: place the target around it
+            target = self._sample_target(state.x, state.y)
+        tx, ty = target
         self._target = (tx, ty)
         self.bridge.show_marker(tx, ty)
         self._state = state
@@ -267,6 +270,45 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         return self._observe(state, distance, angle, False), self._info(
             distance, angle, False, False
         )
+
+    def _spawn(self, options: dict[str, Any]) -> tuple[Pose2D | None, tuple[float, float] | None]:
+        """Robot pose (``None``: the robot stays) and target (``None``: sample around it)."""
+        given_pose = options.get("robot_pose")
+        given_target = options.get("target")
+        pose = Pose2D(*(float(v) for v in given_pose)) if given_pose is not None else None
+        target = (float(given_target[0]), float(given_target[1])) if given_target else None
+        if not self.bridge.can_reset or (pose is not None and target is not None):
+            return pose, target
+        rng = self.np_random
+        clearance = self.bridge.robot_radius + self.config.spawn_margin
+        for _ in range(_SPAWN_ATTEMPTS):
+            robot = pose
+            if robot is None:
+                x, y = self.arena.sample_free(rng, clearance)
+                robot = Pose2D(x, y, float(rng.uniform(-math.pi, math.pi)))
+            goal = target if target is not None else self._sample_target(robot.x, robot.y)
+            if target is not None or self._path_is_clear(robot.x, robot.y, *goal):
+                break
+        return robot, goal
+
+    def _sample_target(self, x: float, y: float) -> tuple[float, float]:
+        clearance = self.bridge.robot_radius + self.config.spawn_margin
+        away = [(x, y, self.config.min_target_distance)]
+        for _ in range(_SPAWN_ATTEMPTS):
+            target = self.arena.sample_free(self.np_random, clearance, away_from=away)
+            if self._path_is_clear(x, y, *target):
+                break
+        return target
+
+    def _path_is_clear(self, x: float, y: float, tx: float, ty: float) -> bool:
+        """Whether the robot's footprint can drive straight from ``(x, y)`` to the target."""
+        if not self.config.spawn_clear_path or not self.arena.obstacles:
+            return True
+        n = max(2, int(math.hypot(tx - x, ty - y) / 0.05) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        points = np.hstack([x + (tx - x) * t, y + (ty - y) * t])
+        width = self.bridge.robot_radius + self.config.path_margin
+        return bool(np.all(self.arena.clearances(points) > width))
 
     def step(
         self, action: np.int64 | int

@@ -206,9 +206,28 @@ def test_spawns_are_valid_over_many_seeds(layout: str) -> None:
             assert e.arena.is_free(state.x, state.y, clearance)
             assert e.arena.is_free(tx, ty, clearance)
             assert info["distance"] >= e.config.min_target_distance
+            assert _straight_way_is_free(e, state.x, state.y, tx, ty)
             assert not state.collided
             if seed % 15 == 0:  # and nothing is touched once physics runs
                 assert not e.bridge.step(0.0, 0.0).collided
+
+
+def _straight_way_is_free(env: NavigationEnv, x: float, y: float, tx: float, ty: float) -> bool:
+    return all(
+        env.arena.is_free(x + (tx - x) * k / 100, y + (ty - y) * k / 100, env.bridge.robot_radius)
+        for k in range(101)
+    )
+
+
+def test_without_clear_path_targets_may_hide_behind_obstacles() -> None:
+    config = NavigationConfig(spawn_clear_path=False)
+    with NavigationEnv(config=config) as e:
+        blocked = 0
+        for seed in range(60):
+            e.reset(seed=seed)
+            state = e.bridge.state()
+            blocked += not _straight_way_is_free(e, state.x, state.y, *e.target)
+    assert 10 <= blocked <= 50  # about half of random pairs in the default arena
 
 
 def test_same_seed_same_episode() -> None:
