@@ -93,10 +93,15 @@ class Arena:
             return wall
         return min(wall, min(b.distance(x, y) for b in self.obstacles))
 
-    def clearances(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """:meth:`clearance` for an ``(N, 2)`` array of points, vectorised."""
+    def clearances(self, points: npt.ArrayLike, *, walls: bool = True) -> npt.NDArray[np.float64]:
+        """:meth:`clearance` for an ``(N, 2)`` array of points, vectorised.
+
+        ``walls=False`` measures the distance to the obstacles only (``inf`` with none).
+        """
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        wall: npt.NDArray[np.float64] = self.half - np.max(np.abs(pts), axis=1)
+        wall: npt.NDArray[np.float64] = (
+            self.half - np.max(np.abs(pts), axis=1) if walls else np.full(len(pts), np.inf)
+        )
         if not self.obstacles:
             return wall
         lo, hi = self._bounds

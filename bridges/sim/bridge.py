@@ -6,11 +6,13 @@ filter on it), and the robot. A goal marker, when shown, is visual only: it neve
 
 Speed (see ``bench/bench_sim.py``): the default base is ``diffbot`` (``diffbot.urdf`` beside
 this module: two driven wheels and two casters, all sphere contacts), stepped at 30 Hz physics
-(6 substeps per 0.2 s control period) with 10 solver iterations. Physics cost is ~20-30 us a
-substep, so a control period costs ~0.2 ms. The wheel and chassis response stays within a few
-percent of the commanded twist at that rate (the conformance suite checks it); raise
-``physics_hz`` for stiffer contact at proportionally lower speed. ``husky`` (from
-``pybullet_data``, skid-steer, 4 wheels, many links) is available but several times slower.
+(6 substeps per 0.2 s control period) with 10 solver iterations: ~25-30 us a substep, about
+2,600 task steps/s in the default arena (2,900 empty; 2,000 with 16 range rays) on one core.
+At that rate a forward step covers 87-100 % of the commanded distance and a rotation 80-100 %
+of the commanded angle within its first period (the conformance suite checks the steady
+state); raise ``physics_hz`` for stiffer contact at proportionally lower speed (240 Hz is
+~8x slower). ``husky`` (from ``pybullet_data``: skid-steer, 44 kg, 10 links; anisotropic wheel
+friction so that it can turn) is available for realism, slower to spin up.
 """
 
 from __future__ import annotations

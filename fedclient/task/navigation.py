@@ -55,7 +55,11 @@ FORWARD, LEFT, RIGHT = 0, 1, 2
 Observation = npt.NDArray[np.float32]
 
 _SPAWN_ATTEMPTS = 200
-"""Draws before a spawn that meets every rule is given up (the last draw is used)."""
+"""Robot poses tried before a spawn that meets every rule is given up (``ValueError``)."""
+_TARGET_BATCHES = 8
+"""Batches of 64 target candidates tried for one robot pose."""
+_PATH_SAMPLES = 81
+"""Points checked along a straight way (5 cm apart on the arena diagonal of 4 m arena)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -277,7 +281,7 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         given_target = options.get("target")
         pose = Pose2D(*(float(v) for v in given_pose)) if given_pose is not None else None
         target = (float(given_target[0]), float(given_target[1])) if given_target else None
-        if not self.bridge.can_reset or (pose is not None and target is not None):
+        if not self.bridge.can_reset or (target is not None and pose is not None):
             return pose, target
         rng = self.np_random
         clearance = self.bridge.robot_radius + self.config.spawn_margin
@@ -286,29 +290,64 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
             if robot is None:
                 x, y = self.arena.sample_free(rng, clearance)
                 robot = Pose2D(x, y, float(rng.uniform(-math.pi, math.pi)))
-            goal = target if target is not None else self._sample_target(robot.x, robot.y)
-            if target is not None or self._path_is_clear(robot.x, robot.y, *goal):
+            if target is not None:
+                if self._paths_clear(robot.x, robot.y, np.array([target]))[0]:
+                    return robot, target
+                continue
+            goal = self._find_target(robot.x, robot.y)
+            if goal is not None:
+                return robot, goal
+            if pose is not None:
                 break
-        return robot, goal
+        raise ValueError(
+            f"no spawn meeting the rules found in arena {self.arena.name!r} "
+            f"(min_target_distance={self.config.min_target_distance}, "
+            f"spawn_clear_path={self.config.spawn_clear_path})"
+        )
 
     def _sample_target(self, x: float, y: float) -> tuple[float, float]:
-        clearance = self.bridge.robot_radius + self.config.spawn_margin
-        away = [(x, y, self.config.min_target_distance)]
-        for _ in range(_SPAWN_ATTEMPTS):
-            target = self.arena.sample_free(self.np_random, clearance, away_from=away)
-            if self._path_is_clear(x, y, *target):
-                break
+        target = self._find_target(x, y)
+        if target is None:
+            raise ValueError(f"no target place found around ({x:.2f}, {y:.2f})")
         return target
 
-    def _path_is_clear(self, x: float, y: float, tx: float, ty: float) -> bool:
-        """Whether the robot's footprint can drive straight from ``(x, y)`` to the target."""
+    def _find_target(self, x: float, y: float) -> tuple[float, float] | None:
+        """A target place for a robot at ``(x, y)``, drawn in batches; ``None`` if none found."""
+        cfg, arena = self.config, self.arena
+        clearance = self.bridge.robot_radius + cfg.spawn_margin
+        limit = arena.half - clearance
+        for _ in range(_TARGET_BATCHES):
+            candidates = self.np_random.uniform(-limit, limit, size=(64, 2))
+            ok = arena.clearances(candidates) > clearance
+            ok &= np.hypot(candidates[:, 0] - x, candidates[:, 1] - y) >= cfg.min_target_distance
+            hits = np.flatnonzero(ok)[:16]  # the first clear one is taken: check a few
+            if hits.size:
+                hits = hits[self._paths_clear(x, y, candidates[hits])]
+            if hits.size:
+                tx, ty = candidates[hits[0]]
+                return float(tx), float(ty)
+        return None
+
+    def _paths_clear(
+        self, x: float, y: float, targets: npt.NDArray[np.float64]
+    ) -> npt.NDArray[np.bool_]:
+        """For each target, whether the robot's footprint can drive straight to it from (x, y).
+
+        No obstacle may touch the footprint along the whole way, and between 0.2 m after the
+        start and the goal radius before the target ``path_margin`` more is kept on each side.
+        """
         if not self.config.spawn_clear_path or not self.arena.obstacles:
-            return True
-        n = max(2, int(math.hypot(tx - x, ty - y) / 0.05) + 1)
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        points = np.hstack([x + (tx - x) * t, y + (ty - y) * t])
-        width = self.bridge.robot_radius + self.config.path_margin
-        return bool(np.all(self.arena.clearances(points) > width))
+            return np.ones(len(targets), dtype=bool)
+        t = np.linspace(0.0, 1.0, _PATH_SAMPLES)
+        delta = targets - np.array([x, y])
+        points = np.array([x, y]) + t[None, :, None] * delta[:, None, :]  # (K, S, 2)
+        clear = self.arena.clearances(points.reshape(-1, 2), walls=False).reshape(len(targets), -1)
+        s = t[None, :] * np.hypot(delta[:, 0], delta[:, 1])[:, None]
+        inner = (s > 0.2) & (s < s[:, -1:] - self.config.goal_radius)
+        radius = self.bridge.robot_radius
+        width = np.where(inner, radius + self.config.path_margin, radius)
+        result: npt.NDArray[np.bool_] = np.all(clear > width, axis=1)
+        return result
 
     def step(
         self, action: np.int64 | int
