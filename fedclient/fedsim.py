@@ -34,6 +34,15 @@ from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 
+TUNED_TASK: dict[str, Any] = {"goal_reward": 10.0}
+"""fedsim's task settings unless ``--paper-reward``. The paper's +1 goal is worth no more than
+hovering near the target for +0.1 a step (0.1 / (1 - gamma) >= 1 for gamma >= 0.9), so greedy
+policies learn to hover; a +10 goal makes reaching it the better plan (measured: 93% greedy
+success for one agent in 800 episodes, against 60-67% with the paper's reward)."""
+TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
+"""fedsim's learner settings unless ``--paper-reward`` (which uses the paper's gamma 0.9)."""
+PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
+
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
     with contextlib.suppress(OSError):
@@ -319,14 +328,18 @@ def _parse_kv(items: Sequence[str], flag: str) -> dict[str, Any]:
 
 
 def _common(args: argparse.Namespace) -> dict[str, Any]:
+    task = {} if args.paper_reward else dict(TUNED_TASK)
+    learner = dict(PAPER_LEARNER if args.paper_reward else TUNED_LEARNER)
+    task.update(_parse_kv(args.task, "--task"))
+    learner.update(_parse_kv(args.learner, "--learner"))
     return {
         "episodes": args.episodes,
         "round_every": args.round_every,
         "eval_episodes": args.eval_episodes,
         "eval_max_steps": args.eval_max_steps,
         "seed": args.seed,
-        "learner": _parse_kv(args.learner, "--learner"),
-        "task": _parse_kv(args.task, "--task"),
+        "learner": learner,
+        "task": task,
         "bridge": _parse_kv(args.bridge, "--bridge"),
     }
 
@@ -359,6 +372,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY=VALUE",
         help="a [bridge] option for every agent (repeatable)",
+    )
+    p.add_argument(
+        "--paper-reward",
+        action="store_true",
+        help="the paper's exact reward (+1 goal) and gamma 0.9 instead of fedsim's tuned "
+        "goal_reward=10, gamma=0.95",
     )
     p.add_argument("--no-report", action="store_true", help="skip the report")
     return p
