@@ -54,6 +54,8 @@ class FleetSpec:
     """One federated (or, with ``federated=False``, local-only) configuration to run."""
 
     name: str
+    group: str = ""
+    """Configurations that differ only by seed share a group (the report pools them)."""
     agents: int = 3
     episodes: int = 800
     round_every: int = 200
@@ -303,15 +305,26 @@ def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
 
 
 def paper_specs(args: argparse.Namespace) -> list[list[FleetSpec]]:
-    """The paper's protocol: a local 1-agent base case, then 2 and 3 agents with FedAvg.
+    """The paper's protocol: a local 1-agent base case, then 2 and 3 agents with FedAvg,
+    repeated for ``--seeds`` seeds.
 
     The base case and the 2-agent fleet run side by side (3 processes), then the 3-agent
     fleet: on 2 cores that keeps both busy without oversubscribing them much."""
-    common = _common(args)
-    base = FleetSpec(name="1-agent-local", agents=1, federated=False, **common)
-    two = FleetSpec(name="2-agents-fedavg", agents=2, **common)
-    three = FleetSpec(name="3-agents-fedavg", agents=3, **common)
-    return [[base, two], [three]]
+    batches: list[list[FleetSpec]] = []
+    for seed in range(args.seed, args.seed + args.seeds):
+        common = {**_common(args), "seed": seed}
+        prefix = f"seed-{seed}/" if args.seeds > 1 else ""
+        groups = [
+            ("1-agent-local", 1, False),
+            ("2-agents-fedavg", 2, True),
+            ("3-agents-fedavg", 3, True),
+        ]
+        specs = [
+            FleetSpec(name=prefix + g, group=g, agents=n, federated=fed, **common)
+            for g, n, fed in groups
+        ]
+        batches += [specs[:2], specs[2:]]
+    return batches
 
 
 def _parse_kv(items: Sequence[str], flag: str) -> dict[str, Any]:
@@ -352,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=200, help="greedy evaluation episodes")
     p.add_argument("--eval-max-steps", type=int, default=200, help="step limit in evaluation")
     p.add_argument("--seed", type=int, default=0, help="base seed of the fleet")
+    p.add_argument("--seeds", type=int, default=1, help="fedsim paper: repeat for this many seeds")
     p.add_argument(
         "--learner",
         action="append",

@@ -41,6 +41,11 @@ class Config:
     spec: dict[str, Any]
     agents: list[Agent]
 
+    @property
+    def group(self) -> str:
+        """Configurations repeated over seeds share a group."""
+        return str(self.spec.get("group") or self.name)
+
     def eval_rewards(self) -> np.ndarray:
         return np.array([r["reward"] for a in self.agents for r in a.eval_rows], dtype=float)
 
@@ -75,10 +80,10 @@ def load_config(path: Path) -> Config:
 
 
 def discover(root: Path) -> list[Config]:
-    """The configurations under ``root`` (itself, or its subdirectories)."""
+    """The configurations under ``root`` (itself, or any directory below it)."""
     if (root / "fedsim.json").exists():
         return [load_config(root)]
-    found = [load_config(d) for d in sorted(root.iterdir()) if (d / "fedsim.json").exists()]
+    found = [load_config(p.parent) for p in sorted(root.rglob("fedsim.json"))]
     if not found:
         raise ValueError(f"{root}: no fedsim results (no fedsim.json) found")
     return found
@@ -105,6 +110,19 @@ def moving_average(
     idx = np.arange(1, x.size + 1)
     lo = np.maximum(idx - window, 0)
     return np.asarray((c[idx] - c[lo]) / (idx - lo), dtype=np.float64)
+
+
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def mean_ci(values: Sequence[float]) -> dict[str, float]:
+    """Mean and 95% Student-t interval over independent runs (seeds)."""
+    x = np.asarray(values, dtype=float)
+    mean = float(x.mean()) if x.size else 0.0
+    if x.size < 2:
+        return {"mean": mean, "ci95_low": mean, "ci95_high": mean, "n": float(x.size)}
+    half = _T95.get(x.size - 1, 1.96) * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return {"mean": mean, "ci95_low": mean - half, "ci95_high": mean + half, "n": float(x.size)}
 
 
 def outcome_rates(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -159,10 +177,60 @@ def summarize(configs: Sequence[Config]) -> dict[str, Any]:
         if wall is not None:
             entry["wall_seconds"] = wall
         result["configurations"][c.name] = entry
+    result["groups"] = _groups(configs, lo, span)
     return result
 
 
+def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]:
+    """Each group's evaluation pooled over its seeds, plus success over seeds (mean, t-CI)."""
+    groups: dict[str, list[Config]] = {}
+    for c in configs:
+        groups.setdefault(c.group, []).append(c)
+    out: dict[str, Any] = {}
+    for name, members in groups.items():
+        rows = [r for c in members for a in c.agents for r in a.eval_rows]
+        rewards = np.array([r["reward"] for r in rows], dtype=float)
+        per_seed = [
+            float(np.mean([r["outcome"] == "goal" for a in c.agents for r in a.eval_rows]))
+            for c in members
+            if any(a.eval_rows for a in c.agents)
+        ]
+        first = members[0].spec
+        out[name] = {
+            "agents": len(members[0].agents),
+            "federated": first.get("federated", True),
+            "strategy": first.get("strategy") if first.get("federated", True) else None,
+            "seeds": len(members),
+            "eval_episodes": len(rows),
+            "mean_reward": float(rewards.mean()) if rewards.size else 0.0,
+            "mean_steps": float(np.mean([r["steps"] for r in rows])) if rows else 0.0,
+            "normalised_reward_variance": float(np.var((rewards - lo) / span))
+            if rewards.size
+            else 0.0,
+            "outcomes": outcome_rates(rows),
+            "success_over_seeds": {**mean_ci(per_seed), "per_seed": per_seed},
+        }
+    return out
+
+
+def _by_group(configs: Sequence[Config]) -> dict[str, list[Config]]:
+    groups: dict[str, list[Config]] = {}
+    for c in configs:
+        groups.setdefault(c.group, []).append(c)
+    return groups
+
+
+def _mean_curve(curves: Sequence[npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
+    """Mean of several curves, over the length they all have."""
+    curves = [c for c in curves if c.size]
+    if not curves:
+        return np.array([], dtype=np.float64)
+    n = min(c.size for c in curves)
+    return np.asarray(np.mean([c[:n] for c in curves], axis=0), dtype=np.float64)
+
+
 def _figures(configs: Sequence[Config], figdir: Path, norm: dict[str, float]) -> list[str]:
+    """One line / histogram / point per group (averaged over its agents and seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,78 +238,82 @@ def _figures(configs: Sequence[Config], figdir: Path, norm: dict[str, float]) ->
 
     figdir.mkdir(parents=True, exist_ok=True)
     lo, span = norm["min"], (norm["max"] - norm["min"]) or 1.0
+    groups = _by_group(configs)
     names = []
 
+    def save(fig: Any, ax: Any, name: str, **labels: str) -> None:
+        ax.set(**labels)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(figdir / name, dpi=110)
+        plt.close(fig)
+        names.append(name)
+
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for c in configs:
-        for a in c.agents:
-            ax.plot(moving_average(a.train_returns), label=f"{c.name} / {a.name}", lw=1)
-    ax.set(
+    for g, members in groups.items():
+        curves = [moving_average(a.train_returns) for c in members for a in c.agents]
+        ax.plot(_mean_curve(curves), label=f"{g} (mean of {len(curves)} agent runs)", lw=1.2)
+    save(
+        fig,
+        ax,
+        "training_curves.png",
         xlabel="training episode",
         ylabel=f"return ({WINDOW}-episode moving average)",
         title="Training reward curves",
     )
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(figdir / "training_curves.png", dpi=110)
-    plt.close(fig)
-    names.append("training_curves.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for c in configs:
-        for a in c.agents:
-            r = (np.array([row["reward"] for row in a.eval_rows]) - lo) / span
-            ax.plot(moving_average(r), label=f"{c.name} / {a.name}", lw=1)
-    ax.set(
+    for g, members in groups.items():
+        curves = [
+            moving_average((np.array([r["reward"] for r in a.eval_rows]) - lo) / span)
+            for c in members
+            for a in c.agents
+        ]
+        ax.plot(_mean_curve(curves), label=g, lw=1.2)
+    save(
+        fig,
+        ax,
+        "fig4_eval_rewards.png",
         xlabel="evaluation episode",
-        ylabel="normalised reward (20-point moving average)",
+        ylabel=f"normalised reward ({WINDOW}-point moving average)",
         title="Figure 4: evaluation rewards",
     )
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(figdir / "fig4_eval_rewards.png", dpi=110)
-    plt.close(fig)
-    names.append("fig4_eval_rewards.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for c in configs:
-        r = (c.eval_rewards() - lo) / span
+    for g, members in groups.items():
+        r = (np.concatenate([c.eval_rewards() for c in members]) - lo) / span
         if r.size:
-            ax.hist(r, bins=20, range=(0, 1), alpha=0.4, density=True, label=c.name)
+            ax.hist(r, bins=20, range=(0, 1), alpha=0.4, density=True, label=g)
             mu, sd = float(r.mean()), float(r.std()) or 1e-3
             xs = np.linspace(0, 1, 200)
             ax.plot(xs, np.exp(-0.5 * ((xs - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi)))
-    ax.set(
+    save(
+        fig,
+        ax,
+        "fig5_reward_distribution.png",
         xlabel="normalised evaluation reward",
         ylabel="density",
-        title="Figure 5: distribution of evaluation rewards (with normal fit)",
+        title="Figure 5: distribution of evaluation rewards (normal fit)",
     )
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(figdir / "fig5_reward_distribution.png", dpi=110)
-    plt.close(fig)
-    names.append("fig5_reward_distribution.png")
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    for c in configs:
-        rows = [r for a in c.agents for r in a.eval_rows]
+    for g, members in groups.items():
+        rows = [r for c in members for a in c.agents for r in a.eval_rows]
         if rows:
             ax.scatter(
                 np.mean([r["steps"] for r in rows]),
                 np.mean([r["reward"] for r in rows]),
                 s=60,
-                label=c.name,
+                label=g,
             )
-    ax.set(
+    save(
+        fig,
+        ax,
+        "fig6_steps_vs_reward.png",
         xlabel="mean steps per evaluation episode",
         ylabel="mean evaluation reward",
         title="Figure 6: mean steps vs mean reward",
     )
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(figdir / "fig6_steps_vs_reward.png", dpi=110)
-    plt.close(fig)
-    names.append("fig6_steps_vs_reward.png")
     return names
 
 
@@ -250,6 +322,8 @@ def _pct(o: dict[str, float]) -> str:
 
 
 def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -> str:
+    groups = summary["groups"]
+    norm = summary["normalisation"]
     lines = ["# fedsim report", ""]
     if wall is not None:
         lines += [f"Total wall time: {wall:.1f} s.", ""]
@@ -257,30 +331,37 @@ def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -
         "## Table 1: variance of normalised evaluation rewards",
         "",
         "The paper reports 0.0887, 0.0781 and 0.0429 for 1, 2 and 3 agents. Rewards are "
-        "min-max normalised over all configurations here "
-        f"(min {summary['normalisation']['min']:.3f}, max {summary['normalisation']['max']:.3f}).",
+        f"min-max normalised over every run here (min {norm['min']:.3f}, max {norm['max']:.3f}).",
         "",
-        "| configuration | agents | federated | mean reward | mean steps | variance |",
-        "|---|---|---|---|---|---|",
+        "| configuration | agents | federated | seeds | mean reward | mean steps | variance |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, c in summary["configurations"].items():
+    for name, g in groups.items():
         lines.append(
-            f"| {name} | {c['agents']} | {c['strategy'] or 'no (local)'} | "
-            f"{c['mean_reward']:.3f} | {c['mean_steps']:.1f} | "
-            f"{c['normalised_reward_variance']:.4f} |"
+            f"| {name} | {g['agents']} | {g['strategy'] or 'no (local)'} | {g['seeds']} | "
+            f"{g['mean_reward']:.3f} | {g['mean_steps']:.1f} | "
+            f"{g['normalised_reward_variance']:.4f} |"
         )
     lines += [
         "",
-        "## Outcomes of the greedy evaluation (95% Wilson intervals over episodes)",
+        "## Outcomes of the greedy evaluation",
         "",
-        "| configuration | episodes | success (goal) | collision | timeout |",
-        "|---|---|---|---|---|",
+        "Rates pooled over every agent and seed, with 95% Wilson intervals over episodes; the "
+        "last column is the success rate's mean over seeds with a 95% Student-t interval.",
+        "",
+        "| configuration | episodes | success (goal) | collision | timeout | success over seeds |",
+        "|---|---|---|---|---|---|",
     ]
-    for name, c in summary["configurations"].items():
-        o = c["outcomes"]
+    for name, g in groups.items():
+        o, s = g["outcomes"], g["success_over_seeds"]
+        over = (
+            f"{s['mean']:.1%} [{s['ci95_low']:.1%}, {s['ci95_high']:.1%}] (n={s['n']:.0f})"
+            if s["n"] > 1
+            else "one seed"
+        )
         lines.append(
-            f"| {name} | {c['eval_episodes']} | {_pct(o['goal'])} | {_pct(o['collision'])} | "
-            f"{_pct(o['timeout'])} |"
+            f"| {name} | {g['eval_episodes']} | {_pct(o['goal'])} | {_pct(o['collision'])} | "
+            f"{_pct(o['timeout'])} | {over} |"
         )
     extra = [
         (name, agent, layout, rates)

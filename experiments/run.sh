@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The experiments behind docs/RESULTS.md, each one fedsim command. Usage:
+#   bash experiments/run.sh OUT_DIR [paper|generalisation|stragglers|byzantine|all]
+# Every run writes OUT_DIR/<name>/ with summary.json, report.md and figures/.
+set -euo pipefail
+out=${1:?usage: run.sh OUT_DIR [which]}
+which=${2:-all}
+fedsim=${FEDSIM:-fedsim}
+
+paper() {
+  # The paper's protocol: 1 local agent, 2 and 3 agents with FedAvg; 800 episodes, a round
+  # every 200, 200 greedy evaluation episodes of at most 200 steps.
+  $fedsim paper --out "$out/paper"
+}
+
+generalisation() {
+  # Each agent trains in its own world with range sensing; everything is evaluated on the
+  # maze, which no agent trained in. Local-only models vs the federated model.
+  local common=(--agents 3 --layouts default,corridor,two_rooms --eval-layout maze
+                --task range_rays=16 --eval-episodes 100)
+  $fedsim "${common[@]}" --local --out "$out/generalisation-local"
+  $fedsim "${common[@]}" --out "$out/generalisation-fedavg"
+}
+
+stragglers() {
+  # 4 robots, one 4x slower (0.3 s extra per ~0.1 s episode). Sync FedAvg waits for it every
+  # round; FedBuff (buffer 3) goes on with whichever robots report.
+  local common=(--agents 4 --delays 0,0,0,0.3 --eval-episodes 100)
+  $fedsim "${common[@]}" --strategy fedavg --out "$out/stragglers-fedavg"
+  $fedsim "${common[@]}" --strategy fedbuff -S buffer_size=3 -S max_staleness=6 \
+    --out "$out/stragglers-fedbuff"
+}
+
+byzantine() {
+  # 5 robots, 1 malicious (sign-flipped, scaled update); shorter runs (400 episodes).
+  local common=(--agents 5 --episodes 400 --round-every 100 --eval-episodes 50)
+  $fedsim "${common[@]}" --strategy fedavg --out "$out/byz-none-fedavg"
+  for s in fedavg median trimmed_mean krum; do
+    local extra=()
+    [ "$s" = trimmed_mean ] && extra=(-S beta=0.2)
+    $fedsim "${common[@]}" --malicious 1 --attack scale --strategy "$s" "${extra[@]}" \
+      --out "$out/byz-scale-$s"
+  done
+}
+
+case $which in
+  all) paper; generalisation; stragglers; byzantine ;;
+  paper|generalisation|stragglers|byzantine) "$which" ;;
+  *) echo "unknown experiment: $which" >&2; exit 2 ;;
+esac
