@@ -104,3 +104,43 @@ def test_wilson_interval_and_moving_average() -> None:
     assert 0.82 < lo < 0.83 and 0.94 < hi < 0.95  # textbook values 0.8256, 0.9448
     assert wilson(0, 0) == (0.0, 0.0)
     assert moving_average([1, 2, 3, 4], window=2).tolist() == [1.0, 1.5, 2.5, 3.5]
+
+
+def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> None:
+    # Prepare: two seeds of one configuration, written as fedsim would
+    from fedclient.report import write_report
+
+    for seed, goals in ((0, 3), (1, 1)):
+        run = tmp_path / f"seed-{seed}" / "3-agents-fedavg"
+        agent = run / "agents" / "agent-1"
+        agent.mkdir(parents=True)
+        (run / "fedsim.json").write_text(
+            json.dumps(
+                {
+                    "name": f"seed-{seed}/3-agents-fedavg",
+                    "group": "3-agents-fedavg",
+                    "federated": True,
+                    "strategy": "fedavg",
+                }
+            )
+        )
+        rows = [
+            {
+                "reward": 10.0 if i < goals else -1.0,
+                "steps": 10,
+                "outcome": "goal" if i < goals else "collision",
+            }
+            for i in range(4)
+        ]
+        (agent / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (agent / "train.jsonl").write_text(json.dumps({"return": 1.0}) + "\n")
+    # Execute
+    summary = write_report(tmp_path)
+    # Assert: success 3/4 and 1/4 -> mean 0.5, t(1) interval 0.5 +- 12.706 * 0.3536 / sqrt(2)
+    group = summary["groups"]["3-agents-fedavg"]
+    over = group["success_over_seeds"]
+    assert group["seeds"] == 2 and group["eval_episodes"] == 8
+    assert over["per_seed"] == [0.75, 0.25] and over["mean"] == 0.5
+    assert abs(over["ci95_high"] - (0.5 + 12.706 * 0.5**0.5 / 2**0.5 / 2)) < 1e-9
+    assert group["outcomes"]["goal"]["rate"] == 0.5
+    assert "(n=2)" in (tmp_path / "report.md").read_text()
