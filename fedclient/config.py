@@ -26,7 +26,6 @@ Errors name the file, the section and the key.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import Any, get_type_hints
 
 from fedclient.learner import DQNConfig
 from fedclient.task import NavigationConfig
+from fedrl.tomlfile import read_toml
 
 ATTACKS = ("none", "sign_flip", "scale", "noise", "nan", "random")
 
@@ -196,11 +196,5 @@ def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> R
 
 def load_robot_config(path: Path) -> RobotConfig:
     """Read and validate a robot TOML file."""
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read config file: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: invalid TOML: {exc}") from exc
+    data = read_toml(path)
     return parse_robot_config(data, source=path)

@@ -21,11 +21,12 @@ TOML layout (every key optional; flags given on the command line win)::
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+from fedrl.tomlfile import read_toml
 
 _MB = 1 << 20
 
@@ -99,13 +100,7 @@ _TOML_ALIASES = {"max_upload_mb": "max_upload_bytes"}
 
 def load_toml(path: Path) -> dict[str, Any]:
     """Read a server TOML file into ``ServerConfig`` keyword arguments (errors name the key)."""
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read config file: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: invalid TOML: {exc}") from exc
+    data = read_toml(path)
     unknown_sections = set(data) - {"server", "strategy"}
     if unknown_sections:
         raise ValueError(
