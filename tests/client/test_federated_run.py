@@ -168,3 +168,46 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
         np.testing.assert_allclose(
             final[name], (pushed[name] + b_weights[name]) / 2, rtol=1e-5, atol=1e-6
         )
+
+
+@pytest.mark.asyncio
+async def test_fedprox_mu_is_announced_and_applied_by_the_robot(tmp_path: Path) -> None:
+    # Prepare: a fedprox server (mu 0.05) and a robot's federated loop state
+    config = ServerConfig(
+        listen="127.0.0.1:0",
+        state_dir=tmp_path / "state",
+        rounds=1,
+        strategy="fedprox",
+        strategy_params={"proximal_mu": 0.05},
+    )
+    store = StateStore(config.state_dir)
+    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
+    await coord.start()
+    server = await serve(coord, config.listen)
+    cfg = parse_robot_config(
+        {
+            "robot": {"id": "p", "out": str(tmp_path / "p")},
+            "train": {"episodes_per_round": 1},
+            "learner": {"burn_in": 64},
+        }
+    )
+    env: Any = make_env(cfg)
+    client = FederationClient(f"127.0.0.1:{server.port}", "p")
+    try:
+        # Execute
+        info = await client.join()
+        run = FederatedRun(cfg, tmp_path / "p", env)
+        global_weights = run.agent.get_weights()
+        run._train_round(0, global_weights, info.strategy_config["proximal_mu"])
+        anchor, mu = run.agent.proximal_anchor
+    finally:
+        env.close()
+        await client.close()
+        await server.stop(0.2)
+        await coord.close()
+        store.close()
+    # Assert: the robot trains with the proximal term anchored at the global model
+    assert info.strategy == "fedprox" and info.strategy_config == {"proximal_mu": 0.05}
+    assert mu == 0.05 and anchor is not None
+    for name, array in global_weights.items():
+        np.testing.assert_array_equal(np.asarray(anchor[name]), array)
