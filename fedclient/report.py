@@ -115,14 +115,16 @@ def moving_average(
 _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
-def mean_ci(values: Sequence[float]) -> dict[str, float]:
-    """Mean and 95% Student-t interval over independent runs (seeds)."""
+def mean_ci(values: Sequence[float], bounds: tuple[float, float] = (0.0, 1.0)) -> dict[str, float]:
+    """Mean and 95% Student-t interval over independent runs (seeds), clipped to ``bounds``
+    (a rate's interval never leaves [0, 1])."""
     x = np.asarray(values, dtype=float)
     mean = float(x.mean()) if x.size else 0.0
     if x.size < 2:
         return {"mean": mean, "ci95_low": mean, "ci95_high": mean, "n": float(x.size)}
     half = _T95.get(x.size - 1, 1.96) * float(x.std(ddof=1)) / math.sqrt(x.size)
-    return {"mean": mean, "ci95_low": mean - half, "ci95_high": mean + half, "n": float(x.size)}
+    low, high = max(bounds[0], mean - half), min(bounds[1], mean + half)
+    return {"mean": mean, "ci95_low": low, "ci95_high": high, "n": float(x.size)}
 
 
 def outcome_rates(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -355,7 +357,9 @@ def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -
     for name, g in groups.items():
         o, s = g["outcomes"], g["success_over_seeds"]
         over = (
-            f"{s['mean']:.1%} [{s['ci95_low']:.1%}, {s['ci95_high']:.1%}] (n={s['n']:.0f})"
+            f"{s['mean']:.1%} [{s['ci95_low']:.1%}, {s['ci95_high']:.1%}] (n={s['n']:.0f}: "
+            + ", ".join(f"{v:.1%}" for v in s["per_seed"])
+            + ")"
             if s["n"] > 1
             else "one seed"
         )

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from fedclient.fedsim import FleetSpec, robot_toml
-from fedclient.report import moving_average, wilson
+from fedclient.report import mean_ci, moving_average, wilson
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -141,6 +141,15 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> N
     over = group["success_over_seeds"]
     assert group["seeds"] == 2 and group["eval_episodes"] == 8
     assert over["per_seed"] == [0.75, 0.25] and over["mean"] == 0.5
-    assert abs(over["ci95_high"] - (0.5 + 12.706 * 0.5**0.5 / 2**0.5 / 2)) < 1e-9
+    assert over["ci95_low"] == 0.0 and over["ci95_high"] == 1.0  # 0.5 -+ 3.18, clipped
     assert group["outcomes"]["goal"]["rate"] == 0.5
     assert "(n=2)" in (tmp_path / "report.md").read_text()
+
+
+def test_interval_over_seeds_uses_student_t() -> None:
+    # three seeds: mean 0.85, sd 0.05, half-width t(2) * 0.05 / sqrt(3) = 4.303 * 0.02887
+    ci = mean_ci([0.9, 0.8, 0.85])
+    assert abs(ci["mean"] - 0.85) < 1e-12
+    assert abs(ci["ci95_low"] - (0.85 - 4.303 * 0.05 / 3**0.5)) < 1e-9
+    assert abs(ci["ci95_high"] - (0.85 + 4.303 * 0.05 / 3**0.5)) < 1e-9
+    assert mean_ci([0.7])["ci95_low"] == 0.7  # one run: no interval
