@@ -143,7 +143,7 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> N
     assert over["per_seed"] == [0.75, 0.25] and over["mean"] == 0.5
     assert over["ci95_low"] == 0.0 and over["ci95_high"] == 1.0  # 0.5 -+ 3.18, clipped
     assert group["outcomes"]["goal"]["rate"] == 0.5
-    assert "(n=2)" in (tmp_path / "report.md").read_text()
+    assert "(n=2: 75.0%, 25.0%)" in (tmp_path / "report.md").read_text()
 
 
 def test_interval_over_seeds_uses_student_t() -> None:
