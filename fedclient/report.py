@@ -282,13 +282,14 @@ def _figures(configs: Sequence[Config], figdir: Path, norm: dict[str, float]) ->
     )
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for g, members in groups.items():
+    for i, (g, members) in enumerate(groups.items()):
         r = (np.concatenate([c.eval_rewards() for c in members]) - lo) / span
         if r.size:
-            ax.hist(r, bins=20, range=(0, 1), alpha=0.4, density=True, label=g)
+            ax.hist(r, bins=20, range=(0, 1), alpha=0.4, density=True, label=g, color=f"C{i}")
             mu, sd = float(r.mean()), float(r.std()) or 1e-3
             xs = np.linspace(0, 1, 200)
-            ax.plot(xs, np.exp(-0.5 * ((xs - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi)))
+            pdf = np.exp(-0.5 * ((xs - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi))
+            ax.plot(xs, pdf, color=f"C{i}")
     save(
         fig,
         ax,
