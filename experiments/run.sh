@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The experiments behind docs/RESULTS.md, each one fedsim command. Usage:
-#   bash experiments/run.sh OUT_DIR [paper|generalisation|stragglers|byzantine|all]
+#   bash experiments/run.sh OUT_DIR [paper|generalisation|generalisation_blocked|stragglers|
+#                                    byzantine|all]
 # Every run writes OUT_DIR/<name>/ with summary.json, report.md and figures/.
 set -euo pipefail
 out=${1:?usage: run.sh OUT_DIR [which]}
@@ -20,6 +21,16 @@ generalisation() {
                 --task range_rays=16 --eval-episodes 100)
   $fedsim "${common[@]}" --local --out "$out/generalisation-local"
   $fedsim "${common[@]}" --out "$out/generalisation-fedavg"
+}
+
+generalisation_blocked() {
+  # The same, but targets may hide behind obstacles (spawn_clear_path=false): the robots must
+  # use their range rays, and the worlds differ more. A round every 100 episodes.
+  local common=(--agents 3 --layouts default,corridor,two_rooms --eval-layout maze
+                --task range_rays=16 --task spawn_clear_path=false --round-every 100
+                --eval-episodes 100)
+  $fedsim "${common[@]}" --local --out "$out/generalisation-blocked-local"
+  $fedsim "${common[@]}" --out "$out/generalisation-blocked-fedavg"
 }
 
 stragglers() {
@@ -44,7 +55,7 @@ byzantine() {
 }
 
 case $which in
-  all) paper; generalisation; stragglers; byzantine ;;
-  paper|generalisation|stragglers|byzantine) "$which" ;;
+  all) paper; generalisation; generalisation_blocked; stragglers; byzantine ;;
+  paper|generalisation|generalisation_blocked|stragglers|byzantine) "$which" ;;
   *) echo "unknown experiment: $which" >&2; exit 2 ;;
 esac
