@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from fedclient.client import FederationClient
-from fedserver.strategies import ClientUpdate, make_strategy
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -36,37 +35,21 @@ def _model(params: int, tensors: int = 4, seed: int = 0) -> dict[str, np.ndarray
 
 
 def bench_fedavg(k: int, n: int, repeats: int) -> None:
-    rng = np.random.default_rng(0)
-    deltas = [rng.standard_normal(n, dtype=np.float32) for _ in range(k)]
-    base = [np.zeros(n, np.float32)]
-    updates = [
-        ClientUpdate(client_id=str(i), weights=[d], delta=[d], num_samples=i + 1)
-        for i, d in enumerate(deltas)
-    ]
+    """FedAvg vs the in-place-sum baseline (the measurement lives in bench_strategies)."""
+    from bench_strategies import measure_fedavg  # bench/ is on sys.path when run as a script
 
-    def baseline() -> None:
-        acc = np.zeros(n, np.float32)
-        for d in deltas:
-            acc += d
-
-    timings: dict[str, float] = {}
-    for label, fn in [
-        ("baseline in-place sum", baseline),
-        ("fedavg uniform", lambda: make_strategy("fedavg", {}).aggregate(base, updates)),
-        (
-            "fedavg weighted",
-            lambda: make_strategy("fedavg", {"weighted": True}).aggregate(base, updates),
-        ),
-    ]:
-        fn()  # warm up
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        timings[label] = (time.perf_counter() - t0) / repeats
-    ref = timings["baseline in-place sum"]
+    t = measure_fedavg(k=k, n=n, repeats=repeats)
     print(f"\n[1] FedAvg of K={k} updates x {n:,} float32 ({k * n * 4 / 2**20:.0f} MiB read)")
-    for label, seconds in timings.items():
-        print(f"    {label:24s} {seconds * 1e3:8.2f} ms   {seconds / ref:5.2f}x baseline")
+    rows = [
+        ("baseline in-place sum", t["baseline_s"]),
+        ("fedavg uniform", t["uniform_s"]),
+        ("fedavg weighted", t["weighted_s"]),
+        ("FedAvg strategy step", t["strategy_s"]),
+    ]
+    for label, seconds in rows:
+        print(
+            f"    {label:24s} {seconds * 1e3:8.2f} ms   {seconds / t['baseline_s']:5.2f}x baseline"
+        )
 
 
 class _Server:
