@@ -38,15 +38,17 @@ stragglers() {
   # round; FedBuff (buffer 3) goes on with whichever robots report.
   local common=(--agents 4 --delays 0,0,0,0.3 --eval-episodes 100)
   $fedsim "${common[@]}" --strategy fedavg --out "$out/stragglers-fedavg"
-  $fedsim "${common[@]}" --strategy fedbuff -S buffer_size=3 -S max_staleness=6 \
-    --out "$out/stragglers-fedbuff"
+  # max_staleness=2: the slow robot's first update (built on v0, pushed at v3) is refused and
+  # it retrains on a current model; with 6 it was mixed in and wrecked the model (35% success).
+  $fedsim "${common[@]}" --strategy fedbuff -S buffer_size=3 -S max_staleness=2 \
+    --out "$out/stragglers-fedbuff-s2"
 }
 
 byzantine() {
   # 5 robots, 1 malicious (sign-flipped, scaled update); shorter runs (400 episodes).
   local common=(--agents 5 --episodes 400 --round-every 100 --eval-episodes 50)
   $fedsim "${common[@]}" --strategy fedavg --out "$out/byz-none-fedavg"
-  for s in fedavg median trimmed_mean krum; do
+  for s in fedavg median trimmed_mean krum multikrum; do
     local extra=()
     [ "$s" = trimmed_mean ] && extra=(-S beta=0.2)
     $fedsim "${common[@]}" --malicious 1 --attack scale --strategy "$s" "${extra[@]}" \

@@ -59,7 +59,8 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
 def load_config(path: Path) -> Config:
     spec = json.loads((path / "fedsim.json").read_text())
     agents = []
-    for agent_dir in sorted((path / "agents").iterdir()):
+    agents_root = path / "agents"  # missing when a run failed before any agent started
+    for agent_dir in sorted(agents_root.iterdir()) if agents_root.is_dir() else []:
         if not agent_dir.is_dir():
             continue
         extra = {
