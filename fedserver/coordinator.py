@@ -193,16 +193,15 @@ class Coordinator:
             self._install(latest, arrays)
             state = self.store.load_strategy_state(latest)
             self.strategy.load_state_dict(cast("dict[str, npt.NDArray[np.floating]]", state))
-        self._active = {c.client_id for c in self.store.clients() if c.active}
-        for client in self.store.clients():
-            self._missed[client.client_id] = self.store.missed_rounds(client.client_id)
+        clients = self.store.clients()
+        self._active = {c.client_id for c in clients if c.active}
+        self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
         for record in self.store.pending_updates():
             try:
-                base = self._base_weights(record.base_version)
+                self._base_weights(record.base_version)  # its base must still be loadable
             except StaleUpdateError:
                 self.store.discard_updates([record.update_id])
                 continue
-            del base  # loaded to check it is still available
             self._pending.append(_Pending(record, self._ordered(self.store.load_update(record))))
         self._round_opened = time.monotonic()
         log_event(
