@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -153,3 +155,66 @@ def test_interval_over_seeds_uses_student_t() -> None:
     assert abs(ci["ci95_low"] - (0.85 - 4.303 * 0.05 / 3**0.5)) < 1e-9
     assert abs(ci["ci95_high"] - (0.85 + 4.303 * 0.05 / 3**0.5)) < 1e-9
     assert mean_ci([0.7])["ci95_low"] == 0.7  # one run: no interval
+
+
+def _children(pid: int) -> set[int]:
+    """PIDs whose parent is ``pid`` (from /proc)."""
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.add(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_process_fedsim_started(tmp_path: Path) -> None:
+    # Prepare: a fedsim run long enough to interrupt mid-training
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fedclient.fedsim",
+            "--agents",
+            "2",
+            "--episodes",
+            "400",
+            "--round-every",
+            "200",
+            "--out",
+            str(tmp_path / "run"),
+        ],
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        children: set[int] = set()
+        for _ in range(600):  # until the server and both robots run (bounded: 60 s)
+            children |= _children(proc.pid)
+            if len(children) >= 3 and (tmp_path / "run" / "configs" / "agent-2.toml").exists():
+                break
+            time.sleep(0.1)
+        assert len(children) >= 3
+        time.sleep(1.0)
+        # Execute: Ctrl-C (SIGINT) to fedsim alone
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # Assert: fedsim says so and exits 130; none of its children is left running
+    assert code == 130
+    assert proc.stderr is not None and "interrupted" in proc.stderr.read().decode()
+    assert [pid for pid in children if _alive(pid)] == []
