@@ -289,6 +289,7 @@ def evaluate_elsewhere(spec: FleetSpec, out: Path, group: Processes) -> list[str
 
 def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
     """Run batches of specs (specs of one batch run concurrently); returns the wall time."""
+    root = root.resolve()  # robot files are read from configs/: their paths must be absolute
     started = time.monotonic()
     for batch in batches:
         with processes() as group:
@@ -462,7 +463,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_report:
         from fedclient.report import write_report
 
-        write_report(args.out)
+        try:
+            write_report(args.out)
+        except ValueError as exc:
+            print(f"fedsim: error: {exc}", file=sys.stderr)
+            return 1
         print(args.out / "report.md")
     return 0
 

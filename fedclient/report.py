@@ -396,6 +396,8 @@ def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -
 def write_report(root: Path) -> dict[str, Any]:
     """Write ``summary.json``, ``report.md`` and ``figures/`` under ``root``; return the summary."""
     configs = discover(root)
+    if not any(a.eval_rows for c in configs for a in c.agents):
+        raise ValueError(f"{root}: no evaluation logs (agents/*/eval.jsonl) to report on")
     summary = summarize(configs)
     wall_file = root / "wall_time.json"
     wall = json.loads(wall_file.read_text())["seconds"] if wall_file.exists() else None

@@ -41,15 +41,16 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
             "--layouts",
             "default,corridor",
             "--out",
-            str(out),
+            "run",  # relative, as in the README: resolved against the working directory
         ],
         env=ENV,
+        cwd=tmp_path,
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    assert result.stdout.strip().splitlines()[-1] == str(out / "report.md")
+    assert result.stdout.strip().splitlines()[-1] == "run/report.md"
     summary = json.loads((out / "summary.json").read_text())
     (config,) = summary["configurations"].values()
     assert config["agents"] == 2 and config["federated"] and config["strategy"] == "fedavg"
@@ -218,3 +219,12 @@ def test_ctrl_c_stops_every_process_fedsim_started(tmp_path: Path) -> None:
     assert code == 130
     assert proc.stderr is not None and "interrupted" in proc.stderr.read().decode()
     assert [pid for pid in children if _alive(pid)] == []
+
+
+def test_report_refuses_a_run_without_evaluation_logs(tmp_path: Path) -> None:
+    from fedclient.report import write_report
+
+    (tmp_path / "fedsim.json").write_text(json.dumps({"name": ".", "federated": True}))
+    with pytest.raises(ValueError, match="no evaluation logs"):
+        write_report(tmp_path)
+    assert not (tmp_path / "report.md").exists()
