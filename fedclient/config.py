@@ -73,6 +73,9 @@ class ServerSection:
     """Seconds one call may take before it is retried."""
     retry_max_elapsed: float = 300.0
     """Seconds of failed retries (server down) before the robot gives up."""
+    status_poll: float = 2.0
+    """Seconds between status queries while training, so a robot stops a round that nobody
+    will aggregate once the run completes (one small RPC each)."""
 
     def __post_init__(self) -> None:
         host, sep, port = self.address.rpartition(":")
@@ -80,6 +83,8 @@ class ServerSection:
             raise ValueError(f"address must be HOST:PORT, got {self.address!r}")
         if self.call_timeout <= 0 or self.retry_max_elapsed < 0:
             raise ValueError("call_timeout must be > 0 and retry_max_elapsed >= 0")
+        if self.status_poll <= 0:
+            raise ValueError("status_poll must be > 0")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -13,6 +13,12 @@ push the update, wait for the next global version, until the server says the run
 then evaluate the final global model. A checkpoint is written after each round's training and
 before the push, with the update's id, so a robot that restarts re-sends the same update (the
 server counts it once) instead of training the round again.
+
+While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
+the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
+synchronous round may close at its deadline without a straggler), the robot abandons its
+round at the next episode boundary instead of finishing training nobody will aggregate, and
+goes straight to the final model. The episodes it did are still logged in ``train.jsonl``.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -165,14 +172,30 @@ def run_evaluation(
     return summary
 
 
-def _delay(cfg: RobotConfig, progress: Progress) -> Any:
-    """Episode callback adding the configured straggler delay, then reporting progress."""
+class RoundAbandoned(Exception):
+    """The run completed while this robot was training; ``records`` are the episodes done."""
+
+    def __init__(self, records: Sequence[EpisodeRecord]) -> None:
+        super().__init__(f"run complete after {len(records)} episodes of this round")
+        self.records = list(records)
+
+
+def _delay(cfg: RobotConfig, progress: Progress, stop: threading.Event | None = None) -> Any:
+    """Episode callback adding the configured straggler delay, then reporting progress.
+
+    With ``stop``, raises :class:`RoundAbandoned` after the first episode that ends once
+    ``stop`` is set (the sleep of a straggler's delay is cut short by it too)."""
     delay = cfg.robot.episode_delay
 
     def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
         if delay:
-            time.sleep(delay)
+            if stop is None:
+                time.sleep(delay)
+            else:
+                stop.wait(delay)
         progress.on_episode(record, records)
+        if stop is not None and stop.is_set():
+            raise RoundAbandoned(records)
 
     return on_episode
 
@@ -323,15 +346,49 @@ class FederatedRun:
                     if model.run_complete:
                         await client.leave("run complete")
                         return as_weights(model.weights)
-                await asyncio.to_thread(
-                    self._train_round, model.version, as_weights(model.weights), mu
-                )
+                await self._train_watched(client, model.version, as_weights(model.weights), mu)
             final = await client.wait_for_model(-1)
             await client.leave("run complete")
             return as_weights(final.weights)
 
-    def _train_round(self, version: int, weights: Weights, mu: float) -> None:
-        """Train E episodes from the global model and record the update (checkpointed)."""
+    async def _train_watched(
+        self, client: FederationClient, version: int, weights: Weights, mu: float
+    ) -> None:
+        """Train a round in a thread while polling the server; abandon it if the run ends."""
+        stop = threading.Event()
+        watcher = asyncio.create_task(self._watch_completion(client, stop))
+        try:
+            await asyncio.to_thread(self._train_round, version, weights, mu, stop)
+        finally:
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
+
+    async def _watch_completion(self, client: FederationClient, stop: threading.Event) -> None:
+        poll = self.cfg.server.status_poll
+        while True:
+            await asyncio.sleep(poll)
+            try:
+                status = await client.status()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # the push after training reports real trouble
+                log.debug("status poll failed: %s", exc)
+                continue
+            if status.state == "complete":
+                log.info(
+                    "the run completed at version %d; abandoning this round", status.global_version
+                )
+                stop.set()
+                return
+
+    def _train_round(
+        self, version: int, weights: Weights, mu: float, stop: threading.Event | None = None
+    ) -> None:
+        """Train E episodes from the global model and record the update (checkpointed).
+
+        If ``stop`` is set meanwhile (the run completed), the round ends early with no update:
+        its episodes are logged and the checkpoint keeps no pending push."""
         cfg = self.cfg
         self.agent.set_weights(weights)
         self.agent.set_proximal_anchor(weights if mu > 0 else None, mu)
@@ -347,8 +404,15 @@ class FederatedRun:
                 self.agent,
                 episodes=cfg.train.episodes_per_round,
                 seed=cfg.robot.seed if first else None,
-                on_episode=_delay(cfg, progress),
+                on_episode=_delay(cfg, progress, stop),
             )
+        except RoundAbandoned as abandoned:
+            _append_jsonl(
+                self.out / "train.jsonl", _train_rows(abandoned.records, self.meta["round"])
+            )
+            self.meta.update(held_version=version, pending=None)
+            self._checkpoint()
+            return
         finally:
             progress.close()
         _append_jsonl(self.out / "train.jsonl", _train_rows(records, self.meta["round"]))

@@ -211,3 +211,57 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(tmp_path: Path) 
     assert mu == 0.05 and anchor is not None
     for name, array in global_weights.items():
         np.testing.assert_array_equal(np.asarray(anchor[name]), array)
+
+
+@pytest.mark.asyncio
+async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
+    tmp_path: Path,
+) -> None:
+    # Prepare: an async server that completes after one update; a robot whose round would take
+    # 200 episodes x 0.5 s, and a fast client that provides the one update
+    config = ServerConfig(
+        listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1, strategy="fedasync"
+    )
+    store = StateStore(config.state_dir)
+    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
+    await coord.start()
+    server = await serve(coord, config.listen)
+    cfg = parse_robot_config(
+        {
+            "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
+            "server": {"address": f"127.0.0.1:{server.port}", "status_poll": 0.2},
+            "train": {"episodes_per_round": 200, "eval_episodes": 1},
+            "learner": {"burn_in": 64},
+        }
+    )
+    fast = FederationClient(f"127.0.0.1:{server.port}", "fast", retry=RetryPolicy(max_elapsed=10))
+    env: Any = make_env(cfg)
+    try:
+        run = FederatedRun(cfg, tmp_path / "slow", env)
+        task = asyncio.create_task(run.run())
+        await fast.join()
+        g0 = await fast.wait_for_model(-1, timeout=30)
+        for _ in range(100):  # let the slow robot start its round (bounded: 10 s)
+            if (tmp_path / "slow" / "train.jsonl").exists() or run.meta["round"] >= 1:
+                break
+            await asyncio.sleep(0.1)
+        pushed = {k: v + np.float32(0.5) for k, v in g0.weights.items()}
+        # Execute: the fast client's update completes the run
+        await fast.push(pushed, base_version=0, num_samples=10)
+        final = await asyncio.wait_for(task, 60)
+        final_v1 = store.load_model(1)
+    finally:
+        env.close()
+        await fast.close()
+        await server.stop(0.5)
+        await coord.close()
+    # Assert: the straggler stopped early, pushed nothing, and holds the final model
+    rows = store._db.execute("SELECT client_id FROM updates WHERE base_version >= 0").fetchall()
+    store.close()
+    assert [r[0] for r in rows] == ["fast"]  # (the slow robot's initial model has base -1)
+    trained = (tmp_path / "slow" / "train.jsonl").read_text().count("\n")
+    assert 1 <= trained < 200
+    assert run.meta["pending"] is None
+    assert not (tmp_path / "slow" / "pending_update.npz").exists()
+    for name, array in final_v1.items():
+        np.testing.assert_array_equal(final[name], array)
