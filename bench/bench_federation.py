@@ -161,21 +161,32 @@ async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    parser.add_argument(
+        "--only",
+        choices=("fedavg", "transfer", "rounds"),
+        help="run one of the three measurements",
+    )
     args = parser.parse_args()
+    run = {args.only} if args.only else {"fedavg", "transfer", "rounds"}
     q = args.quick
     print(
         f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
         f", numpy {np.__version__}; {time.strftime('%Y-%m-%d')}"
     )
-    bench_fedavg(k=10 if q else 100, n=100_000 if q else 1_000_000, repeats=3 if q else 10)
+    if "fedavg" in run:
+        bench_fedavg(k=10 if q else 100, n=100_000 if q else 1_000_000, repeats=3 if q else 10)
     params = 1_000_000 if q else 10_000_000
     repeats = 2 if q else 5
-    asyncio.run(bench_transfer(params, repeats, None, "state dir on disk (fsync per update)"))
-    if Path("/dev/shm").is_dir():
-        asyncio.run(bench_transfer(params, repeats, "/dev/shm", "state dir on tmpfs (transport)"))
-    asyncio.run(
-        bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
-    )
+    if "transfer" in run:
+        asyncio.run(bench_transfer(params, repeats, None, "state dir on disk (fsync per update)"))
+        if Path("/dev/shm").is_dir():
+            asyncio.run(
+                bench_transfer(params, repeats, "/dev/shm", "state dir on tmpfs (transport)")
+            )
+    if "rounds" in run:
+        asyncio.run(
+            bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
+        )
 
 
 if __name__ == "__main__":

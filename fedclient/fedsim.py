@@ -413,6 +413,12 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--delays", default="0", help="comma-separated per-episode delays in seconds")
     p.add_argument("--malicious", type=int, default=0, help="how many agents are Byzantine")
     p.add_argument("--attack", default="sign_flip", help="sign_flip, scale, noise, nan, random")
+    p.add_argument(
+        "--group",
+        default="",
+        help="report label shared by runs that differ only by --seed (fedsim report pools "
+        "them and gives success over seeds)",
+    )
     return p
 
 
@@ -435,6 +441,7 @@ def main(argv: list[str] | None = None) -> int:
             args = _run_parser().parse_args(argv)
             spec = FleetSpec(
                 name=".",
+                group=args.group,
                 agents=args.agents,
                 strategy=args.strategy,
                 strategy_params=dict(kv.split("=", 1) for kv in args.strategy_param),

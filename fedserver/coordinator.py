@@ -40,7 +40,7 @@ from fedserver.errors import (
 )
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
-from fedserver.store import Arrays, StateStore, UpdateRecord
+from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord
 from fedserver.strategies import AggregationError, ClientUpdate, Strategy, clip_update_norm
 
 log = logging.getLogger("fedserver")
@@ -277,15 +277,28 @@ class Coordinator:
             )
         return None
 
-    async def submit(self, header: UpdateHeader, arrays: Arrays) -> UploadResult:
-        """Validate, persist and take in one update; aggregate if that completes a batch."""
+    def open_update_file(self, header: UpdateHeader) -> TensorFileWriter | None:
+        """Where a trained update's bytes can be written while they arrive (see
+        :meth:`submit`); None for an initial model. Call after :meth:`check_header`."""
+        if header.kind != "trained":
+            return None
+        return self.store.open_update(header.update_id, header.meta)
+
+    async def submit(
+        self, header: UpdateHeader, arrays: Arrays, written: TensorFileWriter | None = None
+    ) -> UploadResult:
+        """Validate, persist and take in one update; aggregate if that completes a batch.
+
+        ``written``, from :meth:`open_update_file`, holds the upload's bytes already; it is
+        committed if the update is accepted as sent. The caller aborts it in every case (a
+        no-op after commit), so a refused update leaves no file behind."""
         async with self._lock:
             early = self.check_header(header)
             if early is not None:
                 return early
             if header.kind == "initial":
                 return await self._submit_initial(header, arrays)
-            pending = await asyncio.to_thread(self._accept, header, arrays)
+            pending = await asyncio.to_thread(self._accept, header, arrays, written)
             self._pending.append(pending)
             record = pending.record
             if self.metrics:
@@ -382,17 +395,23 @@ class Coordinator:
             if not np.isfinite(array).all():
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf")
 
-    def _accept(self, header: UpdateHeader, arrays: Arrays) -> _Pending:
+    def _accept(
+        self, header: UpdateHeader, arrays: Arrays, written: TensorFileWriter | None
+    ) -> _Pending:
         """Worker-thread part of submit: finiteness, delta, clipping, persistence."""
         weights = self._ordered(arrays)
         for name, w in zip(self._names, weights, strict=True):
-            if not np.isfinite(w).all():
+            if not _all_finite(w):
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
         base = self._base_weights(header.base_version)  # raises if no longer kept
         if self.config.clip_norm is not None:
             delta = [w - b for w, b in zip(weights, base, strict=True)]
             clipped = clip_update_norm(delta, self.config.clip_norm)
-            weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
+            if any(c is not d for c, d in zip(clipped, delta, strict=True)):
+                weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
+                if written is not None:  # the streamed file holds the unclipped upload
+                    written.abort()
+                    written = None
         record = UpdateRecord(
             update_id=header.update_id,
             client_id=header.client_id,
@@ -402,7 +421,7 @@ class Coordinator:
             metrics=dict(header.metrics),
             received=time.time(),
         )
-        self.store.save_update(record, dict(zip(self._names, weights, strict=True)))
+        self.store.save_update(record, dict(zip(self._names, weights, strict=True)), written)
         return _Pending(record, weights)
 
     async def _submit_initial(self, header: UpdateHeader, arrays: Arrays) -> UploadResult:
@@ -590,6 +609,15 @@ class Coordinator:
     def _gauge_clients(self) -> None:
         if self.metrics:
             self.metrics.set_clients(len(self._active))
+
+
+def _all_finite(array: npt.NDArray[np.floating]) -> bool:
+    """``np.isfinite(array).all()`` without its full-size temporary in the common case: a
+    finite sum proves every element finite (NaN and Inf propagate through addition); only a
+    non-finite sum, which overflow can also cause, needs the element-wise check."""
+    if np.isfinite(np.sum(array)):
+        return True
+    return bool(np.isfinite(array).all())
 
 
 def _check_id(what: str, value: str) -> None:

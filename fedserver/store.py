@@ -16,14 +16,17 @@ and the global version only moves forward.
 
 from __future__ import annotations
 
+import ctypes
+import itertools
 import json
 import os
 import sqlite3
 import struct
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -101,6 +104,11 @@ def _fsync_dir(path: Path) -> None:
 _MAGIC = b"FEDRLT1\n"
 
 
+def _file_header(meta: PayloadMeta) -> bytes:
+    header = json.dumps([[t.name, t.dtype, list(t.shape)] for t in meta.tensors]).encode()
+    return _MAGIC + struct.pack("<Q", len(header)) + header
+
+
 def write_tensors_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic]]) -> None:
     """Write ``arrays`` to ``path`` so that a crash leaves either no file or the whole file.
 
@@ -109,16 +117,82 @@ def write_tensors_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic
     the durable write about twice as fast as ``.npz`` (no zip framing, no CRC pass).
     """
     meta, views = prepare(arrays)
-    header = json.dumps([[t.name, t.dtype, list(t.shape)] for t in meta.tensors]).encode()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(_MAGIC + struct.pack("<Q", len(header)) + header)
+    writer = TensorFileWriter(path, meta)
+    try:
         for view in views:
-            fh.write(view)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+            writer.write(view)
+        writer.commit()
+    finally:
+        writer.abort()
+
+
+def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).sync_file_range
+    except (AttributeError, OSError):  # not Linux: fsync alone does the work
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return cast(Callable[[int, int, int, int], int], fn)
+
+
+_SYNC_FILE_RANGE = _load_sync_file_range()
+_SYNC_FILE_RANGE_WRITE = 2
+_tmp_ids = itertools.count()
+
+
+class TensorFileWriter:
+    """A tensor file (format of :func:`write_tensors_atomic`) written as its bytes arrive.
+
+    Bytes go to a temporary file in the target directory; on Linux each write also starts the
+    disk writeback of what it wrote (``sync_file_range``), so the ``fsync`` in :meth:`commit`
+    waits only for the tail instead of the whole file: an upload's durable write overlaps its
+    network transfer. :meth:`commit` fsyncs, renames into place and fsyncs the directory;
+    :meth:`abort` (a no-op after commit) removes the temporary file.
+    """
+
+    def __init__(self, path: Path, meta: PayloadMeta) -> None:
+        self.path = path
+        self.expected = len(_file_header(meta)) + meta.total_bytes
+        self._tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
+        self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._offset = 0
+        self._committed = False
+        self.write(_file_header(meta))
+
+    def write(self, data: bytes | memoryview) -> None:
+        if self._fd is None:
+            raise ValueError(f"{self.path}: writer is closed")
+        view = memoryview(data).cast("B")
+        start = self._offset
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+            self._offset += n
+        if _SYNC_FILE_RANGE is not None:
+            _SYNC_FILE_RANGE(self._fd, start, self._offset - start, _SYNC_FILE_RANGE_WRITE)
+
+    def commit(self) -> None:
+        """Make the file durable under its final name (all announced bytes must be written)."""
+        if self._fd is None:
+            raise ValueError(f"{self.path}: writer is closed")
+        if self._offset != self.expected:
+            raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
+        fd, self._fd = self._fd, None
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(self._tmp, self.path)
+        self._committed = True
+        _fsync_dir(self.path.parent)
+
+    def abort(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        if not self._committed:
+            self._tmp.unlink(missing_ok=True)
 
 
 def read_tensors(path: Path) -> Arrays:
@@ -279,11 +353,28 @@ class StateStore:
     def _update_path(self, update_id: str) -> Path:
         return self.updates / f"{update_id}.fedrlt"
 
+    def open_update(self, update_id: str, meta: PayloadMeta) -> TensorFileWriter:
+        """A writer for update ``update_id``'s file, to fill while its chunks arrive; pass it
+        to :meth:`save_update` (or ``abort()`` it if the update is refused)."""
+        return TensorFileWriter(self._update_path(update_id), meta)
+
     def save_update(
-        self, record: UpdateRecord, arrays: Mapping[str, npt.NDArray[np.generic]]
+        self,
+        record: UpdateRecord,
+        arrays: Mapping[str, npt.NDArray[np.generic]],
+        written: TensorFileWriter | None = None,
     ) -> None:
-        """Persist an accepted update; once this returns it survives any crash."""
-        write_tensors_atomic(self._update_path(record.update_id), arrays)
+        """Persist an accepted update; once this returns it survives any crash.
+
+        ``written`` is the update's file, already filled with exactly ``arrays`` (streamed
+        during the upload); it is committed instead of writing ``arrays`` again."""
+        path = self._update_path(record.update_id)
+        if written is None:
+            write_tensors_atomic(path, arrays)
+        else:
+            if written.path != path:
+                raise ValueError(f"writer for {written.path} passed for update {path}")
+            written.commit()
         self._db.execute(
             "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
             (

@@ -142,15 +142,27 @@ class FederationServicer(pb_grpc.FederationServicer):
                 assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
             except PayloadError as exc:
                 raise errors.InvalidUpdateError(str(exc)) from exc
+            # The update's file fills as chunks arrive, so its durable write overlaps the
+            # transfer; it is committed only if the update is accepted as sent.
+            written = self.coord.open_update_file(header)
             try:
-                async for message in request_iterator:
-                    if message.WhichOneof("kind") != "data":
-                        raise errors.CorruptTransferError("a second header arrived mid-transfer")
-                    assembler.feed(message.data)
-                arrays = assembler.finish()
-            except PayloadError as exc:
-                raise errors.CorruptTransferError(str(exc)) from exc
-            result = await self.coord.submit(header, arrays)
+                try:
+                    async for message in request_iterator:
+                        if message.WhichOneof("kind") != "data":
+                            raise errors.CorruptTransferError(
+                                "a second header arrived mid-transfer"
+                            )
+                        data = message.data
+                        assembler.feed(data)
+                        if written is not None:
+                            written.write(data)
+                    arrays = assembler.finish()
+                except PayloadError as exc:
+                    raise errors.CorruptTransferError(str(exc)) from exc
+                result = await self.coord.submit(header, arrays, written)
+            finally:
+                if written is not None:
+                    written.abort()
             return _upload_response(
                 result.round, result.global_version, result.duplicate, result.message
             )

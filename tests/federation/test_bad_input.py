@@ -67,6 +67,8 @@ async def _assert_untouched(srv: Any, initial: Model) -> None:
     assert snapshot is not None and snapshot.version == 0
     for name, array in srv.coordinator.store.load_model(0).items():
         np.testing.assert_array_equal(array, initial[name])
+    # nor is anything of the refused upload left in the state dir (not even a temp file)
+    assert sorted(p.name for p in srv.coordinator.store.updates.iterdir()) == []
 
 
 def _renamed(m: Model) -> Model:

@@ -199,9 +199,14 @@ async def test_client_disconnect_mid_upload_leaves_no_trace(server_factory: Any)
         await asyncio.sleep(0.2)
         assert srv.coordinator.status().pending_updates == 0
         assert srv.store.find_update("cut") is None
+        assert list(srv.store.updates.iterdir()) == []  # the half-written file is gone too
         # the same update, sent whole, is accepted normally afterwards
         result = await client.push(
             _plus(initial, 1.0), base_version=0, num_samples=1, update_id="cut"
         )
         assert not result.duplicate and srv.coordinator.status().pending_updates == 1
+        assert [p.name for p in srv.store.updates.iterdir()] == ["cut.fedrlt"]
+        stored = srv.store.load_update(srv.store.find_update("cut"))
+        for name, array in _plus(initial, 1.0).items():
+            np.testing.assert_array_equal(stored[name], array)
         await client.close()

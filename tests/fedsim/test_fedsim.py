@@ -40,6 +40,8 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
             "burn_in=64",
             "--layouts",
             "default,corridor",
+            "--group",
+            "two-robots",
             "--out",
             "run",  # relative, as in the README: resolved against the working directory
         ],
@@ -53,6 +55,7 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
     assert result.stdout.strip().splitlines()[-1] == "run/report.md"
     summary = json.loads((out / "summary.json").read_text())
     (config,) = summary["configurations"].values()
+    assert list(summary["groups"]) == ["two-robots"]
     assert config["agents"] == 2 and config["federated"] and config["strategy"] == "fedavg"
     assert config["eval_episodes"] == 6
     rates = sum(config["outcomes"][o]["rate"] for o in ("goal", "collision", "timeout"))
