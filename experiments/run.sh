@@ -45,15 +45,24 @@ stragglers() {
 }
 
 byzantine() {
-  # 5 robots, 1 malicious (sign-flipped, scaled update); shorter runs (400 episodes).
-  local common=(--agents 5 --episodes 400 --round-every 100 --eval-episodes 50)
-  $fedsim "${common[@]}" --strategy fedavg --out "$out/byz-none-fedavg"
-  for s in fedavg median trimmed_mean krum multikrum; do
-    local extra=()
-    [ "$s" = trimmed_mean ] && extra=(-S beta=0.2)
-    $fedsim "${common[@]}" --malicious 1 --attack scale --strategy "$s" "${extra[@]}" \
-      --out "$out/byz-scale-$s"
+  # 5 robots, 1 malicious (its delta scaled x10); 400 episodes with a round every 25 (16
+  # rounds: median and Krum keep one robot's values per round, and need many rounds to
+  # average over robots in time). Seeds 0-2 for the attack-free run and the robust rules.
+  local common=(--agents 5 --episodes 400 --round-every 25 --eval-episodes 50 --no-report)
+  local attack=(--malicious 1 --attack scale)
+  run_byz() {  # seed name args...
+    local seed=$1 name=$2; shift 2
+    $fedsim "${common[@]}" --seed "$seed" --group "$name" "$@" --out "$out/byzantine/seed-$seed/$name"
+  }
+  for seed in 0 1 2; do
+    run_byz "$seed" none-fedavg --strategy fedavg
+    run_byz "$seed" scale-median "${attack[@]}" --strategy median
+    run_byz "$seed" scale-trimmed_mean "${attack[@]}" --strategy trimmed_mean -S beta=0.2
+    run_byz "$seed" scale-krum "${attack[@]}" --strategy krum
   done
+  run_byz 0 scale-fedavg "${attack[@]}" --strategy fedavg
+  run_byz 0 scale-multikrum "${attack[@]}" --strategy multikrum
+  $fedsim report "$out/byzantine"
 }
 
 case $which in

@@ -56,7 +56,9 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def load_config(path: Path) -> Config:
+def load_config(path: Path, name: str | None = None) -> Config:
+    """The results of one fedsim configuration; ``name`` defaults to the spec's (or, for a
+    plain ``fedsim run``, the directory's) name."""
     spec = json.loads((path / "fedsim.json").read_text())
     agents = []
     agents_root = path / "agents"  # missing when a run failed before any agent started
@@ -76,7 +78,8 @@ def load_config(path: Path) -> Config:
                 extra_evals=extra,
             )
         )
-    name = spec["name"] if spec["name"] != "." else path.name
+    if name is None:
+        name = spec["name"] if spec["name"] != "." else path.name
     return Config(name=name, spec=spec, agents=agents)
 
 
@@ -84,7 +87,11 @@ def discover(root: Path) -> list[Config]:
     """The configurations under ``root`` (itself, or any directory below it)."""
     if (root / "fedsim.json").exists():
         return [load_config(root)]
-    found = [load_config(p.parent) for p in sorted(root.rglob("fedsim.json"))]
+    # named by their place under root: plain runs repeated over seeds share a directory name
+    found = [
+        load_config(p.parent, str(p.parent.relative_to(root)))
+        for p in sorted(root.rglob("fedsim.json"))
+    ]
     if not found:
         raise ValueError(f"{root}: no fedsim results (no fedsim.json) found")
     return found

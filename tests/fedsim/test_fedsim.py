@@ -112,8 +112,12 @@ def test_wilson_interval_and_moving_average() -> None:
     assert moving_average([1, 2, 3, 4], window=2).tolist() == [1.0, 1.5, 2.5, 3.5]
 
 
-def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> None:
-    # Prepare: two seeds of one configuration, written as fedsim would
+@pytest.mark.parametrize("plain_run", [False, True], ids=["fedsim-paper", "fedsim-run-group"])
+def test_report_pools_seeds_and_gives_an_interval_over_them(
+    tmp_path: Path, plain_run: bool
+) -> None:
+    # Prepare: two seeds of one configuration, written as `fedsim paper --seeds 2` would, or
+    # as two `fedsim --group 3-agents-fedavg --seed S --out seed-S/3-agents-fedavg` runs
     from fedclient.report import write_report
 
     for seed, goals in ((0, 3), (1, 1)):
@@ -123,7 +127,7 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> N
         (run / "fedsim.json").write_text(
             json.dumps(
                 {
-                    "name": f"seed-{seed}/3-agents-fedavg",
+                    "name": "." if plain_run else f"seed-{seed}/3-agents-fedavg",
                     "group": "3-agents-fedavg",
                     "federated": True,
                     "strategy": "fedavg",
@@ -143,6 +147,10 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(tmp_path: Path) -> N
     # Execute
     summary = write_report(tmp_path)
     # Assert: success 3/4 and 1/4 -> mean 0.5, t(1) interval 0.5 +- 12.706 * 0.3536 / sqrt(2)
+    assert sorted(summary["configurations"]) == [
+        "seed-0/3-agents-fedavg",
+        "seed-1/3-agents-fedavg",
+    ]
     group = summary["groups"]["3-agents-fedavg"]
     over = group["success_over_seeds"]
     assert group["seeds"] == 2 and group["eval_episodes"] == 8
