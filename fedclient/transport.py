@@ -14,10 +14,16 @@ import grpc
 import numpy as np
 import numpy.typing as npt
 
-from fedrl.codec import Assembler, PayloadError, iter_chunks, prepare
+from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
-from fedrl.wire import ERROR_METADATA_KEY, meta_from_pb, meta_to_pb
+from fedrl.wire import (
+    ERROR_METADATA_KEY,
+    encode_data_chunk,
+    meta_from_pb,
+    meta_to_pb,
+    serialize_chunk,
+)
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 _MAX_MESSAGE = 16 << 20
@@ -170,6 +176,14 @@ class Transport:
             ],
         )
         self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]
+        # The generated stub's UploadUpdate, but data chunks go out pre-encoded
+        # (fedrl.wire.encode_data_chunk): two copies of the model fewer per upload.
+        self._upload = self._channel.stream_unary(
+            "/fedrl.v1.Federation/UploadUpdate",
+            request_serializer=serialize_chunk,
+            response_deserializer=pb.UploadResponse.FromString,
+            _registered_method=True,
+        )
 
     async def close(self) -> None:
         await self._channel.close()
@@ -257,13 +271,13 @@ class Transport:
             payload=meta_to_pb(meta),
         )
 
-        async def messages() -> AsyncIterator[pb.UpdateChunk]:
+        async def messages() -> AsyncIterator[pb.UpdateChunk | bytes]:
             yield pb.UpdateChunk(header=header)
-            for chunk in iter_chunks(views, self.chunk_bytes):
-                yield pb.UpdateChunk(data=chunk)
+            for parts in iter_chunk_parts(views, self.chunk_bytes):
+                yield encode_data_chunk(parts)  # a pre-encoded UpdateChunk
 
         try:
-            r = await self._stub.UploadUpdate(messages(), timeout=timeout)
+            r = await self._upload(messages(), timeout=timeout)
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         return PushResult(

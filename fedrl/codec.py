@@ -92,29 +92,37 @@ def prepare(arrays: Mapping[str, NDArray]) -> tuple[PayloadMeta, list[memoryview
     return PayloadMeta(tuple(metas), total, digest.digest()), views
 
 
-def iter_chunks(views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> Iterator[bytes]:
-    """Cut the concatenation of ``views`` into chunks of at most ``chunk_bytes``.
+def iter_chunk_parts(
+    views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES
+) -> Iterator[list[memoryview]]:
+    """Cut the concatenation of ``views`` into chunks of at most ``chunk_bytes``, each given as
+    the list of view slices it is made of (nothing is copied).
 
     Small tensors are coalesced so a model of many tiny layers still moves in few messages.
     """
     if chunk_bytes <= 0:
         raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
-    pending = bytearray()
+    parts: list[memoryview] = []
+    size = 0
     for view in views:
+        view = view.cast("B")
         offset = 0
         while offset < view.nbytes:
-            room = chunk_bytes - len(pending)
-            piece = view[offset : offset + room]
+            piece = view[offset : offset + chunk_bytes - size]
             offset += piece.nbytes
-            if not pending and piece.nbytes == chunk_bytes:
-                yield bytes(piece)
-                continue
-            pending += piece
-            if len(pending) == chunk_bytes:
-                yield bytes(pending)
-                pending = bytearray()
-    if pending:
-        yield bytes(pending)
+            parts.append(piece)
+            size += piece.nbytes
+            if size == chunk_bytes:
+                yield parts
+                parts, size = [], 0
+    if parts:
+        yield parts
+
+
+def iter_chunks(views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> Iterator[bytes]:
+    """:func:`iter_chunk_parts`, each chunk joined into one ``bytes``."""
+    for parts in iter_chunk_parts(views, chunk_bytes):
+        yield parts[0].tobytes() if len(parts) == 1 else b"".join(parts)
 
 
 def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:

@@ -6,6 +6,10 @@ description is encoded in exactly one place.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+from google.protobuf.message import Message
+
 from fedrl.codec import PayloadMeta, TensorMeta
 from fedrl.v1 import federation_pb2 as pb
 
@@ -29,3 +33,35 @@ def meta_from_pb(payload: pb.Payload) -> PayloadMeta:
         checksum=payload.checksum,
         algorithm=payload.checksum_algorithm,
     )
+
+
+DATA_FIELD_NUMBER = 2
+"""``data`` is field 2 of both ``ModelChunk`` and ``UpdateChunk`` (a test holds the proto to it)."""
+_DATA_TAG = bytes([DATA_FIELD_NUMBER << 3 | 2])  # wire type 2: length-delimited
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, value = value & 0x7F, value >> 7
+        if not value:
+            out.append(low)
+            return bytes(out)
+        out.append(low | 0x80)
+
+
+def encode_data_chunk(parts: Sequence[memoryview | bytes]) -> bytes:
+    """The wire bytes of a ``ModelChunk`` / ``UpdateChunk`` whose ``data`` is the
+    concatenation of ``parts``: exactly what ``SerializeToString`` gives, with one copy of the
+    payload instead of three (slice to bytes, message construction, serialization), which was
+    most of the CPU time of a large transfer."""
+    size = sum(memoryview(p).nbytes for p in parts)
+    return b"".join((_DATA_TAG, _varint(size), *parts))
+
+
+def serialize_chunk(message: Message | bytes) -> bytes:
+    """Serializer for the chunk streams: bytes from :func:`encode_data_chunk` go out as they
+    are; messages (headers, NotModified) are serialized as usual."""
+    if isinstance(message, bytes):
+        return message
+    return message.SerializeToString()

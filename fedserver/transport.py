@@ -15,10 +15,16 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
-from fedrl.codec import Assembler, PayloadError, iter_chunks
+from fedrl.codec import Assembler, PayloadError, iter_chunk_parts
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
-from fedrl.wire import ERROR_METADATA_KEY, meta_from_pb, meta_to_pb
+from fedrl.wire import (
+    ERROR_METADATA_KEY,
+    encode_data_chunk,
+    meta_from_pb,
+    meta_to_pb,
+    serialize_chunk,
+)
 from fedserver import errors
 from fedserver.coordinator import Coordinator, Status, UpdateHeader
 from fedserver.logfmt import log_event
@@ -106,7 +112,7 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def DownloadModel(
         self, request: pb.DownloadRequest, context: grpc.aio.ServicerContext[Any, Any]
-    ) -> AsyncIterator[pb.ModelChunk]:
+    ) -> AsyncIterator[pb.ModelChunk | bytes]:
         snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
         if snapshot is None:
             yield pb.ModelChunk(
@@ -123,8 +129,8 @@ class FederationServicer(pb_grpc.FederationServicer):
                 run_complete=snapshot.run_complete,
             )
         )
-        for chunk in iter_chunks(snapshot.views, self.coord.config.chunk_bytes):
-            yield pb.ModelChunk(data=chunk)
+        for parts in iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes):
+            yield encode_data_chunk(parts)  # a pre-encoded ModelChunk
         if self.metrics:
             self.metrics.model_sent(snapshot.meta.total_bytes)
 
@@ -236,6 +242,40 @@ class RunningServer:
         await self.server.stop(grace)
 
 
+_HANDLER_FACTORIES: dict[tuple[bool, bool], Callable[..., grpc.RpcMethodHandler]] = {
+    (False, False): grpc.unary_unary_rpc_method_handler,
+    (False, True): grpc.unary_stream_rpc_method_handler,
+    (True, False): grpc.stream_unary_rpc_method_handler,
+    (True, True): grpc.stream_stream_rpc_method_handler,
+}
+
+
+def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Server) -> None:
+    """Register ``servicer`` for every method of ``fedrl.v1.Federation``.
+
+    What the generated ``add_FederationServicer_to_server`` does, built from the service
+    descriptor, except that DownloadModel's chunks may be pre-encoded bytes
+    (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download.
+    """
+    service = pb.DESCRIPTOR.services_by_name["Federation"]
+    handlers = {}
+    for method in service.methods:
+        request = getattr(pb, method.input_type.name)
+        response = getattr(pb, method.output_type.name)
+        factory = _HANDLER_FACTORIES[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = factory(
+            getattr(servicer, method.name),
+            request_deserializer=request.FromString,
+            response_serializer=(
+                serialize_chunk if method.name == "DownloadModel" else response.SerializeToString
+            ),
+        )
+    server.add_generic_rpc_handlers(
+        (grpc.method_handlers_generic_handler(service.full_name, handlers),)
+    )
+    server.add_registered_method_handlers(service.full_name, handlers)
+
+
 async def serve(
     coordinator: Coordinator,
     listen: str,
@@ -251,7 +291,7 @@ async def serve(
         ]
     )
     servicer = FederationServicer(coordinator, metrics)
-    pb_grpc.add_FederationServicer_to_server(servicer, server)  # type: ignore[no-untyped-call]
+    add_federation_servicer(servicer, server)
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
     port = server.add_insecure_port(listen)

@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
-from fedrl.codec import Assembler, PayloadError, PayloadMeta, TensorMeta, iter_chunks, prepare
+from fedrl.codec import (
+    Assembler,
+    PayloadError,
+    PayloadMeta,
+    TensorMeta,
+    iter_chunk_parts,
+    iter_chunks,
+    prepare,
+)
+from fedrl.v1 import federation_pb2 as pb
+from fedrl.wire import DATA_FIELD_NUMBER, encode_data_chunk, serialize_chunk
 
 
 def _roundtrip(arrays: dict[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
@@ -102,3 +114,36 @@ def test_oversized_payload_is_rejected_before_allocation() -> None:
 def test_object_arrays_cannot_be_sent() -> None:
     with pytest.raises(PayloadError, match="not numeric"):
         prepare({"o": np.array([object()], dtype=object)})
+
+
+@pytest.mark.parametrize("size", [0, 1, 127, 128, 16_383, 16_384, 1 << 20, (1 << 20) + 3])
+@pytest.mark.parametrize("message", [pb.UpdateChunk, pb.ModelChunk])
+def test_pre_encoded_data_chunk_is_exactly_the_protobuf_encoding(size: int, message: Any) -> None:
+    # Prepare: the payload in three uneven parts, as iter_chunk_parts may give it
+    data = np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes()
+    view = memoryview(data)
+    parts = [view[: size // 3], view[size // 3 : size // 2], view[size // 2 :]]
+    # Execute
+    encoded = encode_data_chunk(parts)
+    # Assert: byte-identical to the generated code's serialization, and it parses back
+    assert encoded == message(data=data).SerializeToString()
+    parsed = message.FromString(encoded)
+    assert parsed.WhichOneof("kind") == "data" and parsed.data == data
+    assert serialize_chunk(encoded) is encoded
+    assert serialize_chunk(message(data=b"x")) == message(data=b"x").SerializeToString()
+
+
+def test_data_is_field_2_bytes_in_both_chunk_messages() -> None:
+    for message in (pb.UpdateChunk, pb.ModelChunk):
+        field = message.DESCRIPTOR.fields_by_name["data"]
+        assert field.number == DATA_FIELD_NUMBER
+        assert field.type == field.TYPE_BYTES
+
+
+def test_chunk_parts_copy_nothing_and_join_to_the_chunks() -> None:
+    model = {f"t{i}": np.arange(i * 7 + 1, dtype=np.float32) for i in range(6)}
+    _, views = prepare(model)
+    parts = list(iter_chunk_parts(views, 64))
+    assert [b"".join(p) for p in parts] == list(iter_chunks(views, 64))
+    assert all(isinstance(piece, memoryview) for p in parts for piece in p)
+    assert all(sum(piece.nbytes for piece in p) == 64 for p in parts[:-1])
