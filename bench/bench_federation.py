@@ -3,10 +3,12 @@
 1. FedAvg of K updates of N float32 parameters vs a memory-bandwidth baseline on the same
    arrays (an in-place ``acc += a`` over the K arrays). Target: within 2x of the baseline.
 2. Upload and download throughput of a 10M-parameter model over loopback gRPC, with the server
-   in its own process (uploads include the server's durable write + fsync). Target >= 500 MB/s.
+   in its own process, three ways: state dir on disk with the default fsync per update, on disk
+   with ``--no-sync-updates`` (the write reaches the kernel, not the platter, before the ack),
+   and on tmpfs (the transport alone). Target >= 500 MB/s.
 3. Per-round overhead of a no-compute synchronous round: 10 clients, a 1M-parameter model.
 
-Run: ``python bench/bench_federation.py [--quick]``.
+Run: ``python bench/bench_federation.py [--quick] [--only fedavg|transfer|rounds]``.
 """
 
 from __future__ import annotations
@@ -86,7 +88,9 @@ class _Server:
         self.proc.wait(timeout=20)
 
 
-async def bench_transfer(params: int, repeats: int, state_root: str | None, label: str) -> None:
+async def bench_transfer(
+    params: int, repeats: int, state_root: str | None, label: str, *extra: str
+) -> None:
     model = _model(params)
     nbytes = sum(a.nbytes for a in model.values())
     with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory(dir=state_root) as st:
@@ -98,6 +102,7 @@ async def bench_transfer(params: int, repeats: int, state_root: str | None, labe
             str(repeats + 2),
             "--max-upload-mb",
             "4096",
+            *extra,
             state_dir=Path(st),
         )
         try:
@@ -179,6 +184,15 @@ def main() -> None:
     repeats = 2 if q else 5
     if "transfer" in run:
         asyncio.run(bench_transfer(params, repeats, None, "state dir on disk (fsync per update)"))
+        asyncio.run(
+            bench_transfer(
+                params,
+                repeats,
+                None,
+                "state dir on disk, --no-sync-updates (survives SIGKILL, not power loss)",
+                "--no-sync-updates",
+            )
+        )
         if Path("/dev/shm").is_dir():
             asyncio.run(
                 bench_transfer(params, repeats, "/dev/shm", "state dir on tmpfs (transport)")

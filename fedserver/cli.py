@@ -64,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--initial-model", type=Path, help=".npz of the initial global model")
     p.add_argument("--max-upload-mb", type=float, help="largest accepted update (default 1024)")
     p.add_argument("--clip-norm", type=float, help="L2 bound applied to every update's delta")
+    p.add_argument(
+        "--sync-updates",
+        action=argparse.BooleanOptionalAction,
+        help="fsync every update before acknowledging it (default); --no-sync-updates survives "
+        "SIGKILL but not a power cut",
+    )
     p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on 127.0.0.1:PORT")
     p.add_argument("--log-format", choices=["text", "json"], help="log line format (stderr)")
     p.add_argument("--port-file", type=Path, help="write the bound port here once serving")
@@ -87,6 +93,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         "initial_model": args.initial_model,
         "max_upload_bytes": None if args.max_upload_mb is None else int(args.max_upload_mb * 2**20),
         "clip_norm": args.clip_norm,
+        "sync_updates": args.sync_updates,
         "metrics_port": args.metrics_port,
         "log_format": args.log_format,
         "strategy_params": dict(args.strategy_param),
@@ -103,7 +110,7 @@ async def run(
 
     strategy = make_strategy(config.strategy, config.strategy_params)
     metrics = Metrics(config.metrics_port) if config.metrics_port is not None else None
-    store = StateStore(config.state_dir)
+    store = StateStore(config.state_dir, sync_updates=config.sync_updates)
     coordinator = Coordinator(config, strategy, store, metrics=metrics)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -11,6 +11,7 @@ TOML layout (every key optional; flags given on the command line win)::
     initial_model = "init.npz"  # optional; otherwise the first client uploads it
     max_upload_mb = 1024
     clip_norm = 10.0            # optional L2 bound on every update's delta
+    sync_updates = true         # fsync each update before acknowledging it (see below)
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
 
@@ -61,6 +62,13 @@ class ServerConfig:
     """If set, every update's delta is scaled down to at most this global L2 norm."""
     max_wait: float = 30.0
     """Longest a download long-poll is held before answering NotModified."""
+    sync_updates: bool = True
+    """fsync every accepted update's file before acknowledging it, so it survives a power cut.
+    ``false`` hands the file to the kernel before the acknowledgement instead: that survives
+    the server being killed at any moment (SIGKILL), but a power cut or kernel crash may lose
+    acknowledged updates not yet folded into a version (a restart then drops them with an
+    ``update_lost`` warning). Global versions are always fsynced. On this project's VM disk
+    (~400 MB/s) the fsync is most of a 40 MB upload's time (BENCHMARKS.md)."""
     keep_versions: int = 8
     """Model files kept on disk (older ones are pruned; their metadata stays)."""
     metrics_port: int | None = None
@@ -85,6 +93,8 @@ class ServerConfig:
             raise ValueError(f"clip_norm must be positive, got {self.clip_norm!r}")
         if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
             raise ValueError(f"metrics_port must be 0..65535, got {self.metrics_port!r}")
+        if not isinstance(self.sync_updates, bool):
+            raise ValueError(f"sync_updates must be true or false, got {self.sync_updates!r}")
         if self.log_format not in ("text", "json"):
             raise ValueError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
 

@@ -202,7 +202,20 @@ class Coordinator:
             except StaleUpdateError:
                 self.store.discard_updates([record.update_id])
                 continue
-            self._pending.append(_Pending(record, self._ordered(self.store.load_update(record))))
+            try:
+                arrays = self.store.load_update(record)
+            except (OSError, ValueError) as exc:  # possible after a power cut, sync_updates off
+                log_event(
+                    log,
+                    "update_lost",
+                    level=logging.WARNING,
+                    update=record.update_id,
+                    client=record.client_id,
+                    error=str(exc),
+                )
+                self.store.forget_update(record.update_id)
+                continue
+            self._pending.append(_Pending(record, self._ordered(arrays)))
         self._round_opened = time.monotonic()
         log_event(
             log,

@@ -109,7 +109,9 @@ def _file_header(meta: PayloadMeta) -> bytes:
     return _MAGIC + struct.pack("<Q", len(header)) + header
 
 
-def write_tensors_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic]]) -> None:
+def write_tensors_atomic(
+    path: Path, arrays: Mapping[str, npt.NDArray[np.generic]], *, sync: bool = True
+) -> None:
     """Write ``arrays`` to ``path`` so that a crash leaves either no file or the whole file.
 
     Format: ``FEDRLT1\\n``, an 8-byte little-endian header length, a JSON header listing
@@ -117,7 +119,7 @@ def write_tensors_atomic(path: Path, arrays: Mapping[str, npt.NDArray[np.generic
     the durable write about twice as fast as ``.npz`` (no zip framing, no CRC pass).
     """
     meta, views = prepare(arrays)
-    writer = TensorFileWriter(path, meta)
+    writer = TensorFileWriter(path, meta, sync=sync)
     try:
         for view in views:
             writer.write(view)
@@ -151,8 +153,10 @@ class TensorFileWriter:
     :meth:`abort` (a no-op after commit) removes the temporary file.
     """
 
-    def __init__(self, path: Path, meta: PayloadMeta) -> None:
+    def __init__(self, path: Path, meta: PayloadMeta, *, sync: bool = True) -> None:
         self.path = path
+        self.sync = sync
+        """False: commit renames without fsync (the data survives the process, not the OS)."""
         self.expected = len(_file_header(meta)) + meta.total_bytes
         self._tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -169,7 +173,7 @@ class TensorFileWriter:
             n = os.write(self._fd, view)
             view = view[n:]
             self._offset += n
-        if _SYNC_FILE_RANGE is not None:
+        if self.sync and _SYNC_FILE_RANGE is not None:
             _SYNC_FILE_RANGE(self._fd, start, self._offset - start, _SYNC_FILE_RANGE_WRITE)
 
     def commit(self) -> None:
@@ -180,12 +184,14 @@ class TensorFileWriter:
             raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
         fd, self._fd = self._fd, None
         try:
-            os.fsync(fd)
+            if self.sync:
+                os.fsync(fd)
         finally:
             os.close(fd)
         os.replace(self._tmp, self.path)
         self._committed = True
-        _fsync_dir(self.path.parent)
+        if self.sync:
+            _fsync_dir(self.path.parent)
 
     def abort(self) -> None:
         if self._fd is not None:
@@ -222,8 +228,10 @@ def read_npz(path: Path) -> Arrays:
 class StateStore:
     """The server's state directory. Methods are synchronous and short; not thread-safe."""
 
-    def __init__(self, state_dir: Path) -> None:
+    def __init__(self, state_dir: Path, *, sync_updates: bool = True) -> None:
         self.root = Path(state_dir)
+        self.sync_updates = sync_updates
+        """Whether update files are fsynced (ServerConfig.sync_updates); versions always are."""
         self.models = self.root / "models"
         self.updates = self.root / "updates"
         for d in (self.root, self.models, self.updates):
@@ -356,7 +364,7 @@ class StateStore:
     def open_update(self, update_id: str, meta: PayloadMeta) -> TensorFileWriter:
         """A writer for update ``update_id``'s file, to fill while its chunks arrive; pass it
         to :meth:`save_update` (or ``abort()`` it if the update is refused)."""
-        return TensorFileWriter(self._update_path(update_id), meta)
+        return TensorFileWriter(self._update_path(update_id), meta, sync=self.sync_updates)
 
     def save_update(
         self,
@@ -370,7 +378,7 @@ class StateStore:
         during the upload); it is committed instead of writing ``arrays`` again."""
         path = self._update_path(record.update_id)
         if written is None:
-            write_tensors_atomic(path, arrays)
+            write_tensors_atomic(path, arrays, sync=self.sync_updates)
         else:
             if written.path != path:
                 raise ValueError(f"writer for {written.path} passed for update {path}")
@@ -409,6 +417,12 @@ class StateStore:
         )
         for update_id in ids:
             self._update_path(update_id).unlink(missing_ok=True)
+
+    def forget_update(self, update_id: str) -> None:
+        """Delete an update's row and file, as if it had never arrived (a lost file: the same
+        update sent again is then accepted, not answered as a duplicate)."""
+        self._db.execute("DELETE FROM updates WHERE update_id = ?", (update_id,))
+        self._update_path(update_id).unlink(missing_ok=True)
 
     # -- missed rounds ------------------------------------------------------------------------
     def record_missed(self, round_number: int, client_ids: Iterable[str]) -> None:

@@ -38,7 +38,7 @@ class LiveServer:
 
     def __init__(self, config: ServerConfig) -> None:
         self.config = config
-        self.store = StateStore(config.state_dir)
+        self.store = StateStore(config.state_dir, sync_updates=config.sync_updates)
         self.coordinator = Coordinator(
             config, make_strategy(config.strategy, config.strategy_params), self.store
         )

@@ -34,12 +34,14 @@ def _plus(model: Model, amount: float) -> Model:
     return {k: v + np.float32(amount) for k, v in model.items()}
 
 
+@pytest.mark.parametrize("sync", [[], ["--no-sync-updates"]], ids=["fsync", "no-fsync"])
 async def test_sigkill_mid_round_then_restart_completes_without_losing_updates(
-    server_process: Any, tmp_path: Path
+    server_process: Any, tmp_path: Path, sync: list[str]
 ) -> None:
-    # Prepare: a server, 2 clients, round 1 half reported
+    # Prepare: a server, 2 clients, round 1 half reported (without fsync the kernel still
+    # holds the acknowledged update's file when the process dies)
     state = tmp_path / "state"
-    proc = server_process(_args(state, "--rounds", "2", "--min-clients", "2"))
+    proc = server_process(_args(state, "--rounds", "2", "--min-clients", "2", *sync))
     proc.start()
     initial = make_model(0)
     a, b = _client(proc.target, "a"), _client(proc.target, "b")
@@ -210,3 +212,32 @@ async def test_client_disconnect_mid_upload_leaves_no_trace(server_factory: Any)
         for name, array in _plus(initial, 1.0).items():
             np.testing.assert_array_equal(stored[name], array)
         await client.close()
+
+
+async def test_update_whose_file_was_lost_is_dropped_and_can_be_sent_again(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: an acknowledged update written without fsync, whose file then vanished (what a
+    # power cut can do with sync_updates = false)
+    initial = make_model(7)
+    async with server_factory(rounds=1, min_clients=2, sync_updates=False) as srv:
+        a = srv.client("a")
+        await a.join()
+        await a.push(initial, base_version=-1, num_samples=0, initial=True)
+        await a.push(_plus(initial, 1.0), base_version=0, num_samples=1, update_id="gone")
+        await a.close()
+        path = srv.store.updates / "gone.fedrlt"
+    path.unlink()
+    # Execute: restart on the same state dir
+    with caplog.at_level("WARNING", logger="fedserver"):
+        async with server_factory(rounds=1, min_clients=2, sync_updates=False) as srv:
+            status = srv.coordinator.status()
+            a = srv.client("a")
+            again = await a.push(
+                _plus(initial, 1.0), base_version=0, num_samples=1, update_id="gone"
+            )
+            await a.close()
+    # Assert: the server starts without it, says so, and accepts it when it comes again
+    assert status.pending_updates == 0 and status.global_version == 0
+    assert any(r.getMessage() == "update_lost" for r in caplog.records)
+    assert not again.duplicate

@@ -27,6 +27,16 @@ def test_shipped_example_config_is_valid() -> None:
     assert cfg.state_dir == (ROOT / "state").resolve()  # relative to the file
 
 
+def test_sync_updates_from_file_and_flag(tmp_path: Path) -> None:
+    path = _toml(tmp_path, "[server]\nsync_updates = false\n")
+    assert build_config(path, {}).sync_updates is False
+    assert config_from_args(build_parser().parse_args([])).sync_updates is True
+    args = build_parser().parse_args(["--config", str(path), "--sync-updates"])
+    assert config_from_args(args).sync_updates is True
+    args = build_parser().parse_args(["--no-sync-updates"])
+    assert config_from_args(args).sync_updates is False
+
+
 def test_flags_override_the_file(tmp_path: Path) -> None:
     path = _toml(
         tmp_path,
@@ -50,6 +60,7 @@ def test_flags_override_the_file(tmp_path: Path) -> None:
         ("[server]\nlisten = 'localhost'\n", "listen must be HOST:PORT"),
         ("[server]\nround_deadline = -1\n", "round_deadline must be a positive number"),
         ("[server]\nlog_format = 'xml'\n", "log_format must be"),
+        ("[server]\nsync_updates = 'no'\n", "sync_updates must be true or false"),
         ("[server\n", "invalid TOML"),
     ],
 )
