@@ -16,11 +16,17 @@ paper() {
 
 generalisation() {
   # Each agent trains in its own world with range sensing; everything is evaluated on the
-  # maze, which no agent trained in. Local-only models vs the federated model.
+  # maze, which no agent trained in (200 episodes per agent). Local-only models vs the
+  # federated model, a round every 25 episodes, seeds 0-2.
   local common=(--agents 3 --layouts default,corridor,two_rooms --eval-layout maze
-                --task range_rays=16 --eval-episodes 100)
-  $fedsim "${common[@]}" --local --out "$out/generalisation-local"
-  $fedsim "${common[@]}" --out "$out/generalisation-fedavg"
+                --task range_rays=16 --eval-episodes 200 --round-every 25 --no-report)
+  for seed in 0 1 2; do
+    $fedsim "${common[@]}" --seed "$seed" --group generalisation-local --local \
+      --out "$out/generalisation/seed-$seed/generalisation-local"
+    $fedsim "${common[@]}" --seed "$seed" --group generalisation-fedavg \
+      --out "$out/generalisation/seed-$seed/generalisation-fedavg"
+  done
+  $fedsim report "$out/generalisation"
 }
 
 generalisation_blocked() {
@@ -35,13 +41,22 @@ generalisation_blocked() {
 
 stragglers() {
   # 4 robots, one 4x slower (0.3 s extra per ~0.1 s episode). Sync FedAvg waits for it every
-  # round; FedBuff (buffer 3) goes on with whichever robots report.
-  local common=(--agents 4 --delays 0,0,0,0.3 --eval-episodes 100)
-  $fedsim "${common[@]}" --strategy fedavg --out "$out/stragglers-fedavg"
+  # round; FedBuff (buffer 3) goes on with whichever robots report, and the slow robot drops
+  # its round once the run is complete. Seeds 0-2.
+  local common=(--agents 4 --delays 0,0,0,0.3 --eval-episodes 100 --no-report)
   # max_staleness=2: the slow robot's first update (built on v0, pushed at v3) is refused and
   # it retrains on a current model; with 6 it was mixed in and wrecked the model (35% success).
-  $fedsim "${common[@]}" --strategy fedbuff -S buffer_size=3 -S max_staleness=2 \
-    --out "$out/stragglers-fedbuff-s2"
+  local fedbuff=(--strategy fedbuff -S buffer_size=3 -S max_staleness=2)
+  for seed in 0 1 2; do
+    $fedsim "${common[@]}" --seed "$seed" --group stragglers-fedavg --strategy fedavg \
+      --out "$out/stragglers/seed-$seed/stragglers-fedavg"
+    $fedsim "${common[@]}" --seed "$seed" --group stragglers-fedbuff "${fedbuff[@]}" \
+      --out "$out/stragglers/seed-$seed/stragglers-fedbuff"
+    # the same with 5 global versions (1,000 episodes' worth of rounds) instead of 4
+    $fedsim "${common[@]}" --seed "$seed" --episodes 1000 --group stragglers-fedbuff-5-versions \
+      "${fedbuff[@]}" --out "$out/stragglers/seed-$seed/stragglers-fedbuff-5-versions"
+  done
+  $fedsim report "$out/stragglers"
 }
 
 byzantine() {

@@ -40,6 +40,8 @@ class Config:
     name: str
     spec: dict[str, Any]
     agents: list[Agent]
+    wall_seconds: float | None = None
+    """The run's wall time (its ``wall_time.json``), when it ran alone under its own fedsim."""
 
     @property
     def group(self) -> str:
@@ -80,7 +82,9 @@ def load_config(path: Path, name: str | None = None) -> Config:
         )
     if name is None:
         name = spec["name"] if spec["name"] != "." else path.name
-    return Config(name=name, spec=spec, agents=agents)
+    wall_file = path / "wall_time.json"
+    wall = float(json.loads(wall_file.read_text())["seconds"]) if wall_file.exists() else None
+    return Config(name=name, spec=spec, agents=agents, wall_seconds=wall)
 
 
 def discover(root: Path) -> list[Config]:
@@ -183,9 +187,8 @@ def summarize(configs: Sequence[Config]) -> dict[str, Any]:
                 for a in c.agents
             },
         }
-        wall = c.spec.get("_wall_seconds")
-        if wall is not None:
-            entry["wall_seconds"] = wall
+        if c.wall_seconds is not None:
+            entry["wall_seconds"] = c.wall_seconds
         result["configurations"][c.name] = entry
     result["groups"] = _groups(configs, lo, span)
     return result
@@ -206,6 +209,8 @@ def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]
             if any(a.eval_rows for a in c.agents)
         ]
         first = members[0].spec
+        layouts = sorted({k for c in members for a in c.agents for k in a.extra_evals})
+        walls = [c.wall_seconds for c in members if c.wall_seconds is not None]
         out[name] = {
             "agents": len(members[0].agents),
             "federated": first.get("federated", True),
@@ -219,8 +224,19 @@ def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]
             else 0.0,
             "outcomes": outcome_rates(rows),
             "success_over_seeds": {**mean_ci(per_seed), "per_seed": per_seed},
+            "extra_evals": {
+                layout: _pooled([a.extra_evals.get(layout, []) for c in members for a in c.agents])
+                for layout in layouts
+            },
         }
+        if len(walls) == len(members):
+            out[name]["wall_seconds"] = {"mean": float(np.mean(walls)), "per_seed": walls}
     return out
+
+
+def _pooled(row_lists: Sequence[Sequence[dict[str, Any]]]) -> dict[str, Any]:
+    rows = [r for rows in row_lists for r in rows]
+    return {"episodes": len(rows), "outcomes": outcome_rates(rows)}
 
 
 def _by_group(configs: Sequence[Config]) -> dict[str, list[Config]]:
@@ -376,6 +392,38 @@ def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -
             f"| {name} | {g['eval_episodes']} | {_pct(o['goal'])} | {_pct(o['collision'])} | "
             f"{_pct(o['timeout'])} | {over} |"
         )
+    timed = {n: g["wall_seconds"] for n, g in groups.items() if "wall_seconds" in g}
+    if timed:
+        lines += [
+            "",
+            "## Wall time",
+            "",
+            "Each run's whole fedsim wall time (start-up, training, evaluation), mean over seeds.",
+            "",
+            "| configuration | seeds | mean wall time | per seed |",
+            "|---|---|---|---|",
+        ]
+        for name, w in timed.items():
+            per = ", ".join(f"{v:.0f} s" for v in w["per_seed"])
+            lines.append(f"| {name} | {len(w['per_seed'])} | {w['mean']:.1f} s | {per} |")
+    pooled = [
+        (name, layout, e["episodes"], e["outcomes"])
+        for name, g in groups.items()
+        for layout, e in g["extra_evals"].items()
+    ]
+    if pooled:
+        lines += [
+            "",
+            "## Evaluation on other layouts, pooled over agents and seeds",
+            "",
+            "| configuration | layout | episodes | success | collision | timeout |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, layout, n, o in pooled:
+            lines.append(
+                f"| {name} | {layout} | {n} | {_pct(o['goal'])} | "
+                f"{_pct(o['collision'])} | {_pct(o['timeout'])} |"
+            )
     extra = [
         (name, agent, layout, rates)
         for name, c in summary["configurations"].items()

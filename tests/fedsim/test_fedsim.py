@@ -144,6 +144,11 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(
         ]
         (agent / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         (agent / "train.jsonl").write_text(json.dumps({"return": 1.0}) + "\n")
+        (agent / "eval-maze").mkdir()  # an evaluation on a layout the agent did not train on
+        (agent / "eval-maze" / "eval.jsonl").write_text(
+            "".join(json.dumps(r) + "\n" for r in rows[:2])
+        )
+        (run / "wall_time.json").write_text(json.dumps({"seconds": 100.0 + 40 * seed}))
     # Execute
     summary = write_report(tmp_path)
     # Assert: success 3/4 and 1/4 -> mean 0.5, t(1) interval 0.5 +- 12.706 * 0.3536 / sqrt(2)
@@ -156,6 +161,12 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(
     assert group["seeds"] == 2 and group["eval_episodes"] == 8
     assert over["per_seed"] == [0.75, 0.25] and over["mean"] == 0.5
     assert over["ci95_low"] == 0.0 and over["ci95_high"] == 1.0  # 0.5 -+ 3.18, clipped
+    # maze: seed 0 has 2 goals of 2, seed 1 has 1 of 2 -> 3 of 4 pooled
+    maze = group["extra_evals"]["maze"]
+    assert maze["episodes"] == 4 and maze["outcomes"]["goal"]["rate"] == 0.75
+    assert group["wall_seconds"] == {"mean": 120.0, "per_seed": [100.0, 140.0]}
+    report = (tmp_path / "report.md").read_text()
+    assert "| 3-agents-fedavg | 2 | 120.0 s | 100 s, 140 s |" in report
     assert group["outcomes"]["goal"]["rate"] == 0.5
     assert "(n=2: 75.0%, 25.0%)" in (tmp_path / "report.md").read_text()
 
