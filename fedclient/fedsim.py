@@ -4,10 +4,10 @@
     fedsim paper --out runs/paper          # the paper's protocol: 1 local, 2 and 3 federated
     fedsim report runs/paper               # (re)write the report of a results directory
 
-Each agent gets its own PyBullet world (``--layouts``), seed, optional straggler delay
-(``--delays``) or Byzantine behaviour (``--malicious K --attack KIND``). Every process fedsim
-starts is stopped when it ends, fails or is interrupted (children also get SIGTERM from the
-kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is left running.
+Each agent gets its own PyBullet world (``--layouts``), seed, speed (``--speeds``), optional
+straggler delay (``--delays``) or Byzantine behaviour (``--malicious K --attack KIND``). Every
+process fedsim starts is stopped when it ends, fails or is interrupted (children also get
+SIGTERM from the kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is left running.
 
 A results directory holds ``fedsim.json`` (the arguments), ``configs/`` (the robot TOMLs),
 ``server/`` (state and log), ``agents/<id>/`` (the fedclient outputs and log), and, once the
@@ -68,6 +68,9 @@ class FleetSpec:
     eval_layout: str | None = None
     seed: int = 0
     delays: tuple[float, ...] = (0.0,)
+    speeds: tuple[float, ...] = (1.0,)
+    """Per-agent factors on the robot's forward and turn speeds (cycled over agents): a
+    fleet of faster and slower bases."""
     malicious: int = 0
     attack: str = "sign_flip"
     learner: dict[str, Any] = field(default_factory=dict)
@@ -83,6 +86,10 @@ class FleetSpec:
                 f"--episodes ({self.episodes}) must be a multiple of --round-every "
                 f"({self.round_every})"
             )
+        if any(not s > 0 for s in self.speeds):
+            raise ValueError(f"--speeds must all be > 0, got {list(self.speeds)}")
+        if any(not d >= 0 for d in self.delays):
+            raise ValueError(f"--delays must all be >= 0, got {list(self.delays)}")
         if not 0 <= self.malicious <= self.agents:
             raise ValueError(f"--malicious must be in 0..{self.agents}, got {self.malicious}")
 
@@ -132,13 +139,21 @@ def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | 
         "layout_seed": seed,
         **spec.bridge,
     }
+    task = dict(spec.task)
+    speed = spec.speeds[index % len(spec.speeds)]
+    if speed != 1.0:
+        from fedclient.task import NavigationConfig
+
+        default = NavigationConfig()
+        for key in ("forward_speed", "turn_speed"):
+            task[key] = float(task.get(key, getattr(default, key))) * speed
     return "\n".join(
         [
             _section("robot", robot),
             _section("server", {"address": f"127.0.0.1:{port}"}),
             _section("train", train),
             _section("learner", {"seed": seed, **spec.learner}),
-            _section("task", spec.task),
+            _section("task", task),
             _section("bridge", bridge),
         ]
     )
@@ -341,6 +356,13 @@ def _parse_kv(items: Sequence[str], flag: str) -> dict[str, Any]:
     return out
 
 
+def _floats(text: str, flag: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} expects comma-separated numbers, got {text!r}") from None
+
+
 def _common(args: argparse.Namespace) -> dict[str, Any]:
     task = {} if args.paper_reward else dict(TUNED_TASK)
     learner = dict(PAPER_LEARNER if args.paper_reward else TUNED_LEARNER)
@@ -411,6 +433,11 @@ def _run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eval-layout", help="also evaluate every final model on this layout")
     p.add_argument("--delays", default="0", help="comma-separated per-episode delays in seconds")
+    p.add_argument(
+        "--speeds",
+        default="1",
+        help="comma-separated factors on each robot's forward and turn speeds (cycled)",
+    )
     p.add_argument("--malicious", type=int, default=0, help="how many agents are Byzantine")
     p.add_argument("--attack", default="sign_flip", help="sign_flip, scale, noise, nan, random")
     p.add_argument(
@@ -448,7 +475,8 @@ def main(argv: list[str] | None = None) -> int:
                 federated=not args.local,
                 layouts=tuple(args.layouts.split(",")),
                 eval_layout=args.eval_layout,
-                delays=tuple(float(d) for d in args.delays.split(",")),
+                delays=_floats(args.delays, "--delays"),
+                speeds=_floats(args.speeds, "--speeds"),
                 malicious=args.malicious,
                 attack=args.attack,
                 **_common(args),

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -88,10 +89,15 @@ def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> 
         round_every=2,
         layouts=("a", "b"),
         delays=(0.0, 0.5),
+        speeds=(1.0, 0.5),
         malicious=1,
         attack="scale",
+        task={"turn_speed": 1.0},
     )
     texts = [robot_toml(spec, i, tmp_path, 1234) for i in range(3)]
+    tasks = [tomllib.loads(t)["task"] for t in texts]
+    assert tasks[0] == tasks[2] == {"turn_speed": 1.0}  # full speed: the fleet's settings
+    assert tasks[1] == {"turn_speed": 0.5, "forward_speed": 0.25}  # half the default 0.5 m/s
     assert ['layout = "a"' in t for t in texts] == [True, False, True]
     assert ["episode_delay = 0.5" in t for t in texts] == [False, True, False]
     assert ['attack = "scale"' in t for t in texts] == [False, False, True]
@@ -99,6 +105,10 @@ def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> 
 
 
 def test_fleet_spec_validation() -> None:
+    with pytest.raises(ValueError, match=r"--speeds must all be > 0"):
+        FleetSpec(name="x", speeds=(1.0, 0.0))
+    with pytest.raises(ValueError, match=r"--delays must all be >= 0"):
+        FleetSpec(name="x", delays=(-1.0,))
     with pytest.raises(ValueError, match="multiple of --round-every"):
         FleetSpec(name="x", episodes=10, round_every=3)
     with pytest.raises(ValueError, match=r"--malicious must be in 0\.\.2"):
