@@ -147,3 +147,15 @@ class Arena:
             f"no free place for a disc of radius {radius} found in arena {self.name!r} "
             f"after {attempts} draws"
         )
+
+
+def ray_angles(count: int, fov: float) -> tuple[float, ...]:
+    """``count`` range-sensor directions spread over ``fov``, centred straight ahead (a full
+    circle when ``fov`` is 2 pi), body frame, radians."""
+    if count == 0:
+        return ()
+    if fov >= 2 * math.pi - 1e-9:
+        return tuple(wrap_angle(2 * math.pi * i / count) for i in range(count))
+    if count == 1:
+        return (0.0,)
+    return tuple(-fov / 2 + fov * i / (count - 1) for i in range(count))

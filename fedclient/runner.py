@@ -71,7 +71,8 @@ def make_env(cfg: RobotConfig) -> Any:
         return NavigationEnv(config=cfg.task, bridge_options=dict(cfg.bridge_options))
     from bridges import make_bridge
 
-    return NavigationEnv(make_bridge(cfg.bridge_type, **cfg.bridge_options), config=cfg.task)
+    bridge = make_bridge(cfg.bridge_type, **cfg.bridge_options)
+    return NavigationEnv(bridge, config=cfg.task, owns_bridge=True)  # close() stops the base
 
 
 def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:

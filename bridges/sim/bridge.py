@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bridges.base import BridgeUnavailableError, RobotBridge, RobotState
-from bridges.geometry import Arena, Pose2D, wrap_angle
+from bridges.geometry import Arena, Pose2D, ray_angles, wrap_angle
 from bridges.options import (
     build_options,
     check_field_types,
@@ -198,7 +198,7 @@ class PyBulletBridge(RobotBridge):
         self._substeps = max(1, round(config.period * config.physics_hz))
         self._time = 0.0
         self._wall_start = time.monotonic()
-        self._range_angles = _ray_angles(config.rays, config.ray_fov)
+        self._range_angles = ray_angles(config.rays, config.ray_fov)
         if config.gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
             # pybullet would exit the whole process when it cannot open a window.
             raise BridgeUnavailableError(
@@ -487,14 +487,3 @@ class PyBulletBridge(RobotBridge):
         # pb.error: already gone (the GUI window was closed).
         with quiet_fds(), contextlib.suppress(pb.error):
             pb.disconnect(physicsClientId=self._client)
-
-
-def _ray_angles(count: int, fov: float) -> tuple[float, ...]:
-    """``count`` directions spread over ``fov``, centred straight ahead."""
-    if count == 0:
-        return ()
-    if fov >= 2 * math.pi - 1e-9:
-        return tuple(wrap_angle(2 * math.pi * i / count) for i in range(count))
-    if count == 1:
-        return (0.0,)
-    return tuple(-fov / 2 + fov * i / (count - 1) for i in range(count))

@@ -155,8 +155,9 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
     """The navigation task (see the module docstring) on ``bridge``.
 
     ``bridge=None`` builds a PyBullet bridge (``make_bridge("sim", **bridge_options)``) that the
-    environment owns and closes; a bridge passed in is left open for its owner. ``config`` is a
-    :class:`NavigationConfig` or a mapping of its fields.
+    environment owns and closes; a bridge passed in is left open for its owner unless
+    ``owns_bridge`` is true (then :meth:`close`, or a config mismatch, closes it and so stops a
+    real base). ``config`` is a :class:`NavigationConfig` or a mapping of its fields.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 5}  # noqa: RUF012
@@ -168,6 +169,7 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         *,
         bridge_options: Mapping[str, object] | None = None,
         render_mode: str | None = None,
+        owns_bridge: bool | None = None,
     ) -> None:
         if config is None:
             config = NavigationConfig()
@@ -177,7 +179,7 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
         self.render_mode = render_mode
-        self._owns_bridge = bridge is None
+        self._owns_bridge = bridge is None if owns_bridge is None else owns_bridge
         if bridge is None:
             bridge = self._make_sim_bridge(dict(bridge_options or {}))
         elif bridge_options:

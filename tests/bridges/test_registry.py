@@ -63,7 +63,7 @@ def test_unknown_bridge_names_the_registered_ones() -> None:
         make_bridge("lidarbot")
 
 
-@pytest.mark.parametrize("name", ["ros2", "can"])
+@pytest.mark.parametrize("name", ["can"])
 def test_reserved_bridges_say_they_are_not_in_this_version(name: str) -> None:
     assert name in registered_bridges()
     assert name not in available_bridges()
@@ -80,6 +80,14 @@ def test_missing_dependency_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setitem(sys.modules, "pybullet", None)  # import now fails as if not installed
     with pytest.raises(BridgeUnavailableError, match=r"needs the package 'pybullet'.*fedrl\[sim\]"):
         make_bridge("sim")
+
+
+def test_ros2_without_rclpy_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    for module in ("bridges.ros2", "bridges.ros2.bridge"):
+        monkeypatch.delitem(sys.modules, module, raising=False)
+    monkeypatch.setitem(sys.modules, "rclpy", None)
+    with pytest.raises(BridgeUnavailableError, match=r"needs the package 'rclpy'.*fedrl\[ros2\]"):
+        make_bridge("ros2")
 
 
 def test_importing_bridges_imports_no_backend() -> None:

@@ -1,0 +1,277 @@
+"""The ROS 2 bridge: drive any base that takes ``geometry_msgs/Twist`` on ``cmd_vel`` and
+reports ``nav_msgs/Odometry`` on ``odom`` (optionally ``sensor_msgs/LaserScan`` for ranges and a
+``std_msgs/Bool`` contact topic for collisions).
+
+One :meth:`~bridges.RobotBridge.step` publishes the command, lets one control period pass on
+the wall clock (a real robot moves in real time), and returns the newest odometry received
+after the command went out; no fresh odometry within ``step_timeout`` is a
+:class:`~bridges.BridgeTimeoutError`. A real robot cannot teleport, so ``reset`` raises
+:class:`~bridges.ResetNotSupportedError` and the navigation task resets only its target.
+
+The bridge owns an rclpy context of its own (several bridges, or a bridge inside a program that
+uses rclpy itself, do not share global state) and spins it in a daemon thread. Subscriptions
+are best-effort, which matches both best-effort and reliable publishers. Set
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` when the robot's nodes run on the same machine.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from bridges.base import BridgeTimeoutError, RobotBridge, RobotState
+from bridges.geometry import ray_angles, wrap_angle
+from bridges.options import build_options, check_field_types, require, require_positive
+
+try:
+    import rclpy
+    import rclpy.context
+    import rclpy.executors
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import LaserScan
+    from std_msgs.msg import Bool
+except ImportError as exc:  # the registry turns this into "install fedrl[ros2]"
+    raise ModuleNotFoundError(
+        f"the ros2 bridge needs rclpy and the ROS 2 message packages: {exc}", name="rclpy"
+    ) from exc
+
+
+@dataclass(frozen=True, kw_only=True)
+class Ros2Config:
+    """Options of the ``"ros2"`` bridge (the ``[bridge]`` section with ``type = "ros2"``)."""
+
+    namespace: str = ""
+    """Namespace of the robot's topics (for example ``"/robot1"``); empty: none."""
+    cmd_vel_topic: str = "cmd_vel"
+    """``geometry_msgs/Twist`` commands go here (relative names are under ``namespace``)."""
+    odom_topic: str = "odom"
+    """``nav_msgs/Odometry`` from the base: pose in the odometry frame and body-frame twist."""
+    scan_topic: str = ""
+    """``sensor_msgs/LaserScan`` to read ``rays`` ranges from; empty: no range sensing."""
+    contact_topic: str = ""
+    """``std_msgs/Bool``, true while the base touches something (a bumper); empty: the bridge
+    never reports a collision (the task then ends episodes by target or time only)."""
+    node_name: str = "fedrl_bridge"
+    """Name of the bridge's node."""
+    period: float = 0.2
+    """Control period, wall-clock seconds per ``step``."""
+    max_linear: float = 1.0
+    """Speed limit of commands, m/s (set it to the base's real limit)."""
+    max_angular: float = 3.0
+    """Yaw-rate limit of commands, rad/s."""
+    step_timeout: float = 1.0
+    """Seconds after a period ends that the bridge waits for fresh odometry before failing."""
+    rays: int = 0
+    """Range readings taken from the scan, spread over ``ray_fov`` (needs ``scan_topic``)."""
+    ray_fov: float = 2 * math.pi
+    """Angular spread of the readings, radians, centred straight ahead."""
+    ray_length: float = 2.0
+    """Distances beyond this (or missing / invalid readings) are reported as this, metres."""
+    robot_radius: float = 0.25
+    """Radius of a disc covering the base's footprint, metres."""
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        for key in ("period", "max_linear", "max_angular", "step_timeout", "ray_length"):
+            require_positive(key, getattr(self, key))
+        require_positive("robot_radius", self.robot_radius)
+        require(self.rays >= 0, "rays", "must be >= 0", self.rays)
+        require(0 < self.ray_fov <= 2 * math.pi, "ray_fov", "must be in (0, 2 pi]", self.ray_fov)
+        require(
+            self.rays == 0 or bool(self.scan_topic),
+            "rays",
+            "needs scan_topic (the LaserScan to read them from)",
+            self.rays,
+        )
+        require(bool(self.cmd_vel_topic), "cmd_vel_topic", "must not be empty", self.cmd_vel_topic)
+        require(bool(self.odom_topic), "odom_topic", "must not be empty", self.odom_topic)
+
+
+def scan_ranges(scan: Any, angles: tuple[float, ...], limit: float) -> tuple[float, ...]:
+    """Readings of ``scan`` (a LaserScan) nearest to each of ``angles``, capped at ``limit``.
+
+    A direction outside the scan's field of view, or an invalid reading (NaN, inf, outside
+    ``range_min``..``range_max``), reports ``limit``: nothing seen."""
+    out = []
+    count = len(scan.ranges)
+    for angle in angles:
+        value = limit
+        if count and scan.angle_increment != 0:
+            offset = wrap_angle(angle - scan.angle_min) % (2 * math.pi)
+            index = round(offset / scan.angle_increment)
+            if 0 <= index < count:
+                r = float(scan.ranges[index])
+                if math.isfinite(r) and scan.range_min <= r <= scan.range_max:
+                    value = min(r, limit)
+        out.append(value)
+    return tuple(out)
+
+
+def yaw_of(q: Any) -> float:
+    """Heading of a quaternion (rotation about z; roll and pitch ignored)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+class Ros2Bridge(RobotBridge):
+    """A real (or simulated) base behind ROS 2 topics. Options: :class:`Ros2Config`."""
+
+    name = "ros2"
+    can_reset = False
+
+    def __init__(self, **options: Any) -> None:
+        config = build_options(Ros2Config, options, owner="bridge 'ros2'")
+        super().__init__(
+            period=config.period,
+            max_linear=config.max_linear,
+            max_angular=config.max_angular,
+            step_timeout=config.step_timeout,
+        )
+        self.config = config
+        self._angles = ray_angles(config.rays, config.ray_fov)
+        self._cond = threading.Condition()
+        self._odom: Any = None
+        self._odom_received = -math.inf
+        self._scan: Any = None
+        self._contact = False
+        self._contact_since_step = False
+        self._context = rclpy.context.Context()
+        rclpy.init(context=self._context)
+        try:
+            self._node = rclpy.create_node(
+                config.node_name, namespace=config.namespace or None, context=self._context
+            )
+            sensor_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+            self._pub = self._node.create_publisher(Twist, config.cmd_vel_topic, 10)
+            self._node.create_subscription(Odometry, config.odom_topic, self._on_odom, sensor_qos)
+            if config.scan_topic:
+                self._node.create_subscription(
+                    LaserScan, config.scan_topic, self._on_scan, sensor_qos
+                )
+            if config.contact_topic:
+                self._node.create_subscription(
+                    Bool, config.contact_topic, self._on_contact, sensor_qos
+                )
+            self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
+            self._executor.add_node(self._node)
+            self._spinner = threading.Thread(
+                target=self._spin, name=f"ros2-bridge-{config.node_name}", daemon=True
+            )
+            self._spinner.start()
+        except BaseException:
+            self._context.try_shutdown()
+            raise
+
+    # -- what the platform is --------------------------------------------------------------------
+
+    @property
+    def robot_radius(self) -> float:
+        return self.config.robot_radius
+
+    @property
+    def range_angles(self) -> tuple[float, ...]:
+        return self._angles
+
+    @property
+    def range_max(self) -> float:
+        return self.config.ray_length if self._angles else math.inf
+
+    # -- ROS callbacks (executor thread) ---------------------------------------------------------
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except Exception:  # the context was shut down under the executor: that is close()
+            if self._context.ok():
+                raise
+
+    def _on_odom(self, msg: Any) -> None:
+        with self._cond:
+            self._odom = msg
+            self._odom_received = time.monotonic()
+            self._cond.notify_all()
+
+    def _on_scan(self, msg: Any) -> None:
+        with self._cond:
+            self._scan = msg
+
+    def _on_contact(self, msg: Any) -> None:
+        with self._cond:
+            self._contact = bool(msg.data)
+            self._contact_since_step = self._contact_since_step or self._contact
+
+    # -- backend hooks ---------------------------------------------------------------------------
+
+    def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState | None:
+        with self._cond:
+            self._contact_since_step = self._contact
+        sent = time.monotonic()
+        self._publish(linear, angular)
+        time.sleep(max(0.0, sent + self.period - time.monotonic()))
+        return self._fresh_state(after=sent, timeout=timeout or self.config.step_timeout)
+
+    def _read_state(self) -> RobotState:
+        state = self._fresh_state(after=-math.inf, timeout=self.config.step_timeout)
+        if state is None:
+            raise BridgeTimeoutError(
+                f"bridge 'ros2': no odometry on {self._topic(self.config.odom_topic)!r} within "
+                f"{self.config.step_timeout} s (is the robot running, on this ROS domain?)"
+            )
+        return state
+
+    def _close(self) -> None:
+        try:
+            if self._context.ok():
+                self._publish(0.0, 0.0)  # leave the base stopped
+        finally:
+            self._executor.shutdown(timeout_sec=1.0)
+            self._node.destroy_node()
+            self._context.try_shutdown()
+            self._spinner.join(timeout=2.0)
+
+    # -- helpers ---------------------------------------------------------------------------------
+
+    def _publish(self, linear: float, angular: float) -> None:
+        msg = Twist()
+        msg.linear.x = float(linear)
+        msg.angular.z = float(angular)
+        self._pub.publish(msg)
+
+    def _topic(self, name: str) -> str:
+        if name.startswith("/") or not self.config.namespace:
+            return name
+        return f"{self.config.namespace.rstrip('/')}/{name}"
+
+    def _fresh_state(self, *, after: float, timeout: float) -> RobotState | None:
+        """The newest odometry received after ``after``, waiting up to ``timeout`` for it."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._odom is None or self._odom_received <= after:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            odom, scan, contact = self._odom, self._scan, self._contact_since_step
+        pose, twist = odom.pose.pose, odom.twist.twist
+        ranges = None
+        if self._angles:
+            ranges = (
+                scan_ranges(scan, self._angles, self.config.ray_length)
+                if scan is not None
+                else tuple(self.config.ray_length for _ in self._angles)
+            )
+        stamp = odom.header.stamp
+        return RobotState(
+            x=float(pose.position.x),
+            y=float(pose.position.y),
+            yaw=wrap_angle(yaw_of(pose.orientation)),
+            linear=float(twist.linear.x),
+            angular=float(twist.angular.z),
+            collided=contact,
+            ranges=ranges,
+            stamp=float(stamp.sec) + 1e-9 * float(stamp.nanosec),
+        )

@@ -1,0 +1,211 @@
+"""A stand-in ROS 2 robot: an ideal differential-drive base in a walled square arena.
+
+    python -m bridges.ros2.sim_base [--namespace /robot1] [--rate 50] [--arena-size 4]
+
+It subscribes to ``cmd_vel`` (``geometry_msgs/Twist``), integrates the unicycle model at
+``--rate`` Hz and publishes ``odom`` (``nav_msgs/Odometry``), ``scan`` (``sensor_msgs/LaserScan``,
+distances to the arena walls) and ``contact`` (``std_msgs/Bool``, true while the base touches
+a wall, where it stops). A command older than ``--cmd-timeout`` seconds stops the base, as
+real bases do. It lets the ``ros2`` bridge, and a whole federated robot, run over real DDS
+without a robot; the test suite uses it the same way. Stops on SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+import rclpy.context
+import rclpy.executors
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Bool
+
+from bridges.geometry import wrap_angle
+
+
+@dataclass
+class BaseState:
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    linear: float = 0.0
+    angular: float = 0.0
+    touching: bool = False
+
+
+def advance(
+    state: BaseState, linear: float, angular: float, dt: float, half: float, radius: float
+) -> BaseState:
+    """The state ``dt`` seconds later under a constant twist; the base stops at a wall."""
+    if abs(angular) > 1e-9:
+        yaw = state.yaw + angular * dt
+        x = state.x + linear / angular * (math.sin(yaw) - math.sin(state.yaw))
+        y = state.y - linear / angular * (math.cos(yaw) - math.cos(state.yaw))
+    else:
+        yaw = state.yaw
+        x = state.x + linear * dt * math.cos(yaw)
+        y = state.y + linear * dt * math.sin(yaw)
+    limit = half - radius
+    touching = abs(x) > limit or abs(y) > limit
+    if touching:  # blocked: keep the old position, keep turning in place
+        x, y, linear = state.x, state.y, 0.0
+    return BaseState(x, y, wrap_angle(yaw), linear, angular, touching)
+
+
+def wall_distance(x: float, y: float, angle: float, half: float) -> float:
+    """Distance from ``(x, y)`` along ``angle`` to the walls of the square ``[-half, half]^2``."""
+    c, s = math.cos(angle), math.sin(angle)
+    best = math.inf
+    if abs(c) > 1e-12:
+        best = min(best, ((half if c > 0 else -half) - x) / c)
+    if abs(s) > 1e-12:
+        best = min(best, ((half if s > 0 else -half) - y) / s)
+    return max(0.0, best)
+
+
+class SimBase:
+    """The node; :meth:`start` spins it in a thread, :meth:`stop` ends it."""
+
+    def __init__(
+        self,
+        *,
+        namespace: str = "",
+        rate: float = 50.0,
+        arena_size: float = 4.0,
+        radius: float = 0.2,
+        beams: int = 360,
+        scan_range: float = 6.0,
+        cmd_timeout: float = 0.5,
+    ) -> None:
+        self.rate, self.half, self.radius = rate, arena_size / 2, radius
+        self.beams, self.scan_range, self.cmd_timeout = beams, scan_range, cmd_timeout
+        self.state = BaseState()
+        self._cmd = (0.0, 0.0)
+        self._cmd_time = -math.inf
+        self._lock = threading.Lock()
+        self._context = rclpy.context.Context()
+        rclpy.init(context=self._context)
+        self.node = rclpy.create_node(
+            "sim_base", namespace=namespace or None, context=self._context
+        )
+        self._odom = self.node.create_publisher(Odometry, "odom", 10)
+        self._scan = self.node.create_publisher(LaserScan, "scan", 10)
+        self._contact = self.node.create_publisher(Bool, "contact", 10)
+        self.node.create_subscription(Twist, "cmd_vel", self._on_cmd, 10)
+        self.node.create_timer(1.0 / rate, self._tick)
+        self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name="sim-base", daemon=True)
+        self._last = time.monotonic()
+
+    def start(self) -> SimBase:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        self._context.try_shutdown()
+        self._thread.join(timeout=2.0)
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except Exception:
+            if self._context.ok():
+                raise
+
+    def _on_cmd(self, msg: Any) -> None:
+        with self._lock:
+            self._cmd = (float(msg.linear.x), float(msg.angular.z))
+            self._cmd_time = time.monotonic()
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        dt, self._last = now - self._last, now
+        with self._lock:
+            fresh = now - self._cmd_time <= self.cmd_timeout
+            linear, angular = self._cmd if fresh else (0.0, 0.0)
+            self.state = advance(self.state, linear, angular, dt, self.half, self.radius)
+            st = self.state
+        stamp = self.node.get_clock().now().to_msg()
+        odom = Odometry()
+        odom.header.stamp = stamp
+        odom.header.frame_id = "odom"
+        odom.child_frame_id = "base_link"
+        odom.pose.pose.position.x = st.x
+        odom.pose.pose.position.y = st.y
+        odom.pose.pose.orientation.z = math.sin(st.yaw / 2)
+        odom.pose.pose.orientation.w = math.cos(st.yaw / 2)
+        odom.twist.twist.linear.x = st.linear
+        odom.twist.twist.angular.z = st.angular
+        self._odom.publish(odom)
+        self._contact.publish(Bool(data=st.touching))
+        if self.beams:
+            scan = LaserScan()
+            scan.header.stamp = stamp
+            scan.header.frame_id = "base_link"
+            scan.angle_min = -math.pi
+            scan.angle_increment = 2 * math.pi / self.beams
+            scan.angle_max = scan.angle_min + scan.angle_increment * (self.beams - 1)
+            scan.range_min = 0.0
+            scan.range_max = self.scan_range
+            scan.ranges = [
+                min(
+                    self.scan_range,
+                    wall_distance(
+                        st.x, st.y, st.yaw + scan.angle_min + i * scan.angle_increment, self.half
+                    ),
+                )
+                for i in range(self.beams)
+            ]
+            self._scan.publish(scan)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m bridges.ros2.sim_base", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--namespace", default="", help="namespace of the topics (e.g. /robot1)")
+    p.add_argument("--rate", type=float, default=50.0, help="integration and publish rate, Hz")
+    p.add_argument("--arena-size", type=float, default=4.0, help="side of the walled square, m")
+    p.add_argument("--radius", type=float, default=0.2, help="radius of the base, m")
+    p.add_argument("--beams", type=int, default=360, help="LaserScan beams (0: no scan)")
+    p.add_argument(
+        "--cmd-timeout", type=float, default=0.5, help="stop after this long without a command, s"
+    )
+    args = p.parse_args(argv)
+    if args.rate <= 0 or args.arena_size <= 4 * args.radius or args.beams < 0:
+        p.error("--rate must be > 0, --arena-size > 4 x --radius, --beams >= 0")
+    base = SimBase(
+        namespace=args.namespace,
+        rate=args.rate,
+        arena_size=args.arena_size,
+        radius=args.radius,
+        beams=args.beams,
+        cmd_timeout=args.cmd_timeout,
+    ).start()
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    print(
+        f"sim_base: serving {base.node.get_namespace()} at {args.rate:g} Hz",
+        file=sys.stderr,
+        flush=True,
+    )
+    done.wait()
+    base.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
