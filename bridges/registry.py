@@ -38,7 +38,7 @@ class _Entry:
 _BUILTIN: dict[str, _Entry] = {
     "sim": _Entry(target="bridges.sim:PyBulletBridge", extra="sim", requires=("pybullet",)),
     "ros2": _Entry(target="bridges.ros2:Ros2Bridge", extra="ros2", requires=("rclpy",)),
-    "can": _Entry(target="bridges.real_robot:CanBridge", extra="can", requires=("can",)),
+    "can": _Entry(target="bridges.real_robot:CanBridge", extra="can", requires=("can", "cantools")),
 }
 
 

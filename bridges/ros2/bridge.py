@@ -2,11 +2,8 @@
 reports ``nav_msgs/Odometry`` on ``odom`` (optionally ``sensor_msgs/LaserScan`` for ranges and a
 ``std_msgs/Bool`` contact topic for collisions).
 
-One :meth:`~bridges.RobotBridge.step` publishes the command, lets one control period pass on
-the wall clock (a real robot moves in real time), and returns the newest odometry received
-after the command went out; no fresh odometry within ``step_timeout`` is a
-:class:`~bridges.BridgeTimeoutError`. A real robot cannot teleport, so ``reset`` raises
-:class:`~bridges.ResetNotSupportedError` and the navigation task resets only its target.
+Steps run in real time over the newest odometry (:mod:`bridges.realtime`); a real robot cannot
+teleport, so ``reset`` raises :class:`~bridges.ResetNotSupportedError`.
 
 The bridge owns an rclpy context of its own (several bridges, or a bridge inside a program that
 uses rclpy itself, do not share global state) and spins it in a daemon thread. Subscriptions
@@ -18,13 +15,13 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any
 
-from bridges.base import BridgeTimeoutError, RobotBridge, RobotState
+from bridges.base import RobotState
 from bridges.geometry import ray_angles, wrap_angle
-from bridges.options import build_options, check_field_types, require, require_positive
+from bridges.options import build_options, require, require_positive
+from bridges.realtime import RealtimeBridge, RealtimeConfig
 
 try:
     import rclpy
@@ -42,7 +39,7 @@ except ImportError as exc:  # the registry turns this into "install fedrl[ros2]"
 
 
 @dataclass(frozen=True, kw_only=True)
-class Ros2Config:
+class Ros2Config(RealtimeConfig):
     """Options of the ``"ros2"`` bridge (the ``[bridge]`` section with ``type = "ros2"``)."""
 
     namespace: str = ""
@@ -58,28 +55,16 @@ class Ros2Config:
     never reports a collision (the task then ends episodes by target or time only)."""
     node_name: str = "fedrl_bridge"
     """Name of the bridge's node."""
-    period: float = 0.2
-    """Control period, wall-clock seconds per ``step``."""
-    max_linear: float = 1.0
-    """Speed limit of commands, m/s (set it to the base's real limit)."""
-    max_angular: float = 3.0
-    """Yaw-rate limit of commands, rad/s."""
-    step_timeout: float = 1.0
-    """Seconds after a period ends that the bridge waits for fresh odometry before failing."""
     rays: int = 0
     """Range readings taken from the scan, spread over ``ray_fov`` (needs ``scan_topic``)."""
     ray_fov: float = 2 * math.pi
     """Angular spread of the readings, radians, centred straight ahead."""
     ray_length: float = 2.0
     """Distances beyond this (or missing / invalid readings) are reported as this, metres."""
-    robot_radius: float = 0.25
-    """Radius of a disc covering the base's footprint, metres."""
 
     def __post_init__(self) -> None:
-        check_field_types(self)
-        for key in ("period", "max_linear", "max_angular", "step_timeout", "ray_length"):
-            require_positive(key, getattr(self, key))
-        require_positive("robot_radius", self.robot_radius)
+        super().__post_init__()
+        require_positive("ray_length", self.ray_length)
         require(self.rays >= 0, "rays", "must be >= 0", self.rays)
         require(0 < self.ray_fov <= 2 * math.pi, "ray_fov", "must be in (0, 2 pi]", self.ray_fov)
         require(
@@ -117,28 +102,17 @@ def yaw_of(q: Any) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
-class Ros2Bridge(RobotBridge):
+class Ros2Bridge(RealtimeBridge):
     """A real (or simulated) base behind ROS 2 topics. Options: :class:`Ros2Config`."""
 
     name = "ros2"
-    can_reset = False
 
     def __init__(self, **options: Any) -> None:
         config = build_options(Ros2Config, options, owner="bridge 'ros2'")
-        super().__init__(
-            period=config.period,
-            max_linear=config.max_linear,
-            max_angular=config.max_angular,
-            step_timeout=config.step_timeout,
-        )
+        super().__init__(config)
         self.config = config
         self._angles = ray_angles(config.rays, config.ray_fov)
-        self._cond = threading.Condition()
-        self._odom: Any = None
-        self._odom_received = -math.inf
         self._scan: Any = None
-        self._contact = False
-        self._contact_since_step = False
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
         try:
@@ -147,7 +121,9 @@ class Ros2Bridge(RobotBridge):
             )
             sensor_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
             self._pub = self._node.create_publisher(Twist, config.cmd_vel_topic, 10)
-            self._node.create_subscription(Odometry, config.odom_topic, self._on_odom, sensor_qos)
+            self._node.create_subscription(
+                Odometry, config.odom_topic, self._odometry_arrived, sensor_qos
+            )
             if config.scan_topic:
                 self._node.create_subscription(
                     LaserScan, config.scan_topic, self._on_scan, sensor_qos
@@ -166,12 +142,6 @@ class Ros2Bridge(RobotBridge):
             self._context.try_shutdown()
             raise
 
-    # -- what the platform is --------------------------------------------------------------------
-
-    @property
-    def robot_radius(self) -> float:
-        return self.config.robot_radius
-
     @property
     def range_angles(self) -> tuple[float, ...]:
         return self._angles
@@ -180,8 +150,6 @@ class Ros2Bridge(RobotBridge):
     def range_max(self) -> float:
         return self.config.ray_length if self._angles else math.inf
 
-    # -- ROS callbacks (executor thread) ---------------------------------------------------------
-
     def _spin(self) -> None:
         try:
             self._executor.spin()
@@ -189,89 +157,54 @@ class Ros2Bridge(RobotBridge):
             if self._context.ok():
                 raise
 
-    def _on_odom(self, msg: Any) -> None:
-        with self._cond:
-            self._odom = msg
-            self._odom_received = time.monotonic()
-            self._cond.notify_all()
+    def _on_contact(self, msg: Any) -> None:
+        self._note_contact(bool(msg.data))
 
     def _on_scan(self, msg: Any) -> None:
-        with self._cond:
-            self._scan = msg
+        self._scan = msg  # read by _to_state; replacing a reference is atomic
 
-    def _on_contact(self, msg: Any) -> None:
-        with self._cond:
-            self._contact = bool(msg.data)
-            self._contact_since_step = self._contact_since_step or self._contact
+    # -- RealtimeBridge hooks --------------------------------------------------------------------
 
-    # -- backend hooks ---------------------------------------------------------------------------
-
-    def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState | None:
-        with self._cond:
-            self._contact_since_step = self._contact
-        sent = time.monotonic()
-        self._publish(linear, angular)
-        time.sleep(max(0.0, sent + self.period - time.monotonic()))
-        return self._fresh_state(after=sent, timeout=timeout or self.config.step_timeout)
-
-    def _read_state(self) -> RobotState:
-        state = self._fresh_state(after=-math.inf, timeout=self.config.step_timeout)
-        if state is None:
-            raise BridgeTimeoutError(
-                f"bridge 'ros2': no odometry on {self._topic(self.config.odom_topic)!r} within "
-                f"{self.config.step_timeout} s (is the robot running, on this ROS domain?)"
-            )
-        return state
-
-    def _close(self) -> None:
-        try:
-            if self._context.ok():
-                self._publish(0.0, 0.0)  # leave the base stopped
-        finally:
-            self._executor.shutdown(timeout_sec=1.0)
-            self._node.destroy_node()
-            self._context.try_shutdown()
-            self._spinner.join(timeout=2.0)
-
-    # -- helpers ---------------------------------------------------------------------------------
-
-    def _publish(self, linear: float, angular: float) -> None:
+    def _send(self, linear: float, angular: float) -> None:
         msg = Twist()
         msg.linear.x = float(linear)
         msg.angular.z = float(angular)
         self._pub.publish(msg)
 
-    def _topic(self, name: str) -> str:
-        if name.startswith("/") or not self.config.namespace:
-            return name
-        return f"{self.config.namespace.rstrip('/')}/{name}"
+    def _source(self) -> tuple[str, str]:
+        topic = self.config.odom_topic
+        if not topic.startswith("/") and self.config.namespace:
+            topic = f"{self.config.namespace.rstrip('/')}/{topic}"
+        return f"on {topic!r}", "is the robot running, on this ROS domain?"
 
-    def _fresh_state(self, *, after: float, timeout: float) -> RobotState | None:
-        """The newest odometry received after ``after``, waiting up to ``timeout`` for it."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while self._odom is None or self._odom_received <= after:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            odom, scan, contact = self._odom, self._scan, self._contact_since_step
-        pose, twist = odom.pose.pose, odom.twist.twist
+    def _to_state(self, sample: Any, collided: bool) -> RobotState:
+        pose, twist = sample.pose.pose, sample.twist.twist
         ranges = None
         if self._angles:
+            scan = self._scan
             ranges = (
                 scan_ranges(scan, self._angles, self.config.ray_length)
                 if scan is not None
                 else tuple(self.config.ray_length for _ in self._angles)
             )
-        stamp = odom.header.stamp
+        stamp = sample.header.stamp
         return RobotState(
             x=float(pose.position.x),
             y=float(pose.position.y),
             yaw=wrap_angle(yaw_of(pose.orientation)),
             linear=float(twist.linear.x),
             angular=float(twist.angular.z),
-            collided=contact,
+            collided=collided,
             ranges=ranges,
             stamp=float(stamp.sec) + 1e-9 * float(stamp.nanosec),
         )
+
+    def _close(self) -> None:
+        try:
+            if self._context.ok():
+                self._send(0.0, 0.0)  # leave the base stopped
+        finally:
+            self._executor.shutdown(timeout_sec=1.0)
+            self._node.destroy_node()
+            self._context.try_shutdown()
+            self._spinner.join(timeout=2.0)

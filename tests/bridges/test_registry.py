@@ -63,15 +63,12 @@ def test_unknown_bridge_names_the_registered_ones() -> None:
         make_bridge("lidarbot")
 
 
-@pytest.mark.parametrize("name", ["can"])
-def test_reserved_bridges_say_they_are_not_in_this_version(name: str) -> None:
-    assert name in registered_bridges()
-    assert name not in available_bridges()
-    with pytest.raises(BridgeUnavailableError) as err:
-        make_bridge(name)
-    message = str(err.value)
-    assert "not available in this version" in message
-    assert f"fedrl[{name}]" in message
+def test_can_without_python_can_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    for module in ("bridges.real_robot", "bridges.real_robot.bridge"):
+        monkeypatch.delitem(sys.modules, module, raising=False)
+    monkeypatch.setitem(sys.modules, "can", None)
+    with pytest.raises(BridgeUnavailableError, match=r"needs the package 'can'.*fedrl\[can\]"):
+        make_bridge("can")
 
 
 def test_missing_dependency_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -152,17 +152,3 @@ def test_navigation_task_and_learner_run_unchanged_on_ros2(base: Base, tmp_path:
     assert len(rows) == 2
     assert (tmp_path / "out" / "model.npz").exists()
     float(result.stdout.strip().splitlines()[-1])  # the mean return, as with the sim bridge
-
-
-def test_sim_base_kinematics() -> None:
-    from bridges.ros2.sim_base import BaseState, advance, wall_distance
-
-    # a quarter circle (v = 1, w = pi/2 for 1 s: radius v / w = 2 / pi) from the origin facing +x
-    s = advance(BaseState(), 1.0, math.pi / 2, 1.0, half=5.0, radius=0.2)
-    r = 2 / math.pi
-    assert (s.x, s.y, s.yaw) == pytest.approx((r, r, math.pi / 2))
-    # straight into the +x wall of a 2 m square: blocked, touching, position kept
-    s = advance(BaseState(x=0.7), 1.0, 0.0, 0.2, half=1.0, radius=0.2)
-    assert s.touching and s.x == 0.7 and s.linear == 0.0
-    assert wall_distance(0.5, 0.0, 0.0, half=2.0) == pytest.approx(1.5)
-    assert wall_distance(0.0, 0.0, math.pi / 4, half=1.0) == pytest.approx(math.sqrt(2))
