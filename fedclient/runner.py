@@ -360,6 +360,9 @@ class FederatedRun:
         watcher = asyncio.create_task(self._watch_completion(client, stop))
         try:
             await asyncio.to_thread(self._train_round, version, weights, mu, stop)
+        except asyncio.CancelledError:
+            stop.set()  # the worker thread cannot be cancelled: end it at the next episode
+            raise
         finally:
             watcher.cancel()
             with contextlib.suppress(asyncio.CancelledError):
