@@ -265,3 +265,47 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
     assert not (tmp_path / "slow" / "pending_update.npz").exists()
     for name, array in final_v1.items():
         np.testing.assert_array_equal(final[name], array)
+
+
+@pytest.mark.asyncio
+async def test_cancelled_robot_stops_training_at_the_next_episode(tmp_path: Path) -> None:
+    # Prepare: a robot whose round would take 200 episodes x 0.5 s
+    config = ServerConfig(listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1)
+    store = StateStore(config.state_dir)
+    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
+    await coord.start()
+    server = await serve(coord, config.listen)
+    cfg = parse_robot_config(
+        {
+            "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
+            "server": {"address": f"127.0.0.1:{server.port}"},
+            "train": {"episodes_per_round": 200, "eval_episodes": 1},
+            "learner": {"burn_in": 64},
+        }
+    )
+    env: Any = make_env(cfg)
+    log = tmp_path / "slow" / "train.jsonl"
+    try:
+        run = FederatedRun(cfg, tmp_path / "slow", env)
+        task = asyncio.create_task(run.run())
+        for _ in range(100):  # until its round has started (bounded: 10 s)
+            if run.meta["round"] >= 1:
+                break
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+        # Execute: Ctrl-C, as it reaches the robot's event loop
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        for _ in range(100):  # the worker thread logs its episodes as it stops (bounded: 10 s)
+            if log.exists():
+                break
+            await asyncio.sleep(0.1)
+    finally:
+        env.close()
+        await server.stop(0.2)
+        await coord.close()
+        store.close()
+    # Assert: it stopped after a few episodes, not after the round's 200
+    assert log.exists()
+    assert 1 <= log.read_text().count("\n") < 200
