@@ -52,9 +52,13 @@ stragglers() {
       --out "$out/stragglers/seed-$seed/stragglers-fedavg"
     $fedsim "${common[@]}" --seed "$seed" --group stragglers-fedbuff "${fedbuff[@]}" \
       --out "$out/stragglers/seed-$seed/stragglers-fedbuff"
-    # the same with 5 global versions (1,000 episodes' worth of rounds) instead of 4
-    $fedsim "${common[@]}" --seed "$seed" --episodes 1000 --group stragglers-fedbuff-5-versions \
-      "${fedbuff[@]}" --out "$out/stragglers/seed-$seed/stragglers-fedbuff-5-versions"
+    # the same with 5 and 7 global versions (rounds of 1,000 and 1,400 episodes) instead of 4:
+    # the fast robots train more in the time FedAvg spends waiting for the slow one
+    for versions in 5 7; do
+      $fedsim "${common[@]}" --seed "$seed" --episodes $((versions * 200)) \
+        --group "stragglers-fedbuff-$versions-versions" "${fedbuff[@]}" \
+        --out "$out/stragglers/seed-$seed/stragglers-fedbuff-$versions-versions"
+    done
   done
   $fedsim report "$out/stragglers"
 }
