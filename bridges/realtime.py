@@ -18,7 +18,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from bridges.base import BridgeTimeoutError, RobotBridge, RobotState
-from bridges.options import check_field_types, require_positive
+from bridges.geometry import Arena
+from bridges.layouts import LAYOUTS, make_layout
+from bridges.options import check_field_types, require_choice, require_positive
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,11 +37,28 @@ class RealtimeConfig:
     """Seconds after a period ends that the bridge waits for fresh odometry before failing."""
     robot_radius: float = 0.25
     """Radius of a disc covering the base's footprint, metres."""
+    layout: str = ""
+    """The site, if it is one of ``bridges.layouts`` (``empty``, ``default``, ``maze``, ...)
+    measured in the base's odometry frame, centre at the origin; the task then places targets
+    in its free space. Empty: the world is unknown (the task uses an open square)."""
+    layout_seed: int = 0
+    """Seed of a ``random`` layout."""
+    arena_size: float = 4.0
+    """Side of the site's square, metres (with ``layout``)."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        for key in ("period", "max_linear", "max_angular", "step_timeout", "robot_radius"):
+        for key in (
+            "period",
+            "max_linear",
+            "max_angular",
+            "step_timeout",
+            "robot_radius",
+            "arena_size",
+        ):
             require_positive(key, getattr(self, key))
+        if self.layout:
+            require_choice("layout", self.layout, LAYOUTS)
 
 
 class RealtimeBridge(RobotBridge):
@@ -57,6 +76,16 @@ class RealtimeBridge(RobotBridge):
             step_timeout=config.step_timeout,
         )
         self._radius = config.robot_radius
+        self._arena = (
+            make_layout(
+                config.layout,
+                size=config.arena_size,
+                seed=config.layout_seed,
+                passage=2 * (config.robot_radius + 0.1),
+            )
+            if config.layout
+            else None
+        )
         self._cond = threading.Condition()
         self._sample: Any = None
         self._received = -math.inf
@@ -66,6 +95,10 @@ class RealtimeBridge(RobotBridge):
     @property
     def robot_radius(self) -> float:
         return self._radius
+
+    @property
+    def arena(self) -> Arena | None:
+        return self._arena
 
     # -- called by the receive thread ------------------------------------------------------------
 

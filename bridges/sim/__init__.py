@@ -4,8 +4,8 @@ Importing this package imports pybullet (its banner silenced); the registry impo
 the ``"sim"`` bridge is chosen. Layouts: :data:`LAYOUTS`; bases: :data:`ROBOTS`.
 """
 
+from bridges.layouts import LAYOUTS, make_layout
 from bridges.sim.bridge import ROBOTS, PyBulletBridge, RobotModel, SimConfig
-from bridges.sim.layouts import LAYOUTS, make_layout
 from bridges.sim.quiet import quiet_fds
 
 __all__ = [

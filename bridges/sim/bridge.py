@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from bridges.base import BridgeUnavailableError, RobotBridge, RobotState
 from bridges.geometry import Arena, Pose2D, ray_angles, wrap_angle
+from bridges.layouts import LAYOUTS, make_layout
 from bridges.options import (
     build_options,
     check_field_types,
@@ -38,7 +39,6 @@ from bridges.options import (
     require_choice,
     require_positive,
 )
-from bridges.sim.layouts import LAYOUTS, make_layout
 from bridges.sim.quiet import quiet_fds
 
 with quiet_fds():  # pybullet prints its build banner at import
@@ -119,7 +119,7 @@ class SimConfig:
     """Sleep so that simulated time keeps pace with the wall clock (useful with ``gui``)."""
     layout: str = "default"
     """Arena layout: ``empty``, ``default`` (paper-like), ``corridor``, ``two_rooms``, ``maze``
-    or ``random`` (see ``bridges.sim.layouts``)."""
+    or ``random`` (see ``bridges.layouts``)."""
     layout_seed: int = 0
     """Seed of the ``random`` layout: the same seed always builds the same world."""
     random_obstacles: int = 5

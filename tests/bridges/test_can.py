@@ -149,3 +149,23 @@ def test_across_processes_and_fedclient_train_over_udp_multicast(tmp_path: Path)
     assert out["train_rc"] == 0, out["train_err"]
     assert len((tmp_path / "out" / "train.jsonl").read_text().splitlines()) == 2
     float(out["train_out"].strip().splitlines()[-1])
+
+
+def test_a_described_site_lets_the_task_place_targets_in_its_free_space(channel: str) -> None:
+    from fedclient.task import NavigationEnv
+
+    # Prepare: the operator says the base stands in the 'default' layout (odometry frame)
+    with CanBridge(interface="virtual", channel=channel, period=PERIOD, layout="default") as b:
+        assert b.arena is not None and len(b.arena.obstacles) == 4
+        env = NavigationEnv(b, config={"control_period": PERIOD})
+        # Execute: episodes start where the robot is; only the target is placed
+        targets = []
+        for seed in range(5):
+            _, info = env.reset(seed=seed)
+            targets.append(info["target"])
+        env.close()
+    # Assert: every target is in free space of that layout
+    assert all(b.arena.is_free(x, y, b.robot_radius) for x, y in targets)
+    assert len(set(targets)) == 5
+    with pytest.raises(ValueError, match="layout must be one of"):
+        CanBridge(interface="virtual", channel=channel, layout="moon")
