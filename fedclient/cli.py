@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -143,28 +144,43 @@ def _report(summary: dict[str, float], out: Path) -> None:
     )
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every ``finally`` runs: the bridge is closed, which
+    stops a real base instead of leaving it on its last command."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
-    from bridges import BridgeError
-
-    commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
     try:
-        mean = commands[args.command](args)
-    except (ValueError, BridgeError) as exc:
-        print(f"fedclient: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("fedclient: interrupted; the checkpoint allows resuming", file=sys.stderr)
-        return 130
+        import torch
+
+        torch.set_num_threads(1)
+        from bridges import BridgeError
+
+        commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
+        try:
+            mean = commands[args.command](args)
+        except (ValueError, BridgeError) as exc:
+            print(f"fedclient: error: {exc}", file=sys.stderr)
+            return 2
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        print(
+            f"fedclient: {what}; the robot was stopped, the checkpoint allows resuming",
+            file=sys.stderr,
+        )
+        return 143 if isinstance(exc, _Terminated) else 130
     print(f"{mean:.6f}")
     return 0
 

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -97,3 +98,27 @@ def test_unknown_bridge_names_what_is_missing(tmp_path: Path) -> None:
     result = fedclient("train", "--config", str(config), cwd=tmp_path)
     assert result.returncode == 2
     assert "ros2" in result.stderr
+
+
+def test_sigterm_stops_the_robot_cleanly(tmp_path: Path) -> None:
+    # Prepare: a long local training run
+    config = _robot(tmp_path)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fedclient.cli", "train", "--config", str(config), "--episodes",
+         "5000"],
+        cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stderr is not None
+        first = proc.stderr.readline()  # its first log line: the robot is up and training
+        time.sleep(1.0)
+        # Execute
+        proc.terminate()
+        _, rest = proc.communicate(timeout=60)
+        err = first + rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # Assert: the finally blocks ran (bridge closed) and the exit status says SIGTERM
+    assert proc.returncode == 143, err[-2000:]
+    assert "fedclient: terminated; the robot was stopped" in err
