@@ -31,9 +31,9 @@ generalisation() {
 
 generalisation_blocked() {
   # The same, but targets may hide behind obstacles (spawn_clear_path=false): the robots must
-  # use their range rays, and the worlds differ more. A round every 100 episodes.
+  # use their range rays, and the worlds differ more. A round every 25 episodes.
   local common=(--agents 3 --layouts default,corridor,two_rooms --eval-layout maze
-                --task range_rays=16 --task spawn_clear_path=false --round-every 100
+                --task range_rays=16 --task spawn_clear_path=false --round-every 25
                 --eval-episodes 100)
   $fedsim "${common[@]}" --local --out "$out/generalisation-blocked-local"
   $fedsim "${common[@]}" --out "$out/generalisation-blocked-fedavg"
@@ -81,6 +81,9 @@ byzantine() {
   done
   run_byz 0 scale-fedavg "${attack[@]}" --strategy fedavg
   run_byz 0 scale-multikrum "${attack[@]}" --strategy multikrum
+  run_byz 0 scale-geomed "${attack[@]}" --strategy geomed
+  run_byz 0 scale-centered_clip "${attack[@]}" --strategy centered_clip
+  run_byz 0 scale-centered_clip-tau10 "${attack[@]}" --strategy centered_clip -S clip_tau=10
   $fedsim report "$out/byzantine"
 }
 
