@@ -61,3 +61,30 @@ def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
 def test_parse_without_a_file_has_no_prefix() -> None:
     with pytest.raises(ValueError, match=r"^\[train\]: eval_episodes"):
         parse_robot_config({"train": {"eval_episodes": -3}})
+
+
+def test_example_robots_differ_only_in_their_bridge() -> None:
+    # sim-to-real is a configuration change: the shipped examples prove it
+    root = Path(__file__).resolve().parents[2] / "examples"
+    configs = {
+        kind: load_robot_config(root / f"robot-{kind}.toml") for kind in ("sim", "ros2", "can")
+    }
+    sim = configs["sim"]
+    for kind, cfg in configs.items():
+        assert cfg.bridge_type == kind
+        assert (cfg.robot, cfg.server, cfg.train, cfg.learner, cfg.task) == (
+            sim.robot,
+            sim.server,
+            sim.train,
+            sim.learner,
+            sim.task,
+        )
+    # and each [bridge] section is valid for its bridge
+    pytest.importorskip("rclpy")
+    pytest.importorskip("can")
+    from bridges.options import build_options
+    from bridges.real_robot import CanConfig
+    from bridges.ros2 import Ros2Config
+
+    build_options(Ros2Config, configs["ros2"].bridge_options, owner="ros2")
+    build_options(CanConfig, configs["can"].bridge_options, owner="can")
