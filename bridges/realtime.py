@@ -76,6 +76,7 @@ class RealtimeBridge(RobotBridge):
             step_timeout=config.step_timeout,
         )
         self._radius = config.robot_radius
+        self._odom_timeout = config.step_timeout
         self._arena = (
             make_layout(
                 config.layout,
@@ -135,19 +136,16 @@ class RealtimeBridge(RobotBridge):
         sent = time.monotonic()
         self._send(linear, angular)
         time.sleep(max(0.0, sent + self.period - time.monotonic()))
-        return self._fresh_state(after=sent, timeout=timeout or self._timeout())
+        return self._fresh_state(after=sent, timeout=self._odom_timeout)
 
     def _read_state(self) -> RobotState:
-        state = self._fresh_state(after=-math.inf, timeout=self._timeout())
+        state = self._fresh_state(after=-math.inf, timeout=self._odom_timeout)
         if state is None:
             source, hint = self._source()
             raise BridgeTimeoutError(
-                f"bridge {self.name!r}: no odometry {source} within {self._timeout()} s ({hint})"
+                f"bridge {self.name!r}: no odometry {source} within {self._odom_timeout} s ({hint})"
             )
         return state
-
-    def _timeout(self) -> float:
-        return self.step_timeout if self.step_timeout is not None else 1.0
 
     def _fresh_state(self, *, after: float, timeout: float) -> RobotState | None:
         """The newest odometry received after ``after``, waiting up to ``timeout`` for it."""

@@ -196,9 +196,7 @@ def summarize(configs: Sequence[Config]) -> dict[str, Any]:
 
 def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]:
     """Each group's evaluation pooled over its seeds, plus success over seeds (mean, t-CI)."""
-    groups: dict[str, list[Config]] = {}
-    for c in configs:
-        groups.setdefault(c.group, []).append(c)
+    groups = _by_group(configs)
     out: dict[str, Any] = {}
     for name, members in groups.items():
         rows = [r for c in members for a in c.agents for r in a.eval_rows]

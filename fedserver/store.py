@@ -157,12 +157,13 @@ class TensorFileWriter:
         self.path = path
         self.sync = sync
         """False: commit renames without fsync (the data survives the process, not the OS)."""
-        self.expected = len(_file_header(meta)) + meta.total_bytes
+        header = _file_header(meta)
+        self.expected = len(header) + meta.total_bytes
         self._tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._offset = 0
         self._committed = False
-        self.write(_file_header(meta))
+        self.write(header)
 
     def write(self, data: bytes | memoryview) -> None:
         if self._fd is None:

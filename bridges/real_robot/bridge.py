@@ -22,6 +22,7 @@ Steps run in real time over the newest odometry pair, a Pose and the Motion that
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -179,9 +180,8 @@ class CanBridge(RealtimeBridge):
 
     def _close(self) -> None:
         try:
-            self._send(0.0, 0.0)  # leave the base stopped
-        except can.CanError:
-            pass
+            with contextlib.suppress(can.CanError):
+                self._send(0.0, 0.0)  # leave the base stopped
         finally:
             self._notifier.stop(timeout=1.0)
             self._bus.shutdown()

@@ -19,6 +19,8 @@ from typing import Any
 import pytest
 from conformance import BridgeConformance
 
+# Discovery stays on this machine even when pytest runs outside tox (rclpy reads it at init).
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 pytest.importorskip("rclpy")
 
 from bridges import BridgeTimeoutError, make_bridge
