@@ -15,14 +15,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fedclient.client import FederationClient, RetryPolicy
 from fedclient.config import parse_robot_config
 from fedclient.runner import FederatedRun, load_model, make_env
-from fedserver.config import ServerConfig
-from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
-from fedserver.strategies import make_strategy
-from fedserver.transport import serve
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -114,55 +109,48 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
 
 @pytest.mark.asyncio
 async def test_robot_crashing_after_push_resumes_without_double_submitting(
-    tmp_path: Path,
+    tmp_path: Path, server_factory: Any
 ) -> None:
     # Prepare: an in-process server (1 round, 2 robots); robot "a" runs the real loop
-    config = ServerConfig(
-        listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1, min_clients=2
-    )
-    store = StateStore(config.state_dir)
-    coord = Coordinator(config, make_strategy("fedavg", {}), store)
-    await coord.start()
-    server = await serve(coord, config.listen)
-    cfg = parse_robot_config(
-        {
-            "robot": {"id": "a", "seed": 1, "out": str(tmp_path / "a")},
-            "server": {"address": f"127.0.0.1:{server.port}", "retry_max_elapsed": 10.0},
-            "train": {"episodes_per_round": 2, "eval_episodes": 1},
-            "learner": {"burn_in": 64},
-        }
-    )
-    b = FederationClient(f"127.0.0.1:{server.port}", "b", retry=RetryPolicy(max_elapsed=10))
-    await b.join()
-    env: Any = make_env(cfg)
-    try:
-        first = FederatedRun(cfg, tmp_path / "a", env)
-        task = asyncio.create_task(first.run())
-        for _ in range(600):  # until a's update is accepted (bounded: 60 s)
-            if coord.status().pending_updates == 1:
-                break
-            await asyncio.sleep(0.1)
-        # Execute: "crash" robot a after its push, before anything else is saved
-        task.cancel()
-        with pytest.raises(asyncio.CancelledError):
-            await task
-        pushed = load_model(tmp_path / "a" / "pending_update.npz")
-        resumed = FederatedRun(cfg, tmp_path / "a", env)
-        assert resumed.meta["pending"] is not None and resumed.meta["held_version"] == 0
-        resumed_task = asyncio.create_task(resumed.run())
-        await asyncio.sleep(0.5)
-        g0 = await b.wait_for_model(-1, timeout=10)
-        b_weights = {k: v + np.float32(1.0) for k, v in g0.weights.items()}
-        await b.push(b_weights, base_version=0, num_samples=10)
-        final = await asyncio.wait_for(resumed_task, 60)
-    finally:
-        env.close()
-        await b.close()
-        await server.stop(0.5)
-        await coord.close()
+    async with server_factory(rounds=1, min_clients=2) as srv:
+        cfg = parse_robot_config(
+            {
+                "robot": {"id": "a", "seed": 1, "out": str(tmp_path / "a")},
+                "server": {"address": srv.target, "retry_max_elapsed": 10.0},
+                "train": {"episodes_per_round": 2, "eval_episodes": 1},
+                "learner": {"burn_in": 64},
+            }
+        )
+        b = srv.client("b")
+        await b.join()
+        env: Any = make_env(cfg)
+        try:
+            first = FederatedRun(cfg, tmp_path / "a", env)
+            task = asyncio.create_task(first.run())
+            for _ in range(600):  # until a's update is accepted (bounded: 60 s)
+                if srv.coordinator.status().pending_updates == 1:
+                    break
+                await asyncio.sleep(0.1)
+            # Execute: "crash" robot a after its push, before anything else is saved
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            pushed = load_model(tmp_path / "a" / "pending_update.npz")
+            resumed = FederatedRun(cfg, tmp_path / "a", env)
+            assert resumed.meta["pending"] is not None and resumed.meta["held_version"] == 0
+            resumed_task = asyncio.create_task(resumed.run())
+            await asyncio.sleep(0.5)
+            g0 = await b.wait_for_model(-1, timeout=10)
+            b_weights = {k: v + np.float32(1.0) for k, v in g0.weights.items()}
+            await b.push(b_weights, base_version=0, num_samples=10)
+            final = await asyncio.wait_for(resumed_task, 60)
+        finally:
+            env.close()
+            await b.close()
+        rows = srv.store._db.execute(
+            "SELECT client_id FROM updates WHERE applied_version = 1"
+        ).fetchall()
     # Assert: a counted once; version 1 is the mean of a's one update and b's
-    rows = store._db.execute("SELECT client_id FROM updates WHERE applied_version = 1").fetchall()
-    store.close()
     assert sorted(r[0] for r in rows) == ["a", "b"]
     for name in final:
         np.testing.assert_allclose(
@@ -171,19 +159,10 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
 
 
 @pytest.mark.asyncio
-async def test_fedprox_mu_is_announced_and_applied_by_the_robot(tmp_path: Path) -> None:
+async def test_fedprox_mu_is_announced_and_applied_by_the_robot(
+    tmp_path: Path, server_factory: Any
+) -> None:
     # Prepare: a fedprox server (mu 0.05) and a robot's federated loop state
-    config = ServerConfig(
-        listen="127.0.0.1:0",
-        state_dir=tmp_path / "state",
-        rounds=1,
-        strategy="fedprox",
-        strategy_params={"proximal_mu": 0.05},
-    )
-    store = StateStore(config.state_dir)
-    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
-    await coord.start()
-    server = await serve(coord, config.listen)
     cfg = parse_robot_config(
         {
             "robot": {"id": "p", "out": str(tmp_path / "p")},
@@ -192,20 +171,20 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(tmp_path: Path) 
         }
     )
     env: Any = make_env(cfg)
-    client = FederationClient(f"127.0.0.1:{server.port}", "p")
-    try:
-        # Execute
-        info = await client.join()
-        run = FederatedRun(cfg, tmp_path / "p", env)
-        global_weights = run.agent.get_weights()
-        run._train_round(0, global_weights, info.strategy_config["proximal_mu"])
-        anchor, mu = run.agent.proximal_anchor
-    finally:
-        env.close()
-        await client.close()
-        await server.stop(0.2)
-        await coord.close()
-        store.close()
+    async with server_factory(
+        rounds=1, strategy="fedprox", strategy_params={"proximal_mu": 0.05}
+    ) as srv:
+        client = srv.client("p")
+        try:
+            # Execute
+            info = await client.join()
+            run = FederatedRun(cfg, tmp_path / "p", env)
+            global_weights = run.agent.get_weights()
+            run._train_round(0, global_weights, info.strategy_config["proximal_mu"])
+            anchor, mu = run.agent.proximal_anchor
+        finally:
+            env.close()
+            await client.close()
     # Assert: the robot trains with the proximal term anchored at the global model
     assert info.strategy == "fedprox" and info.strategy_config == {"proximal_mu": 0.05}
     assert mu == 0.05 and anchor is not None
@@ -213,51 +192,49 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(tmp_path: Path) 
         np.testing.assert_array_equal(np.asarray(anchor[name]), array)
 
 
-@pytest.mark.asyncio
-async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
-    tmp_path: Path,
-) -> None:
-    # Prepare: an async server that completes after one update; a robot whose round would take
-    # 200 episodes x 0.5 s, and a fast client that provides the one update
-    config = ServerConfig(
-        listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1, strategy="fedasync"
-    )
-    store = StateStore(config.state_dir)
-    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
-    await coord.start()
-    server = await serve(coord, config.listen)
-    cfg = parse_robot_config(
+def _slow_robot(tmp_path: Path, address: str, **server: Any) -> Any:
+    """A robot whose round would take 200 episodes x 0.5 s."""
+    return parse_robot_config(
         {
             "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
-            "server": {"address": f"127.0.0.1:{server.port}", "status_poll": 0.2},
+            "server": {"address": address, **server},
             "train": {"episodes_per_round": 200, "eval_episodes": 1},
             "learner": {"burn_in": 64},
         }
     )
-    fast = FederationClient(f"127.0.0.1:{server.port}", "fast", retry=RetryPolicy(max_elapsed=10))
-    env: Any = make_env(cfg)
-    try:
-        run = FederatedRun(cfg, tmp_path / "slow", env)
-        task = asyncio.create_task(run.run())
-        await fast.join()
-        g0 = await fast.wait_for_model(-1, timeout=30)
-        for _ in range(100):  # let the slow robot start its round (bounded: 10 s)
-            if (tmp_path / "slow" / "train.jsonl").exists() or run.meta["round"] >= 1:
-                break
-            await asyncio.sleep(0.1)
-        pushed = {k: v + np.float32(0.5) for k, v in g0.weights.items()}
-        # Execute: the fast client's update completes the run
-        await fast.push(pushed, base_version=0, num_samples=10)
-        final = await asyncio.wait_for(task, 60)
-        final_v1 = store.load_model(1)
-    finally:
-        env.close()
-        await fast.close()
-        await server.stop(0.5)
-        await coord.close()
+
+
+@pytest.mark.asyncio
+async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
+    tmp_path: Path, server_factory: Any
+) -> None:
+    # Prepare: an async server that completes after one update, the slow robot, and a fast
+    # client that provides the one update
+    async with server_factory(rounds=1, strategy="fedasync") as srv:
+        cfg = _slow_robot(tmp_path, srv.target, status_poll=0.2)
+        fast = srv.client("fast")
+        env: Any = make_env(cfg)
+        try:
+            run = FederatedRun(cfg, tmp_path / "slow", env)
+            task = asyncio.create_task(run.run())
+            await fast.join()
+            g0 = await fast.wait_for_model(-1, timeout=30)
+            for _ in range(100):  # let the slow robot start its round (bounded: 10 s)
+                if run.meta["round"] >= 1:
+                    break
+                await asyncio.sleep(0.1)
+            pushed = {k: v + np.float32(0.5) for k, v in g0.weights.items()}
+            # Execute: the fast client's update completes the run
+            await fast.push(pushed, base_version=0, num_samples=10)
+            final = await asyncio.wait_for(task, 60)
+        finally:
+            env.close()
+            await fast.close()
+        final_v1 = srv.store.load_model(1)
+        rows = srv.store._db.execute(
+            "SELECT client_id FROM updates WHERE base_version >= 0"
+        ).fetchall()
     # Assert: the straggler stopped early, pushed nothing, and holds the final model
-    rows = store._db.execute("SELECT client_id FROM updates WHERE base_version >= 0").fetchall()
-    store.close()
     assert [r[0] for r in rows] == ["fast"]  # (the slow robot's initial model has base -1)
     trained = (tmp_path / "slow" / "train.jsonl").read_text().count("\n")
     assert 1 <= trained < 200
@@ -268,44 +245,32 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
 
 
 @pytest.mark.asyncio
-async def test_cancelled_robot_stops_training_at_the_next_episode(tmp_path: Path) -> None:
-    # Prepare: a robot whose round would take 200 episodes x 0.5 s
-    config = ServerConfig(listen="127.0.0.1:0", state_dir=tmp_path / "state", rounds=1)
-    store = StateStore(config.state_dir)
-    coord = Coordinator(config, make_strategy(config.strategy, config.strategy_params), store)
-    await coord.start()
-    server = await serve(coord, config.listen)
-    cfg = parse_robot_config(
-        {
-            "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
-            "server": {"address": f"127.0.0.1:{server.port}"},
-            "train": {"episodes_per_round": 200, "eval_episodes": 1},
-            "learner": {"burn_in": 64},
-        }
-    )
-    env: Any = make_env(cfg)
+async def test_cancelled_robot_stops_training_at_the_next_episode(
+    tmp_path: Path, server_factory: Any
+) -> None:
+    # Prepare: the slow robot, in its first round
     log = tmp_path / "slow" / "train.jsonl"
-    try:
-        run = FederatedRun(cfg, tmp_path / "slow", env)
-        task = asyncio.create_task(run.run())
-        for _ in range(100):  # until its round has started (bounded: 10 s)
-            if run.meta["round"] >= 1:
-                break
-            await asyncio.sleep(0.1)
-        await asyncio.sleep(1.0)
-        # Execute: Ctrl-C, as it reaches the robot's event loop
-        task.cancel()
-        with pytest.raises(asyncio.CancelledError):
-            await task
-        for _ in range(100):  # the worker thread logs its episodes as it stops (bounded: 10 s)
-            if log.exists():
-                break
-            await asyncio.sleep(0.1)
-    finally:
-        env.close()
-        await server.stop(0.2)
-        await coord.close()
-        store.close()
+    async with server_factory(rounds=1) as srv:
+        cfg = _slow_robot(tmp_path, srv.target)
+        env: Any = make_env(cfg)
+        try:
+            run = FederatedRun(cfg, tmp_path / "slow", env)
+            task = asyncio.create_task(run.run())
+            for _ in range(100):  # until its round has started (bounded: 10 s)
+                if run.meta["round"] >= 1:
+                    break
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(1.0)
+            # Execute: Ctrl-C, as it reaches the robot's event loop
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            for _ in range(100):  # the worker thread logs its episodes as it stops (10 s)
+                if log.exists():
+                    break
+                await asyncio.sleep(0.1)
+        finally:
+            env.close()
     # Assert: it stopped after a few episodes, not after the round's 200
     assert log.exists()
     assert 1 <= log.read_text().count("\n") < 200

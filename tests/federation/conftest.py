@@ -1,37 +1,13 @@
-"""Fixtures: a real gRPC federation server on 127.0.0.1 (ephemeral port), in-process or as a
-subprocess."""
+"""Fixtures: a real fedserver subprocess on 127.0.0.1 (the in-process ``server_factory`` is in
+tests/conftest.py)."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable, Iterator
-from contextlib import asynccontextmanager
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
-from fed_helpers import LiveServer, ServerProcess
-
-from fedserver.config import ServerConfig
-
-
-@pytest.fixture
-def server_factory(
-    tmp_path: Path,
-) -> Callable[..., Any]:
-    """``async with server_factory(rounds=2, ...) as srv`` starts and stops a LiveServer."""
-
-    @asynccontextmanager
-    async def factory(**overrides: Any) -> AsyncIterator[LiveServer]:
-        overrides.setdefault("state_dir", tmp_path / "state")
-        overrides.setdefault("listen", "127.0.0.1:0")
-        srv = LiveServer(ServerConfig(**overrides))
-        await srv.start()
-        try:
-            yield srv
-        finally:
-            await srv.stop()
-
-    return factory
+from fed_helpers import ServerProcess
 
 
 @pytest.fixture

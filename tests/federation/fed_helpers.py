@@ -1,4 +1,5 @@
-"""Helpers for the federation tests: small models, an in-process server, a server process."""
+"""Helpers for the federation tests: small models and a server process (the in-process
+server, LiveServer, is in tests/live_server.py, shared with the client tests)."""
 
 from __future__ import annotations
 
@@ -7,20 +8,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from live_server import FAST_RETRY, LiveServer
 
-from fedclient.client import FederationClient, RetryPolicy
-from fedserver.config import ServerConfig
-from fedserver.coordinator import Coordinator
-from fedserver.store import StateStore
-from fedserver.strategies import make_strategy
-from fedserver.transport import RunningServer, serve
+__all__ = ["FAST_RETRY", "LiveServer", "Model", "ServerProcess", "make_model"]
 
 Model = dict[str, np.ndarray]
-
-FAST_RETRY = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=20.0)
 
 
 def make_model(seed: int = 0, scale: float = 1.0) -> Model:
@@ -31,38 +25,6 @@ def make_model(seed: int = 0, scale: float = 1.0) -> Model:
         "fc1.bias": (rng.standard_normal(8) * scale).astype(np.float32),
         "fc2.weight": (rng.standard_normal((3, 8)) * scale).astype(np.float32),
     }
-
-
-class LiveServer:
-    """An in-process server: coordinator + gRPC transport on an ephemeral port."""
-
-    def __init__(self, config: ServerConfig) -> None:
-        self.config = config
-        self.store = StateStore(config.state_dir, sync_updates=config.sync_updates)
-        self.coordinator = Coordinator(
-            config, make_strategy(config.strategy, config.strategy_params), self.store
-        )
-        self.server: RunningServer | None = None
-
-    @property
-    def target(self) -> str:
-        assert self.server is not None
-        return f"127.0.0.1:{self.server.port}"
-
-    async def start(self) -> None:
-        await self.coordinator.start()
-        self.server = await serve(self.coordinator, self.config.listen)
-
-    async def stop(self) -> None:
-        if self.server is not None:
-            await self.server.stop(grace=0.5)
-        await self.coordinator.close()
-        self.store.close()
-
-    def client(self, client_id: str, **kwargs: Any) -> FederationClient:
-        kwargs.setdefault("retry", FAST_RETRY)
-        kwargs.setdefault("call_timeout", 10.0)
-        return FederationClient(self.target, client_id, **kwargs)
 
 
 class ServerProcess:
