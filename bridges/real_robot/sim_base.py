@@ -13,9 +13,7 @@ machine). Stops on SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -24,7 +22,9 @@ from typing import Any
 import can
 
 from bridges.kinematics import BaseState, advance
+from bridges.layouts import make_layout
 from bridges.real_robot.bridge import decode, default_dbc, load_frames
+from bridges.standin import check_standin_args, serve_until_signalled, standin_parser
 
 
 class SimCanBase:
@@ -36,6 +36,8 @@ class SimCanBase:
         *,
         rate: float = 50.0,
         arena_size: float = 4.0,
+        layout: str = "empty",
+        start: tuple[float, float, float] = (0.0, 0.0, 0.0),
         radius: float = 0.2,
         cmd_timeout: float = 0.5,
         dbc: str = "",
@@ -43,14 +45,16 @@ class SimCanBase:
         self._command, self._pose, self._motion = load_frames(
             dbc or default_dbc(), "Command", "Pose", "Motion"
         )
-        self.bus, self.rate, self.half, self.radius = bus, rate, arena_size / 2, radius
+        self.bus, self.rate, self.radius = bus, rate, radius
+        self.arena = make_layout(layout, size=arena_size)
         self.cmd_timeout = cmd_timeout
-        self.state = BaseState()
+        self.state = BaseState(*start)
         self.commands = 0
         self._cmd = (0.0, 0.0)
         self._cmd_time = -math.inf
         self._counter = 0
         self._stop = threading.Event()
+        self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="sim-can-base", daemon=True)
 
     def start(self) -> SimCanBase:
@@ -60,6 +64,11 @@ class SimCanBase:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+
+    def place(self, x: float, y: float, yaw: float = 0.0) -> None:
+        """Put the base at rest at a pose, as an operator carrying the robot would."""
+        with self._lock:
+            self.state = BaseState(x, y, yaw)
 
     def _run(self) -> None:
         tick = 1.0 / self.rate
@@ -75,9 +84,12 @@ class SimCanBase:
             if now < next_tick:
                 continue
             next_tick += tick
-            fresh = now - self._cmd_time <= self.cmd_timeout
+            fresh = self.cmd_timeout <= 0 or now - self._cmd_time <= self.cmd_timeout
             linear, angular = self._cmd if fresh else (0.0, 0.0)
-            self.state = advance(self.state, linear, angular, now - last, self.half, self.radius)
+            with self._lock:
+                self.state = advance(
+                    self.state, linear, angular, now - last, self.arena, self.radius
+                )
             last = now
             self._send()
 
@@ -104,21 +116,12 @@ class SimCanBase:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m bridges.real_robot.sim_base", description=__doc__.splitlines()[0]
-    )
+    p = standin_parser("python -m bridges.real_robot.sim_base", __doc__.splitlines()[0])
     p.add_argument("--interface", default="udp_multicast", help="python-can interface")
     p.add_argument("--channel", default="239.74.163.2", help="the interface's channel")
-    p.add_argument("--rate", type=float, default=50.0, help="integration and send rate, Hz")
-    p.add_argument("--arena-size", type=float, default=4.0, help="side of the walled square, m")
-    p.add_argument("--radius", type=float, default=0.2, help="radius of the base, m")
-    p.add_argument(
-        "--cmd-timeout", type=float, default=0.5, help="stop after this long without a command, s"
-    )
     p.add_argument("--dbc", default="", help="DBC file (default: the package's fedrl_base.dbc)")
     args = p.parse_args(argv)
-    if args.rate <= 0 or args.arena_size <= 4 * args.radius:
-        p.error("--rate must be > 0 and --arena-size > 4 x --radius")
+    check_standin_args(p, args)
     bus = can.Bus(interface=args.interface, channel=args.channel)
     base = SimCanBase(
         bus,
@@ -127,19 +130,16 @@ def main(argv: list[str] | None = None) -> int:
         radius=args.radius,
         cmd_timeout=args.cmd_timeout,
         dbc=args.dbc,
+        layout=args.layout,
+        start=args.start,
     ).start()
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
-    print(
-        f"sim_base: {args.interface} {args.channel} at {args.rate:g} Hz",
-        file=sys.stderr,
-        flush=True,
-    )
-    done.wait()
-    base.stop()
-    bus.shutdown()
-    return 0
+
+    def stop() -> None:
+        base.stop()
+        bus.shutdown()
+
+    banner = f"sim_base: {args.interface} {args.channel} at {args.rate:g} Hz"
+    return serve_until_signalled(banner, stop)
 
 
 if __name__ == "__main__":

@@ -12,9 +12,7 @@ without a robot; the test suite uses it the same way. Stops on SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -28,7 +26,9 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Bool
 
-from bridges.kinematics import BaseState, advance, wall_distance
+from bridges.kinematics import BaseState, advance, ray_distance
+from bridges.layouts import make_layout
+from bridges.standin import check_standin_args, serve_until_signalled, standin_parser
 
 
 class SimBase:
@@ -40,14 +40,17 @@ class SimBase:
         namespace: str = "",
         rate: float = 50.0,
         arena_size: float = 4.0,
+        layout: str = "empty",
+        start: tuple[float, float, float] = (0.0, 0.0, 0.0),
         radius: float = 0.2,
         beams: int = 360,
         scan_range: float = 6.0,
         cmd_timeout: float = 0.5,
     ) -> None:
-        self.rate, self.half, self.radius = rate, arena_size / 2, radius
+        self.rate, self.radius = rate, radius
+        self.arena = make_layout(layout, size=arena_size)
         self.beams, self.scan_range, self.cmd_timeout = beams, scan_range, cmd_timeout
-        self.state = BaseState()
+        self.state = BaseState(*start)
         self._cmd = (0.0, 0.0)
         self._cmd_time = -math.inf
         self._lock = threading.Lock()
@@ -92,9 +95,9 @@ class SimBase:
         now = time.monotonic()
         dt, self._last = now - self._last, now
         with self._lock:
-            fresh = now - self._cmd_time <= self.cmd_timeout
+            fresh = self.cmd_timeout <= 0 or now - self._cmd_time <= self.cmd_timeout
             linear, angular = self._cmd if fresh else (0.0, 0.0)
-            self.state = advance(self.state, linear, angular, dt, self.half, self.radius)
+            self.state = advance(self.state, linear, angular, dt, self.arena, self.radius)
             st = self.state
         stamp = self.node.get_clock().now().to_msg()
         odom = Odometry()
@@ -121,8 +124,8 @@ class SimBase:
             scan.ranges = [
                 min(
                     self.scan_range,
-                    wall_distance(
-                        st.x, st.y, st.yaw + scan.angle_min + i * scan.angle_increment, self.half
+                    ray_distance(
+                        self.arena, st.x, st.y, st.yaw + scan.angle_min + i * scan.angle_increment
                     ),
                 )
                 for i in range(self.beams)
@@ -131,20 +134,13 @@ class SimBase:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m bridges.ros2.sim_base", description=__doc__.splitlines()[0]
-    )
+    p = standin_parser("python -m bridges.ros2.sim_base", __doc__.splitlines()[0])
     p.add_argument("--namespace", default="", help="namespace of the topics (e.g. /robot1)")
-    p.add_argument("--rate", type=float, default=50.0, help="integration and publish rate, Hz")
-    p.add_argument("--arena-size", type=float, default=4.0, help="side of the walled square, m")
-    p.add_argument("--radius", type=float, default=0.2, help="radius of the base, m")
     p.add_argument("--beams", type=int, default=360, help="LaserScan beams (0: no scan)")
-    p.add_argument(
-        "--cmd-timeout", type=float, default=0.5, help="stop after this long without a command, s"
-    )
     args = p.parse_args(argv)
-    if args.rate <= 0 or args.arena_size <= 4 * args.radius or args.beams < 0:
-        p.error("--rate must be > 0, --arena-size > 4 x --radius, --beams >= 0")
+    check_standin_args(p, args)
+    if args.beams < 0:
+        p.error("--beams must be >= 0")
     base = SimBase(
         namespace=args.namespace,
         rate=args.rate,
@@ -152,18 +148,11 @@ def main(argv: list[str] | None = None) -> int:
         radius=args.radius,
         beams=args.beams,
         cmd_timeout=args.cmd_timeout,
+        layout=args.layout,
+        start=args.start,
     ).start()
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
-    print(
-        f"sim_base: serving {base.node.get_namespace()} at {args.rate:g} Hz",
-        file=sys.stderr,
-        flush=True,
-    )
-    done.wait()
-    base.stop()
-    return 0
+    banner = f"sim_base: serving {base.node.get_namespace()} at {args.rate:g} Hz"
+    return serve_until_signalled(banner, base.stop)
 
 
 if __name__ == "__main__":

@@ -6,16 +6,47 @@ import math
 
 import pytest
 
-from bridges.kinematics import BaseState, advance, wall_distance
+from bridges import Arena, Box
+from bridges.kinematics import BaseState, advance, ray_distance
+
+OPEN = Arena(name="open", size=10.0)
 
 
 def test_sim_base_kinematics() -> None:
     # a quarter circle (v = 1, w = pi/2 for 1 s: radius v / w = 2 / pi) from the origin facing +x
-    s = advance(BaseState(), 1.0, math.pi / 2, 1.0, half=5.0, radius=0.2)
+    s = advance(BaseState(), 1.0, math.pi / 2, 1.0, OPEN, radius=0.2)
     r = 2 / math.pi
     assert (s.x, s.y, s.yaw) == pytest.approx((r, r, math.pi / 2))
-    # straight into the +x wall of a 2 m square: blocked, touching, position kept
-    s = advance(BaseState(x=0.7), 1.0, 0.0, 0.2, half=1.0, radius=0.2)
-    assert s.touching and s.x == 0.7 and s.linear == 0.0
-    assert wall_distance(0.5, 0.0, 0.0, half=2.0) == pytest.approx(1.5)
-    assert wall_distance(0.0, 0.0, math.pi / 4, half=1.0) == pytest.approx(math.sqrt(2))
+    # straight into the +x wall of a 2 m square: stopped against it, touching
+    small = Arena(name="small", size=2.0)
+    s = advance(BaseState(x=0.7), 1.0, 0.0, 0.2, small, radius=0.2)
+    assert s.touching and s.x == pytest.approx(0.8) and s.linear == 0.0
+    # turning in place against it: still touching; backing away: free
+    assert advance(s, 0.0, 1.0, 0.2, small, radius=0.2).touching
+    assert not advance(s, -1.0, 0.0, 0.1, small, radius=0.2).touching
+    assert ray_distance(Arena(name="a", size=4.0), 0.5, 0.0, 0.0) == pytest.approx(1.5)
+    assert ray_distance(Arena(name="b", size=2.0), 0.0, 0.0, math.pi / 4) == pytest.approx(
+        math.sqrt(2)
+    )
+
+
+def test_obstacles_block_the_base_and_the_rays() -> None:
+    # Prepare: a 0.2 m box centred 1 m ahead of the origin
+    arena = Arena(name="box", size=4.0, obstacles=(Box(x=1.0, y=0.0, half_x=0.1, half_y=0.1),))
+    # Assert: rays hit its near face ahead, miss it sideways and behind, hit it diagonally
+    assert ray_distance(arena, 0.0, 0.0, 0.0) == pytest.approx(0.9)
+    assert ray_distance(arena, 0.0, 0.0, math.pi) == pytest.approx(2.0)
+    assert ray_distance(arena, 0.0, 0.5, 0.0) == pytest.approx(2.0)
+    assert ray_distance(arena, 1.0, -1.0, math.pi / 2) == pytest.approx(0.9)
+    assert ray_distance(arena, 0.0, 0.0, math.atan2(0.05, 0.9)) == pytest.approx(
+        math.hypot(0.9, 0.05), rel=1e-6
+    )
+    # Execute: drive a 0.2 m disc at it
+    s = BaseState()
+    for _ in range(20):
+        s = advance(s, 1.0, 0.0, 0.1, arena, radius=0.2)
+    # Assert: stopped touching it, 0.2 m short of its face
+    assert s.touching and s.x == pytest.approx(0.7)
+    # and backing away frees it
+    back = advance(s, -1.0, 0.0, 0.1, arena, radius=0.2)
+    assert not back.touching and back.x == pytest.approx(s.x - 0.1)
