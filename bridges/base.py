@@ -10,6 +10,7 @@ every bridge enforces the same contract.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -40,6 +41,44 @@ class BridgeTimeoutError(BridgeError):
 
 class BridgeClosedError(BridgeError):
     """The bridge was used after :meth:`RobotBridge.close`."""
+
+
+class EpisodeInterrupted(BridgeError):
+    """The base was stopped and the running episode cannot go on (the task truncates it).
+
+    Raised by :meth:`RobotBridge.step` after the bridge has already commanded zero: an emergency
+    stop, lost feedback, a geofence left. ``reason`` is a short machine-readable word for logs
+    and ``info``; ``state`` is the last state measured (``None`` if there is none)."""
+
+    reason: ClassVar[str] = "interrupted"
+
+    def __init__(self, message: str, state: RobotState | None = None) -> None:
+        super().__init__(message)
+        self.state = state
+
+
+class FeedbackLostError(EpisodeInterrupted, BridgeTimeoutError):
+    """No fresh odometry within the bridge's ``odom_timeout``: the base was stopped."""
+
+    reason = "feedback_lost"
+
+
+class EmergencyStopError(EpisodeInterrupted):
+    """The emergency stop is engaged: the base was stopped and gets zero until it clears."""
+
+    reason = "estop"
+
+
+class GeofenceError(EpisodeInterrupted):
+    """The base left its geofence (``max_distance`` from where it started) and was stopped."""
+
+    reason = "geofence"
+
+
+class RecoveryError(BridgeError):
+    """The base could not be made ready for an episode (stuck against an obstacle, outside its
+    geofence, e-stop held) and nobody cleared it in time: it stands still, waiting for an
+    operator."""
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -73,6 +112,17 @@ class RobotState:
     def pose(self) -> Pose2D:
         """The planar pose as a :class:`Pose2D`."""
         return Pose2D(self.x, self.y, self.yaw)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class BridgeStatus:
+    """What a bridge is doing, for an operator."""
+
+    state: str
+    """``ok`` (driven or standing by), ``estop``, ``feedback_lost``, ``recovering``,
+    ``operator_needed``, ``fault`` or ``closed``."""
+    detail: str = ""
+    """A sentence saying why, when the state is not ``ok``."""
 
 
 class RobotBridge(ABC):
@@ -180,13 +230,48 @@ class RobotBridge(ABC):
         linear = min(max(float(linear), -self._max_linear), self._max_linear)
         angular = min(max(float(angular), -self._max_angular), self._max_angular)
         self._command = (linear, angular)
-        state = self._step(linear, angular, self._step_timeout)
-        if state is None:
-            raise BridgeTimeoutError(
-                f"bridge {self.name!r}: no state within step_timeout={self._step_timeout} s"
-            )
+        try:
+            state = self._step(linear, angular, self._step_timeout)
+            if state is None:
+                raise BridgeTimeoutError(
+                    f"bridge {self.name!r}: no state within step_timeout={self._step_timeout} s"
+                )
+        except BaseException as exc:  # whatever went wrong, the base is stopped first
+            with contextlib.suppress(Exception):
+                self.halt()
+            if isinstance(exc, EpisodeInterrupted) and exc.state is not None:
+                self._state = exc.state
+            raise
         self._state = state
         return state
+
+    def halt(self) -> None:
+        """Command zero now and keep the base still until the next :meth:`step`.
+
+        The navigation task calls it whenever an episode ends; real-time bridges also do it by
+        themselves when no step follows within a control period. Safe to call at any time, on
+        a closed bridge too (it then does nothing)."""
+        if self._closed:
+            return
+        self._command = (0.0, 0.0)
+        self._halt()
+
+    def recover(self) -> RobotState:
+        """Make the robot ready to start an episode where it stands, and return that state.
+
+        This is the task's reset on a bridge that cannot teleport: the base is stopped, and a
+        real-time bridge first backs away from an obstacle it touches, returns inside its
+        geofence and waits for an emergency stop to clear. Raises :class:`RecoveryError` when
+        the base cannot be made ready and nobody clears it in time (it is left standing)."""
+        self._check_open()
+        self.halt()
+        self._state = self._recover()
+        return self._state
+
+    @property
+    def status(self) -> BridgeStatus:
+        """What the bridge is doing now, for operators (logs, a status topic)."""
+        return BridgeStatus(state="closed" if self._closed else "ok")
 
     def state(self) -> RobotState:
         """The latest state (from the last :meth:`step` or :meth:`reset`), without moving."""
@@ -260,6 +345,14 @@ class RobotBridge(ABC):
     def _reset(self, pose: Pose2D | None) -> RobotState:
         """Teleport the robot (only called when ``can_reset`` is true)."""
         raise ResetNotSupportedError(f"bridge {self.name!r} does not implement reset")
+
+    def _halt(self) -> None:  # noqa: B027 - optional hook
+        """Put a zero command on the wire now; the default (a simulator: nothing moves
+        between steps) has nothing to do."""
+
+    def _recover(self) -> RobotState:
+        """Bring the base to a state an episode may start from; the default measures it."""
+        return self._read_state()
 
     def _show_marker(self, x: float, y: float) -> None:  # noqa: B027 - optional hook
         """Draw a goal marker; the default draws nothing."""

@@ -1,26 +1,76 @@
-"""What the bridges to real bases share (``ros2``, ``can``): real-time steps over odometry that
-arrives on its own thread.
+"""What the bridges to real bases share (``ros2``, ``can``): a command stream the bridge owns,
+real-time steps over odometry that arrives on its own thread, and the safety rules.
 
-A step sends the command, lets one control period pass on the wall clock (a real robot moves
-in real time) and returns the newest odometry received after the command went out; none
-within ``step_timeout`` is a :class:`~bridges.BridgeTimeoutError`. A collision is reported when
-the bumper was pressed at any moment of the period. Such a base cannot teleport, so ``reset``
-raises :class:`~bridges.ResetNotSupportedError` and the navigation task resets only its target.
+**The command stream.** From the moment it opens, the bridge re-sends the command in force at
+``command_rate`` from a thread of its own, so a base with a command timeout never stutters, and
+that command is **zero** whenever nobody is driving:
+
+* a step's command holds for its control period and one more; if no step follows by then
+  (the robot is training, checkpointing, waiting for the server, between episodes), zero;
+* :meth:`~bridges.RobotBridge.halt` (the task calls it at every episode end): zero at once;
+* odometry older than ``odom_timeout``: zero, and the step raises
+  :class:`~bridges.FeedbackLostError` (the task truncates the episode with that reason);
+* an emergency stop (a subclass calls :meth:`RealtimeBridge._note_estop`): zero for as long as
+  it is engaged; a step raises :class:`~bridges.EmergencyStopError`;
+* the bumper starting to touch something: the command in force is dropped at once;
+* leaving the geofence (``max_distance`` from where the bridge first saw the base): zero, and
+  :class:`~bridges.GeofenceError`;
+* any exception in a step, and :meth:`~bridges.RobotBridge.close` (SIGINT / SIGTERM close the
+  bridge through ``fedclient``): zero.
+
+A process that is SIGKILLed sends nothing more: the base's own command timeout is then the
+only thing that stops it, which is why it must be switched on (README, "Running on a real ROS 2
+robot").
+
+**Steps** send the command, let one control period pass on the wall clock and return the
+newest odometry received after the command went out. A collision is reported when the bumper
+was pressed at any moment of the period.
+
+**No episode starts in contact.** Such a base cannot teleport, so ``reset`` raises
+:class:`~bridges.ResetNotSupportedError` and the task calls
+:meth:`~bridges.RobotBridge.recover` instead: it waits for an emergency stop to clear, backs
+away from what the base touches (the obstacle's side taken from the range readings where
+there are any, else assumed ahead: the only way the task's actions drive), turns away from it,
+returns inside the geofence, and checks the base is clear. If it cannot get clear in
+``recovery_attempts`` tries it stops, logs that it needs an operator, reports the
+``operator_needed`` status and waits up to ``operator_wait`` seconds for someone to clear it
+before raising :class:`~bridges.RecoveryError`: the episode never starts against an obstacle.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from abc import abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from bridges.base import BridgeTimeoutError, RobotBridge, RobotState
-from bridges.geometry import Arena
+from bridges.base import (
+    BridgeError,
+    BridgeStatus,
+    BridgeTimeoutError,
+    EmergencyStopError,
+    FeedbackLostError,
+    GeofenceError,
+    RecoveryError,
+    RobotBridge,
+    RobotState,
+)
+from bridges.geometry import Arena, wrap_angle
 from bridges.layouts import LAYOUTS, make_layout
-from bridges.options import check_field_types, require_choice, require_positive
+from bridges.options import check_field_types, require, require_choice, require_positive
+
+log = logging.getLogger("bridges")
+
+_ZERO = (0.0, 0.0)
+_STALL_STEPS = 3
+"""A recovery drive that moved less than a tenth of its command over this many periods has
+stalled against something and is given up."""
+_WAIT_LOG_EVERY = 10.0
+"""Seconds between the log lines of a wait for an operator or an emergency stop to clear."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -33,10 +83,32 @@ class RealtimeConfig:
     """Speed limit of commands, m/s (set it to the base's real limit)."""
     max_angular: float = 3.0
     """Yaw-rate limit of commands, rad/s."""
-    step_timeout: float = 1.0
-    """Seconds after a period ends that the bridge waits for fresh odometry before failing."""
+    command_rate: float = 20.0
+    """Hz at which the bridge re-sends the command in force (zero when nobody drives). 20 Hz
+    suits common bases: ros2_control's diff_drive_controller and AgileX bases stop after
+    0.5 s without a command."""
+    odom_timeout: float = 0.5
+    """Odometry older than this (seconds) stops the base and interrupts the episode; a step
+    also waits at most this long after its period for odometry newer than its command."""
     robot_radius: float = 0.25
     """Radius of a disc covering the base's footprint, metres."""
+    max_distance: float = 0.0
+    """Geofence: the base is stopped and the episode interrupted when it gets farther than
+    this from where the bridge first saw it, metres (0: no geofence)."""
+    recovery_distance: float = 0.3
+    """How far ``recover`` backs away from an obstacle the base touches, metres."""
+    recovery_speed: float = 0.1
+    """Speed of recovery motions, m/s (at most ``max_linear``)."""
+    recovery_turn: float = math.pi / 2
+    """How far ``recover`` turns away from the obstacle after backing off, radians."""
+    recovery_clearance: float = 0.05
+    """The base counts as clear when no range reading is closer than ``robot_radius`` plus
+    this, metres (and the bumper is released)."""
+    recovery_attempts: int = 3
+    """Back-off manoeuvres tried before the bridge stops and asks for an operator."""
+    operator_wait: float = 600.0
+    """Seconds to wait for an operator to clear a stuck base (or release an emergency stop)
+    before ``recover`` raises ``RecoveryError``."""
     layout: str = ""
     """The site, if it is one of ``bridges.layouts`` (``empty``, ``default``, ``maze``, ...)
     measured in the base's odometry frame, centre at the origin; the task then places targets
@@ -52,19 +124,35 @@ class RealtimeConfig:
             "period",
             "max_linear",
             "max_angular",
-            "step_timeout",
+            "command_rate",
+            "odom_timeout",
             "robot_radius",
+            "recovery_speed",
+            "operator_wait",
             "arena_size",
         ):
             require_positive(key, getattr(self, key))
+        for key in ("max_distance", "recovery_distance", "recovery_turn", "recovery_clearance"):
+            value = getattr(self, key)
+            require(math.isfinite(value) and value >= 0, key, "must be a finite number >= 0", value)
+        require(
+            self.recovery_speed <= self.max_linear,
+            "recovery_speed",
+            f"must not exceed max_linear ({self.max_linear})",
+            self.recovery_speed,
+        )
+        require(
+            self.recovery_attempts >= 1, "recovery_attempts", "must be >= 1", self.recovery_attempts
+        )
         if self.layout:
             require_choice("layout", self.layout, LAYOUTS)
 
 
 class RealtimeBridge(RobotBridge):
-    """Base class: subclasses send commands (:meth:`_send`), turn an odometry sample into a
-    state (:meth:`_to_state`), and call :meth:`_odometry_arrived` / :meth:`_note_contact` from
-    their receive thread."""
+    """Base class: subclasses put commands on the wire (:meth:`_send`), turn an odometry sample
+    into a state (:meth:`_to_state`), call :meth:`_odometry_arrived`, :meth:`_note_contact`
+    and :meth:`_note_estop` from their receive thread, and call :meth:`_start_stream` once
+    their transport is up (the end of their ``__init__``)."""
 
     can_reset = False
 
@@ -73,10 +161,9 @@ class RealtimeBridge(RobotBridge):
             period=config.period,
             max_linear=config.max_linear,
             max_angular=config.max_angular,
-            step_timeout=config.step_timeout,
+            step_timeout=config.odom_timeout,
         )
-        self._radius = config.robot_radius
-        self._odom_timeout = config.step_timeout
+        self._rt = config
         self._arena = (
             make_layout(
                 config.layout,
@@ -88,18 +175,52 @@ class RealtimeBridge(RobotBridge):
             else None
         )
         self._cond = threading.Condition()
+        # odometry and contact (written by the receive thread)
         self._sample: Any = None
         self._received = -math.inf
+        self._home: tuple[float, float] | None = None
         self._touching = False
         self._contact_since_step = False
+        # the command stream (all under self._cond)
+        self._wanted = _ZERO
+        self._lease = -math.inf
+        """Until when (monotonic) the wanted command holds; ``inf`` while a step runs."""
+        self._on_wire = _ZERO
+        self._next_send = -math.inf
+        self._stopping = False
+        self._stream: threading.Thread | None = None
+        self._fault: BaseException | None = None
+        self._sends = 0
+        # emergency stop and operator status
+        self._estop = False
+        self._estop_presses = 0
+        self._status = BridgeStatus(state="ok")
+        self._status_listeners: list[Callable[[BridgeStatus], None]] = []
+        self._recovering = False
 
     @property
     def robot_radius(self) -> float:
-        return self._radius
+        return self._rt.robot_radius
 
     @property
     def arena(self) -> Arena | None:
         return self._arena
+
+    @property
+    def status(self) -> BridgeStatus:
+        if self.closed:
+            return BridgeStatus(state="closed")
+        with self._cond:
+            return self._status
+
+    @property
+    def commands_sent(self) -> int:
+        """Commands put on the wire so far (the stream's and the steps')."""
+        return self._sends
+
+    def add_status_listener(self, listener: Callable[[BridgeStatus], None]) -> None:
+        """Call ``listener(status)`` (from whichever thread changes it) on every status change."""
+        self._status_listeners.append(listener)
 
     # -- called by the receive thread ------------------------------------------------------------
 
@@ -111,14 +232,34 @@ class RealtimeBridge(RobotBridge):
 
     def _note_contact(self, touching: bool) -> None:
         with self._cond:
+            if touching and not self._touching and self._lease > time.monotonic():
+                self._wanted = _ZERO  # a bumper that starts touching drops the command at once
+                self._cond.notify_all()
             self._touching = touching
             self._contact_since_step = self._contact_since_step or touching
+
+    def _note_estop(self, engaged: bool) -> None:
+        """The emergency-stop input changed (subclasses call this from their receive thread)."""
+        with self._cond:
+            if engaged == self._estop:
+                return
+            self._estop = engaged
+            if engaged:
+                self._estop_presses += 1
+                self._wanted, self._lease = _ZERO, -math.inf
+            self._cond.notify_all()
+        if engaged:
+            log.warning("bridge %s: emergency stop engaged: the base is held still", self.name)
+            self._set_status("estop", "emergency stop engaged")
+        else:
+            log.warning("bridge %s: emergency stop released", self.name)
+            self._set_status("ok")
 
     # -- subclass hooks --------------------------------------------------------------------------
 
     @abstractmethod
     def _send(self, linear: float, angular: float) -> None:
-        """Put one velocity command on the wire."""
+        """Put one velocity command on the wire (called with the stream's lock held)."""
 
     @abstractmethod
     def _to_state(self, sample: Any, collided: bool) -> RobotState:
@@ -128,33 +269,375 @@ class RealtimeBridge(RobotBridge):
     def _source(self) -> tuple[str, str]:
         """Where odometry should come from, and a hint for when it does not (messages)."""
 
+    # -- the command stream ----------------------------------------------------------------------
+
+    def _start_stream(self) -> None:
+        """Start re-sending the command in force (zero until a step says otherwise)."""
+        with self._cond:
+            if self._stream is not None:
+                return
+            self._stream = threading.Thread(
+                target=self._stream_loop, name=f"{self.name}-commands", daemon=True
+            )
+        self._stream.start()
+
+    def _effective(self, now: float) -> tuple[float, float]:
+        """The command the base should get now (lock held)."""
+        if self._stopping or self._estop or now > self._lease:
+            return _ZERO
+        if self._wanted != _ZERO and self._stale_feedback(now) is not None:
+            return _ZERO  # driving blind: stop
+        return self._wanted
+
+    def _stale_feedback(self, now: float) -> str | None:
+        """What feedback is missing or older than ``odom_timeout`` (lock held; ``None``: all
+        is fresh): odometry, and whatever else the subclass needs (:meth:`_stale_sensors`)."""
+        age = now - self._received
+        if age > self._rt.odom_timeout:
+            source, hint = self._source()
+            seen = "no odometry" if self._sample is None else f"odometry {age:.2f} s old"
+            return f"{seen} {source} (odom_timeout={self._rt.odom_timeout} s; {hint})"
+        return self._stale_sensors(now)
+
+    def _stale_sensors(self, now: float) -> str | None:
+        """Subclass hook: a sensor the observation needs that is missing or stale (lock held)."""
+        return None
+
+    def _transmit(self, command: tuple[float, float], now: float) -> None:
+        """Put ``command`` on the wire (lock held); a failure is kept for the next step."""
+        if self._stopping:
+            return
+        self._next_send = now + 1.0 / self._rt.command_rate
+        try:
+            self._send(*command)
+        except Exception as exc:
+            if self._fault is None:
+                log.error("bridge %s: cannot send commands: %s", self.name, exc)
+                self._fault = exc
+                self._set_status_locked("fault", f"cannot send commands: {exc}")
+            return
+        self._on_wire = command
+        self._sends += 1
+
+    def _stream_loop(self) -> None:
+        with self._cond:
+            while not self._stopping:
+                now = time.monotonic()
+                command = self._effective(now)
+                if command != self._on_wire or now >= self._next_send:
+                    self._transmit(command, now)
+                wake = self._next_send  # staleness is checked at least this often
+                if self._lease > now:
+                    wake = min(wake, self._lease)
+                self._cond.wait(max(1e-4, wake - time.monotonic()))
+
+    def _halt(self) -> None:
+        with self._cond:
+            self._wanted, self._lease = _ZERO, -math.inf
+            self._transmit(_ZERO, time.monotonic())
+            self._cond.notify_all()
+
+    # -- status ----------------------------------------------------------------------------------
+
+    def _set_status(self, state: str, detail: str = "") -> None:
+        with self._cond:
+            self._set_status_locked(state, detail)
+
+    def _set_status_locked(self, state: str, detail: str = "") -> None:
+        new = BridgeStatus(state=state, detail=detail)
+        if new == self._status:
+            return
+        self._status = new
+        for listener in self._status_listeners:
+            try:
+                listener(new)
+            except Exception:  # an operator display must never stop the robot
+                log.exception("bridge %s: status listener failed", self.name)
+
     # -- RobotBridge hooks -----------------------------------------------------------------------
 
     def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState | None:
+        self._start_stream()
         with self._cond:
+            self._check_drivable()
             self._contact_since_step = self._touching
-        sent = time.monotonic()
-        self._send(linear, angular)
-        time.sleep(max(0.0, sent + self.period - time.monotonic()))
-        return self._fresh_state(after=sent, timeout=self._odom_timeout)
-
-    def _read_state(self) -> RobotState:
-        state = self._fresh_state(after=-math.inf, timeout=self._odom_timeout)
+            presses = self._estop_presses
+            sent = time.monotonic()
+            self._wanted, self._lease = (linear, angular), math.inf
+            self._transmit(self._effective(sent), sent)
+            self._cond.notify_all()
+            try:
+                # hold the period; an emergency stop or a send failure ends it at once
+                end = sent + self.period
+                while (remaining := end - time.monotonic()) > 0:
+                    if self._estop_presses != presses or self._fault is not None:
+                        break
+                    self._cond.wait(remaining)
+                state = self._fresh_locked(after=sent, timeout=self._rt.odom_timeout)
+            finally:
+                self._lease = time.monotonic() + self.period  # then zero, unless a step follows
+                self._cond.notify_all()
+            if self._fault is not None:
+                raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
+            if self._estop_presses != presses:
+                raise EmergencyStopError(
+                    f"bridge {self.name!r}: emergency stop engaged during the step", state
+                )
         if state is None:
-            source, hint = self._source()
-            raise BridgeTimeoutError(
-                f"bridge {self.name!r}: no odometry {source} within {self._odom_timeout} s ({hint})"
-            )
+            with self._cond:
+                problem = self._stale_feedback(time.monotonic()) or "no odometry after the step"
+            message = f"bridge {self.name!r}: {problem}: the base was stopped"
+            self._set_status("feedback_lost", message)
+            raise FeedbackLostError(message)
+        if self._status.state == "feedback_lost":
+            self._set_status("ok")
+        self._check_fence(state)
         return state
 
-    def _fresh_state(self, *, after: float, timeout: float) -> RobotState | None:
-        """The newest odometry received after ``after``, waiting up to ``timeout`` for it."""
-        deadline = time.monotonic() + timeout
+    def _check_drivable(self) -> None:
+        """Refuse to start a step the base must not drive (lock held)."""
+        if self._fault is not None:
+            raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
+        if self._estop:
+            raise EmergencyStopError(
+                f"bridge {self.name!r}: emergency stop engaged", self._latest_locked()
+            )
+        problem = self._stale_feedback(time.monotonic())
+        if self._sample is not None and problem is not None:
+            raise FeedbackLostError(
+                f"bridge {self.name!r}: {problem}: not driving", self._latest_locked()
+            )
+
+    def _check_fence(self, state: RobotState) -> None:
+        if not self._rt.max_distance or self._recovering or self._home is None:
+            return
+        away = math.hypot(state.x - self._home[0], state.y - self._home[1])
+        if away > self._rt.max_distance:
+            raise GeofenceError(
+                f"bridge {self.name!r}: the base is {away:.2f} m from where it started, beyond "
+                f"max_distance={self._rt.max_distance} m: stopped",
+                state,
+            )
+
+    def _latest_locked(self) -> RobotState | None:
+        if self._sample is None:
+            return None
+        return self._to_state(self._sample, self._touching)
+
+    def _read_state(self) -> RobotState:
+        self._start_stream()
         with self._cond:
-            while self._sample is None or self._received <= after:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            sample, contact = self._sample, self._contact_since_step
-        return self._to_state(sample, contact)
+            state = self._fresh_locked(after=-math.inf, timeout=self._rt.odom_timeout)
+        if state is None:
+            with self._cond:
+                problem = self._stale_feedback(time.monotonic())
+            raise BridgeTimeoutError(f"bridge {self.name!r}: {problem}")
+        return state
+
+    def _fresh_locked(self, *, after: float, timeout: float) -> RobotState | None:
+        """The newest odometry received after ``after``, with every feedback fresh, waiting up
+        to ``timeout`` for it (lock held)."""
+        deadline = time.monotonic() + timeout
+        while (
+            self._sample is None
+            or self._received <= after
+            or self._stale_feedback(time.monotonic()) is not None
+        ):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._cond.wait(remaining)
+        state = self._to_state(self._sample, self._contact_since_step)
+        if self._home is None:
+            self._home = (state.x, state.y)
+        return state
+
+    def _close(self) -> None:
+        with self._cond:
+            self._wanted, self._lease = _ZERO, -math.inf
+            self._transmit(_ZERO, time.monotonic())  # leave the base stopped
+            self._stopping = True
+            self._cond.notify_all()
+        if self._stream is not None and self._stream is not threading.current_thread():
+            self._stream.join(timeout=2.0)
+        self._shutdown()
+
+    @abstractmethod
+    def _shutdown(self) -> None:
+        """Release the transport (called once, after the last zero command was sent)."""
+
+    # -- recovery --------------------------------------------------------------------------------
+
+    def _recover(self) -> RobotState:
+        self._recovering = True
+        try:
+            state = self._read_state()
+            for _ in range(self._rt.recovery_attempts):
+                self._await_estop_release()
+                problem = self._blocked(state)
+                if problem is None:
+                    break
+                self._set_status("recovering", problem)
+                log.warning("bridge %s: %s: recovering before the episode", self.name, problem)
+                try:
+                    state = self._manoeuvre(state)
+                except EmergencyStopError as exc:
+                    state = exc.state or self._read_state()
+            self._await_estop_release()
+            problem = self._blocked(state)
+            if problem is not None:
+                self._await_operator(problem)
+        finally:
+            self._recovering = False
+            self.halt()
+        self._set_status("ok")
+        with self._cond:
+            self._contact_since_step = self._touching
+        return self._read_state()
+
+    def _blocked(self, state: RobotState) -> str | None:
+        """Why an episode must not start from ``state`` (``None``: it may)."""
+        with self._cond:
+            return self._problem(state, self._touching)
+
+    def _problem(self, state: RobotState, touching: bool) -> str | None:
+        if touching or state.collided:
+            return "the base touches an obstacle"
+        near = self._nearest(state)
+        if near is not None:
+            distance, angle = near
+            return (
+                f"an obstacle {distance:.2f} m away at {math.degrees(angle):.0f} deg "
+                f"(clear: {self.robot_radius + self._rt.recovery_clearance:.2f} m)"
+            )
+        if self._rt.max_distance and self._home is not None:
+            away = math.hypot(state.x - self._home[0], state.y - self._home[1])
+            if away > self._rt.max_distance:
+                return (
+                    f"the base is {away:.2f} m from its start "
+                    f"(max_distance {self._rt.max_distance} m)"
+                )
+        return None
+
+    def _nearest(self, state: RobotState) -> tuple[float, float] | None:
+        """Distance and body-frame direction of the closest range reading that is too close
+        for the base to count as clear (``None``: none is, or no ranges)."""
+        if not state.ranges:
+            return None
+        i = min(range(len(state.ranges)), key=state.ranges.__getitem__)
+        if state.ranges[i] >= self.robot_radius + self._rt.recovery_clearance:
+            return None
+        return state.ranges[i], self.range_angles[i]
+
+    def _manoeuvre(self, state: RobotState) -> RobotState:
+        """One recovery attempt: back off and turn away from the obstacle, or return inside
+        the geofence."""
+        bearing = self._obstacle_bearing(state)
+        if bearing is not None:
+            ahead = abs(bearing) < math.pi / 2
+            speed = -self._rt.recovery_speed if ahead else self._rt.recovery_speed
+            state = self._drive_distance(state, speed, self._rt.recovery_distance)
+            turn = -1.0 if bearing > 0 else 1.0  # turn the obstacle's side away
+            return self._turn_by(state, turn * self._rt.recovery_turn)
+        if self._home is not None:  # outside the geofence: face home and drive back in
+            hx, hy = self._home
+            away = math.hypot(state.x - hx, state.y - hy)
+            state = self._turn_by(
+                state, wrap_angle(math.atan2(hy - state.y, hx - state.x) - state.yaw)
+            )
+            inside = self._rt.max_distance - min(0.2, 0.1 * self._rt.max_distance)
+            return self._drive_distance(state, self._rt.recovery_speed, max(0.0, away - inside))
+        return state
+
+    def _obstacle_bearing(self, state: RobotState) -> float | None:
+        """Body-frame direction of what blocks the base (``None``: nothing does)."""
+        near = self._nearest(state)
+        if near is not None:
+            return near[1]
+        with self._cond:
+            touching = self._touching
+        return 0.0 if touching or state.collided else None
+
+    def _motion_steps(self, amount: float, rate: float) -> int:
+        return max(1, math.ceil(abs(amount) / (abs(rate) * self.period)))
+
+    def _drive_distance(self, state: RobotState, speed: float, distance: float) -> RobotState:
+        """Drive straight at ``speed`` until ``distance`` is covered (by odometry). Stops early
+        when the bumper hits something new or the base stalls (less than a tenth of the
+        commanded motion over the last three periods); bounded to three times the nominal
+        steps."""
+        x0, y0 = state.x, state.y
+        with self._cond:
+            was_touching = self._touching
+        track = [(state.x, state.y)]
+        for _ in range(3 * self._motion_steps(distance, speed)):
+            if math.hypot(state.x - x0, state.y - y0) >= distance:
+                break
+            state = self.step(speed, 0.0)
+            track.append((state.x, state.y))
+            with self._cond:
+                if self._touching and not was_touching:
+                    break
+                was_touching = self._touching
+            if len(track) > _STALL_STEPS:
+                (ax, ay), (bx, by) = track[-_STALL_STEPS - 1], track[-1]
+                if math.hypot(bx - ax, by - ay) < 0.1 * abs(speed) * self.period * _STALL_STEPS:
+                    break
+        self.halt()
+        return state
+
+    def _turn_by(self, state: RobotState, angle: float) -> RobotState:
+        """Turn in place by ``angle`` radians (by odometry), bounded like a drive."""
+        rate = math.copysign(min(1.0, self.max_angular), angle)
+        turned, yaw = 0.0, state.yaw
+        for _ in range(3 * self._motion_steps(angle, rate)):
+            if abs(turned) >= abs(angle) - 0.02:
+                break
+            remaining = abs(angle) - abs(turned)
+            state = self.step(0.0, math.copysign(min(abs(rate), remaining / self.period), rate))
+            turned += wrap_angle(state.yaw - yaw)
+            yaw = state.yaw
+        self.halt()
+        return state
+
+    def _await_estop_release(self) -> None:
+        with self._cond:
+            engaged = self._estop
+        if engaged:
+            log.warning("bridge %s: waiting for the emergency stop to be released", self.name)
+            self._wait_until(lambda: not self._estop, "the emergency stop to be released")
+
+    def _await_operator(self, problem: str) -> None:
+        message = (
+            f"cannot get clear after {self._rt.recovery_attempts} attempts ({problem}): the "
+            "base is stopped; an operator must move it clear"
+        )
+        log.error("bridge %s: %s (waiting up to %g s)", self.name, message, self._rt.operator_wait)
+        self._set_status("operator_needed", message)
+
+        def clear() -> bool:  # called with the lock held
+            state = self._latest_locked()
+            return not (
+                state is None or self._estop or self._problem(state, self._touching) is not None
+            )
+
+        self._wait_until(clear, "an operator to clear the base")
+        log.warning("bridge %s: the base is clear again", self.name)
+
+    def _wait_until(self, condition: Callable[[], bool], what: str) -> None:
+        """Wait (lock taken here) until ``condition()`` holds, logging every few seconds;
+        ``RecoveryError`` after ``operator_wait``."""
+        deadline = time.monotonic() + self._rt.operator_wait
+        next_log = time.monotonic() + _WAIT_LOG_EVERY
+        with self._cond:
+            while not condition():
+                now = time.monotonic()
+                if now >= deadline:
+                    raise RecoveryError(
+                        f"bridge {self.name!r}: gave up waiting for {what} after "
+                        f"{self._rt.operator_wait} s (operator_wait); the base is stopped"
+                    )
+                if now >= next_log:
+                    log.warning("bridge %s: still waiting for %s", self.name, what)
+                    next_log = now + _WAIT_LOG_EVERY
+                self._cond.wait(min(self.period, deadline - now))

@@ -7,22 +7,23 @@ the bridge needs from it, by message and signal name:
 =============  =============================================  ====================
 message        signals                                        direction
 =============  =============================================  ====================
-``Command``    ``linear`` (m/s), ``angular`` (rad/s),          bridge -> base, once
-               ``counter``                                    per control period
+``Command``    ``linear`` (m/s), ``angular`` (rad/s),          bridge -> base, at
+               ``counter``                                    ``command_rate``
 ``Pose``       ``x``, ``y`` (m, odometry frame)                base -> bridge
 ``Motion``     ``yaw`` (rad), ``linear``, ``angular``,         base -> bridge, right
                ``contact`` (1 while the bumper is pressed),   after its ``Pose``
                ``counter``
 =============  =============================================  ====================
 
-Steps run in real time over the newest odometry pair, a Pose and the Motion that follows it
-(:mod:`bridges.realtime`); ``reset`` raises :class:`~bridges.ResetNotSupportedError`.
-``close`` sends a zero command and shuts the bus.
+Steps run in real time over the newest odometry pair, a Pose and the Motion that follows it;
+the bridge streams the command in force at ``command_rate`` and zero whenever nobody drives,
+with the safety rules of :mod:`bridges.realtime`; ``reset`` raises
+:class:`~bridges.ResetNotSupportedError` (``recover`` backs the base away from what it
+touches). ``close`` sends a zero command and shuts the bus.
 """
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -131,6 +132,7 @@ class CanBridge(RealtimeBridge):
                 f"bridge 'can': cannot open {config.interface!r} channel {config.channel!r}: {exc}"
             ) from exc
         self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.1)
+        self._start_stream()
 
     def _on_frame(self, msg: Any) -> None:
         """Receive thread: a Motion frame completes the odometry sample its Pose began."""
@@ -178,10 +180,6 @@ class CanBridge(RealtimeBridge):
             stamp=stamp,
         )
 
-    def _close(self) -> None:
-        try:
-            with contextlib.suppress(can.CanError):
-                self._send(0.0, 0.0)  # leave the base stopped
-        finally:
-            self._notifier.stop(timeout=1.0)
-            self._bus.shutdown()
+    def _shutdown(self) -> None:
+        self._notifier.stop(timeout=1.0)
+        self._bus.shutdown()

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
-from bridges.base import RobotState
+from bridges.base import BridgeError, RobotState
 from bridges.geometry import ray_angles, wrap_angle
 from bridges.options import build_options, require, require_positive
 from bridges.realtime import RealtimeBridge, RealtimeConfig
@@ -53,6 +54,10 @@ class Ros2Config(RealtimeConfig):
     contact_topic: str = ""
     """``std_msgs/Bool``, true while the base touches something (a bumper); empty: the bridge
     never reports a collision (the task then ends episodes by target or time only)."""
+    estop_topic: str = ""
+    """``std_msgs/Bool``, true while the emergency stop is engaged: the base gets zero, the
+    running episode is interrupted and the next one waits until it is false again; empty:
+    no emergency-stop input (the base's own e-stop still works, unseen by the bridge)."""
     node_name: str = "fedrl_bridge"
     """Name of the bridge's node."""
     rays: int = 0
@@ -113,6 +118,7 @@ class Ros2Bridge(RealtimeBridge):
         self.config = config
         self._angles = ray_angles(config.rays, config.ray_fov)
         self._scan: Any = None
+        self._scan_received = -math.inf
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
         try:
@@ -132,12 +138,15 @@ class Ros2Bridge(RealtimeBridge):
                 self._node.create_subscription(
                     Bool, config.contact_topic, self._on_contact, sensor_qos
                 )
+            if config.estop_topic:
+                self._node.create_subscription(Bool, config.estop_topic, self._on_estop, sensor_qos)
             self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
             self._executor.add_node(self._node)
             self._spinner = threading.Thread(
                 target=self._spin, name=f"ros2-bridge-{config.node_name}", daemon=True
             )
             self._spinner.start()
+            self._start_stream()
         except BaseException:
             self._context.try_shutdown()
             raise
@@ -160,22 +169,42 @@ class Ros2Bridge(RealtimeBridge):
     def _on_contact(self, msg: Any) -> None:
         self._note_contact(bool(msg.data))
 
+    def _on_estop(self, msg: Any) -> None:
+        self._note_estop(bool(msg.data))
+
     def _on_scan(self, msg: Any) -> None:
-        self._scan = msg  # read by _to_state; replacing a reference is atomic
+        with self._cond:
+            self._scan, self._scan_received = msg, time.monotonic()
+            self._cond.notify_all()
+
+    def _stale_sensors(self, now: float) -> str | None:
+        if not self._angles or now - self._scan_received <= self.config.odom_timeout:
+            return None
+        return (
+            f"no scan on {self._topic(self.config.scan_topic)!r} for {self.config.odom_timeout} s"
+        )
 
     # -- RealtimeBridge hooks --------------------------------------------------------------------
 
     def _send(self, linear: float, angular: float) -> None:
+        if not self._context.ok():
+            raise BridgeError("the ROS 2 context was shut down")
         msg = Twist()
         msg.linear.x = float(linear)
         msg.angular.z = float(angular)
         self._pub.publish(msg)
 
+    def _topic(self, name: str) -> str:
+        """The full name of a topic (relative names are under the namespace)."""
+        if not name.startswith("/") and self.config.namespace:
+            return f"{self.config.namespace.rstrip('/')}/{name}"
+        return name
+
     def _source(self) -> tuple[str, str]:
-        topic = self.config.odom_topic
-        if not topic.startswith("/") and self.config.namespace:
-            topic = f"{self.config.namespace.rstrip('/')}/{topic}"
-        return f"on {topic!r}", "is the robot running, on this ROS domain?"
+        return (
+            f"on {self._topic(self.config.odom_topic)!r}",
+            "is the robot running, on this ROS domain?",
+        )
 
     def _to_state(self, sample: Any, collided: bool) -> RobotState:
         pose, twist = sample.pose.pose, sample.twist.twist
@@ -199,12 +228,8 @@ class Ros2Bridge(RealtimeBridge):
             stamp=float(stamp.sec) + 1e-9 * float(stamp.nanosec),
         )
 
-    def _close(self) -> None:
-        try:
-            if self._context.ok():
-                self._send(0.0, 0.0)  # leave the base stopped
-        finally:
-            self._executor.shutdown(timeout_sec=1.0)
-            self._node.destroy_node()
-            self._context.try_shutdown()
-            self._spinner.join(timeout=2.0)
+    def _shutdown(self) -> None:
+        self._executor.shutdown(timeout_sec=1.0)
+        self._node.destroy_node()
+        self._context.try_shutdown()
+        self._spinner.join(timeout=2.0)

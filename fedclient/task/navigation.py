@@ -15,7 +15,14 @@ must reach a target without colliding. By default this module implements exactly
   AND the absolute angle are both below their values at the episode's first step,
   ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
   paper's piecewise definition).
-* **Termination** on goal or collision; **truncation** after ``max_steps`` steps.
+* **Termination** on goal or collision; **truncation** after ``max_steps`` steps, or when the
+  bridge stopped the base (an emergency stop, lost odometry, the geofence): then the step's
+  reward is 0, ``info["outcome"]`` is ``"interrupted"`` and ``info["interruption"]`` the reason.
+
+Whenever an episode ends the bridge is told to halt the base, so a real robot stands still while
+its robot trains or waits for the server; on a bridge that cannot teleport, ``reset`` first has
+the bridge recover (back away from what the last episode ran into, see
+:meth:`bridges.RobotBridge.recover`).
 
 Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
 (``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
@@ -40,7 +47,15 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-from bridges import Arena, Pose2D, RobotBridge, RobotState, make_bridge, wrap_angle
+from bridges import (
+    Arena,
+    EpisodeInterrupted,
+    Pose2D,
+    RobotBridge,
+    RobotState,
+    make_bridge,
+    wrap_angle,
+)
 from bridges.options import (
     build_options,
     check_field_types,
@@ -261,7 +276,8 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         if "robot_pose" in options and not self.bridge.can_reset:
             raise ValueError(f"bridge {self.bridge.name!r} cannot reset the robot's pose")
         pose, target = self._spawn(options)
-        state = self.bridge.reset(pose) if pose is not None else self.bridge.state()
+        # a base that cannot teleport first gets clear of what the last episode ran into
+        state = self.bridge.reset(pose) if pose is not None else self.bridge.recover()
         if target is None:  # a robot that stays where it is: place the target around it
             target = self._sample_target(state.x, state.y)
         tx, ty = target
@@ -360,7 +376,11 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be 0 (forward), 1 (left) or 2 (right), got {action!r}")
         cfg = self.config
-        state = self.bridge.step(*self._twists[int(action)])
+        previous = self._state
+        try:
+            state = self.bridge.step(*self._twists[int(action)])
+        except EpisodeInterrupted as exc:  # the bridge stopped the base: truncate, say why
+            return self._interrupted(exc, previous)
         self._state = state
         self._steps += 1
         distance, angle = self._relative(state)
@@ -374,8 +394,23 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         obs = self._observe(state, distance, angle, goal)
         info = self._info(distance, angle, goal, collided)
         if self._done:  # how the episode ended, for logs and success rates
+            self.bridge.halt()  # nobody drives until the next episode
             info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
         return obs, reward, terminated, truncated, info
+
+    def _interrupted(
+        self, exc: EpisodeInterrupted, previous: RobotState
+    ) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]:
+        """The step's result when the bridge stopped the base (e-stop, lost odometry,
+        geofence): truncated, no reward, ``info["outcome"] = "interrupted"`` and the reason."""
+        state = exc.state if exc.state is not None else previous
+        self._state = state
+        self._steps += 1
+        self._done = True
+        distance, angle = self._relative(state)
+        info = self._info(distance, angle, False, False)
+        info.update(outcome="interrupted", interruption=exc.reason, message=str(exc))
+        return self._observe(state, distance, angle, False), 0.0, False, True, info
 
     def render(self) -> npt.NDArray[np.uint8] | None:
         """``rgb_array``: a top-down picture from the bridge; ``human``: the GUI shows it."""

@@ -252,6 +252,29 @@ class BridgeConformance:
         assert state.ranges is not None
         assert state.ranges[ahead] == pytest.approx(gap, abs=0.02)
 
+    # -- stopping ------------------------------------------------------------------------------
+
+    def test_halt_zeroes_the_command_and_recover_starts_at_rest(self, bridge: RobotBridge) -> None:
+        self._start(bridge)
+        bridge.step(SPEED, TURN)
+        bridge.halt()
+        assert bridge.last_command == (0.0, 0.0)
+        state = bridge.recover()
+        assert bridge.last_command == (0.0, 0.0)
+        assert not state.collided
+        assert bridge.status.state == "ok"
+        stopped = self._hold(bridge, 0.0, 0.0, self.spin_up_steps)
+        assert stopped.linear == pytest.approx(0.0, abs=0.02)
+
+    def test_halt_is_safe_at_any_time(self, bridge: RobotBridge) -> None:
+        bridge.halt()  # before anything was driven
+        self._start(bridge)
+        bridge.close()
+        bridge.halt()  # and after close
+        assert bridge.status.state == "closed"
+        with pytest.raises(BridgeClosedError):
+            bridge.recover()
+
     # -- lifecycle ------------------------------------------------------------------------------
 
     def test_close_is_idempotent_and_final(self, bridge: RobotBridge) -> None:

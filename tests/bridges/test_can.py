@@ -71,10 +71,10 @@ def test_close_leaves_the_base_stopped(channel: str) -> None:
 
 
 def test_no_base_is_a_clear_timeout() -> None:
-    with CanBridge(interface="virtual", channel="fedrl-nobody", step_timeout=0.3) as b:
+    with CanBridge(interface="virtual", channel="fedrl-nobody", odom_timeout=0.3) as b:
         with pytest.raises(BridgeTimeoutError, match=r"no odometry \(Pose \+ Motion frames\)"):
             b.state()
-        with pytest.raises(BridgeTimeoutError, match="step_timeout"):
+        with pytest.raises(BridgeTimeoutError, match="odom_timeout"):
             b.step(0.1, 0.0)
 
 
@@ -129,7 +129,7 @@ def test_across_processes_and_fedclient_train_over_udp_multicast(tmp_path: Path)
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
         f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\n"
         f'[bridge]\ntype = "can"\ninterface = "udp_multicast"\nchannel = "239.74.163.7"\n'
-        f"period = {PERIOD}\nstep_timeout = 5.0\n"
+        f"period = {PERIOD}\nodom_timeout = 5.0\n"
     )
     script = tmp_path / "netns.py"
     src = str(Path(__file__).resolve().parents[2])

@@ -5,16 +5,13 @@ learner running unchanged on it."""
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
 
 import pytest
 from conformance import BridgeConformance
@@ -23,51 +20,11 @@ from conformance import BridgeConformance
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 pytest.importorskip("rclpy")
 
+from ros_helpers import ENV, PERIOD, Base
+
 from bridges import BridgeTimeoutError, make_bridge
 from bridges.ros2 import Ros2Bridge
 from bridges.ros2.bridge import scan_ranges, yaw_of
-
-ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "PYTHONUNBUFFERED": "1"}
-PERIOD = 0.1
-_names = itertools.count()
-
-
-class Base:
-    """A sim_base process serving one namespace (every test gets its own robot)."""
-
-    def __init__(self, tmp_path: Path, *args: str) -> None:
-        self.namespace = f"/fedrl_test_{os.getpid()}_{next(_names)}"
-        self.log = tmp_path / f"{self.namespace.strip('/')}.log"
-        with open(self.log, "wb") as fh:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "bridges.ros2.sim_base", "--namespace", self.namespace,
-                 "--rate", "100", *args],
-                env=ENV, stdout=fh, stderr=subprocess.STDOUT,
-            )  # fmt: skip
-
-    def bridge(self, **options: Any) -> Ros2Bridge:
-        """A bridge to this base, once the base's odometry flows (bounded: 30 s)."""
-        options = {"namespace": self.namespace, "period": PERIOD, **options}
-        deadline = time.monotonic() + 30
-        bridge = Ros2Bridge(**options)
-        while True:
-            try:
-                bridge.state()
-                return bridge
-            except BridgeTimeoutError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    bridge.close()
-                    raise AssertionError(
-                        f"sim_base never answered: {self.log.read_text()}"
-                    ) from None
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
 
 
 @pytest.fixture
@@ -103,10 +60,10 @@ def test_ranges_come_from_the_scan_and_contact_from_the_bumper(base: Base) -> No
 
 
 def test_no_robot_is_a_clear_timeout(tmp_path: Path) -> None:
-    with Ros2Bridge(namespace="/nobody_here", period=PERIOD, step_timeout=0.3) as b:
+    with Ros2Bridge(namespace="/nobody_here", period=PERIOD, odom_timeout=0.3) as b:
         with pytest.raises(BridgeTimeoutError, match=r"no odometry on '/nobody_here/odom'"):
             b.state()
-        with pytest.raises(BridgeTimeoutError, match="step_timeout"):
+        with pytest.raises(BridgeTimeoutError, match="odom_timeout"):
             b.step(0.1, 0.0)
 
 
@@ -139,7 +96,7 @@ def test_navigation_task_and_learner_run_unchanged_on_ros2(base: Base, tmp_path:
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
         f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\nrange_rays = 8\n"
         f'[bridge]\ntype = "ros2"\nnamespace = "{base.namespace}"\nperiod = {PERIOD}\n'
-        'scan_topic = "scan"\ncontact_topic = "contact"\nstep_timeout = 5.0\nrays = 8\n'
+        'scan_topic = "scan"\ncontact_topic = "contact"\nodom_timeout = 5.0\nrays = 8\n'
     )
     base.bridge().close()  # the base is up
     # Execute: the real command line, two short training episodes and one evaluation

@@ -1,0 +1,207 @@
+"""Motion safety on a real python-can bus (the virtual interface, in one process): the can
+bridge owns the command stream. The stand-in base's own command timeout is off everywhere, so
+whatever stops it is the bridge; a second bus on the channel records the Command frames."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import os
+import statistics
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+
+pytest.importorskip("can")
+pytest.importorskip("cantools")
+
+import can
+
+from bridges import BridgeStatus
+from bridges.real_robot import CanBridge, default_dbc
+from bridges.real_robot.bridge import decode, load_frames
+from bridges.real_robot.sim_base import SimCanBase
+from fedclient.task import NavigationEnv
+
+PERIOD = 0.1
+_channels = itertools.count()
+COMMAND = load_frames(default_dbc(), "Command", "Pose", "Motion")[0]
+
+
+@dataclass
+class Rig:
+    channel: str
+    base: SimCanBase
+    commands: list[tuple[float, float, float]]
+    """(arrival time, linear, angular) of every Command frame on the bus"""
+
+    def bridge(self, **options: Any) -> CanBridge:
+        return CanBridge(interface="virtual", channel=self.channel, period=PERIOD, **options)
+
+    def since(self, start: float, end: float = math.inf) -> list[tuple[float, float, float]]:
+        return [c for c in list(self.commands) if start <= c[0] <= end]
+
+    def first_zero_after(self, start: float, timeout: float = 3.0) -> float:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for t, v, w in self.since(start):
+                if v == 0.0 and w == 0.0:
+                    return t
+            time.sleep(0.005)
+        raise AssertionError("no zero command")
+
+
+@contextlib.contextmanager
+def rig_on(**base_options: Any) -> Iterator[Rig]:
+    """A virtual bus with the stand-in base (its own timeout off) and a frame recorder."""
+    channel = f"fedrl-safety-{os.getpid()}-{next(_channels)}"
+    base_bus = can.Bus(interface="virtual", channel=channel)
+    base = SimCanBase(base_bus, rate=100.0, cmd_timeout=0.0, **base_options).start()
+    watcher = can.Bus(interface="virtual", channel=channel)
+    commands: list[tuple[float, float, float]] = []
+    stop = threading.Event()
+
+    def record() -> None:
+        while not stop.is_set():
+            msg = watcher.recv(timeout=0.05)
+            if msg is not None and msg.arbitration_id == COMMAND.frame_id:
+                values = decode(COMMAND, msg.data)
+                commands.append((time.monotonic(), values["linear"], values["angular"]))
+
+    thread = threading.Thread(target=record, daemon=True)
+    thread.start()
+    try:
+        yield Rig(channel, base, commands)
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        base.stop()
+        watcher.shutdown()
+        base_bus.shutdown()
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    with rig_on() as r:
+        yield r
+
+
+def test_commands_stream_at_the_rate_and_stop_when_nobody_drives(rig: Rig) -> None:
+    with rig.bridge(command_rate=50.0) as bridge:
+        bridge.state()
+        started = time.monotonic()
+        for _ in range(10):
+            bridge.step(0.4, 0.0)
+        stopped = time.monotonic()
+        zero_at = rig.first_zero_after(stopped)
+        time.sleep(1.0)
+        x_then = rig.base.state.x
+        time.sleep(0.3)
+        x_later = rig.base.state.x
+    # Assert: 50 Hz while driving, far more than one frame per 0.1 s step
+    driving = rig.since(started + 0.02, stopped)
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(driving)]
+    assert statistics.median(gaps) == pytest.approx(1 / 50, rel=0.3)
+    assert all(v == 0.4 for _, v, _ in driving)
+    # zero within one period of the last step, zero from then on, and the base stands still
+    assert zero_at - stopped <= PERIOD + 0.03
+    assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
+    assert x_then == x_later
+
+
+def test_lost_feedback_stops_the_base_and_truncates_the_episode(rig: Rig) -> None:
+    with rig.bridge(odom_timeout=0.3) as bridge:
+        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env.reset(options={"target": (-1.5, -1.5)})
+        env.step(1)
+        # Execute: the base stops answering (its odometry frames stop)
+        rig.base.stop()
+        lost = time.monotonic()
+        result = env.step(1)
+        zero_at = rig.first_zero_after(lost)
+        time.sleep(0.3)
+        env.close()
+    # Assert
+    assert result[3] and result[4]["interruption"] == "feedback_lost"
+    assert "odom_timeout" in result[4]["message"]
+    # odom_timeout, plus the stream's check interval (1/command_rate) and scheduling slack
+    assert zero_at - lost <= 0.3 + 0.05 + 0.1
+    assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
+
+
+def test_recovery_backs_away_from_a_box_before_the_next_episode() -> None:
+    # Prepare: the 'default' layout, the base 0.3 m short of its first box, facing it
+    with (
+        rig_on(layout="default", start=(0.2, 0.8, 0.0)) as rig,
+        rig.bridge(layout="default") as bridge,
+    ):
+        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 30})
+        env.reset(options={"target": (-1.5, -1.5)})
+        outcome = None
+        for _ in range(30):
+            _, _, terminated, truncated, info = env.step(0)  # forward, into the box
+            if terminated or truncated:
+                outcome = info["outcome"]
+                break
+        hit_x = rig.base.state.x
+        # Execute: the next episode's reset
+        env.reset(options={"target": (-1.5, -1.5)})
+        start = bridge.state()
+        touching = rig.base.state.touching
+        first = env.step(2)
+        env.close()
+    # Assert: it hit the box, backed 0.3 m away, turned a quarter away, and starts clear
+    assert outcome == "collision"
+    assert hit_x == pytest.approx(0.5, abs=1e-3)
+    assert not touching and not start.collided
+    assert start.x == pytest.approx(hit_x - 0.3, abs=0.06)
+    assert abs(start.yaw) == pytest.approx(math.pi / 2, abs=0.15)
+    assert not first[4]["collision"]
+
+
+def test_a_stuck_base_waits_for_an_operator_and_goes_on_once_cleared() -> None:
+    # Prepare: a 0.8 m wide base in a 0.9 m gap between a box and the wall, set up not to turn
+    # while recovering: backing off always ends against the box
+    with (
+        rig_on(layout="default", start=(1.55, 0.8, 0.0), radius=0.4) as rig,
+        rig.bridge(
+            layout="default", robot_radius=0.4, recovery_turn=0.0, operator_wait=20.0
+        ) as bridge,
+    ):
+        statuses: list[BridgeStatus] = []
+        bridge.add_status_listener(statuses.append)
+        for _ in range(5):
+            bridge.step(0.3, 0.0)  # into the wall
+        assert rig.base.state.touching
+        done = threading.Event()
+        result: list[Any] = []
+
+        def recover() -> None:
+            result.append(bridge.recover())
+            done.set()
+
+        worker = threading.Thread(target=recover)
+        worker.start()
+        deadline = time.monotonic() + 30
+        while not any(s.state == "operator_needed" for s in statuses):
+            assert time.monotonic() < deadline and worker.is_alive(), statuses
+            time.sleep(0.05)
+        asked = time.monotonic()
+        waiting_done = done.wait(0.5)
+        # Execute: an operator carries the robot to the middle of the room
+        rig.base.place(0.0, 0.0, 0.0)
+        worker.join(timeout=10)
+        commands_while_asking = rig.since(asked, asked + 0.5)
+    # Assert: it asked, held the base still while asking, and went on once the base was clear
+    assert not waiting_done
+    assert commands_while_asking and all(v == w == 0.0 for _, v, w in commands_while_asking)
+    assert result and (result[0].x, result[0].y) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert statuses[-1].state == "ok"
+    assert "cannot get clear after 3 attempts" in next(
+        s.detail for s in statuses if s.state == "operator_needed"
+    )

@@ -1,0 +1,363 @@
+"""Motion safety over real DDS: the ros2 bridge owns the base's command stream.
+
+Every stand-in base here runs in its own process with its own command timeout switched off
+(``--cmd-timeout 0``: it would drive on forever on its last command), so whatever stops it is
+the bridge. A recorder node in the test's process sees the commands as they cross DDS.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+pytest.importorskip("rclpy")
+
+from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
+
+from bridges import BridgeStatus, RecoveryError
+from bridges.ros2 import Ros2Bridge
+from fedclient.task import NavigationEnv
+
+HALT_LATENCY = 0.6 * PERIOD
+"""A halt reaches the base well within a period (DDS on loopback takes about a millisecond);
+zero arriving only after a whole period would be the idle lease, not the halt."""
+
+
+def _zero(c: Any) -> bool:
+    return bool(c.linear == 0.0 and c.angular == 0.0)
+
+
+@pytest.fixture
+def recorder_for() -> Iterator[Any]:
+    made: list[Recorder] = []
+
+    def make(base: Base) -> Recorder:
+        made.append(Recorder(base.namespace))
+        return made[-1]
+
+    yield make
+    for r in made:
+        r.close()
+
+
+@pytest.fixture
+def blind_base(tmp_path: Path) -> Iterator[Base]:
+    """A base 0.3 m from touching the +x wall of a 4 m square, its own timeout off."""
+    b = Base(tmp_path, "--cmd-timeout", "0", "--start", "1.5,0,0")
+    yield b
+    b.stop()
+
+
+def _task(bridge: Ros2Bridge, **config: Any) -> NavigationEnv:
+    return NavigationEnv(
+        bridge, config={"control_period": PERIOD, "max_steps": 5, **config}, owns_bridge=False
+    )
+
+
+def test_command_stream_rate_and_zero_when_nobody_drives(
+    blind_base: Base, recorder_for: Any
+) -> None:
+    rec = recorder_for(blind_base)
+    with blind_base.bridge(command_rate=20.0) as bridge:
+        rec.wait_for(lambda r: len(r.commands) >= 5)
+        # Execute: drive away from the wall for a second, then stop stepping
+        started = time.monotonic()
+        for _ in range(10):
+            bridge.step(-0.3, 0.0)
+        stopped_stepping = time.monotonic()
+        time.sleep(1.5)
+        zero_at = first_zero_after(rec, stopped_stepping)
+    # Assert: while driving and while idle the command went out at 20 Hz (a step lasts 0.1 s)
+    for start, end in ((started + 0.05, stopped_stepping), (zero_at, zero_at + 1.3)):
+        window = rec.commands_between(start, end)
+        gaps = [b.t - a.t for a, b in itertools.pairwise(window)]
+        assert statistics.median(gaps) == pytest.approx(1 / 20, rel=0.25)
+    driving = rec.commands_between(started + 0.05, stopped_stepping)
+    assert all(c.linear == -0.3 for c in driving)
+    # zero within one control period of the last step (plus delivery), and zero from then on
+    assert zero_at - stopped_stepping <= PERIOD + 0.05
+    assert all(_zero(c) for c in rec.commands_between(zero_at))
+    # the base really stopped, although its own timeout is off
+    odom = rec.odometry_since(zero_at + 0.1)
+    assert odom and max(abs(o[3]) for o in odom) == 0.0
+    assert max(o[1] for o in odom) - min(o[1] for o in odom) < 1e-9
+
+
+def test_zero_at_every_episode_end_and_no_episode_starts_in_contact(
+    blind_base: Base, recorder_for: Any
+) -> None:
+    rec = recorder_for(blind_base)
+    with blind_base.bridge(contact_topic="contact", rays=8, scan_topic="scan") as bridge:
+        env = _task(bridge, range_rays=8, max_steps=20)
+        ends: list[tuple[str, float]] = []
+
+        def episode(target: tuple[float, float], action: int) -> tuple[Any, dict[str, Any]]:
+            env.reset(options={"target": target})
+            start = bridge.state()
+            while True:
+                _, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    ends.append((info["outcome"], time.monotonic()))
+                    return start, info
+
+        # Execute: forward into the +x wall (collision) ...
+        _, first = episode((-1.5, -1.5), 0)
+        # ... then an episode that must start clear of it: turning in place until the limit
+        start_state, second = episode((-1.5, 1.5), 1)
+        # ... then straight at a target 0.5 m ahead (goal)
+        s = bridge.state()
+        _, third = episode((s.x + 0.5 * math.cos(s.yaw), s.y + 0.5 * math.sin(s.yaw)), 0)
+        time.sleep(0.3)
+        env.close()
+    # Assert: the outcomes, and a zero command right after each end, then only zeros until the
+    # next episode's first command (or the recovery's)
+    assert (first["outcome"], second["outcome"], third["outcome"]) == (
+        "collision",
+        "timeout",
+        "goal",
+    )
+    for outcome, ended in ends:
+        assert first_zero_after(rec, ended) - ended <= HALT_LATENCY, outcome
+    # the recovery backed away from the wall and turned: the next episode started clear
+    assert not start_state.collided
+    assert start_state.x < 1.8 - 0.2
+    assert abs(start_state.yaw) > 1.0  # turned away from the wall
+    recovery = rec.commands_between(ends[0][1], ends[0][1] + 10)
+    assert any(c.linear < 0 for c in recovery)
+    assert not any(o["collision"] for o in (second, third))
+
+
+def test_lost_odometry_stops_the_base_and_truncates_the_episode(
+    blind_base: Base, recorder_for: Any
+) -> None:
+    rec = recorder_for(blind_base)
+    with blind_base.bridge(odom_timeout=0.3) as bridge:
+        env = _task(bridge, max_steps=50)
+        env.reset(options={"target": (-1.5, -1.5)})
+        env.step(1)  # turning in place: the base is driven
+        # Execute: the base's driver freezes (no more odometry) in the middle of the episode
+        os.kill(blind_base.proc.pid, signal.SIGSTOP)
+        frozen = time.monotonic()
+        try:
+            results = []
+            for _ in range(3):
+                results.append(env.step(1))
+                if results[-1][3]:
+                    break
+            outcomes = [r[4].get("interruption") for r in results if r[3]]
+            time.sleep(0.5)  # the driver stays frozen a while longer
+        finally:
+            thawed = time.monotonic()
+            os.kill(blind_base.proc.pid, signal.SIGCONT)
+        zero_at = first_zero_after(rec, frozen)
+        # and once the driver is back, the next episode starts normally
+        env.reset(options={"target": (-1.5, -1.5)})
+        assert not env.step(1)[3]
+        env.close()
+    # Assert: truncated for lost feedback, zero within odom_timeout of the last odometry
+    assert outcomes and outcomes[0] == "feedback_lost"
+    assert results[0][3] and results[0][4]["outcome"] == "interrupted"
+    assert zero_at - frozen <= 0.3 + 0.05 + 0.1  # odom_timeout + check interval + slack
+    while_frozen = rec.commands_between(zero_at, thawed)
+    assert len(while_frozen) >= 10 and all(_zero(c) for c in while_frozen)
+
+
+def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
+    blind_base: Base, recorder_for: Any
+) -> None:
+    rec = recorder_for(blind_base)
+    with blind_base.bridge(estop_topic="estop") as bridge:
+        statuses: list[BridgeStatus] = []
+        bridge.add_status_listener(statuses.append)
+        env = _task(bridge, max_steps=100)
+        env.reset(options={"target": (-1.5, -1.5)})
+        env.step(1)
+        # Execute: the operator presses the e-stop while the robot drives
+        rec.estop(True)
+        pressed = time.monotonic()
+        results = []
+        for _ in range(10):
+            results.append(env.step(1))
+            if results[-1][3]:
+                break
+        zero_at = first_zero_after(rec, pressed)
+        # the next episode must wait for the release
+        started = threading.Event()
+
+        def next_episode() -> None:
+            env.reset(options={"target": (-1.5, -1.5)})
+            started.set()
+
+        waiter = threading.Thread(target=next_episode)
+        waiter.start()
+        held = not started.wait(1.0)
+        held_commands = rec.commands_between(zero_at, time.monotonic())
+        rec.estop(False)
+        waiter.join(timeout=10)
+        env.close()
+    # Assert: truncated with the reason, zero at once, zero while engaged, episode held
+    assert results[-1][3] and results[-1][4]["interruption"] == "estop"
+    assert len(results) <= 2  # the step in progress ended, at most one more was tried
+    assert zero_at - pressed <= PERIOD
+    assert held_commands and all(_zero(c) for c in held_commands)
+    assert held and started.is_set()
+    assert "estop" in [s.state for s in statuses] and statuses[-1].state == "ok"
+
+
+def test_geofence_stops_the_base_and_recovery_brings_it_back(
+    tmp_path: Path, recorder_for: Any
+) -> None:
+    base = Base(tmp_path, "--cmd-timeout", "0")
+    rec = recorder_for(base)
+    try:
+        with base.bridge(max_distance=0.4) as bridge:
+            env = _task(bridge, max_steps=100)
+            env.reset(options={"target": (-1.5, -1.5)})
+            results = []
+            for _ in range(30):
+                results.append(env.step(0))  # forward, away from the start
+                if results[-1][3]:
+                    break
+            left = time.monotonic()
+            zero_at = first_zero_after(rec, left)
+            env.reset(options={"target": (-1.5, -1.5)})
+            back = bridge.state()
+            env.close()
+    finally:
+        base.stop()
+    # Assert: interrupted by the fence just past 0.4 m, stopped, and back inside after reset
+    assert results[-1][4]["interruption"] == "geofence"
+    assert 0.4 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05  # observation[0]: x
+    assert zero_at - left <= HALT_LATENCY
+    assert math.hypot(back.x, back.y) < 0.4
+
+
+def test_a_base_that_cannot_get_clear_asks_for_an_operator(
+    tmp_path: Path, recorder_for: Any
+) -> None:
+    # Prepare: a 1 m box, and a bridge that thinks the base is 0.5 m wide: never clear
+    base = Base(tmp_path, "--cmd-timeout", "0", "--arena-size", "1.0")
+    rec = recorder_for(base)
+    try:
+        with base.bridge(
+            rays=8,
+            scan_topic="scan",
+            robot_radius=0.5,
+            recovery_attempts=1,
+            recovery_distance=0.1,
+            recovery_speed=0.2,
+            operator_wait=1.0,
+        ) as bridge:
+            statuses: list[BridgeStatus] = []
+            bridge.add_status_listener(statuses.append)
+            # Execute
+            with pytest.raises(RecoveryError, match="gave up waiting for an operator"):
+                bridge.recover()
+            gave_up = time.monotonic()
+            time.sleep(0.3)
+    finally:
+        base.stop()
+    # Assert: it said so, and left the base commanded to zero
+    assert "operator_needed" in [s.state for s in statuses]
+    assert "an operator must move it clear" in next(
+        s.detail for s in statuses if s.state == "operator_needed"
+    )
+    after = rec.commands_between(gave_up)
+    assert after and all(_zero(c) for c in after)
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_to_fedclient_stops_the_base(
+    blind_base: Base, recorder_for: Any, tmp_path: Path, sig: int, code: int
+) -> None:
+    # Prepare: a robot training on the blind base
+    rec = recorder_for(blind_base)
+    config = tmp_path / "robot.toml"
+    config.write_text(
+        f'[robot]\nid = "ros-robot"\nout = "{tmp_path / "out"}"\n'
+        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 400\n"
+        f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\nperiod = {PERIOD}\n'
+        "odom_timeout = 5.0\n"
+    )
+    blind_base.bridge().close()
+    robot = subprocess.Popen(
+        [sys.executable, "-m", "fedclient.cli", "train", "--config", str(config)],
+        env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        rec.wait_for(lambda r: any(not _zero(c) for c in r.commands), timeout=60)
+        # Execute
+        robot.send_signal(sig)
+        sent = time.monotonic()
+        _, err = robot.communicate(timeout=30)
+    finally:
+        if robot.poll() is None:
+            robot.kill()
+    time.sleep(0.3)
+    # Assert: the robot's last word to the base was zero, and the base stands still
+    assert robot.returncode == code, err.decode()[-2000:]
+    last = rec.commands_between(sent)
+    assert last and _zero(last[-1])
+    odom = rec.odometry_since(time.monotonic() - 0.2)
+    assert odom and all(o[3] == 0.0 for o in odom)
+
+
+@pytest.mark.asyncio
+async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_still(
+    blind_base: Base, recorder_for: Any, tmp_path: Path, server_factory: Any
+) -> None:
+    # Prepare: a server whose round needs two robots; only this one comes
+    rec = recorder_for(blind_base)
+    async with server_factory(rounds=2, min_clients=2, round_deadline=1.0) as srv:
+        config = tmp_path / "robot.toml"
+        config.write_text(
+            f'[robot]\nid = "waiting-robot"\nout = "{tmp_path / "out"}"\n'
+            f'[server]\naddress = "{srv.target}"\n'
+            "[train]\nepisodes_per_round = 2\neval_episodes = 1\n"
+            f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 10\n"
+            f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\n'
+            f"period = {PERIOD}\nodom_timeout = 5.0\n"
+        )
+        robot = subprocess.Popen(
+            [sys.executable, "-m", "fedclient.cli", "run", "--config", str(config)],
+            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        try:
+            # Execute: the robot trains its round, pushes, then waits for a version that the
+            # server cannot produce
+            deadline = time.monotonic() + 120
+            while srv.coordinator.status().pending_updates < 1:
+                assert robot.poll() is None, robot.stderr.read().decode()[-2000:]  # type: ignore[union-attr]
+                assert time.monotonic() < deadline, "the robot never pushed"
+                await asyncio.sleep(0.05)
+            pushed = time.monotonic()
+            await asyncio.sleep(3.0)
+            still_waiting = robot.poll() is None and srv.coordinator.version == 0
+        finally:
+            robot.terminate()
+            robot.wait(timeout=30)
+    # Assert: zero within one command interval of the last driving command (the episode's end
+    # halted the base), and nothing but zero during the whole wait
+    assert still_waiting
+    driving = [c for c in rec.commands_between(0.0, pushed) if not _zero(c)]
+    assert driving, "the robot never drove"
+    zero_at = first_zero_after(rec, driving[-1].t)
+    assert zero_at - driving[-1].t <= 1 / 20 + 0.05
+    waiting = rec.commands_between(pushed, pushed + 3.0)
+    assert len(waiting) >= 50 and all(_zero(c) for c in waiting)
+    odom = rec.odometry_since(pushed)
+    assert odom and all(o[3] == 0.0 for o in odom)
