@@ -227,12 +227,12 @@ class RealtimeBridge(RobotBridge):
     def _odometry_arrived(self, sample: Any) -> None:
         with self._cond:
             self._sample = sample
-            self._received = time.monotonic()
+            self._received = self._now()
             self._cond.notify_all()
 
     def _note_contact(self, touching: bool) -> None:
         with self._cond:
-            if touching and not self._touching and self._lease > time.monotonic():
+            if touching and not self._touching and self._lease > self._now():
                 self._wanted = _ZERO  # a bumper that starts touching drops the command at once
                 self._cond.notify_all()
             self._touching = touching
@@ -254,6 +254,19 @@ class RealtimeBridge(RobotBridge):
         else:
             log.warning("bridge %s: emergency stop released", self.name)
             self._set_status("ok")
+
+    # -- the bridge's clock -----------------------------------------------------------------------
+
+    def _now(self) -> float:
+        """The bridge's clock, seconds: periods, leases, rates and odometry ages are measured on
+        it. Wall-clock monotonic time here; a subclass may follow a simulator's clock instead
+        (then it must notify ``self._cond`` whenever that clock advances)."""
+        return time.monotonic()
+
+    def _wait(self, timeout: float) -> None:
+        """Wait on ``self._cond`` (lock held) for at most ``timeout`` seconds of :meth:`_now`,
+        or until notified. Callers re-check their condition and the clock after it returns."""
+        self._cond.wait(timeout)
 
     # -- subclass hooks --------------------------------------------------------------------------
 
@@ -322,19 +335,19 @@ class RealtimeBridge(RobotBridge):
     def _stream_loop(self) -> None:
         with self._cond:
             while not self._stopping:
-                now = time.monotonic()
+                now = self._now()
                 command = self._effective(now)
                 if command != self._on_wire or now >= self._next_send:
                     self._transmit(command, now)
                 wake = self._next_send  # staleness is checked at least this often
                 if self._lease > now:
                     wake = min(wake, self._lease)
-                self._cond.wait(max(1e-4, wake - time.monotonic()))
+                self._wait(max(1e-4, wake - self._now()))
 
     def _halt(self) -> None:
         with self._cond:
             self._wanted, self._lease = _ZERO, -math.inf
-            self._transmit(_ZERO, time.monotonic())
+            self._transmit(_ZERO, self._now())
             self._cond.notify_all()
 
     # -- status ----------------------------------------------------------------------------------
@@ -362,20 +375,20 @@ class RealtimeBridge(RobotBridge):
             self._check_drivable()
             self._contact_since_step = self._touching
             presses = self._estop_presses
-            sent = time.monotonic()
+            sent = self._now()
             self._wanted, self._lease = (linear, angular), math.inf
             self._transmit(self._effective(sent), sent)
             self._cond.notify_all()
             try:
                 # hold the period; an emergency stop or a send failure ends it at once
                 end = sent + self.period
-                while (remaining := end - time.monotonic()) > 0:
+                while (remaining := end - self._now()) > 0:
                     if self._estop_presses != presses or self._fault is not None:
                         break
-                    self._cond.wait(remaining)
+                    self._wait(remaining)
                 state = self._fresh_locked(after=sent, timeout=self._rt.odom_timeout)
             finally:
-                self._lease = time.monotonic() + self.period  # then zero, unless a step follows
+                self._lease = self._now() + self.period  # then zero, unless a step follows
                 self._cond.notify_all()
             if self._fault is not None:
                 raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
@@ -385,7 +398,7 @@ class RealtimeBridge(RobotBridge):
                 )
         if state is None:
             with self._cond:
-                problem = self._stale_feedback(time.monotonic()) or "no odometry after the step"
+                problem = self._stale_feedback(self._now()) or "no odometry after the step"
             message = f"bridge {self.name!r}: {problem}: the base was stopped"
             self._set_status("feedback_lost", message)
             raise FeedbackLostError(message)
@@ -402,7 +415,7 @@ class RealtimeBridge(RobotBridge):
             raise EmergencyStopError(
                 f"bridge {self.name!r}: emergency stop engaged", self._latest_locked()
             )
-        problem = self._stale_feedback(time.monotonic())
+        problem = self._stale_feedback(self._now())
         if self._sample is not None and problem is not None:
             raise FeedbackLostError(
                 f"bridge {self.name!r}: {problem}: not driving", self._latest_locked()
@@ -430,23 +443,23 @@ class RealtimeBridge(RobotBridge):
             state = self._fresh_locked(after=-math.inf, timeout=self._rt.odom_timeout)
         if state is None:
             with self._cond:
-                problem = self._stale_feedback(time.monotonic())
+                problem = self._stale_feedback(self._now())
             raise BridgeTimeoutError(f"bridge {self.name!r}: {problem}")
         return state
 
     def _fresh_locked(self, *, after: float, timeout: float) -> RobotState | None:
         """The newest odometry received after ``after``, with every feedback fresh, waiting up
         to ``timeout`` for it (lock held)."""
-        deadline = time.monotonic() + timeout
+        deadline = self._now() + timeout
         while (
             self._sample is None
             or self._received <= after
-            or self._stale_feedback(time.monotonic()) is not None
+            or self._stale_feedback(self._now()) is not None
         ):
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self._now()
             if remaining <= 0:
                 return None
-            self._cond.wait(remaining)
+            self._wait(remaining)
         state = self._to_state(self._sample, self._contact_since_step)
         if self._home is None:
             self._home = (state.x, state.y)
@@ -455,7 +468,7 @@ class RealtimeBridge(RobotBridge):
     def _close(self) -> None:
         with self._cond:
             self._wanted, self._lease = _ZERO, -math.inf
-            self._transmit(_ZERO, time.monotonic())  # leave the base stopped
+            self._transmit(_ZERO, self._now())  # leave the base stopped
             self._stopping = True
             self._cond.notify_all()
         if self._stream is not None and self._stream is not threading.current_thread():

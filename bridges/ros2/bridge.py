@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,7 +173,7 @@ class Ros2Bridge(RealtimeBridge):
 
     def _on_scan(self, msg: Any) -> None:
         with self._cond:
-            self._scan, self._scan_received = msg, time.monotonic()
+            self._scan, self._scan_received = msg, self._now()
             self._cond.notify_all()
 
     def _stale_sensors(self, now: float) -> str | None:
