@@ -161,6 +161,7 @@ class RobotBridge(ABC):
         self._closed = False
         self._state: RobotState | None = None
         self._command = (0.0, 0.0)
+        self._annotations: dict[str, str] = {}
 
     # -- what the platform is ------------------------------------------------------------------
 
@@ -272,6 +273,17 @@ class RobotBridge(ABC):
     def status(self) -> BridgeStatus:
         """What the bridge is doing now, for operators (logs, a status topic)."""
         return BridgeStatus(state="closed" if self._closed else "ok")
+
+    def annotate(self, **values: object) -> None:
+        """Attach facts about the robot for operators (``round=3``, ``model_version=7``,
+        ``episode=120``, ...). A bridge with a status output (the ``ros2`` bridge's
+        diagnostics) shows the latest of each; the others just keep them."""
+        self._annotations.update({key: str(value) for key, value in values.items()})
+
+    @property
+    def annotations(self) -> dict[str, str]:
+        """The latest value of everything :meth:`annotate` was given."""
+        return dict(self._annotations)
 
     def state(self) -> RobotState:
         """The latest state (from the last :meth:`step` or :meth:`reset`), without moving."""

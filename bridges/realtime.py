@@ -185,6 +185,10 @@ class RealtimeBridge(RobotBridge):
         self._wanted = _ZERO
         self._lease = -math.inf
         """Until when (monotonic) the wanted command holds; ``inf`` while a step runs."""
+        self._step_end = -math.inf
+        """When the period of the latest step ends."""
+        self._lockstep = False
+        """Set by a subclass whose clock is a simulator's that advances with its commands."""
         self._on_wire = _ZERO
         self._next_send = -math.inf
         self._stopping = False
@@ -268,6 +272,12 @@ class RealtimeBridge(RobotBridge):
         or until notified. Callers re-check their condition and the clock after it returns."""
         self._cond.wait(timeout)
 
+    def _clock_problem(self) -> str | None:
+        """Why :meth:`_now` cannot be trusted right now (a simulator's clock that stopped), or
+        ``None``. While it is not ``None`` the base gets zero and steps fail at once instead of
+        waiting for time that does not pass (lock held)."""
+        return None
+
     # -- subclass hooks --------------------------------------------------------------------------
 
     @abstractmethod
@@ -305,6 +315,9 @@ class RealtimeBridge(RobotBridge):
     def _stale_feedback(self, now: float) -> str | None:
         """What feedback is missing or older than ``odom_timeout`` (lock held; ``None``: all
         is fresh): odometry, and whatever else the subclass needs (:meth:`_stale_sensors`)."""
+        clock = self._clock_problem()
+        if clock is not None:
+            return clock
         age = now - self._received
         if age > self._rt.odom_timeout:
             source, hint = self._source()
@@ -337,12 +350,19 @@ class RealtimeBridge(RobotBridge):
             while not self._stopping:
                 now = self._now()
                 command = self._effective(now)
-                if command != self._on_wire or now >= self._next_send:
+                resend = now >= self._next_send and not self._waiting_for_step(now)
+                if command != self._on_wire or resend:
                     self._transmit(command, now)
                 wake = self._next_send  # staleness is checked at least this often
                 if self._lease > now:
                     wake = min(wake, self._lease)
                 self._wait(max(1e-4, wake - self._now()))
+
+    def _waiting_for_step(self, now: float) -> bool:
+        """On a simulated clock in lockstep, a step's command is not re-sent once its period is
+        over: the world then waits (at real-time pace) for the next step instead of running
+        on with the old command while the robot decides (lock held)."""
+        return self._lockstep and self._wanted != _ZERO and now >= self._step_end - 1e-6
 
     def _halt(self) -> None:
         with self._cond:
@@ -381,9 +401,11 @@ class RealtimeBridge(RobotBridge):
             self._cond.notify_all()
             try:
                 # hold the period; an emergency stop or a send failure ends it at once
-                end = sent + self.period
-                while (remaining := end - self._now()) > 0:
+                end = self._step_end = sent + self.period
+                while (remaining := end - self._now()) > 1e-6:  # (a simulated clock's rounding)
                     if self._estop_presses != presses or self._fault is not None:
+                        break
+                    if self._clock_problem() is not None:
                         break
                     self._wait(remaining)
                 state = self._fresh_locked(after=sent, timeout=self._rt.odom_timeout)
@@ -457,7 +479,7 @@ class RealtimeBridge(RobotBridge):
             or self._stale_feedback(self._now()) is not None
         ):
             remaining = deadline - self._now()
-            if remaining <= 0:
+            if remaining <= 0 or self._clock_problem() is not None:
                 return None
             self._wait(remaining)
         state = self._to_state(self._sample, self._contact_since_step)

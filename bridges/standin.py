@@ -12,7 +12,8 @@ from collections.abc import Callable
 from bridges.layouts import LAYOUTS
 
 
-def _pose(text: str) -> tuple[float, float, float]:
+def parse_pose(text: str) -> tuple[float, float, float]:
+    """``X,Y,YAW`` as three floats (an argparse type)."""
     try:
         x, y, yaw = (float(v) for v in text.split(","))
     except ValueError:
@@ -28,7 +29,7 @@ def standin_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--layout", default="empty", choices=LAYOUTS, help="obstacles (bridges.layouts)")
     p.add_argument("--radius", type=float, default=0.2, help="radius of the base, m")
     p.add_argument(
-        "--start", type=_pose, default=(0.0, 0.0, 0.0), help="start pose X,Y,YAW (m, m, rad)"
+        "--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="start pose X,Y,YAW (m, m, rad)"
     )
     p.add_argument(
         "--cmd-timeout",

@@ -5,6 +5,10 @@
     fedclient run   --config ROBOT.toml                            (the federated loop)
     fedclient eval  --config ROBOT.toml --model FILE --episodes N --out DIR
 
+Any command with a ``ros2`` bridge takes standard ROS arguments after ``--ros-args`` (remaps
+``-r cmd_vel:=/base/cmd_vel``, ``-r __ns:=/robot2``, parameters ``-p max_linear:=0.8``,
+``--params-file``), as any ROS 2 node does; they reach the bridge's node.
+
 ``train`` and ``eval`` print the evaluation's mean return as the last line of stdout (a bare
 number, for scripts); everything else goes to stderr.
 """
@@ -16,6 +20,7 @@ import logging
 import os
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +57,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``argv`` without its ``--ros-args ... [--]`` blocks, and the ROS arguments they held."""
+    own: list[str] = []
+    ros: list[str] = []
+    inside = False
+    for token in argv:
+        if token == "--ros-args":
+            inside = True
+        elif inside and token == "--":
+            inside = False
+        else:
+            (ros if inside else own).append(token)
+    return own, ros
+
+
+def _load_config(args: argparse.Namespace) -> RobotConfig:
+    """The robot file, with the command line's ROS arguments given to a ros2 bridge."""
+    cfg = load_robot_config(args.config)
+    if not args.ros_args:
+        return cfg
+    if cfg.bridge_type != "ros2":
+        raise ValueError(
+            f"--ros-args only applies to a ros2 bridge; {args.config} has type = "
+            f"{cfg.bridge_type!r}"
+        )
+    options = {
+        **cfg.bridge_options,
+        "ros_args": (*cfg.bridge_options.get("ros_args", ()), *args.ros_args),
+    }
+    return replace(cfg, bridge_options=options)
+
+
 def _positive(name: str, value: int | None) -> None:
     if value is not None and value < 1:
         raise ValueError(f"--{name} must be a positive integer, got {value}")
@@ -81,10 +118,12 @@ def _cmd_train(args: argparse.Namespace) -> float:
     _positive("steps", args.steps)
     _positive("eval-episodes", args.eval_episodes)
     if args.env is not None:
+        if args.ros_args:
+            raise ValueError("--ros-args needs --config with a ros2 bridge, not --env")
         cfg, env = _gym_env(args.env, args)
         out = args.out or Path("runs") / cfg.robot.id
     else:
-        cfg = load_robot_config(args.config)
+        cfg = _load_config(args)
         env = make_env(cfg)
         out = args.out or cfg.out_dir
     episodes = args.episodes if args.episodes or args.steps else cfg.train.episodes
@@ -100,12 +139,10 @@ def _cmd_train(args: argparse.Namespace) -> float:
 
 
 def _cmd_run(args: argparse.Namespace) -> float:
-    from dataclasses import replace
-
     from fedclient.runner import run_federated
 
     _positive("eval-episodes", args.eval_episodes)
-    cfg = load_robot_config(args.config)
+    cfg = _load_config(args)
     if args.server:
         cfg = replace(cfg, server=replace(cfg.server, address=args.server))
     out = args.out or cfg.out_dir
@@ -119,7 +156,7 @@ def _cmd_eval(args: argparse.Namespace) -> float:
     from fedclient.runner import load_model, make_env, run_evaluation
 
     _positive("episodes", args.episodes)
-    cfg = load_robot_config(args.config)
+    cfg = _load_config(args)
     weights = load_model(args.model)
     env = make_env(cfg)
     try:
@@ -154,7 +191,9 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(own)
+    args.ros_args = ros_args
     signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

@@ -1,35 +1,51 @@
-"""The ROS 2 bridge: drive any base that takes ``geometry_msgs/Twist`` on ``cmd_vel`` and
-reports ``nav_msgs/Odometry`` on ``odom`` (optionally ``sensor_msgs/LaserScan`` for ranges and a
-``std_msgs/Bool`` contact topic for collisions).
+"""The ROS 2 bridge: drive any base that takes ``geometry_msgs/Twist`` or ``TwistStamped`` on
+``cmd_vel`` and reports ``nav_msgs/Odometry`` on ``odom`` (optionally a ``LaserScan`` for
+ranges, ``std_msgs/Bool`` topics for the bumper and an emergency stop).
 
-Steps run in real time over the newest odometry (:mod:`bridges.realtime`); a real robot cannot
-teleport, so ``reset`` raises :class:`~bridges.ResetNotSupportedError`.
+The bridge is one node (``fedrl_bridge``) with an rclpy context of its own (several bridges, or
+a bridge inside a program that uses rclpy itself, share no global state), spun in a daemon
+thread. Standard ROS arguments apply (``ros_args``: ``-r __ns:=/robot2``, ``-r
+cmd_vel:=/base/cmd_vel``, ``-p max_linear:=0.8``); every option is a read-only node parameter.
+QoS is set per topic (:mod:`bridges.ros2.config`). With ``use_sim_time`` the bridge's clock is
+the simulator's ``/clock``. An operator status (``diagnostic_msgs/DiagnosticArray``) goes out on
+``status_topic``.
 
-The bridge owns an rclpy context of its own (several bridges, or a bridge inside a program that
-uses rclpy itself, do not share global state) and spins it in a daemon thread. Subscriptions
-are best-effort, which matches both best-effort and reliable publishers. Set
+Steps run in real time over the newest odometry, with the command stream and the safety rules
+of :mod:`bridges.realtime`; a real robot cannot teleport, so ``reset`` raises
+:class:`~bridges.ResetNotSupportedError` and ``recover`` backs the base away from contact. Set
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` when the robot's nodes run on the same machine.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 import threading
-from dataclasses import dataclass
+import time
 from typing import Any
 
 from bridges.base import BridgeError, RobotState
 from bridges.geometry import ray_angles, wrap_angle
-from bridges.options import build_options, require, require_positive
-from bridges.realtime import RealtimeBridge, RealtimeConfig
+from bridges.options import build_options
+from bridges.realtime import RealtimeBridge
+from bridges.ros2.config import QosSpec, Ros2Config
+from bridges.ros2.scan import scan_ranges
 
 try:
     import rclpy
     import rclpy.context
     import rclpy.executors
-    from geometry_msgs.msg import Twist
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import Twist, TwistStamped
     from nav_msgs.msg import Odometry
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.clock import Clock
+    from rclpy.clock_type import ClockType
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock as ClockMsg
     from sensor_msgs.msg import LaserScan
     from std_msgs.msg import Bool
 except ImportError as exc:  # the registry turns this into "install fedrl[ros2]"
@@ -37,73 +53,30 @@ except ImportError as exc:  # the registry turns this into "install fedrl[ros2]"
         f"the ros2 bridge needs rclpy and the ROS 2 message packages: {exc}", name="rclpy"
     ) from exc
 
+__all__ = ["Ros2Bridge", "Ros2Config", "scan_ranges", "yaw_of"]
 
-@dataclass(frozen=True, kw_only=True)
-class Ros2Config(RealtimeConfig):
-    """Options of the ``"ros2"`` bridge (the ``[bridge]`` section with ``type = "ros2"``)."""
+log = logging.getLogger("bridges")
 
-    namespace: str = ""
-    """Namespace of the robot's topics (for example ``"/robot1"``); empty: none."""
-    cmd_vel_topic: str = "cmd_vel"
-    """``geometry_msgs/Twist`` commands go here (relative names are under ``namespace``)."""
-    odom_topic: str = "odom"
-    """``nav_msgs/Odometry`` from the base: pose in the odometry frame and body-frame twist."""
-    scan_topic: str = ""
-    """``sensor_msgs/LaserScan`` to read ``rays`` ranges from; empty: no range sensing."""
-    contact_topic: str = ""
-    """``std_msgs/Bool``, true while the base touches something (a bumper); empty: the bridge
-    never reports a collision (the task then ends episodes by target or time only)."""
-    estop_topic: str = ""
-    """``std_msgs/Bool``, true while the emergency stop is engaged: the base gets zero, the
-    running episode is interrupted and the next one waits until it is false again; empty:
-    no emergency-stop input (the base's own e-stop still works, unseen by the bridge)."""
-    node_name: str = "fedrl_bridge"
-    """Name of the bridge's node."""
-    rays: int = 0
-    """Range readings taken from the scan, spread over ``ray_fov`` (needs ``scan_topic``)."""
-    ray_fov: float = 2 * math.pi
-    """Angular spread of the readings, radians, centred straight ahead."""
-    ray_length: float = 2.0
-    """Distances beyond this (or missing / invalid readings) are reported as this, metres."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        require_positive("ray_length", self.ray_length)
-        require(self.rays >= 0, "rays", "must be >= 0", self.rays)
-        require(0 < self.ray_fov <= 2 * math.pi, "ray_fov", "must be in (0, 2 pi]", self.ray_fov)
-        require(
-            self.rays == 0 or bool(self.scan_topic),
-            "rays",
-            "needs scan_topic (the LaserScan to read them from)",
-            self.rays,
-        )
-        require(bool(self.cmd_vel_topic), "cmd_vel_topic", "must not be empty", self.cmd_vel_topic)
-        require(bool(self.odom_topic), "odom_topic", "must not be empty", self.odom_topic)
-
-
-def scan_ranges(scan: Any, angles: tuple[float, ...], limit: float) -> tuple[float, ...]:
-    """Readings of ``scan`` (a LaserScan) nearest to each of ``angles``, capped at ``limit``.
-
-    A direction outside the scan's field of view, or an invalid reading (NaN, inf, outside
-    ``range_min``..``range_max``), reports ``limit``: nothing seen."""
-    out = []
-    count = len(scan.ranges)
-    for angle in angles:
-        value = limit
-        if count and scan.angle_increment != 0:
-            offset = wrap_angle(angle - scan.angle_min) % (2 * math.pi)
-            index = round(offset / scan.angle_increment)
-            if 0 <= index < count:
-                r = float(scan.ranges[index])
-                if math.isfinite(r) and scan.range_min <= r <= scan.range_max:
-                    value = min(r, limit)
-        out.append(value)
-    return tuple(out)
+_NOT_PARAMETERS = ("namespace", "node_name", "ros_args", "use_sim_time")
+"""Options that are not node parameters: the first two are remaps (``__ns``, ``__node``),
+``use_sim_time`` is rclpy's own parameter."""
+_LEVELS = {"ok": DiagnosticStatus.OK, "closed": DiagnosticStatus.STALE}
+_WARN = ("estop", "recovering", "feedback_lost")
 
 
 def yaw_of(q: Any) -> float:
     """Heading of a quaternion (rotation about z; roll and pitch ignored)."""
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def _profile(spec: QosSpec) -> QoSProfile:
+    return QoSProfile(
+        depth=spec.depth,
+        reliability=ReliabilityPolicy.RELIABLE if spec.reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=(
+            DurabilityPolicy.TRANSIENT_LOCAL if spec.transient_local else DurabilityPolicy.VOLATILE
+        ),
+    )
 
 
 class Ros2Bridge(RealtimeBridge):
@@ -113,42 +86,114 @@ class Ros2Bridge(RealtimeBridge):
 
     def __init__(self, **options: Any) -> None:
         config = build_options(Ros2Config, options, owner="bridge 'ros2'")
-        super().__init__(config)
-        self.config = config
-        self._angles = ray_angles(config.rays, config.ray_fov)
-        self._scan: Any = None
-        self._scan_received = -math.inf
         self._context = rclpy.context.Context()
-        rclpy.init(context=self._context)
+        args = ["fedrl", "--ros-args", *config.ros_args] if config.ros_args else None
+        try:
+            rclpy.init(args=args, context=self._context)
+        except Exception as exc:  # rclpy's argument errors are RCLError / ValueError
+            raise ValueError(f"bridge 'ros2': bad ROS arguments {config.ros_args}: {exc}") from exc
         try:
             self._node = rclpy.create_node(
-                config.node_name, namespace=config.namespace or None, context=self._context
+                config.node_name,
+                namespace=config.namespace or None,
+                context=self._context,
+                parameter_overrides=(
+                    [Parameter("use_sim_time", value=True)] if config.use_sim_time else None
+                ),
             )
-            sensor_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-            self._pub = self._node.create_publisher(Twist, config.cmd_vel_topic, 10)
-            self._node.create_subscription(
-                Odometry, config.odom_topic, self._odometry_arrived, sensor_qos
-            )
-            if config.scan_topic:
-                self._node.create_subscription(
-                    LaserScan, config.scan_topic, self._on_scan, sensor_qos
-                )
-            if config.contact_topic:
-                self._node.create_subscription(
-                    Bool, config.contact_topic, self._on_contact, sensor_qos
-                )
-            if config.estop_topic:
-                self._node.create_subscription(Bool, config.estop_topic, self._on_estop, sensor_qos)
-            self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
-            self._executor.add_node(self._node)
-            self._spinner = threading.Thread(
-                target=self._spin, name=f"ros2-bridge-{config.node_name}", daemon=True
-            )
-            self._spinner.start()
-            self._start_stream()
+            config = self._with_parameters(config)
+            super().__init__(config)
+            self.config = config
+            self._setup(config)
         except BaseException:
             self._context.try_shutdown()
             raise
+
+    def _with_parameters(self, config: Ros2Config) -> Ros2Config:
+        """Declare every option as a read-only node parameter; ``-p`` overrides win."""
+        values: dict[str, Any] = {}
+        for field in dataclasses.fields(config):
+            if field.name in _NOT_PARAMETERS:
+                continue
+            value = getattr(config, field.name)
+            descriptor = ParameterDescriptor(read_only=True, dynamic_typing=True)
+            values[field.name] = self._node.declare_parameter(field.name, value, descriptor).value
+        sim_time = bool(self._node.get_parameter("use_sim_time").value)
+        try:
+            return dataclasses.replace(config, **values, use_sim_time=sim_time)
+        except ValueError as exc:
+            raise ValueError(f"bridge 'ros2' (node parameters): {exc}") from exc
+
+    def _setup(self, config: Ros2Config) -> None:
+        node = self._node
+        self._angles = ray_angles(config.rays, config.ray_fov)
+        self._mount = (config.scan_x, config.scan_y, config.scan_yaw)
+        self._scan: Any = None
+        self._scan_received = -math.inf
+        self._sim_now = 0.0
+        self._clock_wall = time.monotonic()  # silent since the bridge opened
+        self._clock_seen = False
+        self._lockstep = config.use_sim_time
+        stamped = config.cmd_vel_type == "twist_stamped"
+        self._twist_type = TwistStamped if stamped else Twist
+        self._pub = node.create_publisher(
+            self._twist_type,
+            config.cmd_vel_topic,
+            _profile(config.qos("cmd_vel_qos")),
+            event_callbacks=PublisherEventCallbacks(
+                incompatible_qos=self._incompatible("cmd_vel_qos", config.cmd_vel_topic)
+            ),
+        )
+        self._subscribe(Odometry, "odom", self._odometry_arrived)
+        if config.scan_topic:
+            self._subscribe(LaserScan, "scan", self._on_scan)
+        if config.contact_topic:
+            self._subscribe(Bool, "contact", lambda m: self._note_contact(bool(m.data)))
+        if config.estop_topic:
+            self._subscribe(Bool, "estop", lambda m: self._note_estop(bool(m.data)))
+        if config.use_sim_time:
+            node.create_subscription(ClockMsg, config.clock_topic, self._on_clock, 10)
+        self._status_pub = None
+        if config.status_topic:
+            self._status_pub = node.create_publisher(
+                DiagnosticArray, config.status_topic, _profile(config.qos("status_qos"))
+            )
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            node.create_timer(config.status_period, self._publish_status, clock=steady)
+            self.add_status_listener(lambda _status: self._publish_status())
+        self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(node)
+        self._spinner = threading.Thread(
+            target=self._spin, name=f"ros2-bridge-{node.get_name()}", daemon=True
+        )
+        self._spinner.start()
+        self._start_stream()
+
+    def _subscribe(self, msg_type: Any, which: str, callback: Any) -> None:
+        key, topic = f"{which}_qos", getattr(self.config, f"{which}_topic")
+        self._node.create_subscription(
+            msg_type,
+            topic,
+            callback,
+            _profile(self.config.qos(key)),
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=self._incompatible(key, topic)
+            ),
+        )
+
+    def _incompatible(self, key: str, topic: str) -> Any:
+        def warn(event: Any) -> None:
+            log.warning(
+                "bridge ros2: a peer on %r has QoS incompatible with this bridge's "
+                "(%s = %r; policy %s): no messages pass between them; set %s to match it",
+                self.topic(topic),
+                key,
+                getattr(self.config, key),
+                QoSPolicyKind(event.last_policy_kind).name,
+                key,
+            )
+
+        return warn
 
     @property
     def range_angles(self) -> tuple[float, ...]:
@@ -158,6 +203,15 @@ class Ros2Bridge(RealtimeBridge):
     def range_max(self) -> float:
         return self.config.ray_length if self._angles else math.inf
 
+    @property
+    def node_namespace(self) -> str:
+        """The node's effective namespace (after ``-r __ns:=`` remaps)."""
+        return str(self._node.get_namespace())
+
+    def topic(self, name: str) -> str:
+        """The full name a topic option resolves to (namespace and remaps applied)."""
+        return str(self._node.resolve_topic_name(name))
+
     def _spin(self) -> None:
         try:
             self._executor.spin()
@@ -165,43 +219,69 @@ class Ros2Bridge(RealtimeBridge):
             if self._context.ok():
                 raise
 
-    def _on_contact(self, msg: Any) -> None:
-        self._note_contact(bool(msg.data))
-
-    def _on_estop(self, msg: Any) -> None:
-        self._note_estop(bool(msg.data))
-
     def _on_scan(self, msg: Any) -> None:
         with self._cond:
             self._scan, self._scan_received = msg, self._now()
             self._cond.notify_all()
 
+    def _on_clock(self, msg: Any) -> None:
+        with self._cond:
+            self._sim_now = float(msg.clock.sec) + 1e-9 * float(msg.clock.nanosec)
+            self._clock_wall = time.monotonic()
+            self._clock_seen = True
+            self._cond.notify_all()
+
+    # -- the clock ---------------------------------------------------------------------------------
+
+    def _now(self) -> float:
+        return self._sim_now if self.config.use_sim_time else time.monotonic()
+
+    def _wait(self, timeout: float) -> None:
+        # with sim time every /clock message notifies; the cap re-checks a clock that stopped
+        self._cond.wait(min(timeout, 0.05) if self.config.use_sim_time else timeout)
+
+    def _stamp(self) -> Any:
+        """Now as a ``builtin_interfaces/Time``: the simulator's time with ``use_sim_time``."""
+        if not self.config.use_sim_time:
+            return self._node.get_clock().now().to_msg()
+        stamp = ClockMsg().clock
+        stamp.sec, stamp.nanosec = divmod(round(self._sim_now * 1e9), 1_000_000_000)
+        return stamp
+
+    def _clock_problem(self) -> str | None:
+        if not self.config.use_sim_time:
+            return None
+        topic = self.topic(self.config.clock_topic)
+        silent = time.monotonic() - self._clock_wall
+        if silent <= max(1.0, self.config.odom_timeout):
+            return None
+        if not self._clock_seen:
+            return f"no clock on {topic!r} for {silent:.1f} s (use_sim_time: is a simulator up?)"
+        return f"the clock on {topic!r} stopped {silent:.1f} s ago (use_sim_time)"
+
     def _stale_sensors(self, now: float) -> str | None:
         if not self._angles or now - self._scan_received <= self.config.odom_timeout:
             return None
-        return (
-            f"no scan on {self._topic(self.config.scan_topic)!r} for {self.config.odom_timeout} s"
-        )
+        return f"no scan on {self.topic(self.config.scan_topic)!r} for {self.config.odom_timeout} s"
 
     # -- RealtimeBridge hooks --------------------------------------------------------------------
 
     def _send(self, linear: float, angular: float) -> None:
         if not self._context.ok():
             raise BridgeError("the ROS 2 context was shut down")
-        msg = Twist()
-        msg.linear.x = float(linear)
-        msg.angular.z = float(angular)
+        msg = self._twist_type()
+        twist = msg
+        if self._twist_type is TwistStamped:
+            msg.header.stamp = self._stamp()
+            msg.header.frame_id = self.config.frame_id
+            twist = msg.twist
+        twist.linear.x = float(linear)
+        twist.angular.z = float(angular)
         self._pub.publish(msg)
-
-    def _topic(self, name: str) -> str:
-        """The full name of a topic (relative names are under the namespace)."""
-        if not name.startswith("/") and self.config.namespace:
-            return f"{self.config.namespace.rstrip('/')}/{name}"
-        return name
 
     def _source(self) -> tuple[str, str]:
         return (
-            f"on {self._topic(self.config.odom_topic)!r}",
+            f"on {self.topic(self.config.odom_topic)!r}",
             "is the robot running, on this ROS domain?",
         )
 
@@ -211,7 +291,7 @@ class Ros2Bridge(RealtimeBridge):
         if self._angles:
             scan = self._scan
             ranges = (
-                scan_ranges(scan, self._angles, self.config.ray_length)
+                scan_ranges(scan, self._angles, self.config.ray_length, self._mount)
                 if scan is not None
                 else tuple(self.config.ray_length for _ in self._angles)
             )
@@ -227,7 +307,34 @@ class Ros2Bridge(RealtimeBridge):
             stamp=float(stamp.sec) + 1e-9 * float(stamp.nanosec),
         )
 
+    # -- operator status -------------------------------------------------------------------------
+
+    def _publish_status(self) -> None:
+        if self._status_pub is None or not self._context.ok():
+            return
+        status = self.status
+        level = _LEVELS.get(status.state)
+        if level is None:
+            level = DiagnosticStatus.WARN if status.state in _WARN else DiagnosticStatus.ERROR
+        values = {"state": status.state, **self.annotations}
+        msg = DiagnosticArray()
+        msg.header.stamp = self._stamp()
+        msg.status = [
+            DiagnosticStatus(
+                level=level,
+                name=f"fedrl: {self._node.get_fully_qualified_name()}",
+                message=status.detail or status.state,
+                hardware_id=self.node_namespace,
+                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+            )
+        ]
+        try:
+            self._status_pub.publish(msg)
+        except Exception as exc:  # a status message must never stop the robot
+            log.debug("status not published: %s", exc)
+
     def _shutdown(self) -> None:
+        self._publish_status()  # a last, STALE one: operators see the bridge went away
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._context.try_shutdown()

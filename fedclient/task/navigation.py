@@ -38,6 +38,7 @@ the target is re-sampled around wherever the robot is.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -73,6 +74,8 @@ _SPAWN_ATTEMPTS = 200
 """Robot poses tried before a spawn that meets every rule is given up (``ValueError``)."""
 _TARGET_BATCHES = 8
 """Batches of 64 target candidates tried for one robot pose."""
+_RECENT = 20
+"""Episodes the recent success rate in the bridge's status is taken over."""
 _PATH_SAMPLES = 81
 """Points checked along a straight way (5 cm apart on the arena diagonal of 4 m arena)."""
 
@@ -222,6 +225,8 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         self._done = True
         self._steps = 0
         self._d0 = self._a0 = self._d_prev = 0.0
+        self._episodes = 0
+        self._outcomes: collections.deque[str] = collections.deque(maxlen=_RECENT)
 
     def _make_sim_bridge(self, options: dict[str, object]) -> RobotBridge:
         cfg = self.config
@@ -396,7 +401,18 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         if self._done:  # how the episode ended, for logs and success rates
             self.bridge.halt()  # nobody drives until the next episode
             info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
+            self._ended(info["outcome"])
         return obs, reward, terminated, truncated, info
+
+    def _ended(self, outcome: str) -> None:
+        """Count the episode, and tell operators through the bridge's status."""
+        self._episodes += 1
+        self._outcomes.append(outcome)
+        self.bridge.annotate(
+            episode=self._episodes,
+            last_outcome=outcome,
+            recent_success=f"{self._outcomes.count('goal') / len(self._outcomes):.2f}",
+        )
 
     def _interrupted(
         self, exc: EpisodeInterrupted, previous: RobotState
@@ -410,6 +426,7 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         distance, angle = self._relative(state)
         info = self._info(distance, angle, False, False)
         info.update(outcome="interrupted", interruption=exc.reason, message=str(exc))
+        self._ended("interrupted")
         return self._observe(state, distance, angle, False), 0.0, False, True, info
 
     def render(self) -> npt.NDArray[np.uint8] | None:

@@ -20,7 +20,8 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 import rclpy
 import rclpy.context
 import rclpy.executors
-from geometry_msgs.msg import Twist
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
@@ -80,19 +81,29 @@ class Sample:
 
 
 class Recorder:
-    """A node of the test's own: records ``cmd_vel`` and ``odom`` of ``namespace`` as they
-    arrive over DDS, and publishes ``estop`` (std_msgs/Bool, reliable + transient local)."""
+    """A node of the test's own: records ``cmd_vel`` (Twist, or TwistStamped with ``stamped``),
+    ``odom`` and ``status`` (DiagnosticArray) of ``namespace`` as they arrive over DDS, and
+    publishes ``estop`` (std_msgs/Bool, reliable + transient local)."""
 
-    def __init__(self, namespace: str) -> None:
+    def __init__(self, namespace: str, *, stamped: bool = False) -> None:
         self.commands: list[Sample] = []
+        self.stamped: list[Any] = []
+        """Every TwistStamped received (with ``stamped``)."""
         self.odometry: list[tuple[float, float, float, float]] = []
         """(arrival time, x, y, linear speed)"""
+        self.statuses: list[Any] = []
+        """DiagnosticStatus messages from ``status``."""
         self._lock = threading.Lock()
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
-        self._node = rclpy.create_node("recorder", namespace=namespace, context=self._context)
+        self.node = rclpy.create_node("recorder", namespace=namespace, context=self._context)
+        self._node = self.node
         best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-        self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, 50)
+        if stamped:
+            self._node.create_subscription(TwistStamped, "cmd_vel", self._on_stamped, 50)
+        else:
+            self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, 50)
+        self._node.create_subscription(DiagnosticArray, "status", self._on_status, 50)
         self._node.create_subscription(Odometry, "odom", self._on_odom, best_effort)
         latched = QoSProfile(
             depth=1,
@@ -115,6 +126,15 @@ class Recorder:
     def _on_cmd(self, msg: Any) -> None:
         with self._lock:
             self.commands.append(Sample(time.monotonic(), msg.linear.x, msg.angular.z))
+
+    def _on_stamped(self, msg: Any) -> None:
+        with self._lock:
+            self.stamped.append(msg)
+        self._on_cmd(msg.twist)
+
+    def _on_status(self, msg: Any) -> None:
+        with self._lock:
+            self.statuses.extend(msg.status)
 
     def _on_odom(self, msg: Any) -> None:
         p, v = msg.pose.pose.position, msg.twist.twist.linear.x

@@ -24,7 +24,8 @@ from ros_helpers import ENV, PERIOD, Base
 
 from bridges import BridgeTimeoutError, make_bridge
 from bridges.ros2 import Ros2Bridge
-from bridges.ros2.bridge import scan_ranges, yaw_of
+from bridges.ros2.bridge import yaw_of
+from bridges.ros2.scan import scan_ranges
 
 
 @pytest.fixture

@@ -1,0 +1,294 @@
+"""ROS 2 interfaces as bases ship them on Jazzy, over real DDS between processes: TwistStamped
+commands, QoS per topic, standard ROS arguments and node parameters, simulated time from a
+/clock, the laser's mounting, and the operator status on diagnostics."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+pytest.importorskip("rclpy")
+
+import itertools
+
+import rclpy.parameter_client
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_helpers import ENV, PERIOD, Base, Recorder
+
+from bridges import EmergencyStopError, FeedbackLostError
+from bridges.ros2 import Ros2Bridge
+from bridges.ros2.scan import scan_ranges
+
+
+@pytest.fixture
+def recorders() -> Iterator[list[Recorder]]:
+    made: list[Recorder] = []
+    yield made
+    for r in made:
+        r.close()
+
+
+def _moved(base: Base, recorder: Recorder, bridge: Ros2Bridge, steps: int = 8) -> float:
+    """Metres the base's odometry moved while the bridge drove it forward."""
+    start = time.monotonic()
+    for _ in range(steps):
+        bridge.step(0.5, 0.0)
+    odom = recorder.odometry_since(start)
+    return odom[-1][1] - odom[0][1] if odom else 0.0
+
+
+def test_twist_stamped_commands_drive_a_stamped_base(
+    tmp_path: Path, recorders: list[Recorder]
+) -> None:
+    # Prepare: a base that takes TwistStamped only (as diff_drive_controller on Jazzy)
+    base = Base(tmp_path, "--cmd-vel-type", "twist_stamped")
+    try:
+        watch = Recorder(base.namespace)  # odometry only
+        recorders.append(watch)
+        # Execute: a Twist bridge first (it cannot connect), then a TwistStamped one
+        with base.bridge() as plain:
+            unstamped = _moved(base, watch, plain)
+        rec = Recorder(base.namespace, stamped=True)
+        recorders.append(rec)
+        with base.bridge(cmd_vel_type="twist_stamped", frame_id="base_footprint") as stamped:
+            moved = _moved(base, watch, stamped)
+            rec.wait_for(lambda r: len(r.stamped) > 0)
+    finally:
+        base.stop()
+    # Assert
+    assert unstamped == pytest.approx(0.0, abs=1e-9)
+    assert moved == pytest.approx(8 * 0.5 * PERIOD, rel=0.3)
+    msg = rec.stamped[-1]
+    assert msg.header.frame_id == "base_footprint"
+    assert msg.header.stamp.sec > 0
+
+
+def test_an_incompatible_publisher_is_named_in_the_log(
+    base: Base, recorders: list[Recorder], caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a best-effort odometry publisher, and a bridge asking for reliable odometry
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    rec.node.create_publisher(
+        Odometry, "odom_best_effort", QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    )
+    caplog.set_level(logging.WARNING, logger="bridges")
+    # Execute
+    with Ros2Bridge(namespace=base.namespace, odom_topic="odom_best_effort", odom_qos="reliable"):
+        deadline = time.monotonic() + 10
+        while "set odom_qos" not in caplog.text and time.monotonic() < deadline:
+            time.sleep(0.05)
+    # Assert
+    assert "odom_best_effort" in caplog.text and "set odom_qos to match it" in caplog.text
+
+
+def test_a_latched_estop_holds_the_base_from_the_start(
+    base: Base, recorders: list[Recorder]
+) -> None:
+    # Prepare: the e-stop was pressed (latched, transient local) before the bridge started
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    rec.estop(True)
+    time.sleep(0.5)
+    # Execute: a bridge whose e-stop subscription asks for the latched value
+    with base.bridge(estop_topic="estop", estop_qos="reliable,transient_local,1") as bridge:
+        deadline = time.monotonic() + 10
+        while bridge.status.state != "estop" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # Assert
+        assert bridge.status.state == "estop"
+        with pytest.raises(EmergencyStopError):
+            bridge.step(0.5, 0.0)
+        rec.estop(False)
+        rec.wait_for(lambda _: bridge.status.state == "ok")
+        bridge.step(0.5, 0.0)
+
+
+def test_bad_qos_and_ros_arguments_are_clear_errors() -> None:
+    with pytest.raises(ValueError, match=r"odom_qos: unknown QoS setting 'sometimes'"):
+        Ros2Bridge(odom_qos="reliable,sometimes")
+    with pytest.raises(ValueError, match="cmd_vel_type must be one of 'twist', 'twist_stamped'"):
+        Ros2Bridge(cmd_vel_type="twist_mux")
+    with pytest.raises(ValueError, match="bad ROS arguments"):
+        Ros2Bridge(ros_args=("-r", "not a remap"))
+    with pytest.raises(ValueError, match=r"node parameters.*max_linear"):
+        Ros2Bridge(ros_args=("-p", "max_linear:=-2.0"))
+
+
+def test_ros_arguments_remap_and_set_parameters_like_any_node(
+    base: Base, recorders: list[Recorder]
+) -> None:
+    # Prepare: options that point elsewhere, corrected by standard ROS arguments
+    elsewhere = f"{base.namespace}_elsewhere"
+    rec = Recorder(elsewhere)
+    recorders.append(rec)
+    args = ("-r", f"__ns:={base.namespace}", "-r", f"cmd_vel:={elsewhere}/cmd_vel",
+            "-p", "max_linear:=0.8", "-p", "command_rate:=25")  # fmt: skip
+    with base.bridge(namespace="/nowhere", ros_args=args) as bridge:
+        # Execute: drive, and ask the bridge's node for its parameters as `ros2 param` would
+        bridge.step(5.0, 0.0)
+        rec.wait_for(lambda r: any(c.linear > 0 for c in r.commands))
+        client = rclpy.parameter_client.AsyncParameterClient(
+            rec.node, f"{base.namespace}/fedrl_bridge"
+        )
+        assert client.wait_for_services(timeout_sec=10)
+        future = client.get_parameters(["max_linear", "command_rate", "cmd_vel_type"])
+        deadline = time.monotonic() + 10
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        values = [v for v in future.result().values]
+        setting = client.set_parameters([rclpy.parameter.Parameter("max_linear", value=2.0)])
+        while not setting.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        refused = not setting.result().results[0].successful
+        namespace, limit = bridge.node_namespace, bridge.max_linear
+    # Assert: the remapped namespace reached the base, the command went where it was
+    # remapped, clipped to the parameter's limit; parameters are visible and read-only
+    assert namespace == base.namespace
+    assert max(c.linear for c in rec.commands) == pytest.approx(0.8)
+    assert limit == pytest.approx(0.8)
+    assert (values[0].double_value, values[1].integer_value) == (0.8, 25)
+    assert values[2].string_value == "twist"
+    assert refused
+
+
+def test_fedclient_passes_ros_arguments_to_the_bridge(base: Base, tmp_path: Path) -> None:
+    # Prepare: a robot file naming the wrong namespace; --ros-args names the right one
+    config = tmp_path / "robot.toml"
+    config.write_text(
+        f'[robot]\nid = "ros-robot"\nout = "{tmp_path / "out"}"\n'
+        "[train]\neval_episodes = 1\neval_max_steps = 5\n"
+        "[learner]\nburn_in = 8\nbatch_size = 4\n"
+        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\n"
+        f'[bridge]\ntype = "ros2"\nnamespace = "/wrong"\nperiod = {PERIOD}\nodom_timeout = 5.0\n'
+    )
+    base.bridge().close()
+    # Execute
+    result = subprocess.run(
+        [sys.executable, "-m", "fedclient.cli", "train", "--config", str(config), "--episodes",
+         "1", "--ros-args", "-r", f"__ns:={base.namespace}"],
+        env=ENV, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    # Assert
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert len((tmp_path / "out" / "train.jsonl").read_text().splitlines()) == 1
+
+
+def test_laser_mounting_is_applied_to_the_ranges(tmp_path: Path) -> None:
+    # Prepare: a laser 0.3 m ahead of the centre, turned a quarter left, at the centre of a 4 m
+    # square: the true distance from the centre to every wall is 2 m
+    base = Base(tmp_path, "--scan-mount", "0.3,0,1.5707963")
+    try:
+        common = {"rays": 4, "scan_topic": "scan", "ray_length": 3.0}
+        with base.bridge(**common) as unaware:
+            wrong = unaware.step(0.0, 0.0).ranges
+        with base.bridge(**common, scan_x=0.3, scan_yaw=math.pi / 2) as aware:
+            right = aware.step(0.0, 0.0).ranges
+    finally:
+        base.stop()
+    # Assert: with the mounting the ranges are the centre's; without it they are not
+    assert right == pytest.approx((2.0, 2.0, 2.0, 2.0), abs=0.05)
+    assert wrong is not None and max(abs(r - 2.0) for r in wrong) > 0.25
+
+
+def test_scan_ranges_from_an_offset_laser() -> None:
+    # a laser at (0.5, 0) facing backwards, seeing a wall 1.5 m behind it (2.0 behind the
+    # centre) and nothing else
+    scan = SimpleNamespace(
+        angle_min=-math.pi, angle_increment=math.pi / 2, range_min=0.05, range_max=10.0,
+        ranges=[math.inf, math.inf, 1.5, math.inf],  # beams at -pi, -pi/2, 0, pi/2
+    )  # fmt: skip
+    got = scan_ranges(scan, (math.pi, 0.0), limit=5.0, mount=(0.5, 0.0, math.pi))
+    assert got == pytest.approx((1.0, 5.0))  # behind: 1.5 - 0.5; ahead: nothing within 5
+
+
+def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
+    tmp_path: Path, recorders: list[Recorder]
+) -> None:
+    # Prepare: the PyBullet arena behind ROS 2, publishing its own clock, in lockstep
+    base = Base(
+        tmp_path, "--world", "pybullet", "--clock", "--clock-topic", "clock_sim",
+        "--cmd-vel-type", "twist_stamped",
+    )  # fmt: skip
+    try:
+        rec = Recorder(base.namespace, stamped=True)
+        recorders.append(rec)
+        clock = f"{base.namespace}/clock_sim"
+        options = {"use_sim_time": True, "clock_topic": clock, "cmd_vel_type": "twist_stamped"}
+        with base.bridge(period=0.2, **options) as bridge:
+            # Execute: 25 control periods of 0.2 simulated seconds
+            states, wall = [], time.monotonic()
+            for _ in range(25):
+                states.append(bridge.step(0.3, 0.5))
+            wall = time.monotonic() - wall
+            # the simulator freezes: its clock stops
+            os.kill(base.proc.pid, signal.SIGSTOP)
+            stopped = time.monotonic()
+            try:
+                with pytest.raises(FeedbackLostError, match="clock_sim' stopped"):
+                    bridge.step(0.3, 0.5)
+                raised = time.monotonic() - stopped
+                time.sleep(0.3)
+                commands = rec.commands_between(stopped)
+            finally:
+                os.kill(base.proc.pid, signal.SIGCONT)
+    finally:
+        base.stop()
+    # Assert: stamps are simulated time, one period apart, and passed faster than the wall
+    gaps = [b.stamp - a.stamp for a, b in itertools.pairwise(states)]
+    # (in lockstep: the world waits for each step, at real-time pace, so a step the bridge is
+    # slow to send may start a tick or two late)
+    assert statistics.median(gaps) == pytest.approx(0.2, abs=1e-6), gaps
+    assert all(g == pytest.approx(0.2, abs=0.05) for g in gaps), gaps
+    simulated = states[-1].stamp - states[0].stamp
+    assert simulated > 2 * wall, (simulated, wall)
+    # a stopped clock is lost feedback: a clear error within about a second, and zero (the
+    # last command; with the clock stopped, no simulated time passes to re-send it)
+    assert raised < 3.0
+    assert commands and (commands[-1].linear, commands[-1].angular) == (0.0, 0.0)
+
+
+def test_operators_see_the_bridge_and_the_robot_on_diagnostics(
+    base: Base, recorders: list[Recorder]
+) -> None:
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    with base.bridge(status_topic="status", status_period=0.2, estop_topic="estop") as bridge:
+        bridge.annotate(round=3, model_version=7)
+        rec.wait_for(lambda r: any(_value(s, "round") == "3" for s in r.statuses))
+        rec.estop(True)
+        rec.wait_for(lambda r: any(s.message == "emergency stop engaged" for s in r.statuses))
+        rec.estop(False)
+        rec.wait_for(lambda r: _value(r.statuses[-1], "state") == "ok")
+    rec.wait_for(lambda r: _value(r.statuses[-1], "state") == "closed")
+    # Assert: levels follow the state; the robot's facts are there
+    by_state = {_value(s, "state"): s for s in rec.statuses}
+    assert by_state["ok"].level == b"\x00" and by_state["estop"].level == b"\x01"
+    assert by_state["closed"].level == b"\x03"
+    assert _value(by_state["ok"], "model_version") == "7"
+    assert by_state["ok"].hardware_id == base.namespace
+
+
+def _value(status: Any, key: str) -> str | None:
+    return next((kv.value for kv in status.values if kv.key == key), None)
+
+
+@pytest.fixture
+def base(tmp_path: Path) -> Iterator[Base]:
+    b = Base(tmp_path)
+    yield b
+    b.stop()
