@@ -66,6 +66,9 @@ from bridges.options import check_field_types, require, require_choice, require_
 log = logging.getLogger("bridges")
 
 _ZERO = (0.0, 0.0)
+_EPSILON = 1e-6
+"""Seconds below which two times of the bridge's clock count as equal (a simulated clock is
+a grid of ticks: its sums must not miss a due time by a rounding error)."""
 _STALL_STEPS = 3
 """A recovery drive that moved less than a tenth of its command over this many periods has
 stalled against something and is given up."""
@@ -350,7 +353,8 @@ class RealtimeBridge(RobotBridge):
             while not self._stopping:
                 now = self._now()
                 command = self._effective(now)
-                resend = now >= self._next_send and not self._waiting_for_step(now)
+                due = now >= self._next_send - _EPSILON  # (a simulated clock's rounding)
+                resend = due and not self._waiting_for_step(now)
                 if command != self._on_wire or resend:
                     self._transmit(command, now)
                 wake = self._next_send  # staleness is checked at least this often
@@ -362,7 +366,7 @@ class RealtimeBridge(RobotBridge):
         """On a simulated clock in lockstep, a step's command is not re-sent once its period is
         over: the world then waits (at real-time pace) for the next step instead of running
         on with the old command while the robot decides (lock held)."""
-        return self._lockstep and self._wanted != _ZERO and now >= self._step_end - 1e-6
+        return self._lockstep and self._wanted != _ZERO and now >= self._step_end - _EPSILON
 
     def _halt(self) -> None:
         with self._cond:
@@ -402,7 +406,7 @@ class RealtimeBridge(RobotBridge):
             try:
                 # hold the period; an emergency stop or a send failure ends it at once
                 end = self._step_end = sent + self.period
-                while (remaining := end - self._now()) > 1e-6:  # (a simulated clock's rounding)
+                while (remaining := end - self._now()) > _EPSILON:
                     if self._estop_presses != presses or self._fault is not None:
                         break
                     if self._clock_problem() is not None:

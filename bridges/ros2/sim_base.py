@@ -15,7 +15,9 @@ as real bases do (0 switches that off). ``--latency``, ``--accel`` / ``--angular
 **Time.** Without ``--clock`` the robot runs in real time. With ``--clock`` it publishes its
 simulated time on ``--clock-topic`` (``/clock``) and runs in lockstep with whoever drives it:
 each command lets it simulate ``--lease`` seconds ahead as fast as it can (a 20 Hz command
-interval by default), and with no command in force it keeps real-time pace. A command
+interval by default), and with no command in force it keeps real-time pace (with
+``--strict`` it waits instead, re-publishing its state, so that what it simulates never
+depends on the machine's load). A command
 stamped on this clock (``TwistStamped``) counts from its stamp, so the world never runs ahead
 of its driver: a bridge's 0.2 s period is exactly 0.2 simulated seconds. A bridge with
 ``use_sim_time`` re-sends its command at a fixed simulated rate, so the robot simulates as fast
@@ -46,6 +48,8 @@ from std_msgs.msg import Bool
 from bridges.ros2.worlds import Imperfections, KinematicWorld, PyBulletWorld, Sensed, World
 from bridges.standin import check_standin_args, parse_pose, serve_until_signalled, standin_parser
 
+_REPUBLISH = 0.1
+"""Wall-clock seconds between re-published messages while a strict-lockstep world waits."""
 _EPSILON = 1e-6
 """Simulated seconds below which two times count as the same (float rounding)."""
 
@@ -69,11 +73,13 @@ class SimBase:
         cmd_vel_type: str = "twist",
         clock: bool = False,
         clock_topic: str = "/clock",
-        lease: float = 0.1,
+        lease: float = 0.05,
+        strict: bool = False,
         imperfections: Imperfections | None = None,
     ) -> None:
         self.world, self.rate, self.cmd_timeout = world, rate, cmd_timeout
-        self.clock, self.lease = clock, lease
+        self.clock, self.lease, self.strict = clock, lease, strict and clock
+        self._last: tuple[Sensed, tuple[float, float, float, float, float]] | None = None
         self.imperfections = imperfections or Imperfections()
         self.sim_time = 0.0
         self.commands = 0
@@ -147,6 +153,11 @@ class SimBase:
         with self._cond:
             while not self._stopping:
                 driven = self.clock and self.sim_time < self._cmd_at + self.lease - _EPSILON
+                if not driven and self.strict and self._last is not None:
+                    self._cond.wait(_REPUBLISH)  # wait for the driver, seen alive meanwhile
+                    if not self._stopping:
+                        self._emit(*self._last)
+                    continue
                 if not driven:  # keep real-time pace (woken early by a command)
                     due = anchor + self.sim_time + tick
                     if time.monotonic() < due:
@@ -168,8 +179,12 @@ class SimBase:
                 self._publish(sensed, tick)
 
     def _publish(self, sensed: Sensed, tick: float) -> None:
+        self._last = (sensed, self.imperfections.odometry(sensed, tick))
+        self._emit(*self._last)
+
+    def _emit(self, sensed: Sensed, odometry: tuple[float, float, float, float, float]) -> None:
         stamp = _stamp(self.sim_time) if self.clock else self.node.get_clock().now().to_msg()
-        x, y, yaw, linear, angular = self.imperfections.odometry(sensed, tick)
+        x, y, yaw, linear, angular = odometry
         odom = Odometry()
         odom.header.stamp = stamp
         odom.header.frame_id = "odom"
@@ -241,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--cmd-vel-type", choices=("twist", "twist_stamped"), default="twist")
     p.add_argument("--clock", action="store_true", help="publish simulated time; lockstep")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="with --clock: never advance without a command in force (no real-time pace when "
+        "the driver is slow: results independent of the machine's load)",
+    )
     p.add_argument("--clock-topic", default="/clock", help="where --clock publishes")
     p.add_argument(
         "--lease",
@@ -285,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         clock=args.clock,
         clock_topic=args.clock_topic,
         lease=args.lease,
+        strict=args.strict,
         imperfections=imperfections,
     ).start()
     banner = (

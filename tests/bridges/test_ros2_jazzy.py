@@ -292,3 +292,36 @@ def base(tmp_path: Path) -> Iterator[Base]:
     b = Base(tmp_path)
     yield b
     b.stop()
+
+
+def test_a_strict_lockstep_world_waits_for_its_driver(tmp_path: Path) -> None:
+    base = Base(
+        tmp_path, "--world", "pybullet", "--clock", "--clock-topic", "clock_strict", "--strict",
+        "--cmd-vel-type", "twist_stamped",
+    )  # fmt: skip
+    try:
+        options = {
+            "use_sim_time": True,
+            "clock_topic": f"{base.namespace}/clock_strict",
+            "cmd_vel_type": "twist_stamped",
+        }
+        with base.bridge(period=0.2, **options) as bridge:
+            for _ in range(3):
+                bridge.step(0.3, 0.0)
+            # Execute: the robot stops stepping (it trains, say) for a second of wall time
+            before = bridge.state().stamp
+            time.sleep(1.0)
+            with bridge._cond:
+                frozen = bridge._now() - before
+            # an episode end halts the base: zero commands flow, and the world goes on
+            bridge.halt()
+            time.sleep(0.5)
+            with bridge._cond:
+                resumed = bridge._now() - before
+            state = bridge.recover()  # a fresh measurement
+    finally:
+        base.stop()
+    # Assert: nothing was simulated while nobody drove; zeros let the world run on, at rest
+    assert frozen == pytest.approx(0.0, abs=0.05)
+    assert resumed > 1.0
+    assert abs(state.linear) < 0.02
