@@ -22,6 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from fedrl.files import write_atomic
+from fedrl.options import parse_key_value
 from fedserver.config import ServerConfig, build_config
 from fedserver.coordinator import Coordinator
 from fedserver.logfmt import configure, log_event
@@ -32,10 +34,10 @@ log = logging.getLogger("fedserver")
 
 
 def _key_value(text: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    return key.strip(), value.strip()
+    try:
+        return parse_key_value(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -129,10 +131,8 @@ async def run(
             min_clients=config.min_clients,
             metrics_port=metrics.port if metrics else "-",
         )
-        if port_file is not None:
-            tmp = port_file.with_suffix(".tmp")
-            tmp.write_text(f"{port}\n")
-            tmp.replace(port_file)
+        if port_file is not None:  # whoever polls for it never reads a half-written file
+            write_atomic(port_file, lambda f: f.write(f"{port}\n".encode()), sync=False)
 
     server = await serve(coordinator, config.listen, metrics=metrics, on_ready=ready)
     try:
@@ -160,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:14s} {text}")
         return 0
     try:
-        config = config_from_args(args)
-        make_strategy(config.strategy, config.strategy_params)  # fail fast on bad parameters
+        config = config_from_args(args)  # builds the strategy once: bad parameters fail here
     except ValueError as exc:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 2

@@ -23,11 +23,13 @@ TOML layout (every key optional; flags given on the command line win)::
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from fedrl.options import check_field_types, require, require_choice
 from fedrl.tomlfile import read_toml
+from fedserver.strategies import make_strategy
 
 _MB = 1 << 20
 
@@ -77,31 +79,22 @@ class ServerConfig:
     """``text`` (key=value) or ``json`` log lines."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         host, sep, port = self.listen.rpartition(":")
-        if not sep or not host or not port.isdigit() or int(port) > 65535:
-            raise ValueError(f"listen must be HOST:PORT, got {self.listen!r}")
-        _positive_int("min_clients", self.min_clients)
-        _positive_int("rounds", self.rounds)
-        _positive_int("max_upload_bytes", self.max_upload_bytes)
-        _positive_int("chunk_bytes", self.chunk_bytes)
-        _positive_int("keep_versions", self.keep_versions)
+        valid = bool(sep and host) and port.isdigit() and int(port) <= 65535
+        require(valid, "listen", "must be HOST:PORT", self.listen)
+        for name in ("min_clients", "rounds", "max_upload_bytes", "chunk_bytes", "keep_versions"):
+            value = getattr(self, name)
+            require(value >= 1, name, "must be a positive integer", value)
         for name in ("round_deadline", "max_wait"):
             value = getattr(self, name)
-            if not isinstance(value, int | float) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
-        if self.clip_norm is not None and not self.clip_norm > 0:
-            raise ValueError(f"clip_norm must be positive, got {self.clip_norm!r}")
-        if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
-            raise ValueError(f"metrics_port must be 0..65535, got {self.metrics_port!r}")
-        if not isinstance(self.sync_updates, bool):
-            raise ValueError(f"sync_updates must be true or false, got {self.sync_updates!r}")
-        if self.log_format not in ("text", "json"):
-            raise ValueError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
-
-
-def _positive_int(name: str, value: object) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            require(value > 0, name, "must be a positive number of seconds", value)
+        if self.clip_norm is not None:
+            require(self.clip_norm > 0, "clip_norm", "must be positive", self.clip_norm)
+        if self.metrics_port is not None:
+            port_ok = 0 <= self.metrics_port <= 65535
+            require(port_ok, "metrics_port", "must be 0..65535", self.metrics_port)
+        require_choice("log_format", self.log_format, ("text", "json"))
 
 
 _SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params"}
@@ -117,6 +110,9 @@ def load_toml(path: Path) -> dict[str, Any]:
             f"{path}: unknown section(s) {sorted(unknown_sections)}; "
             "expected [server] and [strategy]"
         )
+    for name in ("server", "strategy"):
+        if not isinstance(data.get(name, {}), Mapping):
+            raise ValueError(f"{path}: [{name}] must be a table")
     kwargs: dict[str, Any] = {}
     for key, value in data.get("server", {}).items():
         target = _TOML_ALIASES.get(key, key)
@@ -134,21 +130,37 @@ def load_toml(path: Path) -> dict[str, Any]:
         kwargs[target] = value
     strategy = dict(data.get("strategy", {}))
     if "name" in strategy:
+        if not isinstance(strategy["name"], str):
+            raise ValueError(f"{path}: [strategy].name must be a string, got {strategy['name']!r}")
         kwargs["strategy"] = strategy.pop("name")
     kwargs["strategy_params"] = strategy
     return kwargs
 
 
 def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfig:
-    """TOML values (if a file is given) overridden by explicit flag values (not None)."""
-    kwargs: dict[str, Any] = load_toml(path) if path is not None else {}
-    params = dict(kwargs.pop("strategy_params", {}))
-    params.update(overrides.get("strategy_params") or {})
-    for key, value in overrides.items():
-        if key != "strategy_params" and value is not None:
-            kwargs[key] = value
+    """TOML values (if a file is given) overridden by explicit flag values (not None).
+
+    Every error is a ``ValueError``; one about a value from the file names the file and its
+    section (``server.toml: [server]: rounds must be ...``). The strategy and its parameters
+    are checked here too (by building the strategy once), so a bad one fails before serving.
+    """
+    from_file: dict[str, Any] = load_toml(path) if path is not None else {}
+    file_params = dict(from_file.pop("strategy_params", {}))
     try:
-        return ServerConfig(**kwargs, strategy_params=params)
+        config = ServerConfig(**from_file, strategy_params=file_params)
     except (TypeError, ValueError) as exc:
-        where = f"{path}: " if path is not None else ""
-        raise ValueError(f"{where}{exc}") from exc
+        raise ValueError(f"{path}: [server]: {exc}") from exc
+    flags = {k: v for k, v in overrides.items() if k != "strategy_params" and v is not None}
+    flag_params = dict(overrides.get("strategy_params") or {})
+    try:
+        config = replace(config, **flags, strategy_params={**file_params, **flag_params})
+    except TypeError as exc:
+        raise ValueError(str(exc)) from exc
+    try:
+        make_strategy(config.strategy, config.strategy_params)
+    except ValueError as exc:
+        from_toml = "strategy" in from_file and "strategy" not in flags
+        if path is not None and (from_toml or set(file_params) - set(flag_params)):
+            raise ValueError(f"{path}: [strategy]: {exc}") from exc
+        raise
+    return config

@@ -41,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bridges import Arena, Pose2D, RobotBridge, RobotState, make_bridge, wrap_angle
-from bridges.options import (
+from fedrl.options import (
     build_options,
     check_field_types,
     require,
