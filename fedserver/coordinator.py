@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fedrl.codec import PayloadMeta, prepare
+from fedrl.ids import ID_RULE, is_valid_id
 from fedserver.config import ServerConfig
 from fedserver.errors import (
     DuplicateUpdateError,
@@ -46,7 +46,6 @@ from fedserver.strategies import AggregationError, ClientUpdate, Strategy, clip_
 log = logging.getLogger("fedserver")
 
 _BASES_IN_MEMORY = 4
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:@-]{0,127}$")
 
 
 @dataclass(frozen=True)
@@ -634,11 +633,8 @@ def _all_finite(array: npt.NDArray[np.floating]) -> bool:
 
 
 def _check_id(what: str, value: str) -> None:
-    if not _ID_RE.match(value):
-        raise InvalidUpdateError(
-            f"{what} {value!r} is invalid: use 1-128 characters of letters, digits and _.:@- "
-            "starting with a letter or digit"
-        )
+    if not is_valid_id(value):
+        raise InvalidUpdateError(f"{what} {value!r} is invalid: use {ID_RULE}")
 
 
 def _signature_mismatch(

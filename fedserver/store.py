@@ -2,7 +2,7 @@
 
 Layout of a state directory::
 
-    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta
+    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, missed
     models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
     models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
     updates/<update_id>.fedrlt  an accepted update not yet folded into a version
@@ -32,11 +32,11 @@ import numpy as np
 import numpy.typing as npt
 
 from fedrl.codec import PayloadMeta, TensorMeta, decode, prepare
+from fedrl.files import fsync_dir
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 
 _SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS versions (
     version INTEGER PRIMARY KEY,
     round INTEGER NOT NULL,
@@ -89,16 +89,10 @@ class ClientRecord:
     client_id: str
     capabilities: dict[str, str]
     joined: float
+    """When the client first joined (seconds since the epoch)."""
     last_seen: float
+    """When it last joined (a rejoin after a restart or a leave updates it)."""
     active: bool
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 _MAGIC = b"FEDRLT1\n"
@@ -192,7 +186,7 @@ class TensorFileWriter:
         os.replace(self._tmp, self.path)
         self._committed = True
         if self.sync:
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
 
     def abort(self) -> None:
         if self._fd is not None:
@@ -249,14 +243,6 @@ class StateStore:
 
     def close(self) -> None:
         self._db.close()
-
-    # -- meta ---------------------------------------------------------------------------------
-    def get_meta(self, key: str) -> str | None:
-        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return None if row is None else str(row[0])
-
-    def set_meta(self, key: str, value: str) -> None:
-        self._db.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
 
     # -- global model versions ----------------------------------------------------------------
     def model_path(self, version: int) -> Path:
@@ -339,11 +325,6 @@ class StateStore:
 
     def deactivate_client(self, client_id: str) -> None:
         self._db.execute("UPDATE clients SET active = 0 WHERE client_id = ?", (client_id,))
-
-    def touch_client(self, client_id: str) -> None:
-        self._db.execute(
-            "UPDATE clients SET last_seen = ? WHERE client_id = ?", (time.time(), client_id)
-        )
 
     def clients(self) -> list[ClientRecord]:
         rows = self._db.execute("SELECT * FROM clients ORDER BY client_id").fetchall()

@@ -22,15 +22,16 @@ from __future__ import annotations
 import json
 import os
 import secrets
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import IO, Any, NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch
 
 from fedclient.learner.agent import DQNAgent
 from fedclient.learner.config import DQNConfig
+from fedrl.files import write_atomic
 
 FORMAT_VERSION = 1
 MANIFEST = "checkpoint.json"
@@ -86,11 +87,11 @@ def save_checkpoint(
         "metadata": dict(metadata or {}),
     }
     manifest_text = json.dumps(manifest, indent=2)  # fail before writing anything
-    _write_atomic(root / networks, lambda f: torch.save(tensors, f))
-    _write_atomic(
+    write_atomic(root / networks, lambda f: torch.save(tensors, f))
+    write_atomic(
         root / replay, lambda f: np.savez(f, **cast(dict[str, Any], agent.replay.state_dict()))
     )
-    _write_atomic(root / MANIFEST, lambda f: f.write(manifest_text.encode()))
+    write_atomic(root / MANIFEST, lambda f: f.write(manifest_text.encode()))
     _remove_stale(root, keep={networks, replay})
 
 
@@ -129,24 +130,6 @@ def _restore(root: Path, manifest: dict[str, Any]) -> Checkpoint:
     agent.episodes = manifest["episodes"]
     agent.updates = manifest["updates"]
     return Checkpoint(agent=agent, metadata=manifest["metadata"])
-
-
-def _write_atomic(path: Path, write: Callable[[IO[bytes]], object]) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(temp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
-    directory = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)
 
 
 def _remove_stale(root: Path, *, keep: set[str]) -> None:
