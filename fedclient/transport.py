@@ -1,24 +1,28 @@
 """The gRPC face of the client: the only client module that imports the generated code.
 
 One call per RPC, no retries (``fedclient.client`` owns those). Server refusals arrive as
-``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets,
-so callers can tell a stale update from a bad one without parsing messages.
+``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets
+(the shared vocabulary ``fedrl.errors.Refusal``), so callers can tell a stale update from a
+bad one without parsing messages.
 """
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import grpc
 import numpy as np
 import numpy.typing as npt
 
 from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
+from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    MAX_MESSAGE_BYTES,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -26,7 +30,6 @@ from fedrl.wire import (
 )
 
 Arrays = dict[str, npt.NDArray[np.generic]]
-_MAX_MESSAGE = 16 << 20
 
 
 class FederationClientError(Exception):
@@ -42,47 +45,60 @@ class TransportError(FederationClientError):
 
 
 class RejectedError(FederationClientError):
-    """The server refused the request; the message says why and what to do."""
+    """The server refused the request; the message says why and what to do.
 
-    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+    ``refusal`` is the server's reason (``fedrl.errors.Refusal``; None if this client version
+    does not know it); subclasses group the refusals a caller handles alike."""
+
+    refusals: ClassVar[tuple[Refusal, ...]] = ()
+    """The refusals this class stands for (the generic class: any other)."""
+
+    def __init__(self, code: grpc.StatusCode, message: str, refusal: Refusal | None = None) -> None:
         super().__init__(message)
         self.code = code
+        self.refusal = refusal
 
 
 class InvalidRequestError(RejectedError):
     """Bad input: wrong tensors, NaN/Inf, bad ids, oversized or corrupted payload."""
 
+    refusals = (Refusal.INVALID_UPDATE, Refusal.PAYLOAD_TOO_LARGE, Refusal.CORRUPT_TRANSFER)
+
 
 class StaleUpdateError(RejectedError):
     """The update's base version is too old: download the current model and train again."""
+
+    refusals = (Refusal.STALE_UPDATE,)
 
 
 class DuplicateUpdateError(RejectedError):
     """This client already contributed to the round (a different update_id)."""
 
+    refusals = (Refusal.DUPLICATE_UPDATE,)
+
 
 class UnknownClientError(RejectedError):
     """The server does not know this client (never joined, or left): join again."""
+
+    refusals = (Refusal.UNKNOWN_CLIENT,)
 
 
 class OutOfOrderError(RejectedError):
     """The call does not fit the run's state (e.g. no global model yet)."""
 
+    refusals = (Refusal.OUT_OF_ORDER,)
+
 
 class RunCompleteError(RejectedError):
     """The run is finished; download the final model."""
 
+    refusals = (Refusal.RUN_COMPLETE,)
 
-_BY_NAME: dict[str, type[RejectedError]] = {
-    "InvalidUpdateError": InvalidRequestError,
-    "PayloadTooLargeError": InvalidRequestError,
-    "CorruptTransferError": InvalidRequestError,
-    "StaleUpdateError": StaleUpdateError,
-    "DuplicateUpdateError": DuplicateUpdateError,
-    "UnknownClientError": UnknownClientError,
-    "OutOfOrderError": OutOfOrderError,
-    "RunCompleteError": RunCompleteError,
+
+REJECTIONS: dict[Refusal, type[RejectedError]] = {
+    refusal: cls for cls in RejectedError.__subclasses__() for refusal in cls.refusals
 }
+"""The exception raised for each refusal (built from the classes; others: ``RejectedError``)."""
 _RETRYABLE = {
     grpc.StatusCode.UNAVAILABLE,
     grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -99,8 +115,9 @@ def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
     if code in _RETRYABLE:
         return TransportError(code, details)
     trailing = exc.trailing_metadata() or ()
-    name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
-    return _BY_NAME.get(name, RejectedError)(code, details)
+    refusal = Refusal.from_wire(next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), ""))
+    cls = REJECTIONS.get(refusal, RejectedError) if refusal is not None else RejectedError
+    return cls(code, details, refusal)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -171,8 +188,8 @@ class Transport:
         self._channel = grpc.aio.insecure_channel(
             target,
             options=[
-                ("grpc.max_receive_message_length", _MAX_MESSAGE),
-                ("grpc.max_send_message_length", _MAX_MESSAGE),
+                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ],
         )
         self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]

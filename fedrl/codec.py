@@ -170,10 +170,6 @@ class Assembler:
         self._filled = 0
         self._digest = xxhash.xxh3_128()  # updated per chunk: hashing overlaps the transfer
 
-    @property
-    def received(self) -> int:
-        return self._filled
-
     def feed(self, chunk: bytes) -> None:
         end = self._filled + len(chunk)
         if end > self.meta.total_bytes:

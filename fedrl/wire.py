@@ -14,7 +14,10 @@ from fedrl.codec import PayloadMeta, TensorMeta
 from fedrl.v1 import federation_pb2 as pb
 
 ERROR_METADATA_KEY = "fedrl-error"
-"""Trailing-metadata key naming the server's domain error class on a refused call."""
+"""Trailing-metadata key naming the refusal (``fedrl.errors.Refusal.wire_name``) of a refused
+call."""
+MAX_MESSAGE_BYTES = 16 << 20
+"""gRPC message size limit of both sides: chunks are ~1 MiB; this leaves room for headers."""
 
 
 def meta_to_pb(meta: PayloadMeta) -> pb.Payload:

@@ -1,44 +1,68 @@
 """Domain errors of the federation server.
 
-The coordinator raises these; ``fedserver.transport`` maps each to one gRPC status code in a
-single table, so handlers never pick status codes themselves. Messages are written for the
-person running the robot: they say what was wrong and what to do.
+The coordinator raises these; ``fedserver.transport`` turns each into its gRPC status code and
+``fedrl-error`` name, both taken from the error's ``refusal`` (a member of the vocabulary both
+sides share, :class:`fedrl.errors.Refusal`), so handlers never pick status codes themselves.
+Messages are written for the person running the robot: they say what was wrong and what to do.
 """
 
 from __future__ import annotations
+
+from typing import ClassVar
+
+from fedrl.errors import Refusal
 
 
 class FederationError(Exception):
     """Base class: a request the server refuses, leaving its state untouched."""
 
+    refusal: ClassVar[Refusal]
+    """What the client is told (status code and error name); every subclass sets it."""
+
 
 class InvalidUpdateError(FederationError):
     """The update's tensors do not fit the global model (names, shapes, dtypes, NaN/Inf)."""
+
+    refusal = Refusal.INVALID_UPDATE
 
 
 class PayloadTooLargeError(FederationError):
     """The announced upload exceeds the server's ``max_upload_bytes``."""
 
+    refusal = Refusal.PAYLOAD_TOO_LARGE
+
 
 class CorruptTransferError(FederationError):
     """The transfer was truncated, over-long or failed its checksum."""
+
+    refusal = Refusal.CORRUPT_TRANSFER
 
 
 class StaleUpdateError(FederationError):
     """The update was built on a global version the strategy no longer accepts."""
 
+    refusal = Refusal.STALE_UPDATE
+
 
 class DuplicateUpdateError(FederationError):
     """The client already contributed to this round (or from this base version)."""
+
+    refusal = Refusal.DUPLICATE_UPDATE
 
 
 class UnknownClientError(FederationError):
     """The client has not joined (or has left): it must call Join first."""
 
+    refusal = Refusal.UNKNOWN_CLIENT
+
 
 class OutOfOrderError(FederationError):
     """The call does not fit the run's current state (e.g. no global model yet)."""
 
+    refusal = Refusal.OUT_OF_ORDER
+
 
 class RunCompleteError(FederationError):
     """The run has produced all its versions and takes no more updates."""
+
+    refusal = Refusal.RUN_COMPLETE

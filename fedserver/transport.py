@@ -1,15 +1,16 @@
 """The gRPC face of the server: the only server module that imports the generated code.
 
-Handlers translate wire messages to the coordinator's domain types and back. Domain errors are
-mapped to gRPC status codes in one table (``_STATUS``), so every refusal reaches the client as
-a status with a message a person can act on, and the global model stays untouched.
+Handlers translate wire messages to the coordinator's domain types and back. A domain error
+reaches the client as the status code and ``fedrl-error`` name of its ``refusal`` (the shared
+vocabulary, ``fedrl.errors.Refusal``), with a message a person can act on; the global model
+stays untouched.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -20,6 +21,7 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    MAX_MESSAGE_BYTES,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -33,23 +35,16 @@ from fedserver.metrics import Metrics
 log = logging.getLogger("fedserver")
 
 SERVICE_NAME = "fedrl.v1.Federation"
-_MAX_MESSAGE = 16 << 20  # chunks are ~1 MiB; leaves room for large headers
-
-_STATUS: dict[type[errors.FederationError], grpc.StatusCode] = {
-    errors.InvalidUpdateError: grpc.StatusCode.INVALID_ARGUMENT,
-    errors.PayloadTooLargeError: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    errors.CorruptTransferError: grpc.StatusCode.DATA_LOSS,
-    errors.StaleUpdateError: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.DuplicateUpdateError: grpc.StatusCode.ALREADY_EXISTS,
-    errors.UnknownClientError: grpc.StatusCode.NOT_FOUND,
-    errors.OutOfOrderError: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.RunCompleteError: grpc.StatusCode.FAILED_PRECONDITION,
-}
 
 _ROUND_STATE = {
     "waiting_for_model": pb.ROUND_STATE_WAITING_FOR_MODEL,
     "open": pb.ROUND_STATE_OPEN,
     "complete": pb.ROUND_STATE_COMPLETE,
+}
+
+_UPDATE_KIND: dict[int, Literal["trained", "initial"]] = {
+    pb.UPDATE_KIND_TRAINED: "trained",
+    pb.UPDATE_KIND_INITIAL: "initial",
 }
 
 R = TypeVar("R")
@@ -72,7 +67,7 @@ class FederationServicer(pb_grpc.FederationServicer):
     async def _abort(
         self, context: grpc.aio.ServicerContext[Any, Any], exc: errors.FederationError
     ) -> None:
-        code = _STATUS.get(type(exc), grpc.StatusCode.FAILED_PRECONDITION)
+        code = exc.refusal.code
         if self.metrics:
             self.metrics.rejected_request(code.name)
         log_event(
@@ -84,7 +79,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             message=str(exc),
         )
         await context.abort(
-            code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, type(exc).__name__),)
+            code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, exc.refusal.wire_name),)
         )
 
     async def Join(
@@ -183,13 +178,13 @@ class FederationServicer(pb_grpc.FederationServicer):
         if first is None or first.WhichOneof("kind") != "header":
             raise errors.InvalidUpdateError("an upload must start with an UpdateHeader message")
         h = first.header
-        kinds = {pb.UPDATE_KIND_TRAINED: "trained", pb.UPDATE_KIND_INITIAL: "initial"}
-        if h.kind not in kinds:
+        kind = _UPDATE_KIND.get(h.kind)
+        if kind is None:
             raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
         return UpdateHeader(
             client_id=h.client_id,
             update_id=h.update_id,
-            kind="trained" if h.kind == pb.UPDATE_KIND_TRAINED else "initial",
+            kind=kind,
             base_version=h.base_version,
             num_samples=h.num_samples,
             metrics=dict(h.metrics),
@@ -286,8 +281,8 @@ async def serve(
     """Bind ``listen``, start serving, and mark the health service SERVING."""
     server = grpc.aio.server(
         options=[
-            ("grpc.max_receive_message_length", _MAX_MESSAGE),
-            ("grpc.max_send_message_length", _MAX_MESSAGE),
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
         ]
     )
     servicer = FederationServicer(coordinator, metrics)
