@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +18,12 @@ import numpy.typing as npt
 def wrap_angle(angle: float) -> float:
     """``angle`` wrapped into ``[-pi, pi)``."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Heading of the orientation quaternion ``(x, y, z, w)``: its rotation about ``z`` in
+    ``(-pi, pi]`` (roll and pitch ignored), as PyBullet and ROS report orientations."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,13 +126,11 @@ class Arena:
         rng: np.random.Generator,
         radius: float,
         *,
-        away_from: Sequence[tuple[float, float, float]] = (),
         attempts: int = 10_000,
     ) -> tuple[float, float]:
         """A uniformly random point where a disc of ``radius`` fits.
 
-        ``away_from`` holds ``(x, y, distance)`` triples the point must be at least ``distance``
-        from. Draws in batches from ``rng``, so the result is reproducible from its seed.
+        Draws in batches from ``rng``, so the result is reproducible from its seed.
         Raises ``ValueError`` when no such point is found in ``attempts`` draws.
         """
         limit = self.half - radius
@@ -137,8 +140,6 @@ class Arena:
         for _ in range(max(1, attempts // batch)):
             pts = rng.uniform(-limit, limit, size=(batch, 2))
             ok = self.clearances(pts) > radius
-            for ax, ay, dist in away_from:
-                ok &= np.hypot(pts[:, 0] - ax, pts[:, 1] - ay) >= dist
             hits = np.flatnonzero(ok)
             if hits.size:
                 x, y = pts[hits[0]]

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from bridges.base import RobotState
-from bridges.geometry import ray_angles, wrap_angle
+from bridges.geometry import ray_angles, wrap_angle, yaw_from_quaternion
 from bridges.options import build_options, require, require_positive
 from bridges.realtime import RealtimeBridge, RealtimeConfig
 
@@ -98,8 +98,8 @@ def scan_ranges(scan: Any, angles: tuple[float, ...], limit: float) -> tuple[flo
 
 
 def yaw_of(q: Any) -> float:
-    """Heading of a quaternion (rotation about z; roll and pitch ignored)."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    """Heading of a ``geometry_msgs/Quaternion`` (rotation about z; roll and pitch ignored)."""
+    return yaw_from_quaternion(q.x, q.y, q.z, q.w)
 
 
 class Ros2Bridge(RealtimeBridge):

@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bridges.base import BridgeUnavailableError, RobotBridge, RobotState
-from bridges.geometry import Arena, Pose2D, ray_angles, wrap_angle
+from bridges.geometry import Arena, Pose2D, ray_angles, wrap_angle, yaw_from_quaternion
 from bridges.layouts import LAYOUTS, make_layout
 from bridges.options import (
     build_options,
@@ -438,7 +438,7 @@ class PyBulletBridge(RobotBridge):
         c, r = self._client, self._robot
         (x, y, _), (qx, qy, qz, qw) = pb.getBasePositionAndOrientation(r, physicsClientId=c)
         (vx, vy, _), (_, _, wz) = pb.getBaseVelocity(r, physicsClientId=c)
-        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        yaw = yaw_from_quaternion(qx, qy, qz, qw)
         ranges = None
         if self._range_angles:
             length = self.config.ray_length

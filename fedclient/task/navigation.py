@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -429,10 +429,6 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
     def target(self) -> tuple[float, float]:
         """The current target position ``(x, y)``."""
         return self._target
-
-    def describe(self) -> dict[str, Any]:
-        """The configuration and world, for logs."""
-        return {"config": asdict(self.config), "arena": self.arena.name, "bridge": self.bridge.name}
 
 
 def _check_bridge(bridge: RobotBridge, cfg: NavigationConfig) -> None:

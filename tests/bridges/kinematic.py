@@ -1,15 +1,17 @@
 """A tiny pure-Python bridge for tests: an ideal unicycle that, like a real robot, cannot reset.
 
-It integrates the commanded twist exactly, has no world model and no range sensor. Tests use it
-to hold the conformance suite itself to account (it must pass on a non-simulator bridge), to
-exercise the base class's checks, and as the target of a ``fedrl.bridges`` entry point.
+It integrates the commanded twist exactly (``bridges.kinematics.advance`` in a world without
+walls), has no world model and no range sensor. Tests use it to hold the conformance suite
+itself to account (it must pass on a non-simulator bridge), to exercise the base class's
+checks, and as the target of a ``fedrl.bridges`` entry point.
 """
 
 from __future__ import annotations
 
 import math
 
-from bridges import RobotBridge, RobotState, wrap_angle
+from bridges import RobotBridge, RobotState
+from bridges.kinematics import BaseState, advance
 
 
 class KinematicBridge(RobotBridge):
@@ -39,16 +41,10 @@ class KinematicBridge(RobotBridge):
         if not self.answer:
             return None
         x, y, yaw = self._pose
-        dt = self.period
-        if abs(angular) < 1e-12:
-            x, y = x + linear * dt * math.cos(yaw), y + linear * dt * math.sin(yaw)
-        else:
-            r = linear / angular
-            x += r * (math.sin(yaw + angular * dt) - math.sin(yaw))
-            y -= r * (math.cos(yaw + angular * dt) - math.cos(yaw))
-        self._pose = (x, y, wrap_angle(yaw + angular * dt))
+        moved = advance(BaseState(x, y, yaw), linear, angular, self.period, math.inf, 0.0)
+        self._pose = (moved.x, moved.y, moved.yaw)
         self._twist = (linear, angular)
-        self._time += dt
+        self._time += self.period
         return self._read_state()
 
     def _read_state(self) -> RobotState:

@@ -1,4 +1,4 @@
-"""The stand-in robots' physics (bridges.kinematics)."""
+"""The stand-in robots' physics (bridges.kinematics) and the heading of a quaternion."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from bridges.geometry import yaw_from_quaternion
 from bridges.kinematics import BaseState, advance, wall_distance
 
 
@@ -19,3 +20,13 @@ def test_sim_base_kinematics() -> None:
     assert s.touching and s.x == 0.7 and s.linear == 0.0
     assert wall_distance(0.5, 0.0, 0.0, half=2.0) == pytest.approx(1.5)
     assert wall_distance(0.0, 0.0, math.pi / 4, half=1.0) == pytest.approx(math.sqrt(2))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6, -2.0, math.pi / 2, 3.0])
+def test_yaw_from_quaternion_is_the_rotation_about_z(yaw: float) -> None:
+    # a rotation of yaw about z, then a small roll and pitch that the heading ignores
+    half = yaw / 2
+    q = (0.0, 0.0, math.sin(half), math.cos(half))
+    assert yaw_from_quaternion(*q) == pytest.approx(yaw)
+    flipped = tuple(-v for v in q)  # q and -q are the same orientation
+    assert yaw_from_quaternion(*flipped) == pytest.approx(yaw)
