@@ -28,7 +28,7 @@ from fedserver.config import ServerConfig, build_config
 from fedserver.coordinator import Coordinator
 from fedserver.logfmt import configure, log_event
 from fedserver.store import StateStore
-from fedserver.strategies import describe_strategies, make_strategy
+from fedserver.strategies import describe_strategies, make_strategy, parameter_help
 
 log = logging.getLogger("fedserver")
 
@@ -158,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.list_strategies:
         for name, text in describe_strategies().items():
             print(f"{name:14s} {text}")
+        print("\nparameters (-S NAME=VALUE, or NAME = VALUE in [strategy]):")
+        for name, text in parameter_help().items():
+            print(f"  {name:14s} {text}")
         return 0
     try:
         config = config_from_args(args)  # builds the strategy once: bad parameters fail here

@@ -1,299 +1,225 @@
-"""Aggregation rules as pure functions: a batch of client deltas in, one pseudo-gradient out.
+"""The aggregators: the pure functions of ``aggregate`` bound to their parameters.
 
-Every function takes ``deltas`` as a sequence of ``Weights`` (one list of arrays per client, all
-with the same tensor shapes), never modifies them, and returns new arrays in the deltas' dtype.
-Preconditions that depend on the batch (its size against ``f``, zero total weight) raise
-``AggregationError`` with the numbers involved; invalid parameters (negative ``f``, ``beta``
-outside ``[0, 0.5)``) raise ``ValueError``. The formulas and references are in the package
-docstring (``fedserver.strategies``).
-
-Krum-family selections break exact score ties by the total squared distance to all other
-updates, then by batch order; the distance-based rules compute distances through a float64 Gram
-matrix (see ``tensors.gram_matrix``), so "exact" means exact up to its rounding.
+A strategy holds one ``Aggregator``. Each is a frozen keyword-only dataclass whose parameters
+are declared on its fields (``fedserver.strategies.params``: type, default, range, help, all
+in one place) and validated on construction (``ValueError`` naming the field). It exposes
+``min_updates`` (the smallest batch it can aggregate, so buffered strategies can check their
+buffer size up front) and is called with the batch's deltas, their sample counts and, for rules
+with ``uses_history``, the previous aggregate.
 """
 
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-import numpy as np
-
-from fedserver.strategies.base import AggregationError, Array, Weights
-from fedserver.strategies.tensors import (
-    F64,
-    check_batch,
-    coordinatewise,
-    gram_matrix,
-    linear_combination,
-    mean,
-    median_of_sorted,
-    pairwise_sq_distances,
-    sort_columns,
-    sq_distances_to_combination,
-)
+from fedrl.options import require
+from fedserver.strategies import aggregate as agg
+from fedserver.strategies.base import Weights
+from fedserver.strategies.params import check_params, param
 
 
-def normalise_weights(weights: Sequence[float], n: int) -> list[float]:
-    """Non-negative weights scaled to sum to 1.
+class Aggregator(ABC):
+    """How a batch of deltas becomes one pseudo-gradient."""
 
-    Raises:
-        ValueError: wrong length, or a negative / non-finite weight.
-        AggregationError: every weight is zero (for example all ``num_samples`` are 0).
-    """
-    if len(weights) != n:
-        raise ValueError(f"{len(weights)} weights for {n} updates")
-    values = [float(w) for w in weights]
-    if any(not math.isfinite(w) or w < 0 for w in values):
-        raise ValueError(f"weights must be finite and >= 0, got {values}")
-    total = math.fsum(values)
-    if total <= 0:
-        raise AggregationError(f"weights of all {n} updates are zero; nothing to average")
-    return [w / total for w in values]
+    name: ClassVar[str]
+    uses_history: ClassVar[bool] = False
+    """Whether ``__call__`` wants the previous aggregate (the strategy keeps and persists it)."""
 
-
-def fedavg(deltas: Sequence[Weights], weights: Sequence[float] | None = None) -> Weights:
-    """Mean of the deltas, uniform (``weights=None``) or weighted (e.g. by ``num_samples``)."""
-    check_batch(deltas)
-    if weights is None:
-        return mean(deltas)
-    return linear_combination(deltas, normalise_weights(weights, len(deltas)))
-
-
-def coordinate_median(deltas: Sequence[Weights]) -> Weights:
-    """Coordinate-wise median; for an even count, the mean of the two middle values."""
-    return coordinatewise(deltas, lambda stack: median_of_sorted(sort_columns(stack)))
-
-
-def trim_count(n: int, beta: float) -> int:
-    """Values dropped from *each* end by ``trimmed_mean``: ``floor(beta * n)``.
-
-    A 1e-9 guard keeps products such as ``0.3 * 10`` (2.9999999999999996 in binary) at 3.
-    """
-    return math.floor(beta * n + 1e-9)
-
-
-def min_trimmed_updates(beta: float) -> int:
-    """Smallest batch in which ``trimmed_mean(beta)`` trims at least one value per side."""
-    _check_beta(beta)
-    if beta == 0:
+    def min_updates(self) -> int:
+        """Smallest batch this rule accepts."""
         return 1
-    n = max(1, math.ceil(1 / beta) - 1)
-    while trim_count(n, beta) == 0:
-        n += 1
-    return n
+
+    @abstractmethod
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        """Aggregate ``deltas`` (raises ``AggregationError`` when the batch does not qualify)."""
 
 
-def _check_beta(beta: float) -> None:
-    if not 0.0 <= beta < 0.5:
-        raise ValueError(f"beta must be in [0, 0.5), got {beta}")
-
-
-def trimmed_mean(deltas: Sequence[Weights], beta: float) -> Weights:
-    """Coordinate-wise mean after dropping the ``floor(beta * n)`` smallest and largest values.
-
-    ``beta < 0.5`` guarantees ``2 * floor(beta * n) < n``. With ``beta > 0`` and a batch so small
-    that nothing would be trimmed, the rule would silently become the plain mean, so that raises
-    ``AggregationError`` instead.
-    """
-    _check_beta(beta)
-    check_batch(deltas)
-    n = len(deltas)
-    k = trim_count(n, beta)
-    if beta > 0 and k == 0:
-        raise AggregationError(
-            f"trimmed_mean(beta={beta}) trims floor({beta} * {n}) = 0 values per side of {n} "
-            f"updates, so it would not be robust; it needs at least {min_trimmed_updates(beta)}"
-        )
-
-    def reduce(stack: Array) -> Array:
-        if k == 0:
-            result: Array = stack.mean(axis=0, dtype=np.float64)
-        else:
-            result = sort_columns(stack)[:, k : n - k].mean(axis=1, dtype=np.float64)
-        return result
-
-    return coordinatewise(deltas, reduce)
-
-
-def _check_f(f: int) -> None:
-    if f < 0:
-        raise ValueError(f"f (number of faulty updates) must be >= 0, got {f}")
-
-
-def _krum_order(dist: F64, f: int) -> list[int]:
-    """Indices ordered by Krum score, best first.
-
-    A point's score is the sum of squared distances to its ``r - f - 2`` nearest others (r points;
-    at least 1 neighbour, as Bulyan's last rounds have fewer than ``2f + 3`` points left). Ties
-    go to the point closer to all others in total, then to the earlier point.
-    """
-    r = dist.shape[0]
-    if r == 1:
-        return [0]
-    k = min(max(r - f - 2, 1), r - 1)
-    others = dist + np.diag(np.full(r, np.inf))
-    scores = np.partition(others, k - 1, axis=1)[:, :k].sum(axis=1)
-    totals = dist.sum(axis=1)
-    order = np.lexsort((np.arange(r), totals, scores))
-    return [int(i) for i in order]
-
-
-def krum_select(deltas: Sequence[Weights], f: int, m: int | None = 1) -> list[int]:
-    """Indices of the ``m`` updates Multi-Krum keeps (``m=1``: Krum; ``None``: ``n - f``).
-
-    Preconditions: ``n > 2f + 2`` and ``1 <= m <= n - f``.
-    """
-    _check_f(f)
-    if m is not None and m < 1:
-        raise ValueError(f"m (updates selected) must be >= 1, got {m}")
-    check_batch(deltas)
-    n = len(deltas)
-    if n <= 2 * f + 2:
-        raise AggregationError(f"krum with f={f} needs n > 2f + 2 = {2 * f + 2} updates, got {n}")
-    selected = n - f if m is None else m
-    if selected > n - f:
-        raise AggregationError(f"multi-krum with f={f} selects at most n - f = {n - f}, m={m}")
-    return _krum_order(pairwise_sq_distances(gram_matrix(deltas)), f)[:selected]
-
-
-def krum(deltas: Sequence[Weights], f: int, m: int | None = 1) -> Weights:
-    """Krum (``m=1``: the single best-scored update) or Multi-Krum (mean of the ``m`` best)."""
-    chosen = krum_select(deltas, f, m)
-    return mean([deltas[i] for i in chosen])
-
-
-def bulyan_select(deltas: Sequence[Weights], f: int) -> list[int]:
-    """The ``theta = n - 2f`` updates Bulyan keeps: Krum applied repeatedly to what remains.
-
-    Precondition: ``n >= 4f + 3``.
-    """
-    _check_f(f)
-    check_batch(deltas)
-    n = len(deltas)
-    if n < 4 * f + 3:
-        raise AggregationError(
-            f"bulyan with f={f} needs n >= 4f + 3 = {4 * f + 3} updates, got {n}"
-        )
-    dist = pairwise_sq_distances(gram_matrix(deltas))
-    remaining = list(range(n))
-    chosen: list[int] = []
-    for _ in range(n - 2 * f):
-        best = _krum_order(dist[np.ix_(remaining, remaining)], f)[0]
-        chosen.append(remaining.pop(best))
-    return chosen
-
-
-def _mean_nearest_median(rows: Array, drop: int) -> Array:
-    """Per sorted row, the mean of the ``n - drop`` values nearest the row's median.
-
-    The nearest values form a contiguous run of the sorted row, so dropping the end farther
-    from the median ``drop`` times finds them; on a tie the larger value goes.
-    """
-    width, n = rows.shape
-    median = median_of_sorted(rows)
-    index = np.arange(width)
-    lo = np.zeros(width, dtype=np.intp)
-    hi = np.full(width, n - 1, dtype=np.intp)
-    for _ in range(drop):
-        drop_high = rows[index, hi] - median >= median - rows[index, lo]
-        hi -= drop_high
-        lo += ~drop_high
-    prefix = np.zeros((width, n + 1), dtype=np.float64)
-    np.cumsum(rows, axis=1, dtype=np.float64, out=prefix[:, 1:])
-    result: Array = (prefix[index, hi + 1] - prefix[index, lo]) / (n - drop)
-    return result
-
-
-def bulyan(deltas: Sequence[Weights], f: int) -> Weights:
-    """Bulyan: per coordinate, the mean of the ``theta - 2f`` selected values nearest the median.
-
-    Ties in distance to the median keep the smaller value, so the result does not depend on the
-    order of the batch.
-    """
-    chosen = bulyan_select(deltas, f)
-    return coordinatewise(
-        [deltas[i] for i in chosen],
-        lambda stack: _mean_nearest_median(sort_columns(stack), 2 * f),
+def _weighted() -> Any:
+    """The ``weighted`` parameter of Mean and GeometricMedian (declared once for both)."""
+    return param(
+        False, help="weight each update by its num_samples (false: uniform, as in the paper)"
     )
 
 
-def geometric_median_coefficients(
-    deltas: Sequence[Weights],
-    weights: Sequence[float] | None = None,
-    *,
-    eps: float = 1e-6,
-    max_iter: int = 100,
-    tol: float = 1e-8,
-) -> F64:
-    """Convex coefficients ``c`` with ``geometric_median = sum_i c_i * deltas[i]`` (Weiszfeld).
-
-    Iterates ``c_i <- (a_i / max(eps, ||v - x_i||)) / sum_j (...)`` from the weighted mean until
-    the objective ``sum_i a_i ||v - x_i||`` improves by less than ``tol`` (relative) or after
-    ``max_iter`` rounds. All distances come from one Gram matrix, so each round is O(n^2).
-    """
-    if not eps > 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
-    check_batch(deltas)
-    n = len(deltas)
-    alpha = np.asarray(normalise_weights(weights if weights is not None else [1.0] * n, n))
-    gram = gram_matrix(deltas)
-    coeffs: F64 = alpha.copy()
-    previous = math.inf
-    for _ in range(max_iter):
-        distance = np.sqrt(sq_distances_to_combination(gram, coeffs))
-        objective = float(alpha @ distance)
-        if previous - objective <= tol * objective:
-            break
-        previous = objective
-        beta = alpha / np.maximum(distance, eps)
-        coeffs = beta / beta.sum()
-    return coeffs
+def _f() -> Any:
+    """The ``f`` parameter of Krum and Bulyan (declared once for both)."""
+    return param(1, low=0, help="faulty updates tolerated (krum: n > 2f+2, bulyan: n >= 4f+3)")
 
 
-def geometric_median(
-    deltas: Sequence[Weights],
-    weights: Sequence[float] | None = None,
-    *,
-    eps: float = 1e-6,
-    max_iter: int = 100,
-    tol: float = 1e-8,
-) -> Weights:
-    """Smoothed geometric median (RFA): ``argmin_v sum_i a_i max(eps, ||v - x_i||)``."""
-    coeffs = geometric_median_coefficients(deltas, weights, eps=eps, max_iter=max_iter, tol=tol)
-    return linear_combination(deltas, [float(c) for c in coeffs])
+@dataclass(frozen=True, kw_only=True)
+class Mean(Aggregator):
+    """FedAvg's mean of the deltas."""
+
+    name: ClassVar[str] = "mean"
+    weighted: bool = _weighted()
+    """Weight each delta by its ``num_samples`` (False: uniform, as in the seed paper)."""
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.fedavg(deltas, [float(s) for s in num_samples] if self.weighted else None)
 
 
-def centered_clip(
-    deltas: Sequence[Weights],
-    tau: float,
-    center: Weights | None = None,
-    iters: int = 3,
-) -> Weights:
-    """Centered clipping: ``v <- v + mean_i clip_tau(x_i - v)``, ``iters`` times from ``center``.
+@dataclass(frozen=True, kw_only=True)
+class Median(Aggregator):
+    """Coordinate-wise median (tolerates any f < n/2)."""
 
-    ``clip_tau(z) = z * min(1, tau / ||z||)``. ``center=None`` starts from the zero update; a
-    strategy passes the previous round's aggregate. The result is within ``iters * tau`` of the
-    center (L2), however far the faulty updates are.
-    """
-    if not tau > 0:
-        raise ValueError(f"tau must be > 0, got {tau}")
-    if iters < 1:
-        raise ValueError(f"iters must be >= 1, got {iters}")
-    check_batch(deltas)
-    n = len(deltas)
-    start = center if center is not None else [np.zeros_like(t) for t in deltas[0]]
-    points = [*deltas, start]
-    gram = gram_matrix(points, centre=start)  # v stays near the start: keep rounding small there
-    coeffs: F64 = np.zeros(n + 1)
-    coeffs[n] = 1.0
-    for _ in range(iters):
-        distance = np.sqrt(sq_distances_to_combination(gram, coeffs))[:n]
-        far = distance > tau
-        scale = np.ones(n)
-        scale[far] = tau / distance[far]
-        coeffs = coeffs * (1.0 - scale.mean())
-        coeffs[:n] += scale / n
-    return linear_combination(points, [float(c) for c in coeffs])
+    name: ClassVar[str] = "median"
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.coordinate_median(deltas)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrimmedMean(Aggregator):
+    """Coordinate-wise beta-trimmed mean (tolerates f <= floor(beta * n))."""
+
+    name: ClassVar[str] = "trimmed_mean"
+    beta: float = param(
+        0.1,
+        low=0.0,
+        high=0.5,
+        high_open=True,
+        help="fraction trimmed from each end of every coordinate",
+    )
+    """Fraction trimmed from each end, in [0, 0.5)."""
+
+    def __post_init__(self) -> None:
+        check_params(self)
+
+    def min_updates(self) -> int:
+        return agg.min_trimmed_updates(self.beta)
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.trimmed_mean(deltas, self.beta)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Krum(Aggregator):
+    """Krum (m=1) or Multi-Krum (mean of the m best-scored deltas); needs n > 2f + 2."""
+
+    name: ClassVar[str] = "krum"
+    f: int = _f()
+    """Faulty updates tolerated."""
+    m: int | None = param(1, low=1, help="updates multi-krum averages (none: n - f)")
+    """Updates averaged; None means n - f (the largest Multi-Krum allows)."""
+
+    def __post_init__(self) -> None:
+        check_params(self)
+
+    def min_updates(self) -> int:
+        return max(2 * self.f + 3, (self.m or 0) + self.f)
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.krum(deltas, self.f, self.m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Bulyan(Aggregator):
+    """Bulyan over Krum; needs n >= 4f + 3."""
+
+    name: ClassVar[str] = "bulyan"
+    f: int = _f()
+    """Faulty updates tolerated."""
+
+    def __post_init__(self) -> None:
+        check_params(self)
+
+    def min_updates(self) -> int:
+        return 4 * self.f + 3
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.bulyan(deltas, self.f)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GeometricMedian(Aggregator):
+    """Smoothed geometric median by Weiszfeld iterations (RFA); tolerates f < n/2."""
+
+    name: ClassVar[str] = "geomed"
+    weighted: bool = _weighted()
+    """Weight each delta by its ``num_samples`` in the objective."""
+    eps: float = param(
+        1e-6, name="geomed_eps", low=0.0, low_open=True, help="Weiszfeld smoothing nu"
+    )
+    """Smoothing nu: distances below it count as it (same units as update L2 norms)."""
+    max_iter: int = param(100, name="geomed_iters", low=1, help="Weiszfeld iterations at most")
+    """Weiszfeld iterations at most (each is O(n^2) once the Gram matrix is built)."""
+    tol: float = 1e-8
+    """Stop when the objective improves by less than this fraction (not a server parameter)."""
+
+    def __post_init__(self) -> None:
+        check_params(self)
+        require(math.isfinite(self.tol) and self.tol >= 0, "tol", "must be >= 0", self.tol)
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        weights = [float(s) for s in num_samples] if self.weighted else None
+        return agg.geometric_median(
+            deltas, weights, eps=self.eps, max_iter=self.max_iter, tol=self.tol
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class CenteredClip(Aggregator):
+    """Centered clipping around the previous aggregate (zero update in the first round)."""
+
+    name: ClassVar[str] = "centered_clip"
+    uses_history: ClassVar[bool] = True
+    tau: float = param(
+        1.0,
+        name="clip_tau",
+        low=0.0,
+        low_open=True,
+        help="centered-clipping radius (units of update L2 norm)",
+    )
+    """Clipping radius, in the units of update L2 norms."""
+    iters: int = param(3, name="clip_iters", low=1, help="centered-clipping iterations")
+    """Clipping iterations per aggregation (the result moves at most iters * tau)."""
+
+    def __post_init__(self) -> None:
+        check_params(self)
+
+    def __call__(
+        self,
+        deltas: Sequence[Weights],
+        num_samples: Sequence[int],
+        previous: Weights | None = None,
+    ) -> Weights:
+        return agg.centered_clip(deltas, self.tau, previous, self.iters)

@@ -14,30 +14,39 @@ published since. Updates beyond ``max_staleness`` are rejected (``accepts_stalen
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import ClassVar
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
+from fedserver.strategies.aggregators import Aggregator
 from fedserver.strategies.base import AggregationError, ClientUpdate, Strategy, Weights
-from fedserver.strategies.optimisers import SGD, ServerOptimiser
-from fedserver.strategies.rules import Aggregator, Mean
+from fedserver.strategies.optimisers import ServerOptimiser
+from fedserver.strategies.params import check_params, component, param
 from fedserver.strategies.staleness import PolynomialStaleness, StalenessFunction
 from fedserver.strategies.synchronous import (
     PseudoGradientStrategy,
-    check_proximal_mu,
+    aggregator_component,
+    optimiser_component,
     proximal_config,
+    proximal_mu_param,
 )
 
 DEFAULT_MAX_STALENESS = 20
 """Versions behind beyond which asynchronous strategies reject an update by default."""
 
 
-def _check_max_staleness(max_staleness: int | None) -> None:
-    if max_staleness is not None and max_staleness < 0:
-        raise ValueError(f"max_staleness must be >= 0 or None, got {max_staleness}")
+def _max_staleness() -> Any:
+    """``max_staleness`` of the asynchronous strategies (declared once for both)."""
+    return param(
+        DEFAULT_MAX_STALENESS, low=0, help="reject updates more versions behind (none: never)"
+    )
+
+
+def staleness_component() -> Any:
+    """The staleness function s(t) of the asynchronous strategies (default 1/sqrt(1 + t))."""
+    return component(PolynomialStaleness, name="staleness", help="staleness function s(t)")
 
 
 def mixing_weight(alpha: float, staleness_fn: StalenessFunction, staleness: int) -> float:
@@ -61,20 +70,17 @@ def mix(global_weights: Weights, client_weights: Weights, a: float) -> Weights:
 class FedAsyncConfig:
     """FedAsync: every update mixed into the global model as it arrives."""
 
-    alpha: float = 0.6
+    alpha: float = param(0.6, low=0.0, high=1.0, low_open=True, help="FedAsync base mixing weight")
     """Base mixing weight, in (0, 1]."""
-    staleness: StalenessFunction = field(default_factory=PolynomialStaleness)
+    staleness: StalenessFunction = staleness_component()
     """s(t), scaling alpha for stale updates."""
-    max_staleness: int | None = DEFAULT_MAX_STALENESS
+    max_staleness: int | None = _max_staleness()
     """Updates more versions behind are rejected (None: never)."""
-    proximal_mu: float = 0.0
+    proximal_mu: float = proximal_mu_param()
     """Proximal weight announced to clients (FedAsync's rho; 0: none)."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.alpha) and 0 < self.alpha <= 1):
-            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
-        _check_max_staleness(self.max_staleness)
-        check_proximal_mu(self.proximal_mu)
+        check_params(self)
 
 
 class FedAsync(Strategy):
@@ -113,30 +119,27 @@ class FedAsync(Strategy):
 class FedBuffConfig:
     """FedBuff: aggregate staleness-scaled deltas once ``buffer_size`` of them wait."""
 
-    buffer_size: int = 10
+    buffer_size: int = param(10, low=1, help="updates per FedBuff aggregation")
     """Updates per aggregation (B)."""
-    aggregator: Aggregator = field(default_factory=Mean)
+    aggregator: Aggregator = aggregator_component()
     """Rule over the buffer (default: mean, as in the paper; robust rules for robust async)."""
-    optimiser: ServerOptimiser = field(default_factory=SGD)
+    optimiser: ServerOptimiser = optimiser_component()
     """Server optimiser; SGD's lr is FedBuff's server learning rate eta."""
-    staleness: StalenessFunction = field(default_factory=PolynomialStaleness)
+    staleness: StalenessFunction = staleness_component()
     """s(t) scaling each delta (default 1/sqrt(1 + t), as in the paper)."""
-    max_staleness: int | None = DEFAULT_MAX_STALENESS
+    max_staleness: int | None = _max_staleness()
     """Updates more versions behind are rejected (None: never)."""
-    proximal_mu: float = 0.0
+    proximal_mu: float = proximal_mu_param()
     """FedProx mu announced to clients (0: none)."""
 
     def __post_init__(self) -> None:
-        if self.buffer_size < 1:
-            raise ValueError(f"buffer_size must be >= 1, got {self.buffer_size}")
+        check_params(self)
         needed = self.aggregator.min_updates()
         if self.buffer_size < needed:
             raise ValueError(
                 f"buffer_size={self.buffer_size} is too small for aggregator "
                 f"{self.aggregator!r}, which needs at least {needed} updates"
             )
-        _check_max_staleness(self.max_staleness)
-        check_proximal_mu(self.proximal_mu)
 
 
 class FedBuff(PseudoGradientStrategy):

@@ -20,31 +20,36 @@ The adaptive rules have no bias correction, as in the paper.
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
 from fedserver.strategies.base import AggregationError, Array, Weights
+from fedserver.strategies.params import check_params, param
 from fedserver.strategies.tensors import result_dtype
 
 OptState = dict[str, Array]
 
 
-def _require(condition: bool, message: str) -> None:
-    if not condition:
-        raise ValueError(message)
+def _lr(default: float) -> Any:
+    """The server learning rate of every optimiser (declared once; defaults differ)."""
+    return param(default, name="server_lr", low=0.0, low_open=True, help="server learning rate eta")
 
 
-def _check_lr(lr: float) -> None:
-    _require(math.isfinite(lr) and lr > 0, f"server_lr must be > 0, got {lr}")
+def _decay(default: float, help: str) -> Any:
+    """A decay rate in [0, 1): momentum, beta1, beta2."""
+    return param(default, low=0.0, high=1.0, high_open=True, help=help)
 
 
-def _check_unit(name: str, value: float) -> None:
-    _require(0.0 <= value < 1.0, f"{name} must be in [0, 1), got {value}")
+def _beta1(default: float) -> Any:
+    return _decay(default, "first-moment decay")
+
+
+def _beta2() -> Any:
+    return _decay(0.99, "second-moment decay")
 
 
 class ServerOptimiser(ABC):
@@ -98,11 +103,11 @@ class SGD(ServerOptimiser):
     """``w += lr * g`` (lr = 1: FedAvg)."""
 
     name: ClassVar[str] = "sgd"
-    lr: float = 1.0
+    lr: float = _lr(1.0)
     """Server learning rate eta."""
 
     def __post_init__(self) -> None:
-        _check_lr(self.lr)
+        check_params(self)
 
     def step(
         self, weights: Weights, pseudo_grad: Weights, state: Mapping[str, Array]
@@ -118,14 +123,13 @@ class AvgM(ServerOptimiser):
 
     name: ClassVar[str] = "avgm"
     slots: ClassVar[tuple[str, ...]] = ("m",)
-    lr: float = 1.0
+    lr: float = _lr(1.0)
     """Server learning rate eta."""
-    momentum: float = 0.9
+    momentum: float = _decay(0.9, "FedAvgM server momentum")
     """Momentum beta, in [0, 1)."""
 
     def __post_init__(self) -> None:
-        _check_lr(self.lr)
-        _check_unit("momentum", self.momentum)
+        check_params(self)
 
     def step(
         self, weights: Weights, pseudo_grad: Weights, state: Mapping[str, Array]
@@ -141,17 +145,15 @@ class _Adaptive(ServerOptimiser):
     """Shared first moment and update of FedAdam / FedYogi / FedAdagrad."""
 
     slots: ClassVar[tuple[str, ...]] = ("m", "v")
-    lr: float = 0.01
+    lr: float = _lr(0.01)
     """Server learning rate eta."""
-    beta1: float = 0.9
+    beta1: float = _beta1(0.9)
     """First-moment decay, in [0, 1)."""
-    tau: float = 1e-3
+    tau: float = param(1e-3, low=0.0, low_open=True, help="adaptivity floor")
     """Adaptivity floor: added to sqrt(v); v starts at tau^2."""
 
     def __post_init__(self) -> None:
-        _check_lr(self.lr)
-        _check_unit("beta1", self.beta1)
-        _require(math.isfinite(self.tau) and self.tau > 0, f"tau must be > 0, got {self.tau}")
+        check_params(self)
 
     @abstractmethod
     def _second_moment(self, v: Array, g_sq: Array) -> Array:
@@ -178,12 +180,8 @@ class Adam(_Adaptive):
     """FedAdam: ``v = beta2 v + (1 - beta2) g^2``."""
 
     name: ClassVar[str] = "adam"
-    beta2: float = 0.99
+    beta2: float = _beta2()
     """Second-moment decay, in [0, 1)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _check_unit("beta2", self.beta2)
 
     def _second_moment(self, v: Array, g_sq: Array) -> Array:
         result: Array = self.beta2 * v + (1.0 - self.beta2) * g_sq
@@ -195,12 +193,8 @@ class Yogi(_Adaptive):
     """FedYogi: ``v = v - (1 - beta2) g^2 sign(v - g^2)`` (v grows or shrinks additively)."""
 
     name: ClassVar[str] = "yogi"
-    beta2: float = 0.99
+    beta2: float = _beta2()
     """Second-moment rate, in [0, 1)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _check_unit("beta2", self.beta2)
 
     def _second_moment(self, v: Array, g_sq: Array) -> Array:
         result: Array = v - (1.0 - self.beta2) * g_sq * np.sign(v - g_sq)
@@ -212,7 +206,7 @@ class Adagrad(_Adaptive):
     """FedAdagrad: ``v = v + g^2`` (beta1 = 0 by default: no server momentum)."""
 
     name: ClassVar[str] = "adagrad"
-    beta1: float = 0.0
+    beta1: float = _beta1(0.0)
     """First-moment decay, in [0, 1) (0: plain Adagrad)."""
 
     def _second_moment(self, v: Array, g_sq: Array) -> Array:

@@ -10,10 +10,11 @@ Optimization", section 5.2):
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
+
+from fedserver.strategies.params import check_params, param
 
 
 def _check_staleness(staleness: int) -> None:
@@ -41,6 +42,11 @@ def hinge_staleness(staleness: int, a: float, b: int) -> float:
     return 1.0 / (a * (staleness - b) + 1.0)
 
 
+def _a(default: float) -> Any:
+    """The ``a`` of the polynomial and hinge functions (declared once; defaults differ)."""
+    return param(default, low=0.0, low_open=True, help="staleness decay: (1+t)^-a, or hinge slope")
+
+
 class StalenessFunction(ABC):
     """A configured ``s(t)``."""
 
@@ -66,12 +72,11 @@ class PolynomialStaleness(StalenessFunction):
     """``s(t) = (1 + t)^(-a)``."""
 
     name: ClassVar[str] = "polynomial"
-    a: float = 0.5
+    a: float = _a(0.5)
     """Decay exponent, > 0."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.a) and self.a > 0):
-            raise ValueError(f"a must be > 0, got {self.a}")
+        check_params(self)
 
     def __call__(self, staleness: int) -> float:
         return polynomial_staleness(staleness, self.a)
@@ -82,16 +87,13 @@ class HingeStaleness(StalenessFunction):
     """``s(t) = 1`` for ``t <= b``, else ``1 / (a (t - b) + 1)``."""
 
     name: ClassVar[str] = "hinge"
-    a: float = 10.0
+    a: float = _a(10.0)
     """Decay slope after the hinge, > 0."""
-    b: int = 4
+    b: int = param(4, low=0, help="hinge: versions tolerated at full weight")
     """Versions of staleness tolerated at full weight, >= 0."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.a) and self.a > 0):
-            raise ValueError(f"a must be > 0, got {self.a}")
-        if self.b < 0:
-            raise ValueError(f"b must be >= 0, got {self.b}")
+        check_params(self)
 
     def __call__(self, staleness: int) -> float:
         return hinge_staleness(staleness, self.a, self.b)

@@ -13,26 +13,37 @@ succeeds, so a failed batch leaves the strategy exactly as it was.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import ClassVar
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
+from fedserver.strategies.aggregators import Aggregator, Mean
 from fedserver.strategies.base import AggregationError, Array, ClientUpdate, Strategy, Weights
 from fedserver.strategies.optimisers import SGD, OptState, ServerOptimiser
-from fedserver.strategies.rules import Aggregator, Mean
+from fedserver.strategies.params import check_params, component, param
 from fedserver.strategies.staleness import ConstantStaleness, StalenessFunction
 
 OPT_PREFIX = "opt."
 PREVIOUS_PREFIX = "agg.previous."
 
 
-def check_proximal_mu(mu: float) -> None:
-    """FedProx's mu: finite and >= 0 (0 disables the proximal term)."""
-    if not (math.isfinite(mu) and mu >= 0):
-        raise ValueError(f"proximal_mu must be >= 0, got {mu}")
+def proximal_mu_param() -> Any:
+    """FedProx's mu (declared once for every strategy config)."""
+    return param(0.0, low=0.0, help="FedProx mu announced to clients (0: no proximal term)")
+
+
+def aggregator_component() -> Any:
+    """The ``aggregator`` of the pseudo-gradient strategies (default: the paper's mean)."""
+    return component(
+        Mean, name="aggregator", help="rule that turns a batch of deltas into one pseudo-gradient"
+    )
+
+
+def optimiser_component() -> Any:
+    """The ``server_opt`` of the pseudo-gradient strategies (default: SGD with lr 1)."""
+    return component(SGD, name="server_opt", help="server optimiser applied to the pseudo-gradient")
 
 
 def proximal_config(mu: float) -> dict[str, float]:
@@ -120,15 +131,15 @@ class PseudoGradientStrategy(Strategy):
 class FedAvgConfig:
     """Synchronous rounds: one aggregation per round of staleness-0 updates."""
 
-    aggregator: Aggregator = field(default_factory=Mean)
+    aggregator: Aggregator = aggregator_component()
     """Batch rule (default: uniform mean, as in the seed paper)."""
-    optimiser: ServerOptimiser = field(default_factory=SGD)
+    optimiser: ServerOptimiser = optimiser_component()
     """Server optimiser (default: SGD with lr 1, i.e. plain FedAvg)."""
-    proximal_mu: float = 0.0
+    proximal_mu: float = proximal_mu_param()
     """FedProx mu announced to clients (0: no proximal term)."""
 
     def __post_init__(self) -> None:
-        check_proximal_mu(self.proximal_mu)
+        check_params(self)
 
 
 class FedAvg(PseudoGradientStrategy):

@@ -25,9 +25,9 @@ from fedserver.strategies import (
     TrimmedMean,
     Weights,
     Yogi,
-    describe_parameters,
     describe_strategies,
     make_strategy,
+    parameter_help,
 )
 from fedserver.strategies.synchronous import PseudoGradientStrategy
 
@@ -218,8 +218,27 @@ def test_cross_parameter_error_names_buffer_size() -> None:
         make_strategy("fedbuff", {"buffer_size": 5, "aggregator": "krum", "f": 2})
 
 
-def test_describe_parameters() -> None:
-    described = describe_parameters("fedbuff")
-    assert "buffer_size=10" in described["buffer_size"]
-    assert "krum" in described["f"]
-    assert "proximal_mu=0.01" in describe_parameters("fedprox")["proximal_mu"]
+def test_listing_shows_each_default_where_it_is_declared() -> None:
+    described = describe_strategies()
+    assert "buffer_size=10" in described["fedbuff"]
+    assert "f=1 [if aggregator=krum|multikrum|bulyan]" in described["fedbuff"]
+    assert "proximal_mu=0.01" in described["fedprox"]
+    assert "proximal_mu=0.0" in described["fedavg"]
+    # the server learning rate defaults differ per optimiser: the listing says so
+    assert "server_lr=1.0 (adam|yogi|adagrad: 0.01)" in described["fedavg"]
+    assert "server_lr=0.01," in described["fedadam"] and "momentum" not in described["fedadam"]
+    assert "m=none [if aggregator=multikrum]" in described["fedavg"]
+    assert "aggregator='mean' (mean|median|trimmed_mean|krum|multikrum|" in described["fedavg"]
+    # the listing's defaults are the constructors' own
+    assert make_strategy("fedadam", {}).optimiser == Adam()  # type: ignore[attr-defined]
+    assert Adam().lr == 0.01 and SGD().lr == 1.0
+
+
+def test_every_parameter_has_help() -> None:
+    helps = parameter_help()
+    for spec in describe_strategies().values():
+        for text in spec.split("params: ", 1)[1].split(", "):
+            name = text.split("=", 1)[0]
+            if name.isidentifier():
+                assert helps[name], name
+    assert "trimmed" in helps["beta"] and "FedProx" in helps["proximal_mu"]

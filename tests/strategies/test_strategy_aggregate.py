@@ -18,7 +18,7 @@ from fedserver.strategies import (
     krum_select,
     trimmed_mean,
 )
-from fedserver.strategies.aggregators import _mean_nearest_median
+from fedserver.strategies.aggregate import _mean_nearest_median
 
 
 def vec(*values: float) -> Weights:
