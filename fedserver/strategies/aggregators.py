@@ -14,12 +14,20 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 from fedrl.options import require
 from fedserver.strategies import aggregate as agg
 from fedserver.strategies.base import Weights
 from fedserver.strategies.params import check_params, param
+
+
+class Batch(NamedTuple):
+    """What an aggregator is given: the deltas, their sample counts, the previous aggregate."""
+
+    deltas: Sequence[Weights]
+    num_samples: Sequence[int]
+    previous: Weights | None
 
 
 class Aggregator(ABC):
@@ -33,14 +41,21 @@ class Aggregator(ABC):
         """Smallest batch this rule accepts."""
         return 1
 
-    @abstractmethod
     def __call__(
         self,
         deltas: Sequence[Weights],
         num_samples: Sequence[int],
         previous: Weights | None = None,
     ) -> Weights:
-        """Aggregate ``deltas`` (raises ``AggregationError`` when the batch does not qualify)."""
+        """Aggregate ``deltas`` (raises ``AggregationError`` when the batch does not qualify).
+
+        ``num_samples`` are the updates' sample counts; ``previous`` is the last aggregate (for
+        rules with ``uses_history``; None before the first)."""
+        return self._aggregate(Batch(deltas, num_samples, previous))
+
+    @abstractmethod
+    def _aggregate(self, batch: Batch) -> Weights:
+        """The rule itself, on ``batch``."""
 
 
 def _weighted() -> Any:
@@ -63,13 +78,9 @@ class Mean(Aggregator):
     weighted: bool = _weighted()
     """Weight each delta by its ``num_samples`` (False: uniform, as in the seed paper)."""
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.fedavg(deltas, [float(s) for s in num_samples] if self.weighted else None)
+    def _aggregate(self, batch: Batch) -> Weights:
+        weights = [float(s) for s in batch.num_samples] if self.weighted else None
+        return agg.fedavg(batch.deltas, weights)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,13 +89,8 @@ class Median(Aggregator):
 
     name: ClassVar[str] = "median"
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.coordinate_median(deltas)
+    def _aggregate(self, batch: Batch) -> Weights:
+        return agg.coordinate_median(batch.deltas)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,13 +113,8 @@ class TrimmedMean(Aggregator):
     def min_updates(self) -> int:
         return agg.min_trimmed_updates(self.beta)
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.trimmed_mean(deltas, self.beta)
+    def _aggregate(self, batch: Batch) -> Weights:
+        return agg.trimmed_mean(batch.deltas, self.beta)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,13 +133,8 @@ class Krum(Aggregator):
     def min_updates(self) -> int:
         return max(2 * self.f + 3, (self.m or 0) + self.f)
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.krum(deltas, self.f, self.m)
+    def _aggregate(self, batch: Batch) -> Weights:
+        return agg.krum(batch.deltas, self.f, self.m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -155,13 +151,8 @@ class Bulyan(Aggregator):
     def min_updates(self) -> int:
         return 4 * self.f + 3
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.bulyan(deltas, self.f)
+    def _aggregate(self, batch: Batch) -> Weights:
+        return agg.bulyan(batch.deltas, self.f)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,15 +175,10 @@ class GeometricMedian(Aggregator):
         check_params(self)
         require(math.isfinite(self.tol) and self.tol >= 0, "tol", "must be >= 0", self.tol)
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        weights = [float(s) for s in num_samples] if self.weighted else None
+    def _aggregate(self, batch: Batch) -> Weights:
+        weights = [float(s) for s in batch.num_samples] if self.weighted else None
         return agg.geometric_median(
-            deltas, weights, eps=self.eps, max_iter=self.max_iter, tol=self.tol
+            batch.deltas, weights, eps=self.eps, max_iter=self.max_iter, tol=self.tol
         )
 
 
@@ -216,10 +202,5 @@ class CenteredClip(Aggregator):
     def __post_init__(self) -> None:
         check_params(self)
 
-    def __call__(
-        self,
-        deltas: Sequence[Weights],
-        num_samples: Sequence[int],
-        previous: Weights | None = None,
-    ) -> Weights:
-        return agg.centered_clip(deltas, self.tau, previous, self.iters)
+    def _aggregate(self, batch: Batch) -> Weights:
+        return agg.centered_clip(batch.deltas, self.tau, batch.previous, self.iters)
