@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from fedclient.learner import DQNAgent, DQNConfig, train
+from fedclient.learner.ddqn import DQNAgent, DQNConfig, train
 
 PAPER_RUN_STEPS = 800 * 200
 """Upper bound of env steps of one robot's paper-sized run (800 episodes of <= 200 steps)."""

@@ -1,44 +1,46 @@
-"""The robot's learner: Double DQN over any Box-observation, Discrete-action Gymnasium env.
+"""The robot's learners: the protocol the federated loop drives, and where learners are found.
 
-Typical use::
-
-    agent = DQNAgent.for_env(env, DQNConfig())       # or DQNConfig.paper()
-    records = train(env, agent, episodes=200, on_episode=print)
-    weights = agent.get_weights()                     # push to the federation server
-    agent.set_weights(global_weights)                 # pull the global model
-    save_checkpoint(agent, "state/robot1")            # survive a restart
-    agent = load_checkpoint("state/robot1").agent
+* :class:`Learner` (``fedclient.learner.base``): get and set weights as named arrays, train for a
+  budget, evaluate, save and restore, report metrics; :class:`ProximalLearner` adds FedProx.
+* :func:`make_learner` / :func:`learner_config` (``fedclient.learner.registry``): a learner by
+  name, ``[learner] type = "ddqn"`` by default; others register through the ``fedrl.learners``
+  entry-point group.
+* :func:`fedclient.learner.episodes.play`: the episode loop any learner may use.
+* ``fedclient.learner.ddqn``: the paper's Double DQN (imported only when chosen: torch).
 """
 
-from fedclient.learner.agent import DQNAgent, Weights
-from fedclient.learner.checkpoint import (
-    Checkpoint,
-    CheckpointError,
-    checkpoint_exists,
-    load_checkpoint,
-    save_checkpoint,
+from fedclient.learner.base import (
+    EpisodeCallback,
+    EpisodeRecord,
+    Learner,
+    LearnerType,
+    ProximalLearner,
+    Weights,
+    mean_return,
+    success_rate,
 )
-from fedclient.learner.config import DQNConfig, epsilon_at
-from fedclient.learner.loop import EpisodeRecord, evaluate, mean_return, success_rate, train
-from fedclient.learner.network import QNetwork
-from fedclient.learner.replay import ReplayBatch, ReplayBuffer
+from fedclient.learner.registry import (
+    DEFAULT_LEARNER,
+    ENTRY_POINT_GROUP,
+    learner_class,
+    learner_config,
+    make_learner,
+    registered_learners,
+)
 
 __all__ = [
-    "Checkpoint",
-    "CheckpointError",
-    "DQNAgent",
-    "DQNConfig",
+    "DEFAULT_LEARNER",
+    "ENTRY_POINT_GROUP",
+    "EpisodeCallback",
     "EpisodeRecord",
-    "QNetwork",
-    "ReplayBatch",
-    "ReplayBuffer",
+    "Learner",
+    "LearnerType",
+    "ProximalLearner",
     "Weights",
-    "checkpoint_exists",
-    "epsilon_at",
-    "evaluate",
-    "load_checkpoint",
+    "learner_class",
+    "learner_config",
+    "make_learner",
     "mean_return",
-    "save_checkpoint",
+    "registered_learners",
     "success_rate",
-    "train",
 ]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from fedclient.learner import (
+from fedclient.learner.ddqn import (
     CheckpointError,
     DQNAgent,
     DQNConfig,

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from fedclient.learner import DQNAgent, DQNConfig, epsilon_at
+from fedclient.learner.ddqn import DQNAgent, DQNConfig, epsilon_at
 
 
 @pytest.mark.parametrize(
@@ -90,7 +90,9 @@ def test_plain_data_round_trip_turns_lists_into_tuples() -> None:
 
 
 def test_from_mapping_rejects_unknown_keys_by_name() -> None:
-    with pytest.raises(ValueError, match=r"unknown DQNConfig field.*gama"):
+    with pytest.raises(
+        ValueError, match=r"DQNConfig: unknown option .gama.; known options: hidden"
+    ):
         DQNConfig.from_mapping({"gama": 0.9})
 
 

@@ -6,7 +6,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from fedclient.learner import DQNAgent, DQNConfig, evaluate, mean_return, train
+from fedclient.learner import mean_return
+from fedclient.learner.ddqn import DQNAgent, DQNConfig, evaluate, train
 
 
 def _random_policy_return(env: gym.Env[np.ndarray, int], episodes: int) -> float:

@@ -7,15 +7,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fedclient.learner import (
-    DQNAgent,
-    DQNConfig,
-    EpisodeRecord,
-    evaluate,
-    mean_return,
-    success_rate,
-    train,
-)
+from fedclient.learner import EpisodeRecord, mean_return, success_rate
+from fedclient.learner.ddqn import DQNAgent, DQNConfig, evaluate, train
+from fedclient.task import TimeLimit
 
 CONFIG = DQNConfig(hidden_sizes=(16,), batch_size=8, burn_in=8, learn_every=1, seed=0)
 SCRIPTED = DQNConfig(
@@ -65,12 +59,15 @@ def test_episodes_and_steps_together_stop_at_whichever_comes_first(corridor: Any
     assert sum(r.steps for r in train(corridor, agent, episodes=100, steps=30)) == 30
 
 
-def test_max_steps_caps_each_episode(corridor: Any) -> None:
+def test_the_environments_time_limit_caps_each_episode(corridor: Any) -> None:
+    # the one episode limit is a TimeLimit around the environment; the loop adds none
     agent = _always(0, DQNAgent.for_env(corridor, SCRIPTED))
-    records = train(corridor, agent, episodes=2, max_steps=7)
-    assert [(r.steps, r.truncated, r.outcome, r.is_success) for r in records] == [
-        (7, True, None, None)
+    records = train(TimeLimit(corridor, 7), agent, episodes=2)
+    assert [(r.steps, r.terminated, r.truncated, r.outcome, r.is_success) for r in records] == [
+        (7, False, True, None, None)
     ] * 2
+    # a truncation is not terminal: the time-limited transitions all bootstrap
+    assert agent.replay.state_dict()["terminated"].tolist() == [0.0] * 14
 
 
 def test_callback_sees_every_record_and_the_history(corridor: Any) -> None:
@@ -90,8 +87,8 @@ def test_train_needs_a_budget_and_rejects_bad_ones(corridor: Any) -> None:
         train(corridor, agent)
     with pytest.raises(ValueError, match="steps"):
         train(corridor, agent, steps=0)
-    with pytest.raises(ValueError, match="max_steps"):
-        evaluate(corridor, agent, 1, max_steps=-1)
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate(corridor, agent, 0)
 
 
 def test_evaluate_is_greedy_and_changes_nothing(corridor: Any) -> None:
@@ -101,7 +98,7 @@ def test_evaluate_is_greedy_and_changes_nothing(corridor: Any) -> None:
     before = (agent.steps, agent.episodes, agent.updates, agent.rng.bit_generator.state)
     weights = agent.get_weights()
     records = evaluate(corridor, agent, 3)
-    assert [(r.episode, r.steps, r.outcome, r.epsilon) for r in records] == [
+    assert [(r.episode, r.steps, r.outcome, r.stats["epsilon"]) for r in records] == [
         (0, 4, "goal", 0.0),
         (1, 4, "goal", 0.0),
         (2, 4, "goal", 0.0),
@@ -119,7 +116,6 @@ def _record(total: float, outcome: str | None, is_success: bool | None = None) -
         truncated=False,
         outcome=outcome,
         is_success=is_success,
-        epsilon=0.0,
     )
 
 
@@ -127,10 +123,9 @@ def test_summaries() -> None:
     records = [_record(1.0, "goal"), _record(-1.0, "collision"), _record(3.0, "goal")]
     assert mean_return(records) == 1.0
     assert success_rate(records) == pytest.approx(2 / 3)
-    assert success_rate(records, success="collision") == pytest.approx(1 / 3)
-    assert success_rate([_record(1.0, None)]) is None
+    assert success_rate([_record(1.0, None)]) == 0.0  # nothing reported: no success
     assert success_rate([_record(1.0, None, True), _record(1.0, None, False)]) == 0.5
-    assert mean_return([]) == 0.0
+    assert mean_return([]) == 0.0 and success_rate([]) == 0.0
 
 
 def test_evaluation_epsilon_explores_with_its_own_rng(corridor: Any) -> None:
@@ -138,9 +133,8 @@ def test_evaluation_epsilon_explores_with_its_own_rng(corridor: Any) -> None:
     state = agent.rng.bit_generator.state
     assert success_rate(evaluate(corridor, agent, 5)) == 0.0
     records = evaluate(corridor, agent, 20, epsilon=1.0, seed=5)
-    success = success_rate(records)
-    assert success is not None and success > 0.2  # a random walk reaches the goal ~60% of runs
-    assert all(r.epsilon == 1.0 for r in records)
+    assert success_rate(records) > 0.2  # a random walk reaches the goal ~60% of runs
+    assert all(r.stats["epsilon"] == 1.0 for r in records)
     assert agent.rng.bit_generator.state == state
     again = evaluate(corridor, agent, 20, epsilon=1.0, seed=5)
     assert [r.steps for r in again] == [r.steps for r in records]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fedclient.learner import ReplayBuffer
+from fedclient.learner.ddqn import ReplayBuffer
 
 
 def _fill(buffer: ReplayBuffer, count: int) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from fedclient.learner import DQNAgent, DQNConfig, ReplayBatch
+from fedclient.learner.ddqn import DQNAgent, DQNConfig, ReplayBatch
 
 ONLINE = {"output.weight": np.eye(2, dtype=np.float32), "output.bias": np.zeros(2, np.float32)}
 TARGET = {

@@ -10,7 +10,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from fedclient.learner import DQNAgent, DQNConfig
+from fedclient.learner.ddqn import DQNAgent, DQNConfig
 
 SMALL = DQNConfig(hidden_sizes=(8, 4), batch_size=4, burn_in=4, seed=1)
 

@@ -21,6 +21,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -28,11 +29,10 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from fedclient.learner.config import DQNConfig, epsilon_at
-from fedclient.learner.network import QNetwork
-from fedclient.learner.replay import ReplayBatch, ReplayBuffer
-
-Weights = dict[str, npt.NDArray[np.float32]]
+from fedclient.learner.base import Weights
+from fedclient.learner.ddqn.config import DQNConfig, epsilon_at
+from fedclient.learner.ddqn.network import QNetwork
+from fedclient.learner.ddqn.replay import ReplayBatch, ReplayBuffer
 
 
 class DQNAgent:
@@ -72,13 +72,23 @@ class DQNAgent:
         self._last_loss: torch.Tensor | None = None
 
     @classmethod
-    def for_env(cls, env: Any, config: DQNConfig | None = None) -> DQNAgent:
+    def for_env(cls, env: gym.Env[Any, Any], config: DQNConfig | None = None) -> DQNAgent:
         """An agent sized for a Gymnasium env with a Box observation and Discrete action space."""
-        if not isinstance(env.observation_space, spaces.Box):
-            raise ValueError(f"observation space must be Box, got {env.observation_space}")
-        if not isinstance(env.action_space, spaces.Discrete) or env.action_space.start != 0:
-            raise ValueError(f"action space must be Discrete(n) from 0, got {env.action_space}")
-        return cls(env.observation_space.shape, int(env.action_space.n), config)
+        return cls.for_spaces(env.observation_space, env.action_space, config)
+
+    @classmethod
+    def for_spaces(
+        cls,
+        observation_space: gym.Space[Any],
+        action_space: gym.Space[Any],
+        config: DQNConfig | None = None,
+    ) -> DQNAgent:
+        """An agent for a Box observation space and a Discrete action space (from 0)."""
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError(f"observation space must be Box, got {observation_space}")
+        if not isinstance(action_space, spaces.Discrete) or action_space.start != 0:
+            raise ValueError(f"action space must be Discrete(n) from 0, got {action_space}")
+        return cls(observation_space.shape, int(action_space.n), config)
 
     @property
     def epsilon(self) -> float:

@@ -29,8 +29,8 @@ from typing import Any, NamedTuple, cast
 import numpy as np
 import torch
 
-from fedclient.learner.agent import DQNAgent
-from fedclient.learner.config import DQNConfig
+from fedclient.learner.ddqn.agent import DQNAgent
+from fedclient.learner.ddqn.config import DQNConfig
 from fedrl.files import write_atomic
 
 FORMAT_VERSION = 1

@@ -13,10 +13,11 @@ at most 16 times. Our defaults start learning after 1,000 steps, refresh the tar
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
+
+from fedrl.options import build_options, check_field_types, require, require_positive
 
 EpsilonSchedule = Literal["episode", "linear"]
 LossName = Literal["mse", "huber"]
@@ -108,26 +109,40 @@ class DQNConfig:
     """Seed of the network initialisation, exploration and replay sampling (not of the env)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", _int_tuple("hidden_sizes", self.hidden_sizes))
-        _check_real("gamma", self.gamma, low=0.0, high=1.0)
-        _check_real("learning_rate", self.learning_rate, low=0.0, low_open=True)
-        _check_int("batch_size", self.batch_size, low=1)
-        _check_int("buffer_size", self.buffer_size, low=self.batch_size, low_name="batch_size")
-        _check_int("burn_in", self.burn_in, low=self.batch_size, low_name="batch_size")
-        _check_int("learn_every", self.learn_every, low=1)
-        _check_int("target_sync_every", self.target_sync_every, low=1)
-        _check_real("tau", self.tau, low=0.0, high=1.0, low_open=True)
-        _check_bool("double_dqn", self.double_dqn)
-        _check_choice("loss", self.loss, ("mse", "huber"))
+        check_field_types(self)
+        positive = all(n >= 1 for n in self.hidden_sizes)
+        require(positive, "hidden_sizes", "must be positive integers", self.hidden_sizes)
+        require(0.0 <= self.gamma <= 1.0, "gamma", "must be in [0, 1]", self.gamma)
+        require_positive("learning_rate", self.learning_rate)
+        for name in ("batch_size", "learn_every", "target_sync_every", "epsilon_decay_steps"):
+            require(getattr(self, name) >= 1, name, "must be >= 1", getattr(self, name))
+        for name in ("buffer_size", "burn_in"):
+            value = getattr(self, name)
+            require(
+                value >= self.batch_size, name, f"must be >= batch_size ({self.batch_size})", value
+            )
+        require(0.0 < self.tau <= 1.0, "tau", "must be in (0, 1]", self.tau)
         if self.max_grad_norm is not None:
-            _check_real("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
-        _check_choice("epsilon_schedule", self.epsilon_schedule, ("episode", "linear"))
-        _check_real("epsilon_start", self.epsilon_start, low=0.0, high=1.0)
-        _check_real("epsilon_end", self.epsilon_end, low=0.0, high=self.epsilon_start)
-        _check_real("epsilon_decay", self.epsilon_decay, low=0.0, high=1.0, low_open=True)
-        _check_int("epsilon_decay_steps", self.epsilon_decay_steps, low=1)
-        _check_bool("target_follows_global", self.target_follows_global)
-        _check_int("seed", self.seed, low=0)
+            require_positive("max_grad_norm", self.max_grad_norm)
+        require(
+            0.0 <= self.epsilon_start <= 1.0,
+            "epsilon_start",
+            "must be in [0, 1]",
+            self.epsilon_start,
+        )
+        require(
+            0.0 <= self.epsilon_end <= self.epsilon_start,
+            "epsilon_end",
+            f"must be in [0, epsilon_start ({self.epsilon_start})]",
+            self.epsilon_end,
+        )
+        require(
+            0.0 < self.epsilon_decay <= 1.0,
+            "epsilon_decay",
+            "must be in (0, 1]",
+            self.epsilon_decay,
+        )
+        require(self.seed >= 0, "seed", "must be >= 0", self.seed)
 
     @classmethod
     def paper(cls, **overrides: Any) -> DQNConfig:
@@ -159,11 +174,7 @@ class DQNConfig:
 
         Unknown keys raise ``ValueError`` naming them, so a typo in a config file is not ignored.
         """
-        known = {f.name for f in dataclasses.fields(cls) if f.init}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown DQNConfig field(s): {', '.join(unknown)}")
-        return cls(**dict(values))
+        return build_options(cls, values, owner="DQNConfig")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON/TOML-ready data that ``from_mapping`` turns back into an equal config."""
@@ -178,45 +189,3 @@ def epsilon_at(config: DQNConfig, *, steps: int, episodes: int) -> float:
         return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
     fraction = min(1.0, steps / config.epsilon_decay_steps)
     return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
-
-
-def _int_tuple(name: str, value: object) -> tuple[int, ...]:
-    if isinstance(value, str | bytes) or not isinstance(value, Sequence):
-        raise ValueError(f"{name} must be a sequence of positive integers, got {value!r}")
-    for item in value:
-        _check_int(name, item, low=1)
-    return tuple(value)
-
-
-def _check_int(name: str, value: object, *, low: int, low_name: str | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < low:
-        bound = f"{low_name} ({low})" if low_name else str(low)
-        raise ValueError(f"{name} must be >= {bound}, got {value}")
-
-
-def _check_real(
-    name: str,
-    value: object,
-    *,
-    low: float,
-    high: float = math.inf,
-    low_open: bool = False,
-) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value < low or (low_open and value == low) or value > high:
-        lower = f"({low}" if low_open else f"[{low}"
-        upper = "inf)" if high == math.inf else f"{high}]"
-        raise ValueError(f"{name} must be in {lower}, {upper}, got {value}")
-
-
-def _check_bool(name: str, value: object) -> None:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-
-
-def _check_choice(name: str, value: object, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
