@@ -15,7 +15,9 @@ must reach a target without colliding. By default this module implements exactly
   AND the absolute angle are both below their values at the episode's first step,
   ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
   paper's piecewise definition).
-* **Termination** on goal or collision; **truncation** after ``max_steps`` steps.
+* **Termination** on goal or collision. The task sets no episode limit of its own: a
+  ``TimeLimit`` wrapper truncates it (``fedclient.task.TimeLimit``, which calls
+  :meth:`NavigationEnv.truncate`; 200 steps unless configured, the paper's evaluation limit).
 
 Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
 (``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
@@ -83,8 +85,6 @@ class NavigationConfig:
     arena_size: float = 4.0
     """Side of the square arena, metres (passed to the sim bridge; on a bridge without a world
     model, the square around the origin where targets are placed)."""
-    max_steps: int = 200
-    """Steps after which an episode is truncated (the paper's evaluation limit)."""
     min_target_distance: float = 0.8
     """Smallest spawn distance between robot and target, metres."""
     spawn_margin: float = 0.05
@@ -121,7 +121,6 @@ class NavigationConfig:
         for key in ("control_period", "forward_speed", "turn_speed", "goal_radius", "arena_size"):
             require_positive(key, getattr(self, key))
         require_positive("range_max", self.range_max)
-        require(self.max_steps >= 1, "max_steps", "must be >= 1", self.max_steps)
         require(self.range_rays >= 0, "range_rays", "must be >= 0", self.range_rays)
         for key in ("min_target_distance", "spawn_margin", "path_margin"):
             value = getattr(self, key)
@@ -369,13 +368,19 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         reward = self._reward(goal, collided, distance, abs(angle))
         self._d_prev = distance
         terminated = goal or collided
-        truncated = not terminated and self._steps >= cfg.max_steps
+        truncated = False  # the episode limit is a TimeLimit wrapper's (see truncate)
         self._done = terminated or truncated
         obs = self._observe(state, distance, angle, goal)
         info = self._info(distance, angle, goal, collided)
         if self._done:  # how the episode ended, for logs and success rates
             info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
         return obs, reward, terminated, truncated, info
+
+    def truncate(self) -> dict[str, Any]:
+        """End the running episode here because a time limit cut it (``fedclient.task.TimeLimit``
+        calls this after the step it truncated); returns the info entries of that episode end."""
+        self._done = True
+        return {"outcome": "timeout"}
 
     def render(self) -> npt.NDArray[np.uint8] | None:
         """``rgb_array``: a top-down picture from the bridge; ``human``: the GUI shows it."""

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -16,7 +17,13 @@ from gymnasium.utils.env_checker import check_env
 
 import fedclient
 from bridges import Pose2D, RobotBridge, RobotState, make_bridge
-from fedclient.task import NAVIGATION_ID, NavigationConfig, NavigationEnv
+from fedclient.task import (
+    MAX_EPISODE_STEPS,
+    NAVIGATION_ID,
+    NavigationConfig,
+    NavigationEnv,
+    TimeLimit,
+)
 from fedclient.task.navigation import FORWARD, LEFT, RIGHT
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridges"))
@@ -32,7 +39,7 @@ def env() -> Iterator[NavigationEnv]:
     e.close()
 
 
-def _run(env: NavigationEnv, actions: list[int]) -> list[tuple[float, bool, bool, dict]]:
+def _run(env: gym.Env[Any, Any], actions: list[int]) -> list[tuple[float, bool, bool, dict]]:
     out = []
     for a in actions:
         _, reward, terminated, truncated, info = env.step(a)
@@ -129,15 +136,26 @@ def test_goal_takes_precedence_over_a_simultaneous_collision(env: NavigationEnv)
     assert env._reward(goal=False, collided=True, distance=0.0, angle=0.0) == -1.0
 
 
-def test_episode_is_truncated_at_the_step_limit() -> None:
-    with NavigationEnv(config=NavigationConfig(max_steps=5)) as e:
+def test_the_time_limit_truncates_and_tells_the_task_its_episode_ended() -> None:
+    with TimeLimit(NavigationEnv(), max_episode_steps=5) as e:
         e.reset(seed=0, options={"robot_pose": (0.0, 0.0, 0.0), "target": (1.5, 1.5)})
         steps = _run(e, [LEFT] * 10)
         assert len(steps) == 5
         assert [tr for _, _, tr, _ in steps] == [False] * 4 + [True]
         assert not any(t for _, t, _, _ in steps)
+        assert "outcome" not in steps[3][3] and steps[4][3]["outcome"] == "timeout"
+        # the task knows: the episode is over until the next reset
         with pytest.raises(RuntimeError, match="reset"):
-            e.step(LEFT)
+            e.unwrapped.step(LEFT)
+        e.reset(seed=1)
+        assert len(_run(e, [LEFT] * 3)) == 3
+
+
+def test_the_task_alone_sets_no_episode_limit() -> None:
+    with NavigationEnv() as e:
+        e.reset(seed=0, options={"robot_pose": (0.0, 0.0, 0.0), "target": (1.5, 1.5)})
+        steps = _run(e, [LEFT] * 250)  # turning on the spot: no goal, no collision
+        assert len(steps) == 250 and not any(tr for _, _, tr, _ in steps)
 
 
 def test_step_before_reset_is_an_error(env: NavigationEnv) -> None:
@@ -267,13 +285,12 @@ def test_defaults_are_the_papers() -> None:
         0.1,
         -0.01,
     )
-    assert c.max_steps == 200
     assert c.progress_reference == "initial"
     assert not c.normalize_observations and c.range_rays == 0
 
 
 def test_config_from_a_toml_section() -> None:
-    c = NavigationConfig.from_mapping({"arena_size": 5, "max_steps": 100, "range_rays": 8})
+    c = NavigationConfig.from_mapping({"arena_size": 5, "range_rays": 8})
     assert c.arena_size == 5.0 and isinstance(c.arena_size, float)
     with pytest.raises(ValueError, match="unknown option 'goal_raduis'"):
         NavigationConfig.from_mapping({"goal_raduis": 0.3})
@@ -283,8 +300,8 @@ def test_config_from_a_toml_section() -> None:
     ("key", "value"),
     [
         ("goal_radius", 0.0),
-        ("max_steps", 0),
-        ("max_steps", 2.5),
+        ("range_rays", -1),
+        ("range_rays", 2.5),
         ("progress_reference", "best"),
         ("forward_speed", "fast"),
         ("normalize_observations", 1),
@@ -368,12 +385,15 @@ def test_gymnasium_make_works_after_importing_fedclient() -> None:
 def test_make_passes_options_through() -> None:
     env = gym.make(
         NAVIGATION_ID,
-        config={"max_steps": 50, "normalize_observations": True},
+        config={"normalize_observations": True},
         bridge_options={"layout": "maze"},
         render_mode="rgb_array",
+        max_episode_steps=50,
     )
     try:
-        assert env.unwrapped.config.max_steps == 50
+        assert env.spec is not None and env.spec.max_episode_steps == 50
+        assert gym.spec(NAVIGATION_ID).max_episode_steps == MAX_EPISODE_STEPS == 200
+        assert env.unwrapped.config.normalize_observations
         assert env.unwrapped.arena.name == "maze"
         env.reset(seed=0)
         frame = env.render()
