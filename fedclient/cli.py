@@ -16,14 +16,16 @@ import logging
 import os
 import signal
 import sys
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 from fedclient.config import RobotConfig, load_robot_config, parse_robot_config
+from fedclient.learner.base import Env
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fedclient", description="Federated Double-DQN robot client.")
+    p = argparse.ArgumentParser(prog="fedclient", description="Federated learning robot client.")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train locally, without a server")
@@ -57,25 +59,23 @@ def _positive(name: str, value: int | None) -> None:
         raise ValueError(f"--{name} must be a positive integer, got {value}")
 
 
-def _gym_env(env_id: str, args: argparse.Namespace) -> tuple[RobotConfig, Any]:
-    import gymnasium
+def _gym_env(env_id: str, args: argparse.Namespace) -> tuple[RobotConfig, Env]:
+    """A robot config for a Gymnasium id (its learner from --learner-config) and the env, with
+    its registered episode limit."""
+    from fedclient.envs import make_gym_env
 
-    import fedclient  # noqa: F401  (registers fedrl/Navigation-v0)
-
-    data: dict[str, Any] = {"robot": {"id": env_id.replace("/", "_")}}
+    cfg = parse_robot_config({"robot": {"id": env_id.replace("/", "_")}})
     if args.learner_config is not None:
-        learner = load_robot_config(args.learner_config).learner.to_dict()
-        data["learner"] = learner
-    cfg = parse_robot_config(data)
-    try:
-        env = gymnasium.make(env_id)
-    except gymnasium.error.Error as exc:
-        raise ValueError(f"--env {env_id!r}: {exc}") from exc
-    return cfg, env
+        given = load_robot_config(args.learner_config)
+        cfg = replace(
+            cfg, learner_type=given.learner_type, learner=given.learner, train=given.train
+        )
+    return cfg, make_gym_env(env_id, cfg.train.max_episode_steps)
 
 
 def _cmd_train(args: argparse.Namespace) -> float:
-    from fedclient.runner import make_env, train_local
+    from fedclient.envs import make_env
+    from fedclient.local import train_local
 
     _positive("episodes", args.episodes)
     _positive("steps", args.steps)
@@ -95,14 +95,12 @@ def _cmd_train(args: argparse.Namespace) -> float:
         )
     finally:
         env.close()
-    _report(summary, out)
+    report(summary, out)
     return summary["mean_return"]
 
 
 def _cmd_run(args: argparse.Namespace) -> float:
-    from dataclasses import replace
-
-    from fedclient.runner import run_federated
+    from fedclient.federated import run_federated
 
     _positive("eval-episodes", args.eval_episodes)
     cfg = load_robot_config(args.config)
@@ -110,31 +108,35 @@ def _cmd_run(args: argparse.Namespace) -> float:
         cfg = replace(cfg, server=replace(cfg.server, address=args.server))
     out = args.out or cfg.out_dir
     summary = run_federated(cfg, out, args.eval_episodes or cfg.train.eval_episodes)
-    _report(summary, out)
+    report(summary, out)
     return summary["mean_return"]
 
 
 def _cmd_eval(args: argparse.Namespace) -> float:
-    from fedclient.learner import DQNAgent
-    from fedclient.runner import load_model, make_env, run_evaluation
+    from fedclient.envs import make_env
+    from fedclient.evaluation import run_evaluation
+    from fedclient.learner import make_learner
+    from fedclient.model_io import load_model
 
     _positive("episodes", args.episodes)
     cfg = load_robot_config(args.config)
     weights = load_model(args.model)
     env = make_env(cfg)
     try:
-        agent = DQNAgent.for_env(env, cfg.learner)
-        agent.set_weights(weights)
+        space = (env.observation_space, env.action_space)
+        learner = make_learner(cfg.learner_type, cfg.learner, *space)
+        learner.set_weights(weights)
         summary = run_evaluation(
-            cfg, agent, args.out, args.episodes or cfg.train.eval_episodes, env=env
+            cfg, learner, args.out, args.episodes or cfg.train.eval_episodes, env=env
         )
     finally:
         env.close()
-    _report(summary, args.out)
+    report(summary, args.out)
     return summary["mean_return"]
 
 
-def _report(summary: dict[str, float], out: Path) -> None:
+def report(summary: dict[str, float], out: Path) -> None:
+    """The one-line evaluation summary on stderr (what every robot command ends with)."""
     print(
         f"eval: {summary['episodes']:.0f} episodes, mean return {summary['mean_return']:.4f}, "
         f"success {summary['success_rate']:.1%}, collision {summary['collision_rate']:.1%}, "
@@ -153,11 +155,20 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise _Terminated
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_command(
+    command: Callable[[], float], *, prog: str = "fedclient", verbose: bool = False
+) -> int:
+    """Run one robot command as the ``fedclient`` command line does; returns the exit status.
+
+    SIGTERM is handled like Ctrl-C (so every ``finally`` runs and a real base is stopped), logs
+    go to stderr, torch uses one thread, and the command's result (the evaluation's mean return)
+    is the last line of stdout. Bad configuration or input exits 2, a federation server that
+    refuses or cannot be reached 1, an interruption 130 (143 for SIGTERM). ``fedsim``'s robot
+    entry point runs its commands through this too.
+    """
     signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
@@ -167,22 +178,31 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)
         from bridges import BridgeError
+        from fedclient.client import FederationClientError
 
-        commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
         try:
-            mean = commands[args.command](args)
+            mean = command()
         except (ValueError, BridgeError) as exc:
-            print(f"fedclient: error: {exc}", file=sys.stderr)
+            print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
+        except FederationClientError as exc:  # the server refused, or could not be reached
+            print(f"{prog}: error: the federation server: {exc}", file=sys.stderr)
+            return 1
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         print(
-            f"fedclient: {what}; the robot was stopped, the checkpoint allows resuming",
+            f"{prog}: {what}; the robot was stopped, the checkpoint allows resuming",
             file=sys.stderr,
         )
         return 143 if isinstance(exc, _Terminated) else 130
     print(f"{mean:.6f}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
+    return run_command(lambda: commands[args.command](args), verbose=args.verbose)
 
 
 if __name__ == "__main__":

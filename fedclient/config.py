@@ -14,55 +14,48 @@ Sim-to-real is a change of the ``[bridge]`` section only::
     episodes = 800              # local training (``fedclient train``)
     episodes_per_round = 200    # E: local episodes between two pushes (``fedclient run``)
     eval_episodes = 200
+    max_episode_steps = 200     # the episode limit, training and evaluation alike
 
-    [learner]                   # fedclient.learner.DQNConfig fields
+    [learner]
+    type = "ddqn"               # the default; any installed learner (``fedrl.learners``)
+    gamma = 0.95                # the other keys are its options (ddqn: DQNConfig fields)
     [task]                      # fedclient.task.NavigationConfig fields
     [bridge]
     type = "sim"                # "sim", or any installed bridge; the other keys are its options
     layout = "default"
 
-Errors name the file, the section and the key.
+Errors name the file, the section and the key. A robot file holds only what a robot needs:
+experiment knobs (Byzantine attacks, straggler delays) belong to ``fedsim``, which adds them
+through its own robot entry point, and are refused here with a message saying so.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any
 
-from fedclient.learner import DQNConfig
+from fedclient.learner.registry import DEFAULT_LEARNER, learner_config
 from fedclient.task import NavigationConfig
+from fedrl.ids import ID_RULE, is_valid_id
+from fedrl.options import build_options, check_field_types, require, require_positive
 from fedrl.tomlfile import read_toml
-
-ATTACKS = ("none", "sign_flip", "scale", "noise", "nan", "random")
 
 
 @dataclass(frozen=True, kw_only=True)
 class RobotSection:
     id: str = "robot-0"
-    """Client id at the federation server."""
+    """Client id at the federation server (the server's rule: ``fedrl.ids``)."""
     seed: int = 0
     """Seed of the environment (spawns, layouts)."""
     out: str = "runs/robot"
     """Output directory: model, logs, checkpoint (relative paths: to the config file)."""
-    episode_delay: float = 0.0
-    """Artificial wall-clock delay per training episode in seconds (simulated stragglers)."""
-    attack: str = "none"
-    """Make this robot Byzantine for robustness experiments: "sign_flip", "scale", "noise",
-    "nan" or "random" (an update from a freshly initialised network); "none" is honest."""
-    attack_scale: float = 10.0
-    """Magnitude of the "scale" and "noise" attacks."""
 
     def __post_init__(self) -> None:
-        if not self.id or len(self.id) > 128:
-            raise ValueError(f"id must be 1-128 characters, got {self.id!r}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
-        if self.episode_delay < 0:
-            raise ValueError(f"episode_delay must be >= 0, got {self.episode_delay}")
-        if self.attack not in ATTACKS:
-            raise ValueError(f"attack must be one of {', '.join(ATTACKS)}, got {self.attack!r}")
+        check_field_types(self)
+        require(is_valid_id(self.id), "id", f"must be {ID_RULE}", self.id)
+        require(self.seed >= 0, "seed", "must be >= 0", self.seed)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,13 +71,14 @@ class ServerSection:
     will aggregate once the run completes (one small RPC each)."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         host, sep, port = self.address.rpartition(":")
-        if not sep or not host or not port.isdigit():
-            raise ValueError(f"address must be HOST:PORT, got {self.address!r}")
-        if self.call_timeout <= 0 or self.retry_max_elapsed < 0:
-            raise ValueError("call_timeout must be > 0 and retry_max_elapsed >= 0")
-        if self.status_poll <= 0:
-            raise ValueError("status_poll must be > 0")
+        require(bool(sep and host) and port.isdigit(), "address", "must be HOST:PORT", self.address)
+        require_positive("call_timeout", self.call_timeout)
+        require(
+            self.retry_max_elapsed >= 0, "retry_max_elapsed", "must be >= 0", self.retry_max_elapsed
+        )
+        require_positive("status_poll", self.status_poll)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,16 +89,25 @@ class TrainSection:
     """Local episodes between two pushes in ``fedclient run`` (the paper's 200)."""
     eval_episodes: int = 200
     """Greedy evaluation episodes at the end (the paper's 200)."""
-    eval_max_steps: int = 200
-    """Step limit of an evaluation episode (the paper's 200)."""
+    max_episode_steps: int | None = None
+    """The episode limit (a Gymnasium ``TimeLimit``), in training and evaluation alike. None:
+    the environment's own (the navigation task's 200, the paper's; a Gymnasium id's registered
+    limit)."""
     progress_every: int = 50
     """When not on a terminal, log a progress line every this many episodes."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{f.name} must be a positive integer, got {value!r}")
+        check_field_types(self)
+        for name in ("episodes", "episodes_per_round", "eval_episodes", "progress_every"):
+            value = getattr(self, name)
+            require(value >= 1, name, "must be a positive integer", value)
+        if self.max_episode_steps is not None:
+            limit = self.max_episode_steps
+            require(limit >= 1, "max_episode_steps", "must be a positive integer", limit)
+
+
+def _default_learner() -> Any:
+    return learner_config(DEFAULT_LEARNER, {})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,7 +117,10 @@ class RobotConfig:
     robot: RobotSection = field(default_factory=RobotSection)
     server: ServerSection = field(default_factory=ServerSection)
     train: TrainSection = field(default_factory=TrainSection)
-    learner: DQNConfig = field(default_factory=DQNConfig)
+    learner_type: str = DEFAULT_LEARNER
+    """The ``[learner] type``: a name of ``fedclient.learner.registered_learners()``."""
+    learner: Any = field(default_factory=_default_learner)
+    """That learner's options (its ``Config`` dataclass; for ``ddqn`` a ``DQNConfig``)."""
     task: NavigationConfig = field(default_factory=NavigationConfig)
     bridge_type: str = "sim"
     bridge_options: Mapping[str, Any] = field(default_factory=dict)
@@ -134,67 +140,62 @@ _SECTIONS: dict[str, type] = {
     "server": ServerSection,
     "train": TrainSection,
 }
+_ALL_SECTIONS = (*_SECTIONS, "learner", "task", "bridge")
+
+_FEDSIM_ONLY = "is not a robot setting: it belongs to fedsim experiments"
+_NOT_HERE: dict[tuple[str, str], str] = {
+    ("robot", "attack"): f"{_FEDSIM_ONLY} (fedsim --malicious K --attack KIND)",
+    ("robot", "attack_scale"): f"{_FEDSIM_ONLY} (fedsim --attack-scale X)",
+    ("robot", "episode_delay"): f"{_FEDSIM_ONLY} (fedsim --delays SECONDS,...)",
+    ("train", "eval_max_steps"): "is gone: one episode limit, [train] max_episode_steps, "
+    "applies to training and evaluation alike",
+    ("task", "max_steps"): "moved: the episode limit is [train] max_episode_steps",
+}
+"""Keys of earlier versions and of fedsim's experiments, refused with a pointer."""
 
 
-def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
-    """Instantiate a section dataclass, turning unknown keys and wrong types into errors."""
-    hints = get_type_hints(cls)
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(names)}")
-    for key, value in values.items():
-        expected = hints[key]
-        ok = {
-            int: isinstance(value, int) and not isinstance(value, bool),
-            float: isinstance(value, int | float) and not isinstance(value, bool),
-            str: isinstance(value, str),
-            bool: isinstance(value, bool),
-        }.get(expected, True)
-        if not ok:
-            raise ValueError(
-                f"{where}.{key}: expected {expected.__name__}, got {type(value).__name__} {value!r}"
-            )
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from exc
+def _table(data: Mapping[str, Any], name: str, prefix: str) -> dict[str, Any]:
+    section = data.get(name, {})
+    if not isinstance(section, Mapping):
+        raise ValueError(f"{prefix}[{name}] must be a table")
+    for key in section:
+        if (name, key) in _NOT_HERE:
+            raise ValueError(f"{prefix}[{name}].{key} {_NOT_HERE[name, key]}")
+    return dict(section)
+
+
+def _typed(section: dict[str, Any], what: str, default: str, prefix: str) -> str:
+    """Pop the ``type`` key of a ``[learner]`` / ``[bridge]`` section."""
+    kind = section.pop("type", default)
+    if not isinstance(kind, str):
+        raise ValueError(f"{prefix}[{what}].type must be a string, got {kind!r}")
+    return kind
 
 
 def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> RobotConfig:
     """Validate a parsed TOML document (see the module docstring)."""
     prefix = f"{source}: " if source is not None else ""
-    allowed = {*_SECTIONS, "learner", "task", "bridge"}
-    unknown = sorted(set(data) - allowed)
+    unknown = sorted(set(data) - set(_ALL_SECTIONS))
     if unknown:
-        raise ValueError(f"{prefix}unknown section(s) {unknown}; valid: {sorted(allowed)}")
-    for name in allowed:
-        if name in data and not isinstance(data[name], Mapping):
-            raise ValueError(f"{prefix}[{name}] must be a table")
-    sections = {
-        name: _build(cls, data.get(name, {}), f"{prefix}[{name}]")
+        raise ValueError(f"{prefix}unknown section(s) {unknown}; valid: {sorted(_ALL_SECTIONS)}")
+    tables = {name: _table(data, name, prefix) for name in _ALL_SECTIONS}
+    sections: dict[str, Any] = {
+        name: build_options(cls, tables[name], owner=f"{prefix}[{name}]")
         for name, cls in _SECTIONS.items()
     }
-    try:
-        learner = DQNConfig.from_mapping(data.get("learner", {}))
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{prefix}[learner]: {exc}") from exc
-    try:
-        task = NavigationConfig.from_mapping(data.get("task", {}))
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{prefix}[task]: {exc}") from exc
-    bridge = dict(data.get("bridge", {}))
-    bridge_type = bridge.pop("type", "sim")
-    if not isinstance(bridge_type, str):
-        raise ValueError(f"{prefix}[bridge].type must be a string, got {bridge_type!r}")
+    learner_type = _typed(tables["learner"], "learner", DEFAULT_LEARNER, prefix)
+    learner = learner_config(learner_type, tables["learner"], owner=f"{prefix}[learner]")
+    task = build_options(NavigationConfig, tables["task"], owner=f"{prefix}[task]")
+    bridge_type = _typed(tables["bridge"], "bridge", "sim", prefix)
     return RobotConfig(
         robot=sections["robot"],
         server=sections["server"],
         train=sections["train"],
+        learner_type=learner_type,
         learner=learner,
         task=task,
         bridge_type=bridge_type,
-        bridge_options=bridge,
+        bridge_options=tables["bridge"],
         source=source,
     )
 

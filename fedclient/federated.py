@@ -1,18 +1,17 @@
-"""What the ``fedclient`` commands do: local training, the federated loop, evaluation.
+"""``fedclient run``: the federated loop of one robot.
 
-Output directory of a robot (``[robot].out`` or ``--out``)::
+Join, pull the global model, train E local episodes, push the update, wait for the next global
+version, until the server says the run is complete; then evaluate the final global model. The
+loop drives its learner through the learner protocol only (``fedclient.learner.base``) and
+knows nothing of torch.
 
-    model.npz          the final model (named float32 arrays; np.load(..., allow_pickle=False))
-    train.jsonl        one line per training episode: round, episode, return, steps, outcome, eps
-    eval.jsonl         one line per evaluation episode: episode, reward, steps, outcome
-    eval_summary.json  mean return / steps, success, collision and timeout rates
-    checkpoint/        the learner and the robot's place in the federation (resume after a crash)
+A checkpoint is written after each round's training and before the push, with the update's id,
+so a robot that restarts re-sends the same update (the server counts it once) instead of
+training the round again. The update itself is ``pending_update.npz``, written durably before
+the checkpoint that names it. The checkpoint directory::
 
-The federated loop (``run_federated``): join, pull the global model, train E local episodes,
-push the update, wait for the next global version, until the server says the run is complete;
-then evaluate the final global model. A checkpoint is written after each round's training and
-before the push, with the update's id, so a robot that restarts re-sends the same update (the
-server counts it once) instead of training the round again.
+    checkpoint/run.json         the commit point: the loop's RunState and the name of ...
+    checkpoint/learner-<token>/ ... what the learner saved (a fresh directory each time)
 
 While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
 the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
@@ -25,18 +24,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
+import secrets
+import shutil
 import threading
-import time
 import uuid
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
-
-import numpy as np
-import numpy.typing as npt
 
 from fedclient.client import (
     FederationClient,
@@ -46,131 +44,95 @@ from fedclient.client import (
     StaleUpdateError,
 )
 from fedclient.config import RobotConfig
-from fedclient.learner import (
-    DQNAgent,
+from fedclient.envs import make_env
+from fedclient.evaluation import run_evaluation, summarize
+from fedclient.hooks import Hooks
+from fedclient.learner import make_learner
+from fedclient.learner.base import (
+    Env,
+    EpisodeCallback,
     EpisodeRecord,
-    checkpoint_exists,
-    evaluate,
-    load_checkpoint,
-    save_checkpoint,
-    train,
+    Learner,
+    ProximalLearner,
+    Weights,
 )
+from fedclient.logs import append_jsonl, train_rows
+from fedclient.model_io import as_weights, load_model, save_model
 from fedclient.progress import Progress
+from fedrl.files import write_atomic
 
 log = logging.getLogger("fedclient")
-Weights = dict[str, npt.NDArray[np.float32]]
-EVAL_SEED_OFFSET = 1_000_003
-"""Evaluation episodes are seeded away from training so the two never share a start."""
+
+RUN_STATE = "run.json"
+RUN_STATE_FORMAT = 1
 
 
-def make_env(cfg: RobotConfig) -> Any:
-    """The navigation task on the configured bridge."""
-    from fedclient.task import NavigationEnv
+@dataclass(frozen=True, kw_only=True)
+class PendingUpdate:
+    """An update trained and saved (``pending_update.npz``) but not yet acknowledged."""
 
-    if cfg.bridge_type == "sim":
-        return NavigationEnv(config=cfg.task, bridge_options=dict(cfg.bridge_options))
-    from bridges import make_bridge
-
-    bridge = make_bridge(cfg.bridge_type, **cfg.bridge_options)
-    return NavigationEnv(bridge, config=cfg.task, owns_bridge=True)  # close() stops the base
-
-
-def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:
-    """Write named arrays as ``.npz`` atomically (temp file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **weights)  # type: ignore[arg-type]
-    tmp.replace(path)
+    id: str
+    """The update's id: a re-send after a restart carries the same one (counted once)."""
+    base: int
+    """The global version it was trained from."""
+    samples: int
+    """Environment steps behind it."""
+    metrics: dict[str, float]
+    """Figures sent with it (mean return, success rate, the learner's metrics)."""
 
 
-def as_weights(arrays: Mapping[str, npt.NDArray[Any]]) -> Weights:
-    """Named float32 arrays (what the learner takes) from any received mapping."""
-    return {name: np.asarray(a, dtype=np.float32) for name, a in arrays.items()}
+@dataclass(frozen=True, kw_only=True)
+class RunState:
+    """The robot's place in the federation: what the checkpoint keeps besides the learner."""
 
+    held_version: int = -1
+    """The global version the robot last trained from or adopted (-1: none yet)."""
+    round: int = 0
+    """Rounds this robot has trained (1-based once training started)."""
+    trained_on: int | None = None
+    """The version its last finished round trained from (async: never twice on one version)."""
+    pending: PendingUpdate | None = None
+    """The update to push before anything else."""
 
-def load_model(path: Path) -> Weights:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {name: np.asarray(data[name], dtype=np.float32) for name in data.files}
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot read model: {exc}") from exc
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
-
-def _append_jsonl(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as fh:
-        for row in rows:
-            fh.write(json.dumps(row) + "\n")
-
-
-def _train_rows(records: Sequence[EpisodeRecord], round_: int) -> list[dict[str, Any]]:
-    return [
-        {
-            "round": round_,
-            "episode": r.episode,
-            "return": r.total_return,
-            "steps": r.steps,
-            "outcome": r.outcome,
-            "epsilon": r.epsilon,
-        }
-        for r in records
-    ]
-
-
-def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
-    """Mean return and steps, and the rate of each outcome (goal / collision / timeout)."""
-    n = max(len(records), 1)
-    out = {
-        "episodes": float(len(records)),
-        "mean_return": sum(r.total_return for r in records) / n,
-        "mean_steps": sum(r.steps for r in records) / n,
-    }
-    outcomes = [_outcome(r) for r in records]
-    for outcome, key in (("goal", "success"), ("collision", "collision"), ("timeout", "timeout")):
-        out[f"{key}_rate"] = outcomes.count(outcome) / n
-    return out
-
-
-def _outcome(record: EpisodeRecord) -> str:
-    """The episode's outcome; an episode cut by a step limit without one is a timeout."""
-    return record.outcome or "timeout"
-
-
-def run_evaluation(
-    cfg: RobotConfig, agent: DQNAgent, out: Path, episodes: int, env: Any | None = None
-) -> dict[str, float]:
-    """Greedy evaluation; writes eval.jsonl and eval_summary.json; returns the summary."""
-    own = env is None
-    env = make_env(cfg) if env is None else env
-    try:
-        records = evaluate(
-            env,
-            agent,
-            episodes,
-            max_steps=cfg.train.eval_max_steps,
-            seed=cfg.robot.seed + EVAL_SEED_OFFSET,
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> RunState:
+        pending = data.get("pending")
+        return cls(
+            held_version=int(data["held_version"]),
+            round=int(data["round"]),
+            trained_on=data.get("trained_on"),
+            pending=PendingUpdate(**pending) if pending is not None else None,
         )
-    finally:
-        if own:
-            env.close()
-    (out / "eval.jsonl").unlink(missing_ok=True)
-    _append_jsonl(
-        out / "eval.jsonl",
-        [
-            {
-                "agent": cfg.robot.id,
-                "episode": r.episode,
-                "reward": r.total_return,
-                "steps": r.steps,
-                "outcome": _outcome(r),
-            }
-            for r in records
-        ],
-    )
-    summary = summarize(records)
-    (out / "eval_summary.json").write_text(json.dumps({"agent": cfg.robot.id, **summary}, indent=2))
-    return summary
+
+
+def has_checkpoint(directory: Path) -> bool:
+    """Whether ``directory`` holds a committed checkpoint of the federated loop."""
+    return (directory / RUN_STATE).is_file()
+
+
+def save_run(directory: Path, learner: Learner, state: RunState) -> None:
+    """Checkpoint ``learner`` and ``state``: the learner saves into a new directory, then
+    ``run.json`` naming it replaces the old one atomically (the commit point)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    name = f"learner-{secrets.token_hex(8)}"
+    learner.save(directory / name)
+    manifest = {"format": RUN_STATE_FORMAT, "learner": name, "state": state.to_json()}
+    write_atomic(directory / RUN_STATE, lambda f: f.write(json.dumps(manifest, indent=2).encode()))
+    for old in directory.glob("learner-*"):
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def restore_run(directory: Path, learner: Learner) -> RunState:
+    """Restore ``learner`` from the checkpoint in ``directory`` and return the run's state."""
+    manifest = json.loads((directory / RUN_STATE).read_text())
+    if manifest.get("format") != RUN_STATE_FORMAT:
+        raise ValueError(f"{directory}: unknown checkpoint format {manifest.get('format')!r}")
+    learner.restore(directory / manifest["learner"])
+    return RunState.from_json(manifest["state"])
 
 
 class RoundAbandoned(Exception):
@@ -181,19 +143,11 @@ class RoundAbandoned(Exception):
         self.records = list(records)
 
 
-def _delay(cfg: RobotConfig, progress: Progress, stop: threading.Event | None = None) -> Any:
-    """Episode callback adding the configured straggler delay, then reporting progress.
-
-    With ``stop``, raises :class:`RoundAbandoned` after the first episode that ends once
-    ``stop`` is set (the sleep of a straggler's delay is cut short by it too)."""
-    delay = cfg.robot.episode_delay
+def _watched(progress: Progress, stop: threading.Event | None) -> EpisodeCallback:
+    """Episode callback: report progress; with ``stop``, raise :class:`RoundAbandoned` after
+    the first episode that ends once ``stop`` is set."""
 
     def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
-        if delay:
-            if stop is None:
-                time.sleep(delay)
-            else:
-                stop.wait(delay)
         progress.on_episode(record, records)
         if stop is not None and stop.is_set():
             raise RoundAbandoned(records)
@@ -201,122 +155,70 @@ def _delay(cfg: RobotConfig, progress: Progress, stop: threading.Event | None = 
     return on_episode
 
 
-def train_local(
-    cfg: RobotConfig,
-    out: Path,
-    *,
-    env: Any,
-    episodes: int | None,
-    steps: int | None,
-    eval_episodes: int,
-) -> dict[str, float]:
-    """``fedclient train``: train without a server, save the model, evaluate it."""
-    agent = DQNAgent.for_env(env, cfg.learner)
-    progress = Progress(cfg.robot.id, episodes, every=cfg.train.progress_every)
-    (out / "train.jsonl").unlink(missing_ok=True)
-    try:
-        records = train(
-            env,
-            agent,
-            episodes=episodes,
-            steps=steps,
-            seed=cfg.robot.seed,
-            on_episode=_delay(cfg, progress),
-        )
-    finally:
-        progress.close()
-    _append_jsonl(out / "train.jsonl", _train_rows(records, 0))
-    save_model(out / "model.npz", agent.get_weights())
-    return run_evaluation(cfg, agent, out, eval_episodes, env=env)
-
-
-def _attack(
-    cfg: RobotConfig, weights: Weights, base: Weights, rng: np.random.Generator, fresh: Weights
-) -> Weights:
-    """The update a Byzantine robot sends instead of its honest ``weights``."""
-    kind, scale = cfg.robot.attack, cfg.robot.attack_scale
-    if kind == "none":
-        return weights
-    out: Weights = {}
-    for name, w in weights.items():
-        delta = w - base[name]
-        if kind == "sign_flip":
-            out[name] = base[name] - delta
-        elif kind == "scale":
-            out[name] = base[name] + scale * delta
-        elif kind == "noise":
-            std = float(np.std(delta)) or 1e-3
-            out[name] = w + rng.normal(0.0, scale * std, size=w.shape).astype(np.float32)
-        elif kind == "nan":
-            out[name] = np.full_like(w, np.nan)
-        else:  # "random": a freshly initialised network
-            out[name] = fresh[name]
-    return out
-
-
 class FederatedRun:
     """State of one robot's federated run (see the module docstring)."""
 
-    def __init__(self, cfg: RobotConfig, out: Path, env: Any) -> None:
+    def __init__(self, cfg: RobotConfig, out: Path, env: Env, hooks: Hooks | None = None) -> None:
         self.cfg = cfg
         self.out = out
         self.env = env
+        self.hooks = hooks or Hooks()
+        self.train_env = self.hooks.training_env(env)
         self.ckpt = out / "checkpoint"
-        self.rng = np.random.default_rng(cfg.robot.seed)
-        if checkpoint_exists(self.ckpt):
-            restored = load_checkpoint(self.ckpt)
-            self.agent = restored.agent
-            self.meta: dict[str, Any] = dict(restored.metadata.get("federation", {}))
-            log.info("resuming from %s: %s", self.ckpt, self.meta)
+        self.learner = make_learner(
+            cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+        )
+        if has_checkpoint(self.ckpt):
+            self.state = restore_run(self.ckpt, self.learner)
+            log.info("resuming from %s: %s", self.ckpt, self.state)
         else:
-            self.agent = DQNAgent.for_env(env, cfg.learner)
-            self.meta = {"held_version": -1, "round": 0, "pending": None}
+            if (self.ckpt / "checkpoint.json").exists():
+                raise ValueError(
+                    f"{self.ckpt} holds a checkpoint of fedrl 0.1, which this version does not "
+                    "resume; move it away to start this robot afresh"
+                )
+            self.state = RunState()
             (out / "train.jsonl").unlink(missing_ok=True)
-        self.fresh = DQNAgent.for_env(env, cfg.learner).get_weights()
 
     def client(self) -> FederationClient:
         s = self.cfg.server
         return FederationClient(
             s.address,
             self.cfg.robot.id,
-            capabilities={
-                "bridge": self.cfg.bridge_type,
-                "learner": "ddqn",
-                "attack": self.cfg.robot.attack,
-            },
+            capabilities={"bridge": self.cfg.bridge_type, "learner": self.cfg.learner_type},
             retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
             call_timeout=s.call_timeout,
         )
 
     def _checkpoint(self) -> None:
-        save_checkpoint(self.agent, self.ckpt, metadata={"federation": self.meta})
+        save_run(self.ckpt, self.learner, self.state)
 
     async def _push_pending(self, client: FederationClient) -> bool:
         """Send the update recorded in the checkpoint; False once the run is complete."""
-        pending = self.meta["pending"]
+        pending = self.state.pending
         if pending is None:
             return True
         weights = load_model(self.out / "pending_update.npz")
         try:
             result = await client.push(
                 weights,
-                base_version=pending["base"],
-                num_samples=pending["samples"],
-                metrics=pending["metrics"],
-                update_id=pending["id"],
+                base_version=pending.base,
+                num_samples=pending.samples,
+                metrics=pending.metrics,
+                update_id=pending.id,
             )
             log.info(
                 "round %d: pushed update on version %d (%s)",
                 result.round,
-                pending["base"],
+                pending.base,
                 result.message,
             )
         except StaleUpdateError as exc:
-            log.warning("update on version %d missed its round: %s", pending["base"], exc)
+            log.warning("update on version %d missed its round: %s", pending.base, exc)
         except RunCompleteError:
             return False
         finally:
-            self.meta["pending"] = None
+            self.state = replace(self.state, pending=None)
         return True
 
     async def run(self) -> Weights:
@@ -330,19 +232,24 @@ class FederatedRun:
                 info.rounds,
                 "sync" if info.synchronous else "async",
             )
+            mu = info.strategy_config.get("proximal_mu", 0.0)
+            if mu > 0 and not isinstance(self.learner, ProximalLearner):
+                raise ValueError(
+                    f"the server's strategy {info.strategy!r} asks for FedProx "
+                    f"(proximal_mu={mu}), which learner {self.cfg.learner_type!r} does not support"
+                )
             if info.global_version < 0:
                 with contextlib.suppress(OutOfOrderError):  # another robot's initial model won
                     await client.push(
-                        self.agent.get_weights(), base_version=-1, num_samples=0, initial=True
+                        self.learner.get_weights(), base_version=-1, num_samples=0, initial=True
                     )
-            mu = info.strategy_config.get("proximal_mu", 0.0)
             while await self._push_pending(client):
-                after = self.meta["held_version"] if info.synchronous else -1
+                after = self.state.held_version if info.synchronous else -1
                 model = await client.wait_for_model(after)
                 if model.run_complete:
                     await client.leave("run complete")
                     return as_weights(model.weights)
-                if not info.synchronous and model.version == self.meta.get("trained_on"):
+                if not info.synchronous and model.version == self.state.trained_on:
                     model = await client.wait_for_model(model.version, timeout=None)
                     if model.run_complete:
                         await client.leave("run complete")
@@ -393,68 +300,69 @@ class FederatedRun:
 
         If ``stop`` is set meanwhile (the run completed), the round ends early with no update:
         its episodes are logged and the checkpoint keeps no pending push."""
-        cfg = self.cfg
-        self.agent.set_weights(weights)
-        self.agent.set_proximal_anchor(weights if mu > 0 else None, mu)
-        self.meta["round"] += 1
+        cfg, learner = self.cfg, self.learner
+        learner.set_weights(weights)
+        if isinstance(learner, ProximalLearner):
+            learner.set_proximal_anchor(weights if mu > 0 else None, mu)
+        self.state = replace(self.state, round=self.state.round + 1)
+        round_ = self.state.round
         progress = Progress(
             cfg.robot.id, cfg.train.episodes_per_round, every=cfg.train.progress_every
         )
-        progress.context = f"round={self.meta['round']} base=v{version}"
-        first = self.meta["round"] == 1
+        progress.context = f"round={round_} base=v{version}"
         try:
-            records = train(
-                self.env,
-                self.agent,
+            records = learner.train(
+                self.train_env,
                 episodes=cfg.train.episodes_per_round,
-                seed=cfg.robot.seed if first else None,
-                on_episode=_delay(cfg, progress, stop),
+                seed=cfg.robot.seed if round_ == 1 else None,
+                on_episode=_watched(progress, stop),
             )
         except RoundAbandoned as abandoned:
-            _append_jsonl(
-                self.out / "train.jsonl", _train_rows(abandoned.records, self.meta["round"])
-            )
-            self.meta.update(held_version=version, pending=None)
+            append_jsonl(self.out / "train.jsonl", train_rows(abandoned.records, round_))
+            self.state = replace(self.state, held_version=version, pending=None)
             self._checkpoint()
             return
         finally:
             progress.close()
-        _append_jsonl(self.out / "train.jsonl", _train_rows(records, self.meta["round"]))
+        append_jsonl(self.out / "train.jsonl", train_rows(records, round_))
         stats = summarize(records)
-        sent = _attack(cfg, self.agent.get_weights(), weights, self.rng, self.fresh)
-        save_model(self.out / "pending_update.npz", sent)
-        self.meta.update(
-            held_version=version,
-            trained_on=version,
-            pending={
-                "id": uuid.uuid4().hex,
-                "base": version,
-                "samples": int(sum(r.steps for r in records)),
-                "metrics": {
-                    "mean_return": stats["mean_return"],
-                    "success_rate": stats["success_rate"],
-                    "epsilon": self.agent.epsilon,
-                },
+        save_model(
+            self.out / "pending_update.npz", self.hooks.update(learner.get_weights(), weights)
+        )
+        pending = PendingUpdate(
+            id=uuid.uuid4().hex,
+            base=version,
+            samples=int(sum(r.steps for r in records)),
+            metrics={
+                "mean_return": stats["mean_return"],
+                "success_rate": stats["success_rate"],
+                **learner.metrics(),
             },
         )
+        self.state = replace(self.state, held_version=version, trained_on=version, pending=pending)
         self._checkpoint()
 
 
-def run_federated(cfg: RobotConfig, out: Path, eval_episodes: int) -> dict[str, float]:
+def run_federated(
+    cfg: RobotConfig, out: Path, eval_episodes: int, hooks: Hooks | None = None
+) -> dict[str, float]:
     """``fedclient run``: the federated loop, then a greedy evaluation of the final model."""
     out.mkdir(parents=True, exist_ok=True)
+    learner_options = {"type": cfg.learner_type, **dataclasses.asdict(cfg.learner)}
     (out / "run_config.json").write_text(
         json.dumps(
-            {"robot": asdict(cfg.robot), "learner": cfg.learner.to_dict()}, indent=2, default=str
+            {"robot": dataclasses.asdict(cfg.robot), "learner": learner_options},
+            indent=2,
+            default=str,
         )
     )
     env = make_env(cfg)
     try:
-        runner = FederatedRun(cfg, out, env)
+        runner = FederatedRun(cfg, out, env, hooks)
         final = asyncio.run(runner.run())
-        runner.agent.set_weights(final)
+        runner.learner.set_weights(final)
         save_model(out / "model.npz", final)
         (out / "pending_update.npz").unlink(missing_ok=True)
-        return run_evaluation(cfg, runner.agent, out, eval_episodes, env=env)
+        return run_evaluation(cfg, runner.learner, out, eval_episodes, env=env)
     finally:
         env.close()

@@ -13,11 +13,11 @@ from collections import deque
 from collections.abc import Sequence
 from typing import TextIO
 
-from fedclient.learner import EpisodeRecord
+from fedclient.learner.base import EpisodeRecord
 
 
 class Progress:
-    """Callback for ``fedclient.learner.train``: ``on_episode(record, records)``."""
+    """Callback for a learner's ``train``: ``on_episode(record, records)``."""
 
     def __init__(
         self,
@@ -51,8 +51,8 @@ class Progress:
     def line(self) -> str:
         n = len(self.recent)
         mean = sum(r.total_return for r in self.recent) / n if n else 0.0
-        goals = sum(r.outcome == "goal" for r in self.recent)
-        eps = self.recent[-1].epsilon if n else 0.0
+        goals = sum(r.succeeded for r in self.recent)
+        stats = self.recent[-1].stats if n else {}
         total = f"/{self.total}" if self.total else ""
         rate = self.done / max(time.monotonic() - self.started, 1e-9)
         parts = [
@@ -61,7 +61,7 @@ class Progress:
             f"episode={self.done}{total}",
             f"mean_return={mean:.3f}",
             f"success={goals / n if n else 0.0:.2f}",
-            f"epsilon={eps:.3f}",
+            *(f"{key}={value:.3f}" for key, value in stats.items()),
             f"eps_per_s={rate:.1f}",
         ]
         return " ".join(p for p in parts if p)

@@ -34,9 +34,10 @@ T = TypeVar("T")
 
 
 def build_options(cls: type[T], options: Mapping[str, object], *, owner: str) -> T:
-    """Build the option dataclass ``cls`` from ``options``; unknown keys are a ``ValueError``.
+    """Build the option dataclass ``cls`` from ``options``.
 
-    ``owner`` names what the options are for in messages (for example ``"bridge 'sim'"``).
+    Every ``ValueError`` (an unknown key, listing the known ones; an invalid value) starts with
+    ``owner``, which names what the options are for (``"bridge 'sim'"``, ``"robot.toml: [task]"``).
     """
     known = [f.name for f in dataclasses.fields(cls) if f.init]  # type: ignore[arg-type]
     unknown = sorted(set(options) - set(known))
@@ -45,7 +46,10 @@ def build_options(cls: type[T], options: Mapping[str, object], *, owner: str) ->
             f"{owner}: unknown option{'s' if len(unknown) > 1 else ''} "
             f"{', '.join(repr(k) for k in unknown)}; known options: {', '.join(known)}"
         )
-    return cls(**options)
+    try:
+        return cls(**options)
+    except ValueError as exc:
+        raise ValueError(f"{owner}: {exc}") from exc
 
 
 def check_field_types(obj: object) -> None:
@@ -70,7 +74,7 @@ def _convert(value: object, hint: Any, key: str) -> object:
     if origin is tuple:
         (item, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise ValueError(f"{key} must be a list of {_describe(item)}, got {value!r}")
+            raise ValueError(f"{key} must be {_describe(hint)}, got {value!r}")
         return tuple(_convert(v, item, f"{key}[{i}]") for i, v in enumerate(value))
     if origin is typing.Literal:
         if value in typing.get_args(hint):
@@ -108,7 +112,9 @@ def _describe(hint: Any) -> str:
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(h) for h in typing.get_args(hint))
     if origin is tuple:
-        return f"a list of {_describe(typing.get_args(hint)[0])}"
+        item = typing.get_args(hint)[0]
+        plural = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
+        return f"a list of {plural.get(item, _describe(item))}"
     if origin is typing.Literal:
         return "one of " + ", ".join(map(repr, typing.get_args(hint)))
     if origin is Mapping:

@@ -125,9 +125,9 @@ def test_across_processes_and_fedclient_train_over_udp_multicast(tmp_path: Path)
     config = tmp_path / "robot.toml"
     config.write_text(
         f'[robot]\nid = "can-robot"\nseed = 5\nout = "{tmp_path / "out"}"\n'
-        "[train]\neval_episodes = 1\neval_max_steps = 5\n"
+        "[train]\neval_episodes = 1\nmax_episode_steps = 6\n"
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
-        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\n"
+        f"[task]\ncontrol_period = {PERIOD}\n"
         f'[bridge]\ntype = "can"\ninterface = "udp_multicast"\nchannel = "239.74.163.7"\n'
         f"period = {PERIOD}\nstep_timeout = 5.0\n"
     )

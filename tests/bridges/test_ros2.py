@@ -135,9 +135,9 @@ def test_navigation_task_and_learner_run_unchanged_on_ros2(base: Base, tmp_path:
     config = tmp_path / "robot.toml"
     config.write_text(
         f'[robot]\nid = "ros-robot"\nseed = 3\nout = "{tmp_path / "out"}"\n'
-        "[train]\neval_episodes = 1\neval_max_steps = 5\n"
+        "[train]\neval_episodes = 1\nmax_episode_steps = 6\n"
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
-        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\nrange_rays = 8\n"
+        f"[task]\ncontrol_period = {PERIOD}\nrange_rays = 8\n"
         f'[bridge]\ntype = "ros2"\nnamespace = "{base.namespace}"\nperiod = {PERIOD}\n'
         'scan_topic = "scan"\ncontact_topic = "contact"\nstep_timeout = 5.0\nrays = 8\n'
     )

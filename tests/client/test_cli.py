@@ -29,7 +29,7 @@ def _robot(tmp_path: Path, extra: str = "") -> Path:
     path = tmp_path / "robot.toml"
     path.write_text(
         '[robot]\nid = "cli-robot"\nseed = 3\nout = "out"\n'
-        "[train]\nepisodes = 4\neval_episodes = 3\neval_max_steps = 50\n"
+        "[train]\nepisodes = 4\neval_episodes = 3\nmax_episode_steps = 50\n"
         "[learner]\nburn_in = 64\n" + extra
     )
     return path

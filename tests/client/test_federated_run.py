@@ -8,7 +8,6 @@ import contextlib
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -16,8 +15,14 @@ import numpy as np
 import pytest
 
 from fedclient.config import parse_robot_config
-from fedclient.runner import FederatedRun, load_model, make_env
+from fedclient.envs import make_env
+from fedclient.federated import FederatedRun
+from fedclient.hooks import Hooks
+from fedclient.learner.ddqn import DQNLearner
+from fedclient.model_io import load_model
+from fedserver.process import ServerProcess
 from fedserver.store import StateStore
+from fedsim.hooks import straggler
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -26,7 +31,7 @@ def _robot_toml(path: Path, rid: str, seed: int, port: int) -> None:
     path.write_text(
         f'[robot]\nid = "{rid}"\nseed = {seed}\nout = "out/{rid}"\n'
         f'[server]\naddress = "127.0.0.1:{port}"\n'
-        "[train]\nepisodes_per_round = 3\neval_episodes = 2\neval_max_steps = 40\n"
+        "[train]\nepisodes_per_round = 3\neval_episodes = 2\nmax_episode_steps = 40\n"
         f"[learner]\nseed = {seed}\nburn_in = 64\n"
         '[bridge]\ntype = "sim"\nlayout = "default"\n'
     )
@@ -35,34 +40,14 @@ def _robot_toml(path: Path, rid: str, seed: int, port: int) -> None:
 @pytest.mark.slow
 def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
     # Prepare: a fedserver process for 3 rounds of 2 robots
-    port_file = tmp_path / "port"
     logs = contextlib.ExitStack()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "fedserver.cli",
-            "--listen",
-            "127.0.0.1:0",
-            "--rounds",
-            "3",
-            "--min-clients",
-            "2",
-            "--state-dir",
-            str(tmp_path / "state"),
-            "--port-file",
-            str(port_file),
-            "--exit-when-done",
-        ],
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=logs.enter_context(open(tmp_path / "server.log", "wb")),  # noqa: SIM115
-    )
+    server = ServerProcess(
+        ["--listen", "127.0.0.1:0", "--rounds", "3", "--min-clients", "2",
+         "--state-dir", str(tmp_path / "state"), "--exit-when-done"],
+        log=tmp_path / "server.log", port_file=tmp_path / "port",
+    )  # fmt: skip
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        port = int(port_file.read_text())
+        port = server.start()
         robots = []
         for i, rid in enumerate(["alpha", "beta"]):
             _robot_toml(tmp_path / f"{rid}.toml", rid, i + 1, port)
@@ -84,9 +69,11 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
             )
         # Execute
         codes = [r.wait(timeout=300) for r in robots]
-        server_code = server.wait(timeout=60)
+        assert server.proc is not None
+        server_code = server.proc.wait(timeout=60)
     finally:
-        for p in [server, *locals().get("robots", [])]:
+        server.kill()
+        for p in locals().get("robots", []):
             if p.poll() is None:
                 p.kill()
         logs.close()
@@ -137,7 +124,7 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
                 await task
             pushed = load_model(tmp_path / "a" / "pending_update.npz")
             resumed = FederatedRun(cfg, tmp_path / "a", env)
-            assert resumed.meta["pending"] is not None and resumed.meta["held_version"] == 0
+            assert resumed.state.pending is not None and resumed.state.held_version == 0
             resumed_task = asyncio.create_task(resumed.run())
             await asyncio.sleep(0.5)
             g0 = await b.wait_for_model(-1, timeout=10)
@@ -179,9 +166,10 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(
             # Execute
             info = await client.join()
             run = FederatedRun(cfg, tmp_path / "p", env)
-            global_weights = run.agent.get_weights()
+            global_weights = run.learner.get_weights()
             run._train_round(0, global_weights, info.strategy_config["proximal_mu"])
-            anchor, mu = run.agent.proximal_anchor
+            assert isinstance(run.learner, DQNLearner)
+            anchor, mu = run.learner.agent.proximal_anchor
         finally:
             env.close()
             await client.close()
@@ -192,11 +180,15 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(
         np.testing.assert_array_equal(np.asarray(anchor[name]), array)
 
 
+SLOW = Hooks(wrap_training_env=straggler(0.5))
+"""fedsim's straggler hook: 0.5 s more per training episode."""
+
+
 def _slow_robot(tmp_path: Path, address: str, **server: Any) -> Any:
-    """A robot whose round would take 200 episodes x 0.5 s."""
+    """A robot whose round would take 200 episodes x 0.5 s (run with the hooks ``SLOW``)."""
     return parse_robot_config(
         {
-            "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
+            "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow")},
             "server": {"address": address, **server},
             "train": {"episodes_per_round": 200, "eval_episodes": 1},
             "learner": {"burn_in": 64},
@@ -215,12 +207,12 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
         fast = srv.client("fast")
         env: Any = make_env(cfg)
         try:
-            run = FederatedRun(cfg, tmp_path / "slow", env)
+            run = FederatedRun(cfg, tmp_path / "slow", env, SLOW)
             task = asyncio.create_task(run.run())
             await fast.join()
             g0 = await fast.wait_for_model(-1, timeout=30)
             for _ in range(100):  # let the slow robot start its round (bounded: 10 s)
-                if run.meta["round"] >= 1:
+                if run.state.round >= 1:
                     break
                 await asyncio.sleep(0.1)
             pushed = {k: v + np.float32(0.5) for k, v in g0.weights.items()}
@@ -238,7 +230,7 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
     assert [r[0] for r in rows] == ["fast"]  # (the slow robot's initial model has base -1)
     trained = (tmp_path / "slow" / "train.jsonl").read_text().count("\n")
     assert 1 <= trained < 200
-    assert run.meta["pending"] is None
+    assert run.state.pending is None
     assert not (tmp_path / "slow" / "pending_update.npz").exists()
     for name, array in final_v1.items():
         np.testing.assert_array_equal(final[name], array)
@@ -254,10 +246,10 @@ async def test_cancelled_robot_stops_training_at_the_next_episode(
         cfg = _slow_robot(tmp_path, srv.target)
         env: Any = make_env(cfg)
         try:
-            run = FederatedRun(cfg, tmp_path / "slow", env)
+            run = FederatedRun(cfg, tmp_path / "slow", env, SLOW)
             task = asyncio.create_task(run.run())
             for _ in range(100):  # until its round has started (bounded: 10 s)
-                if run.meta["round"] >= 1:
+                if run.state.round >= 1:
                     break
                 await asyncio.sleep(0.1)
             await asyncio.sleep(1.0)

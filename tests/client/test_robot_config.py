@@ -33,11 +33,16 @@ def test_bridge_section_is_type_plus_options(tmp_path: Path) -> None:
     ("text", "message"),
     [
         ("[robots]\nid = 'x'\n", r"unknown section\(s\) \['robots'\]"),
-        ("[robot]\nname = 'x'\n", r"\[robot\]: unknown key\(s\) \['name'\]"),
-        ("[robot]\nseed = 'one'\n", r"\[robot\].seed: expected int, got str"),
+        ("[robot]\nname = 'x'\n", r"\[robot\]: unknown option 'name'; known options: id, seed"),
+        ("[robot]\nseed = 'one'\n", r"\[robot\]: seed must be an integer, got 'one'"),
+        ("[robot]\nid = 'robot 1'\n", r"\[robot\]: id must be 1-128 characters of letters"),
         ("[train]\nepisodes = 0\n", r"\[train\]: episodes must be a positive integer"),
         ("[server]\naddress = 'nowhere'\n", r"\[server\]: address must be HOST:PORT"),
-        ("[robot]\nattack = 'evil'\n", r"\[robot\]: attack must be one of"),
+        ("[train]\nmax_episode_steps = 0\n", r"\[train\]: max_episode_steps must be a positive"),
+        (
+            "[learner]\ntype = 'ppo'\n",
+            r"\[learner\]: unknown learner 'ppo'; registered learners: ddqn",
+        ),
         ("[learner]\ngamma = 1.5\n", r"\[learner\]: .*gamma"),
         ("[learner]\nwidth = 3\n", r"\[learner\]: .*width"),
         ("[task]\nforward_speed = -1.0\n", r"\[task\]: .*forward_speed"),
@@ -51,6 +56,33 @@ def test_errors_name_file_section_and_key(tmp_path: Path, text: str, message: st
     with pytest.raises(ValueError, match=message) as info:
         load_robot_config(path)
     assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[robot]\nattack = 'sign_flip'\n", r"\[robot\]\.attack is not a robot setting.*fedsim"),
+        ("[robot]\nattack_scale = 10.0\n", r"\[robot\]\.attack_scale is not a robot setting"),
+        ("[robot]\nepisode_delay = 0.5\n", r"\[robot\]\.episode_delay is not a robot setting"),
+        ("[train]\neval_max_steps = 200\n", r"\[train\]\.eval_max_steps is gone.*max_episode"),
+        ("[task]\nmax_steps = 200\n", r"\[task\]\.max_steps moved.*\[train\] max_episode_steps"),
+    ],
+)
+def test_experiment_knobs_and_old_keys_are_refused_with_a_pointer(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    # a production robot's file cannot make it Byzantine or slow: those are fedsim's hooks
+    path = _write(tmp_path, text)
+    with pytest.raises(ValueError, match=message) as info:
+        load_robot_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_learner_section_is_type_plus_options(tmp_path: Path) -> None:
+    cfg = load_robot_config(_write(tmp_path, '[learner]\ntype = "ddqn"\ngamma = 0.5\n'))
+    assert cfg.learner_type == "ddqn" and cfg.learner.gamma == 0.5
+    default = load_robot_config(_write(tmp_path, "[learner]\ngamma = 0.5\n"))  # ddqn by default
+    assert (default.learner_type, default.learner) == (cfg.learner_type, cfg.learner)
 
 
 def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:

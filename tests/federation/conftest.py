@@ -21,6 +21,4 @@ def server_process(tmp_path: Path) -> Iterator[Callable[[list[str]], ServerProce
 
     yield factory
     for p in procs:
-        if p.proc is not None and p.proc.poll() is None:
-            p.proc.kill()
-            p.proc.wait(timeout=10)
+        p.kill()

@@ -3,14 +3,12 @@ server, LiveServer, is in tests/live_server.py, shared with the client tests).""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 from live_server import FAST_RETRY, LiveServer
+
+from fedserver import process
 
 __all__ = ["FAST_RETRY", "LiveServer", "Model", "ServerProcess", "make_model"]
 
@@ -27,55 +25,8 @@ def make_model(seed: int = 0, scale: float = 1.0) -> Model:
     }
 
 
-class ServerProcess:
-    """``fedserver`` run as a real subprocess (for SIGKILL / restart tests)."""
+class ServerProcess(process.ServerProcess):
+    """``fedserver`` run as a real subprocess in ``workdir`` (for SIGKILL / restart tests)."""
 
     def __init__(self, args: list[str], workdir: Path) -> None:
-        self.args = args
-        self.workdir = workdir
-        self.port_file = workdir / "port"
-        self.log = workdir / "server.log"
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.port = 0
-
-    def start(self, timeout: float = 20.0) -> None:
-        self.port_file.unlink(missing_ok=True)
-        cmd = [
-            sys.executable,
-            "-m",
-            "fedserver.cli",
-            *self.args,
-            "--port-file",
-            str(self.port_file),
-        ]
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(
-                cmd,
-                stdout=log,
-                stderr=log,
-                cwd=self.workdir,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            )
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.port_file.exists():
-                self.port = int(self.port_file.read_text())
-                return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"fedserver exited early:\n{self.log.read_text()}")
-            time.sleep(0.05)
-        raise TimeoutError(f"fedserver did not become ready:\n{self.log.read_text()}")
-
-    @property
-    def target(self) -> str:
-        return f"127.0.0.1:{self.port}"
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.kill()
-        self.proc.wait(timeout=10)
-
-    def terminate(self) -> int:
-        assert self.proc is not None
-        self.proc.terminate()
-        return self.proc.wait(timeout=15)
+        super().__init__(args, log=workdir / "server.log", port_file=workdir / "port", cwd=workdir)
