@@ -1,11 +1,11 @@
-"""The report of a ``fedsim`` results directory: ``summary.json``, ``report.md``, ``figures/``.
+"""The numbers of a fedsim report: results loaded from disk and ``summary.json``.
 
 A results directory holds one configuration (``fedsim.json`` at its top) or several (one per
-subdirectory, as ``fedsim paper`` writes). For each configuration the report shows what the
-paper shows (Figure 4: evaluation rewards, normalised, 20-episode moving average; Figure 5:
-the distribution of evaluation rewards; Figure 6: mean steps vs mean reward; Table 1: the
-variance of normalised evaluation rewards) and what it does not: success, collision and timeout
-rates with 95% Wilson confidence intervals over the evaluation episodes of all agents.
+subdirectory, as ``fedsim paper`` writes). Per configuration and per group of configurations
+that differ only by seed: mean reward and steps, the variance of normalised evaluation rewards
+(the paper's Table 1), and success, collision and timeout rates with 95% Wilson confidence
+intervals over the evaluation episodes of all agents; per group also the success rate's mean
+over seeds with a Student-t interval.
 
 Normalisation (the paper says only "all the rewards were normalized"): min-max over the
 evaluation rewards of every configuration in the directory, so variances are comparable.
@@ -23,16 +23,20 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from fedrl.outcomes import OUTCOMES, rate, succeeded
+
 WINDOW = 20
-OUTCOMES = ("goal", "collision", "timeout")
+"""Points of the moving averages in the figures."""
+
+Row = dict[str, Any]
 
 
 @dataclass
 class Agent:
     name: str
     train_returns: list[float]
-    eval_rows: list[dict[str, Any]]
-    extra_evals: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    eval_rows: list[Row]
+    extra_evals: dict[str, list[Row]] = field(default_factory=dict)
 
 
 @dataclass
@@ -48,11 +52,16 @@ class Config:
         """Configurations repeated over seeds share a group."""
         return str(self.spec.get("group") or self.name)
 
+    @property
+    def rows(self) -> list[Row]:
+        """The evaluation episodes of all its agents."""
+        return [r for a in self.agents for r in a.eval_rows]
+
     def eval_rewards(self) -> np.ndarray:
-        return np.array([r["reward"] for a in self.agents for r in a.eval_rows], dtype=float)
+        return np.array([r["reward"] for r in self.rows], dtype=float)
 
 
-def _jsonl(path: Path) -> list[dict[str, Any]]:
+def _jsonl(path: Path) -> list[Row]:
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -139,7 +148,8 @@ def mean_ci(values: Sequence[float], bounds: tuple[float, float] = (0.0, 1.0)) -
     return {"mean": mean, "ci95_low": low, "ci95_high": high, "n": float(x.size)}
 
 
-def outcome_rates(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+def outcome_rates(rows: Sequence[Row]) -> dict[str, dict[str, float]]:
+    """Each outcome's rate over ``rows`` with its 95% Wilson interval."""
     n = len(rows)
     out = {}
     for outcome in OUTCOMES:
@@ -149,43 +159,51 @@ def outcome_rates(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]
     return out
 
 
+def success_rate(rows: Sequence[Row]) -> float:
+    """Fraction of evaluation ``rows`` that reached the goal (``fedrl.outcomes``)."""
+    return rate(succeeded(r["outcome"]) for r in rows)
+
+
+def _kind(spec: dict[str, Any]) -> dict[str, Any]:
+    federated = spec.get("federated", True)
+    return {"federated": federated, "strategy": spec.get("strategy") if federated else None}
+
+
+def _metrics(rows: Sequence[Row], lo: float, span: float) -> dict[str, Any]:
+    """The figures of a set of evaluation episodes (one configuration's, or a group's)."""
+    rewards = np.array([r["reward"] for r in rows], dtype=float)
+    return {
+        "eval_episodes": len(rows),
+        "mean_reward": float(rewards.mean()) if rewards.size else 0.0,
+        "mean_steps": float(np.mean([r["steps"] for r in rows])) if rows else 0.0,
+        "normalised_reward_variance": float(np.var((rewards - lo) / span)) if rewards.size else 0.0,
+        "outcomes": outcome_rates(rows),
+    }
+
+
+def _per_agent(a: Agent) -> dict[str, Any]:
+    rows = a.eval_rows
+    return {
+        "mean_reward": float(np.mean([r["reward"] for r in rows])) if rows else 0.0,
+        "mean_steps": float(np.mean([r["steps"] for r in rows])) if rows else 0.0,
+        "success_rate": success_rate(rows),
+        "train_episodes": len(a.train_returns),
+        "extra_evals": {layout: outcome_rates(extra) for layout, extra in a.extra_evals.items()},
+    }
+
+
 def summarize(configs: Sequence[Config]) -> dict[str, Any]:
+    """``summary.json``: the normalisation, every configuration and every group."""
     pooled = np.concatenate([c.eval_rewards() for c in configs]) if configs else np.array([])
     lo, hi = (float(pooled.min()), float(pooled.max())) if pooled.size else (0.0, 1.0)
     span = hi - lo or 1.0
     result: dict[str, Any] = {"normalisation": {"min": lo, "max": hi}, "configurations": {}}
     for c in configs:
-        rewards = c.eval_rewards()
-        rows = [r for a in c.agents for r in a.eval_rows]
         entry: dict[str, Any] = {
             "agents": len(c.agents),
-            "federated": c.spec.get("federated", True),
-            "strategy": c.spec.get("strategy") if c.spec.get("federated", True) else None,
-            "eval_episodes": len(rows),
-            "mean_reward": float(rewards.mean()) if rewards.size else 0.0,
-            "mean_steps": float(np.mean([r["steps"] for r in rows])) if rows else 0.0,
-            "normalised_reward_variance": float(np.var((rewards - lo) / span))
-            if rewards.size
-            else 0.0,
-            "outcomes": outcome_rates(rows),
-            "per_agent": {
-                a.name: {
-                    "mean_reward": float(np.mean([r["reward"] for r in a.eval_rows]))
-                    if a.eval_rows
-                    else 0.0,
-                    "mean_steps": float(np.mean([r["steps"] for r in a.eval_rows]))
-                    if a.eval_rows
-                    else 0.0,
-                    "success_rate": float(np.mean([r["outcome"] == "goal" for r in a.eval_rows]))
-                    if a.eval_rows
-                    else 0.0,
-                    "train_episodes": len(a.train_returns),
-                    "extra_evals": {
-                        layout: outcome_rates(rows_) for layout, rows_ in a.extra_evals.items()
-                    },
-                }
-                for a in c.agents
-            },
+            **_kind(c.spec),
+            **_metrics(c.rows, lo, span),
+            "per_agent": {a.name: _per_agent(a) for a in c.agents},
         }
         if c.wall_seconds is not None:
             entry["wall_seconds"] = c.wall_seconds
@@ -194,33 +212,26 @@ def summarize(configs: Sequence[Config]) -> dict[str, Any]:
     return result
 
 
+def by_group(configs: Sequence[Config]) -> dict[str, list[Config]]:
+    """The configurations of each group, in order of appearance."""
+    groups: dict[str, list[Config]] = {}
+    for c in configs:
+        groups.setdefault(c.group, []).append(c)
+    return groups
+
+
 def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]:
     """Each group's evaluation pooled over its seeds, plus success over seeds (mean, t-CI)."""
-    groups = _by_group(configs)
     out: dict[str, Any] = {}
-    for name, members in groups.items():
-        rows = [r for c in members for a in c.agents for r in a.eval_rows]
-        rewards = np.array([r["reward"] for r in rows], dtype=float)
-        per_seed = [
-            float(np.mean([r["outcome"] == "goal" for a in c.agents for r in a.eval_rows]))
-            for c in members
-            if any(a.eval_rows for a in c.agents)
-        ]
-        first = members[0].spec
+    for name, members in by_group(configs).items():
+        per_seed = [success_rate(c.rows) for c in members if c.rows]
         layouts = sorted({k for c in members for a in c.agents for k in a.extra_evals})
         walls = [c.wall_seconds for c in members if c.wall_seconds is not None]
         out[name] = {
             "agents": len(members[0].agents),
-            "federated": first.get("federated", True),
-            "strategy": first.get("strategy") if first.get("federated", True) else None,
+            **_kind(members[0].spec),
             "seeds": len(members),
-            "eval_episodes": len(rows),
-            "mean_reward": float(rewards.mean()) if rewards.size else 0.0,
-            "mean_steps": float(np.mean([r["steps"] for r in rows])) if rows else 0.0,
-            "normalised_reward_variance": float(np.var((rewards - lo) / span))
-            if rewards.size
-            else 0.0,
-            "outcomes": outcome_rates(rows),
+            **_metrics([r for c in members for r in c.rows], lo, span),
             "success_over_seeds": {**mean_ci(per_seed), "per_seed": per_seed},
             "extra_evals": {
                 layout: _pooled([a.extra_evals.get(layout, []) for c in members for a in c.agents])
@@ -232,230 +243,6 @@ def _groups(configs: Sequence[Config], lo: float, span: float) -> dict[str, Any]
     return out
 
 
-def _pooled(row_lists: Sequence[Sequence[dict[str, Any]]]) -> dict[str, Any]:
+def _pooled(row_lists: Sequence[Sequence[Row]]) -> dict[str, Any]:
     rows = [r for rows in row_lists for r in rows]
     return {"episodes": len(rows), "outcomes": outcome_rates(rows)}
-
-
-def _by_group(configs: Sequence[Config]) -> dict[str, list[Config]]:
-    groups: dict[str, list[Config]] = {}
-    for c in configs:
-        groups.setdefault(c.group, []).append(c)
-    return groups
-
-
-def _mean_curve(curves: Sequence[npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
-    """Mean of several curves, over the length they all have."""
-    curves = [c for c in curves if c.size]
-    if not curves:
-        return np.array([], dtype=np.float64)
-    n = min(c.size for c in curves)
-    return np.asarray(np.mean([c[:n] for c in curves], axis=0), dtype=np.float64)
-
-
-def _figures(configs: Sequence[Config], figdir: Path, norm: dict[str, float]) -> list[str]:
-    """One line / histogram / point per group (averaged over its agents and seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figdir.mkdir(parents=True, exist_ok=True)
-    lo, span = norm["min"], (norm["max"] - norm["min"]) or 1.0
-    groups = _by_group(configs)
-    names = []
-
-    def save(fig: Any, ax: Any, name: str, **labels: str) -> None:
-        ax.set(**labels)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(figdir / name, dpi=110)
-        plt.close(fig)
-        names.append(name)
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for g, members in groups.items():
-        curves = [moving_average(a.train_returns) for c in members for a in c.agents]
-        ax.plot(_mean_curve(curves), label=f"{g} (mean of {len(curves)} agent runs)", lw=1.2)
-    save(
-        fig,
-        ax,
-        "training_curves.png",
-        xlabel="training episode",
-        ylabel=f"return ({WINDOW}-episode moving average)",
-        title="Training reward curves",
-    )
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for g, members in groups.items():
-        curves = [
-            moving_average((np.array([r["reward"] for r in a.eval_rows]) - lo) / span)
-            for c in members
-            for a in c.agents
-        ]
-        ax.plot(_mean_curve(curves), label=g, lw=1.2)
-    save(
-        fig,
-        ax,
-        "fig4_eval_rewards.png",
-        xlabel="evaluation episode",
-        ylabel=f"normalised reward ({WINDOW}-point moving average)",
-        title="Figure 4: evaluation rewards",
-    )
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for i, (g, members) in enumerate(groups.items()):
-        r = (np.concatenate([c.eval_rewards() for c in members]) - lo) / span
-        if r.size:
-            ax.hist(r, bins=20, range=(0, 1), alpha=0.4, density=True, label=g, color=f"C{i}")
-            mu, sd = float(r.mean()), float(r.std()) or 1e-3
-            xs = np.linspace(0, 1, 200)
-            pdf = np.exp(-0.5 * ((xs - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi))
-            ax.plot(xs, pdf, color=f"C{i}")
-    save(
-        fig,
-        ax,
-        "fig5_reward_distribution.png",
-        xlabel="normalised evaluation reward",
-        ylabel="density",
-        title="Figure 5: distribution of evaluation rewards (normal fit)",
-    )
-
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for g, members in groups.items():
-        rows = [r for c in members for a in c.agents for r in a.eval_rows]
-        if rows:
-            ax.scatter(
-                np.mean([r["steps"] for r in rows]),
-                np.mean([r["reward"] for r in rows]),
-                s=60,
-                label=g,
-            )
-    save(
-        fig,
-        ax,
-        "fig6_steps_vs_reward.png",
-        xlabel="mean steps per evaluation episode",
-        ylabel="mean evaluation reward",
-        title="Figure 6: mean steps vs mean reward",
-    )
-    return names
-
-
-def _pct(o: dict[str, float]) -> str:
-    return f"{o['rate']:.1%} [{o['ci95_low']:.1%}, {o['ci95_high']:.1%}]"
-
-
-def _markdown(summary: dict[str, Any], figures: list[str], wall: float | None) -> str:
-    groups = summary["groups"]
-    norm = summary["normalisation"]
-    lines = ["# fedsim report", ""]
-    if wall is not None:
-        lines += [f"Total wall time: {wall:.1f} s.", ""]
-    lines += [
-        "## Table 1: variance of normalised evaluation rewards",
-        "",
-        "The paper reports 0.0887, 0.0781 and 0.0429 for 1, 2 and 3 agents. Rewards are "
-        f"min-max normalised over every run here (min {norm['min']:.3f}, max {norm['max']:.3f}).",
-        "",
-        "| configuration | agents | federated | seeds | mean reward | mean steps | variance |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, g in groups.items():
-        lines.append(
-            f"| {name} | {g['agents']} | {g['strategy'] or 'no (local)'} | {g['seeds']} | "
-            f"{g['mean_reward']:.3f} | {g['mean_steps']:.1f} | "
-            f"{g['normalised_reward_variance']:.4f} |"
-        )
-    lines += [
-        "",
-        "## Outcomes of the greedy evaluation",
-        "",
-        "Rates pooled over every agent and seed, with 95% Wilson intervals over episodes; the "
-        "last column is the success rate's mean over seeds with a 95% Student-t interval.",
-        "",
-        "| configuration | episodes | success (goal) | collision | timeout | success over seeds |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name, g in groups.items():
-        o, s = g["outcomes"], g["success_over_seeds"]
-        over = (
-            f"{s['mean']:.1%} [{s['ci95_low']:.1%}, {s['ci95_high']:.1%}] (n={s['n']:.0f}: "
-            + ", ".join(f"{v:.1%}" for v in s["per_seed"])
-            + ")"
-            if s["n"] > 1
-            else "one seed"
-        )
-        lines.append(
-            f"| {name} | {g['eval_episodes']} | {_pct(o['goal'])} | {_pct(o['collision'])} | "
-            f"{_pct(o['timeout'])} | {over} |"
-        )
-    timed = {n: g["wall_seconds"] for n, g in groups.items() if "wall_seconds" in g}
-    if timed:
-        lines += [
-            "",
-            "## Wall time",
-            "",
-            "Each run's whole fedsim wall time (start-up, training, evaluation), mean over seeds.",
-            "",
-            "| configuration | seeds | mean wall time | per seed |",
-            "|---|---|---|---|",
-        ]
-        for name, w in timed.items():
-            per = ", ".join(f"{v:.0f} s" for v in w["per_seed"])
-            lines.append(f"| {name} | {len(w['per_seed'])} | {w['mean']:.1f} s | {per} |")
-    pooled = [
-        (name, layout, e["episodes"], e["outcomes"])
-        for name, g in groups.items()
-        for layout, e in g["extra_evals"].items()
-    ]
-    if pooled:
-        lines += [
-            "",
-            "## Evaluation on other layouts, pooled over agents and seeds",
-            "",
-            "| configuration | layout | episodes | success | collision | timeout |",
-            "|---|---|---|---|---|---|",
-        ]
-        for name, layout, n, o in pooled:
-            lines.append(
-                f"| {name} | {layout} | {n} | {_pct(o['goal'])} | "
-                f"{_pct(o['collision'])} | {_pct(o['timeout'])} |"
-            )
-    extra = [
-        (name, agent, layout, rates)
-        for name, c in summary["configurations"].items()
-        for agent, a in c["per_agent"].items()
-        for layout, rates in a["extra_evals"].items()
-    ]
-    if extra:
-        lines += [
-            "",
-            "## Evaluation on other layouts",
-            "",
-            "| configuration | agent | layout | success | collision | timeout |",
-            "|---|---|---|---|---|---|",
-        ]
-        for name, agent, layout, o in extra:
-            lines.append(
-                f"| {name} | {agent} | {layout} | {_pct(o['goal'])} | "
-                f"{_pct(o['collision'])} | {_pct(o['timeout'])} |"
-            )
-    lines += ["", "## Figures", ""]
-    lines += [f"![{f}](figures/{f})" for f in figures]
-    return "\n".join(lines) + "\n"
-
-
-def write_report(root: Path) -> dict[str, Any]:
-    """Write ``summary.json``, ``report.md`` and ``figures/`` under ``root``; return the summary."""
-    configs = discover(root)
-    if not any(a.eval_rows for c in configs for a in c.agents):
-        raise ValueError(f"{root}: no evaluation logs (agents/*/eval.jsonl) to report on")
-    summary = summarize(configs)
-    wall_file = root / "wall_time.json"
-    wall = json.loads(wall_file.read_text())["seconds"] if wall_file.exists() else None
-    summary["wall_seconds"] = wall
-    figures = _figures(configs, root / "figures", summary["normalisation"])
-    (root / "summary.json").write_text(json.dumps(summary, indent=2))
-    (root / "report.md").write_text(_markdown(summary, figures, wall))
-    return summary

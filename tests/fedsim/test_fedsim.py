@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from fedclient.fedsim import FleetSpec, robot_toml
-from fedclient.report import mean_ci, moving_average, wilson
+from fedclient.config import load_robot_config
+from fedsim.report import mean_ci, moving_average, wilson
+from fedsim.specs import FleetSpec, robot_args, robot_toml
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -26,7 +27,7 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
         [
             sys.executable,
             "-m",
-            "fedclient.fedsim",
+            "fedsim",
             "--agents",
             "2",
             "--episodes",
@@ -35,7 +36,7 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
             "2",
             "--eval-episodes",
             "3",
-            "--eval-max-steps",
+            "--max-episode-steps",
             "60",
             "--learner",
             "burn_in=64",
@@ -99,9 +100,18 @@ def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> 
     assert tasks[0] == tasks[2] == {"turn_speed": 1.0}  # full speed: the fleet's settings
     assert tasks[1] == {"turn_speed": 0.5, "forward_speed": 0.25}  # half the default 0.5 m/s
     assert ['layout = "a"' in t for t in texts] == [True, False, True]
-    assert ["episode_delay = 0.5" in t for t in texts] == [False, True, False]
-    assert ['attack = "scale"' in t for t in texts] == [False, False, True]
     assert all('address = "127.0.0.1:1234"' in t for t in texts)
+    # the experiment is in the robot entry point's options, the robot files are plain ones
+    assert [robot_args(spec, i) for i in range(3)] == [
+        [],
+        ["--episode-delay", "0.5"],
+        ["--attack", "scale", "--attack-scale", "10.0"],
+    ]
+    for i, text in enumerate(texts):
+        path = tmp_path / f"robot-{i}.toml"
+        path.write_text(text)
+        cfg = load_robot_config(path)  # what a production robot's file may hold
+        assert cfg.robot.id == f"agent-{i + 1}" and cfg.train.max_episode_steps is None
 
 
 def test_fleet_spec_validation() -> None:
@@ -113,6 +123,10 @@ def test_fleet_spec_validation() -> None:
         FleetSpec(name="x", episodes=10, round_every=3)
     with pytest.raises(ValueError, match=r"--malicious must be in 0\.\.2"):
         FleetSpec(name="x", agents=2, malicious=3)
+    with pytest.raises(ValueError, match=r"--attack must be one of sign_flip, scale"):
+        FleetSpec(name="x", attack="none")
+    with pytest.raises(ValueError, match=r"--max-episode-steps must be >= 1"):
+        FleetSpec(name="x", max_episode_steps=0)
 
 
 def test_wilson_interval_and_moving_average() -> None:
@@ -128,7 +142,7 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(
 ) -> None:
     # Prepare: two seeds of one configuration, written as `fedsim paper --seeds 2` would, or
     # as two `fedsim --group 3-agents-fedavg --seed S --out seed-S/3-agents-fedavg` runs
-    from fedclient.report import write_report
+    from fedsim.report import write_report
 
     for seed, goals in ((0, 3), (1, 1)):
         run = tmp_path / f"seed-{seed}" / "3-agents-fedavg"
@@ -218,7 +232,7 @@ def test_ctrl_c_stops_every_process_fedsim_started(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "fedclient.fedsim",
+            "fedsim",
             "--agents",
             "2",
             "--episodes",
@@ -254,7 +268,7 @@ def test_ctrl_c_stops_every_process_fedsim_started(tmp_path: Path) -> None:
 
 
 def test_report_refuses_a_run_without_evaluation_logs(tmp_path: Path) -> None:
-    from fedclient.report import write_report
+    from fedsim.report import write_report
 
     (tmp_path / "fedsim.json").write_text(json.dumps({"name": ".", "federated": True}))
     with pytest.raises(ValueError, match="no evaluation logs"):

@@ -1,0 +1,194 @@
+"""Running fleets: the server and robot processes of each configuration, stopped whatever happens.
+
+Every process fedsim starts is stopped when its batch ends, fails or is interrupted (children
+also get SIGTERM from the kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is left
+running. A configuration's results directory holds ``fedsim.json`` (the spec), ``configs/``
+(the robot TOMLs), ``server/`` (state and log) and ``agents/<id>/`` (each robot's outputs).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+
+from fedserver.process import ServerProcess
+from fedsim.specs import FleetSpec, robot_args, robot_toml
+
+_PR_SET_PDEATHSIG = 1
+CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class Processes:
+    """The children of one batch; all are stopped on exit, whatever happened."""
+
+    def __init__(self) -> None:
+        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def start(self, name: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
+        """Start ``python -m ARGS`` as ``name``, its output to ``log``."""
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "wb") as fh:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", *args],
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                preexec_fn=_die_with_parent,
+                env={**os.environ, **CHILD_ENV},
+            )
+        self.procs.append((name, proc))
+        return proc
+
+    def start_server(self, args: list[str], directory: Path) -> int:
+        """Start a fedserver in ``directory`` (its log and port file there); returns its port."""
+        log = directory / "server.log"
+        log.unlink(missing_ok=True)
+        server = ServerProcess(
+            args,
+            log=log,
+            port_file=directory / "port",
+            env=CHILD_ENV,
+            preexec_fn=_die_with_parent,
+        )
+        try:
+            return server.start(timeout=120)
+        finally:
+            if server.proc is not None:
+                self.procs.append(("server", server.proc))
+
+    def stop_all(self, grace: float = 5.0) -> None:
+        for _, proc in self.procs:
+            if proc.poll() is None:
+                proc.terminate()
+        deadline = time.monotonic() + grace
+        for _, proc in self.procs:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@contextmanager
+def processes() -> Iterator[Processes]:
+    """A group of children stopped on exit; SIGTERM to fedsim raises ``KeyboardInterrupt``."""
+    group = Processes()
+    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt))
+    try:
+        yield group
+    finally:
+        group.stop_all()
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
+    """Wait for the named processes, printing one progress line per finished agent."""
+    pending = {n: p for n, p in group.procs if n in names}
+    while pending:
+        for name, proc in list(pending.items()):
+            code = proc.poll()
+            if code is None:
+                continue
+            del pending[name]
+            if code != 0:
+                raise RuntimeError(f"{label}: {name} failed with exit code {code}")
+            print(f"[{label}] {name} finished", file=sys.stderr, flush=True)
+        time.sleep(0.2)
+
+
+def server_args(spec: FleetSpec, state: Path) -> list[str]:
+    """The fedserver options of ``spec``'s run (it exits once every robot has left)."""
+    args = [
+        "--listen", "127.0.0.1:0",
+        "--state-dir", str(state),
+        "--rounds", str(spec.rounds),
+        "--min-clients", str(spec.agents),
+        "--round-deadline", "7200",
+        "--strategy", spec.strategy,
+        "--exit-when-done",
+    ]  # fmt: skip
+    for key, value in spec.strategy_params.items():
+        args += ["-S", f"{key}={value}"]
+    return args
+
+
+def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
+    """Start ``spec``'s processes in ``group``; returns the names of the agents to wait for."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
+    port = 0
+    if spec.federated:
+        port = group.start_server(server_args(spec, out / "server" / "state"), out / "server")
+    names = []
+    for i, aid in enumerate(spec.agent_ids()):
+        config = out / "configs" / f"{aid}.toml"
+        config.parent.mkdir(parents=True, exist_ok=True)
+        config.write_text(robot_toml(spec, i, out, port))
+        command = "run" if spec.federated else "train"
+        group.start(
+            aid,
+            ["fedsim.robot", command, "--config", str(config), *robot_args(spec, i)],
+            out / "agents" / aid / "client.log",
+        )
+        names.append(aid)
+    return names
+
+
+def evaluate_elsewhere(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
+    """Evaluate every agent's final model on ``spec.eval_layout`` (a world none trained on)."""
+    if spec.eval_layout is None:
+        return []
+    names = []
+    for i, aid in enumerate(spec.agent_ids()):
+        config = out / "configs" / f"{aid}-eval.toml"
+        config.write_text(robot_toml(spec, i, out, 0, layout=spec.eval_layout))
+        name = f"{aid}-eval"
+        group.start(
+            name,
+            [
+                "fedclient.cli",
+                "eval",
+                "--config",
+                str(config),
+                "--model",
+                str(out / "agents" / aid / "model.npz"),
+                "--out",
+                str(out / "agents" / aid / f"eval-{spec.eval_layout}"),
+            ],
+            out / "agents" / aid / "eval.log",
+        )
+        names.append(name)
+    return names
+
+
+def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
+    """Run batches of specs (specs of one batch run concurrently); returns the wall time."""
+    root = root.resolve()  # robot files are read from configs/: their paths must be absolute
+    started = time.monotonic()
+    for batch in batches:
+        with processes() as group:
+            waits = [(spec, launch(spec, root / spec.name, group)) for spec in batch]
+            for spec, names in waits:
+                _wait_all(group, names, spec.name)
+            evals = [(spec, evaluate_elsewhere(spec, root / spec.name, group)) for spec in batch]
+            for spec, names in evals:
+                _wait_all(group, names, spec.name)
+            for _, proc in group.procs:  # the servers exit once every agent has left
+                if proc.poll() is None:
+                    proc.wait(timeout=60)
+    return time.monotonic() - started
