@@ -16,7 +16,7 @@ Double DQN, ``fedclient.learner.ddqn``), an on-policy one collecting rollouts, d
 continuous actions. A learner class also has a ``Config`` (the frozen dataclass of its
 ``[learner]`` options) and is built as ``cls(observation_space, action_space, config)``; it is
 found by name through :mod:`fedclient.learner.registry`. ``docs/LEARNERS.md`` shows a complete
-one in a few lines of torch.
+one in a few lines of torch (a test runs it through the real federated loop).
 """
 
 from __future__ import annotations
@@ -91,8 +91,8 @@ class Learner(Protocol):
         """The parameters to send: name -> float32 array (a copy), the same names every call."""
 
     def set_weights(self, weights: Mapping[str, npt.ArrayLike]) -> None:
-        """Adopt the global model (names and shapes as :meth:`get_weights` returns them);
-        ``ValueError`` on a mismatch or non-finite values, leaving the learner unchanged."""
+        """Adopt the global model (names and shapes as :meth:`get_weights` returns them); other
+        names or shapes are refused with an exception (the DDQN: ``ValueError``)."""
 
     def train(
         self,
@@ -104,7 +104,8 @@ class Learner(Protocol):
         on_episode: EpisodeCallback | None = None,
     ) -> list[EpisodeRecord]:
         """Learn on ``env`` for ``episodes`` episodes and/or ``steps`` steps (whichever ends
-        first; at least one is given). ``seed`` seeds the first ``reset`` only."""
+        first; at least one is given). ``seed`` seeds the first ``reset`` only. ``on_episode``
+        is called after every episode and may raise (see :data:`EpisodeCallback`)."""
 
     def evaluate(
         self,
