@@ -150,7 +150,7 @@ def test_close_runs_the_backend_hook_once() -> None:
 )
 def test_bad_limits_are_refused_naming_the_key(key: str, value: float) -> None:
     with pytest.raises(ValueError, match=key):
-        KinematicBridge(**{key: value})
+        KinematicBridge(**{key: value})  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])

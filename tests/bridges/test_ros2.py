@@ -98,7 +98,8 @@ def test_ranges_come_from_the_scan_and_contact_from_the_bumper(base: Base) -> No
         states = [b.step(1.0, 0.0) for _ in range(30)]
     hit = next(i for i, s in enumerate(states) if s.collided)
     assert hit >= 10  # 1.8 m at 1 m/s takes ~18 periods of 0.1 s
-    assert states[hit].ranges is not None and states[hit].ranges[0] < 0.3
+    ranges = states[hit].ranges
+    assert ranges is not None and ranges[0] < 0.3
     assert max(s.x for s in states) < 2.0 - 0.2 + 1e-6
 
 

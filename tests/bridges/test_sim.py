@@ -104,7 +104,7 @@ def test_bridges_can_be_given_different_worlds() -> None:
         assert maze.arena.name == "maze"
         # The simulated world really is the described one: the ray ahead sees the first wall.
         for bridge in (one, two, maze):
-            assert bridge.arena is not None
+            assert bridge.arena is not None and isinstance(bridge, PyBulletBridge)
             assert bridge.arena.is_free(bridge.home.x, bridge.home.y, bridge.robot_radius)
 
 

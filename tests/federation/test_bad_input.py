@@ -15,6 +15,7 @@ from fedclient.client import (
     DuplicateUpdateError,
     InvalidRequestError,
     OutOfOrderError,
+    RejectedError,
     StaleUpdateError,
 )
 from fedrl.codec import iter_chunks, prepare
@@ -42,7 +43,7 @@ async def _raw_upload(target: str, messages: list[pb.UpdateChunk]) -> grpc.aio.A
             yield m
 
     async with grpc.aio.insecure_channel(target) as channel:
-        stub = pb_grpc.FederationStub(channel)
+        stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await stub.UploadUpdate(gen(), timeout=10)
     return info.value
@@ -112,6 +113,7 @@ async def test_malformed_models_are_rejected(
     srv, client, initial = ready
     with pytest.raises(error, match=message) as info:
         await client.push(corrupt(initial), base_version=0, num_samples=1)
+    assert isinstance(info.value, RejectedError)
     assert info.value.code == grpc.StatusCode.INVALID_ARGUMENT
     await _assert_untouched(srv, initial)
 
@@ -171,7 +173,8 @@ async def test_leave_of_unknown_client_is_not_found(ready: tuple[Any, Any, Model
     srv, _, _ = ready
     async with grpc.aio.insecure_channel(srv.target) as channel:
         with pytest.raises(grpc.aio.AioRpcError) as info:
-            await pb_grpc.FederationStub(channel).Leave(pb.LeaveRequest(client_id="ghost"))
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
+            await stub.Leave(pb.LeaveRequest(client_id="ghost"))
     assert info.value.code() == grpc.StatusCode.NOT_FOUND
 
 

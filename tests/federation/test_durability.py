@@ -60,7 +60,8 @@ async def test_sigkill_mid_round_then_restart_completes_without_losing_updates(
     # Assert: a's acknowledged update survived the crash and counted exactly once
     assert ack.round == 1 and status.global_version == 0 and status.pending_updates == 1
     assert retry.duplicate
-    np.testing.assert_allclose(v1.weights["fc1.bias"], initial["fc1.bias"] + 2.0, rtol=1e-5)
+    bias = np.asarray(v1.weights["fc1.bias"], dtype=np.float64)
+    np.testing.assert_allclose(bias, initial["fc1.bias"] + 2.0, rtol=1e-5)
     # ...and the run completes
     await asyncio.gather(
         a2.push(_plus(v1.weights, 1.0), base_version=1, num_samples=1),
@@ -121,7 +122,7 @@ async def test_repeated_sigkill_at_random_moments_never_goes_backwards(
             str(tmp_path / "init.npz"),
         )
     )
-    np.savez(tmp_path / "init.npz", **make_model(1))
+    np.savez(tmp_path / "init.npz", **make_model(1))  # type: ignore[arg-type]
     rng = random.Random(7)
     highest = 0
     for _ in range(4):
@@ -193,7 +194,8 @@ async def test_client_disconnect_mid_upload_leaves_no_trace(server_factory: Any)
             await asyncio.sleep(60)  # the robot loses its connection here
 
         channel = grpc.aio.insecure_channel(srv.target)
-        call = pb_grpc.FederationStub(channel).UploadUpdate(gen())
+        stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
+        call = stub.UploadUpdate(gen())
         await asyncio.wait_for(half_sent.wait(), 10)
         await asyncio.sleep(0.2)
         call.cancel()

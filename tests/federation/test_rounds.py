@@ -121,7 +121,7 @@ async def test_initial_model_from_file_and_health_service(
     server_factory: Any, tmp_path: Any
 ) -> None:
     path = tmp_path / "init.npz"
-    np.savez(path, **make_model(4))
+    np.savez(path, **make_model(4))  # type: ignore[arg-type]
     async with server_factory(initial_model=path) as srv:
         async with grpc.aio.insecure_channel(srv.target) as channel:
             health = health_pb2_grpc.HealthStub(channel)

@@ -70,7 +70,7 @@ def test_a_straggler_waits_after_each_episode_and_only_then(
 ) -> None:
     # Prepare: count the sleeps instead of sleeping
     slept: list[float] = []
-    monkeypatch.setattr(hooks.time, "sleep", slept.append)
+    monkeypatch.setattr("fedsim.hooks.time.sleep", slept.append)
     cfg = parse_robot_config({"train": {"max_episode_steps": 5}})
     env = make_env(cfg)
     wrapped = hooks.straggler(0.25)

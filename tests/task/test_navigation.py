@@ -39,7 +39,9 @@ def env() -> Iterator[NavigationEnv]:
     e.close()
 
 
-def _run(env: gym.Env[Any, Any], actions: list[int]) -> list[tuple[float, bool, bool, dict]]:
+def _run(
+    env: gym.Env[Any, Any], actions: list[int]
+) -> list[tuple[float, bool, bool, dict[str, Any]]]:
     out = []
     for a in actions:
         _, reward, terminated, truncated, info = env.step(a)
@@ -255,7 +257,7 @@ def test_same_seed_same_episode() -> None:
         trace = [obs]
         for a in rng.integers(0, 3, size=60):
             obs, reward, terminated, truncated, _ = env.step(int(a))
-            trace.append(np.append(obs, reward))
+            trace.append(np.append(obs, float(reward)))
             if terminated or truncated:
                 break
         return trace
@@ -311,7 +313,7 @@ def test_config_from_a_toml_section() -> None:
 )
 def test_bad_config_values_name_the_key(key: str, value: object) -> None:
     with pytest.raises(ValueError, match=key):
-        NavigationConfig(**{key: value})
+        NavigationConfig(**{key: value})  # type: ignore[arg-type]
 
 
 def test_bridge_and_task_must_agree() -> None:
@@ -393,11 +395,12 @@ def test_make_passes_options_through() -> None:
     try:
         assert env.spec is not None and env.spec.max_episode_steps == 50
         assert gym.spec(NAVIGATION_ID).max_episode_steps == MAX_EPISODE_STEPS == 200
-        assert env.unwrapped.config.normalize_observations
-        assert env.unwrapped.arena.name == "maze"
+        task = env.unwrapped
+        assert isinstance(task, NavigationEnv) and task.config.normalize_observations
+        assert task.arena.name == "maze"
         env.reset(seed=0)
         frame = env.render()
-        assert frame is not None and frame.shape == (320, 320, 3)
+        assert isinstance(frame, np.ndarray) and frame.shape == (320, 320, 3)
     finally:
         env.close()
 

@@ -1,4 +1,4 @@
-"""Helpers for the federation tests: small models and a server process (the in-process
+"""Helpers shared by the tests: small models and a server process (the in-process
 server, LiveServer, is in tests/live_server.py, shared with the client tests)."""
 
 from __future__ import annotations
