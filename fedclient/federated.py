@@ -8,10 +8,7 @@ knows nothing of torch.
 A checkpoint is written after each round's training and before the push, with the update's id,
 so a robot that restarts re-sends the same update (the server counts it once) instead of
 training the round again. The update itself is ``pending_update.npz``, written durably before
-the checkpoint that names it. The checkpoint directory::
-
-    checkpoint/run.json         the commit point: the loop's RunState and the name of ...
-    checkpoint/learner-<token>/ ... what the learner saved (a fresh directory each time)
+the checkpoint that names it (``fedclient.run_state``: the loop's state and the learner's).
 
 While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
 the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
@@ -27,14 +24,11 @@ import contextlib
 import dataclasses
 import json
 import logging
-import secrets
-import shutil
 import threading
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 from fedclient.client import (
     FederationClient,
@@ -52,87 +46,15 @@ from fedclient.learner.base import (
     Env,
     EpisodeCallback,
     EpisodeRecord,
-    Learner,
     ProximalLearner,
     Weights,
 )
 from fedclient.logs import append_jsonl, train_rows
 from fedclient.model_io import as_weights, load_model, save_model
 from fedclient.progress import Progress
-from fedrl.files import write_atomic
+from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore_run, save_run
 
 log = logging.getLogger("fedclient")
-
-RUN_STATE = "run.json"
-RUN_STATE_FORMAT = 1
-
-
-@dataclass(frozen=True, kw_only=True)
-class PendingUpdate:
-    """An update trained and saved (``pending_update.npz``) but not yet acknowledged."""
-
-    id: str
-    """The update's id: a re-send after a restart carries the same one (counted once)."""
-    base: int
-    """The global version it was trained from."""
-    samples: int
-    """Environment steps behind it."""
-    metrics: dict[str, float]
-    """Figures sent with it (mean return, success rate, the learner's metrics)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class RunState:
-    """The robot's place in the federation: what the checkpoint keeps besides the learner."""
-
-    held_version: int = -1
-    """The global version the robot last trained from or adopted (-1: none yet)."""
-    round: int = 0
-    """Rounds this robot has trained (1-based once training started)."""
-    trained_on: int | None = None
-    """The version its last finished round trained from (async: never twice on one version)."""
-    pending: PendingUpdate | None = None
-    """The update to push before anything else."""
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> RunState:
-        pending = data.get("pending")
-        return cls(
-            held_version=int(data["held_version"]),
-            round=int(data["round"]),
-            trained_on=data.get("trained_on"),
-            pending=PendingUpdate(**pending) if pending is not None else None,
-        )
-
-
-def has_checkpoint(directory: Path) -> bool:
-    """Whether ``directory`` holds a committed checkpoint of the federated loop."""
-    return (directory / RUN_STATE).is_file()
-
-
-def save_run(directory: Path, learner: Learner, state: RunState) -> None:
-    """Checkpoint ``learner`` and ``state``: the learner saves into a new directory, then
-    ``run.json`` naming it replaces the old one atomically (the commit point)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    name = f"learner-{secrets.token_hex(8)}"
-    learner.save(directory / name)
-    manifest = {"format": RUN_STATE_FORMAT, "learner": name, "state": state.to_json()}
-    write_atomic(directory / RUN_STATE, lambda f: f.write(json.dumps(manifest, indent=2).encode()))
-    for old in directory.glob("learner-*"):
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
-
-
-def restore_run(directory: Path, learner: Learner) -> RunState:
-    """Restore ``learner`` from the checkpoint in ``directory`` and return the run's state."""
-    manifest = json.loads((directory / RUN_STATE).read_text())
-    if manifest.get("format") != RUN_STATE_FORMAT:
-        raise ValueError(f"{directory}: unknown checkpoint format {manifest.get('format')!r}")
-    learner.restore(directory / manifest["learner"])
-    return RunState.from_json(manifest["state"])
 
 
 class RoundAbandoned(Exception):
@@ -358,11 +280,11 @@ def run_federated(
     )
     env = make_env(cfg)
     try:
-        runner = FederatedRun(cfg, out, env, hooks)
-        final = asyncio.run(runner.run())
-        runner.learner.set_weights(final)
+        loop = FederatedRun(cfg, out, env, hooks)
+        final = asyncio.run(loop.run())
+        loop.learner.set_weights(final)
         save_model(out / "model.npz", final)
         (out / "pending_update.npz").unlink(missing_ok=True)
-        return run_evaluation(cfg, runner.learner, out, eval_episodes, env=env)
+        return run_evaluation(cfg, loop.learner, out, eval_episodes, env=env)
     finally:
         env.close()

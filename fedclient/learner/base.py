@@ -119,8 +119,8 @@ class Learner(Protocol):
         state that training uses."""
 
     def save(self, directory: Path) -> None:
-        """Write everything needed to continue exactly where it is into the new, empty
-        ``directory``; files must be durable (fsynced) when this returns."""
+        """Write everything needed to continue exactly where it is into ``directory`` (new and
+        empty, made by the caller); its files must be durable (fsynced) when this returns."""
 
     def restore(self, directory: Path) -> None:
         """Become exactly what :meth:`save` wrote into ``directory``."""
