@@ -63,7 +63,7 @@ def _table(title: str, columns: str, rows: list[str], note: str = "") -> list[st
     if not rows:
         return []
     head = [f"## {title}", ""] + ([note, ""] if note else [])
-    bar = "|" + "---|" * columns.count("|")
+    bar = "|" + "---|" * (columns.count("|") + 1)
     return [*head, f"| {columns} |", bar, *rows]
 
 

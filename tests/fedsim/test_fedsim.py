@@ -191,6 +191,9 @@ def test_report_pools_seeds_and_gives_an_interval_over_them(
     assert group["wall_seconds"] == {"mean": 120.0, "per_seed": [100.0, 140.0]}
     report = (tmp_path / "report.md").read_text()
     assert "| 3-agents-fedavg | 2 | 120.0 s | 100 s, 140 s |" in report
+    assert "| configuration | seeds | mean wall time | per seed |\n|---|---|---|---|\n" in report
+    six = "|---|---|---|---|---|---|"
+    assert f"| timeout |\n{six}\n| seed-0/3-agents-fedavg | agent-1 | maze |" in report
     assert group["outcomes"]["goal"]["rate"] == 0.5
     assert "(n=2: 75.0%, 25.0%)" in (tmp_path / "report.md").read_text()
 
