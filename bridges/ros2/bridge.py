@@ -26,7 +26,7 @@ import time
 from typing import Any
 
 from bridges.base import BridgeError, RobotState
-from bridges.geometry import ray_angles, wrap_angle
+from bridges.geometry import ray_angles, wrap_angle, yaw_from_quaternion
 from bridges.options import build_options
 from bridges.realtime import RealtimeBridge
 from bridges.ros2.config import QosSpec, Ros2Config
@@ -65,8 +65,8 @@ _WARN = ("estop", "recovering", "feedback_lost")
 
 
 def yaw_of(q: Any) -> float:
-    """Heading of a quaternion (rotation about z; roll and pitch ignored)."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    """Heading of a ``geometry_msgs/Quaternion`` (rotation about z; roll and pitch ignored)."""
+    return yaw_from_quaternion(q.x, q.y, q.z, q.w)
 
 
 def _profile(spec: QosSpec) -> QoSProfile:

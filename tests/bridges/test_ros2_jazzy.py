@@ -171,9 +171,9 @@ def test_fedclient_passes_ros_arguments_to_the_bridge(base: Base, tmp_path: Path
     config = tmp_path / "robot.toml"
     config.write_text(
         f'[robot]\nid = "ros-robot"\nout = "{tmp_path / "out"}"\n'
-        "[train]\neval_episodes = 1\neval_max_steps = 5\n"
+        "[train]\neval_episodes = 1\nmax_episode_steps = 8\n"
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
-        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\n"
+        f"[task]\ncontrol_period = {PERIOD}\n"
         f'[bridge]\ntype = "ros2"\nnamespace = "/wrong"\nperiod = {PERIOD}\nodom_timeout = 5.0\n'
     )
     base.bridge().close()

@@ -30,7 +30,7 @@ from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
 
 from bridges import BridgeStatus, RecoveryError
 from bridges.ros2 import Ros2Bridge
-from fedclient.task import NavigationEnv
+from fedclient.task import NavigationEnv, TimeLimit
 
 HALT_LATENCY = 0.6 * PERIOD
 """A halt reaches the base well within a period (DDS on loopback takes about a millisecond);
@@ -47,6 +47,7 @@ def recorder_for() -> Iterator[Any]:
 
     def make(base: Base) -> Recorder:
         made.append(Recorder(base.namespace))
+        made[-1].wait_for(lambda r: len(r.odometry) >= 3, timeout=30)  # discovery is done
         return made[-1]
 
     yield make
@@ -62,10 +63,10 @@ def blind_base(tmp_path: Path) -> Iterator[Base]:
     b.stop()
 
 
-def _task(bridge: Ros2Bridge, **config: Any) -> NavigationEnv:
-    return NavigationEnv(
-        bridge, config={"control_period": PERIOD, "max_steps": 5, **config}, owns_bridge=False
-    )
+def _task(bridge: Ros2Bridge, max_steps: int = 5, **config: Any) -> TimeLimit:
+    """The navigation task on ``bridge`` (left open), limited to ``max_steps`` per episode."""
+    env = NavigationEnv(bridge, config={"control_period": PERIOD, **config}, owns_bridge=False)
+    return TimeLimit(env, max_steps)
 
 
 def test_command_stream_rate_and_zero_when_nobody_drives(
@@ -289,7 +290,7 @@ def test_a_signal_to_fedclient_stops_the_base(
     config = tmp_path / "robot.toml"
     config.write_text(
         f'[robot]\nid = "ros-robot"\nout = "{tmp_path / "out"}"\n'
-        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 400\n"
+        f"[train]\nmax_episode_steps = 400\n[task]\ncontrol_period = {PERIOD}\n"
         f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\nperiod = {PERIOD}\n'
         "odom_timeout = 5.0\n"
     )
@@ -327,10 +328,10 @@ async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_stil
         config.write_text(
             f'[robot]\nid = "waiting-robot"\nout = "{tmp_path / "out"}"\n'
             f'[server]\naddress = "{srv.target}"\n'
-            "[train]\nepisodes_per_round = 2\neval_episodes = 1\n"
-            f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 10\n"
+            "[train]\nepisodes_per_round = 2\neval_episodes = 1\nmax_episode_steps = 10\n"
+            f"[task]\ncontrol_period = {PERIOD}\n"
             f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\n'
-            f"period = {PERIOD}\nodom_timeout = 5.0\n"
+            f'period = {PERIOD}\nodom_timeout = 5.0\nstatus_topic = "status"\n'
         )
         robot = subprocess.Popen(
             [sys.executable, "-m", "fedclient.cli", "run", "--config", str(config)],
@@ -361,3 +362,13 @@ async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_stil
     assert len(waiting) >= 50 and all(_zero(c) for c in waiting)
     odom = rec.odometry_since(pushed)
     assert odom and all(o[3] == 0.0 for o in odom)
+    # and operators saw why on the robot's status: its round, waiting for the server
+    waiting_status = [
+        s for s in rec.statuses if _value(s, "federation") == "waiting for the server"
+    ]
+    assert waiting_status and _value(waiting_status[-1], "round") == "1"
+    assert _value(waiting_status[-1], "episode") == "2"
+
+
+def _value(status: Any, key: str) -> str | None:
+    return next((kv.value for kv in status.values if kv.key == key), None)

@@ -1,0 +1,306 @@
+"""``fedclient run``: the federated loop of one robot.
+
+Join, pull the global model, train E local episodes, push the update, wait for the next global
+version, until the server says the run is complete; then evaluate the final global model. The
+loop drives its learner through the learner protocol only (``fedclient.learner.base``) and
+knows nothing of torch.
+
+A checkpoint is written after each round's training and before the push, with the update's id,
+so a robot that restarts re-sends the same update (the server counts it once) instead of
+training the round again. The update itself is ``pending_update.npz``, written durably before
+the checkpoint that names it (``fedclient.run_state``: the loop's state and the learner's).
+
+While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
+the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
+synchronous round may close at its deadline without a straggler), the robot abandons its
+round at the next episode boundary instead of finishing training nobody will aggregate, and
+goes straight to the final model. The episodes it did are still logged in ``train.jsonl``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import threading
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from fedclient.client import (
+    FederationClient,
+    OutOfOrderError,
+    RetryPolicy,
+    RunCompleteError,
+    StaleUpdateError,
+)
+from fedclient.config import RobotConfig
+from fedclient.envs import make_env
+from fedclient.evaluation import run_evaluation, summarize
+from fedclient.hooks import Hooks
+from fedclient.learner import make_learner
+from fedclient.learner.base import (
+    Env,
+    EpisodeCallback,
+    EpisodeRecord,
+    ProximalLearner,
+    Weights,
+)
+from fedclient.logs import append_jsonl, train_rows
+from fedclient.model_io import as_weights, load_model, save_model
+from fedclient.progress import Progress
+from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore_run, save_run
+
+log = logging.getLogger("fedclient")
+
+
+class RoundAbandoned(Exception):
+    """The run completed while this robot was training; ``records`` are the episodes done."""
+
+    def __init__(self, records: Sequence[EpisodeRecord]) -> None:
+        super().__init__(f"run complete after {len(records)} episodes of this round")
+        self.records = list(records)
+
+
+def _watched(progress: Progress, stop: threading.Event | None) -> EpisodeCallback:
+    """Episode callback: report progress; with ``stop``, raise :class:`RoundAbandoned` after
+    the first episode that ends once ``stop`` is set."""
+
+    def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
+        progress.on_episode(record, records)
+        if stop is not None and stop.is_set():
+            raise RoundAbandoned(records)
+
+    return on_episode
+
+
+class FederatedRun:
+    """State of one robot's federated run (see the module docstring)."""
+
+    def __init__(self, cfg: RobotConfig, out: Path, env: Env, hooks: Hooks | None = None) -> None:
+        self.cfg = cfg
+        self.out = out
+        self.env = env
+        self.hooks = hooks or Hooks()
+        self.train_env = self.hooks.training_env(env)
+        self.ckpt = out / "checkpoint"
+        self.learner = make_learner(
+            cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+        )
+        if has_checkpoint(self.ckpt):
+            self.state = restore_run(self.ckpt, self.learner)
+            log.info("resuming from %s: %s", self.ckpt, self.state)
+        else:
+            if (self.ckpt / "checkpoint.json").exists():
+                raise ValueError(
+                    f"{self.ckpt} holds a checkpoint of fedrl 0.1, which this version does not "
+                    "resume; move it away to start this robot afresh"
+                )
+            self.state = RunState()
+            (out / "train.jsonl").unlink(missing_ok=True)
+
+    def client(self) -> FederationClient:
+        s = self.cfg.server
+        return FederationClient(
+            s.address,
+            self.cfg.robot.id,
+            capabilities={"bridge": self.cfg.bridge_type, "learner": self.cfg.learner_type},
+            retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
+            call_timeout=s.call_timeout,
+        )
+
+    def _checkpoint(self) -> None:
+        save_run(self.ckpt, self.learner, self.state)
+
+    def _tell_operators(self, federation: str, **values: object) -> None:
+        """Put the robot's federation state in its bridge's status (a ROS 2 bridge publishes
+        it on diagnostics); an environment without a bridge is left alone."""
+        bridge = getattr(self.env.unwrapped, "bridge", None)
+        if bridge is not None:
+            bridge.annotate(federation=federation, round=self.state.round, **values)
+
+    async def _push_pending(self, client: FederationClient) -> bool:
+        """Send the update recorded in the checkpoint; False once the run is complete."""
+        pending = self.state.pending
+        if pending is None:
+            return True
+        weights = load_model(self.out / "pending_update.npz")
+        try:
+            result = await client.push(
+                weights,
+                base_version=pending.base,
+                num_samples=pending.samples,
+                metrics=pending.metrics,
+                update_id=pending.id,
+            )
+            log.info(
+                "round %d: pushed update on version %d (%s)",
+                result.round,
+                pending.base,
+                result.message,
+            )
+        except StaleUpdateError as exc:
+            log.warning("update on version %d missed its round: %s", pending.base, exc)
+        except RunCompleteError:
+            return False
+        finally:
+            self.state = replace(self.state, pending=None)
+        return True
+
+    async def run(self) -> Weights:
+        """The federated loop; returns the final global weights."""
+        async with self.client() as client:
+            info = await client.join()
+            log.info(
+                "joined %s: strategy=%s rounds=%d mode=%s",
+                self.cfg.server.address,
+                info.strategy,
+                info.rounds,
+                "sync" if info.synchronous else "async",
+            )
+            mu = info.strategy_config.get("proximal_mu", 0.0)
+            if mu > 0 and not isinstance(self.learner, ProximalLearner):
+                raise ValueError(
+                    f"the server's strategy {info.strategy!r} asks for FedProx "
+                    f"(proximal_mu={mu}), which learner {self.cfg.learner_type!r} does not support"
+                )
+            if info.global_version < 0:
+                with contextlib.suppress(OutOfOrderError):  # another robot's initial model won
+                    await client.push(
+                        self.learner.get_weights(), base_version=-1, num_samples=0, initial=True
+                    )
+            self._tell_operators("joined", server=self.cfg.server.address, rounds=info.rounds)
+            while await self._push_pending(client):
+                after = self.state.held_version if info.synchronous else -1
+                self._tell_operators("waiting for the server", model_version=after)
+                model = await client.wait_for_model(after)
+                if model.run_complete:
+                    return await self._finish(client, model.version, model.weights)
+                if not info.synchronous and model.version == self.state.trained_on:
+                    model = await client.wait_for_model(model.version, timeout=None)
+                    if model.run_complete:
+                        return await self._finish(client, model.version, model.weights)
+                await self._train_watched(client, model.version, as_weights(model.weights), mu)
+            final = await client.wait_for_model(-1)
+            return await self._finish(client, final.version, final.weights)
+
+    async def _finish(
+        self, client: FederationClient, version: int, weights: Mapping[str, Any]
+    ) -> Weights:
+        """Leave the completed run; its final model is ``weights`` (version ``version``)."""
+        await client.leave("run complete")
+        self._tell_operators("run complete", model_version=version)
+        return as_weights(weights)
+
+    async def _train_watched(
+        self, client: FederationClient, version: int, weights: Weights, mu: float
+    ) -> None:
+        """Train a round in a thread while polling the server; abandon it if the run ends."""
+        stop = threading.Event()
+        watcher = asyncio.create_task(self._watch_completion(client, stop))
+        try:
+            await asyncio.to_thread(self._train_round, version, weights, mu, stop)
+        except asyncio.CancelledError:
+            stop.set()  # the worker thread cannot be cancelled: end it at the next episode
+            raise
+        finally:
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
+
+    async def _watch_completion(self, client: FederationClient, stop: threading.Event) -> None:
+        poll = self.cfg.server.status_poll
+        while True:
+            await asyncio.sleep(poll)
+            try:
+                status = await client.status()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # the push after training reports real trouble
+                log.debug("status poll failed: %s", exc)
+                continue
+            if status.state == "complete":
+                log.info(
+                    "the run completed at version %d; abandoning this round", status.global_version
+                )
+                stop.set()
+                return
+
+    def _train_round(
+        self, version: int, weights: Weights, mu: float, stop: threading.Event | None = None
+    ) -> None:
+        """Train E episodes from the global model and record the update (checkpointed).
+
+        If ``stop`` is set meanwhile (the run completed), the round ends early with no update:
+        its episodes are logged and the checkpoint keeps no pending push."""
+        cfg, learner = self.cfg, self.learner
+        learner.set_weights(weights)
+        if isinstance(learner, ProximalLearner):
+            learner.set_proximal_anchor(weights if mu > 0 else None, mu)
+        self.state = replace(self.state, round=self.state.round + 1)
+        round_ = self.state.round
+        self._tell_operators("training", model_version=version)
+        progress = Progress(
+            cfg.robot.id, cfg.train.episodes_per_round, every=cfg.train.progress_every
+        )
+        progress.context = f"round={round_} base=v{version}"
+        try:
+            records = learner.train(
+                self.train_env,
+                episodes=cfg.train.episodes_per_round,
+                seed=cfg.robot.seed if round_ == 1 else None,
+                on_episode=_watched(progress, stop),
+            )
+        except RoundAbandoned as abandoned:
+            append_jsonl(self.out / "train.jsonl", train_rows(abandoned.records, round_))
+            self.state = replace(self.state, held_version=version, pending=None)
+            self._checkpoint()
+            return
+        finally:
+            progress.close()
+        append_jsonl(self.out / "train.jsonl", train_rows(records, round_))
+        stats = summarize(records)
+        save_model(
+            self.out / "pending_update.npz", self.hooks.update(learner.get_weights(), weights)
+        )
+        pending = PendingUpdate(
+            id=uuid.uuid4().hex,
+            base=version,
+            samples=int(sum(r.steps for r in records)),
+            metrics={
+                "mean_return": stats["mean_return"],
+                "success_rate": stats["success_rate"],
+                **learner.metrics(),
+            },
+        )
+        self.state = replace(self.state, held_version=version, trained_on=version, pending=pending)
+        self._checkpoint()
+
+
+def run_federated(
+    cfg: RobotConfig, out: Path, eval_episodes: int, hooks: Hooks | None = None
+) -> dict[str, float]:
+    """``fedclient run``: the federated loop, then a greedy evaluation of the final model."""
+    out.mkdir(parents=True, exist_ok=True)
+    learner_options = {"type": cfg.learner_type, **dataclasses.asdict(cfg.learner)}
+    (out / "run_config.json").write_text(
+        json.dumps(
+            {"robot": dataclasses.asdict(cfg.robot), "learner": learner_options},
+            indent=2,
+            default=str,
+        )
+    )
+    env = make_env(cfg)
+    try:
+        loop = FederatedRun(cfg, out, env, hooks)
+        final = asyncio.run(loop.run())
+        loop.learner.set_weights(final)
+        save_model(out / "model.npz", final)
+        (out / "pending_update.npz").unlink(missing_ok=True)
+        return run_evaluation(cfg, loop.learner, out, eval_episodes, env=env)
+    finally:
+        env.close()
