@@ -93,6 +93,9 @@ class RealtimeConfig:
     odom_timeout: float = 0.5
     """Odometry older than this (seconds) stops the base and interrupts the episode; a step
     also waits at most this long after its period for odometry newer than its command."""
+    startup_timeout: float = 10.0
+    """How long the bridge waits for the base's first odometry (a driver, or a simulator,
+    that is still starting) before it says the base does not answer, seconds."""
     robot_radius: float = 0.25
     """Radius of a disc covering the base's footprint, metres."""
     max_distance: float = 0.0
@@ -129,6 +132,7 @@ class RealtimeConfig:
             "max_angular",
             "command_rate",
             "odom_timeout",
+            "startup_timeout",
             "robot_radius",
             "recovery_speed",
             "operator_wait",
@@ -466,7 +470,9 @@ class RealtimeBridge(RobotBridge):
     def _read_state(self) -> RobotState:
         self._start_stream()
         with self._cond:
-            state = self._fresh_locked(after=-math.inf, timeout=self._rt.odom_timeout)
+            first = self._sample is None  # the base may still be starting: be patient once
+            timeout = self._rt.startup_timeout if first else self._rt.odom_timeout
+            state = self._fresh_locked(after=-math.inf, timeout=timeout)
         if state is None:
             with self._cond:
                 problem = self._stale_feedback(self._now())

@@ -27,6 +27,7 @@ def standin_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=50.0, help="integration and publish rate, Hz")
     p.add_argument("--arena-size", type=float, default=4.0, help="side of the walled square, m")
     p.add_argument("--layout", default="empty", choices=LAYOUTS, help="obstacles (bridges.layouts)")
+    p.add_argument("--layout-seed", type=int, default=0, help="seed of a random layout")
     p.add_argument("--radius", type=float, default=0.2, help="radius of the base, m")
     p.add_argument(
         "--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="start pose X,Y,YAW (m, m, rad)"

@@ -61,8 +61,18 @@ def _common(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "learner": learner,
         "task": task,
-        "bridge": _assignments(args.bridge, "--bridge"),
+        "bridge": _assignments([b for b in args.bridge if "=" in b], "--bridge"),
+        "bridge_type": _bridge_type(args.bridge),
+        "standin": _assignments(args.standin, "--standin"),
     }
+
+
+def _bridge_type(items: Sequence[str]) -> str:
+    """The bridge named by a bare ``--bridge NAME`` (``sim`` unless one is given)."""
+    names = [b for b in items if "=" not in b]
+    if len(names) > 1:
+        raise ValueError(f"--bridge names one bridge type, got {', '.join(names)}")
+    return names[0] if names else "sim"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,8 +107,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--bridge",
         action="append",
         default=[],
+        metavar="NAME|KEY=VALUE",
+        help="sim (default) or ros2: each robot a ROS 2 robot (the PyBullet arena behind ROS 2 "
+        "topics) driven through the ros2 bridge; KEY=VALUE: a [bridge] option for every agent "
+        "(repeatable)",
+    )
+    p.add_argument(
+        "--standin",
+        action="append",
+        default=[],
         metavar="KEY=VALUE",
-        help="a [bridge] option for every agent (repeatable)",
+        help="with --bridge ros2: an option of the stand-in robots (latency, accel, "
+        "angular_accel, odom_noise, odom_drift, robot, cmd_timeout; repeatable)",
     )
     p.add_argument(
         "--paper-reward",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import itertools
 import json
 import os
 import signal
@@ -22,7 +23,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from fedserver.process import ServerProcess
-from fedsim.specs import FleetSpec, robot_args, robot_toml
+from fedsim.specs import FleetSpec, robot_args, robot_toml, standin_args
 
 _PR_SET_PDEATHSIG = 1
 CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
@@ -127,6 +128,27 @@ def server_args(spec: FleetSpec, state: Path) -> list[str]:
     return args
 
 
+_standins = itertools.count()
+
+
+def start_standin(
+    spec: FleetSpec, index: int, layout: str, out: Path, group: Processes, suffix: str = ""
+) -> str | None:
+    """With a ``ros2`` fleet, start agent ``index``'s stand-in robot; returns its namespace
+    (``None`` for a ``sim`` fleet: the robot builds its own PyBullet world)."""
+    if spec.bridge_type != "ros2":
+        return None
+    namespace = f"/fedsim_{os.getpid()}_{next(_standins)}"
+    aid = spec.agent_ids()[index]
+    name = f"{aid}-{suffix}-robot" if suffix else f"{aid}-robot"
+    group.start(
+        name,
+        standin_args(spec, layout, spec.agent_seed(index), namespace),
+        out / "agents" / aid / f"{name}.log",
+    )
+    return namespace
+
+
 def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
     """Start ``spec``'s processes in ``group``; returns the names of the agents to wait for."""
     out.mkdir(parents=True, exist_ok=True)
@@ -138,7 +160,9 @@ def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
     for i, aid in enumerate(spec.agent_ids()):
         config = out / "configs" / f"{aid}.toml"
         config.parent.mkdir(parents=True, exist_ok=True)
-        config.write_text(robot_toml(spec, i, out, port))
+        layout = spec.layouts[i % len(spec.layouts)]
+        namespace = start_standin(spec, i, layout, out, group)
+        config.write_text(robot_toml(spec, i, out, port, namespace=namespace))
         command = "run" if spec.federated else "train"
         group.start(
             aid,
@@ -156,7 +180,8 @@ def evaluate_elsewhere(spec: FleetSpec, out: Path, group: Processes) -> list[str
     names = []
     for i, aid in enumerate(spec.agent_ids()):
         config = out / "configs" / f"{aid}-eval.toml"
-        config.write_text(robot_toml(spec, i, out, 0, layout=spec.eval_layout))
+        namespace = start_standin(spec, i, spec.eval_layout, out, group, suffix="eval")
+        config.write_text(robot_toml(spec, i, out, 0, layout=spec.eval_layout, namespace=namespace))
         name = f"{aid}-eval"
         group.start(
             name,
@@ -188,7 +213,7 @@ def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
             evals = [(spec, evaluate_elsewhere(spec, root / spec.name, group)) for spec in batch]
             for spec, names in evals:
                 _wait_all(group, names, spec.name)
-            for _, proc in group.procs:  # the servers exit once every agent has left
-                if proc.poll() is None:
+            for name, proc in group.procs:  # the servers exit once every agent has left
+                if name == "server" and proc.poll() is None:
                     proc.wait(timeout=60)
     return time.monotonic() - started

@@ -22,6 +22,10 @@ success for one agent in 800 episodes, against 60-67% with the paper's reward)."
 TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 """fedsim's learner settings unless ``--paper-reward`` (which uses the paper's gamma 0.9)."""
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
+BRIDGE_TYPES = ("sim", "ros2")
+STANDIN_OPTIONS = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "robot",
+                   "cmd_timeout")  # fmt: skip
+"""The stand-in robots' options fedsim passes on (``python -m bridges.ros2.sim_base --KEY``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,6 +58,14 @@ class FleetSpec:
     learner: dict[str, Any] = field(default_factory=dict)
     task: dict[str, Any] = field(default_factory=dict)
     bridge: dict[str, Any] = field(default_factory=dict)
+    bridge_type: str = "sim"
+    """``sim``: each robot runs the PyBullet bridge in its own process. ``ros2``: each robot
+    is a ROS 2 robot, the PyBullet arena behind ROS 2 topics (``bridges.ros2.sim_base``), and
+    drives it through the ``ros2`` bridge on its simulated clock: a deployment's dress
+    rehearsal on one machine."""
+    standin: dict[str, Any] = field(default_factory=dict)
+    """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
+    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``)."""
 
     def __post_init__(self) -> None:
         for name in ("agents", "episodes", "round_every", "eval_episodes"):
@@ -72,6 +84,18 @@ class FleetSpec:
             raise ValueError(f"--delays must all be >= 0, got {list(self.delays)}")
         if not 0 <= self.malicious <= self.agents:
             raise ValueError(f"--malicious must be in 0..{self.agents}, got {self.malicious}")
+        if self.bridge_type not in BRIDGE_TYPES:
+            raise ValueError(
+                f"--bridge type must be one of {', '.join(BRIDGE_TYPES)}, got {self.bridge_type!r}"
+            )
+        unknown = sorted(set(self.standin) - set(STANDIN_OPTIONS))
+        if unknown:
+            raise ValueError(
+                f"--standin: unknown option(s) {', '.join(unknown)}; known: "
+                f"{', '.join(STANDIN_OPTIONS)}"
+            )
+        if self.standin and self.bridge_type != "ros2":
+            raise ValueError("--standin needs --bridge ros2 (it sets up the ROS 2 stand-ins)")
         if self.attack not in ATTACKS[1:]:
             raise ValueError(
                 f"--attack must be one of {', '.join(ATTACKS[1:])}, got {self.attack!r}"
@@ -103,8 +127,17 @@ def _section(name: str, values: dict[str, Any]) -> str:
     return f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
 
 
-def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | None = None) -> str:
-    """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings."""
+def robot_toml(
+    spec: FleetSpec,
+    index: int,
+    out: Path,
+    port: int,
+    layout: str | None = None,
+    namespace: str | None = None,
+) -> str:
+    """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
+
+    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
@@ -115,12 +148,7 @@ def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | 
     }
     if spec.max_episode_steps is not None:
         train["max_episode_steps"] = spec.max_episode_steps
-    bridge = {
-        "type": "sim",
-        "layout": layout or spec.layouts[index % len(spec.layouts)],
-        "layout_seed": seed,
-        **spec.bridge,
-    }
+    world = layout or spec.layouts[index % len(spec.layouts)]
     task = dict(spec.task)
     speed = spec.speeds[index % len(spec.speeds)]
     if speed != 1.0:
@@ -129,6 +157,10 @@ def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | 
         default = NavigationConfig()
         for key in ("forward_speed", "turn_speed"):
             task[key] = float(task.get(key, getattr(default, key))) * speed
+    if spec.bridge_type == "ros2":
+        bridge = {**ros2_bridge(spec, world, seed, namespace or ""), **spec.bridge}
+    else:
+        bridge = {"type": "sim", "layout": world, "layout_seed": seed, **spec.bridge}
     return "\n".join(
         [
             _section("robot", robot),
@@ -139,6 +171,59 @@ def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | 
             _section("bridge", bridge),
         ]
     )
+
+
+def _world(spec: FleetSpec) -> dict[str, Any]:
+    """The task's control period, arena and rays, which the stand-in's world must match."""
+    from fedclient.task import NavigationConfig
+
+    cfg = NavigationConfig.from_mapping(spec.task)
+    return {
+        "period": cfg.control_period,
+        "arena_size": cfg.arena_size,
+        "rays": cfg.range_rays,
+        "ray_length": cfg.range_max,
+    }
+
+
+def ros2_bridge(spec: FleetSpec, layout: str, seed: int, namespace: str) -> dict[str, Any]:
+    """The ``[bridge]`` of a ``ros2`` fleet's robot: its stand-in at ``namespace``, driven on
+    the stand-in's clock with stamped commands (exact lockstep)."""
+    from bridges.sim.bridge import ROBOTS
+
+    world = _world(spec)
+    bridge: dict[str, Any] = {
+        "type": "ros2",
+        "namespace": namespace,
+        "period": world["period"],
+        "use_sim_time": True,
+        "clock_topic": f"{namespace}/clock",
+        "cmd_vel_type": "twist_stamped",
+        "contact_topic": "contact",
+        "status_topic": "status",
+        "layout": layout,
+        "layout_seed": seed,
+        "arena_size": world["arena_size"],
+        "robot_radius": ROBOTS[str(spec.standin.get("robot", "diffbot"))].footprint_radius,
+    }
+    if world["rays"]:
+        bridge.update(scan_topic="scan", rays=world["rays"], ray_length=world["ray_length"])
+    return bridge
+
+
+def standin_args(spec: FleetSpec, layout: str, seed: int, namespace: str) -> list[str]:
+    """``python -m bridges.ros2.sim_base`` options of a ``ros2`` fleet's robot at ``namespace``."""
+    world = _world(spec)
+    args = [
+        "bridges.ros2.sim_base", "--world", "pybullet", "--namespace", namespace,
+        "--layout", layout, "--layout-seed", str(seed), "--arena-size", repr(world["arena_size"]),
+        "--rays", str(world["rays"]), "--scan-range", repr(world["ray_length"]),
+        "--clock", "--clock-topic", f"{namespace}/clock", "--strict",
+        "--cmd-vel-type", "twist_stamped",
+    ]  # fmt: skip
+    for key, value in spec.standin.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    return args
 
 
 def robot_args(spec: FleetSpec, index: int) -> list[str]:

@@ -253,10 +253,12 @@ class Ros2Bridge(RealtimeBridge):
             return None
         topic = self.topic(self.config.clock_topic)
         silent = time.monotonic() - self._clock_wall
+        if not self._clock_seen:  # a simulator may still be starting
+            if silent <= self.config.startup_timeout:
+                return None
+            return f"no clock on {topic!r} for {silent:.1f} s (use_sim_time: is a simulator up?)"
         if silent <= max(1.0, self.config.odom_timeout):
             return None
-        if not self._clock_seen:
-            return f"no clock on {topic!r} for {silent:.1f} s (use_sim_time: is a simulator up?)"
         return f"the clock on {topic!r} stopped {silent:.1f} s ago (use_sim_time)"
 
     def _stale_sensors(self, now: float) -> str | None:

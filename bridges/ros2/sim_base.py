@@ -219,6 +219,7 @@ def _world(args: Any) -> World:
     if args.world == "pybullet":
         return PyBulletWorld(
             layout=args.layout,
+            layout_seed=args.layout_seed,
             arena_size=args.arena_size,
             robot=args.robot,
             rate=args.rate,
@@ -228,6 +229,7 @@ def _world(args: Any) -> World:
         )
     return KinematicWorld(
         layout=args.layout,
+        layout_seed=args.layout_seed,
         arena_size=args.arena_size,
         radius=args.radius,
         start=args.start or (0.0, 0.0, 0.0),

@@ -60,12 +60,13 @@ class KinematicWorld:
         layout: str,
         arena_size: float,
         radius: float,
+        layout_seed: int = 0,
         start: tuple[float, float, float],
         beams: int,
         scan_range: float,
         mount: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
-        self.arena = make_layout(layout, size=arena_size)
+        self.arena = make_layout(layout, size=arena_size, seed=layout_seed)
         self.radius = radius
         self.state = BaseState(*start)
         self.scan_range = scan_range
@@ -108,6 +109,7 @@ class PyBulletWorld:
         layout: str,
         arena_size: float,
         robot: str,
+        layout_seed: int = 0,
         rate: float,
         start: tuple[float, float, float] | None,
         beams: int,
@@ -117,6 +119,7 @@ class PyBulletWorld:
 
         self._sim = PyBulletBridge(
             layout=layout,
+            layout_seed=layout_seed,
             arena_size=arena_size,
             robot=robot,
             period=1.0 / rate,

@@ -71,7 +71,9 @@ def test_close_leaves_the_base_stopped(channel: str) -> None:
 
 
 def test_no_base_is_a_clear_timeout() -> None:
-    with CanBridge(interface="virtual", channel="fedrl-nobody", odom_timeout=0.3) as b:
+    with CanBridge(
+        interface="virtual", channel="fedrl-nobody", odom_timeout=0.3, startup_timeout=1.0
+    ) as b:
         with pytest.raises(BridgeTimeoutError, match=r"no odometry \(Pose \+ Motion frames\)"):
             b.state()
         with pytest.raises(BridgeTimeoutError, match="odom_timeout"):

@@ -62,7 +62,9 @@ def test_ranges_come_from_the_scan_and_contact_from_the_bumper(base: Base) -> No
 
 
 def test_no_robot_is_a_clear_timeout(tmp_path: Path) -> None:
-    with Ros2Bridge(namespace="/nobody_here", period=PERIOD, odom_timeout=0.3) as b:
+    with Ros2Bridge(
+        namespace="/nobody_here", period=PERIOD, odom_timeout=0.3, startup_timeout=1.0
+    ) as b:
         with pytest.raises(BridgeTimeoutError, match=r"no odometry on '/nobody_here/odom'"):
             b.state()
         with pytest.raises(BridgeTimeoutError, match="odom_timeout"):
