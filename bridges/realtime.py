@@ -12,6 +12,8 @@ that command is **zero** whenever nobody is driving:
   :class:`~bridges.FeedbackLostError` (the task truncates the episode with that reason);
 * an emergency stop (a subclass calls :meth:`RealtimeBridge._note_estop`): zero for as long as
   it is engaged; a step raises :class:`~bridges.EmergencyStopError`;
+* a fault the base or the bus reports (a subclass calls :meth:`RealtimeBridge._note_fault`):
+  zero from then on, and every step raises a :class:`~bridges.BridgeError` naming it;
 * the bumper starting to touch something: the command in force is dropped at once;
 * leaving the geofence (``max_distance`` from where the bridge first saw the base): zero, and
   :class:`~bridges.GeofenceError`;
@@ -238,6 +240,20 @@ class RealtimeBridge(RobotBridge):
             self._touching = touching
             self._contact_since_step = self._contact_since_step or touching
 
+    def _note_fault(self, problem: str) -> None:
+        """The base or its bus reported a fault that needs a person (a drive fault, an exception
+        state, bus-off, a lost heartbeat): command zero at once and from then on; the running
+        step and every later one raise :class:`~bridges.BridgeError` with ``problem``. Latched
+        until the bridge is closed (a new bridge starts afresh). Any thread may call it."""
+        with self._cond:
+            if self._fault is not None:
+                return
+            self._fault = BridgeError(problem)
+            self._wanted, self._lease = _ZERO, -math.inf
+            self._set_status_locked("fault", problem)
+            self._cond.notify_all()
+        log.error("bridge %s: %s: the base is held still", self.name, problem)
+
     def _note_estop(self, engaged: bool) -> None:
         """The emergency-stop input changed (subclasses call this from their receive thread)."""
         with self._cond:
@@ -296,7 +312,7 @@ class RealtimeBridge(RobotBridge):
 
     def _effective(self, now: float) -> tuple[float, float]:
         """The command the base should get now (lock held)."""
-        if self._stopping or self._estop or now > self._lease:
+        if self._stopping or self._estop or self._fault is not None or now > self._lease:
             return _ZERO
         if self._wanted != _ZERO and self._stale_feedback(now) is not None:
             return _ZERO  # driving blind: stop
