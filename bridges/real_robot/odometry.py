@@ -80,9 +80,7 @@ class WheelOdometry:
     only the distance travelled.
     """
 
-    def __init__(
-        self, left: Counter, right: Counter, *, track_width: float | None = None
-    ) -> None:
+    def __init__(self, left: Counter, right: Counter, *, track_width: float | None = None) -> None:
         if track_width is not None and not (math.isfinite(track_width) and track_width > 0):
             raise ValueError(f"track_width must be a finite number > 0, got {track_width!r}")
         self._counters = (left, right)
@@ -93,9 +91,7 @@ class WheelOdometry:
         self.distances = (0.0, 0.0)
         """Metres each wheel travelled since the first pair (left, right)."""
 
-    def update(
-        self, left: int, right: int, *, yaw_rate: float = 0.0, dt: float = 0.0
-    ) -> Pose2D:
+    def update(self, left: int, right: int, *, yaw_rate: float = 0.0, dt: float = 0.0) -> Pose2D:
         """Integrate one pair of raw readings and return the new pose."""
         if self._last is None:
             self._last = (left, right)

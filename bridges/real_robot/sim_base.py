@@ -13,87 +13,36 @@ machine). Stops on SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-import math
 import sys
-import threading
-import time
 from typing import Any
 
 import can
 
-from bridges.kinematics import BaseState, advance
-from bridges.layouts import make_layout
-from bridges.real_robot.bridge import decode, default_dbc, load_frames
+from bridges.real_robot.dbc import decode, default_dbc, load_frames
+from bridges.real_robot.profile import MalformedFrame
+from bridges.real_robot.sim_core import TickingBase, base_options
 from bridges.standin import check_standin_args, serve_until_signalled, standin_parser
 
 
-class SimCanBase:
+class SimCanBase(TickingBase):
     """The base on ``bus``; :meth:`start` runs it in a thread, :meth:`stop` ends it."""
 
-    def __init__(
-        self,
-        bus: Any,
-        *,
-        rate: float = 50.0,
-        arena_size: float = 4.0,
-        layout: str = "empty",
-        start: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        radius: float = 0.2,
-        cmd_timeout: float = 0.5,
-        dbc: str = "",
-    ) -> None:
+    def __init__(self, bus: Any, *, dbc: str = "", **physics: Any) -> None:
+        super().__init__(bus, name="sim-can-base", **physics)
         self._command, self._pose, self._motion = load_frames(
             dbc or default_dbc(), "Command", "Pose", "Motion"
         )
-        self.bus, self.rate, self.radius = bus, rate, radius
-        self.arena = make_layout(layout, size=arena_size)
-        self.cmd_timeout = cmd_timeout
-        self.state = BaseState(*start)
-        self.commands = 0
-        self._cmd = (0.0, 0.0)
-        self._cmd_time = -math.inf
         self._counter = 0
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, name="sim-can-base", daemon=True)
 
-    def start(self) -> SimCanBase:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-
-    def place(self, x: float, y: float, yaw: float = 0.0) -> None:
-        """Put the base at rest at a pose, as an operator carrying the robot would."""
-        with self._lock:
-            self.state = BaseState(x, y, yaw)
-
-    def _run(self) -> None:
-        tick = 1.0 / self.rate
-        last = next_tick = time.monotonic()
-        while not self._stop.is_set():
-            msg = self.bus.recv(timeout=max(0.0, next_tick - time.monotonic()))
-            if msg is not None and msg.arbitration_id == self._command.frame_id:
+    def _handle(self, msg: Any) -> None:
+        if msg.arbitration_id == self._command.frame_id and not msg.is_error_frame:
+            try:
                 cmd = decode(self._command, msg.data)
-                self._cmd = (cmd["linear"], cmd["angular"])
-                self._cmd_time = time.monotonic()
-                self.commands += 1
-            now = time.monotonic()
-            if now < next_tick:
-                continue
-            next_tick += tick
-            fresh = self.cmd_timeout <= 0 or now - self._cmd_time <= self.cmd_timeout
-            linear, angular = self._cmd if fresh else (0.0, 0.0)
-            with self._lock:
-                self.state = advance(
-                    self.state, linear, angular, now - last, self.arena, self.radius
-                )
-            last = now
-            self._send()
+            except MalformedFrame:
+                return
+            self.command(cmd["linear"], cmd["angular"])
 
-    def _send(self) -> None:
+    def _publish(self, dt: float) -> None:
         st = self.state
         self._counter = (self._counter + 1) % 256
         for message, values in (
@@ -123,16 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     check_standin_args(p, args)
     bus = can.Bus(interface=args.interface, channel=args.channel)
-    base = SimCanBase(
-        bus,
-        rate=args.rate,
-        arena_size=args.arena_size,
-        radius=args.radius,
-        cmd_timeout=args.cmd_timeout,
-        dbc=args.dbc,
-        layout=args.layout,
-        start=args.start,
-    ).start()
+    base = SimCanBase(bus, dbc=args.dbc, **base_options(args)).start()
 
     def stop() -> None:
         base.stop()

@@ -24,7 +24,7 @@ import can
 
 from bridges import BridgeStatus
 from bridges.real_robot import CanBridge, default_dbc
-from bridges.real_robot.bridge import decode, load_frames
+from bridges.real_robot.dbc import decode, load_frames
 from bridges.real_robot.sim_base import SimCanBase
 from fedclient.task import NavigationEnv
 
