@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -226,13 +227,17 @@ class AgilexProfile(Profile):
         self._selected_at = -math.inf
         self.selections = 0
         """How often CAN command mode was selected (0x421 sent)."""
+        self._ready = threading.Event()
 
     @property
     def source(self) -> str:
         return "0x311 odometry + 0x221 motion state frames"
 
     def start(self) -> None:
+        """Select CAN command mode and wait up to ``odom_timeout`` for the base to report it
+        (a base that does not is left to the feedback checks: steps say what is missing)."""
         self._select("start")
+        self._ready.wait(self.odom_timeout)
 
     def _select(self, why: str) -> None:
         self._selected_at = time.monotonic()
@@ -284,7 +289,9 @@ class AgilexProfile(Profile):
             )
             return
         self.link.estop(state.vehicle_state == VEHICLE_ESTOP)
-        if state.control_mode == MODE_RC:
+        if state.control_mode == MODE_CAN:
+            self._ready.set()
+        elif state.control_mode == MODE_RC:
             self.link.fault(
                 "the remote control took over the AgileX base (control mode: remote control has "
                 "priority over CAN): switch the remote control off, then start the robot again"

@@ -305,9 +305,9 @@ class Cia402Profile(Profile):
 
     def stop(self) -> None:
         self._running = False
-        for drive in self.drives:
-            self._send_rpdo(drive, ds402.CW_ENABLE_OPERATION, 0)
-            self._send_rpdo(drive, ds402.CW_SHUTDOWN, 0)
+        for controlword in (ds402.CW_ENABLE_OPERATION, ds402.CW_SHUTDOWN):
+            for drive in self.drives:
+                self._send_rpdo(drive, controlword, 0)
         self.network.sync.stop()  # type: ignore[no-untyped-call]
         for drive in self.drives:
             drive.node.nmt.state = "PRE-OPERATIONAL"
