@@ -212,7 +212,14 @@ class CanBridge(RealtimeBridge):
             ) from exc
 
     def _send_frame(self, msg: can.Message) -> None:
-        self._bus.send(msg, timeout=SEND_TIMEOUT)
+        try:
+            self._bus.send(msg, timeout=SEND_TIMEOUT)
+        except can.CanError as exc:
+            raise can.CanOperationError(
+                f"cannot send frame 0x{msg.arbitration_id:X} on {self.config.interface} "
+                f"{self.config.channel!r}: {exc} (a full transmit queue, a bus-off controller "
+                "or an interface that is down?)"
+            ) from exc
 
     # -- the receive thread ----------------------------------------------------------------------
 

@@ -22,7 +22,7 @@ pytest.importorskip("cantools")
 
 import can
 
-from bridges import BridgeStatus
+from bridges import BridgeError, BridgeStatus
 from bridges.real_robot import CanBridge, default_dbc
 from bridges.real_robot.dbc import decode, load_frames
 from bridges.real_robot.sim_base import SimCanBase
@@ -205,3 +205,72 @@ def test_a_stuck_base_waits_for_an_operator_and_goes_on_once_cleared() -> None:
     assert "cannot get clear after 3 attempts" in next(
         s.detail for s in statuses if s.state == "operator_needed"
     )
+
+
+def test_single_error_frames_are_counted_a_burst_is_a_fault(rig: Rig) -> None:
+    watcher = can.Bus(interface="virtual", channel=rig.channel)
+    crtl = can.Message(arbitration_id=0x04, is_error_frame=True, data=bytes([0, 0x04, 0, 0]))
+    try:
+        with rig.bridge(max_error_frames=3) as bridge:
+            bridge.step(0.2, 0.0)
+            # Execute: one controller warning (SocketCAN class 0x04): counted, driving goes on
+            watcher.send(crtl)
+            time.sleep(0.05)
+            bridge.step(0.2, 0.0)
+            one = (bridge.error_frames, bridge.status.state)
+            # then three more within a second: four, more than max_error_frames
+            for _ in range(3):
+                watcher.send(crtl)
+            time.sleep(0.05)
+            with pytest.raises(BridgeError, match=r"4 error frames within one second"):
+                bridge.step(0.2, 0.0)
+    finally:
+        watcher.shutdown()
+    assert one == (1, "ok")
+
+
+def test_a_full_transmit_queue_stops_and_fails_the_step(rig: Rig) -> None:
+    # Prepare: a node on the bus whose receive queue holds one frame and is never read, so
+    # the bridge's next send cannot be delivered (python-can: CanOperationError)
+    with rig.bridge() as bridge:
+        bridge.step(0.3, 0.0)
+        stuck = can.Bus(interface="virtual", channel=rig.channel, rx_queue_size=1)
+        try:
+            hit = time.monotonic()
+            with pytest.raises(BridgeError, match=r"cannot send frame 0x101 .*full transmit queue"):
+                for _ in range(3):
+                    bridge.step(0.3, 0.0)
+            zero_at = rig.first_zero_after(hit)
+            status = bridge.status
+        finally:
+            stuck.shutdown()
+    # Assert: the base (whose queue is fine) got zero at once
+    assert zero_at - hit <= 0.2
+    assert status.state == "fault"
+
+
+def test_a_motion_counter_that_repeats_is_rejected_one_that_skips_is_counted(rig: Rig) -> None:
+    watcher = can.Bus(interface="virtual", channel=rig.channel)
+    pose, motion = load_frames(default_dbc(), "Command", "Pose", "Motion")[1:]
+
+    def pair(counter: int) -> None:
+        watcher.send(can.Message(arbitration_id=pose.frame_id, is_extended_id=False,
+                                 data=pose.encode({"x": 9.0, "y": 9.0})))  # fmt: skip
+        values = {"yaw": 0.0, "linear": 0.0, "angular": 0.0, "contact": 0, "counter": counter}
+        watcher.send(can.Message(arbitration_id=motion.frame_id, is_extended_id=False,
+                                 data=motion.encode(values)))  # fmt: skip
+
+    try:
+        rig.base.stop()  # only the frames of this test from now on
+        with rig.bridge() as bridge:
+            pair(10)
+            first = bridge.state()
+            pair(10)  # a repeat: stale
+            pair(13)  # 11 and 12 lost
+            time.sleep(0.05)
+            gaps = bridge.profile.counter_gaps  # type: ignore[attr-defined]
+            rejected = bridge.frames_rejected
+    finally:
+        watcher.shutdown()
+    assert (first.x, first.y) == (9.0, 9.0)
+    assert rejected == 1 and gaps == 1
