@@ -5,9 +5,9 @@
 * :func:`make_bridge` — build a bridge by name from configuration
   (``make_bridge(section["type"], **other_keys)``); :func:`available_bridges` lists the installed
   ones. Built-in names: ``"sim"`` (PyBullet, ``fedrl[sim]``), ``"ros2"`` (any base with
-  ``cmd_vel`` / ``odom`` topics, ``fedrl[ros2]``) and ``"can"`` (a base on a CAN bus, frames from
-  a DBC file, ``fedrl[can]``). Other packages add bridges through the ``fedrl.bridges``
-  entry-point group.
+  ``cmd_vel`` / ``odom`` topics, ``fedrl[ros2]``) and ``"can"`` (a base on a CAN bus: frames from
+  a DBC file, an AgileX base or two CiA 402 drives, ``fedrl[can]``). Other packages add bridges
+  through the ``fedrl.bridges`` entry-point group.
 * :class:`Arena`, :class:`Box`, :class:`Pose2D` — the planar world a bridge may describe, so a
   task can place targets and spawn the robot in free space.
 

@@ -66,12 +66,11 @@ def test_parse_without_a_file_has_no_prefix() -> None:
 def test_example_robots_differ_only_in_their_bridge() -> None:
     # sim-to-real is a configuration change: the shipped examples prove it
     root = Path(__file__).resolve().parents[2] / "examples"
-    configs = {
-        kind: load_robot_config(root / f"robot-{kind}.toml") for kind in ("sim", "ros2", "can")
-    }
+    kinds = ("sim", "ros2", "can", "agilex", "cia402")
+    configs = {kind: load_robot_config(root / f"robot-{kind}.toml") for kind in kinds}
     sim = configs["sim"]
     for kind, cfg in configs.items():
-        assert cfg.bridge_type == kind
+        assert cfg.bridge_type == ("can" if kind in ("agilex", "cia402") else kind)
         assert (cfg.robot, cfg.server, cfg.train, cfg.learner, cfg.task) == (
             sim.robot,
             sim.server,
@@ -83,8 +82,10 @@ def test_example_robots_differ_only_in_their_bridge() -> None:
     pytest.importorskip("rclpy")
     pytest.importorskip("can")
     from bridges.options import build_options
-    from bridges.real_robot import CanConfig
+    from bridges.real_robot import parse_options
     from bridges.ros2 import Ros2Config
 
     build_options(Ros2Config, configs["ros2"].bridge_options, owner="ros2")
-    build_options(CanConfig, configs["can"].bridge_options, owner="can")
+    for kind in ("can", "agilex", "cia402"):
+        _, _, profile = parse_options(dict(configs[kind].bridge_options))
+        assert profile.name == {"can": "dbc"}.get(kind, kind)
