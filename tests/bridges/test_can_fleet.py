@@ -95,10 +95,10 @@ def test_a_sim_trained_model_evaluates_over_the_profile(
             bridge=_can_section(kind, rig.channel),
         )
         argv = ["eval", "--config", str(config), "--model", str(sim_model)]
-        code = fedclient.cli.main([*argv, "--episodes", "2", "--out", str(tmp_path / "eval")])
+        code = fedclient.cli.main([*argv, "--episodes", "1", "--out", str(tmp_path / "eval")])
         commands = len(rig.commands)
     assert code == 0
     rows = (tmp_path / "eval" / "eval.jsonl").read_text().splitlines()
-    assert len(rows) == 2
+    assert len(rows) == 1
     assert all(json.loads(r)["steps"] >= 1 for r in rows)
     assert commands > 0

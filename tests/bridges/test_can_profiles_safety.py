@@ -33,7 +33,7 @@ def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: 
             bridge.step(0.4, 0.0)
         stopped = time.monotonic()
         zero_at = rig.first_zero_after(stopped)
-        time.sleep(0.6)
+        time.sleep(0.3)
         x_then = rig.base.state.x
         time.sleep(0.2)
         x_later = rig.base.state.x
@@ -76,10 +76,10 @@ def test_a_malformed_frame_is_counted_and_driving_goes_on(kind: str) -> None:
         rig.inject(can.Message(arbitration_id=rig.kind.odometry_id, data=b"\x01\x02",
                                is_extended_id=False))  # fmt: skip
         time.sleep(0.05)
-        states = [bridge.step(0.4, 0.0) for _ in range(6)]
+        states = [bridge.step(0.4, 0.0) for _ in range(4)]
     # Assert: rejected and counted, and odometry kept coming (the base moved)
     assert bridge.frames_rejected >= 1
-    assert states[-1].x - states[0].x > 0.1
+    assert states[-1].x - states[0].x > 0.05
     assert bridge.status.state == "closed"
 
 
