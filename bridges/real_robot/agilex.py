@@ -243,11 +243,16 @@ class AgilexProfile(Profile):
         self._selected_at = time.monotonic()
         self.selections += 1
         log.info("can: selecting CAN command mode (0x421) on the AgileX base (%s)", why)
-        self.link.send(
-            can.Message(
-                arbitration_id=CONTROL_MODE_CONFIG, data=encode_mode_select(), is_extended_id=False
+        try:
+            self.link.send(
+                can.Message(
+                    arbitration_id=CONTROL_MODE_CONFIG,
+                    data=encode_mode_select(),
+                    is_extended_id=False,
+                )
             )
-        )
+        except can.CanError as exc:  # the command stream's sends report the bus's state
+            log.warning("can: could not select CAN command mode: %s", exc)
 
     def command(self, linear: float, angular: float) -> list[can.Message]:
         data = encode_motion_command(linear, angular)

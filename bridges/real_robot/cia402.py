@@ -169,6 +169,8 @@ class _Drive:
     velocity_at: float = -math.inf
     heartbeat_at: float = -math.inf
     nmt: int | None = None
+    """NMT state of the last heartbeat (``None``: none since the start)."""
+    operational_seen: bool = False
     last_emcy: str = ""
     controlword: int = 0
     label: str = field(default="")
@@ -214,6 +216,7 @@ class Cia402Profile(Profile):
         self._used = [0, 0]
         self._changed = threading.Condition()
         self._running = False
+        self._started = math.inf
 
     def _add(self, side: str, node_id: int, direction: int) -> _Drive:
         node = self.network.add_node(node_id, ds402.object_dictionary(node_id))
@@ -245,7 +248,18 @@ class Cia402Profile(Profile):
         for drive in self.drives:
             drive.node.nmt.state = "OPERATIONAL"
         self.network.sync.start(1.0 / self.opts.sync_rate)
-        self._enable()
+        try:
+            self._enable()
+        except BaseException:
+            self.network.sync.stop()  # type: ignore[no-untyped-call]
+            raise
+        # Heartbeats sent before a drive took the NMT start have all arrived by now (its TPDOs,
+        # sent once started, came after them): judge its NMT state from the next ones, due
+        # within the timeout.
+        self._started = time.monotonic()
+        for drive in self.drives:
+            drive.heartbeat_at = max(drive.heartbeat_at, self._started)
+            drive.nmt, drive.operational_seen = None, False
         self._running = True
 
     def _configure(self, drive: _Drive) -> None:
@@ -388,6 +402,7 @@ class Cia402Profile(Profile):
 
     def _on_heartbeat(self, drive: _Drive, state: int) -> None:
         drive.heartbeat_at, drive.nmt = time.monotonic(), state
+        drive.operational_seen = drive.operational_seen or state == NMT_OPERATIONAL
 
     def _on_emcy(self, drive: _Drive, err: EmcyError) -> None:
         if err.code == 0:
@@ -411,7 +426,9 @@ class Cia402Profile(Profile):
                     f"{drive.label}: {seen} (heartbeat_timeout {self.opts.heartbeat_timeout} s): "
                     "is it powered and on the bus?"
                 )
-            elif drive.nmt is not None and drive.nmt != NMT_OPERATIONAL:
+            elif drive.nmt not in (None, NMT_OPERATIONAL) and (
+                drive.operational_seen or now - self._started > self.opts.heartbeat_timeout
+            ):
                 now_in = NMT_NAMES.get(drive.nmt, str(drive.nmt))
                 self.link.fault(
                     f"{drive.label} left NMT operational (now {now_in}): did it restart?"

@@ -159,6 +159,17 @@ def test_a_lost_heartbeat_stops_the_base_and_fails_every_step() -> None:
     assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
 
 
+def test_a_drive_that_restarts_is_a_fault() -> None:
+    with rig_on("cia402") as rig, rig.bridge() as bridge:
+        for _ in range(3):
+            bridge.step(0.3, 0.0)
+        # Execute: the right drive falls back to NMT pre-operational (as after a reboot)
+        rig.base.drives[1].node.nmt.state = "PRE-OPERATIONAL"
+        with pytest.raises(BridgeError, match=r"drive right \(node 2\) left NMT operational"):
+            for _ in range(10):
+                bridge.step(0.3, 0.0)
+
+
 def test_no_drives_is_a_clear_error() -> None:
     started = time.monotonic()
     with pytest.raises(BridgeTimeoutError, match=r"drive left \(node 1\) does not answer SDO"):
