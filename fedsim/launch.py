@@ -1,20 +1,25 @@
-"""Running fleets: the server and robot processes of each configuration, stopped whatever happens.
+"""Running fleets: each configuration's files, its server and its robots' jobs, on a backend.
 
-Every process fedsim starts is stopped when its batch ends, fails or is interrupted (children
-also get SIGTERM from the kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is left
-running. A configuration's results directory holds ``fedsim.json`` (the spec), ``configs/``
-(the robot TOMLs), ``server/`` (state and log) and ``agents/<id>/`` (each robot's outputs).
+What a run is lives here, whichever backend runs the robots (``fedsim.backends``): a
+configuration's results directory holds ``fedsim.json`` (the spec), ``configs/`` (the robot
+TOMLs), ``server/`` (state and log) and ``agents/<id>/`` (each robot's outputs and logs). The
+federation server runs where fedsim runs, as its child process, bound to the address the
+backend says the robots reach this machine at; each robot is a :class:`~fedsim.backends.Job`
+(``python -m fedsim.robot``, its stand-in with ``--bridge ros2``, the files it reads and
+writes) that the backend starts, watches and stops.
+
+Every path a robot is given is relative (to the run directory on its command line, to its
+TOML in the TOML), so a job runs the same in the results directory itself or in a copy of it
+on another machine. Everything fedsim starts is stopped when its batch ends, fails or is
+interrupted.
 """
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import itertools
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -22,67 +27,13 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
-from fedserver.process import ServerProcess
-from fedsim.specs import FleetSpec, robot_args, robot_toml, standin_args
+from fedsim.backends import Backend, Command, Job, Started
+from fedsim.backends.processes import ProcessBackend, Processes
+from fedsim.specs import FleetSpec, host_port, robot_args, robot_toml, standin_args
 
-_PR_SET_PDEATHSIG = 1
-CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-class Processes:
-    """The children of one batch; all are stopped on exit, whatever happened."""
-
-    def __init__(self) -> None:
-        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
-
-    def start(self, name: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
-        """Start ``python -m ARGS`` as ``name``, its output to ``log``."""
-        log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "wb") as fh:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", *args],
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                preexec_fn=_die_with_parent,
-                env={**os.environ, **CHILD_ENV},
-            )
-        self.procs.append((name, proc))
-        return proc
-
-    def start_server(self, args: list[str], directory: Path) -> int:
-        """Start a fedserver in ``directory`` (its log and port file there); returns its port."""
-        log = directory / "server.log"
-        log.unlink(missing_ok=True)
-        server = ServerProcess(
-            args,
-            log=log,
-            port_file=directory / "port",
-            env=CHILD_ENV,
-            preexec_fn=_die_with_parent,
-        )
-        try:
-            return server.start(timeout=120)
-        finally:
-            if server.proc is not None:
-                self.procs.append(("server", server.proc))
-
-    def stop_all(self, grace: float = 5.0) -> None:
-        for _, proc in self.procs:
-            if proc.poll() is None:
-                proc.terminate()
-        deadline = time.monotonic() + grace
-        for _, proc in self.procs:
-            try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+RUN_DIR_FROM_CONFIGS = Path("..")
+"""The run directory as the robot files in ``configs/`` name it."""
+POLL_PERIOD = 0.2
 
 
 @contextmanager
@@ -97,25 +48,27 @@ def processes() -> Iterator[Processes]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
-    """Wait for the named processes, printing one progress line per finished agent."""
-    pending = {n: p for n, p in group.procs if n in names}
+def wait_all(backend: Backend, started: Sequence[Started]) -> None:
+    """Wait for the jobs, printing one progress line per finished one; the first failure
+    raises ``RuntimeError``."""
+    pending = list(started)
     while pending:
-        for name, proc in list(pending.items()):
-            code = proc.poll()
+        for running, code in zip(list(pending), backend.poll(pending), strict=True):
             if code is None:
                 continue
-            del pending[name]
+            pending.remove(running)
+            job = running.job
             if code != 0:
-                raise RuntimeError(f"{label}: {name} failed with exit code {code}")
-            print(f"[{label}] {name} finished", file=sys.stderr, flush=True)
-        time.sleep(0.2)
+                raise RuntimeError(f"{job.label}: {job.name} failed with exit code {code}")
+            print(f"[{job.label}] {job.name} finished", file=sys.stderr, flush=True)
+        if pending:
+            time.sleep(POLL_PERIOD)
 
 
-def server_args(spec: FleetSpec, state: Path) -> list[str]:
+def server_args(spec: FleetSpec, state: Path, host: str = "127.0.0.1") -> list[str]:
     """The fedserver options of ``spec``'s run (it exits once every robot has left)."""
     args = [
-        "--listen", "127.0.0.1:0",
+        "--listen", host_port(host, 0),
         "--state-dir", str(state),
         "--rounds", str(spec.rounds),
         "--min-clients", str(spec.agents),
@@ -131,89 +84,108 @@ def server_args(spec: FleetSpec, state: Path) -> list[str]:
 _standins = itertools.count()
 
 
-def start_standin(
-    spec: FleetSpec, index: int, layout: str, out: Path, group: Processes, suffix: str = ""
-) -> str | None:
-    """With a ``ros2`` fleet, start agent ``index``'s stand-in robot; returns its namespace
-    (``None`` for a ``sim`` fleet: the robot builds its own PyBullet world)."""
+def standin(
+    spec: FleetSpec, index: int, layout: str, suffix: str = ""
+) -> tuple[str | None, tuple[Command, ...]]:
+    """With a ``ros2`` fleet, agent ``index``'s stand-in robot: its namespace and command
+    (``None`` and none for a ``sim`` fleet: the robot builds its own PyBullet world)."""
     if spec.bridge_type != "ros2":
-        return None
+        return None, ()
     namespace = f"/fedsim_{os.getpid()}_{next(_standins)}"
     aid = spec.agent_ids()[index]
     name = f"{aid}-{suffix}-robot" if suffix else f"{aid}-robot"
-    group.start(
-        name,
-        standin_args(spec, layout, spec.agent_seed(index), namespace),
-        out / "agents" / aid / f"{name}.log",
+    args = standin_args(spec, layout, spec.agent_seed(index), namespace)
+    return namespace, (Command(args=tuple(args), log=f"agents/{aid}/{name}.log"),)
+
+
+def robot_job(spec: FleetSpec, index: int, out: Path, host: str, port: int) -> Job:
+    """Agent ``index``'s robot: writes its file ``configs/<id>.toml`` and returns its job."""
+    aid = spec.agent_ids()[index]
+    layout = spec.layouts[index % len(spec.layouts)]
+    namespace, helpers = standin(spec, index, layout)
+    config = f"configs/{aid}.toml"
+    text = robot_toml(spec, index, RUN_DIR_FROM_CONFIGS, port, namespace=namespace, host=host)
+    _write(out / config, text)
+    args = ("fedsim.robot", "run" if spec.federated else "train", "--config", config)
+    return Job(
+        label=spec.name,
+        name=aid,
+        run_dir=out,
+        command=Command(args=(*args, *robot_args(spec, index)), log=f"agents/{aid}/client.log"),
+        helpers=helpers,
+        inputs=(config,),
+        outputs=(f"agents/{aid}",),
     )
-    return namespace
 
 
-def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
-    """Start ``spec``'s processes in ``group``; returns the names of the agents to wait for."""
+def eval_job(spec: FleetSpec, index: int, out: Path, layout: str) -> Job:
+    """Agent ``index``'s evaluation of its final model on ``layout`` (a world none trained
+    on): writes its file ``configs/<id>-eval.toml`` and returns its job."""
+    aid = spec.agent_ids()[index]
+    namespace, helpers = standin(spec, index, layout, suffix="eval")
+    config, model, results = (
+        f"configs/{aid}-eval.toml",
+        f"agents/{aid}/model.npz",
+        f"agents/{aid}/eval-{layout}",
+    )
+    _write(out / config, robot_toml(spec, index, RUN_DIR_FROM_CONFIGS, 0, layout, namespace))
+    args = ("fedclient.cli", "eval", "--config", config, "--model", model, "--out", results)
+    return Job(
+        label=spec.name,
+        name=f"{aid}-eval",
+        run_dir=out,
+        command=Command(args=args, log=f"agents/{aid}/eval.log"),
+        helpers=helpers,
+        inputs=(config, model),
+        outputs=(results,),
+    )
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def launch(spec: FleetSpec, out: Path, servers: Processes, backend: Backend) -> list[Started]:
+    """Start ``spec``'s server (in ``servers``) and robots (on ``backend``)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
-    port = 0
+    host, port = backend.server_host, 0
     if spec.federated:
-        port = group.start_server(server_args(spec, out / "server" / "state"), out / "server")
-    names = []
-    for i, aid in enumerate(spec.agent_ids()):
-        config = out / "configs" / f"{aid}.toml"
-        config.parent.mkdir(parents=True, exist_ok=True)
-        layout = spec.layouts[i % len(spec.layouts)]
-        namespace = start_standin(spec, i, layout, out, group)
-        config.write_text(robot_toml(spec, i, out, port, namespace=namespace))
-        command = "run" if spec.federated else "train"
-        group.start(
-            aid,
-            ["fedsim.robot", command, "--config", str(config), *robot_args(spec, i)],
-            out / "agents" / aid / "client.log",
-        )
-        names.append(aid)
-    return names
+        state = out / "server" / "state"
+        port = servers.start_server(server_args(spec, state, host), out / "server")
+    return [backend.start(robot_job(spec, i, out, host, port)) for i in range(spec.agents)]
 
 
-def evaluate_elsewhere(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
-    """Evaluate every agent's final model on ``spec.eval_layout`` (a world none trained on)."""
+def evaluate_elsewhere(spec: FleetSpec, out: Path, backend: Backend) -> list[Started]:
+    """Evaluate every agent's final model on ``spec.eval_layout``, if it names one."""
     if spec.eval_layout is None:
         return []
-    names = []
-    for i, aid in enumerate(spec.agent_ids()):
-        config = out / "configs" / f"{aid}-eval.toml"
-        namespace = start_standin(spec, i, spec.eval_layout, out, group, suffix="eval")
-        config.write_text(robot_toml(spec, i, out, 0, layout=spec.eval_layout, namespace=namespace))
-        name = f"{aid}-eval"
-        group.start(
-            name,
-            [
-                "fedclient.cli",
-                "eval",
-                "--config",
-                str(config),
-                "--model",
-                str(out / "agents" / aid / "model.npz"),
-                "--out",
-                str(out / "agents" / aid / f"eval-{spec.eval_layout}"),
-            ],
-            out / "agents" / aid / "eval.log",
-        )
-        names.append(name)
-    return names
+    return [backend.start(eval_job(spec, i, out, spec.eval_layout)) for i in range(spec.agents)]
 
 
-def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
+def run_batch(batch: Sequence[FleetSpec], root: Path, servers: Processes, backend: Backend) -> None:
+    """Run the specs of one batch side by side: robots, then evaluations elsewhere."""
+    backend.prepare(sum(spec.agents for spec in batch))
+    runs = [(spec, root / spec.name) for spec in batch]
+    wait_all(backend, [s for spec, out in runs for s in launch(spec, out, servers, backend)])
+    wait_all(backend, [s for spec, out in runs for s in evaluate_elsewhere(spec, out, backend)])
+    for name, proc in servers.procs:  # the servers exit once every agent has left
+        if name == "server" and proc.poll() is None:
+            proc.wait(timeout=60)
+
+
+def run_specs(
+    batches: Sequence[Sequence[FleetSpec]], root: Path, backend: Backend | None = None
+) -> float:
     """Run batches of specs (specs of one batch run concurrently); returns the wall time."""
-    root = root.resolve()  # robot files are read from configs/: their paths must be absolute
+    root = root.resolve()
+    backend = backend or ProcessBackend()
     started = time.monotonic()
     for batch in batches:
-        with processes() as group:
-            waits = [(spec, launch(spec, root / spec.name, group)) for spec in batch]
-            for spec, names in waits:
-                _wait_all(group, names, spec.name)
-            evals = [(spec, evaluate_elsewhere(spec, root / spec.name, group)) for spec in batch]
-            for spec, names in evals:
-                _wait_all(group, names, spec.name)
-            for name, proc in group.procs:  # the servers exit once every agent has left
-                if name == "server" and proc.poll() is None:
-                    proc.wait(timeout=60)
+        with processes() as servers:
+            try:
+                run_batch(batch, root, servers, backend)
+            finally:
+                backend.stop_all()
     return time.monotonic() - started

@@ -113,6 +113,11 @@ class FleetSpec:
         return self.seed * 1000 + index + 1
 
 
+def host_port(host: str, port: int) -> str:
+    """``HOST:PORT`` (an IPv6 host in brackets)."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -134,10 +139,13 @@ def robot_toml(
     port: int,
     layout: str | None = None,
     namespace: str | None = None,
+    host: str = "127.0.0.1",
 ) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
 
-    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves."""
+    ``out`` is the run directory as the file names it (absolute, or relative to the file's
+    directory), the server is at ``host:port``. With a ``ros2`` fleet, ``namespace`` is where
+    the agent's stand-in robot serves."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
@@ -164,7 +172,7 @@ def robot_toml(
     return "\n".join(
         [
             _section("robot", robot),
-            _section("server", {"address": f"127.0.0.1:{port}"}),
+            _section("server", {"address": host_port(host, port)}),
             _section("train", train),
             _section("learner", {"seed": seed, **spec.learner}),
             _section("task", task),
