@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fedrl.options import parse_key_value, toml_value
+from fedsim.backends import BACKENDS, RayOptions, open_backend
 from fedsim.hooks import ATTACKS
 from fedsim.launch import run_specs
 from fedsim.specs import PAPER_LEARNER, TUNED_LEARNER, TUNED_TASK, FleetSpec, paper_specs
@@ -127,7 +128,54 @@ def build_parser() -> argparse.ArgumentParser:
         "goal_reward=10, gamma=0.95",
     )
     p.add_argument("--no-report", action="store_true", help="skip the report")
+    where = p.add_argument_group("where the robots run")
+    where.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="processes",
+        help="processes of this machine (default), or Ray actors on a cluster (fedrl[ray])",
+    )
+    where.add_argument(
+        "--ray-address",
+        metavar="HOST:PORT",
+        help="with --backend ray: the cluster's head (default: a local Ray instance, started "
+        "and stopped by fedsim)",
+    )
+    where.add_argument(
+        "--robot-cpus", type=float, help="with --backend ray: CPUs each robot reserves (1)"
+    )
+    where.add_argument(
+        "--robot-restarts",
+        type=int,
+        help="with --backend ray: how often a robot whose actor died is started again (1)",
+    )
+    where.add_argument(
+        "--server-host",
+        metavar="HOST",
+        help="with --backend ray: the address the robots reach the federation server at "
+        "(default: this node's address in the Ray cluster)",
+    )
     return p
+
+
+_RAY_FLAGS = {
+    "ray_address": "address",
+    "robot_cpus": "robot_cpus",
+    "robot_restarts": "restarts",
+    "server_host": "server_host",
+}
+
+
+def _ray_options(args: argparse.Namespace) -> RayOptions | None:
+    """The ``--backend ray`` options; refused with another backend."""
+    given = {key: getattr(args, flag) for flag, key in _RAY_FLAGS.items()}
+    given = {key: value for key, value in given.items() if value is not None}
+    if args.backend != "ray":
+        if given:
+            flag = next(f for f, k in _RAY_FLAGS.items() if k in given).replace("_", "-")
+            raise ValueError(f"--{flag} needs --backend ray")
+        return None
+    return RayOptions(**given)
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -193,6 +241,16 @@ def _report(root: Path) -> int:
     return 0
 
 
+def _run(batches: list[list[FleetSpec]], args: argparse.Namespace, ray: RayOptions | None) -> float:
+    """Run the batches on the chosen backend, closed whatever happens; the wall time."""
+    robots = max(sum(spec.agents for spec in batch) for batch in batches)
+    backend = open_backend(args.backend, ray, robots)
+    try:
+        return run_specs(batches, args.out, backend)
+    finally:
+        backend.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     mode = argv.pop(0) if argv and argv[0] in ("paper", "report", "run") else "run"
@@ -211,11 +269,15 @@ def main(argv: list[str] | None = None) -> int:
         else:
             args = _run_parser().parse_args(argv)
             batches = [[_run_spec(args)]]
+        ray = _ray_options(args)
     except ValueError as exc:
         print(f"fedsim: error: {exc}", file=sys.stderr)
         return 2
     try:
-        wall = run_specs(batches, args.out)
+        wall = _run(batches, args, ray)
+    except ValueError as exc:
+        print(f"fedsim: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("fedsim: interrupted; every process it started was stopped", file=sys.stderr)
         return 130

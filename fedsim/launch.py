@@ -65,8 +65,11 @@ def wait_all(backend: Backend, started: Sequence[Started]) -> None:
             time.sleep(POLL_PERIOD)
 
 
-def server_args(spec: FleetSpec, state: Path, host: str = "127.0.0.1") -> list[str]:
-    """The fedserver options of ``spec``'s run (it exits once every robot has left)."""
+def server_args(
+    spec: FleetSpec, state: Path, host: str = "127.0.0.1", exit_when_done: bool = True
+) -> list[str]:
+    """The fedserver options of ``spec``'s run: with ``exit_when_done`` it exits once every
+    robot has left, else fedsim stops it once every robot's job has ended."""
     args = [
         "--listen", host_port(host, 0),
         "--state-dir", str(state),
@@ -74,7 +77,7 @@ def server_args(spec: FleetSpec, state: Path, host: str = "127.0.0.1") -> list[s
         "--min-clients", str(spec.agents),
         "--round-deadline", "7200",
         "--strategy", spec.strategy,
-        "--exit-when-done",
+        *(["--exit-when-done"] if exit_when_done else []),
     ]  # fmt: skip
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
@@ -152,8 +155,8 @@ def launch(spec: FleetSpec, out: Path, servers: Processes, backend: Backend) -> 
     (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
     host, port = backend.server_host, 0
     if spec.federated:
-        state = out / "server" / "state"
-        port = servers.start_server(server_args(spec, state, host), out / "server")
+        args = server_args(spec, out / "server" / "state", host, not backend.restarts)
+        port = servers.start_server(args, out / "server")
     return [backend.start(robot_job(spec, i, out, host, port)) for i in range(spec.agents)]
 
 
@@ -170,9 +173,11 @@ def run_batch(batch: Sequence[FleetSpec], root: Path, servers: Processes, backen
     runs = [(spec, root / spec.name) for spec in batch]
     wait_all(backend, [s for spec, out in runs for s in launch(spec, out, servers, backend)])
     wait_all(backend, [s for spec, out in runs for s in evaluate_elsewhere(spec, out, backend)])
-    for name, proc in servers.procs:  # the servers exit once every agent has left
+    for name, proc in servers.procs:
         if name == "server" and proc.poll() is None:
-            proc.wait(timeout=60)
+            if backend.restarts:  # a robot restarted after it left needs its server
+                proc.terminate()
+            proc.wait(timeout=60)  # the others exit once every agent has left
 
 
 def run_specs(

@@ -68,6 +68,9 @@ class Backend(ABC):
 
     server_host = "127.0.0.1"
     """The address the robots reach fedsim's machine at (the federation server binds it)."""
+    restarts = False
+    """Whether a robot may be started again after a failure of its machine, even once it
+    has left the federation (then its server runs until every robot's job has ended)."""
 
     def prepare(self, robots: int) -> None:  # noqa: B027 - optional hook
         """A batch is about to run ``robots`` jobs at a time; raise ``RuntimeError`` if it

@@ -25,10 +25,10 @@ _PR_SET_PDEATHSIG = 1
 CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
 
-def die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    """In a child before exec: SIGTERM when the thread that started it dies."""
+def die_with_parent(sig: int = signal.SIGTERM) -> None:  # pragma: no cover - in the child
+    """In a child before exec: signal ``sig`` when the thread that started it dies."""
     with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, sig)
 
 
 def stop(procs: Sequence[subprocess.Popen[bytes]], grace: float = 5.0) -> None:

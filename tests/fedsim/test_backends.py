@@ -1,0 +1,199 @@
+"""fedsim's backends without a cluster: moving a job's files, the Ray actor's body run in this
+process, the processes backend's helpers, and the backend options."""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from fedsim.backends import Command, Job
+from fedsim.backends.processes import ProcessBackend
+from fedsim.backends.ray_node import RobotNode
+from fedsim.backends.transfer import pack, stamp, unpack
+from fedsim.cli import main
+
+
+def _tree(root: Path, files: dict[str, str]) -> None:
+    for name, text in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(text)
+
+
+def test_a_jobs_files_travel_relative_to_the_run_directory(tmp_path: Path) -> None:
+    # Prepare
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    _tree(src, {"configs/a.toml": "x", "agents/a/model.npz": "m", "agents/a/client.log": "l",
+                "agents/b/model.npz": "other"})  # fmt: skip
+    # Execute
+    data = pack(src, ["configs/a.toml", "agents/a", "missing"], exclude={"agents/a/client.log"})
+    names = unpack(data, dst)
+    # Assert: what was asked, without the excluded log, at the same relative paths
+    assert sorted(names) == ["agents/a/model.npz", "configs/a.toml"]
+    assert (dst / "agents" / "a" / "model.npz").read_text() == "m"
+    assert (
+        not (dst / "agents" / "a" / "client.log").exists() and not (dst / "agents" / "b").exists()
+    )
+    assert unpack(b"", dst) == []
+
+
+def test_unpacking_refuses_names_outside_the_run_directory(tmp_path: Path) -> None:
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as tar:
+        info = tarfile.TarInfo("../escaped")
+        info.size = 1
+        tar.addfile(info, io.BytesIO(b"x"))
+    with pytest.raises(tarfile.OutsideDestinationError):
+        unpack(buffer.getvalue(), tmp_path / "run")
+    assert not (tmp_path / "escaped").exists()
+
+
+def test_the_stamp_of_outputs_changes_with_them_and_ignores_the_logs(tmp_path: Path) -> None:
+    _tree(tmp_path, {"agents/a/train.jsonl": "1\n", "agents/a/client.log": "x"})
+    before = stamp(tmp_path, ["agents/a"], exclude={"agents/a/client.log"})
+    (tmp_path / "agents" / "a" / "client.log").write_text("more log")
+    assert stamp(tmp_path, ["agents/a"], exclude={"agents/a/client.log"}) == before
+    (tmp_path / "agents" / "a" / "train.jsonl").write_text("1\n2\n")
+    assert stamp(tmp_path, ["agents/a"], exclude={"agents/a/client.log"}) != before
+
+
+def _json_job(run_dir: Path) -> Job:
+    """A job made of standard modules: ``json.tool`` copies its input file into its output
+    directory; its helper is a web server on 127.0.0.1 that runs until it is stopped."""
+    return Job(
+        label="x",
+        name="agent-1",
+        run_dir=run_dir,
+        command=Command(
+            args=("json.tool", "configs/in.json", "agents/agent-1/out.json"),
+            log="agents/agent-1/client.log",
+        ),
+        helpers=(
+            Command(
+                args=("http.server", "--bind", "127.0.0.1", "0"),
+                log="agents/agent-1/helper.log",
+            ),
+        ),
+        inputs=("configs/in.json",),
+        outputs=("agents/agent-1",),
+    )
+
+
+def _poll_until_done(node: RobotNode, offsets: dict[str, int]) -> tuple[int, dict[str, bytes]]:
+    logs: dict[str, bytes] = {}
+    for _ in range(300):  # bounded: 30 s
+        code, chunks, _ = node.poll(offsets)
+        for log, data in chunks.items():
+            logs[log] = logs.get(log, b"") + data
+            offsets[log] = offsets.get(log, 0) + len(data)
+        if code is not None:
+            return code, logs
+        time.sleep(0.1)
+    raise AssertionError("the job did not end")
+
+
+@pytest.fixture(autouse=True)
+def node_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The "node"'s temporary directory, where a robot actor copies its job."""
+    (tmp_path / "node").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "node"))
+
+
+def test_a_robot_actor_runs_its_job_in_a_copy_and_hands_back_outputs_and_logs(
+    tmp_path: Path,
+) -> None:
+    # Prepare: fedsim's run directory, and the actor's body in this process
+    run = tmp_path / "run"
+    _tree(run, {"configs/in.json": '{"a": 1}'})
+    job = _json_job(run)
+    node = RobotNode(job)
+    # Execute
+    where = node.start(pack(run, job.inputs), b"")
+    workdir, (helper,) = Path(str(where["workdir"])), node.helpers
+    code, logs = _poll_until_done(node, {})
+    outputs = node.outputs()
+    # Assert: it ran in its own copy, its helper is stopped, the outputs come without logs
+    assert code == 0 and where["adopted"] is False
+    assert workdir.parent == tmp_path / "node"  # the node's temporary directory
+    assert node.helpers == [] and helper.poll() is not None
+    assert sorted(unpack(outputs, tmp_path / "back")) == ["agents/agent-1/out.json"]
+    assert json.loads((tmp_path / "back/agents/agent-1/out.json").read_text()) == {"a": 1}
+    assert set(logs) == {"agents/agent-1/client.log", "agents/agent-1/helper.log"}
+    node.close()
+    assert not workdir.exists()
+
+
+def test_a_replacement_actor_on_the_same_node_adopts_the_directory(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    _tree(run, {"configs/in.json": '{"a": 1}'})
+    job = _json_job(run)
+    first = RobotNode(job)
+    workdir = Path(str(first.start(pack(run, job.inputs), b"")["workdir"]))
+    _poll_until_done(first, {})
+    (workdir / "agents/agent-1/checkpoint").write_text("state")  # what the robot left
+    # Execute: the same node ("" for a plain RobotNode) adopts; another node does not
+    again = RobotNode(job)
+    adopted = again.start(pack(run, job.inputs), b"", previous=("", str(workdir)))
+    elsewhere = RobotNode(job)
+    fresh = elsewhere.start(pack(run, job.inputs), b"", previous=("other-node", str(workdir)))
+    try:
+        _poll_until_done(again, {})
+        _poll_until_done(elsewhere, {})
+        # Assert
+        assert adopted["adopted"] is True and adopted["workdir"] == str(workdir)
+        assert (workdir / "agents/agent-1/checkpoint").read_text() == "state"
+        assert fresh["adopted"] is False and fresh["workdir"] != str(workdir)
+    finally:
+        again.close()
+        elsewhere.close()
+
+
+def test_the_processes_backend_stops_a_jobs_helpers_once_it_has_exited(tmp_path: Path) -> None:
+    _tree(tmp_path, {"configs/in.json": "[1]"})
+    backend = ProcessBackend()
+    try:
+        started = backend.start(_json_job(tmp_path))
+        for _ in range(300):  # bounded: 30 s
+            if backend.poll([started]) != [None]:
+                break
+            time.sleep(0.1)
+        helpers = [p for name, p in backend.group.procs if name.endswith("-helper")]
+        # Assert: it ran in the run directory itself, and its helper has been stopped
+        assert backend.poll([started]) == [0]
+        assert json.loads((tmp_path / "agents/agent-1/out.json").read_text()) == [1]
+        assert len(helpers) == 1 and helpers[0].poll() is not None
+    finally:
+        backend.stop_all()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--robot-cpus", "2"], "--robot-cpus needs --backend ray"),
+        (["--ray-address", "10.0.0.1:6379"], "--ray-address needs --backend ray"),
+        (["--backend", "ray", "--robot-cpus", "0"], "--robot-cpus must be > 0"),
+        (["--backend", "ray", "--robot-restarts", "-1"], "--robot-restarts must be >= 0"),
+        (["--backend", "ray", "--ray-address", "ray://head:10001"], "not a ray://"),
+    ],
+)
+def test_backend_options_are_checked_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], options: list[str], message: str
+) -> None:
+    assert main(["--agents", "1", *options, "--out", str(tmp_path / "run")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_ray_backend_without_ray_says_how_to_install_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as if not installed
+    monkeypatch.delitem(sys.modules, "fedsim.backends.ray_cluster", raising=False)
+    assert main(["--agents", "1", "--backend", "ray", "--out", str(tmp_path / "run")]) == 2
+    assert "pip install 'fedrl[ray]'" in capsys.readouterr().err
