@@ -10,6 +10,9 @@ last two through fedsim's own robot entry point (``python -m fedsim.robot``), ne
 the robot's TOML. Every process fedsim starts is stopped when it ends, fails or is interrupted
 (``fedsim.launch``), so nothing is left running.
 
+The robots are processes of this machine, or, with ``--backend ray [--ray-address HOST:PORT]``,
+Ray actors placed anywhere on a cluster (``fedsim.backends``); the results are the same.
+
 A results directory holds ``fedsim.json`` (the arguments), ``configs/`` (the robot TOMLs),
 ``server/`` (state and log), ``agents/<id>/`` (the robot outputs and log), and, once the
 report is written, ``summary.json``, ``report.md`` and ``figures/`` (``fedsim.report``).
@@ -279,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fedsim: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("fedsim: interrupted; every process it started was stopped", file=sys.stderr)
+        print("fedsim: interrupted; every robot and server it started was stopped", file=sys.stderr)
         return 130
     except RuntimeError as exc:
         print(f"fedsim: error: {exc}", file=sys.stderr)

@@ -180,14 +180,30 @@ def run_batch(batch: Sequence[FleetSpec], root: Path, servers: Processes, backen
             proc.wait(timeout=60)  # the others exit once every agent has left
 
 
+def merge_batches(
+    batches: Sequence[Sequence[FleetSpec]], capacity: int | None
+) -> list[list[FleetSpec]]:
+    """Consecutive batches joined while their robots fit in ``capacity`` (robots at a time;
+    None: the batches as they are). A batch larger than ``capacity`` stays as it is."""
+    merged: list[list[FleetSpec]] = []
+    for batch in batches:
+        together = sum(spec.agents for spec in [*(merged[-1] if merged else []), *batch])
+        if merged and capacity is not None and together <= capacity:
+            merged[-1] += batch
+        else:
+            merged.append(list(batch))
+    return merged
+
+
 def run_specs(
     batches: Sequence[Sequence[FleetSpec]], root: Path, backend: Backend | None = None
 ) -> float:
-    """Run batches of specs (specs of one batch run concurrently); returns the wall time."""
+    """Run batches of specs (specs of one batch run concurrently; consecutive batches too,
+    as far as the backend has room for their robots); returns the wall time."""
     root = root.resolve()
     backend = backend or ProcessBackend()
     started = time.monotonic()
-    for batch in batches:
+    for batch in merge_batches(batches, backend.capacity()):
         with processes() as servers:
             try:
                 run_batch(batch, root, servers, backend)

@@ -72,6 +72,11 @@ class Backend(ABC):
     """Whether a robot may be started again after a failure of its machine, even once it
     has left the federation (then its server runs until every robot's job has ended)."""
 
+    def capacity(self) -> int | None:
+        """How many robots it can run at a time (None: no opinion; fedsim keeps its batches,
+        sized for the cores of one machine)."""
+        return None
+
     def prepare(self, robots: int) -> None:  # noqa: B027 - optional hook
         """A batch is about to run ``robots`` jobs at a time; raise ``RuntimeError`` if it
         cannot (a cluster too small for a synchronous fleet would wait forever)."""

@@ -20,6 +20,7 @@ stopped, its robot first.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
 import os
@@ -134,7 +135,17 @@ class RayBackend(Backend):
         node = "127.0.0.1" if local else ray.util.get_node_ip_address()
         self.server_host = options.server_host or node
         self.restarts = options.restarts > 0
+        if not _loopback(self.server_host):
+            print(
+                f"fedsim: the federation servers listen on {self.server_host}, in plaintext: "
+                "run on a cluster network you trust",
+                file=sys.stderr,
+                flush=True,
+            )
         self.robots: list[_Robot] = []
+
+    def capacity(self) -> int:
+        return int(ray.cluster_resources().get("CPU", 0.0) // self.options.robot_cpus)
 
     def prepare(self, robots: int) -> None:
         need = robots * self.options.robot_cpus
@@ -230,7 +241,7 @@ class RayBackend(Backend):
         elif stamp != robot.stamp and time.monotonic() - robot.synced_at >= SYNC_EVERY:
             try:
                 self._sync(robot)
-            except RayActorError as exc:
+            except (RayActorError, GetTimeoutError) as exc:
                 self._died(robot, _reason(exc))
                 return
             robot.stamp = stamp
@@ -360,6 +371,13 @@ class RayBackend(Backend):
 
     def close(self) -> None:
         ray.shutdown()
+
+
+def _loopback(host: str) -> bool:
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name
+        return False
 
 
 def _where(value: dict[str, Any]) -> dict[str, Any]:

@@ -197,3 +197,21 @@ def test_the_ray_backend_without_ray_says_how_to_install_it(
     monkeypatch.delitem(sys.modules, "fedsim.backends.ray_cluster", raising=False)
     assert main(["--agents", "1", "--backend", "ray", "--out", str(tmp_path / "run")]) == 2
     assert "pip install 'fedrl[ray]'" in capsys.readouterr().err
+
+
+def test_batches_run_together_as_far_as_the_backend_has_room() -> None:
+    # Prepare: `fedsim paper --seeds 2`: batches of 1+2 and 3 robots per seed
+    from fedsim.launch import merge_batches
+    from fedsim.specs import paper_specs
+
+    batches = paper_specs({"episodes": 4, "round_every": 2}, 0, 2)
+    sizes = [[s.agents for s in b] for b in batches]
+    assert sizes == [[1, 2], [3], [1, 2], [3]]
+
+    def merged(capacity: int | None) -> list[list[int]]:
+        return [[s.agents for s in b] for b in merge_batches(batches, capacity)]
+
+    # Execute / Assert: processes keep the batches; a cluster takes as many as fit at once
+    assert merged(None) == sizes and merged(3) == sizes and merged(2) == sizes
+    assert merged(6) == [[1, 2, 3], [1, 2, 3]]
+    assert merged(12) == [[1, 2, 3, 1, 2, 3]]

@@ -1,0 +1,122 @@
+"""Robots per core: one fedsim run of N robots, on the processes and on the Ray backend.
+
+Each measurement is one whole ``fedsim`` run (a federated fleet of N robots training and
+evaluating, no report) as a user would start it; the Ray backend starts its own local
+instance. Prints, for every backend and N, the median over the repeats of the command's wall
+time (Ray's start and stop included), of the run's wall time (``wall_time.json``: servers and
+robots only) and of robot episodes per second per core, then the Ray backend's overhead
+against processes. The load average before each run is printed too: on a shared machine,
+compare only runs taken at the same load.
+
+    python bench/bench_fleet.py [--robots 4,8,16] [--repeats 3] [--backends processes,ray]
+                                [--episodes 40] [--json]
+
+Ray's own servers listen on every interface; to keep them off the network, run this in a
+private network namespace: ``unshare -n sh -c 'ip link set lo up && python bench/...'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+
+def run_once(backend: str, robots: int, args: argparse.Namespace) -> dict[str, float]:
+    """One fedsim run; its wall times and throughput."""
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
+        out = Path(tmp) / "run"
+        command = [
+            sys.executable, "-m", "fedsim", "--agents", str(robots),
+            "--episodes", str(args.episodes), "--round-every", str(args.episodes // 2),
+            "--eval-episodes", str(args.eval_episodes),
+            "--max-episode-steps", str(args.max_steps),
+            "--learner", f"burn_in={args.burn_in}", "--no-report", "--out", str(out),
+            "--backend", backend,
+        ]  # fmt: skip
+        if backend == "ray":
+            command += ["--robot-cpus", str(args.robot_cpus)]
+        load = os.getloadavg()[0]
+        start = time.perf_counter()
+        done = subprocess.run(command, capture_output=True, text=True, env=_env())
+        command_s = time.perf_counter() - start
+        if done.returncode != 0:
+            raise RuntimeError(f"{backend} x{robots} failed:\n{done.stderr[-3000:]}")
+        run_s = json.loads((out / "wall_time.json").read_text())["seconds"]
+    episodes = robots * (args.episodes + args.eval_episodes)
+    cores = os.cpu_count() or 1
+    return {
+        "load": load,
+        "command_s": command_s,
+        "run_s": run_s,
+        "episodes_per_s_per_core": episodes / run_s / cores,
+    }
+
+
+def _env() -> dict[str, str]:
+    return {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "RAY_USAGE_STATS_ENABLED": "0",
+    }
+
+
+def _median(runs: list[dict[str, float]], key: str) -> float:
+    return statistics.median(r[key] for r in runs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", default="4,8,16", help="fleet sizes")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--backends", default="processes,ray")
+    parser.add_argument("--episodes", type=int, default=40, help="training episodes, 2 rounds")
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--max-steps", type=int, default=100, help="episode limit")
+    parser.add_argument("--burn-in", type=int, default=500, help="steps before learning")
+    parser.add_argument("--robot-cpus", type=float, default=1.0, help="with the ray backend")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    sizes = [int(n) for n in args.robots.split(",")]
+    backends = args.backends.split(",")
+    results: dict[str, dict[int, list[dict[str, float]]]] = {
+        b: {n: [] for n in sizes} for b in backends
+    }
+    for _ in range(args.repeats):  # interleaved, so that load changes hit every cell alike
+        for n in sizes:
+            for backend in backends:
+                run = run_once(backend, n, args)
+                results[backend][n].append(run)
+                if not args.json:
+                    line = f"command {run['command_s']:.1f} s, run {run['run_s']:.1f} s"
+                    print(f"  {backend:9s} x{n:<3d} load {run['load']:.2f}: {line}", flush=True)
+    keys = ("load", "command_s", "run_s", "episodes_per_s_per_core")
+    summary: dict[str, Any] = {
+        b: {n: {k: _median(runs, k) for k in keys} for n, runs in by_n.items()}
+        for b, by_n in results.items()
+    }
+    if args.json:
+        print(json.dumps({"args": vars(args), "cores": os.cpu_count(), "median": summary}))
+        return
+    print("backend   robots  load  command s  run s  robot-episodes/s/core")
+    for b, by_n in summary.items():
+        for n, m in by_n.items():
+            print(f"{b:9s} {n:6d} {m['load']:5.2f} {m['command_s']:9.1f} {m['run_s']:6.1f} "
+                  f"{m['episodes_per_s_per_core']:8.2f}")  # fmt: skip
+    if {"processes", "ray"} <= set(summary):
+        for n in sizes:
+            p, r = summary["processes"][n], summary["ray"][n]
+            print(f"ray / processes, {n} robots: command {r['command_s'] / p['command_s']:.2f}x, "
+                  f"run {r['run_s'] / p['run_s']:.2f}x")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
