@@ -168,15 +168,19 @@ def test_ctrl_c_stops_every_actor_and_robot(ray_cluster: Cluster, tmp_path: Path
 
 
 @pytest.mark.slow
-def test_a_local_ray_instance_is_started_and_stopped(ray_root: Path, tmp_path: Path) -> None:
+def test_fedsim_paper_on_a_local_ray_instance_leaves_nothing_running(
+    ray_root: Path, tmp_path: Path
+) -> None:
+    # Execute: the paper's protocol (a robot alone, then federated fleets) with no cluster
+    # given: fedsim starts a Ray instance of its own, in a namespace of its own here
     root = Path(tempfile.mkdtemp(dir=ray_root))  # short: Ray's socket paths are under it
     ns = Namespace(root)
     try:
         out = tmp_path / "run"
         proc = ns.popen(
-            [sys.executable, "-m", "fedsim", "--agents", "2", "--episodes", "2",
-             "--round-every", "1", "--eval-episodes", "2", "--max-episode-steps", "30",
-             "--backend", "ray", "--robot-cpus", "0.5", "--out", str(out)],
+            [sys.executable, "-m", "fedsim", "paper", "--episodes", "2", "--round-every", "1",
+             "--eval-episodes", "2", "--max-episode-steps", "30", "--backend", "ray",
+             "--robot-cpus", "0.5", "--out", str(out)],
             root, env=ray_env(root), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
         )  # fmt: skip
         code, err = _finish(proc)
@@ -185,9 +189,16 @@ def test_a_local_ray_instance_is_started_and_stopped(ray_root: Path, tmp_path: P
         left = ns.processes()
     finally:
         ns.close()
-    # Assert: a full run and report, and nothing left running but the namespace's own process
+    # Assert: the whole report, every robot of every configuration on the local instance,
+    # and nothing left running but the namespace's own first process
+    configurations = json.loads((out / "summary.json").read_text())["configurations"]
+    assert sorted(configurations) == ["1-agent-local", "2-agents-fedavg", "3-agents-fedavg"]
+    assert configurations["1-agent-local"]["federated"] is False
+    for name in configurations:
+        record = json.loads((out / name / "ray.json").read_text())
+        assert record["address"] == "local" and len(record["jobs"]) == int(name[0])
+        assert all(a[-1]["outcome"] == "finished" for a in record["jobs"].values())
     assert (out / "report.md").exists()
-    assert json.loads((out / "ray.json").read_text())["address"] == "local"
     assert list(left) == [ns.init]
 
 
