@@ -123,7 +123,8 @@ def _toml_value(value: Any) -> str:
     return json.dumps(str(value))
 
 
-def _section(name: str, values: dict[str, Any]) -> str:
+def toml_section(name: str, values: dict[str, Any]) -> str:
+    """A TOML ``[name]`` section holding ``values`` (TOML-friendly scalars and lists)."""
     return f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
 
 
@@ -160,15 +161,16 @@ def robot_toml(
     if spec.bridge_type == "ros2":
         bridge = {**ros2_bridge(spec, world, seed, namespace or ""), **spec.bridge}
     else:
-        bridge = {"type": "sim", "layout": world, "layout_seed": seed, **spec.bridge}
+        bridge = {"type": "sim", "layout": world, "layout_seed": seed, "randomisation_seed": seed}
+        bridge.update(spec.bridge)
     return "\n".join(
         [
-            _section("robot", robot),
-            _section("server", {"address": f"127.0.0.1:{port}"}),
-            _section("train", train),
-            _section("learner", {"seed": seed, **spec.learner}),
-            _section("task", task),
-            _section("bridge", bridge),
+            toml_section("robot", robot),
+            toml_section("server", {"address": f"127.0.0.1:{port}"}),
+            toml_section("train", train),
+            toml_section("learner", {"seed": seed, **spec.learner}),
+            toml_section("task", task),
+            toml_section("bridge", bridge),
         ]
     )
 

@@ -10,7 +10,7 @@ It subscribes to ``cmd_vel`` (``geometry_msgs/Twist``, or ``TwistStamped`` with
 wall or an obstacle), one tick at a time. A command older than ``--cmd-timeout`` stops the base,
 as real bases do (0 switches that off). ``--latency``, ``--accel`` / ``--angular-accel`` and
 ``--odom-noise`` / ``--odom-drift`` add a real base's imperfections
-(:class:`bridges.ros2.worlds.Imperfections`).
+(:class:`bridges.imperfections.Imperfections`).
 
 **Time.** Without ``--clock`` the robot runs in real time. With ``--clock`` it publishes its
 simulated time on ``--clock-topic`` (``/clock``) and runs in lockstep with whoever drives it:
@@ -45,7 +45,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Bool
 
-from bridges.ros2.worlds import Imperfections, KinematicWorld, PyBulletWorld, Sensed, World
+from bridges.imperfections import Imperfections
+from bridges.ros2.worlds import KinematicWorld, PyBulletWorld, Sensed, World
 from bridges.standin import check_standin_args, parse_pose, serve_until_signalled, standin_parser
 
 _REPUBLISH = 0.1
@@ -179,7 +180,10 @@ class SimBase:
                 self._publish(sensed, tick)
 
     def _publish(self, sensed: Sensed, tick: float) -> None:
-        self._last = (sensed, self.imperfections.odometry(sensed, tick))
+        odometry = self.imperfections.odometry(
+            sensed.x, sensed.y, sensed.yaw, sensed.linear, sensed.angular, tick
+        )
+        self._last = (sensed, odometry)
         self._emit(*self._last)
 
     def _emit(self, sensed: Sensed, odometry: tuple[float, float, float, float, float]) -> None:

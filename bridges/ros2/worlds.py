@@ -9,21 +9,19 @@ sensors see: the true pose and twist, whether it touches anything, and the scan'
   physics rate and range rays), so a policy trained in simulation meets the same world
   through ROS 2.
 
-:class:`Imperfections` turns the ideal base into a realistic one: command latency,
-acceleration limits, and odometry that integrates noisy, biased wheel measurements (so it
-drifts away from the true pose while the scan and the bumper still see the true world).
+:class:`bridges.imperfections.Imperfections` turns the ideal base into a realistic one (the
+stand-in applies it): command latency, acceleration limits, and odometry that integrates
+noisy, biased measurements (so it drifts away from the true pose while the scan and the bumper
+still see the true world).
 """
 
 from __future__ import annotations
 
-import collections
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
-import numpy as np
-
-from bridges.geometry import Pose2D, wrap_angle
+from bridges.geometry import Pose2D
 from bridges.kinematics import BaseState, advance, ray_distance
 from bridges.layouts import make_layout
 
@@ -148,72 +146,3 @@ class PyBulletWorld:
 
     def close(self) -> None:
         self._sim.close()
-
-
-@dataclass(kw_only=True)
-class Imperfections:
-    """A real base's departures from the ideal one, all in simulated seconds.
-
-    ``latency``: a command takes effect this long after it arrives. ``accel`` /
-    ``angular_accel``: the base's speed changes at most this fast (m/s², rad/s²; 0: at once).
-    ``odom_noise``: relative standard deviation of each tick's measured speeds; ``odom_drift``:
-    the systematic relative error of the measured forward speed, and a heading error of as many
-    radians per metre driven (unequal wheels), so the pose drifts. Odometry starts at the true
-    pose and integrates what was measured.
-    """
-
-    latency: float = 0.0
-    accel: float = 0.0
-    angular_accel: float = 0.0
-    odom_noise: float = 0.0
-    odom_drift: float = 0.0
-    seed: int = 0
-    _queue: collections.deque[tuple[float, tuple[float, float]]] = field(
-        default_factory=collections.deque
-    )
-    _applied: tuple[float, float] = (0.0, 0.0)
-    _output: tuple[float, float] = (0.0, 0.0)
-    _odom: tuple[float, float, float] | None = None
-    _rng: np.random.Generator = field(init=False)
-
-    def __post_init__(self) -> None:
-        for key in ("latency", "accel", "angular_accel", "odom_noise", "odom_drift"):
-            value = getattr(self, key)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{key} must be a finite number >= 0, got {value!r}")
-        self._rng = np.random.default_rng(self.seed)
-
-    def command(self, now: float, linear: float, angular: float) -> None:
-        """A command arrived at simulated time ``now``."""
-        self._queue.append((now + self.latency, (linear, angular)))
-
-    def drive(self, now: float, dt: float) -> tuple[float, float]:
-        """The twist the base's motors produce over the tick starting at ``now``."""
-        while self._queue and self._queue[0][0] <= now + 1e-9:
-            self._applied = self._queue.popleft()[1]
-        self._output = (
-            _ramp(self._output[0], self._applied[0], self.accel * dt),
-            _ramp(self._output[1], self._applied[1], self.angular_accel * dt),
-        )
-        return self._output
-
-    def odometry(self, sensed: Sensed, dt: float) -> tuple[float, float, float, float, float]:
-        """The base's odometry after a tick: ``(x, y, yaw, linear, angular)``."""
-        if self._odom is None or not (self.odom_noise or self.odom_drift):
-            self._odom = (sensed.x, sensed.y, sensed.yaw)
-            return sensed.x, sensed.y, sensed.yaw, sensed.linear, sensed.angular
-        noise = self._rng.normal(0.0, self.odom_noise, size=2) if self.odom_noise else (0.0, 0.0)
-        linear = sensed.linear * (1.0 + self.odom_drift + noise[0])
-        angular = sensed.angular * (1.0 + noise[1]) + self.odom_drift * abs(sensed.linear)
-        x, y, yaw = self._odom
-        x += linear * dt * math.cos(yaw)
-        y += linear * dt * math.sin(yaw)
-        yaw = wrap_angle(yaw + angular * dt)
-        self._odom = (x, y, yaw)
-        return x, y, yaw, linear, angular
-
-
-def _ramp(current: float, target: float, step: float) -> float:
-    if step <= 0:
-        return target
-    return current + max(-step, min(step, target - current))

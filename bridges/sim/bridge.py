@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from bridges.base import BridgeUnavailableError, RobotBridge, RobotState
 from bridges.geometry import Arena, Pose2D, ray_angles, wrap_angle, yaw_from_quaternion
+from bridges.imperfections import Imperfections, Randomisation
 from bridges.layouts import LAYOUTS, make_layout
 from bridges.options import (
     build_options,
@@ -144,9 +145,37 @@ class SimConfig:
     """Range of the rays, metres (a ray that hits nothing reports this)."""
     ray_fov: float = 2 * math.pi
     """Angular spread of the rays, radians, centred straight ahead (2 pi: all around)."""
+    latency: float | tuple[float, ...] = 0.0
+    """Domain randomisation (``bridges.imperfections``), drawn anew at every reset: seconds a
+    command takes to act (a number, or ``[low, high]`` to draw each episode's from)."""
+    accel: float | tuple[float, ...] = 0.0
+    """Linear acceleration limit, m/s² (0: none), or a ``[low, high]`` range."""
+    angular_accel: float | tuple[float, ...] = 0.0
+    """Yaw acceleration limit, rad/s² (0: none), or a ``[low, high]`` range."""
+    odom_noise: float | tuple[float, ...] = 0.0
+    """Relative noise of each measured motion increment: the reported pose integrates it."""
+    odom_drift: float | tuple[float, ...] = 0.0
+    """Systematic odometry error: distance scale, and radians of heading per metre driven."""
+    friction: float | tuple[float, ...] = 1.0
+    """Factor on the wheels' friction, or a ``[low, high]`` range."""
+    randomisation_seed: int = 0
+    """Seed of the draws (the same seed draws the same episodes' imperfections)."""
+
+    def randomisation(self) -> Randomisation:
+        """The ranges the randomisation options describe."""
+
+        def span(key: str) -> tuple[float, float]:
+            value = getattr(self, key)
+            values = (value,) if isinstance(value, float) else value
+            require(len(values) in (1, 2), key, "must be a number or [low, high]", list(values))
+            return (values[0], values[-1])
+
+        keys = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "friction")
+        return Randomisation(**{key: span(key) for key in keys})
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        self.randomisation()  # a ValueError naming the key if a range is bad
         require_choice("layout", self.layout, LAYOUTS)
         require_choice("robot", self.robot, ROBOTS)
         for key in ("arena_size", "period", "physics_hz", "max_linear", "max_angular"):
@@ -199,6 +228,10 @@ class PyBulletBridge(RobotBridge):
         self._time = 0.0
         self._wall_start = time.monotonic()
         self._range_angles = ray_angles(config.rays, config.ray_fov)
+        self._randomisation = config.randomisation()
+        self._draws = np.random.default_rng(config.randomisation_seed)
+        self._imperfect: Imperfections | None = None
+        """This episode's imperfections (domain randomisation), ``None``: the ideal base."""
         if config.gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
             # pybullet would exit the whole process when it cannot open a window.
             raise BridgeUnavailableError(
@@ -407,9 +440,15 @@ class PyBulletBridge(RobotBridge):
 
     def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState:
         c, robot, world = self._client, self._robot, self._world
-        self._drive(linear, angular)
+        imperfect, dt = self._imperfect, self.physics_dt
+        if imperfect is None:
+            self._drive(linear, angular)
+        else:
+            imperfect.command(self._time, linear, angular)
         collided = False
-        for _ in range(self._substeps):
+        for k in range(self._substeps):
+            if imperfect is not None:
+                self._drive(*imperfect.drive(self._time + k * dt, dt))
             pb.stepSimulation(physicsClientId=c)
             if not collided:
                 for point in pb.getContactPoints(robot, world, physicsClientId=c):
@@ -430,9 +469,25 @@ class PyBulletBridge(RobotBridge):
         # Restoring the saved world first also restores Bullet's contact cache, so an episode
         # started from the same pose evolves identically whatever ran before it.
         pb.restoreState(self._initial, physicsClientId=self._client)
+        self._randomise()
         self._place(self._home if pose is None else pose)
         self._wall_start = time.monotonic() - self._time
         return self._measure(False)
+
+    def _randomise(self) -> None:
+        """Draw this episode's imperfections and wheel friction (domain randomisation)."""
+        if not self._randomisation.active:
+            return
+        imperfect, friction = self._randomisation.draw(self._draws)
+        imperfect.restart()
+        self._imperfect = None if imperfect.ideal else imperfect
+        for wheel in self._wheels:
+            pb.changeDynamics(
+                self._robot,
+                wheel,
+                lateralFriction=self._model.wheel_friction * friction,
+                physicsClientId=self._client,
+            )
 
     def _measure(self, collided: bool) -> RobotState:
         c, r = self._client, self._robot
@@ -451,11 +506,16 @@ class PyBulletBridge(RobotBridge):
                 physicsClientId=c,
             )
             ranges = tuple(hit[2] * length for hit in hits)
+        linear = vx * math.cos(yaw) + vy * math.sin(yaw)
+        if self._imperfect is not None:  # the pose the base's odometry reports
+            x, y, yaw, linear, wz = self._imperfect.odometry(
+                x, y, yaw, linear, wz, self.config.period
+            )
         return RobotState(
             x=x,
             y=y,
             yaw=wrap_angle(yaw),
-            linear=vx * math.cos(yaw) + vy * math.sin(yaw),
+            linear=linear,
             angular=wz,
             collided=collided,
             ranges=ranges,
