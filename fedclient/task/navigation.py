@@ -329,13 +329,21 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         )
 
     def _sample_target(self, x: float, y: float) -> tuple[float, float]:
-        target = self._find_target(x, y)
-        if target is None:
-            raise ValueError(f"no target place found around ({x:.2f}, {y:.2f})")
-        return target
+        """A target for a robot that stays where it is (a real base). One that ended its last
+        episode close to an obstacle cannot have a straight way whose start clears it, so the
+        rules relax rather than fail: first the way's start (within the footprint) is not
+        checked, then the way is not checked at all."""
+        for relax in (0, 1, 2):
+            target = self._find_target(x, y, relax=relax)
+            if target is not None:
+                return target
+        raise ValueError(f"no target place found around ({x:.2f}, {y:.2f})")
 
-    def _find_target(self, x: float, y: float) -> tuple[float, float] | None:
-        """A target place for a robot at ``(x, y)``, drawn in batches; ``None`` if none found."""
+    def _find_target(self, x: float, y: float, relax: int = 0) -> tuple[float, float] | None:
+        """A target place for a robot at ``(x, y)``, drawn in batches; ``None`` if none found.
+
+        ``relax``: 0 the full rules; 1 the straight way's first footprint radius unchecked; 2
+        the straight way unchecked."""
         cfg, arena = self.config, self.arena
         clearance = self.bridge.robot_radius + cfg.spawn_margin
         limit = arena.half - clearance
@@ -344,20 +352,26 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
             ok = arena.clearances(candidates) > clearance
             ok &= np.hypot(candidates[:, 0] - x, candidates[:, 1] - y) >= cfg.min_target_distance
             hits = np.flatnonzero(ok)[:16]  # the first clear one is taken: check a few
-            if hits.size:
-                hits = hits[self._paths_clear(x, y, candidates[hits])]
+            if hits.size and relax < 2:
+                hits = hits[self._paths_clear(x, y, candidates[hits], skip_start=relax == 1)]
             if hits.size:
                 tx, ty = candidates[hits[0]]
                 return float(tx), float(ty)
         return None
 
     def _paths_clear(
-        self, x: float, y: float, targets: npt.NDArray[np.float64]
+        self,
+        x: float,
+        y: float,
+        targets: npt.NDArray[np.float64],
+        *,
+        skip_start: bool = False,
     ) -> npt.NDArray[np.bool_]:
         """For each target, whether the robot's footprint can drive straight to it from (x, y).
 
         No obstacle may touch the footprint along the whole way, and between 0.2 m after the
         start and the goal radius before the target ``path_margin`` more is kept on each side.
+        ``skip_start``: the way's first footprint radius is not checked (the robot is there).
         """
         if not self.config.spawn_clear_path or not self.arena.obstacles:
             return np.ones(len(targets), dtype=bool)
@@ -369,6 +383,8 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         inner = (s > 0.2) & (s < s[:, -1:] - self.config.goal_radius)
         radius = self.bridge.robot_radius
         width = np.where(inner, radius + self.config.path_margin, radius)
+        if skip_start:
+            width = np.where(s < radius, -np.inf, width)
         result: npt.NDArray[np.bool_] = np.all(clear > width, axis=1)
         return result
 

@@ -413,3 +413,52 @@ def test_importing_fedclient_does_not_import_pybullet() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
     assert out.stderr == ""
+
+
+class _StandingNextToABox(RobotBridge):
+    """A base that cannot teleport, standing 0.16 m from a box of the 'default' layout: closer
+    than its footprint radius, so no straight way from it clears the box by the full rule."""
+
+    name = "standing"
+
+    def __init__(self) -> None:
+        super().__init__(period=0.2, max_linear=1.0, max_angular=3.0)
+        from bridges.layouts import make_layout
+
+        self._arena = make_layout("default", size=4.0)
+
+    @property
+    def arena(self) -> Any:
+        return self._arena
+
+    @property
+    def robot_radius(self) -> float:
+        return 0.19
+
+    def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState:
+        return self._read_state()
+
+    def _read_state(self) -> RobotState:
+        return RobotState(
+            x=-0.44, y=-0.39, yaw=0.0, linear=0.0, angular=0.0, collided=False, stamp=0.0
+        )
+
+    def _close(self) -> None:
+        pass
+
+
+def test_a_robot_next_to_an_obstacle_still_gets_a_target() -> None:
+    # Prepare: the robot cannot move away (a real base), and the full rule finds nothing
+    bridge = _StandingNextToABox()
+    env = NavigationEnv(bridge, owns_bridge=True)
+    assert env.arena.clearance(-0.44, -0.39) < bridge.robot_radius
+    env.reset(seed=0)
+    assert env._find_target(-0.44, -0.39) is None
+    # Execute: episodes from there
+    targets = [env.reset(seed=seed)[1]["target"] for seed in range(5)]
+    env.close()
+    # Assert: every target is in free space, far enough, and reachable straight on once the
+    # robot's own footprint is left behind
+    for tx, ty in targets:
+        assert env.arena.is_free(tx, ty, bridge.robot_radius)
+        assert math.hypot(tx + 0.44, ty + 0.39) >= env.config.min_target_distance
