@@ -42,6 +42,20 @@ class Pose2D:
             if not math.isfinite(value):
                 raise ValueError(f"pose {key} must be finite, got {value!r}")
 
+    def compose(self, other: Pose2D) -> Pose2D:
+        """``other`` (given in this pose's frame) in the frame this pose is given in."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return Pose2D(
+            self.x + c * other.x - s * other.y,
+            self.y + s * other.x + c * other.y,
+            wrap_angle(self.yaw + other.yaw),
+        )
+
+    def inverse(self) -> Pose2D:
+        """The pose that composes with this one to the identity."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return Pose2D(-c * self.x - s * self.y, s * self.x - c * self.y, wrap_angle(-self.yaw))
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class Box:

@@ -24,7 +24,7 @@ TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
 BRIDGE_TYPES = ("sim", "ros2")
 STANDIN_OPTIONS = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "robot",
-                   "cmd_timeout")  # fmt: skip
+                   "cmd_timeout", "pose_rate", "pose_noise")  # fmt: skip
 """The stand-in robots' options fedsim passes on (``python -m bridges.ros2.sim_base --KEY``)."""
 
 
@@ -65,7 +65,8 @@ class FleetSpec:
     rehearsal on one machine."""
     standin: dict[str, Any] = field(default_factory=dict)
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
-    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``)."""
+    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
+    ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
 
     def __post_init__(self) -> None:
         for name in ("agents", "episodes", "round_every", "eval_episodes"):
@@ -210,6 +211,8 @@ def ros2_bridge(spec: FleetSpec, layout: str, seed: int, namespace: str) -> dict
     }
     if world["rays"]:
         bridge.update(scan_topic="scan", rays=world["rays"], ray_length=world["ray_length"])
+    if spec.standin.get("pose_rate"):  # the stand-in plays a localisation system too
+        bridge["pose_topic"] = "amcl_pose"
     return bridge
 
 

@@ -26,7 +26,7 @@ import time
 from typing import Any
 
 from bridges.base import BridgeError, RobotState
-from bridges.geometry import ray_angles, wrap_angle, yaw_from_quaternion
+from bridges.geometry import Pose2D, ray_angles, wrap_angle, yaw_from_quaternion
 from bridges.options import build_options
 from bridges.realtime import RealtimeBridge
 from bridges.ros2.config import QosSpec, Ros2Config
@@ -37,7 +37,7 @@ try:
     import rclpy.context
     import rclpy.executors
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import Twist, TwistStamped
+    from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
     from nav_msgs.msg import Odometry
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.clock import Clock
@@ -67,6 +67,11 @@ _WARN = ("estop", "recovering", "feedback_lost")
 def yaw_of(q: Any) -> float:
     """Heading of a ``geometry_msgs/Quaternion`` (rotation about z; roll and pitch ignored)."""
     return yaw_from_quaternion(q.x, q.y, q.z, q.w)
+
+
+def _odom_pose(sample: Any) -> Pose2D:
+    p = sample.pose.pose
+    return Pose2D(float(p.position.x), float(p.position.y), yaw_of(p.orientation))
 
 
 def _profile(spec: QosSpec) -> QoSProfile:
@@ -151,6 +156,10 @@ class Ros2Bridge(RealtimeBridge):
             self._subscribe(Bool, "contact", lambda m: self._note_contact(bool(m.data)))
         if config.estop_topic:
             self._subscribe(Bool, "estop", lambda m: self._note_estop(bool(m.data)))
+        self._map_from_odom: Pose2D | None = None
+        """The map -> odom correction from the latest localisation message (``pose_topic``)."""
+        if config.pose_topic:
+            self._subscribe(PoseWithCovarianceStamped, "pose", self._on_pose)
         if config.use_sim_time:
             node.create_subscription(ClockMsg, config.clock_topic, self._on_clock, 10)
         self._status_pub = None
@@ -224,6 +233,14 @@ class Ros2Bridge(RealtimeBridge):
             self._scan, self._scan_received = msg, self._now()
             self._cond.notify_all()
 
+    def _on_pose(self, msg: Any) -> None:
+        """A localisation fix: the correction that puts the latest odometry pose there."""
+        p = msg.pose.pose
+        fix = Pose2D(float(p.position.x), float(p.position.y), yaw_of(p.orientation))
+        with self._cond:
+            if self._sample is not None:
+                self._map_from_odom = fix.compose(_odom_pose(self._sample).inverse())
+
     def _on_clock(self, msg: Any) -> None:
         with self._cond:
             self._sim_now = float(msg.clock.sec) + 1e-9 * float(msg.clock.nanosec)
@@ -288,7 +305,10 @@ class Ros2Bridge(RealtimeBridge):
         )
 
     def _to_state(self, sample: Any, collided: bool) -> RobotState:
-        pose, twist = sample.pose.pose, sample.twist.twist
+        twist = sample.twist.twist
+        pose = _odom_pose(sample)
+        if self._map_from_odom is not None:
+            pose = self._map_from_odom.compose(pose)
         ranges = None
         if self._angles:
             scan = self._scan
@@ -299,9 +319,9 @@ class Ros2Bridge(RealtimeBridge):
             )
         stamp = sample.header.stamp
         return RobotState(
-            x=float(pose.position.x),
-            y=float(pose.position.y),
-            yaw=wrap_angle(yaw_of(pose.orientation)),
+            x=pose.x,
+            y=pose.y,
+            yaw=wrap_angle(pose.yaw),
             linear=float(twist.linear.x),
             angular=float(twist.angular.z),
             collided=collided,

@@ -76,7 +76,9 @@ def parse_qos(key: str, text: str) -> QosSpec:
     return QosSpec(reliable=reliable, transient_local=transient, depth=depth)
 
 
-QOS_KEYS = ("cmd_vel_qos", "odom_qos", "scan_qos", "contact_qos", "estop_qos", "status_qos")
+QOS_KEYS = (
+    "cmd_vel_qos", "odom_qos", "scan_qos", "contact_qos", "estop_qos", "status_qos", "pose_qos",
+)  # fmt: skip
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,6 +102,12 @@ class Ros2Config(RealtimeConfig):
     """``header.frame_id`` of stamped commands."""
     odom_topic: str = "odom"
     """``nav_msgs/Odometry`` from the base: pose in the odometry frame and body-frame twist."""
+    pose_topic: str = ""
+    """``geometry_msgs/PoseWithCovarianceStamped`` from a localisation system (AMCL's
+    ``amcl_pose``, a SLAM node's pose) in the map frame: the bridge then reports poses in that
+    frame, moving the latest one with odometry between its messages (what the map -> odom
+    transform does), so odometry's drift does not misplace the robot in a known site
+    (``layout`` is then in the map frame). Empty: poses are odometry's."""
     scan_topic: str = ""
     """``sensor_msgs/LaserScan`` to read ``rays`` ranges from; empty: no range sensing."""
     scan_x: float = 0.0
@@ -133,6 +141,9 @@ class Ros2Config(RealtimeConfig):
     """QoS of the e-stop subscription (best effort: it must never fail to match)."""
     status_qos: str = "default"
     """QoS of the status publisher."""
+    pose_qos: str = "sensor_data"
+    """QoS of the localisation subscription (AMCL publishes reliable, transient local: a
+    best-effort subscription matches it)."""
     use_sim_time: bool = False
     """Follow the simulator's clock on ``clock_topic``: the control period, the command rate,
     the timeouts and the stamps are then simulated seconds, so a simulator running faster

@@ -36,10 +36,11 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 import rclpy
 import rclpy.context
 import rclpy.executors
-from geometry_msgs.msg import Twist, TwistStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
@@ -77,6 +78,8 @@ class SimBase:
         lease: float = 0.05,
         strict: bool = False,
         imperfections: Imperfections | None = None,
+        pose_rate: float = 0.0,
+        pose_noise: float = 0.0,
     ) -> None:
         self.world, self.rate, self.cmd_timeout = world, rate, cmd_timeout
         self.clock, self.lease, self.strict = clock, lease, strict and clock
@@ -96,6 +99,14 @@ class SimBase:
         self._scan = self.node.create_publisher(LaserScan, "scan", 10)
         self._contact = self.node.create_publisher(Bool, "contact", 10)
         self._clock = self.node.create_publisher(Clock, clock_topic, 10) if clock else None
+        self._pose = (
+            self.node.create_publisher(PoseWithCovarianceStamped, "amcl_pose", 10)
+            if pose_rate > 0
+            else None
+        )
+        self.pose_rate, self.pose_noise = pose_rate, pose_noise
+        self._pose_due = 0.0
+        self._pose_rng = np.random.default_rng(imperfections.seed if imperfections else 0)
         stamped = cmd_vel_type == "twist_stamped"
         self.node.create_subscription(
             TwistStamped if stamped else Twist,
@@ -186,6 +197,15 @@ class SimBase:
         self._last = (sensed, odometry)
         self._emit(*self._last)
 
+    def _publish_fix(self, publisher: Any, stamp: Any, sensed: Sensed) -> None:
+        """A localisation system's fix (AMCL's ``amcl_pose``): the true pose, with noise."""
+        dx, dy, dyaw = (
+            self._pose_rng.normal(0.0, self.pose_noise, size=3) if self.pose_noise else (0, 0, 0)
+        )
+        publisher.publish(
+            _fix_message(stamp, sensed.x + dx, sensed.y + dy, sensed.yaw + dyaw, self.pose_noise)
+        )
+
     def _emit(self, sensed: Sensed, odometry: tuple[float, float, float, float, float]) -> None:
         stamp = _stamp(self.sim_time) if self.clock else self.node.get_clock().now().to_msg()
         x, y, yaw, linear, angular = odometry
@@ -213,10 +233,27 @@ class SimBase:
             scan.range_max = self.world.scan_range
             scan.ranges = [float(b) for b in sensed.beams]
             self._scan.publish(scan)
+        if self._pose is not None and self.sim_time >= self._pose_due - _EPSILON:
+            self._pose_due = self.sim_time + 1.0 / self.pose_rate
+            self._publish_fix(self._pose, stamp, sensed)
         if self._clock is not None:  # last: whoever wakes on it finds the tick's sensor data
             msg = Clock()
             msg.clock = stamp
             self._clock.publish(msg)
+
+
+def _fix_message(
+    stamp: Any, x: float, y: float, yaw: float, sigma: float
+) -> PoseWithCovarianceStamped:
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = "map"
+    msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+    msg.pose.pose.orientation.z = math.sin(yaw / 2)
+    msg.pose.pose.orientation.w = math.cos(yaw / 2)
+    variance = max(sigma, 1e-3) ** 2
+    msg.pose.covariance[0] = msg.pose.covariance[7] = msg.pose.covariance[35] = variance
+    return msg
 
 
 def _world(args: Any) -> World:
@@ -282,6 +319,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--odom-noise", type=float, default=0.0, help="relative odometry noise")
     p.add_argument("--odom-drift", type=float, default=0.0, help="odometry scale / heading drift")
     p.add_argument("--seed", type=int, default=0, help="seed of the odometry noise")
+    p.add_argument(
+        "--pose-rate",
+        type=float,
+        default=0.0,
+        help="publish a localisation fix (PoseWithCovarianceStamped on amcl_pose, the true "
+        "pose: what AMCL would give) at this rate, Hz (0: none)",
+    )
+    p.add_argument("--pose-noise", type=float, default=0.0, help="its noise, m (and rad)")
     p.set_defaults(rate=None, start=None)
     args = p.parse_args(argv)
     pybullet = args.world == "pybullet"
@@ -314,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         lease=args.lease,
         strict=args.strict,
         imperfections=imperfections,
+        pose_rate=args.pose_rate,
+        pose_noise=args.pose_noise,
     ).start()
     banner = (
         f"sim_base: {args.world} world serving {base.node.get_namespace()} at {args.rate:g} Hz"

@@ -21,7 +21,7 @@ import rclpy
 import rclpy.context
 import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Twist, TwistStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
@@ -93,6 +93,8 @@ class Recorder:
         """(arrival time, x, y, linear speed)"""
         self.statuses: list[Any] = []
         """DiagnosticStatus messages from ``status``."""
+        self.fixes: list[Any] = []
+        """PoseWithCovarianceStamped messages from ``amcl_pose`` (a stand-in's true pose)."""
         self._lock = threading.Lock()
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
@@ -104,6 +106,9 @@ class Recorder:
         else:
             self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, 50)
         self._node.create_subscription(DiagnosticArray, "status", self._on_status, 50)
+        self._node.create_subscription(
+            PoseWithCovarianceStamped, "amcl_pose", self.fixes.append, 10
+        )
         self._node.create_subscription(Odometry, "odom", self._on_odom, best_effort)
         latched = QoSProfile(
             depth=1,

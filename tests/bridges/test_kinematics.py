@@ -61,3 +61,17 @@ def test_yaw_from_quaternion_is_the_rotation_about_z(yaw: float) -> None:
     assert yaw_from_quaternion(*q) == pytest.approx(yaw)
     flipped = tuple(-v for v in q)  # q and -q are the same orientation
     assert yaw_from_quaternion(*flipped) == pytest.approx(yaw)
+
+
+def test_pose_composition_and_inverse() -> None:
+    from bridges import Pose2D
+
+    a = Pose2D(1.0, 2.0, math.pi / 2)
+    b = Pose2D(0.5, 0.0, 0.3)
+    c = a.compose(b)
+    # b is half a metre along a's heading (+y), turned a further 0.3 rad
+    assert (c.x, c.y, c.yaw) == pytest.approx((1.0, 2.5, math.pi / 2 + 0.3))
+    identity = a.compose(a.inverse())
+    assert (identity.x, identity.y, identity.yaw) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    back = a.inverse().compose(c)
+    assert (back.x, back.y, back.yaw) == pytest.approx((b.x, b.y, b.yaw))

@@ -325,3 +325,36 @@ def test_a_strict_lockstep_world_waits_for_its_driver(tmp_path: Path) -> None:
     assert frozen == pytest.approx(0.0, abs=0.05)
     assert resumed > 1.0
     assert abs(state.linear) < 0.02
+
+
+def test_a_localisation_fix_keeps_poses_right_while_odometry_drifts(
+    tmp_path: Path, recorders: list[Recorder]
+) -> None:
+    # Prepare: odometry that drifts badly (20% of distance, 0.2 rad of heading per metre) and a
+    # localisation system publishing the true pose at 10 Hz
+    base = Base(tmp_path, "--odom-drift", "0.2", "--pose-rate", "10")
+    try:
+        rec = Recorder(base.namespace)
+        recorders.append(rec)
+
+        def drive(bridge: Ros2Bridge) -> float:
+            """Metres between where the bridge says the base is and where it is, after a drive."""
+            for _ in range(20):  # 1 m along an arc
+                bridge.step(0.5, 0.3)
+            bridge.halt()
+            time.sleep(0.3)
+            state = bridge.recover()  # a fresh measurement, at rest
+            p = rec.fixes[-1].pose.pose.position
+            return math.hypot(state.x - p.x, state.y - p.y)
+
+        # Execute
+        with base.bridge() as odometry_only:
+            drifted = drive(odometry_only)
+        with base.bridge(pose_topic="amcl_pose") as localised:
+            time.sleep(0.5)  # a fix or two
+            corrected = drive(localised)
+    finally:
+        base.stop()
+    # Assert: without the fix the pose drifts off; with it, it stays within centimetres
+    assert drifted > 0.1
+    assert corrected < 0.03
