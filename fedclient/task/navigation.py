@@ -28,8 +28,9 @@ teleport, ``reset`` first has the bridge recover (back away from what the last e
 into, see :meth:`bridges.RobotBridge.recover`).
 
 Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
-(``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
-shaping the paper compared against (distance compared with the previous step's, not the first).
+(``range_rays``) and the measured twist (``observe_velocity``) appended to the observation,
+and the ``progress_reference = "previous"`` shaping the paper compared against (distance
+compared with the previous step's, not the first).
 
 Robot and target spawn at random collision-free places drawn from the environment's seeded
 ``np_random``, so an episode is reproducible from ``reset(seed=...)``. By default the target is
@@ -130,6 +131,11 @@ class NavigationConfig:
     normalize_observations: bool = False
     """Scale positions by the arena half side, the angle by pi, the distance by the arena
     diagonal and ranges by ``range_max``, so every value lies in about [-1, 1]."""
+    observe_velocity: bool = False
+    """Append the base's measured forward speed and yaw rate (from the bridge's state) to the
+    observation. A memoryless policy cannot otherwise tell how its base is still moving: with
+    command latency or acceleration limits (a real base, or domain randomisation) that
+    matters."""
     range_rays: int = 0
     """Append this many range readings to the observation (0: the paper's 7 values only)."""
     range_max: float = 2.0
@@ -256,6 +262,11 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         high = [pos, pos, half, half, math.pi, diagonal + 1.0, 1.0]
         high += [cfg.range_max] * cfg.range_rays
         scale = [half] * 4 + [math.pi, diagonal, 1.0] + [cfg.range_max] * cfg.range_rays
+        if cfg.observe_velocity:
+            speeds = [self.bridge.max_linear, self.bridge.max_angular]
+            low += [-v for v in speeds]
+            high += speeds
+            scale += speeds
         lo, hi, sc = (np.asarray(v, dtype=np.float32) for v in (low, high, scale))
         if cfg.normalize_observations:
             lo, hi = lo / sc, hi / sc
@@ -490,6 +501,8 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         values = [state.x, state.y, *self._target, angle, distance, 1.0 if goal else 0.0]
         if self.config.range_rays:
             values.extend(state.ranges or ())
+        if self.config.observe_velocity:
+            values += [state.linear, state.angular]
         obs: Observation = np.clip(
             np.asarray(values, dtype=np.float32) / self._scale, self._low, self._high
         )

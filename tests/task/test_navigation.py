@@ -462,3 +462,14 @@ def test_a_robot_next_to_an_obstacle_still_gets_a_target() -> None:
     for tx, ty in targets:
         assert env.arena.is_free(tx, ty, bridge.robot_radius)
         assert math.hypot(tx + 0.44, ty + 0.39) >= env.config.min_target_distance
+
+
+def test_the_measured_twist_can_be_observed() -> None:
+    env = NavigationEnv(KinematicBridge(), config={"observe_velocity": True}, owns_bridge=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (9,) and tuple(obs[7:]) == (0.0, 0.0)
+    obs, *_ = env.step(LEFT)
+    assert obs[7] == pytest.approx(0.0) and obs[8] == pytest.approx(env.config.turn_speed)
+    assert env.observation_space.contains(obs)
+    assert env.observation_space.high[8] == pytest.approx(env.bridge.max_angular)
+    env.close()
