@@ -18,13 +18,13 @@ import can
 from can_rig import PERIOD, rig_on
 
 from bridges import BridgeError
-from fedclient.task import NavigationEnv
+from fedclient.task import NavigationEnv, TimeLimit
 
 ALL = ["dbc", "agilex", "cia402"]
-RATES = {"agilex": 50.0, "cia402": 20.0}
+RATES = {"dbc": 20.0, "agilex": 50.0, "cia402": 20.0}
 
 
-@pytest.mark.parametrize("kind", ["agilex", "cia402"])
+@pytest.mark.parametrize("kind", ALL)
 def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: str) -> None:
     with rig_on(kind) as rig, rig.bridge() as bridge:
         bridge.state()
@@ -37,7 +37,7 @@ def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: 
         x_then = rig.base.state.x
         time.sleep(0.2)
         x_later = rig.base.state.x
-    # Assert: the profile's default rate while driving (AgileX 50 Hz, CiA 402 20 Hz)
+    # Assert: the profile's default rate while driving (dbc 20 Hz, AgileX 50 Hz, CiA 402 20 Hz)
     driving = rig.since(started + 0.02, stopped)
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(driving)]
     assert statistics.median(gaps) == pytest.approx(1 / RATES[kind], rel=0.3)
@@ -48,10 +48,10 @@ def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: 
     assert x_then == x_later and x_then > 0.2
 
 
-@pytest.mark.parametrize("kind", ["agilex", "cia402"])
+@pytest.mark.parametrize("kind", ALL)
 def test_lost_feedback_stops_the_base_and_truncates_the_episode(kind: str) -> None:
     with rig_on(kind) as rig, rig.bridge(odom_timeout=0.3) as bridge:
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 50)
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)
         # Execute: the base stops answering (its odometry frames stop)

@@ -1,18 +1,14 @@
-"""Motion safety on a real python-can bus (the virtual interface, in one process): the can
-bridge owns the command stream. The stand-in base's own command timeout is off everywhere, so
-whatever stops it is the bridge; a second bus on the channel records the Command frames."""
+"""Motion safety of the dbc profile on a real python-can bus (the virtual interface, in one
+process), beyond what every profile shares (test_can_profiles_safety.py): recovery from an
+obstacle, an operator clearing a stuck base, error frames, a full transmit queue, Motion
+counters. The stand-in's own command timeout is off, so whatever stops it is the bridge."""
 
 from __future__ import annotations
 
-import contextlib
-import itertools
 import math
-import os
-import statistics
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import pytest
@@ -21,124 +17,24 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import can
+from can_rig import PERIOD, Rig, rig_on
 
 from bridges import BridgeError, BridgeStatus
-from bridges.real_robot import CanBridge, default_dbc
-from bridges.real_robot.dbc import decode, load_frames
-from bridges.real_robot.sim_base import SimCanBase
-from bridges.real_robot.sim_core import TickingBase
+from bridges.real_robot import default_dbc
+from bridges.real_robot.dbc import load_frames
 from fedclient.task import NavigationEnv, TimeLimit
-
-PERIOD = 0.1
-_channels = itertools.count()
-COMMAND = load_frames(default_dbc(), "Command", "Pose", "Motion")[0]
-
-
-@dataclass
-class Rig:
-    channel: str
-    base: TickingBase
-    commands: list[tuple[float, float, float]]
-    """(arrival time, linear, angular) of every Command frame on the bus"""
-
-    def bridge(self, **options: Any) -> CanBridge:
-        return CanBridge(interface="virtual", channel=self.channel, period=PERIOD, **options)
-
-    def since(self, start: float, end: float = math.inf) -> list[tuple[float, float, float]]:
-        return [c for c in list(self.commands) if start <= c[0] <= end]
-
-    def first_zero_after(self, start: float, timeout: float = 3.0) -> float:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for t, v, w in self.since(start):
-                if v == 0.0 and w == 0.0:
-                    return t
-            time.sleep(0.005)
-        raise AssertionError("no zero command")
-
-
-@contextlib.contextmanager
-def rig_on(**base_options: Any) -> Iterator[Rig]:
-    """A virtual bus with the stand-in base (its own timeout off) and a frame recorder."""
-    channel = f"fedrl-safety-{os.getpid()}-{next(_channels)}"
-    base_bus = can.Bus(interface="virtual", channel=channel)
-    base = SimCanBase(base_bus, rate=100.0, cmd_timeout=0.0, **base_options).start()
-    watcher = can.Bus(interface="virtual", channel=channel)
-    commands: list[tuple[float, float, float]] = []
-    stop = threading.Event()
-
-    def record() -> None:
-        while not stop.is_set():
-            msg = watcher.recv(timeout=0.05)
-            if msg is not None and msg.arbitration_id == COMMAND.frame_id:
-                values = decode(COMMAND, msg.data)
-                commands.append((time.monotonic(), values["linear"], values["angular"]))
-
-    thread = threading.Thread(target=record, daemon=True)
-    thread.start()
-    try:
-        yield Rig(channel, base, commands)
-    finally:
-        stop.set()
-        thread.join(timeout=2)
-        base.stop()
-        watcher.shutdown()
-        base_bus.shutdown()
 
 
 @pytest.fixture
 def rig() -> Iterator[Rig]:
-    with rig_on() as r:
+    with rig_on("dbc") as r:
         yield r
-
-
-def test_commands_stream_at_the_rate_and_stop_when_nobody_drives(rig: Rig) -> None:
-    with rig.bridge(command_rate=50.0) as bridge:
-        bridge.state()
-        started = time.monotonic()
-        for _ in range(10):
-            bridge.step(0.4, 0.0)
-        stopped = time.monotonic()
-        zero_at = rig.first_zero_after(stopped)
-        time.sleep(1.0)
-        x_then = rig.base.state.x
-        time.sleep(0.3)
-        x_later = rig.base.state.x
-    # Assert: 50 Hz while driving, far more than one frame per 0.1 s step
-    driving = rig.since(started + 0.02, stopped)
-    gaps = [b[0] - a[0] for a, b in itertools.pairwise(driving)]
-    assert statistics.median(gaps) == pytest.approx(1 / 50, rel=0.3)
-    assert all(v == 0.4 for _, v, _ in driving)
-    # zero within one period of the last step, zero from then on, and the base stands still
-    assert zero_at - stopped <= PERIOD + 0.03
-    assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
-    assert x_then == x_later
-
-
-def test_lost_feedback_stops_the_base_and_truncates_the_episode(rig: Rig) -> None:
-    with rig.bridge(odom_timeout=0.3) as bridge:
-        env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 50)
-        env.reset(options={"target": (-1.5, -1.5)})
-        env.step(1)
-        # Execute: the base stops answering (its odometry frames stop)
-        rig.base.stop()
-        lost = time.monotonic()
-        result = env.step(1)
-        zero_at = rig.first_zero_after(lost)
-        time.sleep(0.3)
-        env.close()
-    # Assert
-    assert result[3] and result[4]["interruption"] == "feedback_lost"
-    assert "odom_timeout" in result[4]["message"]
-    # odom_timeout, plus the stream's check interval (1/command_rate) and scheduling slack
-    assert zero_at - lost <= 0.3 + 0.05 + 0.1
-    assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
 
 
 def test_recovery_backs_away_from_a_box_before_the_next_episode() -> None:
     # Prepare: the 'default' layout, the base 0.3 m short of its first box, facing it
     with (
-        rig_on(layout="default", start=(0.2, 0.8, 0.0)) as rig,
+        rig_on("dbc", layout="default", start=(0.2, 0.8, 0.0)) as rig,
         rig.bridge(layout="default") as bridge,
     ):
         env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 30)
@@ -169,7 +65,7 @@ def test_a_stuck_base_waits_for_an_operator_and_goes_on_once_cleared() -> None:
     # Prepare: a 0.8 m wide base in a 0.9 m gap between a box and the wall, set up not to turn
     # while recovering: backing off always ends against the box
     with (
-        rig_on(layout="default", start=(1.55, 0.8, 0.0), radius=0.4) as rig,
+        rig_on("dbc", layout="default", start=(1.55, 0.8, 0.0), radius=0.4) as rig,
         rig.bridge(
             layout="default", robot_radius=0.4, recovery_turn=0.0, operator_wait=20.0
         ) as bridge,
