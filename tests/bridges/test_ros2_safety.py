@@ -242,7 +242,8 @@ def test_geofence_stops_the_base_and_recovery_brings_it_back(
         base.stop()
     # Assert: interrupted by the fence just past 0.4 m, stopped, and back inside after reset
     assert results[-1][4]["interruption"] == "geofence"
-    assert 0.4 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05  # observation[0]: x
+    # (observation[0] is x as float32: a pose just past 0.4 m can read as 0.4 exactly)
+    assert 0.4 - 1e-6 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05
     assert zero_at - left <= HALT_LATENCY
     assert math.hypot(back.x, back.y) < 0.4
 
