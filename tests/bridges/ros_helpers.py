@@ -101,10 +101,13 @@ class Recorder:
         self.node = rclpy.create_node("recorder", namespace=namespace, context=self._context)
         self._node = self.node
         best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+        # Commands best-effort: a reliable reader holds every later sample back until a lost
+        # one is repaired (seen here: a 2 s gap in what the recorder saw, while the base had
+        # stopped at once), which would time the recorder, not the bridge.
         if stamped:
-            self._node.create_subscription(TwistStamped, "cmd_vel", self._on_stamped, 50)
+            self._node.create_subscription(TwistStamped, "cmd_vel", self._on_stamped, best_effort)
         else:
-            self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, 50)
+            self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, best_effort)
         self._node.create_subscription(DiagnosticArray, "status", self._on_status, 50)
         self._node.create_subscription(
             PoseWithCovarianceStamped, "amcl_pose", self.fixes.append, 10
@@ -164,6 +167,13 @@ class Recorder:
             if time.monotonic() > deadline:
                 raise AssertionError("condition not met within the time limit")
             time.sleep(0.01)
+
+    def hears(self, bridge: Any, timeout: float = 30.0) -> None:
+        """Wait until this recorder receives ``bridge``'s commands. Discovery between two DDS
+        participants can take seconds (the base may already be matched while the recorder is
+        not), and a test must not time a command stream it cannot see yet."""
+        bridge.state()  # starts the bridge's command stream (zero until someone drives)
+        self.wait_for(lambda r: len(r.commands) >= 1, timeout)
 
     def close(self) -> None:
         self._executor.shutdown(timeout_sec=1.0)

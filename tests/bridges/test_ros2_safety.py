@@ -103,6 +103,7 @@ def test_zero_at_every_episode_end_and_no_episode_starts_in_contact(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(contact_topic="contact", rays=8, scan_topic="scan") as bridge:
+        rec.hears(bridge)
         env = _task(bridge, range_rays=8, max_steps=20)
         ends: list[tuple[str, float]] = []
 
@@ -147,6 +148,7 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(odom_timeout=0.3) as bridge:
+        rec.hears(bridge)
         env = _task(bridge, max_steps=50)
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)  # turning in place: the base is driven
@@ -182,6 +184,7 @@ def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(estop_topic="estop") as bridge:
+        rec.hears(bridge)
         statuses: list[BridgeStatus] = []
         bridge.add_status_listener(statuses.append)
         env = _task(bridge, max_steps=100)
@@ -226,6 +229,7 @@ def test_geofence_stops_the_base_and_recovery_brings_it_back(
     rec = recorder_for(base)
     try:
         with base.bridge(max_distance=0.4) as bridge:
+            rec.hears(bridge)
             env = _task(bridge, max_steps=100)
             env.reset(options={"target": (-1.5, -1.5)})
             results = []
@@ -264,6 +268,7 @@ def test_a_base_that_cannot_get_clear_asks_for_an_operator(
             recovery_speed=0.2,
             operator_wait=1.0,
         ) as bridge:
+            rec.hears(bridge)
             statuses: list[BridgeStatus] = []
             bridge.add_status_listener(statuses.append)
             # Execute
