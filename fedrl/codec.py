@@ -26,6 +26,7 @@ CHECKSUM_ALGORITHM = "xxh3-128"
 _DIGEST_BYTES = 16
 _ALLOWED_KINDS = frozenset("fiub")  # float, signed, unsigned, bool
 _MAX_NDIM = 32
+_MAX_TENSOR_BYTES = 1 << 62
 
 NDArray = npt.NDArray[np.generic]
 
@@ -143,6 +144,10 @@ def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
             raise PayloadError(f"tensor {t.name!r}: dtype {t.dtype!r} is not little-endian numeric")
         if len(t.shape) > _MAX_NDIM or any(d < 0 for d in t.shape):
             raise PayloadError(f"tensor {t.name!r}: invalid shape {list(t.shape)}")
+        # numpy refuses shapes whose non-zero dimensions multiply past its address space
+        # (even when another dimension is 0): refuse them here, as bad input
+        if math.prod(max(d, 1) for d in t.shape) * dtype.itemsize >= _MAX_TENSOR_BYTES:
+            raise PayloadError(f"tensor {t.name!r}: shape {list(t.shape)} is impossibly large")
         expected += t.nbytes
     if expected != meta.total_bytes:
         raise PayloadError(

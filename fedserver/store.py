@@ -2,21 +2,29 @@
 
 Layout of a state directory::
 
-    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta
+    LOCK                     held (flock) by the one server using the directory; names its pid
+    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta,
+                             and the credentials (fedserver.auth)
     models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
     models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
     updates/<update_id>.fedrlt  an accepted update not yet folded into a version
+    corrupt/                 files that failed their checksum at start, kept for inspection
 
 Crash safety comes from ordering: a tensor file is written to a temporary name, fsynced and
 renamed into place *before* the SQLite transaction that refers to it commits. A SIGKILL at any
 moment therefore leaves either the old state (plus an unreferenced file, removed on the next
 start) or the new one; an update is acknowledged to its client only after its row committed,
 and the global version only moves forward.
+
+Every tensor file carries checksums (XXH3-128 of its header and of its data), so a flipped bit
+or a truncation is found when the file is read, never served: the coordinator then falls back
+to the previous kept version (see ``Coordinator.start``).
 """
 
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import itertools
 import json
 import os
@@ -26,12 +34,13 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
+import xxhash
 
-from fedrl.codec import PayloadMeta, TensorMeta, decode, prepare
+from fedrl.codec import PayloadError, PayloadMeta, TensorMeta, decode, prepare, validate_meta
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 
@@ -101,12 +110,29 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-_MAGIC = b"FEDRLT1\n"
+_MAGIC_V1 = b"FEDRLT1\n"
+_MAGIC = b"FEDRLT2\n"
+_DIGEST = 16
+_MAX_HEADER = 64 << 20
+
+
+class CorruptFileError(ValueError):
+    """A tensor file is truncated, malformed or fails its checksum."""
+
+
+class StateDirLockedError(OSError):
+    """Another server holds the state directory."""
 
 
 def _file_header(meta: PayloadMeta) -> bytes:
-    header = json.dumps([[t.name, t.dtype, list(t.shape)] for t in meta.tensors]).encode()
-    return _MAGIC + struct.pack("<Q", len(header)) + header
+    header = json.dumps(
+        {
+            "tensors": [[t.name, t.dtype, list(t.shape)] for t in meta.tensors],
+            "checksum": meta.checksum.hex(),
+        }
+    ).encode()
+    digest = xxhash.xxh3_128_digest(header)
+    return _MAGIC + struct.pack("<Q", len(header)) + digest + header
 
 
 def write_tensors_atomic(
@@ -203,21 +229,50 @@ class TensorFileWriter:
 
 
 def read_tensors(path: Path) -> Arrays:
-    """Read a file written by ``write_tensors_atomic`` (tensor order preserved)."""
+    """Read a file written by ``write_tensors_atomic`` (tensor order preserved).
+
+    Raises ``FileNotFoundError`` if it is missing and ``CorruptFileError`` (a ``ValueError``)
+    if it is truncated, malformed or fails a checksum. (Files of the first format, ``FEDRLT1``,
+    carry no checksum; they are still read.)"""
     data = path.read_bytes()
-    if not data.startswith(_MAGIC):
-        raise ValueError(f"{path}: not a fedrl tensor file")
+    try:
+        return _parse_tensors(data)
+    except CorruptFileError as exc:
+        raise CorruptFileError(f"{path}: {exc}") from None
+
+
+def _parse_tensors(data: bytes) -> Arrays:
+    magic = data[: len(_MAGIC)]
+    if magic not in (_MAGIC, _MAGIC_V1):
+        raise CorruptFileError("not a fedrl tensor file")
+    v2 = magic == _MAGIC
+    start = len(_MAGIC) + 8 + (_DIGEST if v2 else 0)
+    if len(data) < start:
+        raise CorruptFileError("truncated header")
     (length,) = struct.unpack_from("<Q", data, len(_MAGIC))
-    start = len(_MAGIC) + 8
-    specs = json.loads(data[start : start + length])
-    meta = PayloadMeta(
-        tuple(TensorMeta(name, dtype, tuple(shape)) for name, dtype, shape in specs),
-        len(data) - start - length,
-        b"",
-    )
-    if sum(t.nbytes for t in meta.tensors) != meta.total_bytes:
-        raise ValueError(f"{path}: size does not match its header (truncated file?)")
-    return decode(meta, bytearray(memoryview(data)[start + length :]))
+    if length > min(_MAX_HEADER, len(data) - start):
+        raise CorruptFileError("truncated or damaged header")
+    header = data[start : start + length]
+    if v2 and xxhash.xxh3_128_digest(header) != data[start - _DIGEST : start]:
+        raise CorruptFileError("header checksum mismatch")
+    try:
+        parsed: Any = json.loads(header)
+        specs = parsed["tensors"] if v2 else parsed
+        tensors = tuple(TensorMeta(str(n), str(d), tuple(int(x) for x in sh)) for n, d, sh in specs)
+        checksum = bytes.fromhex(parsed["checksum"]) if v2 else b""
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CorruptFileError(f"malformed header ({exc})") from None
+    body = memoryview(data)[start + length :]
+    meta = PayloadMeta(tensors, body.nbytes, checksum)
+    try:
+        validate_meta(
+            meta if v2 else PayloadMeta(tensors, body.nbytes, bytes(_DIGEST)), max_bytes=1 << 62
+        )
+    except PayloadError as exc:
+        raise CorruptFileError(f"size does not match its header (truncated file?): {exc}") from None
+    if v2 and xxhash.xxh3_128_digest(body) != checksum:
+        raise CorruptFileError("data checksum mismatch (the file was damaged)")
+    return decode(meta, bytearray(body))
 
 
 def read_npz(path: Path) -> Arrays:
@@ -237,6 +292,7 @@ class StateStore:
         self.updates = self.root / "updates"
         for d in (self.root, self.models, self.updates):
             d.mkdir(parents=True, exist_ok=True)
+        self._lock_fd: int | None = _lock_directory(self.root)
         # Worker threads (asyncio.to_thread) share this connection; the coordinator serialises
         # writes under its lock and SQLite itself runs in serialized threading mode.
         self._db = sqlite3.connect(
@@ -249,6 +305,9 @@ class StateStore:
 
     def close(self) -> None:
         self._db.close()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # releases the flock
+            self._lock_fd = None
 
     # -- meta ---------------------------------------------------------------------------------
     def get_meta(self, key: str) -> str | None:
@@ -288,8 +347,10 @@ class StateStore:
         round_number: int,
         applied: Iterable[str] = (),
         strategy_state: Mapping[str, npt.NDArray[np.generic]] | None = None,
+        meta: Mapping[str, str] | None = None,
     ) -> None:
-        """Persist a new global version and mark the updates folded into it, atomically."""
+        """Persist a new global version and mark the updates folded into it, atomically
+        (``meta`` entries are written in the same transaction)."""
         latest = self.latest_version()
         if latest is not None and version <= latest:
             raise ValueError(f"version {version} would not advance past {latest}")
@@ -306,8 +367,25 @@ class StateStore:
                 "UPDATE updates SET applied_version = ? WHERE update_id = ?",
                 [(version, u) for u in applied],
             )
+            for key, value in (meta or {}).items():
+                self.set_meta(key, value)
         for update_id in applied:
             self._update_path(update_id).unlink(missing_ok=True)
+
+    def kept_versions(self) -> list[int]:
+        """Versions whose model file is still on disk, newest first."""
+        rows = self._db.execute("SELECT version FROM versions ORDER BY version DESC").fetchall()
+        return [int(r[0]) for r in rows if self.model_path(int(r[0])).exists()]
+
+    def quarantine(self, version: int) -> Path:
+        """Move a damaged version's files to ``corrupt/`` (kept for inspection, never read)."""
+        target = self.root / "corrupt"
+        target.mkdir(exist_ok=True)
+        stamp = time.strftime("%Y%m%dT%H%M%S")
+        for path in (self.model_path(version), self._state_path(version)):
+            if path.exists():
+                path.replace(target / f"{path.name}.{stamp}")
+        return target
 
     def prune_models(self, keep_from: int) -> None:
         """Delete tensor files of versions older than ``keep_from`` (rows stay, for history)."""
@@ -340,10 +418,13 @@ class StateStore:
     def deactivate_client(self, client_id: str) -> None:
         self._db.execute("UPDATE clients SET active = 0 WHERE client_id = ?", (client_id,))
 
-    def touch_client(self, client_id: str) -> None:
-        self._db.execute(
-            "UPDATE clients SET last_seen = ? WHERE client_id = ?", (time.time(), client_id)
-        )
+    def touch_clients(self, seen: Mapping[str, float]) -> None:
+        """Record when each client was last heard from (Unix seconds), in one transaction."""
+        with self._transaction():
+            self._db.executemany(
+                "UPDATE clients SET last_seen = ? WHERE client_id = ?",
+                [(when, cid) for cid, when in seen.items()],
+            )
 
     def clients(self) -> list[ClientRecord]:
         rows = self._db.execute("SELECT * FROM clients ORDER BY client_id").fetchall()
@@ -468,6 +549,26 @@ class StateStore:
         for path in self.updates.glob("*.fedrlt"):
             if path.stem not in pending:
                 path.unlink(missing_ok=True)
+
+
+def _lock_directory(root: Path) -> int:
+    """Take the state directory's lock (held until the descriptor is closed) or fail clearly.
+
+    ``flock`` is released by the kernel when the process dies, SIGKILL included, so a crashed
+    server never leaves a stale lock."""
+    fd = os.open(root / "LOCK", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise StateDirLockedError(
+            f"state directory {root} is in use by another fedserver (pid {holder}); "
+            "stop it first, or give this one another --state-dir"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
 
 
 class _Transaction:
