@@ -1,4 +1,5 @@
-"""``fedserver``: run the federation server.
+"""``fedserver``: run the federation server (and ``fedserver certs|robots ...``, see
+``fedserver.admin``, to provision the fleet's credentials).
 
 Every flag has a TOML equivalent (``--config FILE``, see ``fedserver.config``); flags win.
 Stops gracefully on SIGINT/SIGTERM: the health service turns NOT_SERVING, in-flight calls get
@@ -65,6 +66,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-upload-mb", type=float, help="largest accepted update (default 1024)")
     p.add_argument("--clip-norm", type=float, help="L2 bound applied to every update's delta")
     p.add_argument(
+        "--norm-bound",
+        type=float,
+        help="bound every update's delta to this multiple of the median update norm "
+        "(default 3; 0 turns it off)",
+    )
+    p.add_argument(
+        "--max-num-samples", type=int, help="largest num_samples an update may claim (1e6)"
+    )
+    p.add_argument("--tls-cert", type=Path, help="server certificate (PEM; fedserver certs init)")
+    p.add_argument("--tls-key", type=Path, help="its private key (PEM)")
+    p.add_argument("--client-ca", type=Path, help="CA of the robots' certificates: mTLS")
+    p.add_argument(
+        "--auth",
+        choices=["mtls", "token", "none"],
+        help="how robots authenticate (default: mtls with --client-ca, else tokens from "
+        "`fedserver robots add`); none: whoever they claim (experiments only)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        default=None,
+        help="allow plaintext (or --auth none) on a non-loopback address; logged loudly",
+    )
+    p.add_argument(
         "--sync-updates",
         action=argparse.BooleanOptionalAction,
         help="fsync every update before acknowledging it (default); --no-sync-updates survives "
@@ -93,6 +118,13 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         "initial_model": args.initial_model,
         "max_upload_bytes": None if args.max_upload_mb is None else int(args.max_upload_mb * 2**20),
         "clip_norm": args.clip_norm,
+        "norm_bound": args.norm_bound,
+        "max_num_samples": args.max_num_samples,
+        "tls_cert": args.tls_cert,
+        "tls_key": args.tls_key,
+        "client_ca": args.client_ca,
+        "auth": args.auth,
+        "insecure": args.insecure,
         "sync_updates": args.sync_updates,
         "metrics_port": args.metrics_port,
         "log_format": args.log_format,
@@ -127,6 +159,8 @@ async def run(
             strategy=config.strategy,
             rounds=config.rounds,
             min_clients=config.min_clients,
+            tls="mtls" if config.client_ca else ("tls" if config.tls else "off"),
+            auth=config.auth_mode,
             metrics_port=metrics.port if metrics else "-",
         )
         if port_file is not None:
@@ -154,6 +188,11 @@ async def run(
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("certs", "robots"):
+        from fedserver.admin import main as admin_main
+
+        return admin_main(argv)
     args = build_parser().parse_args(argv)
     if args.list_strategies:
         for name, text in describe_strategies().items():
@@ -168,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     configure(config.log_format)
     try:
         asyncio.run(run(config, port_file=args.port_file, exit_when_done=args.exit_when_done))
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 1
     return 0

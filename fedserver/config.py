@@ -8,12 +8,22 @@ TOML layout (every key optional; flags given on the command line win)::
     rounds = 4
     round_deadline = 600.0      # seconds
     state_dir = "state"
-    initial_model = "init.npz"  # optional; otherwise the first client uploads it
+    initial_model = "init.npz"  # optional; otherwise an operator credential uploads it
     max_upload_mb = 1024
-    clip_norm = 10.0            # optional L2 bound on every update's delta
+    clip_norm = 10.0            # optional absolute L2 bound on every update's delta
+    norm_bound = 3.0            # adaptive bound: a multiple of the median update norm (0: off)
+    max_num_samples = 1000000   # largest num_samples an update may claim
     sync_updates = true         # fsync each update before acknowledging it (see below)
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
+    tls_cert = "certs/server.pem"   # TLS (required off loopback unless insecure = true)
+    tls_key = "certs/server.key"
+    client_ca = "certs/ca.pem"      # mTLS: robots authenticate with certificates
+    auth = "token"              # "mtls" (the default with client_ca), "token", or "none"
+    insecure = false            # allow plaintext / no auth on a non-loopback address
+
+    [limits]                    # fedserver.config.Limits; the defaults suit most fleets
+    client_timeout = 300.0
 
     [strategy]
     name = "fedavg"
@@ -27,9 +37,77 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.tomlfile import read_toml
 
 _MB = 1 << 20
+AUTH_MODES = ("mtls", "token", "none")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Limits:
+    """What one client (or many) may hold of the server. The defaults let 1,000 robots
+    (each with at most a download long-poll, a status call and an upload in flight) run on one
+    server while no client, authenticated or not, can exhaust its memory, disk, registry or
+    threads; a robot that trips a limit is told ``RESOURCE_EXHAUSTED`` and retries later."""
+
+    max_concurrent_rpcs: int = 4096
+    """RPCs in flight on the whole server; gRPC refuses the next with RESOURCE_EXHAUSTED."""
+    max_streams_per_connection: int = 32
+    """HTTP/2 streams one connection may open at once (a robot uses at most 3)."""
+    calls_per_identity: int = 8
+    """RPCs one identity may have in flight at once (a robot uses at most 3)."""
+    uploads_per_identity: int = 2
+    """Uploads one identity may have in flight (one, plus a retry of a connection that has not
+    been noticed dead yet)."""
+    upload_memory_mb: float = 1024.0
+    """Receive buffers of all uploads in flight together; an upload beyond it is refused."""
+    pending_memory_mb: float = 2048.0
+    """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
+    (they always are on disk) and are read back when the round closes."""
+    stream_idle_timeout: float = 30.0
+    """An upload that sends nothing for this long is cut (slow-loris), its file deleted."""
+    upload_timeout: float = 900.0
+    """Longest one upload may take in total (a 1 GiB model at 2 MB/s)."""
+    download_timeout: float = 900.0
+    """Longest one download may take, long-poll included."""
+    keepalive_time: float = 60.0
+    """Seconds between the server's pings on an idle connection."""
+    keepalive_timeout: float = 20.0
+    """A connection whose ping is unanswered this long is closed (half-open peers)."""
+    min_ping_interval: float = 10.0
+    """Clients may ping at most this often (robots ping every 30 s); more is abuse."""
+    connection_idle: float = 300.0
+    """A connection with no call for this long is closed (robots reconnect transparently)."""
+    connection_age: float = 3600.0
+    """Connections are recycled after this long (a new handshake, gRPC's A9)."""
+    connection_age_grace: float = 900.0
+    """Calls in flight on a recycled connection get this long to finish."""
+    join_rate: float = 50.0
+    """Joins per second the whole server accepts (sustained)..."""
+    join_burst: int = 1000
+    """...and at once (a whole fleet starting together)."""
+    joins_per_identity: int = 5
+    """Joins one identity may make at once..."""
+    identity_join_interval: float = 10.0
+    """...and then one per this many seconds."""
+    client_timeout: float = 300.0
+    """A robot not heard from for this long (a fedclient robot calls at least every 20 s) is
+    deregistered, so rounds stop waiting for it; it rejoins automatically when it returns."""
+    max_capabilities_bytes: int = 4096
+    """Total size of the capabilities a robot reports at join (keys and values)."""
+    max_metadata_bytes: int = 16384
+    """Size of a call's metadata (headers), enforced by gRPC."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "int":
+                _positive_int(f"[limits].{f.name}", value)
+            elif not isinstance(value, int | float) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"[limits].{f.name} must be a positive number, got {value!r}")
+        if self.keepalive_time < self.min_ping_interval:
+            raise ValueError("[limits].keepalive_time must be >= min_ping_interval")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,6 +138,16 @@ class ServerConfig:
     """Size of the data chunks the server streams (clients are told to use the same)."""
     clip_norm: float | None = None
     """If set, every update's delta is scaled down to at most this global L2 norm."""
+    norm_bound: float = 3.0
+    """Adaptive bound on every update: a delta longer than this multiple of the (lower)
+    median norm of the round's updates and the last ``norm_bound_window`` accepted ones is
+    scaled down to it. 0 turns it off (logged as a warning). See SECURITY.md."""
+    norm_bound_window: int = 64
+    """Accepted update norms remembered for the bound's median."""
+    max_num_samples: int = 1_000_000
+    """Largest ``num_samples`` an update may claim (sample-weighted strategies trust it up to
+    here). 25x the paper's largest round (200 episodes of at most 200 steps); a robot at 20 Hz
+    needs 14 h for a million steps."""
     max_wait: float = 30.0
     """Longest a download long-poll is held before answering NotModified."""
     sync_updates: bool = True
@@ -75,10 +163,35 @@ class ServerConfig:
     """Serve Prometheus metrics on 127.0.0.1:PORT when set."""
     log_format: str = "text"
     """``text`` (key=value) or ``json`` log lines."""
+    tls_cert: Path | None = None
+    """PEM certificate chain of the server (``fedserver certs init``); with ``tls_key``."""
+    tls_key: Path | None = None
+    """PEM private key of ``tls_cert``."""
+    client_ca: Path | None = None
+    """PEM CA that robot certificates must be signed by (mTLS; identity = subject CN)."""
+    auth: str | None = None
+    """``mtls`` (the default with ``client_ca``), ``token`` (the default otherwise: per-robot
+    tokens from ``fedserver robots add``) or ``none`` (anyone is whoever they claim)."""
+    insecure: bool = False
+    """Allow plaintext or ``auth = "none"`` on a non-loopback address (logged loudly)."""
+    limits: Limits = field(default_factory=Limits)
+    """Resource limits ([limits] in TOML)."""
+
+    @property
+    def auth_mode(self) -> str:
+        return self.auth or ("mtls" if self.client_ca is not None else "token")
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+    @property
+    def loopback(self) -> bool:
+        """Whether ``listen`` binds only the loopback interface."""
+        return is_loopback(self.listen.rpartition(":")[0])
 
     def __post_init__(self) -> None:
-        host, sep, port = self.listen.rpartition(":")
-        if not sep or not host or not port.isdigit() or int(port) > 65535:
+        if split_host_port(self.listen) is None:
             raise ValueError(f"listen must be HOST:PORT, got {self.listen!r}")
         _positive_int("min_clients", self.min_clients)
         _positive_int("rounds", self.rounds)
@@ -97,6 +210,49 @@ class ServerConfig:
             raise ValueError(f"sync_updates must be true or false, got {self.sync_updates!r}")
         if self.log_format not in ("text", "json"):
             raise ValueError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
+        self._check_trust()
+        self._check_transport()
+
+    def _check_trust(self) -> None:
+        bound = self.norm_bound
+        if not isinstance(bound, int | float) or isinstance(bound, bool) or not bound >= 0:
+            raise ValueError(f"norm_bound must be a number >= 0 (0: off), got {bound!r}")
+        if 0 < bound < 1:
+            raise ValueError(f"norm_bound is a multiple of the median norm: use >= 1, got {bound}")
+        _positive_int("norm_bound_window", self.norm_bound_window)
+        _positive_int("max_num_samples", self.max_num_samples)
+        if self.max_num_samples >= 1 << 63:
+            raise ValueError("max_num_samples must be below 2**63")
+
+    def _check_transport(self) -> None:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: give both or neither")
+        if self.client_ca is not None and self.tls_cert is None:
+            raise ValueError("client_ca (mTLS) needs tls_cert and tls_key")
+        if self.auth is not None and self.auth not in AUTH_MODES:
+            raise ValueError(f"auth must be one of {', '.join(AUTH_MODES)}, got {self.auth!r}")
+        if self.auth == "mtls" and self.client_ca is None:
+            raise ValueError("auth = 'mtls' needs client_ca (the CA robot certificates come from)")
+        if self.auth in ("token", "none") and self.client_ca is not None:
+            raise ValueError(
+                f"client_ca given: robots authenticate by certificate, not {self.auth}"
+            )
+        if not isinstance(self.insecure, bool):
+            raise ValueError(f"insecure must be true or false, got {self.insecure!r}")
+        if not isinstance(self.limits, Limits):
+            raise ValueError("limits must be a Limits")
+        if not self.loopback and not self.insecure:
+            if not self.tls:
+                raise ValueError(
+                    f"refusing to listen on {self.listen} in plaintext: anyone on the network "
+                    "could read the models and the robots' tokens. Give tls_cert and tls_key "
+                    "(fedserver certs init), or insecure = true (--insecure) to accept that"
+                )
+            if self.auth_mode == "none":
+                raise ValueError(
+                    f"refusing auth = 'none' on {self.listen}: anyone on the network could "
+                    "upload as any robot; use tokens or mTLS, or insecure = true (--insecure)"
+                )
 
 
 def _positive_int(name: str, value: object) -> None:
@@ -104,18 +260,20 @@ def _positive_int(name: str, value: object) -> None:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
-_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params"}
+_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params", "limits"}
+_LIMIT_KEYS = {f.name for f in fields(Limits)}
 _TOML_ALIASES = {"max_upload_mb": "max_upload_bytes"}
+_PATH_KEYS = ("state_dir", "initial_model", "tls_cert", "tls_key", "client_ca")
 
 
 def load_toml(path: Path) -> dict[str, Any]:
     """Read a server TOML file into ``ServerConfig`` keyword arguments (errors name the key)."""
     data = read_toml(path)
-    unknown_sections = set(data) - {"server", "strategy"}
+    unknown_sections = set(data) - {"server", "strategy", "limits"}
     if unknown_sections:
         raise ValueError(
             f"{path}: unknown section(s) {sorted(unknown_sections)}; "
-            "expected [server] and [strategy]"
+            "expected [server], [limits] and [strategy]"
         )
     kwargs: dict[str, Any] = {}
     for key, value in data.get("server", {}).items():
@@ -127,11 +285,20 @@ def load_toml(path: Path) -> dict[str, Any]:
             )
         if key == "max_upload_mb":
             value = int(value * _MB) if isinstance(value, int | float) else value
-        if target in ("state_dir", "initial_model") and isinstance(value, str):
+        if target in _PATH_KEYS and isinstance(value, str):
             value = (
                 (path.parent / value).resolve() if not Path(value).is_absolute() else Path(value)
             )
         kwargs[target] = value
+    limits = dict(data.get("limits", {}))
+    unknown = sorted(set(limits) - _LIMIT_KEYS)
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown key(s) [limits].{', '.join(unknown)}; "
+            f"valid keys: {sorted(_LIMIT_KEYS)}"
+        )
+    if limits:
+        kwargs["limits"] = limits
     strategy = dict(data.get("strategy", {}))
     if "name" in strategy:
         kwargs["strategy"] = strategy.pop("name")
@@ -144,11 +311,13 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
     kwargs: dict[str, Any] = load_toml(path) if path is not None else {}
     params = dict(kwargs.pop("strategy_params", {}))
     params.update(overrides.get("strategy_params") or {})
+    limits = dict(kwargs.pop("limits", {}))
+    limits.update(overrides.get("limits") or {})
     for key, value in overrides.items():
-        if key != "strategy_params" and value is not None:
+        if key not in ("strategy_params", "limits") and value is not None:
             kwargs[key] = value
     try:
-        return ServerConfig(**kwargs, strategy_params=params)
+        return ServerConfig(**kwargs, strategy_params=params, limits=Limits(**limits))
     except (TypeError, ValueError) as exc:
         where = f"{path}: " if path is not None else ""
         raise ValueError(f"{where}{exc}") from exc

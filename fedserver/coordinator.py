@@ -9,44 +9,71 @@ part in the next round. In asynchronous mode the strategy is called whenever ``b
 updates wait, and each update's staleness is the number of versions published since its base.
 
 All state changes happen under one asyncio lock and are persisted before they are acknowledged
-(see ``fedserver.store``); slow numpy and disk work runs in a worker thread.
+(see ``fedserver.store``); slow numpy and disk work runs in a worker thread. Memory changes only
+after the disk did: a commit that fails (disk full, I/O error) leaves memory as it was, the
+caller is told ``StorageError`` (UNAVAILABLE: retry), and an aggregation whose commit failed is
+retried every second until the disk takes it. An aggregation that fails (the strategy refuses
+the batch, or its result is not finite) publishes nothing: the round stays open, with its
+updates, until its batch changes (another update arrives, or a robot leaves or expires).
+
+Updates are not trusted blindly: ``num_samples`` is capped (``max_num_samples``), and every
+delta longer than ``norm_bound`` times the lower median norm of the batch and of the last
+``norm_bound_window`` accepted deltas is scaled down to that length before the strategy sees it
+(the lower median: a minority of robots, even one of two, cannot move it).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import re
+import sqlite3
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, cast
+from typing import Any, Literal, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from fedrl.codec import PayloadMeta, prepare
+from fedserver.auth import ID_RE
 from fedserver.config import ServerConfig
 from fedserver.errors import (
     DuplicateUpdateError,
+    InvalidRequestError,
     InvalidUpdateError,
     OutOfOrderError,
     PayloadTooLargeError,
     RunCompleteError,
     StaleUpdateError,
+    StorageError,
     UnknownClientError,
 )
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
-from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord
-from fedserver.strategies import AggregationError, ClientUpdate, Strategy, clip_update_norm
+from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord, read_npz
+from fedserver.strategies import (
+    AggregationError,
+    ClientUpdate,
+    Strategy,
+    clip_update_norm,
+    global_norm,
+)
 
 log = logging.getLogger("fedserver")
+T = TypeVar("T")
 
 _BASES_IN_MEMORY = 4
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:@-]{0,127}$")
+_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_MAX_FIELDS = 64
+_MAX_REASON = 256
+_SEEN_FLUSH = 30.0
+"""Seconds between writes of the clients' ``last_seen`` to the database."""
+_NORM_HISTORY_KEY = "norm_history"
 
 
 @dataclass(frozen=True)
@@ -106,7 +133,21 @@ class _Pending:
     """An accepted update waiting for aggregation (its delta is computed only then)."""
 
     record: UpdateRecord
-    weights: list[npt.NDArray[np.floating]]
+    weights: list[npt.NDArray[np.floating]] | None
+    """None once spilled: past ``pending_memory_mb`` the update lives in its file only."""
+    norm: float
+    """Global L2 norm of its delta (after ``clip_norm``)."""
+    nbytes: int
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """What one aggregation attempt produced: new weights, or the reason it failed."""
+
+    weights: list[npt.NDArray[np.floating]] | None
+    error: str
+    norms: list[float] = field(default_factory=list)
+    """The batch's delta norms after the bound (remembered for later bounds)."""
 
 
 class Coordinator:
@@ -133,8 +174,18 @@ class Coordinator:
         self._snapshot: ModelSnapshot | None = None
         self._bases: dict[int, list[npt.NDArray[np.floating]]] = {}
         self._pending: list[_Pending] = []
+        self._pending_bytes = 0
+        """Bytes of pending updates held in memory (the spilled ones are not counted)."""
         self._active: set[str] = set()
         self._missed: dict[str, list[int]] = {}
+        self._seen: dict[str, float] = {}
+        """Active client -> monotonic time it was last heard from (expiry)."""
+        self._seen_unsaved: dict[str, float] = {}
+        self._seen_flushed = time.monotonic()
+        self._norms: list[float] = []
+        self._failed_batch: frozenset[str] | None = None
+        """Update ids of a batch the strategy could not aggregate (not retried unchanged)."""
+        self._commit_failed = False
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         self._timer: asyncio.Task[None] | None = None
@@ -179,43 +230,21 @@ class Coordinator:
             self._changed.notify_all()
 
     def _load_state(self) -> None:
-        latest = self.store.latest_version()
-        if latest is None and self.config.initial_model is not None:
-            from fedserver.store import read_npz
-
+        if self.store.latest_version() is None and self.config.initial_model is not None:
             arrays = read_npz(self.config.initial_model)
             self._check_initial(arrays)
             self.store.commit_version(0, arrays, round_number=0)
-            latest = 0
             log_event(log, "initial_model", source=str(self.config.initial_model))
-        if latest is not None:
-            arrays = self.store.load_model(latest)
-            self._install(latest, arrays)
-            state = self.store.load_strategy_state(latest)
-            self.strategy.load_state_dict(cast("dict[str, npt.NDArray[np.floating]]", state))
+        self._load_model()
+        history = self.store.get_meta(_NORM_HISTORY_KEY)
+        self._norms = [float(n) for n in json.loads(history)] if history else []
         clients = self.store.clients()
         self._active = {c.client_id for c in clients if c.active}
+        now = time.monotonic()
+        self._seen = dict.fromkeys(self._active, now)  # a full timeout after a restart
         self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
         for record in self.store.pending_updates():
-            try:
-                self._base_weights(record.base_version)  # its base must still be loadable
-            except StaleUpdateError:
-                self.store.discard_updates([record.update_id])
-                continue
-            try:
-                arrays = self.store.load_update(record)
-            except (OSError, ValueError) as exc:  # possible after a power cut, sync_updates off
-                log_event(
-                    log,
-                    "update_lost",
-                    level=logging.WARNING,
-                    update=record.update_id,
-                    client=record.client_id,
-                    error=str(exc),
-                )
-                self.store.forget_update(record.update_id)
-                continue
-            self._pending.append(_Pending(record, self._ordered(arrays)))
+            self._load_pending(record)
         self._round_opened = time.monotonic()
         log_event(
             log,
@@ -227,12 +256,84 @@ class Coordinator:
             state_dir=str(self.store.root),
         )
 
+    def _load_model(self) -> None:
+        """Install the newest kept version that reads back intact.
+
+        A damaged newest version (checksum, truncation) is moved to ``corrupt/`` and the
+        previous kept version is published again as a *new* version: versions only move
+        forward, so robots holding the damaged one are handed the recovered one."""
+        latest = self.store.latest_version()
+        if latest is None:
+            return
+        damaged: list[int] = []
+        for version in self.store.kept_versions():
+            try:
+                arrays = self.store.load_model(version)
+                state = self.store.load_strategy_state(version)
+                self.strategy.load_state_dict(cast("dict[str, npt.NDArray[np.floating]]", state))
+            except (OSError, ValueError) as exc:
+                log_event(
+                    log, "model_corrupt", level=logging.ERROR, version=version, error=str(exc)
+                )
+                self.store.quarantine(version)
+                damaged.append(version)
+                continue
+            if version != latest:
+                self._recover(latest, version, arrays, state)
+                return
+            self._install(version, arrays)
+            return
+        if self.config.initial_model is not None:
+            arrays = read_npz(self.config.initial_model)
+            self._check_initial(arrays)
+            self.strategy.load_state_dict({})
+            self._recover(latest, -1, arrays, {})
+            return
+        raise RuntimeError(
+            f"{self.store.root}: no kept model version reads back intact (damaged: {damaged}); "
+            "restore the state directory from a backup, or give --initial-model to restart "
+            "from it"
+        )
+
+    def _recover(self, latest: int, source: int, arrays: Arrays, state: Arrays) -> None:
+        version = latest + 1
+        round_number = min(version + 1, self.config.rounds) if self.synchronous else 0
+        self.store.commit_version(version, arrays, round_number=round_number, strategy_state=state)
+        log_event(
+            log,
+            "model_recovered",
+            level=logging.WARNING,
+            damaged=latest,
+            source=source if source >= 0 else "initial_model",
+            published_as=version,
+        )
+        self._install(version, arrays)
+
+    def _load_pending(self, record: UpdateRecord) -> None:
+        try:
+            base = self._base_weights(record.base_version)  # its base must still be loadable
+        except StaleUpdateError as exc:
+            _log_dropped("update_discarded", record, exc)
+            self.store.discard_updates([record.update_id])
+            return
+        try:
+            arrays = self.store.load_update(record)
+            weights = self._ordered(arrays)
+        except (OSError, ValueError, KeyError) as exc:  # a power cut (sync_updates off), a bad disk
+            _log_dropped("update_lost", record, exc)
+            self.store.forget_update(record.update_id)
+            return
+        norm = global_norm([w - b for w, b in zip(weights, base, strict=True)])
+        self._add_pending(record, weights, norm)
+
     # -- client calls -------------------------------------------------------------------------
     async def join(self, client_id: str, capabilities: Mapping[str, str]) -> JoinResult:
         _check_id("client_id", client_id)
+        _check_fields("capabilities", capabilities, self.config.limits.max_capabilities_bytes)
         async with self._lock:
-            rejoined = await asyncio.to_thread(self.store.upsert_client, client_id, capabilities)
+            rejoined = await _persist(self.store.upsert_client, client_id, capabilities)
             self._active.add(client_id)
+            self._seen[client_id] = time.monotonic()
             self._missed.setdefault(client_id, [])
             self._gauge_clients()
         caps: dict[str, Any] = {f"cap_{k}": v for k, v in capabilities.items()}
@@ -242,12 +343,50 @@ class Coordinator:
         return JoinResult(self._version, rejoined)
 
     async def leave(self, client_id: str, reason: str) -> None:
+        if len(reason) > _MAX_REASON:
+            raise InvalidRequestError(f"the leave reason is longer than {_MAX_REASON} characters")
         async with self._lock:
             self._require_client(client_id)
-            await asyncio.to_thread(self.store.deactivate_client, client_id)
-            self._active.discard(client_id)
-            self._gauge_clients()
+            await _persist(self.store.deactivate_client, client_id)
+            self._drop_client(client_id)
             log_event(log, "client_left", client=client_id, reason=reason or "-")
+            await self._maybe_aggregate()
+
+    def touch(self, client_id: str) -> None:
+        """Note that ``client_id`` was heard from (keeps it from expiring)."""
+        if client_id in self._active:
+            self._seen[client_id] = time.monotonic()
+            self._seen_unsaved[client_id] = time.time()
+
+    async def revoke(self, client_ids: set[str]) -> None:
+        """The credentials of ``client_ids`` were revoked: deregister them and drop their
+        updates not yet aggregated (they are no longer trusted)."""
+        async with self._lock:
+            dropped = [p for p in self._pending if p.record.client_id in client_ids]
+            active = client_ids & self._active
+            if not dropped and not active:
+                return
+
+            def persist() -> None:
+                for cid in active:
+                    self.store.deactivate_client(cid)
+                self.store.discard_updates([p.record.update_id for p in dropped])
+
+            try:
+                await _persist(persist)
+            except StorageError as exc:
+                log_event(log, "revoke_failed", level=logging.ERROR, error=str(exc))
+                return
+            for cid in active:
+                self._drop_client(cid)
+            self._remove_pending({p.record.update_id for p in dropped})
+            log_event(
+                log,
+                "clients_revoked",
+                level=logging.WARNING,
+                clients=",".join(sorted(client_ids)),
+                dropped_updates=len(dropped),
+            )
             await self._maybe_aggregate()
 
     async def wait_for_version(self, after_version: int, timeout: float) -> ModelSnapshot | None:
@@ -272,6 +411,7 @@ class Coordinator:
         """Early checks before the data is received; returns the old result for a retry."""
         _check_id("client_id", header.client_id)
         _check_id("update_id", header.update_id)
+        _check_fields("metrics", header.metrics, self.config.limits.max_capabilities_bytes)
         if header.meta.total_bytes > self.config.max_upload_bytes:
             raise PayloadTooLargeError(
                 f"update of {header.meta.total_bytes} bytes exceeds this server's limit of "
@@ -280,14 +420,20 @@ class Coordinator:
         previous = self.store.find_update(header.update_id)
         if previous is not None:
             return self._duplicate_result(previous)
+        if header.kind == "initial":
+            if self._version >= 0:
+                raise OutOfOrderError(
+                    f"a global model already exists (version {self._version}); download it "
+                    "instead of uploading an initial model"
+                )
+            return None
         self._require_client(header.client_id)
-        if header.kind == "trained":
-            self._check_trained_header(header)
-        elif self._version >= 0:
-            raise OutOfOrderError(
-                f"a global model already exists (version {self._version}); download it "
-                "instead of uploading an initial model"
+        if not 1 <= header.num_samples <= self.config.max_num_samples:
+            raise InvalidUpdateError(
+                f"num_samples {header.num_samples} is out of range: a trained update claims "
+                f"1..{self.config.max_num_samples} samples (max_num_samples)"
             )
+        self._check_trained_header(header)
         return None
 
     def open_update_file(self, header: UpdateHeader) -> TensorFileWriter | None:
@@ -311,9 +457,8 @@ class Coordinator:
                 return early
             if header.kind == "initial":
                 return await self._submit_initial(header, arrays)
-            pending = await asyncio.to_thread(self._accept, header, arrays, written)
-            self._pending.append(pending)
-            record = pending.record
+            record, weights, norm = await _persist(self._accept, header, arrays, written)
+            self._add_pending(record, weights, norm)
             if self.metrics:
                 self.metrics.update_accepted(header.meta.total_bytes)
             metrics: dict[str, Any] = {f"m_{k}": v for k, v in header.metrics.items()}
@@ -326,6 +471,7 @@ class Coordinator:
                 staleness=self._version - header.base_version,
                 samples=header.num_samples,
                 bytes=header.meta.total_bytes,
+                norm=round(norm, 6),
                 pending=len(self._pending),
                 **metrics,
             )
@@ -350,7 +496,8 @@ class Coordinator:
             seconds_to_deadline=remaining if self.synchronous else math.inf,
             rounds_total=self.config.rounds,
             registered=client_id in self._active,
-            reported_this_round=any(p.record.client_id == client_id for p in self._pending),
+            reported_this_round=bool(client_id)
+            and any(p.record.client_id == client_id for p in self._pending),
             missed_rounds=list(self._missed.get(client_id, [])),
         )
 
@@ -410,21 +557,24 @@ class Coordinator:
 
     def _accept(
         self, header: UpdateHeader, arrays: Arrays, written: TensorFileWriter | None
-    ) -> _Pending:
+    ) -> tuple[UpdateRecord, list[npt.NDArray[np.floating]], float]:
         """Worker-thread part of submit: finiteness, delta, clipping, persistence."""
         weights = self._ordered(arrays)
         for name, w in zip(self._names, weights, strict=True):
             if not _all_finite(w):
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
         base = self._base_weights(header.base_version)  # raises if no longer kept
-        if self.config.clip_norm is not None:
-            delta = [w - b for w, b in zip(weights, base, strict=True)]
+        delta = [w - b for w, b in zip(weights, base, strict=True)]
+        norm = global_norm(delta)
+        if not math.isfinite(norm):  # finite weights, but their distance to the base overflows
+            raise InvalidUpdateError("the update is too far from the global model (overflow)")
+        if self.config.clip_norm is not None and norm > self.config.clip_norm:
             clipped = clip_update_norm(delta, self.config.clip_norm)
-            if any(c is not d for c, d in zip(clipped, delta, strict=True)):
-                weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
-                if written is not None:  # the streamed file holds the unclipped upload
-                    written.abort()
-                    written = None
+            weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
+            norm = global_norm(clipped)
+            if written is not None:  # the streamed file holds the unclipped upload
+                written.abort()
+                written = None
         record = UpdateRecord(
             update_id=header.update_id,
             client_id=header.client_id,
@@ -435,7 +585,7 @@ class Coordinator:
             received=time.time(),
         )
         self.store.save_update(record, dict(zip(self._names, weights, strict=True)), written)
-        return _Pending(record, weights)
+        return record, weights, norm
 
     async def _submit_initial(self, header: UpdateHeader, arrays: Arrays) -> UploadResult:
         self._check_initial(arrays)
@@ -453,7 +603,7 @@ class Coordinator:
             self.store.save_update(record, arrays)
             self.store.commit_version(0, arrays, round_number=0, applied=[record.update_id])
 
-        await asyncio.to_thread(persist)
+        await _persist(persist)
         self._install(0, arrays)
         self._round_opened = time.monotonic()
         log_event(
@@ -477,6 +627,8 @@ class Coordinator:
     def _ready(self) -> bool:
         if self._version < 0 or self.run_complete or not self._pending:
             return False
+        if self._failed_batch == frozenset(p.record.update_id for p in self._pending):
+            return False  # the strategy refused exactly this batch: wait until it changes
         if not self.synchronous:
             return len(self._pending) >= self.strategy.buffer_size
         reported = {p.record.client_id for p in self._pending}
@@ -486,30 +638,53 @@ class Coordinator:
         return overdue or self._active <= reported
 
     async def _maybe_aggregate(self) -> None:
+        """Aggregate the pending batch if it is complete; called under the lock. Memory is
+        changed only once the new version is durable (see the module docstring)."""
         if not self._ready():
             return
-        batch, self._pending = self._pending, []
+        batch = list(self._pending)
+        ids = frozenset(p.record.update_id for p in batch)
         started = time.perf_counter()
-        weights, error = await asyncio.to_thread(self._aggregate, batch)
+        before = self.strategy.state_dict()
+        outcome = await asyncio.to_thread(self._aggregate, batch)
+        if outcome.weights is None:
+            self.strategy.load_state_dict(before)
+            self._failed_batch = ids
+            log_event(
+                log,
+                "aggregation_failed",
+                level=logging.ERROR,
+                round=self.round,
+                updates=len(batch),
+                reason=outcome.error,
+                note="nothing published; the round stays open until its batch changes",
+            )
+            return
         new_version = self._version + 1
-        state = self.strategy.state_dict()
         reported = {p.record.client_id for p in batch}
         missed = sorted(self._active - reported) if self.synchronous else []
-        arrays = dict(zip(self._names, weights, strict=True))
-
-        def persist() -> None:
-            self.store.commit_version(
-                new_version,
-                arrays,
-                round_number=self.round,
-                applied=[p.record.update_id for p in batch],
-                strategy_state=state,
+        arrays = dict(zip(self._names, outcome.weights, strict=True))
+        norms = (self._norms + outcome.norms)[-self.config.norm_bound_window :]
+        try:
+            await _persist(
+                self._commit, new_version, arrays, ids, self.strategy.state_dict(), missed, norms
             )
-            if missed:
-                self.store.record_missed(self.round, missed)
-            self.store.prune_models(new_version - self._keep + 1)
-
-        await asyncio.to_thread(persist)
+        except StorageError as exc:
+            self.strategy.load_state_dict(before)
+            self._commit_failed = True
+            log_event(
+                log,
+                "commit_failed",
+                level=logging.ERROR,
+                version=new_version,
+                error=str(exc),
+                note="the batch is kept; retrying every second",
+            )
+            return
+        self._commit_failed = False
+        self._failed_batch = None
+        self._norms = norms
+        self._remove_pending(ids)
         closed_round = self.round
         for client in missed:
             self._missed.setdefault(client, []).append(closed_round)
@@ -529,53 +704,123 @@ class Coordinator:
             reported=",".join(sorted(reported)),
             missed=",".join(missed) or "-",
             seconds=round(elapsed, 4),
-            error=error or "-",
             complete=self.run_complete,
         )
         await self._publish()
 
-    def _aggregate(self, batch: list[_Pending]) -> tuple[list[npt.NDArray[np.floating]], str]:
-        """Run the strategy; on failure keep the global weights and return the reason."""
+    def _commit(
+        self,
+        version: int,
+        arrays: Arrays,
+        applied: frozenset[str],
+        state: Arrays,
+        missed: list[str],
+        norms: list[float],
+    ) -> None:
+        """Worker-thread part of an aggregation: the new version, durably."""
+        self.store.commit_version(
+            version,
+            arrays,
+            round_number=self.round,
+            applied=sorted(applied),
+            strategy_state=state,
+            meta={_NORM_HISTORY_KEY: json.dumps([round(n, 9) for n in norms])},
+        )
+        if missed:
+            self.store.record_missed(self.round, missed)
+        self.store.prune_models(version - self._keep + 1)
+
+    def _aggregate(self, batch: list[_Pending]) -> _Outcome:
+        """Run the strategy on the norm-bounded batch (worker thread); never raises for a
+        batch the strategy cannot take, returns the reason instead."""
+        bound = self._norm_bound([p.norm for p in batch])
         try:
-            updates = [self._client_update(p.record, p.weights) for p in batch]
+            updates = [self._client_update(p, bound) for p in batch]
             result = self.strategy.aggregate(self._weights, updates)
-        except AggregationError as exc:
-            log_event(log, "aggregation_failed", level=logging.ERROR, reason=str(exc))
-            return self._weights, str(exc)
+        except (AggregationError, FloatingPointError) as exc:
+            return _Outcome(None, str(exc))
         out = [np.asarray(r, dtype=g.dtype) for r, g in zip(result, self._weights, strict=True)]
         if not all(np.isfinite(a).all() for a in out):
-            reason = f"strategy {self.config.strategy!r} produced NaN/Inf; model kept"
-            log_event(log, "aggregation_failed", level=logging.ERROR, reason=reason)
-            return self._weights, reason
-        return out, ""
+            return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
+        return _Outcome(out, "", [min(p.norm, bound) for p in batch])
+
+    def _norm_bound(self, norms: list[float]) -> float:
+        """The longest delta this batch may contribute (inf when the bound is off)."""
+        if not self.config.norm_bound:
+            return math.inf
+        pool = sorted(self._norms + norms)
+        reference = pool[(len(pool) - 1) // 2]  # the lower median
+        return self.config.norm_bound * reference if reference > 0 else math.inf
 
     async def _publish(self) -> None:
         async with self._changed:
             self._changed.notify_all()
 
     async def _deadline_loop(self) -> None:
-        """Close overdue synchronous rounds; wakes at least once a second."""
+        """Close overdue rounds, retry failed commits, expire silent clients; wakes at least
+        once a second, and survives any error of one pass (logged)."""
         while True:
             remaining = self._round_opened + self.config.round_deadline - time.monotonic()
             await asyncio.sleep(min(max(remaining, 0.05), 1.0))
-            if not self.synchronous or self._version < 0 or self.run_complete:
-                continue
-            if time.monotonic() < self._round_opened + self.config.round_deadline:
-                continue
+            try:
+                await self._tick()
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("deadline_loop_error")
+
+    async def _tick(self) -> None:
+        await self._expire_clients()
+        if self._commit_failed:
             async with self._lock:
-                reported = {p.record.client_id for p in self._pending}
-                if len(reported) < self.config.min_clients and not self._deadline_warned:
-                    self._deadline_warned = True
-                    log_event(
-                        log,
-                        "deadline_passed",
-                        level=logging.WARNING,
-                        round=self.round,
-                        reported=len(reported),
-                        min_clients=self.config.min_clients,
-                        note="waiting for min_clients updates",
-                    )
                 await self._maybe_aggregate()
+        if not self.synchronous or self._version < 0 or self.run_complete:
+            return
+        if time.monotonic() < self._round_opened + self.config.round_deadline:
+            return
+        async with self._lock:
+            reported = {p.record.client_id for p in self._pending}
+            if len(reported) < self.config.min_clients and not self._deadline_warned:
+                self._deadline_warned = True
+                log_event(
+                    log,
+                    "deadline_passed",
+                    level=logging.WARNING,
+                    round=self.round,
+                    reported=len(reported),
+                    min_clients=self.config.min_clients,
+                    note="waiting for min_clients updates",
+                )
+            await self._maybe_aggregate()
+
+    async def _expire_clients(self) -> None:
+        """Deregister clients silent for ``client_timeout``; save ``last_seen`` now and then."""
+        now = time.monotonic()
+        timeout = self.config.limits.client_timeout
+        silent = sorted(c for c in self._active if now - self._seen.get(c, now) > timeout)
+        flush = now - self._seen_flushed >= _SEEN_FLUSH and self._seen_unsaved
+        if not silent and not flush:
+            return
+        async with self._lock:
+            seen, self._seen_unsaved = self._seen_unsaved, {}
+            self._seen_flushed = now
+            try:
+                await _persist(self._save_seen, seen, silent)
+            except StorageError as exc:
+                self._seen_unsaved = {**seen, **self._seen_unsaved}
+                log_event(log, "last_seen_not_saved", level=logging.WARNING, error=str(exc))
+                return
+            for cid in silent:
+                self._drop_client(cid)
+                log_event(log, "client_expired", client=cid, silent_seconds=round(timeout))
+            if silent:
+                await self._maybe_aggregate()
+
+    def _save_seen(self, seen: Mapping[str, float], silent: list[str]) -> None:
+        if seen:
+            self.store.touch_clients(seen)
+        for cid in silent:
+            self.store.deactivate_client(cid)
 
     # -- helpers ------------------------------------------------------------------------------
     def _install(self, version: int, arrays: Mapping[str, npt.NDArray[Any]]) -> None:
@@ -601,23 +846,69 @@ class Coordinator:
             raise StaleUpdateError(
                 f"base version {version} is no longer kept by the server; download the latest"
             ) from exc
+        except ValueError as exc:  # damaged on disk: unusable as a base
+            log_event(log, "model_corrupt", level=logging.ERROR, version=version, error=str(exc))
+            raise StaleUpdateError(
+                f"base version {version} can no longer be read by the server; download the latest"
+            ) from exc
         self._bases[version] = self._ordered(arrays)
         return self._bases[version]
 
     def _ordered(self, arrays: Arrays) -> list[npt.NDArray[np.floating]]:
         return [np.asarray(arrays[n]) for n in self._names]
 
-    def _client_update(
-        self, record: UpdateRecord, weights: list[npt.NDArray[np.floating]]
-    ) -> ClientUpdate:
+    def _client_update(self, pending: _Pending, bound: float) -> ClientUpdate:
+        """The strategy's view of one update, its delta scaled down to ``bound`` if longer
+        (a spilled update is read back from its file here)."""
+        record = pending.record
+        weights = pending.weights
+        if weights is None:
+            weights = self._ordered(self.store.load_update(record))
         base = self._base_weights(record.base_version)
+        delta = [w - b for w, b in zip(weights, base, strict=True)]
+        if pending.norm > bound:
+            scale = bound / pending.norm
+            delta = [d * np.asarray(scale, dtype=d.dtype) for d in delta]
+            weights = [(b + d).astype(b.dtype) for b, d in zip(base, delta, strict=True)]
+            log_event(
+                log,
+                "update_bounded",
+                client=record.client_id,
+                update=record.update_id,
+                norm=f"{pending.norm:.6g}",
+                bound=f"{bound:.6g}",
+            )
         return ClientUpdate(
             client_id=record.client_id,
             weights=weights,
-            delta=[w - b for w, b in zip(weights, base, strict=True)],
+            delta=delta,
             num_samples=record.num_samples,
             staleness=self._version - record.base_version,
         )
+
+    def _add_pending(
+        self, record: UpdateRecord, weights: list[npt.NDArray[np.floating]], norm: float
+    ) -> None:
+        nbytes = sum(w.nbytes for w in weights)
+        budget = self.config.limits.pending_memory_mb * (1 << 20)
+        keep = self._pending_bytes + nbytes <= budget
+        if keep:
+            self._pending_bytes += nbytes
+        self._pending.append(_Pending(record, weights if keep else None, norm, nbytes))
+
+    def _remove_pending(self, update_ids: set[str] | frozenset[str]) -> None:
+        kept = []
+        for p in self._pending:
+            if p.record.update_id not in update_ids:
+                kept.append(p)
+            elif p.weights is not None:
+                self._pending_bytes -= p.nbytes
+        self._pending = kept
+
+    def _drop_client(self, client_id: str) -> None:
+        self._active.discard(client_id)
+        self._seen.pop(client_id, None)
+        self._gauge_clients()
 
     def _gauge_clients(self) -> None:
         if self.metrics:
@@ -633,12 +924,53 @@ def _all_finite(array: npt.NDArray[np.floating]) -> bool:
     return bool(np.isfinite(array).all())
 
 
+def _log_dropped(event: str, record: UpdateRecord, why: Exception) -> None:
+    log_event(
+        log,
+        event,
+        level=logging.WARNING,
+        update=record.update_id,
+        client=record.client_id,
+        error=str(why),
+    )
+
+
 def _check_id(what: str, value: str) -> None:
-    if not _ID_RE.match(value):
+    if not ID_RE.match(value):
         raise InvalidUpdateError(
-            f"{what} {value!r} is invalid: use 1-128 characters of letters, digits and _.:@- "
-            "starting with a letter or digit"
+            f"{what} {value[:160]!r} is invalid: use 1-128 characters of letters, digits and "
+            "_.:@- starting with a letter or digit"
         )
+
+
+def _check_fields(what: str, fields: Mapping[str, object], max_bytes: int) -> None:
+    """Bound a client-sent map: at most 64 entries of safe keys, ``max_bytes`` in total."""
+    if len(fields) > _MAX_FIELDS:
+        raise InvalidRequestError(f"{what}: {len(fields)} entries (at most {_MAX_FIELDS})")
+    size = 0
+    for key, value in fields.items():
+        if not _KEY_RE.match(key):
+            raise InvalidRequestError(
+                f"{what}: key {key[:80]!r} is invalid (1-64 letters, digits and _.-)"
+            )
+        size += len(key) + len(str(value))
+    if size > max_bytes:
+        raise InvalidRequestError(
+            f"{what} take {size} bytes; the limit is {max_bytes} (max_capabilities_bytes)"
+        )
+
+
+async def _persist(fn: Callable[..., T], *args: Any) -> T:
+    """Run a store write in a worker thread; disk and database errors become
+    ``StorageError`` (UNAVAILABLE to the client: nothing was kept, retry)."""
+    try:
+        return await asyncio.to_thread(fn, *args)
+    except (OSError, sqlite3.Error) as exc:
+        log_event(log, "storage_error", level=logging.ERROR, error=f"{type(exc).__name__}: {exc}")
+        raise StorageError(
+            "the server could not write its state (disk full or an I/O error); "
+            "nothing was kept: retry later"
+        ) from exc
 
 
 def _signature_mismatch(

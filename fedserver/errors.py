@@ -42,3 +42,29 @@ class OutOfOrderError(FederationError):
 
 class RunCompleteError(FederationError):
     """The run has produced all its versions and takes no more updates."""
+
+
+class InvalidRequestError(FederationError):
+    """A request field is malformed or too large (ids, capabilities, metrics, reasons)."""
+
+
+class UnauthenticatedError(FederationError):
+    """The call carries no valid credential (no token or certificate, or an unknown one)."""
+
+
+class PermissionDeniedError(FederationError):
+    """The credential is valid but does not allow this call (another robot's id, a revoked
+    credential, a robot uploading the initial model)."""
+
+
+class ServerBusyError(FederationError):
+    """A limit was reached (join rate, concurrent calls, upload memory): retry later."""
+
+
+class TransferTimeoutError(FederationError):
+    """An upload stalled (no data for too long) or exceeded its time limit, and was cut."""
+
+
+class StorageError(FederationError):
+    """The server could not persist the request (disk full, I/O error); nothing of it was
+    kept, and the same request succeeds once the server's storage recovers: retry."""

@@ -2,14 +2,24 @@
 
 Handlers translate wire messages to the coordinator's domain types and back. Domain errors are
 mapped to gRPC status codes in one table (``_STATUS``), so every refusal reaches the client as
-a status with a message a person can act on, and the global model stays untouched.
+a status with a message a person can act on, and the global model stays untouched; anything
+else a handler raises is logged with its traceback and answered ``INTERNAL`` without details.
+
+Every call is authenticated first (``fedserver.auth``: the mTLS certificate or the bearer
+token), then authorised against the ids it names, then admitted by the limits
+(``fedserver.limits``: calls and uploads per identity, upload memory, join rate). Transfers
+have deadlines: an upload that sends nothing for ``stream_idle_timeout`` is cut and its file
+deleted, and no upload or download lasts longer than its timeout. The connection-level limits
+(keepalive, idle and maximum age, streams per connection) are gRPC channel options.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -26,14 +36,21 @@ from fedrl.wire import (
     serialize_chunk,
 )
 from fedserver import errors
+from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
+from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator, Status, UpdateHeader
+from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
+from fedserver.store import TensorFileWriter
 
 log = logging.getLogger("fedserver")
 
 SERVICE_NAME = "fedrl.v1.Federation"
-_MAX_MESSAGE = 16 << 20  # chunks are ~1 MiB; leaves room for large headers
+_HEADER_ROOM = 1 << 20
+"""Largest message = one data chunk plus this (an update header describing many tensors)."""
+_REFRESH_SECONDS = 0.5
+"""How often the credentials are re-read from the database (revocation without restart)."""
 
 _STATUS: dict[type[errors.FederationError], grpc.StatusCode] = {
     errors.InvalidUpdateError: grpc.StatusCode.INVALID_ARGUMENT,
@@ -44,6 +61,12 @@ _STATUS: dict[type[errors.FederationError], grpc.StatusCode] = {
     errors.UnknownClientError: grpc.StatusCode.NOT_FOUND,
     errors.OutOfOrderError: grpc.StatusCode.FAILED_PRECONDITION,
     errors.RunCompleteError: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.InvalidRequestError: grpc.StatusCode.INVALID_ARGUMENT,
+    errors.UnauthenticatedError: grpc.StatusCode.UNAUTHENTICATED,
+    errors.PermissionDeniedError: grpc.StatusCode.PERMISSION_DENIED,
+    errors.ServerBusyError: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    errors.TransferTimeoutError: grpc.StatusCode.DEADLINE_EXCEEDED,
+    errors.StorageError: grpc.StatusCode.UNAVAILABLE,
 }
 
 _ROUND_STATE = {
@@ -53,21 +76,42 @@ _ROUND_STATE = {
 }
 
 R = TypeVar("R")
+T = TypeVar("T")
 
 
 class FederationServicer(pb_grpc.FederationServicer):
     """Implements ``fedrl.v1.Federation`` on top of a ``Coordinator``."""
 
-    def __init__(self, coordinator: Coordinator, metrics: Metrics | None = None) -> None:
+    def __init__(
+        self,
+        coordinator: Coordinator,
+        authenticator: Authenticator,
+        metrics: Metrics | None = None,
+    ) -> None:
         self.coord = coordinator
+        self.auth = authenticator
         self.metrics = metrics
+        lim = coordinator.config.limits
+        self.limits = lim
+        self.calls = CallLimiter(lim.calls_per_identity, "calls")
+        self.uploads = CallLimiter(lim.uploads_per_identity, "uploads")
+        self.upload_memory = MemoryBudget(
+            int(lim.upload_memory_mb * (1 << 20)), "the server's upload memory"
+        )
+        self.joins = JoinLimiter(
+            lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
+        )
 
+    # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
         try:
             return await call
         except errors.FederationError as exc:
             await self._abort(context, exc)
-            raise AssertionError("unreachable") from exc  # abort() always raises
+        except Exception:
+            log.exception("internal_error")
+            await context.abort(grpc.StatusCode.INTERNAL, "internal server error (logged)")
+        raise AssertionError("unreachable")  # abort() always raises
 
     async def _abort(
         self, context: grpc.aio.ServicerContext[Any, Any], exc: errors.FederationError
@@ -87,12 +131,47 @@ class FederationServicer(pb_grpc.FederationServicer):
             code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, type(exc).__name__),)
         )
 
+    def _identify(self, context: grpc.aio.ServicerContext[Any, Any]) -> Identity:
+        token = None
+        for key, value in context.invocation_metadata() or ():
+            if key == "authorization":
+                token = bearer_token(value if isinstance(value, str) else value.decode())
+        pem = None
+        if self.auth.mode == "mtls":
+            certs = context.auth_context().get("x509_pem_cert") or [b""]
+            pem = next(iter(certs))
+        return self.auth.identify(token, pem)
+
+    def _caller(
+        self,
+        context: grpc.aio.ServicerContext[Any, Any],
+        action: Action,
+        requested: str,
+        identity: Identity | None = None,
+    ) -> tuple[str, str]:
+        """Authenticate (unless done), authorise ``action`` on ``requested``; returns the
+        client id to act as and the key its calls are counted under."""
+        identity = identity or self._identify(context)
+        client_id = authorize(identity, action, requested)
+        if identity.role == "robot":
+            self.coord.touch(client_id)
+        return client_id, identity.id if identity.method != "none" else client_id
+
+    # -- RPCs ---------------------------------------------------------------------------------
     async def Join(
         self, request: pb.JoinRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> pb.JoinResponse:
-        result = await self._guard(
-            context, self.coord.join(request.client_id, dict(request.capabilities))
-        )
+        async def run() -> pb.JoinResponse:
+            client_id, key = self._caller(context, "join", request.client_id)
+            with self.calls.hold(key):
+                self.joins.admit(client_id)
+                caps = dict(request.capabilities)
+                result = await asyncio.shield(self.coord.join(client_id, caps))
+            return self._join_response(result.global_version, result.rejoined)
+
+        return await self._guard(context, run())
+
+    def _join_response(self, version: int, rejoined: bool) -> pb.JoinResponse:
         cfg = self.coord.config
         strategy = self.coord.strategy
         return pb.JoinResponse(
@@ -106,31 +185,55 @@ class FederationServicer(pb_grpc.FederationServicer):
                 max_upload_bytes=cfg.max_upload_bytes,
                 chunk_bytes=cfg.chunk_bytes,
             ),
-            global_version=result.global_version,
-            rejoined=result.rejoined,
+            global_version=version,
+            rejoined=rejoined,
         )
 
     async def DownloadModel(
         self, request: pb.DownloadRequest, context: grpc.aio.ServicerContext[Any, Any]
-    ) -> AsyncIterator[pb.ModelChunk | bytes]:
+    ) -> None:
+        """Written with ``context.write`` rather than as a generator, so its deadline covers
+        every write (a client that stops reading cannot hold the call open)."""
+
+        async def run() -> None:
+            _, key = self._caller(context, "download", request.client_id)
+            with self.calls.hold(key):
+                try:
+                    async with asyncio.timeout(self.limits.download_timeout):
+                        await self._send_model(request, context)
+                except TimeoutError:
+                    raise errors.TransferTimeoutError(
+                        f"the download took longer than {self.limits.download_timeout:g} s "
+                        "(download_timeout); it was cut"
+                    ) from None
+
+        await self._guard(context, run())
+
+    async def _send_model(
+        self, request: pb.DownloadRequest, context: grpc.aio.ServicerContext[Any, Any]
+    ) -> None:
         snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
         if snapshot is None:
-            yield pb.ModelChunk(
-                not_modified=pb.NotModified(
-                    current_version=self.coord.version, run_complete=self.coord.run_complete
+            await context.write(
+                pb.ModelChunk(
+                    not_modified=pb.NotModified(
+                        current_version=self.coord.version, run_complete=self.coord.run_complete
+                    )
                 )
             )
             return
-        yield pb.ModelChunk(
-            header=pb.ModelHeader(
-                version=snapshot.version,
-                round=snapshot.round,
-                payload=meta_to_pb(snapshot.meta),
-                run_complete=snapshot.run_complete,
+        await context.write(
+            pb.ModelChunk(
+                header=pb.ModelHeader(
+                    version=snapshot.version,
+                    round=snapshot.round,
+                    payload=meta_to_pb(snapshot.meta),
+                    run_complete=snapshot.run_complete,
+                )
             )
         )
         for parts in iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes):
-            yield encode_data_chunk(parts)  # a pre-encoded ModelChunk
+            await context.write(encode_data_chunk(parts))  # a pre-encoded ModelChunk
         if self.metrics:
             self.metrics.model_sent(snapshot.meta.total_bytes)
 
@@ -140,72 +243,142 @@ class FederationServicer(pb_grpc.FederationServicer):
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         async def run() -> pb.UploadResponse:
-            header = await self._read_header(request_iterator)
-            early = self.coord.check_header(header)
-            if early is not None:  # a retry of an accepted update: do not read it again
-                return _upload_response(early.round, early.global_version, True, early.message)
             try:
-                assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
-            except PayloadError as exc:
-                raise errors.InvalidUpdateError(str(exc)) from exc
-            # The update's file fills as chunks arrive, so its durable write overlaps the
-            # transfer; it is committed only if the update is accepted as sent.
-            written = self.coord.open_update_file(header)
-            try:
-                try:
-                    async for message in request_iterator:
-                        if message.WhichOneof("kind") != "data":
-                            raise errors.CorruptTransferError(
-                                "a second header arrived mid-transfer"
-                            )
-                        data = message.data
-                        assembler.feed(data)
-                        if written is not None:
-                            written.write(data)
-                    arrays = assembler.finish()
-                except PayloadError as exc:
-                    raise errors.CorruptTransferError(str(exc)) from exc
-                result = await self.coord.submit(header, arrays, written)
-            finally:
-                if written is not None:
-                    written.abort()
-            return _upload_response(
-                result.round, result.global_version, result.duplicate, result.message
-            )
+                async with asyncio.timeout(self.limits.upload_timeout):
+                    return await self._upload(request_iterator, context)
+            except TimeoutError:
+                raise errors.TransferTimeoutError(
+                    f"the upload took longer than {self.limits.upload_timeout:g} s "
+                    "(upload_timeout); it was cut, nothing was kept"
+                ) from None
 
         return await self._guard(context, run())
 
-    async def _read_header(self, request_iterator: AsyncIterator[pb.UpdateChunk]) -> UpdateHeader:
-        first = None
-        async for message in request_iterator:
-            first = message
-            break
+    async def _upload(
+        self,
+        request_iterator: AsyncIterator[pb.UpdateChunk],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> pb.UploadResponse:
+        identity = self._identify(context)  # before reading anything a stranger sends
+        first = await self._next_message(request_iterator)
         if first is None or first.WhichOneof("kind") != "header":
             raise errors.InvalidUpdateError("an upload must start with an UpdateHeader message")
-        h = first.header
-        kinds = {pb.UPDATE_KIND_TRAINED: "trained", pb.UPDATE_KIND_INITIAL: "initial"}
-        if h.kind not in kinds:
-            raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
-        return UpdateHeader(
-            client_id=h.client_id,
-            update_id=h.update_id,
-            kind="trained" if h.kind == pb.UPDATE_KIND_TRAINED else "initial",
-            base_version=h.base_version,
-            num_samples=h.num_samples,
-            metrics=dict(h.metrics),
-            meta=meta_from_pb(h.payload),
+        action: Action = (
+            "upload_initial" if first.header.kind == pb.UPDATE_KIND_INITIAL else "upload_trained"
         )
+        client_id, key = self._caller(context, action, first.header.client_id, identity)
+        header = _update_header(first.header, client_id)
+        with self.calls.hold(key), self.uploads.hold(key):
+            early = self.coord.check_header(header)
+            if early is not None:  # a retry of an accepted update: do not read it again
+                return _upload_response(early.round, early.global_version, True, early.message)
+            with self.upload_memory.reserve(header.meta.total_bytes):
+                try:
+                    assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
+                except PayloadError as exc:
+                    raise errors.InvalidUpdateError(str(exc)) from exc
+                # The update's file fills as chunks arrive, so its durable write overlaps the
+                # transfer; it is committed only if the update is accepted as sent.
+                written = _storage(self.coord.open_update_file, header)
+                handed_over = False
+                try:
+                    arrays = await self._receive(request_iterator, assembler, written)
+                    handed_over = True
+                    # the update's fate is decided whole, even if the client goes away now
+                    result = await asyncio.shield(self._submit(header, arrays, written))
+                finally:
+                    if written is not None and not handed_over:
+                        written.abort()
+        return _upload_response(
+            result.round, result.global_version, result.duplicate, result.message
+        )
+
+    async def _receive(
+        self,
+        request_iterator: AsyncIterator[pb.UpdateChunk],
+        assembler: Assembler,
+        written: TensorFileWriter | None,
+    ) -> dict[str, Any]:
+        try:
+            while (message := await self._next_message(request_iterator)) is not None:
+                if message.WhichOneof("kind") != "data":
+                    raise errors.CorruptTransferError("a second header arrived mid-transfer")
+                data = message.data
+                assembler.feed(data)
+                if written is not None:
+                    _storage(written.write, data)
+            return assembler.finish()
+        except PayloadError as exc:
+            raise errors.CorruptTransferError(str(exc)) from exc
+
+    async def _next_message(
+        self, request_iterator: AsyncIterator[pb.UpdateChunk]
+    ) -> pb.UpdateChunk | None:
+        idle = self.limits.stream_idle_timeout
+        try:
+            async with asyncio.timeout(idle):
+                return await anext(request_iterator, None)
+        except TimeoutError:
+            raise errors.TransferTimeoutError(
+                f"the upload sent nothing for {idle:g} s (stream_idle_timeout); it was cut, "
+                "nothing was kept"
+            ) from None
+
+    async def _submit(
+        self, header: UpdateHeader, arrays: dict[str, Any], written: TensorFileWriter | None
+    ) -> Any:
+        try:
+            return await self.coord.submit(header, arrays, written)
+        finally:
+            if written is not None:
+                written.abort()  # a no-op once committed
 
     async def GetStatus(
         self, request: pb.StatusRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> pb.StatusResponse:
-        return _status_to_pb(self.coord.status(request.client_id))
+        async def run() -> pb.StatusResponse:
+            client_id, key = self._caller(context, "status", request.client_id)
+            with self.calls.hold(key):
+                return _status_to_pb(self.coord.status(client_id))
+
+        return await self._guard(context, run())
 
     async def Leave(
         self, request: pb.LeaveRequest, context: grpc.aio.ServicerContext[Any, Any]
     ) -> pb.LeaveResponse:
-        await self._guard(context, self.coord.leave(request.client_id, request.reason))
-        return pb.LeaveResponse()
+        async def run() -> pb.LeaveResponse:
+            client_id, key = self._caller(context, "leave", request.client_id)
+            with self.calls.hold(key):
+                await asyncio.shield(self.coord.leave(client_id, request.reason))
+            return pb.LeaveResponse()
+
+        return await self._guard(context, run())
+
+
+def _storage(fn: Callable[..., T], *args: Any) -> T:
+    """Call a file operation of the upload path; disk errors become ``StorageError``."""
+    try:
+        return fn(*args)
+    except OSError as exc:
+        log_event(log, "storage_error", level=logging.ERROR, error=f"{type(exc).__name__}: {exc}")
+        raise errors.StorageError(
+            "the server could not store the upload (disk full or an I/O error); "
+            "nothing was kept: retry later"
+        ) from exc
+
+
+def _update_header(h: pb.UpdateHeader, client_id: str) -> UpdateHeader:
+    if h.kind not in (pb.UPDATE_KIND_TRAINED, pb.UPDATE_KIND_INITIAL):
+        raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
+    return UpdateHeader(
+        client_id=client_id,
+        update_id=h.update_id,
+        kind="trained" if h.kind == pb.UPDATE_KIND_TRAINED else "initial",
+        base_version=h.base_version,
+        num_samples=h.num_samples,
+        metrics=dict(h.metrics),
+        meta=meta_from_pb(h.payload),
+    )
 
 
 def _upload_response(round_: int, version: int, duplicate: bool, message: str) -> pb.UploadResponse:
@@ -232,14 +405,29 @@ def _status_to_pb(s: Status) -> pb.StatusResponse:
 class RunningServer:
     """A started gRPC server with its health service; ``await stop()`` shuts it down."""
 
-    def __init__(self, server: grpc.aio.Server, port: int, health: health_aio.HealthServicer):
+    def __init__(
+        self,
+        server: grpc.aio.Server,
+        port: int,
+        health: health_aio.HealthServicer,
+        watcher: asyncio.Task[None] | None = None,
+        auth: Authenticator | None = None,
+    ):
         self.server = server
         self.port = port
         self.health = health
+        self._watcher = watcher
+        self._auth = auth
 
     async def stop(self, grace: float = 5.0) -> None:
+        if self._watcher is not None:
+            self._watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._watcher
         await self.health.enter_graceful_shutdown()
         await self.server.stop(grace)
+        if self._auth is not None:
+            self._auth.close()
 
 
 _HANDLER_FACTORIES: dict[tuple[bool, bool], Callable[..., grpc.RpcMethodHandler]] = {
@@ -276,30 +464,136 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
     server.add_registered_method_handlers(service.full_name, handlers)
 
 
+def server_options(config: ServerConfig) -> list[tuple[str, int]]:
+    """The gRPC channel arguments that bound what one connection may hold (config.limits)."""
+    lim = config.limits
+    ms = 1000
+    max_message = max(config.chunk_bytes, 1 << 20) + _HEADER_ROOM
+    return [
+        ("grpc.so_reuseport", 0),  # a second server on the same port must fail to bind
+        ("grpc.max_receive_message_length", max_message),
+        ("grpc.max_send_message_length", max_message),
+        ("grpc.max_metadata_size", lim.max_metadata_bytes),
+        ("grpc.max_concurrent_streams", lim.max_streams_per_connection),
+        ("grpc.keepalive_time_ms", int(lim.keepalive_time * ms)),
+        ("grpc.keepalive_timeout_ms", int(lim.keepalive_timeout * ms)),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_recv_ping_interval_without_data_ms", int(lim.min_ping_interval * ms)),
+        ("grpc.http2.max_ping_strikes", 3),
+        ("grpc.max_connection_idle_ms", int(lim.connection_idle * ms)),
+        ("grpc.max_connection_age_ms", int(lim.connection_age * ms)),
+        ("grpc.max_connection_age_grace_ms", int(lim.connection_age_grace * ms)),
+    ]
+
+
+def _server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
+    if config.tls_cert is None or config.tls_key is None:
+        return None
+    try:
+        chain = config.tls_cert.read_bytes()
+        key = config.tls_key.read_bytes()
+        ca = config.client_ca.read_bytes() if config.client_ca is not None else None
+    except OSError as exc:
+        raise OSError(f"cannot read the TLS files: {exc}") from exc
+    return grpc.ssl_server_credentials(
+        [(key, chain)], root_certificates=ca, require_client_auth=ca is not None
+    )
+
+
+def _warn_insecure(config: ServerConfig) -> None:
+    """Say loudly what an explicit insecure choice exposes."""
+    if not config.tls and not config.loopback:
+        log_event(
+            log,
+            "INSECURE_PLAINTEXT",
+            level=logging.WARNING,
+            listen=config.listen,
+            note="--insecure: no TLS on a network address; anyone on the network can read "
+            "the models and the robots' tokens, and impersonate the server",
+        )
+    if config.auth_mode == "none":
+        log_event(
+            log,
+            "AUTHENTICATION_DISABLED",
+            level=logging.WARNING,
+            listen=config.listen,
+            note="auth = none: every caller is whoever it claims to be and may upload the "
+            "initial model; use only for experiments on one machine",
+        )
+    if not config.norm_bound:
+        log_event(
+            log,
+            "norm_bound_off",
+            level=logging.WARNING,
+            note="norm_bound = 0: one robot's update may be arbitrarily large",
+        )
+
+
+def make_authenticator(config: ServerConfig) -> Authenticator:
+    """The authenticator ``config`` asks for, on the state directory's credential tables."""
+    from fedserver.auth import CredentialDB
+
+    mode = config.auth_mode
+    if mode == "none":
+        return Authenticator("none")
+    parse = None
+    if mode == "mtls":
+        from fedserver.certs import parse_peer_certificate
+
+        parse = parse_peer_certificate
+    return Authenticator(
+        cast("AuthMode", mode), CredentialDB(config.state_dir), parse_certificate=parse
+    )
+
+
+async def _watch_credentials(auth: Authenticator, coordinator: Coordinator) -> None:
+    """Re-read the credentials twice a second; deregister robots whose were revoked."""
+    while True:
+        await asyncio.sleep(_REFRESH_SECONDS)
+        try:
+            auth.refresh()  # a cheap query unless the credentials changed
+            revoked = auth.take_revoked()
+            if revoked:
+                await coordinator.revoke(revoked)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("credential_refresh_failed")
+
+
 async def serve(
     coordinator: Coordinator,
-    listen: str,
+    listen: str | None = None,
     *,
+    authenticator: Authenticator | None = None,
     metrics: Metrics | None = None,
     on_ready: Callable[[int], None] | None = None,
 ) -> RunningServer:
-    """Bind ``listen``, start serving, and mark the health service SERVING."""
+    """Bind ``listen`` (default: the config's), start serving, mark the health service
+    SERVING. ``authenticator`` defaults to :func:`make_authenticator` of the config."""
+    config = coordinator.config
+    listen = listen or config.listen
+    auth = authenticator or make_authenticator(config)
     server = grpc.aio.server(
-        options=[
-            ("grpc.max_receive_message_length", _MAX_MESSAGE),
-            ("grpc.max_send_message_length", _MAX_MESSAGE),
-        ]
+        options=server_options(config),
+        maximum_concurrent_rpcs=config.limits.max_concurrent_rpcs,
     )
-    servicer = FederationServicer(coordinator, metrics)
+    servicer = FederationServicer(coordinator, auth, metrics)
     add_federation_servicer(servicer, server)
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
-    port = server.add_insecure_port(listen)
+    credentials = _server_credentials(config)
+    if credentials is None:
+        port = server.add_insecure_port(listen)
+    else:
+        port = server.add_secure_port(listen, credentials)
     if port == 0:
         raise OSError(f"cannot listen on {listen} (address in use or not available)")
+    _warn_insecure(config)
     await server.start()
+    watcher = asyncio.create_task(_watch_credentials(auth, coordinator), name="credentials")
     for name in ("", SERVICE_NAME):
         await health.set(name, health_pb2.HealthCheckResponse.SERVING)
     if on_ready is not None:
         on_ready(port)
-    return RunningServer(server, port, health)
+    return RunningServer(server, port, health, watcher, auth if authenticator is None else None)

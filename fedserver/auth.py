@@ -1,0 +1,327 @@
+"""Who is calling, and what they may do: robot identities, credentials and the per-call policy.
+
+A caller's identity always comes from a credential, never from a string it sends:
+
+* ``mtls``: the subject CN of the client certificate the TLS handshake verified against the
+  fleet's CA (``fedserver certs robot ID``); its OU is the role.
+* ``token``: a per-robot bearer token (``authorization: Bearer fedrl_...`` metadata), issued by
+  ``fedserver robots add ID``. Only its SHA-256 is stored, in the state database.
+* ``none``: no authentication (an explicit, loudly logged choice for experiments on one
+  machine): the identity is the ``client_id`` the caller names, and it may do anything.
+
+Revocation (``fedserver robots revoke ID``) refuses every credential of ``ID`` issued before it:
+its token and its certificates. It is read from the database by a running server within a
+second, without a restart; the robot is re-admitted by issuing it a new credential.
+
+Roles: a ``robot`` joins, uploads trained updates, leaves, downloads and reads the status, each
+only as itself; an ``operator`` uploads the initial model, downloads, reads any robot's status
+and may remove a robot from the open round (``Leave`` with its id). Tokens are random 256-bit
+secrets, so one SHA-256 (not a slow password hash) is the right check: it costs about a
+microsecond per call.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+import sqlite3
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from fedserver.errors import PermissionDeniedError, UnauthenticatedError
+
+ROLES = ("robot", "operator")
+AuthMode = Literal["mtls", "token", "none"]
+Action = Literal["join", "leave", "upload_trained", "upload_initial", "download", "status"]
+ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:@-]{0,127}$")
+TOKEN_PREFIX = "fedrl_"
+_BEARER = "bearer "
+_CERT_CACHE = 4096
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS identities (
+    identity TEXT PRIMARY KEY,
+    role TEXT NOT NULL,
+    created REAL NOT NULL,
+    revoked REAL
+);
+CREATE TABLE IF NOT EXISTS tokens (
+    token_hash TEXT PRIMARY KEY,
+    identity TEXT NOT NULL,
+    created REAL NOT NULL
+);
+"""
+
+
+def check_identity(value: str) -> None:
+    """Raise ``ValueError`` unless ``value`` is a valid robot id."""
+    if not ID_RE.match(value):
+        raise ValueError(
+            f"identity {value!r} is invalid: use 1-128 characters of letters, digits and _.:@- "
+            "starting with a letter or digit"
+        )
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Identity:
+    """An authenticated caller."""
+
+    id: str
+    role: str
+    method: AuthMode
+
+
+@dataclass(frozen=True)
+class PeerCertificate:
+    """What the server needs from a verified client certificate."""
+
+    identity: str
+    """The subject CN."""
+    role: str
+    """The subject OU (``robot`` unless it says ``operator``)."""
+    not_before: float
+    """Issue time (Unix seconds): certificates issued before a revocation are refused."""
+
+
+@dataclass(frozen=True)
+class IdentityRecord:
+    """A row of ``fedserver robots list``."""
+
+    identity: str
+    role: str
+    created: float
+    revoked: float | None
+    has_token: bool
+    last_seen: float | None
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    tokens: dict[str, tuple[str, float]]  # token hash -> (identity, created)
+    roles: dict[str, str]
+    revoked: dict[str, float]
+
+
+class CredentialDB:
+    """The credential tables of a state directory's ``state.db`` (its own connection, so the
+    ``robots`` commands can change them while the server runs)."""
+
+    def __init__(self, state_dir: Path) -> None:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(
+            state_dir / "state.db", isolation_level=None, check_same_thread=False, timeout=30
+        )
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def add(self, identity: str, role: str = "robot") -> str:
+        """Register ``identity`` (or rotate its token); returns the new token (shown once)."""
+        check_identity(identity)
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+        token = TOKEN_PREFIX + secrets.token_urlsafe(32)
+        now = time.time()
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            self._db.execute(
+                "INSERT INTO identities VALUES (?, ?, ?, NULL) "
+                "ON CONFLICT(identity) DO UPDATE SET role = excluded.role",
+                (identity, role, now),
+            )
+            self._db.execute("DELETE FROM tokens WHERE identity = ?", (identity,))
+            self._db.execute(
+                "INSERT INTO tokens VALUES (?, ?, ?)", (hash_token(token), identity, now)
+            )
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        return token
+
+    def revoke(self, identity: str) -> None:
+        """Refuse every credential of ``identity`` issued until now (token and certificates)."""
+        check_identity(identity)
+        self._db.execute(
+            "INSERT INTO identities VALUES (?, 'robot', ?, ?) "
+            "ON CONFLICT(identity) DO UPDATE SET revoked = excluded.revoked",
+            (identity, time.time(), time.time()),
+        )
+
+    def records(self) -> list[IdentityRecord]:
+        has_clients = self._db.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'clients'"
+        ).fetchone()
+        seen = "(SELECT last_seen FROM clients c WHERE c.client_id = i.identity)"
+        rows = self._db.execute(
+            "SELECT identity, role, created, revoked, "
+            "EXISTS (SELECT 1 FROM tokens t WHERE t.identity = i.identity AND t.created > "
+            "COALESCE(i.revoked, 0)), "
+            f"{seen if has_clients else 'NULL'} FROM identities i ORDER BY identity"
+        ).fetchall()
+        return [IdentityRecord(r[0], r[1], r[2], r[3], bool(r[4]), r[5]) for r in rows]
+
+    def data_version(self) -> int:
+        """Changes whenever another connection committed to the database."""
+        return int(self._db.execute("PRAGMA data_version").fetchone()[0])
+
+    def snapshot(self) -> _Snapshot:
+        tokens = {
+            str(h): (str(i), float(c))
+            for h, i, c in self._db.execute("SELECT token_hash, identity, created FROM tokens")
+        }
+        roles: dict[str, str] = {}
+        revoked: dict[str, float] = {}
+        for identity, role, when in self._db.execute(
+            "SELECT identity, role, revoked FROM identities"
+        ):
+            roles[str(identity)] = str(role)
+            if when is not None:
+                revoked[str(identity)] = float(when)
+        return _Snapshot(tokens, roles, revoked)
+
+
+class Authenticator:
+    """Turns a call's credentials into an :class:`Identity` (see the module docstring)."""
+
+    def __init__(
+        self,
+        mode: AuthMode,
+        db: CredentialDB | None = None,
+        *,
+        parse_certificate: Callable[[bytes], PeerCertificate] | None = None,
+    ) -> None:
+        if mode != "none" and db is None:
+            raise ValueError(f"auth mode {mode!r} needs the credential database")
+        if mode == "mtls" and parse_certificate is None:
+            raise ValueError("auth mode 'mtls' needs a certificate parser")
+        self.mode = mode
+        self._db = db
+        self._parse = parse_certificate
+        self._version = -1
+        self._snap = _Snapshot({}, {}, {})
+        self._certs: OrderedDict[bytes, PeerCertificate] = OrderedDict()
+        self._revoked: set[str] = set()
+        self.refresh()
+        self._revoked.clear()  # revoked before this server started: nothing to undo
+
+    def close(self) -> None:
+        if self._db is not None:
+            self._db.close()
+
+    def refresh(self) -> None:
+        """Re-read the credentials if the database changed (a cheap check otherwise)."""
+        if self._db is None:
+            return
+        version = self._db.data_version()
+        if version == self._version:
+            return
+        self._version = version
+        old = self._snap.revoked
+        self._snap = self._db.snapshot()
+        self._revoked |= {i for i, t in self._snap.revoked.items() if old.get(i) != t}
+
+    def take_revoked(self) -> set[str]:
+        """Identities revoked since the last call (the server deregisters them)."""
+        revoked, self._revoked = self._revoked, set()
+        return revoked
+
+    def identify(self, token: str | None, peer_cert: bytes | None) -> Identity:
+        """The caller's identity; raises ``UnauthenticatedError`` / ``PermissionDeniedError``.
+
+        ``token`` is the bearer token sent (or None), ``peer_cert`` the PEM of the verified
+        client certificate (mTLS). In mode ``none`` the identity is anonymous: ``authorize``
+        then lets the call act as whatever client id it names."""
+        if self.mode == "none":
+            return Identity("", "robot", "none")
+        if self.mode == "mtls":
+            return self._from_certificate(peer_cert)
+        return self._from_token(token)
+
+    def _from_certificate(self, pem: bytes | None) -> Identity:
+        if not pem:
+            raise UnauthenticatedError("no client certificate: this server requires mTLS")
+        cached = self._certs.get(pem)
+        if cached is None:
+            if self._parse is None:
+                raise UnauthenticatedError("this server does not accept client certificates")
+            try:
+                cached = self._parse(pem)
+            except ValueError as exc:
+                raise UnauthenticatedError(f"unusable client certificate: {exc}") from exc
+            self._certs[pem] = cached
+            if len(self._certs) > _CERT_CACHE:
+                self._certs.popitem(last=False)
+        self._check_revoked(cached.identity, cached.not_before)
+        return Identity(cached.identity, cached.role, "mtls")
+
+    def _from_token(self, token: str | None) -> Identity:
+        if not token:
+            raise UnauthenticatedError(
+                "no credential: send this robot's token ([server] token_file; "
+                "issued by `fedserver robots add ID`)"
+            )
+        digest = hash_token(token)
+        entry = self._snap.tokens.get(digest)
+        if entry is None:
+            self.refresh()  # a token issued a moment ago works at once (a cheap query)
+            entry = self._snap.tokens.get(digest)
+        if entry is None:
+            raise UnauthenticatedError("the token is not valid (unknown, or replaced by a newer)")
+        identity, issued = entry
+        self._check_revoked(identity, issued)
+        return Identity(identity, self._snap.roles.get(identity, "robot"), "token")
+
+    def _check_revoked(self, identity: str, issued: float) -> None:
+        revoked = self._snap.revoked.get(identity)
+        if revoked is not None and issued <= revoked:
+            raise PermissionDeniedError(
+                f"the credential of {identity!r} was revoked; the operator must issue a new one"
+            )
+
+
+def bearer_token(value: str | None) -> str | None:
+    """The token of an ``authorization: Bearer TOKEN`` header value (None if absent)."""
+    if value is None:
+        return None
+    if value[: len(_BEARER)].lower() == _BEARER:
+        return value[len(_BEARER) :].strip()
+    return None
+
+
+def authorize(identity: Identity, action: Action, requested: str) -> str:
+    """The client id ``identity`` acts as for ``action`` on ``requested`` (a request's
+    ``client_id``, empty for "myself"); raises ``PermissionDeniedError`` when not allowed."""
+    if identity.method == "none":
+        return requested
+    target = requested or identity.id
+    if identity.role == "operator":
+        if action in ("join", "upload_trained"):
+            raise PermissionDeniedError(
+                f"{identity.id!r} holds an operator credential: operators do not train; "
+                "give the robot its own credential"
+            )
+        return target
+    if action == "upload_initial":
+        raise PermissionDeniedError(
+            "the initial model comes from the operator (fedserver --initial-model, or an "
+            "operator credential), never from a robot"
+        )
+    if target != identity.id:
+        raise PermissionDeniedError(
+            f"the credential is for {identity.id!r}, but the request names {requested!r}: "
+            "a robot acts only as itself"
+        )
+    return target
