@@ -4,6 +4,7 @@
     fedclient train --env CartPole-v1 --steps 20000 --out DIR      (any Gymnasium env id)
     fedclient run   --config ROBOT.toml                            (the federated loop)
     fedclient eval  --config ROBOT.toml --model FILE --episodes N --out DIR
+    fedclient init-model --config ROBOT.toml --out init.npz       (for fedserver --initial-model)
 
 ``train`` and ``eval`` print the evaluation's mean return as the last line of stdout (a bare
 number, for scripts); everything else goes to stderr.
@@ -48,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", type=Path, required=True, help="a model.npz")
     e.add_argument("--episodes", type=int, help="evaluation episodes ([train].eval_episodes)")
     e.add_argument("--out", type=Path, required=True, help="where eval.jsonl is written")
+
+    i = sub.add_parser(
+        "init-model", help="write the learner's initial network (for fedserver --initial-model)"
+    )
+    i.add_argument("--config", type=Path, required=True, help="robot TOML ([learner], [task])")
+    i.add_argument("--out", type=Path, required=True, help="the .npz to write")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -134,6 +141,23 @@ def _cmd_eval(args: argparse.Namespace) -> float:
     return summary["mean_return"]
 
 
+def _cmd_init_model(args: argparse.Namespace) -> float:
+    """The operator's initial global model: the network the robots' learner starts from
+    (seeded by [learner].seed), so the server never takes it from a robot."""
+    from fedclient.learner import DQNAgent
+    from fedclient.runner import make_env, save_model
+
+    cfg = load_robot_config(args.config)
+    env = make_env(cfg)
+    try:
+        weights = DQNAgent.for_env(env, cfg.learner).get_weights()
+    finally:
+        env.close()
+    save_model(args.out, weights)
+    print(f"fedclient: initial model ({len(weights)} tensors) -> {args.out}", file=sys.stderr)
+    return 0.0
+
+
 def _report(summary: dict[str, float], out: Path) -> None:
     print(
         f"eval: {summary['episodes']:.0f} episodes, mean return {summary['mean_return']:.4f}, "
@@ -167,13 +191,22 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)
         from bridges import BridgeError
+        from fedclient.client import FederationClientError
 
-        commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
+        commands = {
+            "train": _cmd_train,
+            "run": _cmd_run,
+            "eval": _cmd_eval,
+            "init-model": _cmd_init_model,
+        }
         try:
             mean = commands[args.command](args)
         except (ValueError, BridgeError) as exc:
             print(f"fedclient: error: {exc}", file=sys.stderr)
             return 2
+        except FederationClientError as exc:  # e.g. a refused credential: say so, no traceback
+            print(f"fedclient: error: the federation server: {exc}", file=sys.stderr)
+            return 1
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         print(
@@ -181,7 +214,8 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 143 if isinstance(exc, _Terminated) else 130
-    print(f"{mean:.6f}")
+    if args.command != "init-model":
+        print(f"{mean:.6f}")
     return 0
 
 

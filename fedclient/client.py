@@ -5,7 +5,9 @@ bounded exponential backoff and jitter, up to ``RetryPolicy.max_elapsed`` second
 ``TransportError``. Uploads carry a client-chosen ``update_id``; a retry re-sends the same id,
 and the server answers a repeat with the original acknowledgement, so an update is never
 counted twice even when the first reply was lost. If the server answers that it does not know
-this client (its registry was reset), the client joins again once and retries.
+this client (its registry was reset, or the robot was silent long enough to expire), the
+client joins again once and retries. A busy server (a limit reached) or one whose disk failed
+is retried the same way; a refused credential is not.
 """
 
 from __future__ import annotations
@@ -23,13 +25,16 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from fedclient.credentials import ClientCredentials
 from fedclient.transport import (
+    AuthenticationError,
     DuplicateUpdateError,
     FederationClientError,
     GlobalModel,
     InvalidRequestError,
     NotModified,
     OutOfOrderError,
+    PermissionDeniedError,
     PushResult,
     RejectedError,
     RunCompleteError,
@@ -42,12 +47,15 @@ from fedclient.transport import (
 )
 
 __all__ = [
+    "AuthenticationError",
+    "ClientCredentials",
     "DuplicateUpdateError",
     "FederationClient",
     "FederationClientError",
     "GlobalModel",
     "InvalidRequestError",
     "OutOfOrderError",
+    "PermissionDeniedError",
     "PushResult",
     "RejectedError",
     "RetryPolicy",
@@ -61,6 +69,8 @@ __all__ = [
 
 log = logging.getLogger("fedclient")
 T = TypeVar("T")
+DEFAULT_MAX_MODEL_BYTES = 1 << 30
+"""Largest global model a client accepts unless told its expected size (1 GiB)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,14 +110,21 @@ class FederationClient:
         capabilities: Mapping[str, str] | None = None,
         retry: RetryPolicy | None = None,
         call_timeout: float = 60.0,
+        credentials: ClientCredentials | None = None,
+        max_model_bytes: int = DEFAULT_MAX_MODEL_BYTES,
+        keepalive: float = 30.0,
     ) -> None:
+        if max_model_bytes < 1:
+            raise ValueError(f"max_model_bytes must be positive, got {max_model_bytes}")
         self.target = target
         self.client_id = client_id
         self.capabilities = dict(capabilities or {})
         self.retry = retry or RetryPolicy()
         self.call_timeout = call_timeout
+        self.max_model_bytes = max_model_bytes
+        """A download announcing more bytes is refused before anything is allocated."""
         self.run: RunInfo | None = None
-        self._transport = Transport(target)
+        self._transport = Transport(target, credentials=credentials, keepalive=keepalive)
         self._rng = random.Random()
 
     async def __aenter__(self) -> FederationClient:
@@ -139,7 +156,7 @@ class FederationClient:
                 after_version,
                 wait,
                 timeout=wait + self.call_timeout,
-                max_bytes=1 << 40,
+                max_bytes=self.max_model_bytes,
             ),
         )
         return None if isinstance(result, NotModified) else result

@@ -9,6 +9,8 @@ Sim-to-real is a change of the ``[bridge]`` section only::
 
     [server]
     address = "127.0.0.1:50051"
+    token_file = "robot-1.token"  # from `fedserver robots add robot-1`, or mTLS:
+    tls_ca = "certs/ca.pem"       # the fleet's CA (TLS); with tls_cert / tls_key: mTLS
 
     [train]
     episodes = 800              # local training (``fedclient train``)
@@ -31,8 +33,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from fedclient.credentials import ClientCredentials
 from fedclient.learner import DQNConfig
 from fedclient.task import NavigationConfig
+from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.tomlfile import read_toml
 
 ATTACKS = ("none", "sign_flip", "scale", "noise", "nan", "random")
@@ -69,6 +73,18 @@ class RobotSection:
 class ServerSection:
     address: str = "127.0.0.1:50051"
     """``HOST:PORT`` of the federation server."""
+    tls_ca: str = ""
+    """PEM CA the server's certificate must be signed by (``certs/ca.pem``); empty: no TLS."""
+    tls_cert: str = ""
+    """This robot's certificate (``fedserver certs robot ID``): mTLS, its CN is the id."""
+    tls_key: str = ""
+    """The private key of ``tls_cert``."""
+    tls_server_name: str = ""
+    """Expect this name in the server's certificate instead of the address's host."""
+    token_file: str = ""
+    """File holding this robot's token (``fedserver robots add ID``)."""
+    insecure: bool = False
+    """Allow a plaintext connection to a non-loopback address (its token travels in clear)."""
     call_timeout: float = 60.0
     """Seconds one call may take before it is retried."""
     retry_max_elapsed: float = 300.0
@@ -78,13 +94,39 @@ class ServerSection:
     will aggregate once the run completes (one small RPC each)."""
 
     def __post_init__(self) -> None:
-        host, sep, port = self.address.rpartition(":")
-        if not sep or not host or not port.isdigit():
+        split = split_host_port(self.address)
+        if split is None:
             raise ValueError(f"address must be HOST:PORT, got {self.address!r}")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("tls_cert and tls_key go together: give both or neither")
+        if self.tls_cert and not self.tls_ca:
+            raise ValueError("tls_cert (mTLS) needs tls_ca, the CA of the server's certificate")
+        if not self.tls_ca and not self.insecure and not is_loopback(split[0]):
+            raise ValueError(
+                f"refusing a plaintext connection to {self.address}: set tls_ca (the fleet's "
+                "CA), or insecure = true to accept that anyone on the network can read it"
+            )
         if self.call_timeout <= 0 or self.retry_max_elapsed < 0:
             raise ValueError("call_timeout must be > 0 and retry_max_elapsed >= 0")
         if self.status_poll <= 0:
             raise ValueError("status_poll must be > 0")
+
+    def credentials(self, base: Path | None = None) -> ClientCredentials:
+        """Read the credential files (relative paths: to ``base``, the config's directory)."""
+
+        def path(value: str) -> Path | None:
+            if not value:
+                return None
+            p = Path(value)
+            return p if p.is_absolute() or base is None else base / p
+
+        return ClientCredentials.from_files(
+            tls_ca=path(self.tls_ca),
+            tls_cert=path(self.tls_cert),
+            tls_key=path(self.tls_key),
+            tls_server_name=self.tls_server_name or None,
+            token_file=path(self.token_file),
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -120,6 +162,10 @@ class RobotConfig:
     bridge_options: Mapping[str, Any] = field(default_factory=dict)
     source: Path | None = None
     """The file this came from (relative paths resolve against its directory)."""
+
+    def credentials(self) -> ClientCredentials:
+        """The robot's credentials (``[server]`` files, relative to this config file)."""
+        return self.server.credentials(self.source.parent if self.source is not None else None)
 
     @property
     def out_dir(self) -> Path:

@@ -27,6 +27,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -39,7 +40,10 @@ import numpy as np
 import numpy.typing as npt
 
 from fedclient.client import (
+    DuplicateUpdateError,
     FederationClient,
+    GlobalModel,
+    InvalidRequestError,
     OutOfOrderError,
     RetryPolicy,
     RunCompleteError,
@@ -55,6 +59,7 @@ from fedclient.learner import (
     save_checkpoint,
     train,
 )
+from fedclient.model_check import ModelCheck
 from fedclient.progress import Progress
 
 log = logging.getLogger("fedclient")
@@ -76,12 +81,21 @@ def make_env(cfg: RobotConfig) -> Any:
 
 
 def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:
-    """Write named arrays as ``.npz`` atomically (temp file + rename)."""
+    """Write named arrays as ``.npz`` durably: temp file, fsync, rename, fsync the directory
+    (the checkpoint that names a pending update is written after it, so after a power cut
+    the update it names exists whole)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, **weights)  # type: ignore[arg-type]
+        fh.flush()
+        os.fsync(fh.fileno())
     tmp.replace(path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def as_weights(arrays: Mapping[str, npt.NDArray[Any]]) -> Weights:
@@ -273,6 +287,7 @@ class FederatedRun:
             self.meta = {"held_version": -1, "round": 0, "pending": None}
             (out / "train.jsonl").unlink(missing_ok=True)
         self.fresh = DQNAgent.for_env(env, cfg.learner).get_weights()
+        self.check = ModelCheck(env, self.agent, seed=cfg.robot.seed)
 
     def client(self) -> FederationClient:
         s = self.cfg.server
@@ -286,6 +301,8 @@ class FederatedRun:
             },
             retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
             call_timeout=s.call_timeout,
+            credentials=self.cfg.credentials(),
+            max_model_bytes=2 * self.check.expected_bytes + 4096,
         )
 
     def _checkpoint(self) -> None:
@@ -313,11 +330,33 @@ class FederatedRun:
             )
         except StaleUpdateError as exc:
             log.warning("update on version %d missed its round: %s", pending["base"], exc)
+        except (DuplicateUpdateError, InvalidRequestError, OutOfOrderError) as exc:
+            # not this update's to retry: another update already counts for the round, or the
+            # server cannot take it; drop it (and say why) instead of failing on every restart
+            log.error("the server refused the update on version %d: %s", pending["base"], exc)
+            self.meta["pending"] = None
+            self._checkpoint()
         except RunCompleteError:
             return False
         finally:
             self.meta["pending"] = None
         return True
+
+    def _usable(self, model: GlobalModel) -> Weights | None:
+        """The model's weights if they pass the check; None (logged) if refused."""
+        problem = self.check.problem(model.weights)
+        if problem is None:
+            return as_weights(model.weights)
+        log.error(
+            "refusing global model version %d (%s); keeping the last good model",
+            model.version,
+            problem,
+        )
+        return None
+
+    def _final(self, model: GlobalModel) -> Weights:
+        weights = self._usable(model)
+        return self.agent.get_weights() if weights is None else weights
 
     async def run(self) -> Weights:
         """The federated loop; returns the final global weights."""
@@ -330,27 +369,27 @@ class FederatedRun:
                 info.rounds,
                 "sync" if info.synchronous else "async",
             )
-            if info.global_version < 0:
-                with contextlib.suppress(OutOfOrderError):  # another robot's initial model won
-                    await client.push(
-                        self.agent.get_weights(), base_version=-1, num_samples=0, initial=True
-                    )
             mu = info.strategy_config.get("proximal_mu", 0.0)
             while await self._push_pending(client):
+                # (no global model yet: the operator's initial model is awaited here)
                 after = self.meta["held_version"] if info.synchronous else -1
                 model = await client.wait_for_model(after)
                 if model.run_complete:
                     await client.leave("run complete")
-                    return as_weights(model.weights)
+                    return self._final(model)
                 if not info.synchronous and model.version == self.meta.get("trained_on"):
                     model = await client.wait_for_model(model.version, timeout=None)
                     if model.run_complete:
                         await client.leave("run complete")
-                        return as_weights(model.weights)
-                await self._train_watched(client, model.version, as_weights(model.weights), mu)
+                        return self._final(model)
+                weights = self._usable(model)
+                if weights is None:  # sit this version out; wait for the next one
+                    self.meta.update(held_version=model.version, trained_on=model.version)
+                    continue
+                await self._train_watched(client, model.version, weights, mu)
             final = await client.wait_for_model(-1)
             await client.leave("run complete")
-            return as_weights(final.weights)
+            return self._final(final)
 
     async def _train_watched(
         self, client: FederationClient, version: int, weights: Weights, mu: float

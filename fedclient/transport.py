@@ -2,18 +2,25 @@
 
 One call per RPC, no retries (``fedclient.client`` owns those). Server refusals arrive as
 ``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets,
-so callers can tell a stale update from a bad one without parsing messages.
+so callers can tell a stale update from a bad one without parsing messages; a server that is
+busy (a limit reached) or whose storage failed answers with errors that are retried.
+
+The channel is TLS when the credentials carry a CA (mTLS with a client certificate), and every
+call carries the robot's token if it has one. Keepalive pings (every 30 s during a call) find
+a half-open connection, so a call on a dead link fails instead of waiting for its deadline.
 """
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import grpc
 import numpy as np
 import numpy.typing as npt
 
+from fedclient.credentials import ClientCredentials
 from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
@@ -73,6 +80,14 @@ class RunCompleteError(RejectedError):
     """The run is finished; download the final model."""
 
 
+class AuthenticationError(RejectedError):
+    """The server did not accept this robot's credential (none sent, or unknown)."""
+
+
+class PermissionDeniedError(RejectedError):
+    """The credential is valid but not for this call (another robot's id, revoked, ...)."""
+
+
 _BY_NAME: dict[str, type[RejectedError]] = {
     "InvalidUpdateError": InvalidRequestError,
     "PayloadTooLargeError": InvalidRequestError,
@@ -82,7 +97,14 @@ _BY_NAME: dict[str, type[RejectedError]] = {
     "UnknownClientError": UnknownClientError,
     "OutOfOrderError": OutOfOrderError,
     "RunCompleteError": RunCompleteError,
+    "InvalidRequestError": InvalidRequestError,
 }
+_BY_CODE: dict[grpc.StatusCode, type[RejectedError]] = {
+    grpc.StatusCode.UNAUTHENTICATED: AuthenticationError,
+    grpc.StatusCode.PERMISSION_DENIED: PermissionDeniedError,
+}
+_RETRY_LATER = {"ServerBusyError", "StorageError", "TransferTimeoutError"}
+"""Server refusals that say "not now": retried like transport failures."""
 _RETRYABLE = {
     grpc.StatusCode.UNAVAILABLE,
     grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -96,10 +118,14 @@ _RETRYABLE = {
 def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
     code = exc.code()
     details = exc.details() or ""
-    if code in _RETRYABLE:
-        return TransportError(code, details)
     trailing = exc.trailing_metadata() or ()
     name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
+    if code in _RETRYABLE or name in _RETRY_LATER:
+        return TransportError(code, details)
+    if code in _BY_CODE:
+        return _BY_CODE[code](code, details)
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and name not in _BY_NAME:
+        return TransportError(code, details)  # gRPC's own limits (concurrent calls, ...)
     return _BY_NAME.get(name, RejectedError)(code, details)
 
 
@@ -162,19 +188,46 @@ _STATE_NAMES = {
 }
 
 
+def open_channel(
+    target: str, credentials: ClientCredentials | None = None, *, keepalive: float = 30.0
+) -> grpc.aio.Channel:
+    """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings."""
+    options: list[tuple[str, Any]] = [
+        ("grpc.max_receive_message_length", _MAX_MESSAGE),
+        ("grpc.max_send_message_length", _MAX_MESSAGE),
+        ("grpc.keepalive_time_ms", int(keepalive * 1000)),
+        ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
+        ("grpc.keepalive_permit_without_calls", 0),
+        ("grpc.http2.max_pings_without_data", 0),
+    ]
+    if credentials is None or not credentials.tls:
+        return grpc.aio.insecure_channel(target, options=options)
+    if credentials.tls_server_name:
+        options.append(("grpc.ssl_target_name_override", credentials.tls_server_name))
+    ssl = grpc.ssl_channel_credentials(
+        root_certificates=credentials.tls_ca,
+        private_key=credentials.tls_key,
+        certificate_chain=credentials.tls_cert,
+    )
+    return grpc.aio.secure_channel(target, ssl, options=options)
+
+
 class Transport:
     """An open channel to one server."""
 
-    def __init__(self, target: str, *, chunk_bytes: int = 1 << 20) -> None:
+    def __init__(
+        self,
+        target: str,
+        *,
+        chunk_bytes: int = 1 << 20,
+        credentials: ClientCredentials | None = None,
+        keepalive: float = 30.0,
+    ) -> None:
         self.target = target
         self.chunk_bytes = chunk_bytes
-        self._channel = grpc.aio.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_receive_message_length", _MAX_MESSAGE),
-                ("grpc.max_send_message_length", _MAX_MESSAGE),
-            ],
-        )
+        token = credentials.token if credentials is not None else None
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
+        self._channel = open_channel(target, credentials, keepalive=keepalive)
         self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]
         # The generated stub's UploadUpdate, but data chunks go out pre-encoded
         # (fedrl.wire.encode_data_chunk): two copies of the model fewer per upload.
@@ -195,6 +248,7 @@ class Transport:
             r = await self._stub.Join(
                 pb.JoinRequest(client_id=client_id, capabilities=dict(capabilities)),
                 timeout=timeout,
+                metadata=self._metadata,
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
@@ -219,7 +273,7 @@ class Transport:
             client_id=client_id, after_version=after_version, wait_seconds=wait
         )
         try:
-            call = self._stub.DownloadModel(request, timeout=timeout)
+            call = self._stub.DownloadModel(request, timeout=timeout, metadata=self._metadata)
             header: pb.ModelHeader | None = None
             assembler: Assembler | None = None
             async for chunk in call:
@@ -231,7 +285,15 @@ class Transport:
                     )
                 if kind == "header":
                     header = chunk.header
-                    assembler = Assembler(meta_from_pb(header.payload), max_bytes=max_bytes)
+                    meta = meta_from_pb(header.payload)
+                    if meta.total_bytes > max_bytes:
+                        call.cancel()
+                        raise InvalidRequestError(
+                            grpc.StatusCode.RESOURCE_EXHAUSTED,
+                            f"the server offers a model of {meta.total_bytes} bytes, more than "
+                            f"this robot accepts ({max_bytes}); refused",
+                        )
+                    assembler = Assembler(meta, max_bytes=max_bytes)
                 elif assembler is not None:
                     assembler.feed(chunk.data)
             if header is None or assembler is None:
@@ -277,7 +339,7 @@ class Transport:
                 yield encode_data_chunk(parts)  # a pre-encoded UpdateChunk
 
         try:
-            r = await self._upload(messages(), timeout=timeout)
+            r = await self._upload(messages(), timeout=timeout, metadata=self._metadata)
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         return PushResult(
@@ -289,7 +351,9 @@ class Transport:
 
     async def status(self, client_id: str, timeout: float) -> StatusInfo:
         try:
-            r = await self._stub.GetStatus(pb.StatusRequest(client_id=client_id), timeout=timeout)
+            r = await self._stub.GetStatus(
+                pb.StatusRequest(client_id=client_id), timeout=timeout, metadata=self._metadata
+            )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         return StatusInfo(
@@ -308,7 +372,9 @@ class Transport:
     async def leave(self, client_id: str, reason: str, timeout: float) -> None:
         try:
             await self._stub.Leave(
-                pb.LeaveRequest(client_id=client_id, reason=reason), timeout=timeout
+                pb.LeaveRequest(client_id=client_id, reason=reason),
+                timeout=timeout,
+                metadata=self._metadata,
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc

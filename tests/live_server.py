@@ -1,11 +1,21 @@
 """A real federation server in the test's own process: coordinator + gRPC transport on
-127.0.0.1 with an ephemeral port (the ``server_factory`` fixture, tests/conftest.py)."""
+127.0.0.1 with an ephemeral port (the ``server_factory`` fixture, tests/conftest.py).
+
+It provisions credentials the way an operator does: ``client(ID)`` gets a token issued for
+``ID`` in the server's state database (or, on an mTLS server, a certificate for ``ID`` from the
+fleet's CA), and ``operator()`` an operator credential, which is what uploads the initial
+model. Tests of what a stranger can do build their clients by hand."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
-from fedclient.client import FederationClient, RetryPolicy
+import grpc
+import numpy as np
+
+from fedclient.client import ClientCredentials, FederationClient, RetryPolicy
+from fedserver.auth import CredentialDB
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
@@ -13,6 +23,7 @@ from fedserver.strategies import make_strategy
 from fedserver.transport import RunningServer, serve
 
 FAST_RETRY = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=20.0)
+OPERATOR = "operator"
 
 
 class LiveServer:
@@ -25,6 +36,7 @@ class LiveServer:
             config, make_strategy(config.strategy, config.strategy_params), self.store
         )
         self.server: RunningServer | None = None
+        self._tokens: dict[str, str] = {}
 
     @property
     def target(self) -> str:
@@ -41,7 +53,73 @@ class LiveServer:
         await self.coordinator.close()
         self.store.close()
 
+    # -- credentials --------------------------------------------------------------------------
+    def token(self, client_id: str, role: str = "robot") -> str:
+        """A token for ``client_id`` (issued once per server, like `fedserver robots add`)."""
+        if client_id not in self._tokens:
+            db = CredentialDB(self.config.state_dir)
+            try:
+                self._tokens[client_id] = db.add(client_id, role)
+            finally:
+                db.close()
+        return self._tokens[client_id]
+
+    def revoke(self, client_id: str) -> None:
+        db = CredentialDB(self.config.state_dir)
+        try:
+            db.revoke(client_id)
+        finally:
+            db.close()
+        self._tokens.pop(client_id, None)
+
+    def credentials(self, client_id: str, role: str = "robot") -> ClientCredentials:
+        """What robot ``client_id`` would be given to connect to this server."""
+        ca = self.config.client_ca or (self.config.tls_cert and _ca_beside(self.config.tls_cert))
+        tls_ca = Path(ca).read_bytes() if ca else None
+        if self.config.auth_mode == "mtls":
+            from fedserver.certs import issue_robot
+
+            assert self.config.client_ca is not None
+            paths = issue_robot(self.config.client_ca.parent, client_id, role=role)
+            return ClientCredentials(
+                tls_ca=tls_ca, tls_cert=paths.cert.read_bytes(), tls_key=paths.key.read_bytes()
+            )
+        token = None if self.config.auth_mode == "none" else self.token(client_id, role)
+        return ClientCredentials(tls_ca=tls_ca, token=token)
+
+    def token_file(self, client_id: str) -> Path:
+        """A file holding ``client_id``'s token (for robot config files)."""
+        path = self.config.state_dir.parent / "tokens" / f"{client_id}.token"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(self.token(client_id) + "\n")
+        return path
+
+    def metadata(self, client_id: str) -> tuple[tuple[str, str], ...]:
+        """Call metadata carrying ``client_id``'s token (for raw stub calls)."""
+        return (("authorization", f"Bearer {self.token(client_id)}"),)
+
+    def channel(self) -> grpc.aio.Channel:
+        """A raw channel to the server (plaintext: these servers listen on loopback)."""
+        return grpc.aio.insecure_channel(self.target)
+
+    # -- clients ------------------------------------------------------------------------------
     def client(self, client_id: str, **kwargs: Any) -> FederationClient:
         kwargs.setdefault("retry", FAST_RETRY)
         kwargs.setdefault("call_timeout", 10.0)
+        kwargs.setdefault("credentials", self.credentials(client_id))
         return FederationClient(self.target, client_id, **kwargs)
+
+    def operator(self, **kwargs: Any) -> FederationClient:
+        """A client holding the operator's credential."""
+        kwargs.setdefault("credentials", self.credentials(OPERATOR, role="operator"))
+        return self.client(OPERATOR, **kwargs)
+
+    async def publish_initial(self, model: dict[str, np.ndarray]) -> None:
+        """Upload ``model`` as version 0 with the operator's credential."""
+        async with self.operator() as op:
+            await op.push(model, base_version=-1, num_samples=0, initial=True)
+
+
+def _ca_beside(cert: Path) -> Path | None:
+    ca = Path(cert).parent / "ca.pem"
+    return ca if ca.exists() else None

@@ -173,6 +173,13 @@ class DQNAgent:
                 else:
                     t.lerp_(o, tau)
 
+    def q_values(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """The online network's Q-values for a batch of observations, shape (n, n_actions)."""
+        x = torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(-1, *self.obs_shape))
+        with torch.inference_mode():
+            q = self.online(x.reshape(x.shape[0], -1)).numpy()
+        return np.array(q, dtype=np.float32)
+
     def get_weights(self) -> Weights:
         """The online network's parameters: name -> float32 array (a copy), in a fixed order."""
         return {name: p.detach().numpy().copy() for name, p in self.online.named_parameters()}

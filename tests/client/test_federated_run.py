@@ -25,16 +25,27 @@ ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 def _robot_toml(path: Path, rid: str, seed: int, port: int) -> None:
     path.write_text(
         f'[robot]\nid = "{rid}"\nseed = {seed}\nout = "out/{rid}"\n'
-        f'[server]\naddress = "127.0.0.1:{port}"\n'
+        f'[server]\naddress = "127.0.0.1:{port}"\ntoken_file = "{rid}.token"\n'
         "[train]\nepisodes_per_round = 3\neval_episodes = 2\neval_max_steps = 40\n"
         f"[learner]\nseed = {seed}\nburn_in = 64\n"
         '[bridge]\ntype = "sim"\nlayout = "default"\n'
     )
 
 
+def _cli(tmp_path: Path, *args: str) -> None:
+    subprocess.run([sys.executable, "-m", *args], env=ENV, cwd=tmp_path, check=True)
+
+
 @pytest.mark.slow
 def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
-    # Prepare: a fedserver process for 3 rounds of 2 robots
+    # Prepare: the operator's set-up (a token per robot, the initial model), then a fedserver
+    # process for 3 rounds of 2 robots
+    state = str(tmp_path / "state")
+    for rid in ("alpha", "beta"):
+        _cli(tmp_path, "fedserver.cli", "robots", "add", rid, "--state-dir", state,
+             "--token-file", f"{rid}.token")  # fmt: skip
+    _robot_toml(tmp_path / "alpha.toml", "alpha", 1, 1)
+    _cli(tmp_path, "fedclient.cli", "init-model", "--config", "alpha.toml", "--out", "init.npz")
     port_file = tmp_path / "port"
     logs = contextlib.ExitStack()
     server = subprocess.Popen(
@@ -49,7 +60,9 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
             "--min-clients",
             "2",
             "--state-dir",
-            str(tmp_path / "state"),
+            state,
+            "--initial-model",
+            str(tmp_path / "init.npz"),
             "--port-file",
             str(port_file),
             "--exit-when-done",
@@ -90,13 +103,16 @@ def test_server_and_two_robot_processes_federate(tmp_path: Path) -> None:
             if p.poll() is None:
                 p.kill()
         logs.close()
-    # Assert: both finished, the server produced 3 versions, both hold the same final model
+    # Assert: both finished, the server produced 3 versions from the operator's initial
+    # model, and both hold the same final model
     assert codes == [0, 0], (tmp_path / "alpha.log").read_text()[-2000:]
     assert server_code == 0
     store = StateStore(tmp_path / "state")
     assert store.latest_version() == 3
     final = store.load_model(3)
+    initial = store.load_model(0)
     store.close()
+    assert list(initial) == list(load_model(tmp_path / "init.npz"))
     a = load_model(tmp_path / "out" / "alpha" / "model.npz")
     b = load_model(tmp_path / "out" / "beta" / "model.npz")
     for name, array in final.items():
@@ -112,11 +128,16 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
     tmp_path: Path, server_factory: Any
 ) -> None:
     # Prepare: an in-process server (1 round, 2 robots); robot "a" runs the real loop
-    async with server_factory(rounds=1, min_clients=2) as srv:
+    # (norm_bound off: b's stand-in update, +1 on every weight, is far longer than a's)
+    async with server_factory(rounds=1, min_clients=2, norm_bound=0) as srv:
         cfg = parse_robot_config(
             {
                 "robot": {"id": "a", "seed": 1, "out": str(tmp_path / "a")},
-                "server": {"address": srv.target, "retry_max_elapsed": 10.0},
+                "server": {
+                    "address": srv.target,
+                    "retry_max_elapsed": 10.0,
+                    "token_file": str(srv.token_file("a")),
+                },
                 "train": {"episodes_per_round": 2, "eval_episodes": 1},
                 "learner": {"burn_in": 64},
             }
@@ -126,6 +147,7 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
         env: Any = make_env(cfg)
         try:
             first = FederatedRun(cfg, tmp_path / "a", env)
+            await srv.publish_initial(first.agent.get_weights())
             task = asyncio.create_task(first.run())
             for _ in range(600):  # until a's update is accepted (bounded: 60 s)
                 if srv.coordinator.status().pending_updates == 1:
@@ -192,12 +214,16 @@ async def test_fedprox_mu_is_announced_and_applied_by_the_robot(
         np.testing.assert_array_equal(np.asarray(anchor[name]), array)
 
 
-def _slow_robot(tmp_path: Path, address: str, **server: Any) -> Any:
+def _slow_robot(tmp_path: Path, srv: Any, **server: Any) -> Any:
     """A robot whose round would take 200 episodes x 0.5 s."""
     return parse_robot_config(
         {
             "robot": {"id": "slow", "seed": 1, "out": str(tmp_path / "slow"), "episode_delay": 0.5},
-            "server": {"address": address, **server},
+            "server": {
+                "address": srv.target,
+                "token_file": str(srv.token_file("slow")),
+                **server,
+            },
             "train": {"episodes_per_round": 200, "eval_episodes": 1},
             "learner": {"burn_in": 64},
         }
@@ -211,11 +237,12 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
     # Prepare: an async server that completes after one update, the slow robot, and a fast
     # client that provides the one update
     async with server_factory(rounds=1, strategy="fedasync") as srv:
-        cfg = _slow_robot(tmp_path, srv.target, status_poll=0.2)
+        cfg = _slow_robot(tmp_path, srv, status_poll=0.2)
         fast = srv.client("fast")
         env: Any = make_env(cfg)
         try:
             run = FederatedRun(cfg, tmp_path / "slow", env)
+            await srv.publish_initial(run.agent.get_weights())
             task = asyncio.create_task(run.run())
             await fast.join()
             g0 = await fast.wait_for_model(-1, timeout=30)
@@ -235,7 +262,7 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
             "SELECT client_id FROM updates WHERE base_version >= 0"
         ).fetchall()
     # Assert: the straggler stopped early, pushed nothing, and holds the final model
-    assert [r[0] for r in rows] == ["fast"]  # (the slow robot's initial model has base -1)
+    assert [r[0] for r in rows] == ["fast"]  # (the operator's initial model has base -1)
     trained = (tmp_path / "slow" / "train.jsonl").read_text().count("\n")
     assert 1 <= trained < 200
     assert run.meta["pending"] is None
@@ -251,10 +278,11 @@ async def test_cancelled_robot_stops_training_at_the_next_episode(
     # Prepare: the slow robot, in its first round
     log = tmp_path / "slow" / "train.jsonl"
     async with server_factory(rounds=1) as srv:
-        cfg = _slow_robot(tmp_path, srv.target)
+        cfg = _slow_robot(tmp_path, srv)
         env: Any = make_env(cfg)
         try:
             run = FederatedRun(cfg, tmp_path / "slow", env)
+            await srv.publish_initial(run.agent.get_weights())
             task = asyncio.create_task(run.run())
             for _ in range(100):  # until its round has started (bounded: 10 s)
                 if run.meta["round"] >= 1:

@@ -10,7 +10,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from live_server import FAST_RETRY, LiveServer
+from live_server import FAST_RETRY, OPERATOR, LiveServer
+
+from fedclient.client import ClientCredentials, FederationClient, RetryPolicy
+from fedserver.auth import CredentialDB
 
 __all__ = ["FAST_RETRY", "LiveServer", "Model", "ServerProcess", "make_model"]
 
@@ -37,6 +40,39 @@ class ServerProcess:
         self.log = workdir / "server.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.port = 0
+        self._tokens: dict[str, str] = {}
+
+    @property
+    def state_dir(self) -> Path:
+        return Path(self.args[self.args.index("--state-dir") + 1])
+
+    def credentials(self, client_id: str, role: str = "robot") -> ClientCredentials:
+        """A token for ``client_id`` in the server's state dir (as `fedserver robots add`)."""
+        if client_id not in self._tokens:
+            db = CredentialDB(self.state_dir)
+            try:
+                self._tokens[client_id] = db.add(client_id, role)
+            finally:
+                db.close()
+        return ClientCredentials(token=self._tokens[client_id])
+
+    def client(
+        self, client_id: str, *, retry: RetryPolicy = FAST_RETRY, call_timeout: float = 10.0
+    ) -> FederationClient:
+        return FederationClient(
+            self.target,
+            client_id,
+            retry=retry,
+            call_timeout=call_timeout,
+            credentials=self.credentials(client_id),
+        )
+
+    async def publish_initial(self, model: Model) -> None:
+        creds = self.credentials(OPERATOR, role="operator")
+        async with FederationClient(
+            self.target, OPERATOR, retry=FAST_RETRY, credentials=creds
+        ) as op:
+            await op.push(model, base_version=-1, num_samples=0, initial=True)
 
     def start(self, timeout: float = 20.0) -> None:
         self.port_file.unlink(missing_ok=True)

@@ -31,12 +31,15 @@ async def test_fedasync_mixes_a_stale_update_with_a_staleness_discount(
 ) -> None:
     # Prepare: alpha 0.5, s(t) = (1 + t)^-0.5, updates up to 5 versions stale accepted
     params = {"alpha": 0.5, "staleness": "polynomial", "a": 0.5, "max_staleness": 5}
-    async with server_factory(strategy="fedasync", strategy_params=params, rounds=10) as srv:
+    # norm_bound off: this is the strategy's math on a deliberately long delta (10x the others)
+    async with server_factory(
+        strategy="fedasync", strategy_params=params, rounds=10, norm_bound=0
+    ) as srv:
         fast, slow = srv.client("fast"), srv.client("slow")
         info = await fast.join()
         await slow.join()
         initial = make_model(0)
-        await fast.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         slow_base = await slow.pull(-1)
         assert slow_base is not None and slow_base.version == 0
         # Execute: the fast robot advances the model four times while the slow one trains
@@ -63,7 +66,7 @@ async def test_fedasync_rejects_updates_beyond_max_staleness(server_factory: Any
         fast, slow = srv.client("fast"), srv.client("slow")
         await fast.join()
         await slow.join()
-        await fast.push(make_model(1), base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(make_model(1))
         old = await slow.pull(-1)
         assert old is not None
         for _ in range(3):
@@ -78,12 +81,15 @@ async def test_fedasync_rejects_updates_beyond_max_staleness(server_factory: Any
 async def test_fedbuff_buffers_and_scales_a_stale_delta(server_factory: Any) -> None:
     # Prepare: buffer of 2, s(t) = (1 + t)^-0.5, plain server step
     params = {"buffer_size": 2, "staleness": "polynomial", "a": 0.5}
-    async with server_factory(strategy="fedbuff", strategy_params=params, rounds=10) as srv:
+    # norm_bound off: this is the strategy's math on a deliberately long delta
+    async with server_factory(
+        strategy="fedbuff", strategy_params=params, rounds=10, norm_bound=0
+    ) as srv:
         f1, f2, slow = srv.client("f1"), srv.client("f2"), srv.client("slow")
         for c in (f1, f2, slow):
             await c.join()
         initial = make_model(2)
-        await f1.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         slow_base = await slow.pull(-1)
         assert slow_base is not None
         # Execute: two buffers of fast updates -> versions 1 and 2

@@ -21,6 +21,7 @@ from fedrl.codec import iter_chunks, prepare
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import meta_to_pb
+from fedserver.auth import CredentialDB
 
 pytestmark = pytest.mark.asyncio
 
@@ -36,15 +37,17 @@ def _header(model: Model, **fields: Any) -> tuple[pb.UpdateHeader, list[bytes]]:
     return header, list(iter_chunks(views, 64))
 
 
-async def _raw_upload(target: str, messages: list[pb.UpdateChunk]) -> grpc.aio.AioRpcError:
+async def _raw_upload(
+    srv: Any, messages: list[pb.UpdateChunk], as_client: str = "a"
+) -> grpc.aio.AioRpcError:
     async def gen() -> AsyncIterator[pb.UpdateChunk]:
         for m in messages:
             yield m
 
-    async with grpc.aio.insecure_channel(target) as channel:
+    async with srv.channel() as channel:
         stub = pb_grpc.FederationStub(channel)
         with pytest.raises(grpc.aio.AioRpcError) as info:
-            await stub.UploadUpdate(gen(), timeout=10)
+            await stub.UploadUpdate(gen(), timeout=10, metadata=srv.metadata(as_client))
     return info.value
 
 
@@ -55,7 +58,7 @@ async def ready(server_factory: Any) -> AsyncIterator[tuple[Any, Any, Model]]:
         client = srv.client("a")
         await client.join()
         initial = make_model(0)
-        await client.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         yield srv, client, initial
         await client.close()
 
@@ -120,7 +123,7 @@ async def test_truncated_upload_is_data_loss(ready: tuple[Any, Any, Model]) -> N
     srv, _, initial = ready
     header, chunks = _header(initial)
     msgs = [pb.UpdateChunk(header=header)] + [pb.UpdateChunk(data=c) for c in chunks[:-1]]
-    err = await _raw_upload(srv.target, msgs)
+    err = await _raw_upload(srv, msgs)
     assert err.code() == grpc.StatusCode.DATA_LOSS
     assert "transfer truncated" in (err.details() or "")
     await _assert_untouched(srv, initial)
@@ -131,7 +134,7 @@ async def test_corrupted_chunk_fails_checksum(ready: tuple[Any, Any, Model]) -> 
     header, chunks = _header(initial)
     chunks[1] = bytes([chunks[1][0] ^ 1]) + chunks[1][1:]
     msgs = [pb.UpdateChunk(header=header)] + [pb.UpdateChunk(data=c) for c in chunks]
-    err = await _raw_upload(srv.target, msgs)
+    err = await _raw_upload(srv, msgs)
     assert err.code() == grpc.StatusCode.DATA_LOSS
     assert "checksum mismatch" in (err.details() or "")
     await _assert_untouched(srv, initial)
@@ -139,10 +142,10 @@ async def test_corrupted_chunk_fails_checksum(ready: tuple[Any, Any, Model]) -> 
 
 async def test_data_before_header_and_empty_stream(ready: tuple[Any, Any, Model]) -> None:
     srv, _, initial = ready
-    err = await _raw_upload(srv.target, [pb.UpdateChunk(data=b"1234")])
+    err = await _raw_upload(srv, [pb.UpdateChunk(data=b"1234")])
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "must start with an UpdateHeader" in (err.details() or "")
-    err = await _raw_upload(srv.target, [])
+    err = await _raw_upload(srv, [])
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
     await _assert_untouched(srv, initial)
 
@@ -158,9 +161,12 @@ async def test_oversized_upload_is_resource_exhausted(ready: tuple[Any, Any, Mod
 
 async def test_unknown_client_is_not_found(ready: tuple[Any, Any, Model]) -> None:
     srv, _, initial = ready
+    # "stranger" holds a valid credential but never joined
     header, chunks = _header(initial, client_id="stranger")
     err = await _raw_upload(
-        srv.target, [pb.UpdateChunk(header=header)] + [pb.UpdateChunk(data=c) for c in chunks]
+        srv,
+        [pb.UpdateChunk(header=header)] + [pb.UpdateChunk(data=c) for c in chunks],
+        as_client="stranger",
     )
     assert err.code() == grpc.StatusCode.NOT_FOUND
     assert "call Join first" in (err.details() or "")
@@ -169,9 +175,11 @@ async def test_unknown_client_is_not_found(ready: tuple[Any, Any, Model]) -> Non
 
 async def test_leave_of_unknown_client_is_not_found(ready: tuple[Any, Any, Model]) -> None:
     srv, _, _ = ready
-    async with grpc.aio.insecure_channel(srv.target) as channel:
+    async with srv.channel() as channel:
         with pytest.raises(grpc.aio.AioRpcError) as info:
-            await pb_grpc.FederationStub(channel).Leave(pb.LeaveRequest(client_id="ghost"))
+            await pb_grpc.FederationStub(channel).Leave(
+                pb.LeaveRequest(client_id="ghost"), metadata=srv.metadata("ghost")
+            )
     assert info.value.code() == grpc.StatusCode.NOT_FOUND
 
 
@@ -205,18 +213,23 @@ async def test_stale_and_future_base_versions(ready: tuple[Any, Any, Model]) -> 
 
 async def test_calls_out_of_order(server_factory: Any) -> None:
     async with server_factory() as srv:
-        client = srv.client("a")
+        client, operator = srv.client("a"), srv.operator()
         await client.join()
         with pytest.raises(OutOfOrderError, match="no global model exists yet"):
             await client.push(make_model(0), base_version=0, num_samples=1)
-        await client.push(make_model(0), base_version=-1, num_samples=0, initial=True)
+        await operator.push(make_model(0), base_version=-1, num_samples=0, initial=True)
         with pytest.raises(OutOfOrderError, match="a global model already exists"):
-            await client.push(make_model(1), base_version=-1, num_samples=0, initial=True)
+            await operator.push(make_model(1), base_version=-1, num_samples=0, initial=True)
         await client.close()
+        await operator.close()
 
 
-async def test_bad_client_id_is_invalid(server_factory: Any) -> None:
-    async with server_factory() as srv:
+async def test_bad_client_id_is_invalid(server_factory: Any, tmp_path: Any) -> None:
+    # no credential can be issued for it...
+    with pytest.raises(ValueError, match=r"identity '\.\./\.\./etc' is invalid"):
+        CredentialDB(tmp_path / "creds").add("../../etc")
+    # ...and a server that takes ids as claimed (auth = none) refuses it as well
+    async with server_factory(auth="none") as srv:
         client = srv.client("../../etc")
         with pytest.raises(InvalidRequestError, match=r"client_id '\.\./\.\./etc' is invalid"):
             await client.join()

@@ -8,7 +8,6 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
-import grpc
 import numpy as np
 import pytest
 from fed_helpers import FAST_RETRY, Model, make_model
@@ -26,10 +25,6 @@ def _args(state: Path, *extra: str) -> list[str]:
     return ["--listen", "127.0.0.1:0", "--state-dir", str(state), *extra]
 
 
-def _client(target: str, cid: str) -> FederationClient:
-    return FederationClient(target, cid, retry=FAST_RETRY, call_timeout=10)
-
-
 def _plus(model: Model, amount: float) -> Model:
     return {k: v + np.float32(amount) for k, v in model.items()}
 
@@ -44,15 +39,15 @@ async def test_sigkill_mid_round_then_restart_completes_without_losing_updates(
     proc = server_process(_args(state, "--rounds", "2", "--min-clients", "2", *sync))
     proc.start()
     initial = make_model(0)
-    a, b = _client(proc.target, "a"), _client(proc.target, "b")
+    a, b = proc.client("a"), proc.client("b")
     await a.join()
     await b.join()
-    await a.push(initial, base_version=-1, num_samples=0, initial=True)
+    await proc.publish_initial(initial)
     ack = await a.push(_plus(initial, 1.0), base_version=0, num_samples=10, update_id="a-r1")
     # Execute: kill -9, restart on the same state dir (new port), b reports
     proc.kill()
     proc.start()
-    a2, b2 = _client(proc.target, "a"), _client(proc.target, "b")
+    a2, b2 = proc.client("a"), proc.client("b")
     status = await b2.status()
     await b2.push(_plus(initial, 3.0), base_version=0, num_samples=10)
     retry = await a2.push(_plus(initial, 1.0), base_version=0, num_samples=10, update_id="a-r1")
@@ -73,15 +68,12 @@ async def test_sigkill_mid_round_then_restart_completes_without_losing_updates(
     assert proc.terminate() == 0
 
 
-async def _fleet(target: str, stop: asyncio.Event, seen: list[int]) -> None:
+async def _fleet(proc: Any, stop: asyncio.Event, seen: list[int]) -> None:
     """Two clients training round after round until stopped (the server may die anytime)."""
 
     async def robot(cid: str) -> None:
-        client = FederationClient(
-            target,
-            cid,
-            retry=RetryPolicy(initial=0.05, max_delay=0.2, max_elapsed=2.0),
-            call_timeout=2,
+        client = proc.client(
+            cid, retry=RetryPolicy(initial=0.05, max_delay=0.2, max_elapsed=2.0), call_timeout=2
         )
         try:
             await client.join()
@@ -128,13 +120,13 @@ async def test_repeated_sigkill_at_random_moments_never_goes_backwards(
         proc.start()
         seen: list[int] = []
         stop = asyncio.Event()
-        fleet = asyncio.create_task(_fleet(proc.target, stop, seen))
+        fleet = asyncio.create_task(_fleet(proc, stop, seen))
         await asyncio.sleep(rng.uniform(0.3, 1.2))
         proc.kill()
         stop.set()
         await asyncio.wait_for(fleet, 30)
         proc.start()
-        probe = _client(proc.target, "probe")
+        probe = proc.client("probe")
         status = await probe.status()
         model = await probe.pull(-1)
         await probe.close()
@@ -159,7 +151,13 @@ async def test_client_retries_until_server_comes_up(server_process: Any, tmp_pat
         proc.args = _args(tmp_path / "state", "--listen", f"127.0.0.1:{port}")
         await asyncio.to_thread(proc.start)
 
-    client = FederationClient(f"127.0.0.1:{port}", "a", retry=FAST_RETRY, call_timeout=5)
+    client = FederationClient(
+        f"127.0.0.1:{port}",
+        "a",
+        retry=FAST_RETRY,
+        call_timeout=5,
+        credentials=proc.credentials("a"),
+    )
     starter = asyncio.create_task(late_start())
     info = await client.join()
     await starter
@@ -172,7 +170,7 @@ async def test_client_disconnect_mid_upload_leaves_no_trace(server_factory: Any)
         client = srv.client("a")
         await client.join()
         initial = make_model(2)
-        await client.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         meta, views = prepare(_plus(initial, 1.0))
         chunks = list(iter_chunks(views, 32))
         half_sent = asyncio.Event()
@@ -192,8 +190,8 @@ async def test_client_disconnect_mid_upload_leaves_no_trace(server_factory: Any)
             half_sent.set()
             await asyncio.sleep(60)  # the robot loses its connection here
 
-        channel = grpc.aio.insecure_channel(srv.target)
-        call = pb_grpc.FederationStub(channel).UploadUpdate(gen())
+        channel = srv.channel()
+        call = pb_grpc.FederationStub(channel).UploadUpdate(gen(), metadata=srv.metadata("a"))
         await asyncio.wait_for(half_sent.wait(), 10)
         await asyncio.sleep(0.2)
         call.cancel()
@@ -223,7 +221,7 @@ async def test_update_whose_file_was_lost_is_dropped_and_can_be_sent_again(
     async with server_factory(rounds=1, min_clients=2, sync_updates=False) as srv:
         a = srv.client("a")
         await a.join()
-        await a.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         await a.push(_plus(initial, 1.0), base_version=0, num_samples=1, update_id="gone")
         await a.close()
         path = srv.store.updates / "gone.fedrlt"

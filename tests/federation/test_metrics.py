@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from fed_helpers import make_model
 
-from fedclient.client import FederationClient, OutOfOrderError
+from fedclient.client import ClientCredentials, FederationClient, OutOfOrderError
+from fedserver.auth import CredentialDB
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator
 from fedserver.metrics import Metrics
@@ -39,12 +40,17 @@ async def test_metrics_follow_a_round(tmp_path: Path) -> None:
     coord = Coordinator(config, make_strategy("fedavg", {}), store, metrics=metrics)
     await coord.start()
     server = await serve(coord, config.listen, metrics=metrics)
-    client = FederationClient(f"127.0.0.1:{server.port}", "m1")
+    db = CredentialDB(tmp_path)
+    robot, operator = db.add("m1"), db.add("admin", "operator")
+    db.close()
+    target = f"127.0.0.1:{server.port}"
+    client = FederationClient(target, "m1", credentials=ClientCredentials(token=robot))
+    admin = FederationClient(target, "admin", credentials=ClientCredentials(token=operator))
     try:
         # Execute: join, initial model, one update, one bad update
         await client.join()
         model = make_model(0)
-        await client.push(model, base_version=-1, num_samples=0, initial=True)
+        await admin.push(model, base_version=-1, num_samples=0, initial=True)
         await client.push(model, base_version=0, num_samples=5)
         await client.wait_for_model(0, timeout=10)
         with pytest.raises(OutOfOrderError, match="newer than the global model"):
@@ -53,6 +59,7 @@ async def test_metrics_follow_a_round(tmp_path: Path) -> None:
         values = await asyncio.to_thread(_scrape, metrics.port or 0)
     finally:
         await client.close()
+        await admin.close()
         await server.stop(0.2)
         await coord.close()
         store.close()

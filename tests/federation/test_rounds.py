@@ -37,7 +37,7 @@ async def test_three_clients_run_four_rounds_of_uniform_fedavg(server_factory: A
         clients = [srv.client(f"robot-{i}") for i in range(3)]
         for c in clients:
             await c.join()
-        await clients[0].push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         offsets = [1.0, 2.0, 6.0]  # uniform mean = 3.0 per round
         # Execute
         version = -1
@@ -61,11 +61,14 @@ async def test_three_clients_run_four_rounds_of_uniform_fedavg(server_factory: A
 
 async def test_weighted_fedavg_uses_sample_counts(server_factory: Any) -> None:
     initial = make_model(1)
-    async with server_factory(rounds=1, min_clients=2, strategy_params={"weighted": True}) as srv:
+    # norm_bound off: b's delta is 5x a's on purpose (the bound would shorten it to 3x)
+    async with server_factory(
+        rounds=1, min_clients=2, strategy_params={"weighted": True}, norm_bound=0
+    ) as srv:
         a, b = srv.client("a"), srv.client("b")
         await a.join()
         await b.join()
-        await a.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         await asyncio.gather(
             _train_round(a, -1, 1.0, samples=300), _train_round(b, -1, 5.0, samples=100)
         )
@@ -83,7 +86,7 @@ async def test_round_closes_at_deadline_and_late_client_is_told(server_factory: 
         fast, slow = srv.client("fast"), srv.client("slow")
         await fast.join()
         await slow.join()
-        await fast.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         base = await slow.wait_for_model(-1, timeout=10)
         # Execute: only the fast client reports; the round closes at the deadline
         await _train_round(fast, -1, 1.0)
@@ -107,7 +110,7 @@ async def test_round_does_not_wait_for_a_client_that_left(server_factory: Any) -
         a, b = srv.client("a"), srv.client("b")
         await a.join()
         await b.join()
-        await a.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         await _train_round(a, -1, 1.0)
         assert (await a.status()).global_version == 0  # still waiting for b
         await b.leave("battery low")
@@ -139,7 +142,7 @@ async def test_long_poll_answers_not_modified_when_nothing_new(server_factory: A
     async with server_factory() as srv:
         client = srv.client("x")
         await client.join()
-        await client.push(make_model(5), base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(make_model(5))
         assert await client.pull(0, wait=0.2) is None
         model = await client.pull(-1)
         assert model is not None and model.version == 0

@@ -68,7 +68,7 @@ async def test_clipped_update_is_stored_clipped_and_small_one_exactly(server_fac
         await a.join()
         await b.join()
         initial = make_model(6)
-        await a.push(initial, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(initial)
         big = {k: v + np.float32(1.0) for k, v in initial.items()}  # norm = sqrt(#params) > 1
         small = dict(initial)
         small["fc1.bias"] = initial["fc1.bias"] + np.float32(0.01)
