@@ -53,8 +53,9 @@ class Limits:
 
     max_concurrent_rpcs: int = 4096
     """RPCs in flight on the whole server; gRPC refuses the next with RESOURCE_EXHAUSTED."""
-    max_streams_per_connection: int = 32
-    """HTTP/2 streams one connection may open at once (a robot uses at most 3)."""
+    max_streams_per_connection: int = 100
+    """HTTP/2 streams one connection may open at once (a robot uses at most 3; 100 is
+    HTTP/2's recommended minimum and grpc-go's default since the Rapid Reset attacks)."""
     calls_per_identity: int = 8
     """RPCs one identity may have in flight at once (a robot uses at most 3)."""
     uploads_per_identity: int = 2

@@ -564,7 +564,8 @@ class Coordinator:
             if not _all_finite(w):
                 raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
         base = self._base_weights(header.base_version)  # raises if no longer kept
-        delta = [w - b for w, b in zip(weights, base, strict=True)]
+        with np.errstate(over="ignore"):  # an overflow is found (and refused) just below
+            delta = [w - b for w, b in zip(weights, base, strict=True)]
         norm = global_norm(delta)
         if not math.isfinite(norm):  # finite weights, but their distance to the base overflows
             raise InvalidUpdateError("the update is too far from the global model (overflow)")
@@ -736,10 +737,13 @@ class Coordinator:
         bound = self._norm_bound([p.norm for p in batch])
         try:
             updates = [self._client_update(p, bound) for p in batch]
-            result = self.strategy.aggregate(self._weights, updates)
+            with np.errstate(over="ignore", invalid="ignore"):  # non-finite is checked below
+                result = self.strategy.aggregate(self._weights, updates)
+                out = [
+                    np.asarray(r, dtype=g.dtype) for r, g in zip(result, self._weights, strict=True)
+                ]
         except (AggregationError, FloatingPointError) as exc:
             return _Outcome(None, str(exc))
-        out = [np.asarray(r, dtype=g.dtype) for r, g in zip(result, self._weights, strict=True)]
         if not all(np.isfinite(a).all() for a in out):
             return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
         return _Outcome(out, "", [min(p.norm, bound) for p in batch])
@@ -919,8 +923,9 @@ def _all_finite(array: npt.NDArray[np.floating]) -> bool:
     """``np.isfinite(array).all()`` without its full-size temporary in the common case: a
     finite sum proves every element finite (NaN and Inf propagate through addition); only a
     non-finite sum, which overflow can also cause, needs the element-wise check."""
-    if np.isfinite(np.sum(array)):
-        return True
+    with np.errstate(over="ignore"):
+        if np.isfinite(np.sum(array)):
+            return True
     return bool(np.isfinite(array).all())
 
 

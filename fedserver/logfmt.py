@@ -1,12 +1,22 @@
-"""Structured log lines: one event per line, ``event=name key=value ...`` or JSON."""
+"""Structured log lines: one event per line, ``event=name key=value ...`` or JSON.
+
+Keys and values may come from clients (ids, capabilities, messages that quote them), so the
+text format escapes them: a value with anything but printable ASCII other than space, quote
+or ``=`` is written as a JSON string (newlines become ``\n``), and a key is reduced to
+``[A-Za-z0-9_.-]``. No client can forge a line or a field.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import re
 import sys
 import time
 from typing import Any
+
+_PLAIN = re.compile(r"^[!#-<>-~]+$")  # printable ASCII without space, '"' and '='
+_KEY_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 
 
 def log_event(
@@ -18,7 +28,11 @@ def log_event(
 
 def _text_value(value: Any) -> str:
     text = f"{value:.6g}" if isinstance(value, float) else str(value)
-    return json.dumps(text) if (not text or any(c in text for c in ' ="')) else text
+    return text if _PLAIN.match(text) else json.dumps(text)
+
+
+def _text_key(key: str) -> str:
+    return _KEY_UNSAFE.sub("_", key)[:64] or "_"
 
 
 class TextFormatter(logging.Formatter):
@@ -27,8 +41,8 @@ class TextFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         fields: dict[str, Any] = getattr(record, "fedrl_fields", {})
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-        parts = [f"{stamp}Z", record.levelname, f"event={record.getMessage()}"]
-        parts += [f"{k}={_text_value(v)}" for k, v in fields.items()]
+        parts = [f"{stamp}Z", record.levelname, f"event={_text_value(record.getMessage())}"]
+        parts += [f"{_text_key(k)}={_text_value(v)}" for k, v in fields.items()]
         line = " ".join(parts)
         if record.exc_info:
             line += "\n" + self.formatException(record.exc_info)
