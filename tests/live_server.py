@@ -99,8 +99,11 @@ class LiveServer:
         return (("authorization", f"Bearer {self.token(client_id)}"),)
 
     def channel(self) -> grpc.aio.Channel:
-        """A raw channel to the server (plaintext: these servers listen on loopback)."""
-        return grpc.aio.insecure_channel(self.target)
+        """A raw channel to the server on a connection of its own, as another host's would be
+        (plaintext: these servers listen on loopback)."""
+        return grpc.aio.insecure_channel(
+            self.target, options=[("grpc.use_local_subchannel_pool", 1)]
+        )
 
     # -- clients ------------------------------------------------------------------------------
     def client(self, client_id: str, **kwargs: Any) -> FederationClient:

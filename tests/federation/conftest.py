@@ -1,13 +1,16 @@
 """Fixtures: a real fedserver subprocess on 127.0.0.1 (the in-process ``server_factory`` is in
-tests/conftest.py)."""
+tests/conftest.py), a fleet CA, and servers requiring robot certificates (mTLS)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fed_helpers import ServerProcess
+
+from fedserver.certs import init_ca
 
 
 @pytest.fixture
@@ -24,3 +27,26 @@ def server_process(tmp_path: Path) -> Iterator[Callable[[list[str]], ServerProce
         if p.proc is not None and p.proc.poll() is None:
             p.proc.kill()
             p.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def fleet_ca(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A CA directory (ca.pem, server.pem/.key for localhost and 127.0.0.1)."""
+    directory = tmp_path_factory.mktemp("certs")
+    init_ca(directory, ["localhost", "127.0.0.1"], force=True)
+    return directory
+
+
+@pytest.fixture
+def mtls_server(server_factory: Any, fleet_ca: Path) -> Callable[..., Any]:
+    """``async with mtls_server(rounds=...) as srv``: a server requiring robot certificates."""
+
+    def factory(**overrides: Any) -> Any:
+        return server_factory(
+            tls_cert=fleet_ca / "server.pem",
+            tls_key=fleet_ca / "server.key",
+            client_ca=fleet_ca / "ca.pem",
+            **overrides,
+        )
+
+    return factory

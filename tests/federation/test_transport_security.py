@@ -1,0 +1,229 @@
+"""Transport and identity: TLS off loopback, mTLS identities, tokens, revocation without a
+restart. Every server here listens on 127.0.0.1 (one test binds 0.0.0.0 inside a private
+network namespace, where only a loopback interface exists)."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import grpc
+import pytest
+from fed_helpers import make_model
+from sec_helpers import assert_model, call
+
+from fedclient.client import (
+    AuthenticationError,
+    ClientCredentials,
+    FederationClient,
+    PermissionDeniedError,
+    TransportError,
+)
+from fedclient.transport import open_channel
+from fedrl.v1 import federation_pb2 as pb
+from fedserver.auth import CredentialDB
+from fedserver.certs import init_ca, issue_robot
+from fedserver.config import ServerConfig
+
+
+def _quick(srv: Any, cid: str, creds: ClientCredentials) -> FederationClient:
+    from fedclient.client import RetryPolicy
+
+    retry = RetryPolicy(initial=0.05, max_delay=0.1, max_elapsed=0.3)
+    return FederationClient(srv.target, cid, credentials=creds, retry=retry, call_timeout=5)
+
+
+def test_plaintext_or_no_auth_off_loopback_needs_insecure(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"refusing to listen on 0\.0\.0\.0:50051 in plaintext"):
+        ServerConfig(listen="0.0.0.0:50051", state_dir=tmp_path)
+    with pytest.raises(ValueError, match=r"refusing auth = 'none' on 10\.0\.0\.5:1"):
+        ServerConfig(
+            listen="10.0.0.5:1", auth="none", tls_cert=tmp_path / "c", tls_key=tmp_path / "k"
+        )
+    assert ServerConfig(listen="0.0.0.0:50051", insecure=True).insecure
+    assert ServerConfig(listen="[::1]:5", auth="none").auth_mode == "none"  # loopback: allowed
+    # the command line exits 2, naming the fix, before binding anything
+    result = subprocess.run(
+        [sys.executable, "-m", "fedserver.cli", "--listen", "0.0.0.0:0", "--state-dir",
+         str(tmp_path / "s")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert "plaintext" in result.stderr and "--insecure" in result.stderr
+
+
+@pytest.mark.skipif(shutil.which("unshare") is None, reason="needs unshare(1)")
+def test_insecure_plaintext_on_a_network_address_is_logged_loudly(tmp_path: Path) -> None:
+    # a private network namespace: 0.0.0.0 there reaches nothing but its own loopback
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, timeout=10)
+    if probe.returncode != 0:
+        pytest.skip("cannot create a network namespace here")
+    port_file, log = tmp_path / "port", tmp_path / "server.log"
+    script = (
+        "ip link set lo up && exec "
+        f"{sys.executable} -m fedserver.cli --listen 0.0.0.0:0 --insecure "
+        f"--state-dir {tmp_path / 's'} --port-file {port_file}"
+    )
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(["unshare", "-n", "sh", "-c", script], stderr=fh)
+    try:
+        deadline = time.monotonic() + 30
+        while not port_file.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert port_file.exists(), log.read_text()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+    text = log.read_text()
+    assert "event=INSECURE_PLAINTEXT" in text and "WARNING" in text
+    assert "anyone on the network can read" in text
+
+
+async def test_tls_with_tokens(server_factory: Any, fleet_ca: Path) -> None:
+    async with server_factory(
+        tls_cert=fleet_ca / "server.pem", tls_key=fleet_ca / "server.key"
+    ) as srv:
+        ca = (fleet_ca / "ca.pem").read_bytes()
+        good = _quick(srv, "r1", ClientCredentials(tls_ca=ca, token=srv.token("r1")))
+        tokenless = _quick(srv, "r1", ClientCredentials(tls_ca=ca))
+        plaintext = _quick(srv, "r1", ClientCredentials(token=srv.token("r1")))
+        try:
+            info = await good.join()
+            with pytest.raises(AuthenticationError, match="no credential"):
+                await tokenless.join()
+            with pytest.raises(TransportError) as plain:
+                await plaintext.join()
+        finally:
+            for c in (good, tokenless, plaintext):
+                await c.close()
+    assert info.global_version == -1
+    assert plain.value.code == grpc.StatusCode.UNAVAILABLE  # no TLS handshake: no service
+
+
+async def test_mtls_identity_is_the_certificate_subject(
+    mtls_server: Any, fleet_ca: Path, tmp_path: Path
+) -> None:
+    model = make_model(0)
+    other_ca = tmp_path / "other"
+    init_ca(other_ca, ["127.0.0.1"])
+    foreign = issue_robot(other_ca, "robot-1")
+    ca = (fleet_ca / "ca.pem").read_bytes()
+    async with mtls_server(rounds=2) as srv:
+        robot = srv.client("robot-1")
+        await robot.join()
+        # a client without a certificate, or with one from another CA, fails the handshake
+        bare = _quick(srv, "robot-1", ClientCredentials(tls_ca=ca))
+        stranger = _quick(
+            srv,
+            "robot-1",
+            ClientCredentials(
+                tls_ca=ca, tls_cert=foreign.cert.read_bytes(), tls_key=foreign.key.read_bytes()
+            ),
+        )
+        for client in (bare, stranger):
+            with pytest.raises(TransportError) as failed:
+                await client.status()
+            assert failed.value.code == grpc.StatusCode.UNAVAILABLE
+            await client.close()
+        # robot-1's certificate cannot act as robot-2, nor upload the initial model
+        async with open_channel(srv.target, srv.credentials("robot-1")) as channel:
+            codes = [
+                await call(channel, "Join", pb.JoinRequest(client_id="robot-2")),
+                await call(channel, "Leave", pb.LeaveRequest(client_id="robot-2")),
+            ]
+        with pytest.raises(PermissionDeniedError, match="from the operator"):
+            await robot.push(model, base_version=-1, num_samples=0, initial=True)
+        await srv.publish_initial(model)  # an operator certificate may
+        status = srv.coordinator.status()
+        await robot.close()
+    assert codes == [grpc.StatusCode.PERMISSION_DENIED] * 2
+    assert status.registered_clients == 1 and status.global_version == 0
+
+
+async def test_revoking_a_certificate_takes_effect_without_restart(
+    mtls_server: Any, fleet_ca: Path
+) -> None:
+    model = make_model(1)
+    async with mtls_server(rounds=2, min_clients=1) as srv:
+        await srv.publish_initial(model)
+        robot = srv.client("robot-9", retry=None)
+        await robot.join()
+        trained = {k: v + 1 for k, v in model.items()}
+        await robot.push(trained, base_version=0, num_samples=1, update_id="before")
+        # (min_clients 1, one robot: the update closed round 1)
+        await robot.wait_for_model(0, timeout=10)
+        # Execute: revoke while the server runs
+        srv.revoke("robot-9")
+        for _ in range(50):  # the server re-reads its credentials twice a second
+            if not srv.coordinator.status("robot-9").registered:
+                break
+            await asyncio.sleep(0.1)
+        with pytest.raises(PermissionDeniedError, match="was revoked"):
+            await robot.status()
+        await robot.close()
+        # a certificate issued after the revocation is accepted (the stolen one is not)
+        await asyncio.sleep(1.1)  # certificates carry their issue time in whole seconds
+        renewed = srv.client("robot-9")
+        info = await renewed.join()
+        await renewed.close()
+    assert info.rejoined and info.global_version == 1
+
+
+async def test_revoking_a_token_deregisters_the_robot_and_drops_its_update(
+    server_factory: Any,
+) -> None:
+    model = make_model(2)
+    async with server_factory(rounds=2, min_clients=1) as srv:
+        await srv.publish_initial(model)
+        a, b = srv.client("a"), srv.client("b", retry=None)
+        await a.join()
+        await b.join()
+        await b.push({k: v + 100 for k, v in model.items()}, base_version=0, num_samples=1)
+        old_token = srv.token("b")
+        srv.revoke("b")
+        for _ in range(50):
+            if srv.coordinator.status().pending_updates == 0:
+                break
+            await asyncio.sleep(0.1)
+        with pytest.raises(PermissionDeniedError, match="revoked"):
+            await b.status()
+        # the round no longer waits for b; a's update closes it without b's
+        await a.push({k: v + 1 for k, v in model.items()}, base_version=0, num_samples=1)
+        v1 = await a.wait_for_model(0, timeout=10)
+        # re-admitted: a new token works, the old one stays refused
+        db = CredentialDB(srv.config.state_dir)
+        new_token = db.add("b")
+        db.close()
+        again = _quick(srv, "b", ClientCredentials(token=new_token))
+        stale = _quick(srv, "b", ClientCredentials(token=old_token))
+        await again.join()
+        with pytest.raises(AuthenticationError):
+            await stale.join()
+        for c in (a, b, again, stale):
+            await c.close()
+    for name, array in model.items():
+        assert (v1.weights[name] == array + 1).all()  # b's +100 was dropped
+
+
+async def test_unknown_callers_get_nothing(server_factory: Any) -> None:
+    from sec_helpers import every_rpc
+
+    model = make_model(3)
+    async with server_factory(rounds=2) as srv:
+        await srv.publish_initial(model)
+        async with srv.channel() as channel:
+            anonymous = [await call(channel, m, r) for m, r in every_rpc(model, "a")]
+            forged = [
+                await call(channel, m, r, (("authorization", "Bearer fedrl_guessed"),))
+                for m, r in every_rpc(model, "a")
+            ]
+        await assert_model(srv, 0, model)
+        registered = srv.coordinator.status().registered_clients
+    assert anonymous == [grpc.StatusCode.UNAUTHENTICATED] * 5  # downloads and status too
+    assert forged == [grpc.StatusCode.UNAUTHENTICATED] * 5
+    assert registered == 0
