@@ -74,6 +74,8 @@ _MAX_REASON = 256
 _SEEN_FLUSH = 30.0
 """Seconds between writes of the clients' ``last_seen`` to the database."""
 _NORM_HISTORY_KEY = "norm_history"
+_COMMIT_RETRY = 0.5
+"""Seconds between attempts to commit a version after the disk failed one."""
 
 
 @dataclass(frozen=True)
@@ -186,6 +188,7 @@ class Coordinator:
         self._failed_batch: frozenset[str] | None = None
         """Update ids of a batch the strategy could not aggregate (not retried unchanged)."""
         self._commit_failed = False
+        self._commit_retry_at = 0.0
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         self._timer: asyncio.Task[None] | None = None
@@ -391,7 +394,8 @@ class Coordinator:
 
     async def wait_for_version(self, after_version: int, timeout: float) -> ModelSnapshot | None:
         """The current snapshot once its version exceeds ``after_version`` (None on timeout)."""
-        timeout = min(max(timeout, 0.0), self.config.max_wait)
+        # (NaN waits not at all, anything over max_wait is capped; the value is the client's)
+        timeout = 0.0 if math.isnan(timeout) else min(max(timeout, 0.0), self.config.max_wait)
 
         def ready() -> bool:
             return self._snapshot is not None and (
@@ -630,6 +634,8 @@ class Coordinator:
             return False
         if self._failed_batch == frozenset(p.record.update_id for p in self._pending):
             return False  # the strategy refused exactly this batch: wait until it changes
+        if self._commit_failed and time.monotonic() < self._commit_retry_at:
+            return False  # the disk failed the last commit: retry at most twice a second
         if not self.synchronous:
             return len(self._pending) >= self.strategy.buffer_size
         reported = {p.record.client_id for p in self._pending}
@@ -673,13 +679,14 @@ class Coordinator:
         except StorageError as exc:
             self.strategy.load_state_dict(before)
             self._commit_failed = True
+            self._commit_retry_at = time.monotonic() + _COMMIT_RETRY
             log_event(
                 log,
                 "commit_failed",
                 level=logging.ERROR,
                 version=new_version,
                 error=str(exc),
-                note="the batch is kept; retrying every second",
+                note=f"the batch is kept; retrying every {_COMMIT_RETRY:g} s",
             )
             return
         self._commit_failed = False

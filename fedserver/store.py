@@ -189,7 +189,11 @@ class TensorFileWriter:
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._offset = 0
         self._committed = False
-        self.write(header)
+        try:
+            self.write(header)
+        except BaseException:  # e.g. ENOSPC: leave no temporary file behind
+            self.abort()
+            raise
 
     def write(self, data: bytes | memoryview) -> None:
         if self._fd is None:

@@ -40,6 +40,9 @@ class ServerProcess:
         self.log = workdir / "server.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.port = 0
+        self.wrap: list[str] = []
+        """A command the server runs under (e.g. ``unshare ... --``)."""
+
         self._tokens: dict[str, str] = {}
 
     @property
@@ -77,6 +80,7 @@ class ServerProcess:
     def start(self, timeout: float = 20.0) -> None:
         self.port_file.unlink(missing_ok=True)
         cmd = [
+            *self.wrap,
             sys.executable,
             "-m",
             "fedserver.cli",
