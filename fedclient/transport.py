@@ -193,6 +193,8 @@ def open_channel(
 ) -> grpc.aio.Channel:
     """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings."""
     options: list[tuple[str, Any]] = [
+        # one client, one connection: robots simulated in one process do not share a socket
+        ("grpc.use_local_subchannel_pool", 1),
         ("grpc.max_receive_message_length", _MAX_MESSAGE),
         ("grpc.max_send_message_length", _MAX_MESSAGE),
         ("grpc.keepalive_time_ms", int(keepalive * 1000)),
