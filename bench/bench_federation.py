@@ -8,6 +8,8 @@
    and on tmpfs (the transport alone). Target >= 500 MB/s.
 3. Per-round overhead of a no-compute synchronous round: 10 clients, a 1M-parameter model.
 
+Robots authenticate with tokens (the server's default); the operator uploads the initial model.
+
 Run: ``python bench/bench_federation.py [--quick] [--only fedavg|transfer|rounds]``.
 """
 
@@ -17,23 +19,16 @@ import argparse
 import asyncio
 import os
 import platform
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from benchlib import OPERATOR, ServerProcess, flat_model, provision_tokens, token_credentials
 
 from fedclient.client import FederationClient
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _model(params: int, tensors: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    size = params // tensors
-    return {f"layer{i}.weight": rng.standard_normal(size, dtype=np.float32) for i in range(tensors)}
 
 
 def bench_fedavg(k: int, n: int, repeats: int) -> None:
@@ -54,47 +49,28 @@ def bench_fedavg(k: int, n: int, repeats: int) -> None:
         )
 
 
-class _Server:
-    def __init__(self, workdir: Path, *args: str, state_dir: Path | None = None) -> None:
-        port_file = workdir / "port"
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "fedserver.cli",
-                "--listen",
-                "127.0.0.1:0",
-                "--state-dir",
-                str(state_dir or workdir / "state"),
-                "--port-file",
-                str(port_file),
-                "--log-format",
-                "json",
-                *args,
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        for _ in range(400):
-            if port_file.exists():
-                self.target = f"127.0.0.1:{int(port_file.read_text())}"
-                return
-            time.sleep(0.05)
-        self.proc.kill()
-        raise RuntimeError("server did not start")
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=20)
+def _clients(
+    server: ServerProcess, ids: list[str]
+) -> tuple[list[FederationClient], FederationClient]:
+    """Robots with tokens issued in the server's state dir, and the operator's client."""
+    tokens = provision_tokens(server.state_dir, ids)
+    robots = [
+        FederationClient(server.target, cid, credentials=token_credentials(tokens[cid]))
+        for cid in ids
+    ]
+    operator = FederationClient(
+        server.target, OPERATOR, credentials=token_credentials(tokens[OPERATOR])
+    )
+    return robots, operator
 
 
 async def bench_transfer(
     params: int, repeats: int, state_root: str | None, label: str, *extra: str
 ) -> None:
-    model = _model(params)
+    model = flat_model(params)
     nbytes = sum(a.nbytes for a in model.values())
     with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory(dir=state_root) as st:
-        server = _Server(
+        server = ServerProcess(
             Path(tmp),
             "--rounds",
             "1000",
@@ -106,10 +82,11 @@ async def bench_transfer(
             state_dir=Path(st),
         )
         try:
-            clients = [FederationClient(server.target, f"c{i}") for i in range(repeats + 1)]
+            clients, operator = _clients(server, [f"c{i}" for i in range(repeats + 1)])
             for c in clients:
                 await c.join()
-            await clients[0].push(model, base_version=-1, num_samples=0, initial=True)
+            await operator.push(model, base_version=-1, num_samples=0, initial=True)
+            await operator.close()
             await clients[0].pull(-1)  # warm up the channel
             t0 = time.perf_counter()
             for _ in range(repeats):
@@ -132,14 +109,17 @@ async def bench_transfer(
 
 
 async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:
-    model = _model(params)
+    model = flat_model(params)
     with tempfile.TemporaryDirectory() as tmp:
-        server = _Server(Path(tmp), "--rounds", str(rounds + 1), "--min-clients", str(clients_n))
+        server = ServerProcess(
+            Path(tmp), "--rounds", str(rounds + 1), "--min-clients", str(clients_n)
+        )
         try:
-            clients = [FederationClient(server.target, f"r{i}") for i in range(clients_n)]
+            clients, operator = _clients(server, [f"r{i}" for i in range(clients_n)])
             for c in clients:
                 await c.join()
-            await clients[0].push(model, base_version=-1, num_samples=0, initial=True)
+            await operator.push(model, base_version=-1, num_samples=0, initial=True)
+            await operator.close()
 
             async def one_round(c: FederationClient, after: int) -> int:
                 m = await c.wait_for_model(after, timeout=60)

@@ -326,8 +326,7 @@ class Coordinator:
             _log_dropped("update_lost", record, exc)
             self.store.forget_update(record.update_id)
             return
-        norm = global_norm([w - b for w, b in zip(weights, base, strict=True)])
-        self._add_pending(record, weights, norm)
+        self._add_pending(record, weights, _distance(weights, base))
 
     # -- client calls -------------------------------------------------------------------------
     async def join(self, client_id: str, capabilities: Mapping[str, str]) -> JoinResult:
@@ -564,16 +563,10 @@ class Coordinator:
     ) -> tuple[UpdateRecord, list[npt.NDArray[np.floating]], float]:
         """Worker-thread part of submit: finiteness, delta, clipping, persistence."""
         weights = self._ordered(arrays)
-        for name, w in zip(self._names, weights, strict=True):
-            if not _all_finite(w):
-                raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
         base = self._base_weights(header.base_version)  # raises if no longer kept
-        with np.errstate(over="ignore"):  # an overflow is found (and refused) just below
-            delta = [w - b for w, b in zip(weights, base, strict=True)]
-        norm = global_norm(delta)
-        if not math.isfinite(norm):  # finite weights, but their distance to the base overflows
-            raise InvalidUpdateError("the update is too far from the global model (overflow)")
+        norm = self._delta_norm(weights, base)
         if self.config.clip_norm is not None and norm > self.config.clip_norm:
+            delta = [w - b for w, b in zip(weights, base, strict=True)]
             clipped = clip_update_norm(delta, self.config.clip_norm)
             weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
             norm = global_norm(clipped)
@@ -591,6 +584,19 @@ class Coordinator:
         )
         self.store.save_update(record, dict(zip(self._names, weights, strict=True)), written)
         return record, weights, norm
+
+    def _delta_norm(
+        self, weights: list[npt.NDArray[np.floating]], base: list[npt.NDArray[np.floating]]
+    ) -> float:
+        """The L2 norm of ``weights - base``, which also proves every weight finite (NaN
+        and Inf propagate into it); refuses the update otherwise."""
+        norm = _distance(weights, base)
+        if math.isfinite(norm):
+            return norm
+        for name, w in zip(self._names, weights, strict=True):
+            if not np.isfinite(w).all():
+                raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf; update rejected")
+        raise InvalidUpdateError("the update is too far from the global model (overflow)")
 
     async def _submit_initial(self, header: UpdateHeader, arrays: Arrays) -> UploadResult:
         self._check_initial(arrays)
@@ -926,14 +932,21 @@ class Coordinator:
             self.metrics.set_clients(len(self._active))
 
 
-def _all_finite(array: npt.NDArray[np.floating]) -> bool:
-    """``np.isfinite(array).all()`` without its full-size temporary in the common case: a
-    finite sum proves every element finite (NaN and Inf propagate through addition); only a
-    non-finite sum, which overflow can also cause, needs the element-wise check."""
-    with np.errstate(over="ignore"):
-        if np.isfinite(np.sum(array)):
-            return True
-    return bool(np.isfinite(array).all())
+_BLOCK = 1 << 16
+"""Elements per block of the norm computation (small temporaries that stay in cache)."""
+
+
+def _distance(a: list[npt.NDArray[np.floating]], b: list[npt.NDArray[np.floating]]) -> float:
+    """``||a - b||`` over all tensors, accumulated in float64 block by block: one pass over
+    the update with no model-sized temporary (NaN / Inf / overflow give a non-finite result)."""
+    total = 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        for x, y in zip(a, b, strict=True):
+            fx, fy = x.reshape(-1), y.reshape(-1)
+            for i in range(0, fx.size, _BLOCK):
+                d = (fx[i : i + _BLOCK] - fy[i : i + _BLOCK]).astype(np.float64)
+                total += float(np.dot(d, d))
+    return math.sqrt(total)
 
 
 def _log_dropped(event: str, record: UpdateRecord, why: Exception) -> None:

@@ -1,0 +1,118 @@
+"""What the benchmarks share: a fedserver in its own process, credentials for simulated
+robots, and models of a given size. Loopback only."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fedclient.client import ClientCredentials
+from fedserver.auth import CredentialDB
+
+OPERATOR = "operator"
+PAPER_LAYERS = (7, 128, 128, 64, 64, 32, 32, 3)
+"""The paper's Q-network: 7 inputs, six hidden layers, 3 actions (33,187 parameters)."""
+
+
+def mlp_model(layers: tuple[int, ...] = PAPER_LAYERS, seed: int = 0) -> dict[str, np.ndarray]:
+    """Float32 weights shaped like an MLP with these layer widths."""
+    rng = np.random.default_rng(seed)
+    model = {}
+    for i, (a, b) in enumerate(itertools.pairwise(layers)):
+        model[f"net.{i}.weight"] = rng.standard_normal((b, a), dtype=np.float32) * 0.1
+        model[f"net.{i}.bias"] = np.zeros(b, np.float32)
+    return model
+
+
+def flat_model(params: int, tensors: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    size = params // tensors
+    return {f"layer{i}.weight": rng.standard_normal(size, dtype=np.float32) for i in range(tensors)}
+
+
+def provision_tokens(state_dir: Path, ids: list[str]) -> dict[str, str]:
+    """Tokens for ``ids`` (robots) and for the operator, in ``state_dir`` (before or while
+    the server runs), as ``fedserver robots add`` issues them."""
+    db = CredentialDB(state_dir)
+    try:
+        tokens = {cid: db.add(cid) for cid in ids}
+        tokens[OPERATOR] = db.add(OPERATOR, "operator")
+    finally:
+        db.close()
+    return tokens
+
+
+def token_credentials(token: str | None) -> ClientCredentials | None:
+    return None if token is None else ClientCredentials(token=token)
+
+
+class ServerProcess:
+    """``fedserver`` on 127.0.0.1 in its own process, JSON log to a file; samples its
+    resident memory (peak, from /proc) while it runs."""
+
+    def __init__(self, workdir: Path, *args: str, state_dir: Path | None = None) -> None:
+        self.workdir = workdir
+        self.state_dir = state_dir or workdir / "state"
+        self.log = workdir / "server.log"
+        port_file = workdir / "port"
+        port_file.unlink(missing_ok=True)
+        with open(self.log, "wb") as fh:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "fedserver.cli", "--listen", "127.0.0.1:0",
+                 "--state-dir", str(self.state_dir), "--port-file", str(port_file),
+                 "--log-format", "json", *args],
+                stdout=subprocess.DEVNULL,
+                stderr=fh,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )  # fmt: skip
+        for _ in range(600):
+            if port_file.exists():
+                self.target = f"127.0.0.1:{int(port_file.read_text())}"
+                break
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"fedserver exited: {self.log.read_text()[-2000:]}")
+            time.sleep(0.05)
+        else:
+            self.proc.kill()
+            raise RuntimeError("fedserver did not start")
+        self.peak_rss = 0
+        self._sampler = threading.Thread(target=self._sample, daemon=True)
+        self._sampler.start()
+
+    def _sample(self) -> None:
+        while self.proc.poll() is None:
+            try:
+                with open(f"/proc/{self.proc.pid}/status") as fh:
+                    for line in fh:
+                        if line.startswith("VmHWM:"):
+                            self.peak_rss = max(self.peak_rss, int(line.split()[1]) << 10)
+            except OSError:
+                return
+            time.sleep(0.2)
+
+    def events(self, name: str) -> list[dict[str, Any]]:
+        """The server's log events called ``name`` (JSON lines), in order."""
+        out = []
+        for line in self.log.read_text().splitlines():
+            if line.startswith("{"):
+                event = json.loads(line)
+                if event.get("event") == name:
+                    out.append(event)
+        return out
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=30)

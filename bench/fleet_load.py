@@ -1,0 +1,302 @@
+"""Fleet load generator: N light robots in a few processes against one fedserver, for a
+bounded number of synchronous rounds, on loopback. Prints round times, the server's peak
+memory and whether anything was lost (it asserts nothing; the exit code is 1 if an update
+acknowledged to a robot is not in the final versions).
+
+A light robot is a real ``FederationClient`` (its own connection and credential) that does
+what a fedclient robot does on the wire, with the training replaced by a sleep: join, long-poll
+the next version, "train", upload (an idempotent update id), repeat, leave. The model has the
+paper's Q-network shape unless ``--params`` asks for a flat one of that size.
+
+    python bench/fleet_load.py --robots 200 --processes 4 --rounds 5
+    python bench/fleet_load.py --robots 200 --auth none        # the same without tokens
+    python bench/fleet_load.py --auth-cost                     # per-call cost of auth
+
+``--auth-cost`` measures what authentication adds to one call: sequential GetStatus calls
+of one client, and the same from 50 concurrent clients, against servers with ``--auth
+none``, tokens, and mTLS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import itertools
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from benchlib import (
+    OPERATOR,
+    ServerProcess,
+    flat_model,
+    mlp_model,
+    provision_tokens,
+    token_credentials,
+)
+
+from fedclient.client import ClientCredentials, FederationClient, RetryPolicy
+from fedserver.store import StateStore
+
+HERE = Path(__file__).resolve().parent
+
+
+# -- one worker process: a slice of the fleet -------------------------------------------------
+async def _robot(
+    cid: str, target: str, creds: ClientCredentials | None, train: float, seed: int
+) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    client = FederationClient(
+        target,
+        cid,
+        credentials=creds,
+        retry=RetryPolicy(initial=0.2, max_delay=2.0, max_elapsed=300),
+        call_timeout=120,
+    )
+    acked, uploads, downloads = [], [], []
+    async with client:
+        await client.join()
+        held = -1
+        while True:
+            t0 = time.perf_counter()
+            model = await client.wait_for_model(held, timeout=1800, poll=20)
+            downloads.append(time.perf_counter() - t0)
+            if model.run_complete:
+                await client.leave("done")
+                break
+            await asyncio.sleep(train * rng.uniform(0.8, 1.2))
+            step = np.float32(rng.normal(0, 1e-3))
+            trained = {k: np.asarray(v, np.float32) + step for k, v in model.weights.items()}
+            uid = f"{cid}-v{model.version}"
+            t0 = time.perf_counter()
+            await client.push(trained, base_version=model.version, num_samples=100, update_id=uid)
+            uploads.append(time.perf_counter() - t0)
+            acked.append(uid)
+            held = model.version
+    return {"acked": acked, "uploads": uploads, "downloads": downloads, "final": model.version}
+
+
+async def _worker(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    tokens: dict[str, str | None] = spec["tokens"]
+    return await asyncio.gather(
+        *(
+            _robot(cid, spec["target"], token_credentials(tok), spec["train"], i)
+            for i, (cid, tok) in enumerate(tokens.items())
+        )
+    )
+
+
+# -- the fleet ---------------------------------------------------------------------------------
+def _start_workers(
+    target: str, tokens: dict[str, str | None], processes: int, train: float, workdir: Path
+) -> list[subprocess.Popen[bytes]]:
+    ids = sorted(tokens)
+    procs = []
+    for p in range(processes):
+        share = {cid: tokens[cid] for cid in ids[p::processes]}
+        spec = workdir / f"worker{p}.json"
+        spec.write_text(json.dumps({"target": target, "tokens": share, "train": train}))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, str(HERE / "fleet_load.py"), "--worker", str(spec)],
+                stdout=subprocess.PIPE,
+                env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
+            )
+        )
+    return procs
+
+
+def _lost(state_dir: Path, acked: set[str], rounds: int, robots: int) -> tuple[int, bool]:
+    """(acknowledged updates not folded into a version, every version has every robot)."""
+    store = StateStore(state_dir)
+    try:
+        rows = store._db.execute("SELECT update_id, applied_version FROM updates").fetchall()
+    finally:
+        store.close()
+    applied = {uid: v for uid, v in rows}
+    missing = sum(1 for uid in acked if not (applied.get(uid) or 0) >= 1)
+    per_version: dict[int, int] = {}
+    for uid, v in rows:
+        if uid in acked:
+            per_version[v] = per_version.get(v, 0) + 1
+    complete = all(per_version.get(v, 0) == robots for v in range(1, rounds + 1))
+    return missing, complete
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    ids = [f"robot-{i:04d}" for i in range(args.robots)]
+    with tempfile.TemporaryDirectory(dir=args.state_root) as tmp:
+        workdir = Path(tmp)
+        state = workdir / "state"
+        model = flat_model(args.params) if args.params else mlp_model()
+        init = workdir / "init.npz"
+        np.savez(init, **model)  # type: ignore[arg-type]
+        tokens: dict[str, str | None]
+        if args.auth == "none":
+            tokens = dict.fromkeys(ids)
+        else:
+            tokens = dict(provision_tokens(state, ids))
+            tokens.pop(OPERATOR)
+        extra = ["--no-sync-updates"] if args.no_sync_updates else []
+        if args.auth == "none":
+            extra += ["--auth", "none"]
+        server = ServerProcess(
+            workdir, "--rounds", str(args.rounds), "--min-clients", str(args.robots),
+            "--round-deadline", "3600", "--initial-model", str(init), "--exit-when-done",
+            *extra, state_dir=state,
+        )  # fmt: skip
+        started = time.perf_counter()
+        workers = _start_workers(server.target, tokens, args.processes, args.train, workdir)
+        results: list[dict[str, Any]] = []
+        for w in workers:
+            out, _ = w.communicate(timeout=3600)
+            results += json.loads(out)
+        wall = time.perf_counter() - started
+        server.wait(timeout=120)
+        aggregated = server.events("aggregated")
+        acked = {uid for r in results for uid in r["acked"]}
+        missing, complete = _lost(state, acked, args.rounds, args.robots)
+    stamps = [e["ts"] for e in aggregated]
+    rounds = [b - a for a, b in itertools.pairwise(stamps)]
+    uploads = [u for r in results for u in r["uploads"]]
+    nbytes = sum(a.nbytes for a in model.values())
+    print(
+        f"fleet: {args.robots} robots in {args.processes} processes, {args.rounds} rounds, "
+        f"model {sum(a.size for a in model.values()):,} params ({nbytes / 1e3:.0f} kB), "
+        f"train {args.train:g} s, auth {args.auth}, "
+        f"{'no-sync-updates' if args.no_sync_updates else 'fsync per update'}"
+    )
+    print(f"  wall time            {wall:8.1f} s")
+    if rounds:
+        print(
+            f"  round time           median {statistics.median(rounds):6.2f} s  "
+            f"(min {min(rounds):.2f}, max {max(rounds):.2f}; rounds 2..{args.rounds}, "
+            f"train {args.train:g} s of it)"
+        )
+    print(
+        f"  upload latency       median {statistics.median(uploads) * 1e3:6.0f} ms  "
+        f"p95 {np.percentile(uploads, 95) * 1e3:.0f} ms"
+    )
+    print(f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB")
+    print(
+        f"  versions published   {len(aggregated)} of {args.rounds}; acknowledged updates "
+        f"{len(acked)}; lost {missing}; every version has all {args.robots}: {complete}"
+    )
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {"rounds": rounds, "uploads": uploads, "peak_rss": server.peak_rss,
+                 "wall": wall, "lost": missing, "complete": complete}
+            )
+        )  # fmt: skip
+    return 0 if missing == 0 and complete and len(aggregated) == args.rounds else 1
+
+
+# -- authentication cost ---------------------------------------------------------------------
+async def _calls(target: str, creds: list[ClientCredentials | None], calls: int) -> float:
+    """Seconds per GetStatus call, each client making ``calls`` calls back to back."""
+    clients = [
+        FederationClient(target, f"robot-{i:04d}", credentials=c) for i, c in enumerate(creds)
+    ]
+    try:
+        for c in clients:
+            await c.status()  # connect (and handshake) first
+        t0 = time.perf_counter()
+
+        async def loop(c: FederationClient) -> None:
+            for _ in range(calls):
+                await c.status()
+
+        await asyncio.gather(*(loop(c) for c in clients))
+        return (time.perf_counter() - t0) / (calls * len(clients))
+    finally:
+        for c in clients:
+            await c.close()
+
+
+def run_auth_cost(args: argparse.Namespace) -> int:
+    from fedserver.certs import init_ca, issue_robot
+
+    print(f"auth cost: GetStatus round trips, {args.calls} per client (median of {args.repeats})")
+    for mode in ("none", "token", "mtls"):
+        for concurrent in (1, 50):
+            samples = []
+            for _ in range(args.repeats):
+                with tempfile.TemporaryDirectory() as tmp:
+                    workdir = Path(tmp)
+                    ids = [f"robot-{i:04d}" for i in range(concurrent)]
+                    extra: list[str] = []
+                    creds: list[ClientCredentials | None] = [None] * concurrent
+                    if mode == "token":
+                        tokens = provision_tokens(workdir / "state", ids)
+                        creds = [ClientCredentials(token=tokens[i]) for i in ids]
+                    elif mode == "mtls":
+                        init_ca(workdir / "certs", ["127.0.0.1"])
+                        ca = (workdir / "certs" / "ca.pem").read_bytes()
+                        creds = []
+                        for cid in ids:
+                            paths = issue_robot(workdir / "certs", cid)
+                            creds.append(
+                                ClientCredentials(
+                                    tls_ca=ca,
+                                    tls_cert=paths.cert.read_bytes(),
+                                    tls_key=paths.key.read_bytes(),
+                                )
+                            )
+                        extra = [
+                            "--tls-cert", str(workdir / "certs" / "server.pem"),
+                            "--tls-key", str(workdir / "certs" / "server.key"),
+                            "--client-ca", str(workdir / "certs" / "ca.pem"),
+                        ]  # fmt: skip
+                    else:
+                        extra = ["--auth", "none"]
+                    server = ServerProcess(workdir, *extra)
+                    try:
+                        per_call = asyncio.run(
+                            _calls(server.target, creds, args.calls // concurrent or 1)
+                        )
+                    finally:
+                        server.stop()
+                    samples.append(per_call)
+            median = statistics.median(samples)
+            print(
+                f"  {mode:5s} {concurrent:3d} client(s): {median * 1e6:7.0f} us per call, "
+                f"{1 / median:7.0f} calls/s"
+            )
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--robots", type=int, default=200)
+    p.add_argument("--processes", type=int, default=4, help="worker processes for the robots")
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--train", type=float, default=1.0, help="seconds a robot 'trains' per round")
+    p.add_argument("--params", type=int, default=0, help="a flat model of this many floats")
+    p.add_argument("--auth", choices=["token", "none"], default="token")
+    p.add_argument("--no-sync-updates", action="store_true")
+    p.add_argument("--state-root", help="put the state dir under this directory (e.g. /dev/shm)")
+    p.add_argument("--json", help="also write the raw figures here")
+    p.add_argument("--auth-cost", action="store_true", help="measure the per-call auth cost")
+    p.add_argument("--calls", type=int, default=2000, help="--auth-cost: calls per measurement")
+    p.add_argument("--repeats", type=int, default=3, help="--auth-cost: measurements per mode")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        spec = json.loads(Path(args.worker).read_text())
+        print(json.dumps(asyncio.run(_worker(spec))))
+        return 0
+    if args.auth_cost:
+        return run_auth_cost(args)
+    return run_fleet(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
