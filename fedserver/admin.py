@@ -107,7 +107,10 @@ def _robots(args: argparse.Namespace) -> None:
                 )
         elif args.action == "revoke":
             db.revoke(args.id)
-            print(f"fedserver: {args.id} revoked (a running server refuses it within a second)")
+            print(
+                f"fedserver: {args.id} revoked (a running server refuses it within a second)",
+                file=sys.stderr,
+            )
         else:
             _print_records(db)
     finally:

@@ -89,3 +89,45 @@ def test_cli_lists_strategies_and_rejects_bad_parameters(tmp_path: Path) -> None
     assert bad.returncode == 2 and "f" in bad.stderr and "error" in bad.stderr
     unknown = _fedserver("--strategy", "nope", "--state-dir", str(tmp_path))
     assert unknown.returncode == 2 and "nope" in unknown.stderr
+
+
+def test_security_keys_from_file_and_flags(tmp_path: Path) -> None:
+    path = _toml(
+        tmp_path,
+        '[server]\ntls_cert = "certs/s.pem"\ntls_key = "certs/s.key"\nclient_ca = "certs/ca.pem"\n'
+        "norm_bound = 5.0\nmax_num_samples = 40000\n"
+        "[limits]\nclient_timeout = 60.0\nstream_idle_timeout = 5.0\n",
+    )
+    cfg = build_config(path, {})
+    assert cfg.tls_cert == (tmp_path / "certs" / "s.pem").resolve()  # relative to the file
+    assert cfg.client_ca == (tmp_path / "certs" / "ca.pem").resolve()
+    assert cfg.auth_mode == "mtls" and cfg.norm_bound == 5.0 and cfg.max_num_samples == 40000
+    assert cfg.limits.client_timeout == 60.0 and cfg.limits.stream_idle_timeout == 5.0
+    assert cfg.limits.joins_per_identity == 5  # the rest keep their defaults
+    args = build_parser().parse_args(
+        ["--config", str(path), "--norm-bound", "0", "--auth", "mtls", "--insecure"]
+    )
+    flagged = config_from_args(args)
+    assert flagged.norm_bound == 0 and flagged.insecure
+    plain = config_from_args(build_parser().parse_args([]))
+    assert plain.auth_mode == "token" and not plain.tls and plain.norm_bound == 3.0
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[limits]\nclient_timout = 3\n", r"unknown key\(s\) \[limits\]\.client_timout"),
+        ("[limits]\nclient_timeout = 0\n", r"\[limits\]\.client_timeout must be a positive"),
+        ("[limits]\njoin_burst = 2.5\n", r"\[limits\]\.join_burst must be a positive integer"),
+        ('[server]\ntls_cert = "a.pem"\n', "tls_cert and tls_key go together"),
+        ('[server]\nclient_ca = "ca.pem"\n', "client_ca .mTLS. needs tls_cert and tls_key"),
+        ('[server]\nauth = "mtls"\n', "auth = 'mtls' needs client_ca"),
+        ('[server]\nauth = "ldap"\n', "auth must be one of mtls, token, none"),
+        ("[server]\nnorm_bound = 0.5\n", "use >= 1"),
+        ("[server]\nmax_num_samples = 0\n", "max_num_samples must be a positive integer"),
+        ('[server]\nlisten = "0.0.0.0:1"\n', "refusing to listen on 0.0.0.0:1 in plaintext"),
+    ],
+)
+def test_bad_security_settings_are_clear_errors(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        build_config(_toml(tmp_path, text), {})
