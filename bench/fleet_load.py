@@ -29,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -221,9 +222,45 @@ async def _calls(target: str, creds: list[ClientCredentials | None], calls: int)
             await c.close()
 
 
+def _identify_cost(n: int = 100_000) -> None:
+    """The server's own work per call: identify the caller and authorise the call."""
+    from fedserver.auth import Authenticator, CredentialDB, Identity, authorize
+    from fedserver.certs import init_ca, issue_robot, parse_peer_certificate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        tokens = list(provision_tokens(root / "state", [f"r{i}" for i in range(1000)]).values())
+        init_ca(root / "certs", ["127.0.0.1"])
+        pems = [issue_robot(root / "certs", f"r{i}").cert.read_bytes() for i in range(100)]
+        by_token = Authenticator("token", CredentialDB(root / "state"))
+        by_cert = Authenticator(
+            "mtls", CredentialDB(root / "state"), parse_certificate=parse_peer_certificate
+        )
+        for pem in pems:
+            by_cert.identify(None, pem)
+        calls: list[tuple[str, Callable[[int], Identity]]] = [
+            ("token (SHA-256, 1,000 robots)", lambda i: by_token.identify(tokens[i % 1000], None)),
+            ("mTLS (certificate seen before)", lambda i: by_cert.identify(None, pems[i % 100])),
+        ]
+        for label, call in calls:
+            t0 = time.perf_counter()
+            for i in range(n):
+                authorize(call(i), "status", "")
+            print(f"  server work per call, {label}: {(time.perf_counter() - t0) / n * 1e6:.1f} us")
+        t0 = time.perf_counter()
+        for pem in pems * 10:
+            parse_peer_certificate(pem)
+        print(
+            f"  first call of a connection, mTLS: +{(time.perf_counter() - t0) / 1e3 * 1e6:.0f} us"
+        )
+        by_token.close()
+        by_cert.close()
+
+
 def run_auth_cost(args: argparse.Namespace) -> int:
     from fedserver.certs import init_ca, issue_robot
 
+    _identify_cost()
     print(f"auth cost: GetStatus round trips, {args.calls} per client (median of {args.repeats})")
     for mode in ("none", "token", "mtls"):
         for concurrent in (1, 50):
