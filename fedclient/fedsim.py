@@ -12,6 +12,11 @@ SIGTERM from the kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is 
 A results directory holds ``fedsim.json`` (the arguments), ``configs/`` (the robot TOMLs),
 ``server/`` (state and log), ``agents/<id>/`` (the fedclient outputs and log), and, once the
 report is written, ``summary.json``, ``report.md`` and ``figures/``.
+
+fedsim provisions its fleet as an operator would (SECURITY.md): a token per robot
+(``server/tokens/``, issued in the server's state database) and the initial model
+(``server/init.npz``, written by ``fedclient init-model`` from the first robot's file), which
+the server loads with ``--initial-model``. Everything stays on 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -115,7 +120,14 @@ def _section(name: str, values: dict[str, Any]) -> str:
     return f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
 
 
-def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | None = None) -> str:
+def robot_toml(
+    spec: FleetSpec,
+    index: int,
+    out: Path,
+    port: int,
+    layout: str | None = None,
+    token_file: Path | None = None,
+) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``."""
     aid = spec.agent_ids()[index]
     seed = spec.seed * 1000 + index + 1
@@ -150,7 +162,11 @@ def robot_toml(spec: FleetSpec, index: int, out: Path, port: int, layout: str | 
     return "\n".join(
         [
             _section("robot", robot),
-            _section("server", {"address": f"127.0.0.1:{port}"}),
+            _section(
+                "server",
+                {"address": f"127.0.0.1:{port}"}
+                | ({"token_file": str(token_file)} if token_file else {}),
+            ),
             _section("train", train),
             _section("learner", {"seed": seed, **spec.learner}),
             _section("task", task),
@@ -229,12 +245,43 @@ def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
         time.sleep(0.2)
 
 
+def provision(spec: FleetSpec, out: Path) -> tuple[Path, dict[str, Path]]:
+    """The operator's part: the initial model and a token file per robot (see the module
+    docstring); returns the model's path and each agent's token file."""
+    from fedserver.auth import CredentialDB
+
+    server = out / "server"
+    tokens = server / "tokens"
+    tokens.mkdir(parents=True, exist_ok=True)
+    db = CredentialDB(server / "state")
+    try:
+        files = {}
+        for aid in spec.agent_ids():
+            files[aid] = tokens / f"{aid}.token"
+            fd = os.open(files[aid], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as fh:
+                fh.write(db.add(aid) + "\n")
+    finally:
+        db.close()
+    config, init = server / "init-model.toml", server / "init.npz"
+    config.write_text(robot_toml(spec, 0, out, 0))
+    subprocess.run(
+        [sys.executable, "-m", "fedclient.cli", "init-model", "--config", str(config), "--out",
+         str(init)],
+        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    return init, files
+
+
 def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
     """Start ``spec``'s processes in ``group``; returns the names of the agents to wait for."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
     port = 0
+    tokens: dict[str, Path] = {}
     if spec.federated:
+        init, tokens = provision(spec, out)
         port_file = out / "server" / "port"
         port_file.unlink(missing_ok=True)
         args = [
@@ -254,6 +301,8 @@ def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
             "--strategy",
             spec.strategy,
             "--exit-when-done",
+            "--initial-model",
+            str(init),
         ]
         for key, value in spec.strategy_params.items():
             args += ["-S", f"{key}={value}"]
@@ -264,7 +313,7 @@ def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
     for i, aid in enumerate(spec.agent_ids()):
         config = out / "configs" / f"{aid}.toml"
         config.parent.mkdir(parents=True, exist_ok=True)
-        config.write_text(robot_toml(spec, i, out, port))
+        config.write_text(robot_toml(spec, i, out, port, token_file=tokens.get(aid)))
         command = "run" if spec.federated else "train"
         group.start(
             aid,

@@ -75,7 +75,14 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
     report = (out / "report.md").read_text()
     assert "Table 1" in report and "Wilson" in report
     # the server produced episodes / round_every = 2 versions and every process is gone
-    assert "event=aggregated version=2" in (out / "server" / "server.log").read_text()
+    server_log = (out / "server" / "server.log").read_text()
+    assert "event=aggregated version=2" in server_log
+    # fedsim provisioned its fleet: the operator's initial model, a token per robot
+    assert "event=initial_model source=" in server_log and "init.npz" in server_log
+    assert "auth=token" in server_log and "request_rejected" not in server_log
+    tokens = sorted((out / "server" / "tokens").iterdir())
+    assert [t.name for t in tokens] == ["agent-1.token", "agent-2.token"]
+    assert all(t.stat().st_mode & 0o077 == 0 for t in tokens)
     configs = sorted(p.name for p in (out / "configs").iterdir())
     assert configs == ["agent-1.toml", "agent-2.toml"]
     assert 'layout = "corridor"' in (out / "configs" / "agent-2.toml").read_text()
