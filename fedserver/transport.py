@@ -155,6 +155,8 @@ class FederationServicer(pb_grpc.FederationServicer):
         client_id = authorize(identity, action, requested)
         if identity.role == "robot":
             self.coord.touch(client_id)
+            # and again when the call ends: a long-poll is a robot that is there
+            context.add_done_callback(lambda _: self.coord.touch(client_id))
         return client_id, identity.id if identity.method != "none" else client_id
 
     # -- RPCs ---------------------------------------------------------------------------------
