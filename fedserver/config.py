@@ -143,8 +143,10 @@ class ServerConfig:
     """Adaptive bound on every update: a delta longer than this multiple of the (lower)
     median norm of the round's updates and the last ``norm_bound_window`` accepted ones is
     scaled down to it. 0 turns it off (logged as a warning). See SECURITY.md."""
-    norm_bound_window: int = 64
-    """Accepted update norms remembered for the bound's median."""
+    norm_bound_window: int = 16
+    """Accepted (non-zero) update norms remembered for the bound's median: enough for a
+    robust median when a batch is small (asynchronous strategies), few enough to follow the
+    shrinking updates of a converging model within a few rounds."""
     max_num_samples: int = 1_000_000
     """Largest ``num_samples`` an update may claim (sample-weighted strategies trust it up to
     here). 25x the paper's largest round (200 episodes of at most 200 steps); a robot at 20 Hz

@@ -759,15 +759,18 @@ class Coordinator:
             return _Outcome(None, str(exc))
         if not all(np.isfinite(a).all() for a in out):
             return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
-        return _Outcome(out, "", [min(p.norm, bound) for p in batch])
+        return _Outcome(out, "", [min(p.norm, bound) for p in batch if p.norm > 0])
 
     def _norm_bound(self, norms: list[float]) -> float:
         """The longest delta this batch may contribute (inf when the bound is off)."""
         if not self.config.norm_bound:
             return math.inf
-        pool = sorted(self._norms + norms)
+        # zero deltas (a learner still in its burn-in) say nothing about an update's scale
+        pool = sorted(n for n in self._norms + norms if n > 0)
+        if not pool:
+            return math.inf
         reference = pool[(len(pool) - 1) // 2]  # the lower median
-        return self.config.norm_bound * reference if reference > 0 else math.inf
+        return self.config.norm_bound * reference
 
     async def _publish(self) -> None:
         async with self._changed:

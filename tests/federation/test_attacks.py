@@ -392,3 +392,34 @@ async def test_a_non_finite_aggregate_publishes_nothing(
     assert status.global_version == 0 and status.round == 1 and status.reported_this_round
     assert versions == 0 and len(failed) == 1
     assert "NaN/Inf" in failed[0].__dict__["fedrl_fields"]["reason"]
+
+
+async def test_zero_deltas_do_not_shrink_the_norm_bound(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # round 1: three robots still in their burn-in send their model unchanged (norm 0); round
+    # 2: honest deltas of norms 1 and 1.5 (per weight) pass unbounded, a 20x one is bounded
+    model = make_model(6)
+    async with server_factory(rounds=3, min_clients=3) as srv:
+        await srv.publish_initial(model)
+        robots = [srv.client(f"z{i}") for i in range(3)]
+        for r in robots:
+            await r.join()
+        await asyncio.gather(*(r.push(model, base_version=0, num_samples=1) for r in robots))
+        v1 = await robots[0].wait_for_model(0, timeout=10)
+        with caplog.at_level(logging.INFO, logger="fedserver"):
+            await asyncio.gather(
+                *(
+                    r.push(_plus(v1.weights, step), base_version=1, num_samples=1)
+                    for r, step in zip(robots, (1.0, 1.5, 20.0), strict=True)
+                )
+            )
+            await robots[0].wait_for_model(1, timeout=10)
+        for r in robots:
+            await r.close()
+    bounded = [
+        r.__dict__["fedrl_fields"]["client"]
+        for r in caplog.records
+        if r.getMessage() == "update_bounded"
+    ]
+    assert bounded == ["z2"]
