@@ -673,15 +673,13 @@ class Coordinator:
                 note="nothing published; the round stays open until its batch changes",
             )
             return
-        new_version = self._version + 1
         reported = {p.record.client_id for p in batch}
         missed = sorted(self._active - reported) if self.synchronous else []
         arrays = dict(zip(self._names, outcome.weights, strict=True))
         norms = (self._norms + outcome.norms)[-self.config.norm_bound_window :]
+        state = self.strategy.state_dict()
         try:
-            await _persist(
-                self._commit, new_version, arrays, ids, self.strategy.state_dict(), missed, norms
-            )
+            await _persist(self._commit, self._version + 1, arrays, ids, state, missed, norms)
         except StorageError as exc:
             self.strategy.load_state_dict(before)
             self._commit_failed = True
@@ -690,31 +688,41 @@ class Coordinator:
                 log,
                 "commit_failed",
                 level=logging.ERROR,
-                version=new_version,
+                version=self._version + 1,
                 error=str(exc),
                 note=f"the batch is kept; retrying every {_COMMIT_RETRY:g} s",
             )
             return
-        self._commit_failed = False
-        self._failed_batch = None
         self._norms = norms
         self._remove_pending(ids)
+        await self._published(arrays, len(batch), reported, missed, time.perf_counter() - started)
+
+    async def _published(
+        self,
+        arrays: Mapping[str, npt.NDArray[Any]],
+        updates: int,
+        reported: set[str],
+        missed: list[str],
+        elapsed: float,
+    ) -> None:
+        """Memory follows the committed version: install it, open the next round, tell."""
+        self._commit_failed = False
+        self._failed_batch = None
         closed_round = self.round
         for client in missed:
             self._missed.setdefault(client, []).append(closed_round)
-        self._install(new_version, arrays)
+        self._install(self._version + 1, arrays)
         self._round_opened = time.monotonic()
         self._deadline_warned = False
-        elapsed = time.perf_counter() - started
         if self.metrics:
-            self.metrics.version_published(new_version, elapsed)
+            self.metrics.version_published(self._version, elapsed)
         log_event(
             log,
             "aggregated",
-            version=new_version,
+            version=self._version,
             round=closed_round if self.synchronous else 0,
             strategy=self.config.strategy,
-            updates=len(batch),
+            updates=updates,
             reported=",".join(sorted(reported)),
             missed=",".join(missed) or "-",
             seconds=round(elapsed, 4),
