@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fedserver",
         description="Federation server for fleets of Double-DQN robots (gRPC, asyncio).",
+        epilog="Credentials: fedserver certs init|robot ... (a private CA for mTLS), fedserver "
+        "robots add|revoke|list ... (per-robot tokens); see their --help and SECURITY.md.",
     )
     p.add_argument("--config", type=Path, help="TOML file with [server] and [strategy] sections")
     p.add_argument("--listen", help="HOST:PORT to bind (default 127.0.0.1:50051; port 0 = any)")
