@@ -201,14 +201,18 @@ def run_fleet(args: argparse.Namespace) -> int:
 
 
 # -- authentication cost ---------------------------------------------------------------------
-async def _calls(target: str, creds: list[ClientCredentials | None], calls: int) -> float:
-    """Seconds per GetStatus call, each client making ``calls`` calls back to back."""
+async def _calls(
+    target: str, creds: list[ClientCredentials | None], calls: int
+) -> tuple[float, float]:
+    """(seconds per GetStatus call, each client making ``calls`` calls back to back; seconds
+    per client of connecting, handshake included, all clients at once)."""
     clients = [
         FederationClient(target, f"robot-{i:04d}", credentials=c) for i, c in enumerate(creds)
     ]
     try:
-        for c in clients:
-            await c.status()  # connect (and handshake) first
+        t0 = time.perf_counter()
+        await asyncio.gather(*(c.status() for c in clients))  # connect (and handshake)
+        connect = (time.perf_counter() - t0) / len(clients)
         t0 = time.perf_counter()
 
         async def loop(c: FederationClient) -> None:
@@ -216,7 +220,7 @@ async def _calls(target: str, creds: list[ClientCredentials | None], calls: int)
                 await c.status()
 
         await asyncio.gather(*(loop(c) for c in clients))
-        return (time.perf_counter() - t0) / (calls * len(clients))
+        return (time.perf_counter() - t0) / (calls * len(clients)), connect
     finally:
         for c in clients:
             await c.close()
@@ -264,7 +268,7 @@ def run_auth_cost(args: argparse.Namespace) -> int:
     print(f"auth cost: GetStatus round trips, {args.calls} per client (median of {args.repeats})")
     for mode in ("none", "token", "mtls"):
         for concurrent in (1, 50):
-            samples = []
+            samples, connects = [], []
             for _ in range(args.repeats):
                 with tempfile.TemporaryDirectory() as tmp:
                     workdir = Path(tmp)
@@ -296,16 +300,18 @@ def run_auth_cost(args: argparse.Namespace) -> int:
                         extra = ["--auth", "none"]
                     server = ServerProcess(workdir, *extra)
                     try:
-                        per_call = asyncio.run(
+                        per_call, connect = asyncio.run(
                             _calls(server.target, creds, args.calls // concurrent or 1)
                         )
                     finally:
                         server.stop()
                     samples.append(per_call)
+                    connects.append(connect)
             median = statistics.median(samples)
             print(
                 f"  {mode:5s} {concurrent:3d} client(s): {median * 1e6:7.0f} us per call, "
-                f"{1 / median:7.0f} calls/s"
+                f"{1 / median:7.0f} calls/s; connecting {statistics.median(connects) * 1e3:.1f}"
+                " ms per client"
             )
     return 0
 

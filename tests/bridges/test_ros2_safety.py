@@ -30,6 +30,7 @@ from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
 
 from bridges import BridgeStatus, RecoveryError
 from bridges.ros2 import Ros2Bridge
+from fedclient.learner import DQNAgent, DQNConfig
 from fedclient.task import NavigationEnv
 
 HALT_LATENCY = 0.6 * PERIOD
@@ -323,10 +324,13 @@ async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_stil
     # Prepare: a server whose round needs two robots; only this one comes
     rec = recorder_for(blind_base)
     async with server_factory(rounds=2, min_clients=2, round_deadline=1.0) as srv:
+        # the operator's part: the initial model (the robot's network) and the robot's token
+        await srv.publish_initial(DQNAgent((7,), 3, DQNConfig()).get_weights())
         config = tmp_path / "robot.toml"
         config.write_text(
             f'[robot]\nid = "waiting-robot"\nout = "{tmp_path / "out"}"\n'
             f'[server]\naddress = "{srv.target}"\n'
+            f'token_file = "{srv.token_file("waiting-robot")}"\n'
             "[train]\nepisodes_per_round = 2\neval_episodes = 1\n"
             f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 10\n"
             f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\n'
