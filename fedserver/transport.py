@@ -475,7 +475,9 @@ def server_options(config: ServerConfig) -> list[tuple[str, int]]:
         ("grpc.so_reuseport", 0),  # a second server on the same port must fail to bind
         ("grpc.max_receive_message_length", max_message),
         ("grpc.max_send_message_length", max_message),
+        # (the first is a soft limit, past which gRPC refuses at random; the second is hard)
         ("grpc.max_metadata_size", lim.max_metadata_bytes),
+        ("grpc.absolute_max_metadata_size", lim.max_metadata_bytes),
         ("grpc.max_concurrent_streams", lim.max_streams_per_connection),
         ("grpc.keepalive_time_ms", int(lim.keepalive_time * ms)),
         ("grpc.keepalive_timeout_ms", int(lim.keepalive_timeout * ms)),

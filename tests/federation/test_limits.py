@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from faultproxy import FaultProxy
 from fed_helpers import Model, make_model
+from sec_helpers import upload_messages
 
 from fedclient.client import FederationClient, PermissionDeniedError
 from fedrl.v1 import federation_pb2 as pb
@@ -169,3 +170,53 @@ async def test_the_operator_removes_a_robot_and_reads_any_status(server_factory:
             await c.close()
     assert seen.registered and not seen.reported_this_round
     assert v1.version == 1
+
+
+async def test_transfers_have_deadlines(server_factory: Any) -> None:
+    # a long-poll past download_timeout is cut; so is an upload that trickles past
+    # upload_timeout (each chunk within the idle timeout)
+    model = make_model(3)
+    limits = Limits(download_timeout=0.5, upload_timeout=1.0, stream_idle_timeout=30.0)
+    async with server_factory(limits=limits, max_wait=10.0) as srv:
+        await srv.publish_initial(model)
+        async with srv.client("t") as robot:
+            await robot.join()
+        async with srv.channel() as channel:
+            stub = pb_grpc.FederationStub(channel)
+            started = time.monotonic()
+            poll = stub.DownloadModel(
+                pb.DownloadRequest(after_version=0, wait_seconds=10), metadata=srv.metadata("t")
+            )
+            with pytest.raises(grpc.aio.AioRpcError) as download:
+                async for _ in poll:
+                    pass
+            download_took = time.monotonic() - started
+            messages = upload_messages(_plus(model, 1.0), chunk=16, client_id="t")
+
+            async def trickle() -> Any:
+                for m in messages:
+                    yield m
+                    await asyncio.sleep(0.2)
+
+            started = time.monotonic()
+            with pytest.raises(grpc.aio.AioRpcError) as upload:
+                await stub.UploadUpdate(trickle(), metadata=srv.metadata("t"))
+            upload_took = time.monotonic() - started
+        leftovers = list(srv.store.updates.iterdir())
+    assert download.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert "download_timeout" in (download.value.details() or "") and download_took < 3
+    assert upload.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert "upload_timeout" in (upload.value.details() or "") and upload_took < 3
+    assert leftovers == []
+
+
+async def test_oversized_metadata_is_refused(server_factory: Any) -> None:
+    limits = Limits(max_metadata_bytes=4096)
+    async with server_factory(limits=limits) as srv, srv.channel() as channel:
+        stub = pb_grpc.FederationStub(channel)
+        junk = (*srv.metadata("m"), ("x-junk", "a" * 8000))
+        with pytest.raises(grpc.aio.AioRpcError) as info:
+            await stub.GetStatus(pb.StatusRequest(), metadata=junk, timeout=5)
+        ok = await stub.GetStatus(pb.StatusRequest(), metadata=srv.metadata("m"), timeout=5)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert ok.global_version == -1
