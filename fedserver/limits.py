@@ -94,9 +94,6 @@ class CallLimiter:
             else:
                 del self._active[identity]
 
-    def in_flight(self, identity: str) -> int:
-        return self._active.get(identity, 0)
-
 
 class MemoryBudget:
     """Bytes that may be reserved at once (receive buffers of uploads in flight)."""
