@@ -37,6 +37,7 @@ from fedclient.transport import (
     PermissionDeniedError,
     PushResult,
     RejectedError,
+    RetryLaterError,
     RunCompleteError,
     RunInfo,
     StaleUpdateError,
@@ -58,6 +59,7 @@ __all__ = [
     "PermissionDeniedError",
     "PushResult",
     "RejectedError",
+    "RetryLaterError",
     "RetryPolicy",
     "RunCompleteError",
     "RunInfo",
@@ -240,7 +242,7 @@ class FederationClient:
                 log.warning("%s: server does not know %s; joining again", what, self.client_id)
                 await self.join()
                 continue
-            except TransportError as exc:
+            except (TransportError, RetryLaterError) as exc:  # not now: back off and retry
                 elapsed = time.monotonic() - started
                 if elapsed + delay > self.retry.max_elapsed:
                     raise TransportError(

@@ -1,9 +1,11 @@
 """The gRPC face of the client: the only client module that imports the generated code.
 
 One call per RPC, no retries (``fedclient.client`` owns those). Server refusals arrive as
-``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets,
-so callers can tell a stale update from a bad one without parsing messages; a server that is
-busy (a limit reached) or whose storage failed answers with errors that are retried.
+``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets
+(the shared vocabulary ``fedrl.errors.Refusal``), so callers can tell a stale update from a
+bad one without parsing messages; a server that is busy (a limit reached), cut a stalled
+transfer or whose storage failed answers with a ``RetryLaterError``, which the client library
+retries like a transport failure.
 
 The channel is TLS when the credentials carry a CA (mTLS with a client certificate), and every
 call carries the robot's token if it has one. Keepalive pings (every 30 s during a call) find
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import grpc
 import numpy as np
@@ -22,10 +24,12 @@ import numpy.typing as npt
 
 from fedclient.credentials import ClientCredentials
 from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
+from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    MAX_MESSAGE_BYTES,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -33,7 +37,6 @@ from fedrl.wire import (
 )
 
 Arrays = dict[str, npt.NDArray[np.generic]]
-_MAX_MESSAGE = 16 << 20
 
 
 class FederationClientError(Exception):
@@ -49,62 +52,84 @@ class TransportError(FederationClientError):
 
 
 class RejectedError(FederationClientError):
-    """The server refused the request; the message says why and what to do."""
+    """The server refused the request; the message says why and what to do.
 
-    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+    ``refusal`` is the server's reason (``fedrl.errors.Refusal``; None if this client version
+    does not know it); subclasses group the refusals a caller handles alike."""
+
+    refusals: ClassVar[tuple[Refusal, ...]] = ()
+    """The refusals this class stands for (the generic class: any other)."""
+
+    def __init__(self, code: grpc.StatusCode, message: str, refusal: Refusal | None = None) -> None:
         super().__init__(message)
         self.code = code
+        self.refusal = refusal
 
 
 class InvalidRequestError(RejectedError):
     """Bad input: wrong tensors, NaN/Inf, bad ids, oversized or corrupted payload."""
 
+    refusals = (
+        Refusal.INVALID_UPDATE,
+        Refusal.PAYLOAD_TOO_LARGE,
+        Refusal.CORRUPT_TRANSFER,
+        Refusal.INVALID_REQUEST,
+    )
+
 
 class StaleUpdateError(RejectedError):
     """The update's base version is too old: download the current model and train again."""
+
+    refusals = (Refusal.STALE_UPDATE,)
 
 
 class DuplicateUpdateError(RejectedError):
     """This client already contributed to the round (a different update_id)."""
 
+    refusals = (Refusal.DUPLICATE_UPDATE,)
+
 
 class UnknownClientError(RejectedError):
     """The server does not know this client (never joined, or left): join again."""
+
+    refusals = (Refusal.UNKNOWN_CLIENT,)
 
 
 class OutOfOrderError(RejectedError):
     """The call does not fit the run's state (e.g. no global model yet)."""
 
+    refusals = (Refusal.OUT_OF_ORDER,)
+
 
 class RunCompleteError(RejectedError):
     """The run is finished; download the final model."""
+
+    refusals = (Refusal.RUN_COMPLETE,)
 
 
 class AuthenticationError(RejectedError):
     """The server did not accept this robot's credential (none sent, or unknown)."""
 
+    refusals = (Refusal.UNAUTHENTICATED,)
+
 
 class PermissionDeniedError(RejectedError):
     """The credential is valid but not for this call (another robot's id, revoked, ...)."""
 
+    refusals = (Refusal.PERMISSION_DENIED,)
 
-_BY_NAME: dict[str, type[RejectedError]] = {
-    "InvalidUpdateError": InvalidRequestError,
-    "PayloadTooLargeError": InvalidRequestError,
-    "CorruptTransferError": InvalidRequestError,
-    "StaleUpdateError": StaleUpdateError,
-    "DuplicateUpdateError": DuplicateUpdateError,
-    "UnknownClientError": UnknownClientError,
-    "OutOfOrderError": OutOfOrderError,
-    "RunCompleteError": RunCompleteError,
-    "InvalidRequestError": InvalidRequestError,
+
+class RetryLaterError(RejectedError):
+    """The server cannot take the request now (a limit reached, a stalled transfer cut, its
+    disk failing); the same request may succeed later: the client library retries it."""
+
+    refusals = (Refusal.SERVER_BUSY, Refusal.TRANSFER_TIMEOUT, Refusal.STORAGE_ERROR)
+
+
+REJECTIONS: dict[Refusal, type[RejectedError]] = {
+    refusal: cls for cls in RejectedError.__subclasses__() for refusal in cls.refusals
 }
-_BY_CODE: dict[grpc.StatusCode, type[RejectedError]] = {
-    grpc.StatusCode.UNAUTHENTICATED: AuthenticationError,
-    grpc.StatusCode.PERMISSION_DENIED: PermissionDeniedError,
-}
-_RETRY_LATER = {"ServerBusyError", "StorageError", "TransferTimeoutError"}
-"""Server refusals that say "not now": retried like transport failures."""
+"""The exception raised for each refusal (built from the classes; others: ``RejectedError``)."""
 _RETRYABLE = {
     grpc.StatusCode.UNAVAILABLE,
     grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -120,13 +145,15 @@ def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
     details = exc.details() or ""
     trailing = exc.trailing_metadata() or ()
     name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
-    if code in _RETRYABLE or name in _RETRY_LATER:
+    refusal = Refusal.from_wire(name)
+    if refusal is not None and refusal.retry_later and refusal.code == code:
+        return RetryLaterError(code, details, refusal)
+    if code in _RETRYABLE:
         return TransportError(code, details)
-    if code in _BY_CODE:
-        return _BY_CODE[code](code, details)
-    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and name not in _BY_NAME:
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and not name:
         return TransportError(code, details)  # gRPC's own limits (concurrent calls, ...)
-    return _BY_NAME.get(name, RejectedError)(code, details)
+    cls = REJECTIONS.get(refusal, RejectedError) if refusal is not None else RejectedError
+    return cls(code, details, refusal)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -195,8 +222,8 @@ def open_channel(
     options: list[tuple[str, Any]] = [
         # one client, one connection: robots simulated in one process do not share a socket
         ("grpc.use_local_subchannel_pool", 1),
-        ("grpc.max_receive_message_length", _MAX_MESSAGE),
-        ("grpc.max_send_message_length", _MAX_MESSAGE),
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
         ("grpc.keepalive_time_ms", int(keepalive * 1000)),
         ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
         ("grpc.keepalive_permit_without_calls", 0),

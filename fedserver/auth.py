@@ -23,7 +23,6 @@ microsecond per call.
 from __future__ import annotations
 
 import hashlib
-import re
 import secrets
 import sqlite3
 import time
@@ -33,12 +32,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from fedrl.ids import ID_RULE, is_valid_id
 from fedserver.errors import PermissionDeniedError, UnauthenticatedError
 
 ROLES = ("robot", "operator")
 AuthMode = Literal["mtls", "token", "none"]
 Action = Literal["join", "leave", "upload_trained", "upload_initial", "download", "status"]
-ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:@-]{0,127}$")
 TOKEN_PREFIX = "fedrl_"
 _BEARER = "bearer "
 _CERT_CACHE = 4096
@@ -60,11 +59,8 @@ CREATE TABLE IF NOT EXISTS tokens (
 
 def check_identity(value: str) -> None:
     """Raise ``ValueError`` unless ``value`` is a valid robot id."""
-    if not ID_RE.match(value):
-        raise ValueError(
-            f"identity {value!r} is invalid: use 1-128 characters of letters, digits and _.:@- "
-            "starting with a letter or digit"
-        )
+    if not is_valid_id(value):
+        raise ValueError(f"identity {value!r} is invalid: use {ID_RULE}")
 
 
 def hash_token(token: str) -> str:

@@ -35,10 +35,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from fedrl.netaddr import is_loopback, split_host_port
+from fedrl.options import check_field_types, require, require_choice, require_positive
 from fedrl.tomlfile import read_toml
+from fedserver.strategies import make_strategy
 
 _MB = 1 << 20
 AUTH_MODES = ("mtls", "token", "none")
@@ -101,14 +103,19 @@ class Limits:
     """Size of a call's metadata (headers), enforced by gRPC."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.type == "int":
-                _positive_int(f"[limits].{f.name}", value)
-            elif not isinstance(value, int | float) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"[limits].{f.name} must be a positive number, got {value!r}")
-        if self.keepalive_time < self.min_ping_interval:
-            raise ValueError("[limits].keepalive_time must be >= min_ping_interval")
+            if isinstance(value, int):
+                require(value >= 1, f.name, "must be a positive integer", value)
+            else:
+                require_positive(f.name, value)
+        require(
+            self.keepalive_time >= self.min_ping_interval,
+            "keepalive_time",
+            f"must be >= min_ping_interval ({self.min_ping_interval:g})",
+            self.keepalive_time,
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -131,8 +138,8 @@ class ServerConfig:
     state_dir: Path = Path("state")
     """Directory of the durable state (SQLite + model files); created if missing."""
     initial_model: Path | None = None
-    """An ``.npz`` of named float arrays to start from; without it the first client's initial
-    model becomes version 0."""
+    """An ``.npz`` of named float arrays to start from; without it an operator credential
+    uploads version 0 (a robot never may)."""
     max_upload_bytes: int = 1024 * _MB
     """Largest update payload accepted."""
     chunk_bytes: int = _MB
@@ -141,8 +148,9 @@ class ServerConfig:
     """If set, every update's delta is scaled down to at most this global L2 norm."""
     norm_bound: float = 3.0
     """Adaptive bound on every update: a delta longer than this multiple of the (lower)
-    median norm of the round's updates and the last ``norm_bound_window`` accepted ones is
-    scaled down to it. 0 turns it off (logged as a warning). See SECURITY.md."""
+    median of the non-zero delta norms of the round and of the last ``norm_bound_window``
+    accepted updates is scaled down to it. 0 turns it off (logged as a warning). SECURITY.md
+    says why 3."""
     norm_bound_window: int = 16
     """Accepted (non-zero) update norms remembered for the bound's median: enough for a
     robust median when a batch is small (asynchronous strategies), few enough to follow the
@@ -172,7 +180,7 @@ class ServerConfig:
     """PEM private key of ``tls_cert``."""
     client_ca: Path | None = None
     """PEM CA that robot certificates must be signed by (mTLS; identity = subject CN)."""
-    auth: str | None = None
+    auth: Literal["mtls", "token", "none"] | None = None
     """``mtls`` (the default with ``client_ca``), ``token`` (the default otherwise: per-robot
     tokens from ``fedserver robots add``) or ``none`` (anyone is whoever they claim)."""
     insecure: bool = False
@@ -194,56 +202,55 @@ class ServerConfig:
         return is_loopback(self.listen.rpartition(":")[0])
 
     def __post_init__(self) -> None:
-        if split_host_port(self.listen) is None:
-            raise ValueError(f"listen must be HOST:PORT, got {self.listen!r}")
-        _positive_int("min_clients", self.min_clients)
-        _positive_int("rounds", self.rounds)
-        _positive_int("max_upload_bytes", self.max_upload_bytes)
-        _positive_int("chunk_bytes", self.chunk_bytes)
-        _positive_int("keep_versions", self.keep_versions)
+        check_field_types(self)
+        require(
+            split_host_port(self.listen) is not None, "listen", "must be HOST:PORT", self.listen
+        )
+        for name in ("min_clients", "rounds", "max_upload_bytes", "chunk_bytes", "keep_versions"):
+            value = getattr(self, name)
+            require(value >= 1, name, "must be a positive integer", value)
         for name in ("round_deadline", "max_wait"):
             value = getattr(self, name)
-            if not isinstance(value, int | float) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
-        if self.clip_norm is not None and not self.clip_norm > 0:
-            raise ValueError(f"clip_norm must be positive, got {self.clip_norm!r}")
-        if self.metrics_port is not None and not 0 <= self.metrics_port <= 65535:
-            raise ValueError(f"metrics_port must be 0..65535, got {self.metrics_port!r}")
-        if not isinstance(self.sync_updates, bool):
-            raise ValueError(f"sync_updates must be true or false, got {self.sync_updates!r}")
-        if self.log_format not in ("text", "json"):
-            raise ValueError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
+            require(value > 0, name, "must be a positive number of seconds", value)
+        if self.clip_norm is not None:
+            require(self.clip_norm > 0, "clip_norm", "must be positive", self.clip_norm)
+        if self.metrics_port is not None:
+            port_ok = 0 <= self.metrics_port <= 65535
+            require(port_ok, "metrics_port", "must be 0..65535", self.metrics_port)
+        require_choice("log_format", self.log_format, ("text", "json"))
         self._check_trust()
         self._check_transport()
 
     def _check_trust(self) -> None:
         bound = self.norm_bound
-        if not isinstance(bound, int | float) or isinstance(bound, bool) or not bound >= 0:
-            raise ValueError(f"norm_bound must be a number >= 0 (0: off), got {bound!r}")
-        if 0 < bound < 1:
-            raise ValueError(f"norm_bound is a multiple of the median norm: use >= 1, got {bound}")
-        _positive_int("norm_bound_window", self.norm_bound_window)
-        _positive_int("max_num_samples", self.max_num_samples)
-        if self.max_num_samples >= 1 << 63:
-            raise ValueError("max_num_samples must be below 2**63")
+        require(
+            bound == 0 or bound >= 1,
+            "norm_bound",
+            "is a multiple of the median norm: use 0 (off) or >= 1",
+            bound,
+        )
+        require(
+            self.norm_bound_window >= 1,
+            "norm_bound_window",
+            "must be a positive integer",
+            self.norm_bound_window,
+        )
+        cap = self.max_num_samples
+        require(
+            1 <= cap < 1 << 63, "max_num_samples", "must be a positive integer below 2**63", cap
+        )
 
     def _check_transport(self) -> None:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key go together: give both or neither")
         if self.client_ca is not None and self.tls_cert is None:
             raise ValueError("client_ca (mTLS) needs tls_cert and tls_key")
-        if self.auth is not None and self.auth not in AUTH_MODES:
-            raise ValueError(f"auth must be one of {', '.join(AUTH_MODES)}, got {self.auth!r}")
         if self.auth == "mtls" and self.client_ca is None:
             raise ValueError("auth = 'mtls' needs client_ca (the CA robot certificates come from)")
         if self.auth in ("token", "none") and self.client_ca is not None:
             raise ValueError(
                 f"client_ca given: robots authenticate by certificate, not {self.auth}"
             )
-        if not isinstance(self.insecure, bool):
-            raise ValueError(f"insecure must be true or false, got {self.insecure!r}")
-        if not isinstance(self.limits, Limits):
-            raise ValueError("limits must be a Limits")
         if not self.loopback and not self.insecure:
             if not self.tls:
                 raise ValueError(
@@ -256,11 +263,6 @@ class ServerConfig:
                     f"refusing auth = 'none' on {self.listen}: anyone on the network could "
                     "upload as any robot; use tokens or mTLS, or insecure = true (--insecure)"
                 )
-
-
-def _positive_int(name: str, value: object) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
 _SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params", "limits"}
@@ -278,6 +280,9 @@ def load_toml(path: Path) -> dict[str, Any]:
             f"{path}: unknown section(s) {sorted(unknown_sections)}; "
             "expected [server], [limits] and [strategy]"
         )
+    for name in ("server", "strategy", "limits"):
+        if not isinstance(data.get(name, {}), Mapping):
+            raise ValueError(f"{path}: [{name}] must be a table")
     kwargs: dict[str, Any] = {}
     for key, value in data.get("server", {}).items():
         target = _TOML_ALIASES.get(key, key)
@@ -301,26 +306,50 @@ def load_toml(path: Path) -> dict[str, Any]:
             f"valid keys: {sorted(_LIMIT_KEYS)}"
         )
     if limits:
-        kwargs["limits"] = limits
+        try:
+            kwargs["limits"] = Limits(**limits)
+        except ValueError as exc:
+            raise ValueError(f"{path}: [limits]: {exc}") from exc
     strategy = dict(data.get("strategy", {}))
     if "name" in strategy:
+        if not isinstance(strategy["name"], str):
+            raise ValueError(f"{path}: [strategy].name must be a string, got {strategy['name']!r}")
         kwargs["strategy"] = strategy.pop("name")
     kwargs["strategy_params"] = strategy
     return kwargs
 
 
 def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfig:
-    """TOML values (if a file is given) overridden by explicit flag values (not None)."""
-    kwargs: dict[str, Any] = load_toml(path) if path is not None else {}
-    params = dict(kwargs.pop("strategy_params", {}))
-    params.update(overrides.get("strategy_params") or {})
-    limits = dict(kwargs.pop("limits", {}))
-    limits.update(overrides.get("limits") or {})
-    for key, value in overrides.items():
-        if key not in ("strategy_params", "limits") and value is not None:
-            kwargs[key] = value
-    try:
-        return ServerConfig(**kwargs, strategy_params=params, limits=Limits(**limits))
+    """TOML values (if a file is given) overridden by explicit flag values (not None).
+
+    Every error is a ``ValueError``; one about a value from the file names the file and its
+    section (``server.toml: [server]: rounds must be ...``). The strategy and its parameters
+    are checked here too (by building the strategy once), so a bad one fails before serving.
+    """
+    from_file: dict[str, Any] = load_toml(path) if path is not None else {}
+    file_params = dict(from_file.pop("strategy_params", {}))
+    flags = {k: v for k, v in overrides.items() if k != "strategy_params" and v is not None}
+    flag_params = dict(overrides.get("strategy_params") or {})
+    try:  # one construction from both: a flag may resolve a file value (e.g. --insecure)
+        config = ServerConfig(**{**from_file, **flags}, strategy_params=file_params | flag_params)
     except (TypeError, ValueError) as exc:
-        where = f"{path}: " if path is not None else ""
-        raise ValueError(f"{where}{exc}") from exc
+        if path is not None and _fails_alone(from_file, file_params, str(exc)):
+            raise ValueError(f"{path}: [server]: {exc}") from exc
+        raise ValueError(str(exc)) from exc
+    try:
+        make_strategy(config.strategy, config.strategy_params)
+    except ValueError as exc:
+        from_toml = "strategy" in from_file and "strategy" not in flags
+        if path is not None and (from_toml or set(file_params) - set(flag_params)):
+            raise ValueError(f"{path}: [strategy]: {exc}") from exc
+        raise
+    return config
+
+
+def _fails_alone(from_file: dict[str, Any], params: dict[str, Any], message: str) -> bool:
+    """Whether the file's values by themselves fail with ``message`` (to name the file)."""
+    try:
+        ServerConfig(**from_file, strategy_params=params)
+    except (TypeError, ValueError) as exc:
+        return str(exc) == message
+    return False

@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fedrl.codec import PayloadMeta, prepare
-from fedserver.auth import ID_RE
+from fedrl.ids import ID_RULE, is_valid_id
 from fedserver.config import ServerConfig
 from fedserver.errors import (
     DuplicateUpdateError,
@@ -972,11 +972,8 @@ def _log_dropped(event: str, record: UpdateRecord, why: Exception) -> None:
 
 
 def _check_id(what: str, value: str) -> None:
-    if not ID_RE.match(value):
-        raise InvalidUpdateError(
-            f"{what} {value[:160]!r} is invalid: use 1-128 characters of letters, digits and "
-            "_.:@- starting with a letter or digit"
-        )
+    if not is_valid_id(value):
+        raise InvalidUpdateError(f"{what} {value[:160]!r} is invalid: use {ID_RULE}")
 
 
 def _check_fields(what: str, fields: Mapping[str, object], max_bytes: int) -> None:

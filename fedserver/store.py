@@ -3,8 +3,8 @@
 Layout of a state directory::
 
     LOCK                     held (flock) by the one server using the directory; names its pid
-    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, meta,
-                             and the credentials (fedserver.auth)
+    state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, missed,
+                             meta, and the credentials (fedserver.auth)
     models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
     models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
     updates/<update_id>.fedrlt  an accepted update not yet folded into a version
@@ -41,6 +41,7 @@ import numpy.typing as npt
 import xxhash
 
 from fedrl.codec import PayloadError, PayloadMeta, TensorMeta, decode, prepare, validate_meta
+from fedrl.files import fsync_dir
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 
@@ -98,16 +99,10 @@ class ClientRecord:
     client_id: str
     capabilities: dict[str, str]
     joined: float
+    """When the client first joined (seconds since the epoch)."""
     last_seen: float
+    """When it was last heard from (any call; written out every 30 s by the coordinator)."""
     active: bool
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 _MAGIC_V1 = b"FEDRLT1\n"
@@ -222,7 +217,7 @@ class TensorFileWriter:
         os.replace(self._tmp, self.path)
         self._committed = True
         if self.sync:
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
 
     def abort(self) -> None:
         if self._fd is not None:

@@ -1,9 +1,10 @@
 """The gRPC face of the server: the only server module that imports the generated code.
 
-Handlers translate wire messages to the coordinator's domain types and back. Domain errors are
-mapped to gRPC status codes in one table (``_STATUS``), so every refusal reaches the client as
-a status with a message a person can act on, and the global model stays untouched; anything
-else a handler raises is logged with its traceback and answered ``INTERNAL`` without details.
+Handlers translate wire messages to the coordinator's domain types and back. A domain error
+reaches the client as the status code and ``fedrl-error`` name of its ``refusal`` (the shared
+vocabulary, ``fedrl.errors.Refusal``), with a message a person can act on; the global model
+stays untouched. Anything else a handler raises is logged with its traceback and answered
+``INTERNAL`` without details.
 
 Every call is authenticated first (``fedserver.auth``: the mTLS certificate or the bearer
 token), then authorised against the ids it names, then admitted by the limits
@@ -19,7 +20,7 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, TypeVar, cast
+from typing import Any, Literal, TypeVar, cast
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -52,27 +53,16 @@ _HEADER_ROOM = 1 << 20
 _REFRESH_SECONDS = 0.5
 """How often the credentials are re-read from the database (revocation without restart)."""
 
-_STATUS: dict[type[errors.FederationError], grpc.StatusCode] = {
-    errors.InvalidUpdateError: grpc.StatusCode.INVALID_ARGUMENT,
-    errors.PayloadTooLargeError: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    errors.CorruptTransferError: grpc.StatusCode.DATA_LOSS,
-    errors.StaleUpdateError: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.DuplicateUpdateError: grpc.StatusCode.ALREADY_EXISTS,
-    errors.UnknownClientError: grpc.StatusCode.NOT_FOUND,
-    errors.OutOfOrderError: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.RunCompleteError: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.InvalidRequestError: grpc.StatusCode.INVALID_ARGUMENT,
-    errors.UnauthenticatedError: grpc.StatusCode.UNAUTHENTICATED,
-    errors.PermissionDeniedError: grpc.StatusCode.PERMISSION_DENIED,
-    errors.ServerBusyError: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    errors.TransferTimeoutError: grpc.StatusCode.DEADLINE_EXCEEDED,
-    errors.StorageError: grpc.StatusCode.UNAVAILABLE,
-}
 
 _ROUND_STATE = {
     "waiting_for_model": pb.ROUND_STATE_WAITING_FOR_MODEL,
     "open": pb.ROUND_STATE_OPEN,
     "complete": pb.ROUND_STATE_COMPLETE,
+}
+
+_UPDATE_KIND: dict[int, Literal["trained", "initial"]] = {
+    pb.UPDATE_KIND_TRAINED: "trained",
+    pb.UPDATE_KIND_INITIAL: "initial",
 }
 
 R = TypeVar("R")
@@ -116,7 +106,7 @@ class FederationServicer(pb_grpc.FederationServicer):
     async def _abort(
         self, context: grpc.aio.ServicerContext[Any, Any], exc: errors.FederationError
     ) -> None:
-        code = _STATUS.get(type(exc), grpc.StatusCode.FAILED_PRECONDITION)
+        code = exc.refusal.code
         if self.metrics:
             self.metrics.rejected_request(code.name)
         log_event(
@@ -128,7 +118,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             message=str(exc),
         )
         await context.abort(
-            code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, type(exc).__name__),)
+            code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, exc.refusal.wire_name),)
         )
 
     def _identify(self, context: grpc.aio.ServicerContext[Any, Any]) -> Identity:
@@ -370,12 +360,13 @@ def _storage(fn: Callable[..., T], *args: Any) -> T:
 
 
 def _update_header(h: pb.UpdateHeader, client_id: str) -> UpdateHeader:
-    if h.kind not in (pb.UPDATE_KIND_TRAINED, pb.UPDATE_KIND_INITIAL):
+    kind = _UPDATE_KIND.get(h.kind)
+    if kind is None:
         raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
     return UpdateHeader(
         client_id=client_id,
         update_id=h.update_id,
-        kind="trained" if h.kind == pb.UPDATE_KIND_TRAINED else "initial",
+        kind=kind,
         base_version=h.base_version,
         num_samples=h.num_samples,
         metrics=dict(h.metrics),

@@ -15,14 +15,17 @@ must reach a target without colliding. By default this module implements exactly
   AND the absolute angle are both below their values at the episode's first step,
   ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
   paper's piecewise definition).
-* **Termination** on goal or collision; **truncation** after ``max_steps`` steps, or when the
-  bridge stopped the base (an emergency stop, lost odometry, the geofence): then the step's
-  reward is 0, ``info["outcome"]`` is ``"interrupted"`` and ``info["interruption"]`` the reason.
+* **Termination** on goal or collision. The task sets no episode limit of its own: a
+  ``TimeLimit`` wrapper truncates it (``fedclient.task.TimeLimit``, which calls
+  :meth:`NavigationEnv.truncate`; 200 steps unless configured, the paper's evaluation limit).
+  **Truncation** also when the bridge stopped the base (an emergency stop, lost odometry, the
+  geofence): then the step's reward is 0, ``info["outcome"]`` is ``"interrupted"`` and
+  ``info["interruption"]`` the reason.
 
-Whenever an episode ends the bridge is told to halt the base, so a real robot stands still while
-its robot trains or waits for the server; on a bridge that cannot teleport, ``reset`` first has
-the bridge recover (back away from what the last episode ran into, see
-:meth:`bridges.RobotBridge.recover`).
+Whenever an episode ends (a time limit included) the bridge is told to halt the base, so a real
+robot stands still while its robot trains or waits for the server; on a bridge that cannot
+teleport, ``reset`` first has the bridge recover (back away from what the last episode ran
+into, see :meth:`bridges.RobotBridge.recover`).
 
 Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
 (``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
@@ -38,9 +41,10 @@ the target is re-sampled around wherever the robot is.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -56,7 +60,7 @@ from bridges import (
     make_bridge,
     wrap_angle,
 )
-from bridges.options import (
+from fedrl.options import (
     build_options,
     check_field_types,
     require,
@@ -73,6 +77,8 @@ _SPAWN_ATTEMPTS = 200
 """Robot poses tried before a spawn that meets every rule is given up (``ValueError``)."""
 _TARGET_BATCHES = 8
 """Batches of 64 target candidates tried for one robot pose."""
+_RECENT = 20
+"""Episodes the recent success rate in the bridge's status is taken over."""
 _PATH_SAMPLES = 81
 """Points checked along a straight way (5 cm apart on the arena diagonal of 4 m arena)."""
 
@@ -98,8 +104,6 @@ class NavigationConfig:
     arena_size: float = 4.0
     """Side of the square arena, metres (passed to the sim bridge; on a bridge without a world
     model, the square around the origin where targets are placed)."""
-    max_steps: int = 200
-    """Steps after which an episode is truncated (the paper's evaluation limit)."""
     min_target_distance: float = 0.8
     """Smallest spawn distance between robot and target, metres."""
     spawn_margin: float = 0.05
@@ -136,7 +140,6 @@ class NavigationConfig:
         for key in ("control_period", "forward_speed", "turn_speed", "goal_radius", "arena_size"):
             require_positive(key, getattr(self, key))
         require_positive("range_max", self.range_max)
-        require(self.max_steps >= 1, "max_steps", "must be >= 1", self.max_steps)
         require(self.range_rays >= 0, "range_rays", "must be >= 0", self.range_rays)
         for key in ("min_target_distance", "spawn_margin", "path_margin"):
             value = getattr(self, key)
@@ -222,6 +225,8 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         self._done = True
         self._steps = 0
         self._d0 = self._a0 = self._d_prev = 0.0
+        self._episodes = 0
+        self._outcomes: collections.deque[str] = collections.deque(maxlen=_RECENT)
 
     def _make_sim_bridge(self, options: dict[str, object]) -> RobotBridge:
         cfg = self.config
@@ -389,14 +394,25 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         reward = self._reward(goal, collided, distance, abs(angle))
         self._d_prev = distance
         terminated = goal or collided
-        truncated = not terminated and self._steps >= cfg.max_steps
+        truncated = False  # the episode limit is a TimeLimit wrapper's (see truncate)
         self._done = terminated or truncated
         obs = self._observe(state, distance, angle, goal)
         info = self._info(distance, angle, goal, collided)
         if self._done:  # how the episode ended, for logs and success rates
             self.bridge.halt()  # nobody drives until the next episode
             info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
+            self._ended(info["outcome"])
         return obs, reward, terminated, truncated, info
+
+    def _ended(self, outcome: str) -> None:
+        """Count the episode, and tell operators through the bridge's status."""
+        self._episodes += 1
+        self._outcomes.append(outcome)
+        self.bridge.annotate(
+            episode=self._episodes,
+            last_outcome=outcome,
+            recent_success=f"{self._outcomes.count('goal') / len(self._outcomes):.2f}",
+        )
 
     def _interrupted(
         self, exc: EpisodeInterrupted, previous: RobotState
@@ -410,7 +426,20 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         distance, angle = self._relative(state)
         info = self._info(distance, angle, False, False)
         info.update(outcome="interrupted", interruption=exc.reason, message=str(exc))
+        self._ended("interrupted")
         return self._observe(state, distance, angle, False), 0.0, False, True, info
+
+    def truncate(self) -> dict[str, Any]:
+        """End the running episode here because a time limit cut it (``fedclient.task.TimeLimit``
+        calls this after the step it truncated); returns the info entries of that episode end.
+        The base is halted as at every other episode end. An episode that had already ended by
+        itself (an interruption truncates too) keeps its own outcome: nothing is returned."""
+        if self._done:
+            return {}
+        self._done = True
+        self.bridge.halt()
+        self._ended("timeout")
+        return {"outcome": "timeout"}
 
     def render(self) -> npt.NDArray[np.uint8] | None:
         """``rgb_array``: a top-down picture from the bridge; ``human``: the GUI shows it."""
@@ -464,10 +493,6 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
     def target(self) -> tuple[float, float]:
         """The current target position ``(x, y)``."""
         return self._target
-
-    def describe(self) -> dict[str, Any]:
-        """The configuration and world, for logs."""
-        return {"config": asdict(self.config), "arena": self.arena.name, "bridge": self.bridge.name}
 
 
 def _check_bridge(bridge: RobotBridge, cfg: NavigationConfig) -> None:

@@ -26,7 +26,7 @@ from bridges import BridgeStatus
 from bridges.real_robot import CanBridge, default_dbc
 from bridges.real_robot.bridge import decode, load_frames
 from bridges.real_robot.sim_base import SimCanBase
-from fedclient.task import NavigationEnv
+from fedclient.task import NavigationEnv, TimeLimit
 
 PERIOD = 0.1
 _channels = itertools.count()
@@ -116,7 +116,7 @@ def test_commands_stream_at_the_rate_and_stop_when_nobody_drives(rig: Rig) -> No
 
 def test_lost_feedback_stops_the_base_and_truncates_the_episode(rig: Rig) -> None:
     with rig.bridge(odom_timeout=0.3) as bridge:
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 50)
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)
         # Execute: the base stops answering (its odometry frames stop)
@@ -140,7 +140,7 @@ def test_recovery_backs_away_from_a_box_before_the_next_episode() -> None:
         rig_on(layout="default", start=(0.2, 0.8, 0.0)) as rig,
         rig.bridge(layout="default") as bridge,
     ):
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 30})
+        env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 30)
         env.reset(options={"target": (-1.5, -1.5)})
         outcome = None
         for _ in range(30):

@@ -1,4 +1,4 @@
-"""The stand-in robots' physics (bridges.kinematics)."""
+"""The stand-in robots' physics (bridges.kinematics) and the heading of a quaternion."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import math
 import pytest
 
 from bridges import Arena, Box
+from bridges.geometry import yaw_from_quaternion
 from bridges.kinematics import BaseState, advance, ray_distance
 
 OPEN = Arena(name="open", size=10.0)
@@ -50,3 +51,13 @@ def test_obstacles_block_the_base_and_the_rays() -> None:
     # and backing away frees it
     back = advance(s, -1.0, 0.0, 0.1, arena, radius=0.2)
     assert not back.touching and back.x == pytest.approx(s.x - 0.1)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6, -2.0, math.pi / 2, 3.0])
+def test_yaw_from_quaternion_is_the_rotation_about_z(yaw: float) -> None:
+    # a rotation of yaw about z, then a small roll and pitch that the heading ignores
+    half = yaw / 2
+    q = (0.0, 0.0, math.sin(half), math.cos(half))
+    assert yaw_from_quaternion(*q) == pytest.approx(yaw)
+    flipped = tuple(-v for v in q)  # q and -q are the same orientation
+    assert yaw_from_quaternion(*flipped) == pytest.approx(yaw)

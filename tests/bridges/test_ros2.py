@@ -24,7 +24,8 @@ from ros_helpers import ENV, PERIOD, Base
 
 from bridges import BridgeTimeoutError, make_bridge
 from bridges.ros2 import Ros2Bridge
-from bridges.ros2.bridge import scan_ranges, yaw_of
+from bridges.ros2.bridge import yaw_of
+from bridges.ros2.scan import scan_ranges
 
 
 @pytest.fixture
@@ -55,7 +56,8 @@ def test_ranges_come_from_the_scan_and_contact_from_the_bumper(base: Base) -> No
         states = [b.step(1.0, 0.0) for _ in range(30)]
     hit = next(i for i, s in enumerate(states) if s.collided)
     assert hit >= 10  # 1.8 m at 1 m/s takes ~18 periods of 0.1 s
-    assert states[hit].ranges is not None and states[hit].ranges[0] < 0.3
+    ranges = states[hit].ranges
+    assert ranges is not None and ranges[0] < 0.3
     assert max(s.x for s in states) < 2.0 - 0.2 + 1e-6
 
 
@@ -92,9 +94,9 @@ def test_navigation_task_and_learner_run_unchanged_on_ros2(base: Base, tmp_path:
     config = tmp_path / "robot.toml"
     config.write_text(
         f'[robot]\nid = "ros-robot"\nseed = 3\nout = "{tmp_path / "out"}"\n'
-        "[train]\neval_episodes = 1\neval_max_steps = 5\n"
+        "[train]\neval_episodes = 1\nmax_episode_steps = 6\n"
         "[learner]\nburn_in = 8\nbatch_size = 4\n"
-        f"[task]\ncontrol_period = {PERIOD}\nmax_steps = 8\nrange_rays = 8\n"
+        f"[task]\ncontrol_period = {PERIOD}\nrange_rays = 8\n"
         f'[bridge]\ntype = "ros2"\nnamespace = "{base.namespace}"\nperiod = {PERIOD}\n'
         'scan_topic = "scan"\ncontact_topic = "contact"\nodom_timeout = 5.0\nrays = 8\n'
     )

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,10 @@ import pytest
 
 from fedclient.client import InvalidRequestError
 from fedclient.config import parse_robot_config
-from fedclient.runner import FederatedRun, load_model, make_env
+from fedclient.envs import make_env
+from fedclient.federated import FederatedRun
+from fedclient.model_io import load_model, save_model
+from fedclient.run_state import PendingUpdate
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -56,7 +60,7 @@ async def test_the_robot_caps_downloads_at_twice_its_own_model(
         env: Any = make_env(_cfg(tmp_path, srv))
         try:
             run = FederatedRun(_cfg(tmp_path, srv), tmp_path / "a", env)
-            own = sum(w.nbytes for w in run.agent.get_weights().values())
+            own = sum(w.nbytes for w in run.learner.get_weights().values())
             client = run.client()
         finally:
             env.close()
@@ -75,15 +79,15 @@ async def test_a_poisoned_model_is_refused_and_the_robot_keeps_its_own(
         env: Any = make_env(cfg)
         try:
             run = FederatedRun(cfg, tmp_path / "a", env)
-            own = run.agent.get_weights()
+            own = run.learner.get_weights()
             await srv.publish_initial({k: np.full_like(v, 1e30) for k, v in own.items()})
             with caplog.at_level(logging.INFO, logger="fedclient"):
                 task = asyncio.create_task(run.run())
                 for _ in range(100):  # until the robot has looked at version 0 (10 s)
-                    if run.meta["held_version"] == 0:
+                    if run.state.held_version == 0:
                         break
                     await asyncio.sleep(0.1)
-                before = run.agent.get_weights()
+                before = run.learner.get_weights()
                 async with srv.client("helper") as helper:
                     await helper.join()
                     await helper.push(own, base_version=0, num_samples=1)
@@ -101,7 +105,7 @@ async def test_a_poisoned_model_is_refused_and_the_robot_keeps_its_own(
 
 
 @pytest.mark.parametrize("answer", ["duplicate", "invalid"])
-async def test_a_refused_pending_update_is_dropped_not_retried_forever(
+async def test_a_refused_pending_update_is_dropped_not_sent_again_on_restart(
     server_factory: Any, tmp_path: Path, answer: str, caplog: pytest.LogCaptureFixture
 ) -> None:
     async with server_factory(rounds=1, min_clients=2) as srv:
@@ -109,7 +113,7 @@ async def test_a_refused_pending_update_is_dropped_not_retried_forever(
         env: Any = make_env(cfg)
         try:
             run = FederatedRun(cfg, tmp_path / "a", env)
-            weights = run.agent.get_weights()
+            weights = run.learner.get_weights()
             await srv.publish_initial(weights)
             # the robot crashed with an update the server will refuse: another update of
             # this robot already counts for the round, or the update no longer fits
@@ -119,26 +123,30 @@ async def test_a_refused_pending_update_is_dropped_not_retried_forever(
                     await other.push(weights, base_version=0, num_samples=1, update_id="first")
             else:
                 weights = {**weights, "extra": np.zeros(3, np.float32)}
-            from fedclient.runner import save_model
-
             save_model(tmp_path / "a" / "pending_update.npz", weights)
-            run.meta.update(
+            run.state = replace(
+                run.state,
                 held_version=0,
-                pending={"id": "second", "base": 0, "samples": 5, "metrics": {}},
+                pending=PendingUpdate(id="second", base=0, samples=5, metrics={}),
             )
             run._checkpoint()
             # Execute: resume; the push is refused
             resumed = FederatedRun(cfg, tmp_path / "a", env)
             async with resumed.client() as client:
                 await client.join()
-                with caplog.at_level(logging.ERROR, logger="fedclient"):
-                    carry_on = await resumed._push_pending(client)
-            again = FederatedRun(cfg, tmp_path / "a", env)  # a later restart
+                with caplog.at_level(logging.WARNING, logger="fedclient"):
+                    if answer == "duplicate":  # nothing wrong with the robot: it carries on
+                        assert await resumed._push_pending(client)
+                    else:  # a fault of the robot's: reported (fedclient exits 1)...
+                        with pytest.raises(InvalidRequestError, match="tensor names differ"):
+                            await resumed._push_pending(client)
+            again = FederatedRun(cfg, tmp_path / "a", env)  # ...and a restart trains afresh
         finally:
             env.close()
-    assert carry_on
-    assert any("refused the update" in r.getMessage() for r in caplog.records)
-    assert resumed.meta["pending"] is None and again.meta["pending"] is None
+    said = "did not take the update" if answer == "duplicate" else "refused the update"
+    assert any(said in r.getMessage() for r in caplog.records)
+    assert resumed.state.pending is None and again.state.pending is None
+    assert not (tmp_path / "a" / "pending_update.npz").exists()
 
 
 def test_the_pending_update_is_durable_before_the_checkpoint_names_it(
@@ -162,16 +170,16 @@ def test_the_pending_update_is_durable_before_the_checkpoint_names_it(
     try:
         run = FederatedRun(cfg, tmp_path / "a", env)
         monkeypatch.setattr(os, "fsync", fsync)
-        run._train_round(0, run.agent.get_weights(), 0.0)
+        run._train_round(0, run.learner.get_weights(), 0.0)
     finally:
         env.close()
     pending = [i for i, p in enumerate(synced) if "pending_update" in Path(p).name]
     manifest = [i for i, p in enumerate(synced) if Path(p).parent.name == "checkpoint"]
     assert pending and manifest, synced
     assert max(pending) < min(manifest)  # file (and its directory) first, then the checkpoint
-    assert run.meta["pending"] is not None
+    assert run.state.pending is not None
     assert (
-        load_model(tmp_path / "a" / "pending_update.npz").keys() == run.agent.get_weights().keys()
+        load_model(tmp_path / "a" / "pending_update.npz").keys() == run.learner.get_weights().keys()
     )
 
 

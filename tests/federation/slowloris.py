@@ -47,11 +47,12 @@ async def main(target: str, tokens: dict[str, str], streams: int, floats: int) -
 
         metadata = (("authorization", f"Bearer {tokens[cid]}"),)
         try:
-            await pb_grpc.FederationStub(channel).UploadUpdate(gen(), timeout=30, metadata=metadata)
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
+            await stub.UploadUpdate(gen(), timeout=30, metadata=metadata)
         except grpc.aio.AioRpcError as exc:
             if "internal server error" in (exc.details() or ""):
                 return "SERVER_ERROR"  # the server's handler failed: a bug
-            return exc.code().name
+            return str(exc.code().name)
         return "OK"
 
     channels = {

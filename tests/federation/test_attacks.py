@@ -131,7 +131,7 @@ async def test_inflated_num_samples_is_refused(
     async with srv.channel() as channel:
         messages = upload_messages(_plus(model, 5.0), client_id="robot-1", num_samples=claimed)
         with pytest.raises(grpc.aio.AioRpcError) as info:
-            await pb_grpc.FederationStub(channel).UploadUpdate(
+            await pb_grpc.FederationStub(channel).UploadUpdate(  # type: ignore[no-untyped-call]
                 iter(messages), timeout=10, metadata=srv.metadata("robot-1")
             )
     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -260,7 +260,7 @@ async def test_a_stream_that_never_sends_its_header_is_cut(server_factory: Any) 
 
         async with srv.channel() as channel:
             with pytest.raises(grpc.aio.AioRpcError) as info:
-                await pb_grpc.FederationStub(channel).UploadUpdate(
+                await pb_grpc.FederationStub(channel).UploadUpdate(  # type: ignore[no-untyped-call]
                     nothing(), timeout=10, metadata=srv.metadata("m")
                 )
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
@@ -313,7 +313,7 @@ async def test_oversized_or_forged_capabilities_are_refused(
 ) -> None:
     srv, _, model = fleet
     async with srv.channel() as channel:
-        stub = pb_grpc.FederationStub(channel)
+        stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await stub.Join(
                 pb.JoinRequest(client_id="mallory", capabilities=capabilities),
@@ -328,13 +328,14 @@ async def test_oversized_or_forged_capabilities_are_refused(
 def test_log_lines_escape_what_clients_send(caplog: pytest.LogCaptureFixture) -> None:
     logger = logging.getLogger("fedserver.test")
     with caplog.at_level(logging.INFO, logger="fedserver.test"):
-        log_event(
-            logger,
-            "client_joined",
-            client="a",
-            cap_x="v\n2026-12-16T00:00:00Z INFO event=aggregated version=999",
-            **{"cap_k\nevent=forged": "1", "quote": 'a"b', "ctl": "\x1b[31mred"},
-        )
+        fields: dict[str, Any] = {
+            "client": "a",
+            "cap_x": "v\n2026-12-16T00:00:00Z INFO event=aggregated version=999",
+            "cap_k\nevent=forged": "1",
+            "quote": 'a"b',
+            "ctl": "\x1b[31mred",
+        }
+        log_event(logger, "client_joined", **fields)
     line = TextFormatter().format(caplog.records[-1])
     fields = dict(re.findall(r'(?:^| )([A-Za-z0-9_.-]+)=("(?:[^"\\]|\\.)*"|\S+)', line))
     assert "\n" not in line and "\x1b" not in line

@@ -15,6 +15,7 @@ from fedclient.client import (
     DuplicateUpdateError,
     InvalidRequestError,
     OutOfOrderError,
+    RejectedError,
     StaleUpdateError,
 )
 from fedrl.codec import iter_chunks, prepare
@@ -45,7 +46,7 @@ async def _raw_upload(
             yield m
 
     async with srv.channel() as channel:
-        stub = pb_grpc.FederationStub(channel)
+        stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await stub.UploadUpdate(gen(), timeout=10, metadata=srv.metadata(as_client))
     return info.value
@@ -115,6 +116,7 @@ async def test_malformed_models_are_rejected(
     srv, client, initial = ready
     with pytest.raises(error, match=message) as info:
         await client.push(corrupt(initial), base_version=0, num_samples=1)
+    assert isinstance(info.value, RejectedError)
     assert info.value.code == grpc.StatusCode.INVALID_ARGUMENT
     await _assert_untouched(srv, initial)
 
@@ -177,9 +179,8 @@ async def test_leave_of_unknown_client_is_not_found(ready: tuple[Any, Any, Model
     srv, _, _ = ready
     async with srv.channel() as channel:
         with pytest.raises(grpc.aio.AioRpcError) as info:
-            await pb_grpc.FederationStub(channel).Leave(
-                pb.LeaveRequest(client_id="ghost"), metadata=srv.metadata("ghost")
-            )
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
+            await stub.Leave(pb.LeaveRequest(client_id="ghost"), metadata=srv.metadata("ghost"))
     assert info.value.code() == grpc.StatusCode.NOT_FOUND
 
 

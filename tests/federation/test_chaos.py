@@ -57,7 +57,10 @@ async def _robot(
                 await client.leave("done")
                 return model.version
             await asyncio.sleep(train)
-            trained = {k: v + np.float32(STEP[cid]) for k, v in model.weights.items()}
+            trained = {
+                k: np.asarray(v, np.float32) + np.float32(STEP[cid])
+                for k, v in model.weights.items()
+            }
             uid = f"{cid}-v{model.version}"
             try:
                 await client.push(trained, base_version=model.version, num_samples=1, update_id=uid)
@@ -86,7 +89,8 @@ def _check_exactly_once(state: Path, initial: Model, rounds: int, acked: set[str
             model = store.load_model(version)
             step = np.float32(np.mean([STEP[c] for c in clients]))
             for name, array in model.items():
-                np.testing.assert_allclose(array, previous[name] + step, rtol=0, atol=2e-6)
+                expected = np.asarray(previous[name], np.float32) + step
+                np.testing.assert_allclose(np.asarray(array, np.float32), expected, atol=2e-6)
             previous = model
     finally:
         store.close()
@@ -103,7 +107,7 @@ async def test_sigkill_at_random_moments_of_a_multi_round_run(
 ) -> None:
     # Prepare: a server on a fixed port (so robots find it again), 3 robots, 6 rounds
     initial = make_model(11)
-    np.savez(tmp_path / "init.npz", **initial)
+    np.savez(tmp_path / "init.npz", **initial)  # type: ignore[arg-type]
     port, rounds = _free_port(), 8
     proc = server_process(
         ["--listen", f"127.0.0.1:{port}", "--state-dir", str(tmp_path / "state"),

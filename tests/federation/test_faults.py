@@ -146,7 +146,7 @@ async def test_a_really_full_disk_stalls_nothing(server_process: Any, tmp_path: 
     mount.mkdir()
     init = tmp_path / "init.npz"
     model = {"w": np.zeros(16 << 10, np.float32)}  # 64 KiB
-    np.savez(init, **model)
+    np.savez(init, **model)  # type: ignore[arg-type]
     proc = server_process(
         ["--listen", "127.0.0.1:0", "--state-dir", str(mount / "state"), "--rounds", "2",
          "--min-clients", "2", "--initial-model", str(init)]
@@ -205,7 +205,7 @@ async def test_a_really_full_disk_stalls_nothing(server_process: Any, tmp_path: 
     assert stalled.pending_updates == 0 and stalled.global_version == 0
     assert "No space left on device" in log
     assert [r.message for r in results] == ["accepted", "accepted"]
-    np.testing.assert_allclose(v1.weights["w"], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(v1.weights["w"], np.float32), 2.0, rtol=1e-6)
 
 
 # -- damaged state files --------------------------------------------------------------------
@@ -293,7 +293,7 @@ def test_a_damaged_tensor_file_is_never_read_as_data(
     tmp_path_factory: pytest.TempPathFactory, position: int, drop: int
 ) -> None:
     path = tmp_path_factory.mktemp("t") / "m.fedrlt"
-    arrays = {"a": np.arange(300, dtype=np.float32), "b": np.ones((4, 5))}
+    arrays: dict[str, np.ndarray] = {"a": np.arange(300, dtype=np.float32), "b": np.ones((4, 5))}
     write_tensors_atomic(path, arrays, sync=False)
     size = path.stat().st_size
     if drop:

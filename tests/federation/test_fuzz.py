@@ -64,7 +64,7 @@ class ThreadedServer:
         self.token = self.srv.token("fuzz")
         self._robots = 0
         self.channel = grpc.insecure_channel(self.srv.target)
-        self.stub = pb_grpc.FederationStub(self.channel)
+        self.stub = pb_grpc.FederationStub(self.channel)  # type: ignore[no-untyped-call]
 
     def run(self, coro: Any) -> Any:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout=30)
@@ -115,7 +115,7 @@ def _code(fn: Any, *args: Any, **kwargs: Any) -> grpc.StatusCode:
                 pass
     except grpc.RpcError as exc:
         assert "internal server error" not in (exc.details() or "")
-        return exc.code()  # type: ignore[no-any-return]
+        return exc.code()
     return grpc.StatusCode.OK
 
 

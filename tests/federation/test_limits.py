@@ -123,7 +123,7 @@ async def test_one_identity_cannot_hold_more_than_its_calls(server_factory: Any)
     async with server_factory(limits=Limits(calls_per_identity=3), max_wait=5.0) as srv:
         await srv.publish_initial(make_model(1))
         async with srv.channel() as channel:
-            stub = pb_grpc.FederationStub(channel)
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
             md = srv.metadata("hog")
             polls = [
                 stub.DownloadModel(pb.DownloadRequest(after_version=0, wait_seconds=5), metadata=md)
@@ -182,7 +182,7 @@ async def test_transfers_have_deadlines(server_factory: Any) -> None:
         async with srv.client("t") as robot:
             await robot.join()
         async with srv.channel() as channel:
-            stub = pb_grpc.FederationStub(channel)
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
             started = time.monotonic()
             poll = stub.DownloadModel(
                 pb.DownloadRequest(after_version=0, wait_seconds=10), metadata=srv.metadata("t")
@@ -213,7 +213,7 @@ async def test_transfers_have_deadlines(server_factory: Any) -> None:
 async def test_oversized_metadata_is_refused(server_factory: Any) -> None:
     limits = Limits(max_metadata_bytes=4096)
     async with server_factory(limits=limits) as srv, srv.channel() as channel:
-        stub = pb_grpc.FederationStub(channel)
+        stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
         junk = (*srv.metadata("m"), ("x-junk", "a" * 8000))
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await stub.GetStatus(pb.StatusRequest(), metadata=junk, timeout=5)

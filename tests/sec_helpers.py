@@ -34,7 +34,7 @@ async def call(
     channel: grpc.aio.Channel, method: str, request: Any, metadata: Metadata = None
 ) -> grpc.StatusCode:
     """One raw RPC; returns its status code (OK if it succeeded)."""
-    stub = pb_grpc.FederationStub(channel)
+    stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
     try:
         if method == "UploadUpdate":
 
