@@ -137,7 +137,11 @@ def provision(spec: FleetSpec, out: Path) -> tuple[Path, dict[str, Path]]:
         db.close()
     config, init = server / "init-model.toml", server / "init.npz"
     # the learner's network depends on the task only: a ros2 fleet's is built on the sim
-    sim = spec if spec.bridge_type == "sim" else replace(spec, bridge_type="sim", bridge={})
+    sim = (
+        spec
+        if spec.bridge_type == "sim"
+        else replace(spec, bridge_type="sim", bridge={}, standin={})
+    )
     config.write_text(robot_toml(sim, 0, out, 0))
     subprocess.run(
         [sys.executable, "-m", "fedclient.cli", "init-model", "--config", str(config), "--out",

@@ -19,16 +19,23 @@ pytest.importorskip("canopen")
 from can_rig import CIA402, PERIOD, rig_on
 
 import fedclient.cli
+from fedclient.learner.ddqn import DQNAgent, DQNConfig
 
 PROFILES = ["dbc", "agilex", "cia402"]
 
 
 def _robot_toml(
-    path: Path, *, rid: str, out: Path, bridge: dict[str, Any], server: str = ""
+    path: Path,
+    *,
+    rid: str,
+    out: Path,
+    bridge: dict[str, Any],
+    server: str = "",
+    token_file: Path | None = None,
 ) -> Path:
     lines = [
         f'[robot]\nid = "{rid}"\nseed = 3\nout = "{out}"',
-        f'[server]\naddress = "{server}"' if server else "",
+        f'[server]\naddress = "{server}"\ntoken_file = "{token_file}"' if server else "",
         "[train]\nepisodes_per_round = 1\neval_episodes = 1\nmax_episode_steps = 4",
         "[learner]\nburn_in = 4\nbatch_size = 4",
         f"[task]\ncontrol_period = {PERIOD}",
@@ -57,6 +64,8 @@ async def test_a_federated_run_over_the_profile(
     kind: str, tmp_path: Path, server_factory: Any, quiet_signals: None
 ) -> None:
     async with server_factory(rounds=1, min_clients=1) as srv:
+        # the operator's part: the initial model (the robot's network) and its token
+        await srv.publish_initial(DQNAgent((7,), 3, DQNConfig()).get_weights())
         with rig_on(kind, cmd_timeout=0.5) as rig:
             config = _robot_toml(
                 tmp_path / "robot.toml",
@@ -64,6 +73,7 @@ async def test_a_federated_run_over_the_profile(
                 out=tmp_path / "out",
                 bridge=_can_section(kind, rig.channel),
                 server=srv.target,
+                token_file=srv.token_file(f"{kind}-robot"),
             )
             code = await asyncio.to_thread(fedclient.cli.main, ["run", "--config", str(config)])
             version = srv.coordinator.version

@@ -18,7 +18,7 @@ import can
 from can_rig import PERIOD, rig_on
 
 from bridges import BridgeError
-from fedclient.task import NavigationEnv
+from fedclient.task import NavigationEnv, TimeLimit
 
 ALL = ["dbc", "agilex", "cia402"]
 RATES = {"agilex": 50.0, "cia402": 20.0}
@@ -51,7 +51,7 @@ def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: 
 @pytest.mark.parametrize("kind", ["agilex", "cia402"])
 def test_lost_feedback_stops_the_base_and_truncates_the_episode(kind: str) -> None:
     with rig_on(kind) as rig, rig.bridge(odom_timeout=0.3) as bridge:
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env = TimeLimit(NavigationEnv(bridge, config={"control_period": PERIOD}), 50)
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)
         # Execute: the base stops answering (its odometry frames stop)

@@ -13,6 +13,7 @@ import logging
 import os
 import re
 import sys
+import tracemalloc
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -212,6 +213,8 @@ async def test_slow_loris_uploads_are_cut_and_leave_nothing(server_factory: Any)
                 rss.append(_rss())
                 await asyncio.sleep(0.05)
 
+        tracemalloc.start()  # what the server's Python side holds (numpy buffers included)
+        traced_before = tracemalloc.get_traced_memory()[0]
         watcher = asyncio.create_task(watch())
         started = asyncio.get_running_loop().time()
         # Execute: the attack, and meanwhile an honest robot's round
@@ -224,6 +227,8 @@ async def test_slow_loris_uploads_are_cut_and_leave_nothing(server_factory: Any)
         out, _ = await asyncio.wait_for(attack.communicate(), 30)
         elapsed = asyncio.get_running_loop().time() - started
         watcher.cancel()
+        traced_peak = tracemalloc.get_traced_memory()[1] - traced_before
+        tracemalloc.stop()
         v1 = await honest.wait_for_model(0, timeout=10)
         await honest.close()
         leftovers = list(srv.store.updates.iterdir())
@@ -235,9 +240,11 @@ async def test_slow_loris_uploads_are_cut_and_leave_nothing(server_factory: Any)
     # (INTERNAL: gRPC resets a refused stream the attacker is still writing into)
     assert set(codes) <= {"RESOURCE_EXHAUSTED", "DEADLINE_EXCEEDED", "INTERNAL"}, codes
     assert codes.count("DEADLINE_EXCEEDED") >= 1  # some got in, and were cut
-    # 4 upload buffers (the budget) plus gRPC's flow-control windows: measured 20-75 MiB; a
-    # server holding every stalled upload would hold 200 MiB more
-    assert max(rss) - rss[0] < 120 << 20, (max(rss) - rss[0]) >> 20
+    # the server held at most its 4 MiB of upload buffers (a server holding every stalled
+    # upload: 200 MiB); the process as a whole also holds gRPC's flow-control windows
+    # (20-170 MiB measured, with the load of the machine)
+    assert traced_peak < 16 << 20, traced_peak >> 20
+    assert max(rss) - rss[0] < 320 << 20, (max(rss) - rss[0]) >> 20
     assert leftovers == []  # the honest update was folded into v1 and removed too
     assert result.message == "accepted" and v1.version == 1
     np.testing.assert_array_equal(v1.weights["w"], model["w"] + 1)
