@@ -471,5 +471,6 @@ def test_the_measured_twist_can_be_observed() -> None:
     obs, *_ = env.step(LEFT)
     assert obs[7] == pytest.approx(0.0) and obs[8] == pytest.approx(env.config.turn_speed)
     assert env.observation_space.contains(obs)
+    assert isinstance(env.observation_space, gym.spaces.Box)
     assert env.observation_space.high[8] == pytest.approx(env.bridge.max_angular)
     env.close()
