@@ -4,6 +4,11 @@ Every process fedsim starts is stopped when its batch ends, fails or is interrup
 also get SIGTERM from the kernel if fedsim itself dies: PR_SET_PDEATHSIG), so nothing is left
 running. A configuration's results directory holds ``fedsim.json`` (the spec), ``configs/``
 (the robot TOMLs), ``server/`` (state and log) and ``agents/<id>/`` (each robot's outputs).
+
+fedsim provisions its fleet as an operator would (SECURITY.md): a token per robot
+(``server/tokens/``, issued in the server's state database before it starts) and the initial
+model (``server/init.npz``, written by ``fedclient init-model`` from the first robot's file),
+which the server loads with ``--initial-model``. Everything stays on 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from fedserver.process import ServerProcess
@@ -112,7 +117,42 @@ def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
         time.sleep(0.2)
 
 
-def server_args(spec: FleetSpec, state: Path) -> list[str]:
+def provision(spec: FleetSpec, out: Path) -> tuple[Path, dict[str, Path]]:
+    """The operator's part: the initial model and a token file (mode 0600) per robot; returns
+    the model's path and each agent's token file."""
+    from fedserver.auth import CredentialDB
+
+    server = out / "server"
+    tokens = server / "tokens"
+    tokens.mkdir(parents=True, exist_ok=True)
+    db = CredentialDB(server / "state")
+    try:
+        files = {}
+        for aid in spec.agent_ids():
+            files[aid] = tokens / f"{aid}.token"
+            fd = os.open(files[aid], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as fh:
+                fh.write(db.add(aid) + "\n")
+    finally:
+        db.close()
+    config, init = server / "init-model.toml", server / "init.npz"
+    # the learner's network depends on the task only: a ros2 fleet's is built on the sim
+    sim = (
+        spec
+        if spec.bridge_type == "sim"
+        else replace(spec, bridge_type="sim", bridge={}, standin={})
+    )
+    config.write_text(robot_toml(sim, 0, out, 0))
+    subprocess.run(
+        [sys.executable, "-m", "fedclient.cli", "init-model", "--config", str(config), "--out",
+         str(init)],
+        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, **CHILD_ENV},
+    )  # fmt: skip
+    return init, files
+
+
+def server_args(spec: FleetSpec, state: Path, initial_model: Path | None = None) -> list[str]:
     """The fedserver options of ``spec``'s run (it exits once every robot has left)."""
     args = [
         "--listen", "127.0.0.1:0",
@@ -123,6 +163,8 @@ def server_args(spec: FleetSpec, state: Path) -> list[str]:
         "--strategy", spec.strategy,
         "--exit-when-done",
     ]  # fmt: skip
+    if initial_model is not None:
+        args += ["--initial-model", str(initial_model)]
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
     return args
@@ -154,15 +196,20 @@ def launch(spec: FleetSpec, out: Path, group: Processes) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
     port = 0
+    tokens: dict[str, Path] = {}
     if spec.federated:
-        port = group.start_server(server_args(spec, out / "server" / "state"), out / "server")
+        init, tokens = provision(spec, out)
+        args = server_args(spec, out / "server" / "state", init)
+        port = group.start_server(args, out / "server")
     names = []
     for i, aid in enumerate(spec.agent_ids()):
         config = out / "configs" / f"{aid}.toml"
         config.parent.mkdir(parents=True, exist_ok=True)
         layout = spec.layouts[i % len(spec.layouts)]
         namespace = start_standin(spec, i, layout, out, group)
-        config.write_text(robot_toml(spec, i, out, port, namespace=namespace))
+        config.write_text(
+            robot_toml(spec, i, out, port, namespace=namespace, token_file=tokens.get(aid))
+        )
         command = "run" if spec.federated else "train"
         group.start(
             aid,

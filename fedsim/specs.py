@@ -136,10 +136,12 @@ def robot_toml(
     port: int,
     layout: str | None = None,
     namespace: str | None = None,
+    token_file: Path | None = None,
 ) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
 
-    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves."""
+    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves;
+    ``token_file`` is its credential, for a federated run."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
@@ -167,7 +169,11 @@ def robot_toml(
     return "\n".join(
         [
             toml_section("robot", robot),
-            toml_section("server", {"address": f"127.0.0.1:{port}"}),
+            toml_section(
+                "server",
+                {"address": f"127.0.0.1:{port}"}
+                | ({"token_file": str(token_file)} if token_file else {}),
+            ),
             toml_section("train", train),
             toml_section("learner", {"seed": seed, **spec.learner}),
             toml_section("task", task),

@@ -19,7 +19,13 @@ import pytest
 from fedclient.config import parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun, run_federated
-from fedclient.learner import Learner, ProximalLearner, learner_class, registered_learners
+from fedclient.learner import (
+    Learner,
+    ProximalLearner,
+    learner_class,
+    make_learner,
+    registered_learners,
+)
 from fedclient.model_io import load_model
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "LEARNERS.md"
@@ -45,11 +51,16 @@ def example(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     return tmp_path
 
 
-def _robot(tmp_path: Path, address: str, **learner: Any) -> Any:
+def _robot(tmp_path: Path, srv: Any, **learner: Any) -> Any:
     return parse_robot_config(
         {
             "robot": {"id": "rl", "seed": 1, "out": str(tmp_path / "rl")},
-            "server": {"address": address, "retry_max_elapsed": 10.0, "status_poll": 0.5},
+            "server": {
+                "address": srv.target,
+                "retry_max_elapsed": 10.0,
+                "status_poll": 0.5,
+                "token_file": str(srv.token_file("rl")),
+            },
             "train": {"episodes_per_round": 3, "eval_episodes": 2, "max_episode_steps": 40},
             "learner": {"type": "reinforce", "hidden": 16, **learner},
         }
@@ -63,8 +74,16 @@ async def test_the_documented_learner_federates_through_the_real_loop(
     out = example / "rl"
     # Prepare: a 2-round server and a robot whose [learner] is the document's learner
     async with server_factory(rounds=2, min_clients=1) as srv:
-        cfg = _robot(example, srv.target, learning_rate=0.05)
+        cfg = _robot(example, srv, learning_rate=0.05)
         assert cfg.learner_type == "reinforce" and cfg.learner.hidden == 16
+        env = make_env(cfg)  # the operator's initial model: the learner's initial network
+        try:
+            learner = make_learner(
+                cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+            )
+        finally:
+            env.close()
+        await srv.publish_initial(learner.get_weights())
         # Execute: fedclient run's whole path (join, rounds, checkpoints, final evaluation)
         summary = await asyncio.to_thread(run_federated, cfg, out, 2)
         versions = [srv.store.load_model(v) for v in range(3)]
@@ -97,7 +116,7 @@ async def test_a_learner_without_fedprox_refuses_a_fedprox_server(
     example: Path, server_factory: Any
 ) -> None:
     async with server_factory(rounds=1, strategy="fedprox") as srv:
-        cfg = _robot(example, srv.target)
+        cfg = _robot(example, srv)
         env = make_env(cfg)
         try:
             run = FederatedRun(cfg, example / "rl", env)

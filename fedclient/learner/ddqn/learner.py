@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import numpy.typing as npt
 
 from fedclient.learner.base import Env, EpisodeCallback, EpisodeRecord, Weights
@@ -71,3 +72,7 @@ class DQNLearner:
 
     def set_proximal_anchor(self, weights: Mapping[str, npt.ArrayLike] | None, mu: float) -> None:
         self.agent.set_proximal_anchor(weights, mu)
+
+    def outputs(self, observations: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """The Q-values of a batch of observations (``fedclient.model_check.OutputProbe``)."""
+        return self.agent.q_values(observations)
