@@ -4,6 +4,7 @@
     fedclient train --env CartPole-v1 --steps 20000 --out DIR      (any Gymnasium env id)
     fedclient run   --config ROBOT.toml                            (the federated loop)
     fedclient eval  --config ROBOT.toml --model FILE --episodes N --out DIR
+    fedclient init-model --config ROBOT.toml --out init.npz       (for fedserver --initial-model)
 
 Any command with a ``ros2`` bridge takes standard ROS arguments after ``--ros-args`` (remaps
 ``-r cmd_vel:=/base/cmd_vel``, ``-r __ns:=/robot2``, parameters ``-p max_linear:=0.8``,
@@ -54,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", type=Path, required=True, help="a model.npz")
     e.add_argument("--episodes", type=int, help="evaluation episodes ([train].eval_episodes)")
     e.add_argument("--out", type=Path, required=True, help="where eval.jsonl is written")
+
+    i = sub.add_parser(
+        "init-model", help="write the learner's initial network (for fedserver --initial-model)"
+    )
+    i.add_argument("--config", type=Path, required=True, help="robot TOML ([learner], [task])")
+    i.add_argument("--out", type=Path, required=True, help="the .npz to write")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -173,6 +180,26 @@ def _cmd_eval(args: argparse.Namespace) -> float:
     return summary["mean_return"]
 
 
+def _cmd_init_model(args: argparse.Namespace) -> None:
+    """The operator's initial global model: the network the robots' learner starts from
+    (seeded by its [learner] options), so the server never takes it from a robot."""
+    from fedclient.envs import make_env
+    from fedclient.learner import make_learner
+    from fedclient.model_io import save_model
+
+    cfg = _load_config(args)
+    env = make_env(cfg)
+    try:
+        learner = make_learner(
+            cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+        )
+        weights = learner.get_weights()
+    finally:
+        env.close()
+    save_model(args.out, weights)
+    print(f"fedclient: initial model ({len(weights)} tensors) -> {args.out}", file=sys.stderr)
+
+
 def report(summary: dict[str, float], out: Path) -> None:
     """The one-line evaluation summary on stderr (what every robot command ends with)."""
     print(
@@ -194,14 +221,15 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 
 def run_command(
-    command: Callable[[], float], *, prog: str = "fedclient", verbose: bool = False
+    command: Callable[[], float | None], *, prog: str = "fedclient", verbose: bool = False
 ) -> int:
     """Run one robot command as the ``fedclient`` command line does; returns the exit status.
 
     SIGTERM is handled like Ctrl-C (so every ``finally`` runs and a real base is stopped), logs
     go to stderr, torch uses one thread, and the command's result (the evaluation's mean return)
-    is the last line of stdout. Bad configuration or input exits 2, a federation server that
-    refuses or cannot be reached 1, an interruption 130 (143 for SIGTERM). ``fedsim``'s robot
+    is the last line of stdout (a command returning None prints nothing). Bad configuration or
+    input exits 2, a federation server that refuses or cannot be reached 1, an interruption 130
+    (143 for SIGTERM). ``fedsim``'s robot
     entry point runs its commands through this too.
     """
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -233,7 +261,8 @@ def run_command(
             file=sys.stderr,
         )
         return 143 if isinstance(exc, _Terminated) else 130
-    print(f"{mean:.6f}")
+    if mean is not None:
+        print(f"{mean:.6f}")
     return 0
 
 
@@ -241,7 +270,12 @@ def main(argv: list[str] | None = None) -> int:
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
     args.ros_args = ros_args
-    commands = {"train": _cmd_train, "run": _cmd_run, "eval": _cmd_eval}
+    commands: dict[str, Callable[[argparse.Namespace], float | None]] = {
+        "train": _cmd_train,
+        "run": _cmd_run,
+        "eval": _cmd_eval,
+        "init-model": _cmd_init_model,
+    }
     return run_command(lambda: commands[args.command](args), verbose=args.verbose)
 
 

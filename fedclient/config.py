@@ -9,6 +9,8 @@ Sim-to-real is a change of the ``[bridge]`` section only::
 
     [server]
     address = "127.0.0.1:50051"
+    token_file = "robot-1.token"  # from `fedserver robots add robot-1`, or mTLS:
+    tls_ca = "certs/ca.pem"       # the fleet's CA (TLS); with tls_cert / tls_key: mTLS
 
     [train]
     episodes = 800              # local training (``fedclient train``)
@@ -36,9 +38,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fedclient.credentials import ClientCredentials
 from fedclient.learner.registry import DEFAULT_LEARNER, learner_config
 from fedclient.task import NavigationConfig
 from fedrl.ids import ID_RULE, is_valid_id
+from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import build_options, check_field_types, require, require_positive
 from fedrl.tomlfile import read_toml
 
@@ -62,6 +66,18 @@ class RobotSection:
 class ServerSection:
     address: str = "127.0.0.1:50051"
     """``HOST:PORT`` of the federation server."""
+    tls_ca: str = ""
+    """PEM CA the server's certificate must be signed by (``certs/ca.pem``); empty: no TLS."""
+    tls_cert: str = ""
+    """This robot's certificate (``fedserver certs robot ID``): mTLS, its CN is the id."""
+    tls_key: str = ""
+    """The private key of ``tls_cert``."""
+    tls_server_name: str = ""
+    """Expect this name in the server's certificate instead of the address's host."""
+    token_file: str = ""
+    """File holding this robot's token (``fedserver robots add ID``)."""
+    insecure: bool = False
+    """Allow a plaintext connection to a non-loopback address (its token travels in clear)."""
     call_timeout: float = 60.0
     """Seconds one call may take before it is retried."""
     retry_max_elapsed: float = 300.0
@@ -72,13 +88,44 @@ class ServerSection:
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        host, sep, port = self.address.rpartition(":")
-        require(bool(sep and host) and port.isdigit(), "address", "must be HOST:PORT", self.address)
+        split = split_host_port(self.address)
+        require(split is not None, "address", "must be HOST:PORT", self.address)
         require_positive("call_timeout", self.call_timeout)
         require(
             self.retry_max_elapsed >= 0, "retry_max_elapsed", "must be >= 0", self.retry_max_elapsed
         )
         require_positive("status_poll", self.status_poll)
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("tls_cert and tls_key go together: give both or neither")
+        if self.tls_cert and not self.tls_ca:
+            raise ValueError("tls_cert (mTLS) needs tls_ca, the CA of the server's certificate")
+        if (
+            split is not None
+            and not self.tls_ca
+            and not self.insecure
+            and not is_loopback(split[0])
+        ):
+            raise ValueError(
+                f"refusing a plaintext connection to {self.address}: set tls_ca (the fleet's "
+                "CA), or insecure = true to accept that anyone on the network can read it"
+            )
+
+    def credentials(self, base: Path | None = None) -> ClientCredentials:
+        """Read the credential files (relative paths: to ``base``, the config's directory)."""
+
+        def path(value: str) -> Path | None:
+            if not value:
+                return None
+            p = Path(value)
+            return p if p.is_absolute() or base is None else base / p
+
+        return ClientCredentials.from_files(
+            tls_ca=path(self.tls_ca),
+            tls_cert=path(self.tls_cert),
+            tls_key=path(self.tls_key),
+            tls_server_name=self.tls_server_name or None,
+            token_file=path(self.token_file),
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,6 +173,10 @@ class RobotConfig:
     bridge_options: Mapping[str, Any] = field(default_factory=dict)
     source: Path | None = None
     """The file this came from (relative paths resolve against its directory)."""
+
+    def credentials(self) -> ClientCredentials:
+        """The robot's credentials (``[server]`` files, relative to this config file)."""
+        return self.server.credentials(self.source.parent if self.source is not None else None)
 
     @property
     def out_dir(self) -> Path:

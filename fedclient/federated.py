@@ -32,7 +32,10 @@ from pathlib import Path
 from typing import Any
 
 from fedclient.client import (
+    DuplicateUpdateError,
     FederationClient,
+    GlobalModel,
+    InvalidRequestError,
     OutOfOrderError,
     RetryPolicy,
     RunCompleteError,
@@ -51,6 +54,7 @@ from fedclient.learner.base import (
     Weights,
 )
 from fedclient.logs import append_jsonl, train_rows
+from fedclient.model_check import ModelCheck
 from fedclient.model_io import as_weights, load_model, save_model
 from fedclient.progress import Progress
 from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore_run, save_run
@@ -102,6 +106,7 @@ class FederatedRun:
                 )
             self.state = RunState()
             (out / "train.jsonl").unlink(missing_ok=True)
+        self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
 
     def client(self) -> FederationClient:
         s = self.cfg.server
@@ -111,6 +116,8 @@ class FederatedRun:
             capabilities={"bridge": self.cfg.bridge_type, "learner": self.cfg.learner_type},
             retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
             call_timeout=s.call_timeout,
+            credentials=self.cfg.credentials(),
+            max_model_bytes=2 * self.check.expected_bytes + 4096,
         )
 
     def _checkpoint(self) -> None:
@@ -145,11 +152,41 @@ class FederatedRun:
             )
         except StaleUpdateError as exc:
             log.warning("update on version %d missed its round: %s", pending.base, exc)
+        except (DuplicateUpdateError, OutOfOrderError) as exc:
+            # another update of this robot already counts for the round, or the server moved
+            # on: drop this one (checkpointed, so a restart does not send it again), carry on
+            log.warning("the server did not take the update on version %d: %s", pending.base, exc)
+            self._drop_pending()
+        except InvalidRequestError as exc:
+            # this robot produced an update the server refuses (NaN, wrong tensors): a fault
+            # to report, not to repeat; it is dropped first, so a restart trains afresh
+            # instead of sending it again and failing again (no crash loop)
+            log.error("the server refused the update on version %d: %s", pending.base, exc)
+            self._drop_pending()
+            raise
         except RunCompleteError:
             return False
         finally:
             self.state = replace(self.state, pending=None)
         return True
+
+    def _drop_pending(self) -> None:
+        self.state = replace(self.state, pending=None)
+        self._checkpoint()
+        (self.out / "pending_update.npz").unlink(missing_ok=True)
+
+    def _usable(self, model: GlobalModel) -> Weights | None:
+        """The model's weights if they pass the check; None (logged) if refused."""
+        problem = self.check.problem(model.weights)
+        if problem is None:
+            return as_weights(model.weights)
+        log.error(
+            "refusing global model version %d (%s); keeping the last good model",
+            model.version,
+            problem,
+        )
+        self._tell_operators("refused a global model", model_version=model.version)
+        return None
 
     async def run(self) -> Weights:
         """The federated loop; returns the final global weights."""
@@ -168,13 +205,9 @@ class FederatedRun:
                     f"the server's strategy {info.strategy!r} asks for FedProx "
                     f"(proximal_mu={mu}), which learner {self.cfg.learner_type!r} does not support"
                 )
-            if info.global_version < 0:
-                with contextlib.suppress(OutOfOrderError):  # another robot's initial model won
-                    await client.push(
-                        self.learner.get_weights(), base_version=-1, num_samples=0, initial=True
-                    )
             self._tell_operators("joined", server=self.cfg.server.address, rounds=info.rounds)
             while await self._push_pending(client):
+                # (no global model yet: the operator's initial model is awaited here)
                 after = self.state.held_version if info.synchronous else -1
                 self._tell_operators("waiting for the server", model_version=after)
                 model = await client.wait_for_model(after)
@@ -184,17 +217,32 @@ class FederatedRun:
                     model = await client.wait_for_model(model.version, timeout=None)
                     if model.run_complete:
                         return await self._finish(client, model.version, model.weights)
-                await self._train_watched(client, model.version, as_weights(model.weights), mu)
+                weights = self._usable(model)
+                if weights is None:  # sit this version out; wait for the next one
+                    self.state = replace(
+                        self.state, held_version=model.version, trained_on=model.version
+                    )
+                    continue
+                await self._train_watched(client, model.version, weights, mu)
             final = await client.wait_for_model(-1)
             return await self._finish(client, final.version, final.weights)
 
     async def _finish(
         self, client: FederationClient, version: int, weights: Mapping[str, Any]
     ) -> Weights:
-        """Leave the completed run; its final model is ``weights`` (version ``version``)."""
+        """Leave the completed run; its final model is ``weights`` (version ``version``), or
+        the robot's own if that fails the check (said in the log)."""
         await client.leave("run complete")
         self._tell_operators("run complete", model_version=version)
-        return as_weights(weights)
+        problem = self.check.problem(weights)
+        if problem is None:
+            return as_weights(weights)
+        log.error(
+            "refusing the final model, version %d (%s); keeping the last good model",
+            version,
+            problem,
+        )
+        return self.learner.get_weights()
 
     async def _train_watched(
         self, client: FederationClient, version: int, weights: Weights, mu: float

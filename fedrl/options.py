@@ -3,7 +3,8 @@
 The one validation idiom of every configuration section (server, robot, learner, task, bridge;
 the strategy parameters use its ``require`` too). A section is a frozen keyword-only dataclass
 whose fields have TOML-friendly types (``bool``, ``int``, ``float``, ``str``, ``Literal`` of
-strings, ``Path``, tuples of them given as TOML arrays, ``X | None``):
+strings, ``Path``, tuples of them given as TOML arrays, ``X | None``, or another such section,
+already built):
 
 * :func:`build_options` turns a mapping (a TOML table) into the dataclass and raises
   ``ValueError`` naming every unknown key and listing the known ones;
@@ -102,6 +103,9 @@ def _convert(value: object, hint: Any, key: str) -> object:
             return value
         if isinstance(value, str):
             return Path(value)
+    elif isinstance(hint, type) and dataclasses.is_dataclass(hint):  # a nested section
+        if isinstance(value, hint):
+            return value
     else:  # pragma: no cover - a field type this helper was not written for
         raise TypeError(f"{key}: unsupported option type {hint!r}")
     raise ValueError(f"{key} must be {_describe(hint)}, got {value!r}")

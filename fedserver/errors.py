@@ -66,3 +66,41 @@ class RunCompleteError(FederationError):
     """The run has produced all its versions and takes no more updates."""
 
     refusal = Refusal.RUN_COMPLETE
+
+
+class InvalidRequestError(FederationError):
+    """A request field is malformed or too large (capabilities, metrics, reasons)."""
+
+    refusal = Refusal.INVALID_REQUEST
+
+
+class UnauthenticatedError(FederationError):
+    """The call carries no valid credential (no token or certificate, or an unknown one)."""
+
+    refusal = Refusal.UNAUTHENTICATED
+
+
+class PermissionDeniedError(FederationError):
+    """The credential is valid but does not allow this call (another robot's id, a revoked
+    credential, a robot uploading the initial model)."""
+
+    refusal = Refusal.PERMISSION_DENIED
+
+
+class ServerBusyError(FederationError):
+    """A limit was reached (join rate, concurrent calls, upload memory): retry later."""
+
+    refusal = Refusal.SERVER_BUSY
+
+
+class TransferTimeoutError(FederationError):
+    """An upload stalled (no data for too long) or exceeded its time limit, and was cut."""
+
+    refusal = Refusal.TRANSFER_TIMEOUT
+
+
+class StorageError(FederationError):
+    """The server could not persist the request (disk full, I/O error); nothing of it was
+    kept, and the same request succeeds once the server's storage recovers: retry."""
+
+    refusal = Refusal.STORAGE_ERROR

@@ -19,7 +19,8 @@ class ServerProcess:
     """``fedserver`` with ``args`` (``--port-file`` is added) as a child process.
 
     Its output is appended to ``log``. ``preexec_fn`` runs in the child before the server
-    starts (``fedsim`` makes the child die with its parent there).
+    starts (``fedsim`` makes the child die with its parent there); ``wrap`` is a command the
+    server runs under.
     """
 
     def __init__(
@@ -31,8 +32,11 @@ class ServerProcess:
         cwd: Path | None = None,
         env: Mapping[str, str] | None = None,
         preexec_fn: Callable[[], None] | None = None,
+        wrap: Sequence[str] = (),
     ) -> None:
         self.args = list(args)
+        self.wrap = list(wrap)
+        """A command the server runs under (e.g. ``unshare -m ...``), empty for none."""
         self.log = log
         self.port_file = port_file
         self.cwd = cwd
@@ -49,7 +53,7 @@ class ServerProcess:
         """
         self.port_file.unlink(missing_ok=True)
         self.log.parent.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, "-m", "fedserver.cli", *self.args]
+        command = [*self.wrap, sys.executable, "-m", "fedserver.cli", *self.args]
         with open(self.log, "ab") as out:
             self.proc = subprocess.Popen(
                 [*command, "--port-file", str(self.port_file)],

@@ -2,11 +2,13 @@
 
 What a run is lives here, whichever backend runs the robots (``fedsim.backends``): a
 configuration's results directory holds ``fedsim.json`` (the spec), ``configs/`` (the robot
-TOMLs), ``server/`` (state and log) and ``agents/<id>/`` (each robot's outputs and logs). The
-federation server runs where fedsim runs, as its child process, bound to the address the
-backend says the robots reach this machine at; each robot is a :class:`~fedsim.backends.Job`
-(``python -m fedsim.robot``, its stand-in with ``--bridge ros2``, the files it reads and
-writes) that the backend starts, watches and stops.
+TOMLs), ``server/`` (state, log and what fedsim provisioned: ``fedsim.provision``) and
+``agents/<id>/`` (each robot's outputs and logs). The federation server runs where fedsim
+runs, as its child process, bound to the address the backend says the robots reach this
+machine at (with TLS when that is a network: the Ray backend); each robot is a
+:class:`~fedsim.backends.Job` (``python -m fedsim.robot``, its stand-in with ``--bridge ros2``,
+the files it reads, its credentials included, and the directories it writes) that the
+backend starts, watches and stops.
 
 Every path a robot is given is relative (to the run directory on its command line, to its
 TOML in the TOML), so a job runs the same in the results directory itself or in a copy of it
@@ -29,6 +31,7 @@ from pathlib import Path
 
 from fedsim.backends import Backend, Command, Job, Started
 from fedsim.backends.processes import ProcessBackend, Processes
+from fedsim.provision import Provisioned, provision
 from fedsim.specs import FleetSpec, host_port, robot_args, robot_toml, standin_args
 
 RUN_DIR_FROM_CONFIGS = Path("..")
@@ -66,10 +69,15 @@ def wait_all(backend: Backend, started: Sequence[Started]) -> None:
 
 
 def server_args(
-    spec: FleetSpec, state: Path, host: str = "127.0.0.1", exit_when_done: bool = True
+    spec: FleetSpec,
+    state: Path,
+    host: str = "127.0.0.1",
+    exit_when_done: bool = True,
+    provisioned: Sequence[str] = (),
 ) -> list[str]:
     """The fedserver options of ``spec``'s run: with ``exit_when_done`` it exits once every
-    robot has left, else fedsim stops it once every robot's job has ended."""
+    robot has left, else fedsim stops it once every robot's job has ended; ``provisioned``:
+    the options of what fedsim provisioned (the initial model, TLS)."""
     args = [
         "--listen", host_port(host, 0),
         "--state-dir", str(state),
@@ -79,6 +87,7 @@ def server_args(
         "--strategy", spec.strategy,
         *(["--exit-when-done"] if exit_when_done else []),
     ]  # fmt: skip
+    args += provisioned
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
     return args
@@ -101,13 +110,25 @@ def standin(
     return namespace, (Command(args=tuple(args), log=f"agents/{aid}/{name}.log"),)
 
 
-def robot_job(spec: FleetSpec, index: int, out: Path, host: str, port: int) -> Job:
-    """Agent ``index``'s robot: writes its file ``configs/<id>.toml`` and returns its job."""
+def robot_job(
+    spec: FleetSpec,
+    index: int,
+    out: Path,
+    host: str,
+    port: int,
+    fleet: Provisioned | None = None,
+) -> Job:
+    """Agent ``index``'s robot: writes its file ``configs/<id>.toml`` and returns its job
+    (``fleet``: its credentials, for a federated run)."""
     aid = spec.agent_ids()[index]
     layout = spec.layouts[index % len(spec.layouts)]
     namespace, helpers = standin(spec, index, layout)
     config = f"configs/{aid}.toml"
-    text = robot_toml(spec, index, RUN_DIR_FROM_CONFIGS, port, namespace=namespace, host=host)
+    credentials = fleet.credentials[aid] if fleet else None
+    text = robot_toml(
+        spec, index, RUN_DIR_FROM_CONFIGS, port, namespace=namespace, host=host,
+        credentials=credentials,
+    )  # fmt: skip
     _write(out / config, text)
     args = ("fedsim.robot", "run" if spec.federated else "train", "--config", config)
     return Job(
@@ -116,7 +137,7 @@ def robot_job(spec: FleetSpec, index: int, out: Path, host: str, port: int) -> J
         run_dir=out,
         command=Command(args=(*args, *robot_args(spec, index)), log=f"agents/{aid}/client.log"),
         helpers=helpers,
-        inputs=(config,),
+        inputs=(config, *(fleet.files[aid] if fleet else ())),
         outputs=(f"agents/{aid}",),
     )
 
@@ -154,10 +175,14 @@ def launch(spec: FleetSpec, out: Path, servers: Processes, backend: Backend) -> 
     out.mkdir(parents=True, exist_ok=True)
     (out / "fedsim.json").write_text(json.dumps(asdict(spec), indent=2))
     host, port = backend.server_host, 0
+    fleet = None
     if spec.federated:
-        args = server_args(spec, out / "server" / "state", host, not backend.restarts)
+        tls_host = host if backend.tls else None
+        fleet = provision(spec, out, tls_host)
+        state = out / "server" / "state"
+        args = server_args(spec, state, host, not backend.restarts, fleet.server_args)
         port = servers.start_server(args, out / "server")
-    return [backend.start(robot_job(spec, i, out, host, port)) for i in range(spec.agents)]
+    return [backend.start(robot_job(spec, i, out, host, port, fleet)) for i in range(spec.agents)]
 
 
 def evaluate_elsewhere(spec: FleetSpec, out: Path, backend: Backend) -> list[Started]:

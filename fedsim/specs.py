@@ -8,6 +8,7 @@ hold) and, for the experiment, command-line options of fedsim's robot entry poin
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
 BRIDGE_TYPES = ("sim", "ros2")
 STANDIN_OPTIONS = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "robot",
-                   "cmd_timeout")  # fmt: skip
+                   "cmd_timeout", "pose_rate", "pose_noise")  # fmt: skip
 """The stand-in robots' options fedsim passes on (``python -m bridges.ros2.sim_base --KEY``)."""
 
 
@@ -65,7 +66,8 @@ class FleetSpec:
     rehearsal on one machine."""
     standin: dict[str, Any] = field(default_factory=dict)
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
-    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``)."""
+    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
+    ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
 
     def __post_init__(self) -> None:
         for name in ("agents", "episodes", "round_every", "eval_episodes"):
@@ -128,7 +130,8 @@ def _toml_value(value: Any) -> str:
     return json.dumps(str(value))
 
 
-def _section(name: str, values: dict[str, Any]) -> str:
+def toml_section(name: str, values: dict[str, Any]) -> str:
+    """A TOML ``[name]`` section holding ``values`` (TOML-friendly scalars and lists)."""
     return f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
 
 
@@ -140,12 +143,15 @@ def robot_toml(
     layout: str | None = None,
     namespace: str | None = None,
     host: str = "127.0.0.1",
+    credentials: Mapping[str, str] | None = None,
 ) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
 
     ``out`` is the run directory as the file names it (absolute, or relative to the file's
-    directory), the server is at ``host:port``. With a ``ros2`` fleet, ``namespace`` is where
-    the agent's stand-in robot serves."""
+    directory), the server is at ``host:port``; ``credentials`` are the robot's ``[server]``
+    credential keys (``token_file``, ``tls_ca``: paths as the file names them), for a
+    federated run. With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot
+    serves."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
@@ -168,15 +174,16 @@ def robot_toml(
     if spec.bridge_type == "ros2":
         bridge = {**ros2_bridge(spec, world, seed, namespace or ""), **spec.bridge}
     else:
-        bridge = {"type": "sim", "layout": world, "layout_seed": seed, **spec.bridge}
+        bridge = {"type": "sim", "layout": world, "layout_seed": seed, "randomisation_seed": seed}
+        bridge.update(spec.bridge)
     return "\n".join(
         [
-            _section("robot", robot),
-            _section("server", {"address": host_port(host, port)}),
-            _section("train", train),
-            _section("learner", {"seed": seed, **spec.learner}),
-            _section("task", task),
-            _section("bridge", bridge),
+            toml_section("robot", robot),
+            toml_section("server", {"address": host_port(host, port), **(credentials or {})}),
+            toml_section("train", train),
+            toml_section("learner", {"seed": seed, **spec.learner}),
+            toml_section("task", task),
+            toml_section("bridge", bridge),
         ]
     )
 
@@ -216,6 +223,8 @@ def ros2_bridge(spec: FleetSpec, layout: str, seed: int, namespace: str) -> dict
     }
     if world["rays"]:
         bridge.update(scan_topic="scan", rays=world["rays"], ray_length=world["ray_length"])
+    if spec.standin.get("pose_rate"):  # the stand-in plays a localisation system too
+        bridge["pose_topic"] = "amcl_pose"
     return bridge
 
 

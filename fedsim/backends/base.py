@@ -68,6 +68,9 @@ class Backend(ABC):
 
     server_host = "127.0.0.1"
     """The address the robots reach fedsim's machine at (the federation server binds it)."""
+    tls = False
+    """Whether the robots reach the server over a network: fedsim then gives it a
+    certificate for ``server_host`` and the robots the CA to check it (``fedsim.provision``)."""
     restarts = False
     """Whether a robot may be started again after a failure of its machine, even once it
     has left the federation (then its server runs until every robot's job has ended)."""

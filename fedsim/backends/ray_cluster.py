@@ -3,11 +3,13 @@
 fedsim connects to the cluster at ``--ray-address`` (or starts a local Ray instance of its
 own, stopped when it ends) and runs the federation servers where it runs, bound to the
 address the cluster knows this node by (``--server-host`` to choose another), which the
-robots are told. Each robot job is an actor reserving ``--robot-cpus`` CPUs, spread over the
-nodes; on its node it runs the job's processes in a copy of the files the job needs
-(``fedsim.backends.ray_node``). fedsim polls every actor: the logs grow in the results
-directory as the robots write them, and the outputs come back whenever they change (at
-most every :data:`SYNC_EVERY` seconds) and when the robot ends, whichever node ran it.
+robots are told; they speak TLS to it (a certificate fedsim makes for that address) and each
+authenticates with its own token, both shipped with its job (``fedsim.provision``). Each
+robot job is an actor reserving ``--robot-cpus`` CPUs, spread over the nodes; on its node it
+runs the job's processes in a copy of the files the job needs (``fedsim.backends.ray_node``).
+fedsim polls every actor: the logs grow in the results directory as the robots write them,
+and the outputs come back whenever they change (at most every :data:`SYNC_EVERY` seconds)
+and when the robot ends, whichever node ran it.
 
 An actor that dies (its process killed, its node lost) or stops answering is reported and
 replaced, at most ``--robot-restarts`` times per robot: on the same node when it is still
@@ -20,7 +22,6 @@ stopped, its robot first.
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import math
 import os
@@ -135,13 +136,7 @@ class RayBackend(Backend):
         node = "127.0.0.1" if local else ray.util.get_node_ip_address()
         self.server_host = options.server_host or node
         self.restarts = options.restarts > 0
-        if not _loopback(self.server_host):
-            print(
-                f"fedsim: the federation servers listen on {self.server_host}, in plaintext: "
-                "run on a cluster network you trust",
-                file=sys.stderr,
-                flush=True,
-            )
+        self.tls = True  # the robots may be on other machines: never plaintext
         self.robots: list[_Robot] = []
 
     def capacity(self) -> int:
@@ -371,13 +366,6 @@ class RayBackend(Backend):
 
     def close(self) -> None:
         ray.shutdown()
-
-
-def _loopback(host: str) -> bool:
-    try:
-        return host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:  # a host name
-        return False
 
 
 def _where(value: dict[str, Any]) -> dict[str, Any]:

@@ -30,6 +30,7 @@ from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
 
 from bridges import BridgeStatus, RecoveryError
 from bridges.ros2 import Ros2Bridge
+from fedclient.learner.ddqn import DQNAgent, DQNConfig
 from fedclient.task import NavigationEnv, TimeLimit
 
 HALT_LATENCY = 0.6 * PERIOD
@@ -103,6 +104,7 @@ def test_zero_at_every_episode_end_and_no_episode_starts_in_contact(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(contact_topic="contact", rays=8, scan_topic="scan") as bridge:
+        rec.hears(bridge)
         env = _task(bridge, range_rays=8, max_steps=20)
         ends: list[tuple[str, float]] = []
 
@@ -147,6 +149,7 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(odom_timeout=0.3) as bridge:
+        rec.hears(bridge)
         env = _task(bridge, max_steps=50)
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)  # turning in place: the base is driven
@@ -182,6 +185,7 @@ def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
 ) -> None:
     rec = recorder_for(blind_base)
     with blind_base.bridge(estop_topic="estop") as bridge:
+        rec.hears(bridge)
         statuses: list[BridgeStatus] = []
         bridge.add_status_listener(statuses.append)
         env = _task(bridge, max_steps=100)
@@ -226,6 +230,7 @@ def test_geofence_stops_the_base_and_recovery_brings_it_back(
     rec = recorder_for(base)
     try:
         with base.bridge(max_distance=0.4) as bridge:
+            rec.hears(bridge)
             env = _task(bridge, max_steps=100)
             env.reset(options={"target": (-1.5, -1.5)})
             results = []
@@ -242,7 +247,8 @@ def test_geofence_stops_the_base_and_recovery_brings_it_back(
         base.stop()
     # Assert: interrupted by the fence just past 0.4 m, stopped, and back inside after reset
     assert results[-1][4]["interruption"] == "geofence"
-    assert 0.4 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05  # observation[0]: x
+    # (observation[0] is x as float32: a pose just past 0.4 m can read as 0.4 exactly)
+    assert 0.4 - 1e-6 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05
     assert zero_at - left <= HALT_LATENCY
     assert math.hypot(back.x, back.y) < 0.4
 
@@ -263,6 +269,7 @@ def test_a_base_that_cannot_get_clear_asks_for_an_operator(
             recovery_speed=0.2,
             operator_wait=1.0,
         ) as bridge:
+            rec.hears(bridge)
             statuses: list[BridgeStatus] = []
             bridge.add_status_listener(statuses.append)
             # Execute
@@ -324,10 +331,13 @@ async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_stil
     # Prepare: a server whose round needs two robots; only this one comes
     rec = recorder_for(blind_base)
     async with server_factory(rounds=2, min_clients=2, round_deadline=1.0) as srv:
+        # the operator's part: the initial model (the robot's network) and the robot's token
+        await srv.publish_initial(DQNAgent((7,), 3, DQNConfig()).get_weights())
         config = tmp_path / "robot.toml"
         config.write_text(
             f'[robot]\nid = "waiting-robot"\nout = "{tmp_path / "out"}"\n'
             f'[server]\naddress = "{srv.target}"\n'
+            f'token_file = "{srv.token_file("waiting-robot")}"\n'
             "[train]\nepisodes_per_round = 2\neval_episodes = 1\nmax_episode_steps = 10\n"
             f"[task]\ncontrol_period = {PERIOD}\n"
             f'[bridge]\ntype = "ros2"\nnamespace = "{blind_base.namespace}"\n'

@@ -83,8 +83,10 @@ def test_a_fleet_on_two_nodes_writes_the_results_of_the_process_backend(
     assert code == 0, err[-3000:]
     code, local_err = _finish(local)
     assert code == 0, local_err[-3000:]
-    # Assert: the same results directory and report, plus where each robot ran
-    assert _layout(out) == _layout(tmp_path / "processes") | {"ray.json"}
+    # Assert: the same results directory and report, plus where each robot ran and the
+    # server's certificate (the robots reach it over the cluster's network: TLS)
+    certs = {f"server/certs/{name}" for name in ("ca.pem", "server.pem", "server.key")}
+    assert _layout(out) == _layout(tmp_path / "processes") | {"ray.json"} | certs
     summaries = [
         json.loads((d / "summary.json").read_text()) for d in (out, tmp_path / "processes")
     ]
@@ -105,7 +107,11 @@ def test_a_fleet_on_two_nodes_writes_the_results_of_the_process_backend(
         assert "round 2: pushed update" in log
         assert len((out / "agents" / aid / "train.jsonl").read_text().splitlines()) == 4
         assert "eval: 3 episodes" in (out / "agents" / aid / "eval.log").read_text()
-    assert "event=aggregated version=2" in (out / "server" / "server.log").read_text()
+    server_log = (out / "server" / "server.log").read_text()
+    assert "event=aggregated version=2" in server_log
+    # every robot, on either node, authenticated with its own token over TLS
+    assert "tls=tls auth=token" in server_log and "request_rejected" not in server_log
+    assert "tls=off auth=token" in (tmp_path / "processes" / "server" / "server.log").read_text()
     assert _staging_dirs(ray_cluster) == []
 
 

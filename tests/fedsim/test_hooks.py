@@ -11,12 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fedclient.config import parse_robot_config
+from fedclient.config import load_robot_config, parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun
 from fedclient.hooks import Hooks
-from fedclient.learner import Weights
+from fedclient.learner import Weights, make_learner
 from fedclient.model_io import load_model
+from fedserver.auth import CredentialDB
 from fedserver.process import ServerProcess
 from fedserver.store import StateStore
 from fedsim import hooks
@@ -120,20 +121,40 @@ def test_the_loop_sends_what_the_update_hook_makes_of_its_training(tmp_path: Pat
 
 @pytest.mark.slow
 def test_fedsim_robot_entry_point_attacks_where_fedclient_cannot(tmp_path: Path) -> None:
-    # Prepare: a real server, and a robot file a production robot could use
+    # Prepare: a real server (provisioned as an operator does: the robot's token, the initial
+    # model), and a robot file a production robot could use
+    db = CredentialDB(tmp_path / "state")
+    (tmp_path / "byz.token").write_text(db.add("byz") + "\n")
+    db.close()
+    config = tmp_path / "robot.toml"
+
+    def robot_file(address: str) -> None:
+        config.write_text(
+            f'[robot]\nid = "byz"\nout = "{tmp_path / "out"}"\n'
+            f'[server]\naddress = "{address}"\nretry_max_elapsed = 10.0\n'
+            f'token_file = "{tmp_path / "byz.token"}"\n'
+            "[train]\nepisodes_per_round = 1\neval_episodes = 1\nmax_episode_steps = 20\n"
+            "[learner]\nburn_in = 16\nbatch_size = 16\n"
+        )
+
+    robot_file("127.0.0.1:1")
+    cfg = load_robot_config(config)
+    env = make_env(cfg)
+    try:
+        learner = make_learner(
+            cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+        )
+        np.savez(tmp_path / "init.npz", **learner.get_weights())  # type: ignore[arg-type]
+    finally:
+        env.close()
     server = ServerProcess(
-        ["--listen", "127.0.0.1:0", "--rounds", "1", "--state-dir", str(tmp_path / "state")],
+        ["--listen", "127.0.0.1:0", "--rounds", "1", "--state-dir", str(tmp_path / "state"),
+         "--initial-model", str(tmp_path / "init.npz")],
         log=tmp_path / "server.log",
         port_file=tmp_path / "port",
-    )
+    )  # fmt: skip
     server.start()
-    config = tmp_path / "robot.toml"
-    config.write_text(
-        f'[robot]\nid = "byz"\nout = "{tmp_path / "out"}"\n'
-        f'[server]\naddress = "{server.target}"\nretry_max_elapsed = 10.0\n'
-        "[train]\nepisodes_per_round = 1\neval_episodes = 1\nmax_episode_steps = 20\n"
-        "[learner]\nburn_in = 16\nbatch_size = 16\n"
-    )
+    robot_file(server.target)
     try:
         # Execute: the NaN attack, installed by fedsim's robot entry point
         result = subprocess.run(
