@@ -9,10 +9,13 @@ against processes. The load average before each run is printed too: on a shared 
 compare only runs taken at the same load.
 
     python bench/bench_fleet.py [--robots 4,8,16] [--repeats 3] [--backends processes,ray]
-                                [--episodes 40] [--json]
+                                [--episodes 20] [--json]
 
-Ray's own servers listen on every interface; to keep them off the network, run this in a
-private network namespace: ``unshare -n sh -c 'ip link set lo up && python bench/...'``.
+Ray's own servers listen on every interface: as root (with util-linux's ``unshare``), every
+run, of either backend, is made in a private network and PID namespace whose only interface
+is loopback, so nothing is reachable from elsewhere and nothing outlives the run
+(``--no-namespace``: run as is). The local Ray instance gets a token of its own
+(``RAY_AUTH_TOKEN_PATH`` in the run's temporary directory), never ``~/.ray``.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
+import shutil
 import statistics
 import subprocess
 import sys
@@ -43,9 +48,11 @@ def run_once(backend: str, robots: int, args: argparse.Namespace) -> dict[str, f
         ]  # fmt: skip
         if backend == "ray":
             command += ["--robot-cpus", str(args.robot_cpus)]
+        if args.namespace:
+            command = [*NAMESPACE, *command]
         load = os.getloadavg()[0]
         start = time.perf_counter()
-        done = subprocess.run(command, capture_output=True, text=True, env=_env())
+        done = subprocess.run(command, capture_output=True, text=True, env=_env(Path(tmp)))
         command_s = time.perf_counter() - start
         if done.returncode != 0:
             raise RuntimeError(f"{backend} x{robots} failed:\n{done.stderr[-3000:]}")
@@ -60,13 +67,29 @@ def run_once(backend: str, robots: int, args: argparse.Namespace) -> dict[str, f
     }
 
 
-def _env() -> dict[str, str]:
+NAMESPACE = ["unshare", "--net", "--pid", "--mount", "--fork", "--mount-proc", "--kill-child",
+             "sh", "-c", 'ip link set lo up && "$@"', "sh"]  # fmt: skip
+"""A private network and PID namespace: loopback only; everything in it dies with it."""
+
+
+def _env(tmp: Path) -> dict[str, str]:
+    token = tmp / "ray-token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
     return {
         **os.environ,
         "OMP_NUM_THREADS": "1",
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_TOKEN_PATH": str(token),
     }
+
+
+def _namespaces_work() -> bool:
+    if not shutil.which("unshare"):
+        return False
+    probe = subprocess.run([*NAMESPACE, "true"], capture_output=True)
+    return probe.returncode == 0
 
 
 def _median(runs: list[dict[str, float]], key: str) -> float:
@@ -78,13 +101,21 @@ def main() -> None:
     parser.add_argument("--robots", default="4,8,16", help="fleet sizes")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--backends", default="processes,ray")
-    parser.add_argument("--episodes", type=int, default=40, help="training episodes, 2 rounds")
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--max-steps", type=int, default=100, help="episode limit")
-    parser.add_argument("--burn-in", type=int, default=500, help="steps before learning")
+    parser.add_argument("--episodes", type=int, default=20, help="training episodes, 2 rounds")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--max-steps", type=int, default=50, help="episode limit")
+    parser.add_argument("--burn-in", type=int, default=200, help="steps before learning")
     parser.add_argument("--robot-cpus", type=float, default=1.0, help="with the ray backend")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--no-namespace",
+        dest="namespace",
+        action="store_false",
+        help="run fedsim as is (Ray's servers then listen on every interface)",
+    )
     args = parser.parse_args()
+    if args.namespace and not _namespaces_work():
+        parser.error("needs root and unshare for a private network namespace (or --no-namespace)")
     sizes = [int(n) for n in args.robots.split(",")]
     backends = args.backends.split(",")
     results: dict[str, dict[int, list[dict[str, float]]]] = {
