@@ -15,7 +15,8 @@ Ray's own servers listen on every interface: as root (with util-linux's ``unshar
 run, of either backend, is made in a private network and PID namespace whose only interface
 is loopback, so nothing is reachable from elsewhere and nothing outlives the run
 (``--no-namespace``: run as is). The local Ray instance gets a token of its own
-(``RAY_AUTH_TOKEN_PATH`` in the run's temporary directory), never ``~/.ray``.
+(``RAY_AUTH_TOKEN_PATH`` in the run's temporary directory), never ``~/.ray``, and runs
+without Ray's memory monitor (processes have no such killer).
 """
 
 from __future__ import annotations
@@ -82,6 +83,10 @@ def _env(tmp: Path) -> dict[str, str]:
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "RAY_USAGE_STATS_ENABLED": "0",
         "RAY_AUTH_TOKEN_PATH": str(token),
+        # Ray's memory monitor kills workers once the node's memory (shared and tmpfs
+        # included) is 95% used; processes have no such killer, so the comparison runs
+        # without it
+        "RAY_memory_monitor_refresh_ms": "0",
     }
 
 
