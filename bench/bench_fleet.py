@@ -5,8 +5,11 @@ evaluating, no report) as a user would start it; the Ray backend starts its own 
 instance. Prints, for every backend and N, the median over the repeats of the command's wall
 time (Ray's start and stop included), of the run's wall time (``wall_time.json``: servers and
 robots only) and of robot episodes per second per core, then the Ray backend's overhead
-against processes. The load average before each run is printed too: on a shared machine,
-compare only runs taken at the same load.
+against processes. Two more figures tell the backend from the machine: the training speed
+one robot reported (its ``eps_per_s``, start-up excluded) and the time fedsim took to write
+the operator's initial model (``fedclient init-model``, the same work on either backend: a
+gauge of how busy the machine was). The load average before each run is printed too: on a
+shared machine, compare only runs taken at the same load.
 
     python bench/bench_fleet.py [--robots 4,8,16] [--repeats 3] [--backends processes,ray]
                                 [--episodes 20] [--json]
@@ -23,7 +26,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import re
 import secrets
 import shutil
 import statistics
@@ -58,6 +63,10 @@ def run_once(backend: str, robots: int, args: argparse.Namespace) -> dict[str, f
         if done.returncode != 0:
             raise RuntimeError(f"{backend} x{robots} failed:\n{done.stderr[-3000:]}")
         run_s = json.loads((out / "wall_time.json").read_text())["seconds"]
+        gauge = _mtime(out / "server" / "init.npz") - _mtime(out / "fedsim.json")
+        training = statistics.median(
+            _training_speed(log) for log in out.glob("agents/*/client.log")
+        )
     episodes = robots * (args.episodes + args.eval_episodes)
     cores = os.cpu_count() or 1
     return {
@@ -65,7 +74,19 @@ def run_once(backend: str, robots: int, args: argparse.Namespace) -> dict[str, f
         "command_s": command_s,
         "run_s": run_s,
         "episodes_per_s_per_core": episodes / run_s / cores,
+        "robot_episodes_per_s": training,
+        "init_model_s": gauge,
     }
+
+
+def _mtime(path: Path) -> float:
+    return path.stat().st_mtime
+
+
+def _training_speed(log: Path) -> float:
+    """The median training speed a robot reported (``eps_per_s=`` of its progress lines)."""
+    speeds = [float(m) for m in re.findall(r"eps_per_s=([0-9.]+)", log.read_text())]
+    return statistics.median(speeds) if speeds else math.nan
 
 
 NAMESPACE = ["unshare", "--net", "--pid", "--mount", "--fork", "--mount-proc", "--kill-child",
@@ -134,7 +155,8 @@ def main() -> None:
                 if not args.json:
                     line = f"command {run['command_s']:.1f} s, run {run['run_s']:.1f} s"
                     print(f"  {backend:9s} x{n:<3d} load {run['load']:.2f}: {line}", flush=True)
-    keys = ("load", "command_s", "run_s", "episodes_per_s_per_core")
+    keys = ("load", "command_s", "run_s", "episodes_per_s_per_core", "robot_episodes_per_s",
+            "init_model_s")  # fmt: skip
     summary: dict[str, Any] = {
         b: {n: {k: _median(runs, k) for k in keys} for n, runs in by_n.items()}
         for b, by_n in results.items()
@@ -142,11 +164,13 @@ def main() -> None:
     if args.json:
         print(json.dumps({"args": vars(args), "cores": os.cpu_count(), "median": summary}))
         return
-    print("backend   robots  load  command s  run s  robot-episodes/s/core")
+    print("backend   robots  load  command s  run s  robot-episodes/s/core  "
+          "training episodes/s (one robot)  init-model s")  # fmt: skip
     for b, by_n in summary.items():
         for n, m in by_n.items():
             print(f"{b:9s} {n:6d} {m['load']:5.2f} {m['command_s']:9.1f} {m['run_s']:6.1f} "
-                  f"{m['episodes_per_s_per_core']:8.2f}")  # fmt: skip
+                  f"{m['episodes_per_s_per_core']:8.2f} {m['robot_episodes_per_s']:20.2f} "
+                  f"{m['init_model_s']:20.1f}")  # fmt: skip
     if {"processes", "ray"} <= set(summary):
         for n in sizes:
             p, r = summary["processes"][n], summary["ray"][n]

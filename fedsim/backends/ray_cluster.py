@@ -11,8 +11,8 @@ fedsim polls every actor: the logs grow in the results directory as the robots w
 and the outputs come back whenever they change (at most every :data:`SYNC_EVERY` seconds)
 and when the robot ends, whichever node ran it.
 
-An actor that dies (its process killed, its node lost) or stops answering is reported and
-replaced, at most ``--robot-restarts`` times per robot: on the same node when it is still
+An actor that dies (killed, its node lost, or by Ray's memory monitor) or stops answering
+is reported and replaced, at most ``--robot-restarts`` times per robot: on the same node when it is still
 there (the robot resumes from its checkpoint in the directory it left), otherwise anywhere
 with fedsim's copy of its outputs. A robot's own failure (a non-zero exit) is not retried,
 as with processes. ``ray.json`` in each configuration's directory records which node ran
@@ -32,7 +32,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import ray
-from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError, RayError
+from ray.exceptions import (
+    ActorUnavailableError,
+    GetTimeoutError,
+    NodeDiedError,
+    OutOfMemoryError,
+    RayActorError,
+    RayError,
+    WorkerCrashedError,
+)
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from fedsim.backends import RayOptions
@@ -49,6 +57,9 @@ UNRESPONSIVE = 60.0
 """An actor that has not answered a poll for this long is taken for dead."""
 CALL_TIMEOUT = 60.0
 LOCAL_OBJECT_STORE = 256 * 2**20
+ACTOR_DEATHS = (RayActorError, OutOfMemoryError, WorkerCrashedError, NodeDiedError)
+"""What a call of a dead actor raises: its process or node died, or Ray's memory monitor
+killed it (a robot is then restarted like any other whose actor died)."""
 
 
 class _RobotActor(RobotNode):
@@ -215,7 +226,7 @@ class RayBackend(Backend):
         except ActorUnavailableError:  # for now: the next poll asks again
             attempt.poll_ref = None
             return
-        except RayActorError as exc:
+        except ACTOR_DEATHS as exc:
             self._died(robot, _reason(exc))
             return
         except RayError as exc:
