@@ -23,12 +23,15 @@ from fedsim.backends.base import Backend, Job, Started
 
 _PR_SET_PDEATHSIG = 1
 CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+_PRCTL = ctypes.CDLL("libc.so.6", use_errno=True).prctl
+"""Resolved here, in the parent: loading a library in a child forked from a process with
+threads can deadlock or abort it (the loader's and malloc's locks are copied held)."""
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:  # pragma: no cover - in the child
     """In a child before exec: signal ``sig`` when the thread that started it dies."""
     with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, sig)
+        _PRCTL(_PR_SET_PDEATHSIG, sig)
 
 
 def stop(procs: Sequence[subprocess.Popen[bytes]], grace: float = 5.0) -> None:

@@ -12,12 +12,12 @@ and the outputs come back whenever they change (at most every :data:`SYNC_EVERY`
 and when the robot ends, whichever node ran it.
 
 An actor that dies (killed, its node lost, or by Ray's memory monitor) or stops answering
-is reported and replaced, at most ``--robot-restarts`` times per robot: on the same node when it is still
-there (the robot resumes from its checkpoint in the directory it left), otherwise anywhere
-with fedsim's copy of its outputs. A robot's own failure (a non-zero exit) is not retried,
-as with processes. ``ray.json`` in each configuration's directory records which node ran
-each attempt and how it ended. On Ctrl-C, a failure or the end of a batch every actor is
-stopped, its robot first.
+is reported and replaced, at most ``--robot-restarts`` times per robot: on the same node
+when it is still there (the robot resumes from its checkpoint in the directory it left),
+otherwise anywhere with fedsim's copy of its outputs. A robot's own failure (a non-zero
+exit) is not retried, as with processes. ``ray.json`` in each configuration's directory
+records which node ran each attempt and how it ended. On Ctrl-C, a failure or the end of a
+batch every actor is stopped, its robot first.
 """
 
 from __future__ import annotations
