@@ -153,7 +153,11 @@ def main() -> None:
                 run = run_once(backend, n, args)
                 results[backend][n].append(run)
                 if not args.json:
-                    line = f"command {run['command_s']:.1f} s, run {run['run_s']:.1f} s"
+                    line = (
+                        f"command {run['command_s']:.1f} s, run {run['run_s']:.1f} s, training "
+                        f"{run['robot_episodes_per_s']:.2f} episodes/s, init-model "
+                        f"{run['init_model_s']:.1f} s"
+                    )
                     print(f"  {backend:9s} x{n:<3d} load {run['load']:.2f}: {line}", flush=True)
     keys = ("load", "command_s", "run_s", "episodes_per_s_per_core", "robot_episodes_per_s",
             "init_model_s")  # fmt: skip

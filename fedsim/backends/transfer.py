@@ -17,27 +17,36 @@ from pathlib import Path
 
 def _files(root: Path, paths: Iterable[str], exclude: Collection[str]) -> Iterator[str]:
     """The regular files at or under ``paths`` (relative to ``root``), sorted, without
-    ``exclude``; missing paths are skipped."""
+    ``exclude``; missing paths, and directories removed while they are read, are skipped."""
     for rel in paths:
         top = root / rel
         if top.is_file():
             found = [top]
-        elif top.is_dir():
-            found = sorted(p for p in top.rglob("*") if p.is_file() and not p.is_symlink())
-        else:
-            found = []
+        else:  # os.walk ignores what vanishes under it (a robot replacing its checkpoint)
+            found = sorted(
+                Path(d) / f for d, _, files in os.walk(top) for f in files if _regular(Path(d) / f)
+            )
         for path in found:
             name = path.relative_to(root).as_posix()
             if name not in exclude:
                 yield name
 
 
+def _regular(path: Path) -> bool:
+    return path.is_file() and not path.is_symlink()
+
+
 def pack(root: Path, paths: Iterable[str], exclude: Collection[str] = ()) -> bytes:
-    """A tar of the files at or under ``paths`` (relative to ``root``), without ``exclude``."""
+    """A tar of the files at or under ``paths`` (relative to ``root``), without ``exclude``.
+    A running job writes while it is packed: a file removed meanwhile (a temporary file
+    renamed into place) is left out; the next pack has what replaced it."""
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w") as tar:
         for name in _files(root, paths, exclude):
-            tar.add(root / name, arcname=name, recursive=False)
+            try:
+                tar.add(root / name, arcname=name, recursive=False)
+            except FileNotFoundError:
+                continue
     return buffer.getvalue()
 
 

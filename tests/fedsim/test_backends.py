@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from fedsim.backends import Command, Job
+from fedsim.backends import Command, Job, transfer
 from fedsim.backends.processes import ProcessBackend
 from fedsim.backends.ray_node import RobotNode
 from fedsim.backends.transfer import pack, stamp, unpack
@@ -41,6 +41,21 @@ def test_a_jobs_files_travel_relative_to_the_run_directory(tmp_path: Path) -> No
         not (dst / "agents" / "a" / "client.log").exists() and not (dst / "agents" / "b").exists()
     )
     assert unpack(b"", dst) == []
+
+
+def test_a_file_removed_while_its_job_is_packed_is_left_out(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Prepare: a robot renames its temporary checkpoint into place just as it is packed
+    _tree(tmp_path, {"agents/a/checkpoint/.state.tmp": "half", "agents/a/train.jsonl": "1\n"})
+    listed = list(transfer._files(tmp_path, ["agents/a"], ()))
+    (tmp_path / "agents/a/checkpoint/.state.tmp").rename(tmp_path / "agents/a/checkpoint/state")
+    monkeypatch.setattr(transfer, "_files", lambda *_: iter(listed))
+    # Execute
+    names = unpack(pack(tmp_path, ["agents/a"]), tmp_path / "back")
+    # Assert: what was still there travelled; the vanished file did not fail the pack
+    assert listed == ["agents/a/checkpoint/.state.tmp", "agents/a/train.jsonl"]
+    assert names == ["agents/a/train.jsonl"]
 
 
 def test_unpacking_refuses_names_outside_the_run_directory(tmp_path: Path) -> None:
