@@ -135,8 +135,10 @@ class BridgeConformance:
         steps = 6
         end = self._hold(bridge, SPEED, 0.0, steps)
         travelled = math.hypot(end.x - spun.x, end.y - spun.y)
+        # over the time the base measured (on a wall clock a loaded machine stretches a period;
+        # that the periods hold is test_stamp_advances_one_period_per_step's job)
         assert travelled == pytest.approx(
-            SPEED * steps * bridge.period, rel=self.distance_tolerance
+            SPEED * (end.stamp - spun.stamp), rel=self.distance_tolerance
         )
         heading = math.atan2(end.y - start.y, end.x - start.x)
         assert abs(wrap_angle(heading - start.yaw)) < 0.1
@@ -152,7 +154,7 @@ class BridgeConformance:
         end = self._hold(bridge, 0.0, direction * TURN, steps)
         turned = wrap_angle(end.yaw - spun.yaw)
         assert turned == pytest.approx(
-            direction * TURN * steps * bridge.period, rel=self.distance_tolerance
+            direction * TURN * (end.stamp - spun.stamp), rel=self.distance_tolerance
         )
         assert math.hypot(end.x - start.x, end.y - start.y) < self.drift_tolerance
         assert end.angular == pytest.approx(direction * TURN, rel=self.distance_tolerance)
