@@ -10,7 +10,9 @@ It subscribes to ``cmd_vel`` (``geometry_msgs/Twist``, or ``TwistStamped`` with
 wall or an obstacle), one tick at a time. A command older than ``--cmd-timeout`` stops the base,
 as real bases do (0 switches that off). ``--latency``, ``--accel`` / ``--angular-accel`` and
 ``--odom-noise`` / ``--odom-drift`` add a real base's imperfections
-(:class:`bridges.imperfections.Imperfections`).
+(:class:`bridges.imperfections.Imperfections`). With ``--operator SECONDS`` it also plays a site
+operator: a driver that cannot get its base clear and asks for one (``operator_needed`` in its
+diagnostics) has the base carried to a free place that many seconds later.
 
 **Time.** Without ``--clock`` the robot runs in real time. With ``--clock`` it publishes its
 simulated time on ``--clock-topic`` (``/clock``) and runs in lockstep with whoever drives it:
@@ -40,6 +42,7 @@ import numpy as np
 import rclpy
 import rclpy.context
 import rclpy.executors
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
@@ -80,6 +83,8 @@ class SimBase:
         imperfections: Imperfections | None = None,
         pose_rate: float = 0.0,
         pose_noise: float = 0.0,
+        operator: float = 0.0,
+        operator_topic: str = "status",
     ) -> None:
         self.world, self.rate, self.cmd_timeout = world, rate, cmd_timeout
         self.clock, self.lease, self.strict = clock, lease, strict and clock
@@ -107,6 +112,13 @@ class SimBase:
         self.pose_rate, self.pose_noise = pose_rate, pose_noise
         self._pose_due = 0.0
         self._pose_rng = np.random.default_rng(imperfections.seed if imperfections else 0)
+        self.operator = operator
+        self.carried = 0
+        """Times the stand-in's operator carried the base clear."""
+        self._carry_at = math.inf  # wall time the operator gets to a stuck base
+        self._carry_rng = np.random.default_rng((imperfections.seed if imperfections else 0) + 1)
+        if operator > 0:
+            self.node.create_subscription(DiagnosticArray, operator_topic, self._on_diagnostics, 10)
         stamped = cmd_vel_type == "twist_stamped"
         self.node.create_subscription(
             TwistStamped if stamped else Twist,
@@ -156,6 +168,33 @@ class SimBase:
             self.imperfections.command(self.sim_time, float(twist.linear.x), float(twist.angular.z))
             self._cond.notify_all()
 
+    def _on_diagnostics(self, msg: Any) -> None:
+        """A driver asking for an operator (``state: operator_needed`` in its diagnostics) gets
+        one ``operator`` wall-clock seconds later."""
+        asking = any(
+            v.key == "state" and v.value == "operator_needed" for s in msg.status for v in s.values
+        )
+        with self._cond:
+            if asking and self._carry_at == math.inf:
+                self._carry_at = time.monotonic() + self.operator
+                self._cond.notify_all()
+
+    def _carry_if_due(self) -> None:
+        """The operator sets the base down at rest somewhere clear, and sets its pose (as with
+        an initial pose in RViz): odometry restarts at the true pose (lock held)."""
+        if time.monotonic() < self._carry_at:
+            return
+        self._carry_at = math.inf
+        x, y, yaw = self.world.carry(self._carry_rng)
+        self.imperfections.restart()
+        self.carried += 1
+        print(
+            f"sim_base: operator carried the base to ({x:.2f}, {y:.2f}, {yaw:.2f}) "
+            f"[{self.carried}]",
+            file=sys.stderr,
+            flush=True,
+        )
+
     # -- the world's loop --------------------------------------------------------------------------
 
     def _run(self) -> None:
@@ -175,6 +214,7 @@ class SimBase:
                     if time.monotonic() < due:
                         self._cond.wait(due - time.monotonic())
                         continue
+                self._carry_if_due()
                 fresh = self.cmd_timeout <= 0 or self.sim_time - self._cmd_at <= self.cmd_timeout
                 if not fresh:
                     self.imperfections.command(self.sim_time, 0.0, 0.0)
@@ -327,6 +367,17 @@ def main(argv: list[str] | None = None) -> int:
         "pose: what AMCL would give) at this rate, Hz (0: none)",
     )
     p.add_argument("--pose-noise", type=float, default=0.0, help="its noise, m (and rad)")
+    p.add_argument(
+        "--operator",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="play a site operator: when the driver asks for one (state operator_needed on its "
+        "diagnostics), carry the base to a free place this many seconds later (0: nobody comes)",
+    )
+    p.add_argument(
+        "--operator-topic", default="status", help="the driver's diagnostics (DiagnosticArray)"
+    )
     p.set_defaults(rate=None, start=None)
     args = p.parse_args(argv)
     pybullet = args.world == "pybullet"
@@ -335,8 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     args.scan_range = args.scan_range or (2.0 if pybullet else 6.0)
     args.lease = args.lease or 1 / 20
     check_standin_args(p, args)
-    if args.rays < 0 or args.lease <= 0 or args.scan_range <= 0:
-        p.error("--rays must be >= 0, --lease and --scan-range > 0")
+    if args.rays < 0 or args.lease <= 0 or args.scan_range <= 0 or args.operator < 0:
+        p.error("--rays and --operator must be >= 0, --lease and --scan-range > 0")
     try:
         imperfections = Imperfections(
             latency=args.latency,
@@ -361,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
         imperfections=imperfections,
         pose_rate=args.pose_rate,
         pose_noise=args.pose_noise,
+        operator=args.operator,
+        operator_topic=args.operator_topic,
     ).start()
     banner = (
         f"sim_base: {args.world} world serving {base.node.get_namespace()} at {args.rate:g} Hz"

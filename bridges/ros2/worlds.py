@@ -21,7 +21,9 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from bridges.geometry import Pose2D
+import numpy as np
+
+from bridges.geometry import Arena, Pose2D
 from bridges.kinematics import BaseState, advance, ray_distance
 from bridges.layouts import make_layout
 
@@ -46,7 +48,21 @@ class World(Protocol):
 
     def advance(self, linear: float, angular: float, dt: float) -> Sensed: ...
 
+    def carry(self, rng: np.random.Generator) -> tuple[float, float, float]:
+        """Put the base at rest at a random place clear of everything (what an operator who
+        carries a stuck robot does); its new ``(x, y, yaw)``."""
+        ...
+
     def close(self) -> None: ...
+
+
+_CARRY_MARGIN = 0.2
+"""Metres of clearance around the base where an operator sets it down."""
+
+
+def _free_pose(arena: Arena, radius: float, rng: np.random.Generator) -> tuple[float, float, float]:
+    x, y = arena.sample_free(rng, radius + _CARRY_MARGIN)
+    return x, y, float(rng.uniform(-math.pi, math.pi))
 
 
 class KinematicWorld:
@@ -93,6 +109,11 @@ class KinematicWorld:
 
     def place(self, x: float, y: float, yaw: float) -> None:
         self.state = BaseState(x, y, yaw)
+
+    def carry(self, rng: np.random.Generator) -> tuple[float, float, float]:
+        pose = _free_pose(self.arena, self.radius, rng)
+        self.place(*pose)
+        return pose
 
     def close(self) -> None:
         pass
@@ -143,6 +164,11 @@ class PyBulletWorld:
             touching=state.collided,
             beams=state.ranges or (),
         )
+
+    def carry(self, rng: np.random.Generator) -> tuple[float, float, float]:
+        pose = _free_pose(self._sim.arena, self.radius, rng)
+        self._sim.reset(Pose2D(*pose))
+        return pose
 
     def close(self) -> None:
         self._sim.close()

@@ -288,6 +288,39 @@ def test_a_base_that_cannot_get_clear_asks_for_an_operator(
     assert after and all(_zero(c) for c in after)
 
 
+def test_an_operator_who_carries_the_base_clear_lets_the_robot_go_on(
+    tmp_path: Path, recorder_for: Any
+) -> None:
+    # Prepare: a base in a corner that one short back-off cannot clear, and a stand-in that
+    # plays the site operator half a second after the bridge asks for one
+    base = Base(tmp_path, "--cmd-timeout", "0", "--start", "1.78,1.78,0.785", "--operator", "0.5")
+    rec = recorder_for(base)
+    try:
+        with base.bridge(
+            rays=8,
+            scan_topic="scan",
+            status_topic="status",
+            robot_radius=0.3,
+            recovery_attempts=1,
+            recovery_distance=0.02,
+            recovery_speed=0.2,
+            operator_wait=20.0,
+        ) as bridge:
+            rec.hears(bridge)
+            statuses: list[BridgeStatus] = []
+            bridge.add_status_listener(statuses.append)
+            # Execute
+            state = bridge.recover()
+    finally:
+        base.stop()
+    # Assert: it asked, the operator came, and the base stands clear of both walls
+    states = [s.state for s in statuses]
+    assert "operator_needed" in states and states[-1] == "ok", states
+    assert state.ranges is not None and min(state.ranges) >= 0.35
+    assert max(abs(state.x), abs(state.y)) < 2.0 - 0.35
+    assert "operator carried the base" in base.log.read_text()
+
+
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_to_fedclient_stops_the_base(
     blind_base: Base, recorder_for: Any, tmp_path: Path, sig: int, code: int
