@@ -101,6 +101,10 @@ def evaluate(
         namespace = f"/s2r_{os.getpid()}_{name.replace('-', '_')}"
         spec = FleetSpec(name=name, bridge_type="ros2", task=task, standin=CONDITIONS[name])
         sections["bridge"] = ros2_bridge(spec, layout, seed, namespace)
+        # A loaded machine can starve the lockstep simulator for over a second of wall time,
+        # which the bridge takes for a stopped clock after max(1 s, odom_timeout); in simulated
+        # time odometry is never late here, so a longer odom_timeout changes nothing else.
+        sections["bridge"]["odom_timeout"] = 5.0
         log = open(out / f"{name}-robot.log", "wb")  # noqa: SIM115 - closed in finally
         standin = subprocess.Popen(
             [sys.executable, "-m", *standin_args(spec, layout, seed, namespace),

@@ -93,6 +93,7 @@ class SimBase:
         self.sim_time = 0.0
         self.commands = 0
         self._cmd_at = -math.inf
+        self._anchor = time.monotonic()
         self._cond = threading.Condition()
         self._stopping = False
         self._context = rclpy.context.Context()
@@ -199,7 +200,7 @@ class SimBase:
 
     def _run(self) -> None:
         tick = 1.0 / self.rate
-        anchor = time.monotonic()  # wall time at which sim time 0 passed, for real-time pace
+        self._anchor = time.monotonic()  # wall time at which sim time 0 passed (real-time pace)
         ticks = 0
         with self._cond:
             while not self._stopping:
@@ -210,7 +211,7 @@ class SimBase:
                         self._emit(*self._last)
                     continue
                 if not driven:  # keep real-time pace (woken early by a command)
-                    due = anchor + self.sim_time + tick
+                    due = self._anchor + self.sim_time + tick
                     if time.monotonic() < due:
                         self._cond.wait(due - time.monotonic())
                         continue
@@ -227,7 +228,7 @@ class SimBase:
                 ticks += 1
                 self.sim_time = ticks / self.rate  # counted, not summed: no drift off the grid
                 if driven:
-                    anchor = time.monotonic() - self.sim_time
+                    self._anchor = time.monotonic() - self.sim_time
                 self._publish(sensed, tick)
 
     def _publish(self, sensed: Sensed, tick: float) -> None:
@@ -247,7 +248,11 @@ class SimBase:
         )
 
     def _emit(self, sensed: Sensed, odometry: tuple[float, float, float, float, float]) -> None:
-        stamp = _stamp(self.sim_time) if self.clock else self.node.get_clock().now().to_msg()
+        if self.clock:
+            stamp = _stamp(self.sim_time)
+        else:  # the wall time the tick stands for: a starved loop catching up is not late data
+            late = time.monotonic() - (self._anchor + self.sim_time)
+            stamp = _stamp(time.time() - max(0.0, late))
         x, y, yaw, linear, angular = odometry
         odom = Odometry()
         odom.header.stamp = stamp
