@@ -160,6 +160,8 @@ async def test_a_run_through_delays_resets_and_half_open_connections(
         async def chaos() -> list[str]:
             done = []
             rng = random.Random(5)
+            while proxy.connections < 3 and not fleet.done():  # faults hit live connections
+                await asyncio.sleep(0.05)
             for fault in itertools.cycle(["reset", "delay", "half-open"]):
                 if fleet.done():
                     break
