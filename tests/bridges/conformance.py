@@ -139,7 +139,7 @@ class BridgeConformance:
         # that the periods hold is test_stamp_advances_one_period_per_step's job)
         assert travelled == pytest.approx(
             SPEED * (end.stamp - spun.stamp), rel=self.distance_tolerance
-        )
+        ), (spun, end)
         heading = math.atan2(end.y - start.y, end.x - start.x)
         assert abs(wrap_angle(heading - start.yaw)) < 0.1
         assert abs(wrap_angle(end.yaw - start.yaw)) < 0.1
@@ -155,7 +155,7 @@ class BridgeConformance:
         turned = wrap_angle(end.yaw - spun.yaw)
         assert turned == pytest.approx(
             direction * TURN * (end.stamp - spun.stamp), rel=self.distance_tolerance
-        )
+        ), (spun, end)
         assert math.hypot(end.x - start.x, end.y - start.y) < self.drift_tolerance
         assert end.angular == pytest.approx(direction * TURN, rel=self.distance_tolerance)
 
