@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The experiments behind docs/RESULTS.md, each one fedsim command. Usage:
 #   bash experiments/run.sh OUT_DIR [paper|generalisation|generalisation_blocked|stragglers|
-#                                    byzantine|all]
+#                                    byzantine|sim_to_real|all]
 # Every run writes OUT_DIR/<name>/ with summary.json, report.md and figures/.
 set -euo pipefail
 out=${1:?usage: run.sh OUT_DIR [which]}
@@ -87,8 +87,25 @@ byzantine() {
   $fedsim report "$out/byzantine"
 }
 
+sim_to_real() {
+  # Three fleets trained in PyBullet (3 FedAvg robots, seeds 0-2), each one's global model
+  # evaluated unchanged over ROS 2 on the PyBullet-backed ROS robot, 200 episodes per
+  # condition (experiments/sim_to_real.py); then the seeds pooled.
+  local python=${PYTHON:-python}
+  local conditions=simulation,ros2-ideal,ros2-50ms,ros2-100ms,ros2-100ms-drift
+  conditions+=,ros2-50ms-localised,ros2-100ms-localised,ros2-100ms-drift-localised
+  local evals=()
+  for seed in 0 1 2; do
+    $fedsim --agents 3 --seed "$seed" --out "$out/sim_to_real/train-seed-$seed"
+    $python experiments/sim_to_real.py --train "$out/sim_to_real/train-seed-$seed" \
+      --conditions "$conditions" --out "$out/sim_to_real/eval-seed-$seed"
+    evals+=("$out/sim_to_real/eval-seed-$seed")
+  done
+  $python experiments/sim_to_real.py --pool "${evals[@]}" --out "$out/sim_to_real/pooled"
+}
+
 case $which in
-  all) paper; generalisation; generalisation_blocked; stragglers; byzantine ;;
-  paper|generalisation|generalisation_blocked|stragglers|byzantine) "$which" ;;
+  all) paper; generalisation; generalisation_blocked; stragglers; byzantine; sim_to_real ;;
+  paper|generalisation|generalisation_blocked|stragglers|byzantine|sim_to_real) "$which" ;;
   *) echo "unknown experiment: $which" >&2; exit 2 ;;
 esac

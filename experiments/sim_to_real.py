@@ -242,11 +242,12 @@ def _figure(results: dict[str, dict[str, Any]], path: Path) -> None:
     for i, n in enumerate(names):  # each training seed's own rate, when pooled
         seeds = results[n].get("per_seed_goal", [])
         ax.plot([i] * len(seeds), [100 * r for r in seeds], "o", ms=3, c="#ee6677", zorder=3)
-    ax.tick_params(axis="x", labelrotation=30, labelsize=8)
+    plt.setp(ax.get_xticklabels(), rotation=30, ha="right", fontsize=8)
     if "simulation" in results:
         ax.axhline(0.9 * rates[names.index("simulation")], ls="--", c="grey", lw=1)
-        ax.text(len(names) - 0.5, 0.9 * rates[names.index("simulation")] + 1, "90% of sim",
-                ha="right", fontsize=8, color="grey")  # fmt: skip
+        ax.text(len(names) - 0.5, 0.9 * rates[names.index("simulation")] - 1, "90% of sim",
+                ha="right", va="top", fontsize=8, color="grey",
+                bbox={"fc": "white", "ec": "none", "pad": 1})  # fmt: skip
     ax.set_ylabel("greedy success, %")
     ax.set_ylim(0, 100)
     ax.set_title("a PyBullet-trained fleet model, evaluated through ROS 2", fontsize=10)
