@@ -101,13 +101,10 @@ class Recorder:
         self.node = rclpy.create_node("recorder", namespace=namespace, context=self._context)
         self._node = self.node
         best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-        # Commands best-effort: a reliable reader holds every later sample back until a lost
-        # one is repaired (seen here: a 2 s gap in what the recorder saw, while the base had
-        # stopped at once), which would time the recorder, not the bridge.
         if stamped:
-            self._node.create_subscription(TwistStamped, "cmd_vel", self._on_stamped, best_effort)
+            self._node.create_subscription(TwistStamped, "cmd_vel", self._on_stamped, 50)
         else:
-            self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, best_effort)
+            self._node.create_subscription(Twist, "cmd_vel", self._on_cmd, 50)
         self._node.create_subscription(DiagnosticArray, "status", self._on_status, 50)
         self._node.create_subscription(
             PoseWithCovarianceStamped, "amcl_pose", self.fixes.append, 10

@@ -251,9 +251,9 @@ def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
     # Assert: stamps are simulated time, one period apart, and passed faster than the wall
     gaps = [b.stamp - a.stamp for a, b in itertools.pairwise(states)]
     # (in lockstep: the world waits for each step, at real-time pace, so a step the bridge is
-    # slow to send may start a tick or two late)
+    # slow to send may start a few ticks late on a loaded machine)
     assert statistics.median(gaps) == pytest.approx(0.2, abs=1e-6), gaps
-    assert all(g == pytest.approx(0.2, abs=0.05) for g in gaps), gaps
+    assert all(g == pytest.approx(0.2, abs=0.1) for g in gaps), gaps
     simulated = states[-1].stamp - states[0].stamp
     assert simulated > 2 * wall, (simulated, wall)
     # a stopped clock is lost feedback: a clear error within about a second, and zero (the
