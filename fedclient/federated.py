@@ -10,6 +10,14 @@ so a robot that restarts re-sends the same update (the server counts it once) in
 training the round again. The update itself is ``pending_update.npz``, written durably before
 the checkpoint that names it (``fedclient.run_state``: the loop's state and the learner's).
 
+An acknowledged update is kept (in memory, and still in ``pending_update.npz``) until the robot
+sees a version published after its acknowledgement: a server that group-commits updates (its
+default) makes an update durable only with the next version, so one that restarted after a
+power cut may have lost it. While it waits for that version the robot long-polls for at most
+``[server].status_poll`` seconds at a time and then asks the server's status; if the server no
+longer holds the update and has published nothing since, the robot sends it again (same id, so
+it is never counted twice).
+
 While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
 the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
 synchronous round may close at its deadline without a straggler), the robot abandons its
@@ -106,6 +114,9 @@ class FederatedRun:
                 )
             self.state = RunState()
             (out / "train.jsonl").unlink(missing_ok=True)
+        self._sent: tuple[PendingUpdate, int] | None = None
+        """The last acknowledged update and the global version at its acknowledgement, until
+        a later version shows the server committed it (see the module docstring)."""
         self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
 
     def client(self) -> FederationClient:
@@ -150,6 +161,7 @@ class FederatedRun:
                 pending.base,
                 result.message,
             )
+            self._sent = (pending, result.global_version)
         except StaleUpdateError as exc:
             log.warning("update on version %d missed its round: %s", pending.base, exc)
         except (DuplicateUpdateError, OutOfOrderError) as exc:
@@ -210,11 +222,11 @@ class FederatedRun:
                 # (no global model yet: the operator's initial model is awaited here)
                 after = self.state.held_version if info.synchronous else -1
                 self._tell_operators("waiting for the server", model_version=after)
-                model = await client.wait_for_model(after)
+                model = await self._wait_for_model(client, after)
                 if model.run_complete:
                     return await self._finish(client, model.version, model.weights)
                 if not info.synchronous and model.version == self.state.trained_on:
-                    model = await client.wait_for_model(model.version, timeout=None)
+                    model = await self._wait_for_model(client, model.version)
                     if model.run_complete:
                         return await self._finish(client, model.version, model.weights)
                 weights = self._usable(model)
@@ -226,6 +238,31 @@ class FederatedRun:
                 await self._train_watched(client, model.version, weights, mu)
             final = await client.wait_for_model(-1)
             return await self._finish(client, final.version, final.weights)
+
+    async def _wait_for_model(self, client: FederationClient, after: int) -> GlobalModel:
+        """``client.wait_for_model(after)``, making sure meanwhile that the server still holds
+        the last acknowledged update until a version after its acknowledgement appears."""
+        while self._sent is not None:
+            pending, acked = self._sent
+            model = await client.pull(after, wait=self.cfg.server.status_poll)
+            if model is not None:
+                if model.version > acked:
+                    self._sent = None
+                return model
+            status = await client.status()
+            if status.global_version > acked or status.state == "complete":
+                self._sent = None  # committed with a version (or the run is over)
+            elif not status.reported_this_round:
+                log.warning(
+                    "the server no longer holds update %s on version %d (restarted after a "
+                    "power cut?); sending it again",
+                    pending.id,
+                    pending.base,
+                )
+                self._sent = None
+                self.state = replace(self.state, pending=pending)
+                await self._push_pending(client)  # sets _sent again once acknowledged
+        return await client.wait_for_model(after)
 
     async def _finish(
         self, client: FederationClient, version: int, weights: Mapping[str, Any]

@@ -96,8 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sync-updates",
         action=argparse.BooleanOptionalAction,
-        help="fsync every update before acknowledging it (default); --no-sync-updates survives "
-        "SIGKILL but not a power cut",
+        help="fsync every update before acknowledging it; the default (--no-sync-updates) "
+        "group-commits updates with the next version (see sync_updates in the README)",
     )
     p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on 127.0.0.1:PORT")
     p.add_argument("--log-format", choices=["text", "json"], help="log line format (stderr)")

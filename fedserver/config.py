@@ -13,7 +13,7 @@ TOML layout (every key optional; flags given on the command line win)::
     clip_norm = 10.0            # optional absolute L2 bound on every update's delta
     norm_bound = 3.0            # adaptive bound: a multiple of the median update norm (0: off)
     max_num_samples = 1000000   # largest num_samples an update may claim
-    sync_updates = true         # fsync each update before acknowledging it (see below)
+    sync_updates = false        # true: fsync each update before acknowledging it
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
     tls_cert = "certs/server.pem"   # TLS (required off loopback unless insecure = true)
@@ -161,13 +161,20 @@ class ServerConfig:
     needs 14 h for a million steps."""
     max_wait: float = 30.0
     """Longest a download long-poll is held before answering NotModified."""
-    sync_updates: bool = True
-    """fsync every accepted update's file before acknowledging it, so it survives a power cut.
-    ``false`` hands the file to the kernel before the acknowledgement instead: that survives
-    the server being killed at any moment (SIGKILL), but a power cut or kernel crash may lose
-    acknowledged updates not yet folded into a version (a restart then drops them with an
-    ``update_lost`` warning). Global versions are always fsynced. On this project's VM disk
-    (~400 MB/s) the fsync is most of a 40 MB upload's time (BENCHMARKS.md)."""
+    sync_updates: bool = False
+    """``false`` (the default): group commit. An accepted update is written (file and row) as
+    it arrives and handed to the kernel before it is acknowledged, with no fsync; each new
+    version is fsynced before it is published, together with every update acknowledged
+    before it. ``true``: every update is also fsynced before it is acknowledged.
+
+    What survives, either way: a SIGKILL (or any crash of the server process) at any moment
+    loses nothing acknowledged. A power cut or kernel crash loses no published version and
+    nothing acknowledged before the last published version; with group commit it may lose
+    updates acknowledged since then, which their robots still hold and send again (a robot
+    keeps its update until it sees a version published after the acknowledgement; the server
+    takes the re-sent update as new). So nothing acknowledged is lost while the robot that
+    sent it lives; ``true`` also covers a robot that dies in the same power cut. The fsync of
+    each update was most of a large upload's time on this project's disk (BENCHMARKS.md)."""
     keep_versions: int = 8
     """Model files kept on disk (older ones are pruned; their metadata stays)."""
     metrics_port: int | None = None

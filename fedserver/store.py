@@ -10,11 +10,22 @@ Layout of a state directory::
     updates/<update_id>.fedrlt  an accepted update not yet folded into a version
     corrupt/                 files that failed their checksum at start, kept for inspection
 
-Crash safety comes from ordering: a tensor file is written to a temporary name, fsynced and
-renamed into place *before* the SQLite transaction that refers to it commits. A SIGKILL at any
-moment therefore leaves either the old state (plus an unreferenced file, removed on the next
-start) or the new one; an update is acknowledged to its client only after its row committed,
-and the global version only moves forward.
+Crash safety comes from ordering: a tensor file is written to a temporary name and renamed
+into place *before* the SQLite transaction that refers to it commits. A SIGKILL at any moment
+therefore leaves either the old state (plus an unreferenced file, removed on the next start) or
+the new one; an update is acknowledged to its client only after its row committed, and the
+global version only moves forward.
+
+Power loss is handled by group commit (the default, ``sync_updates=False``): an update's file
+and row are handed to the kernel when it arrives (no fsync, SQLite ``synchronous=NORMAL``), and
+each new version is made durable in one go before it is published: its model file, the files
+of any accepted update it does not fold in, the directory, then the version's transaction
+with ``synchronous=FULL``, whose WAL sync also makes every earlier row durable. What a power
+cut can lose is therefore bounded to the updates acknowledged since the last published
+version; their robots still hold them (a robot keeps its update until it sees a version
+published after its acknowledgement) and send them again, and the server, having lost their
+rows or dropped their damaged files at start (``update_lost``), takes them as new. With
+``sync_updates=True`` every update is fsynced (file and row) before it is acknowledged.
 
 Every tensor file carries checksums (XXH3-128 of its header and of its data), so a flipped bit
 or a truncation is found when the file is read, never served: the coordinator then falls back
@@ -283,10 +294,13 @@ def read_npz(path: Path) -> Arrays:
 class StateStore:
     """The server's state directory. Methods are synchronous and short; not thread-safe."""
 
-    def __init__(self, state_dir: Path, *, sync_updates: bool = True) -> None:
+    def __init__(self, state_dir: Path, *, sync_updates: bool = False) -> None:
         self.root = Path(state_dir)
         self.sync_updates = sync_updates
-        """Whether update files are fsynced (ServerConfig.sync_updates); versions always are."""
+        """Whether each update is fsynced before it is acknowledged (ServerConfig.sync_updates);
+        otherwise updates are group-committed with the next version. Versions always are."""
+        self._unsynced: set[str] = set()
+        """Updates whose files have not been fsynced yet (group commit)."""
         self.models = self.root / "models"
         self.updates = self.root / "updates"
         for d in (self.root, self.models, self.updates):
@@ -298,7 +312,7 @@ class StateStore:
             self.root / "state.db", isolation_level=None, check_same_thread=False
         )
         self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
+        self._synchronous("FULL" if sync_updates else "NORMAL")
         self._db.executescript(_SCHEMA)
         self._remove_orphans()
 
@@ -357,7 +371,8 @@ class StateStore:
         if strategy_state:
             write_tensors_atomic(self._state_path(version), strategy_state)
         applied = list(applied)
-        with self._transaction():
+        self._sync_update_files(self._unsynced - set(applied))
+        with self._transaction(durable=True):
             self._db.execute(
                 "INSERT INTO versions VALUES (?, ?, ?, ?, ?)",
                 (version, round_number, time.time(), len(applied), int(bool(strategy_state))),
@@ -368,8 +383,26 @@ class StateStore:
             )
             for key, value in (meta or {}).items():
                 self.set_meta(key, value)
+        self._unsynced.clear()
         for update_id in applied:
             self._update_path(update_id).unlink(missing_ok=True)
+
+    def _sync_update_files(self, update_ids: Iterable[str]) -> None:
+        """fsync the files of accepted updates that were written without (group commit)."""
+        synced = False
+        for update_id in update_ids:
+            path = self._update_path(update_id)
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:  # discarded or forgotten meanwhile
+                continue
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            synced = True
+        if synced:
+            fsync_dir(self.updates)
 
     def kept_versions(self) -> list[int]:
         """Versions whose model file is still on disk, newest first."""
@@ -464,6 +497,8 @@ class StateStore:
             if written.path != path:
                 raise ValueError(f"writer for {written.path} passed for update {path}")
             written.commit()
+        if not self.sync_updates:
+            self._unsynced.add(record.update_id)
         self._db.execute(
             "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
             (
@@ -532,8 +567,14 @@ class StateStore:
             applied_version=None if applied is None else int(applied),  # type: ignore[call-overload]
         )
 
-    def _transaction(self) -> _Transaction:
-        return _Transaction(self._db)
+    def _transaction(self, *, durable: bool = False) -> _Transaction:
+        """One transaction; ``durable``: synced to disk at its commit even under group commit
+        (the WAL's fsync then covers every transaction committed before it as well)."""
+        switch = durable and not self.sync_updates
+        return _Transaction(self._db, self._synchronous if switch else None)
+
+    def _synchronous(self, level: str) -> None:
+        self._db.execute(f"PRAGMA synchronous={level}")
 
     def _remove_orphans(self) -> None:
         """Delete temp files and tensor files no committed row refers to (crash leftovers)."""
@@ -573,11 +614,21 @@ def _lock_directory(root: Path) -> int:
 class _Transaction:
     """``with`` block = one SQLite transaction (BEGIN IMMEDIATE ... COMMIT / ROLLBACK)."""
 
-    def __init__(self, db: sqlite3.Connection) -> None:
+    def __init__(
+        self, db: sqlite3.Connection, synchronous: Callable[[str], None] | None = None
+    ) -> None:
         self._db = db
+        self._synchronous = synchronous
+        """Set: the transaction runs with ``synchronous=FULL``, then back to ``NORMAL``."""
 
     def __enter__(self) -> None:
+        if self._synchronous is not None:
+            self._synchronous("FULL")  # (a pragma that cannot change inside a transaction)
         self._db.execute("BEGIN IMMEDIATE")
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        self._db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        try:
+            self._db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        finally:
+            if self._synchronous is not None:
+                self._synchronous("NORMAL")

@@ -29,7 +29,7 @@ def _plus(model: Model, amount: float) -> Model:
     return {k: v + np.float32(amount) for k, v in model.items()}
 
 
-@pytest.mark.parametrize("sync", [[], ["--no-sync-updates"]], ids=["fsync", "no-fsync"])
+@pytest.mark.parametrize("sync", [[], ["--sync-updates"]], ids=["group-commit", "fsync"])
 async def test_sigkill_mid_round_then_restart_completes_without_losing_updates(
     server_process: Any, tmp_path: Path, sync: list[str]
 ) -> None:

@@ -28,13 +28,13 @@ def test_shipped_example_config_is_valid() -> None:
 
 
 def test_sync_updates_from_file_and_flag(tmp_path: Path) -> None:
-    path = _toml(tmp_path, "[server]\nsync_updates = false\n")
-    assert build_config(path, {}).sync_updates is False
-    assert config_from_args(build_parser().parse_args([])).sync_updates is True
-    args = build_parser().parse_args(["--config", str(path), "--sync-updates"])
-    assert config_from_args(args).sync_updates is True
-    args = build_parser().parse_args(["--no-sync-updates"])
+    path = _toml(tmp_path, "[server]\nsync_updates = true\n")
+    assert build_config(path, {}).sync_updates is True
+    assert config_from_args(build_parser().parse_args([])).sync_updates is False  # group commit
+    args = build_parser().parse_args(["--config", str(path), "--no-sync-updates"])
     assert config_from_args(args).sync_updates is False
+    args = build_parser().parse_args(["--sync-updates"])
+    assert config_from_args(args).sync_updates is True
 
 
 def test_flags_override_the_file(tmp_path: Path) -> None:
