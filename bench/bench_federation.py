@@ -3,9 +3,10 @@
 1. FedAvg of K updates of N float32 parameters vs a memory-bandwidth baseline on the same
    arrays (an in-place ``acc += a`` over the K arrays). Target: within 2x of the baseline.
 2. Upload and download throughput of a 10M-parameter model over loopback gRPC, with the server
-   in its own process, three ways: state dir on disk with the default fsync per update, on disk
-   with ``--no-sync-updates`` (the write reaches the kernel, not the platter, before the ack),
-   and on tmpfs (the transport alone). Target >= 500 MB/s.
+   in its own process, three ways: state dir on disk under the default durability (group
+   commit: updates are fsynced with the next version), on disk with ``--sync-updates`` (an
+   fsync per update before its ack), and on tmpfs (the transport alone). Targets: upload +
+   download >= 1 GB/s on tmpfs, >= 800 MB/s on disk under the default.
 3. Per-round overhead of a no-compute synchronous round: 10 clients, a 1M-parameter model.
 
 Robots authenticate with tokens (the server's default); the operator uploads the initial model.
@@ -104,7 +105,7 @@ async def bench_transfer(
     mb = nbytes / 1e6
     print(f"\n[2] Transfer of a {params:,}-parameter model ({mb:.0f} MB) over loopback, {label}")
     print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
-    print(f"    upload (durable)    {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
+    print(f"    upload              {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
     print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
 
 
@@ -163,14 +164,12 @@ def main() -> None:
     params = 1_000_000 if q else 10_000_000
     repeats = 2 if q else 5
     if "transfer" in run:
-        asyncio.run(bench_transfer(params, repeats, None, "state dir on disk (fsync per update)"))
+        asyncio.run(
+            bench_transfer(params, repeats, None, "state dir on disk, group commit (default)")
+        )
         asyncio.run(
             bench_transfer(
-                params,
-                repeats,
-                None,
-                "state dir on disk, --no-sync-updates (survives SIGKILL, not power loss)",
-                "--no-sync-updates",
+                params, repeats, None, "state dir on disk, --sync-updates", "--sync-updates"
             )
         )
         if Path("/dev/shm").is_dir():

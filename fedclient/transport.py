@@ -30,6 +30,7 @@ from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
     MAX_MESSAGE_BYTES,
+    chunk_parser,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -266,6 +267,13 @@ class Transport:
             response_deserializer=pb.UploadResponse.FromString,
             _registered_method=True,
         )
+        # ... and its data chunks come back as views of the received bytes (no copies)
+        self._download = self._channel.unary_stream(
+            "/fedrl.v1.Federation/DownloadModel",
+            request_serializer=pb.DownloadRequest.SerializeToString,
+            response_deserializer=chunk_parser(pb.ModelChunk),
+            _registered_method=True,
+        )
 
     async def close(self) -> None:
         await self._channel.close()
@@ -302,10 +310,15 @@ class Transport:
             client_id=client_id, after_version=after_version, wait_seconds=wait
         )
         try:
-            call = self._stub.DownloadModel(request, timeout=timeout, metadata=self._metadata)
+            call = self._download(request, timeout=timeout, metadata=self._metadata)
             header: pb.ModelHeader | None = None
             assembler: Assembler | None = None
             async for chunk in call:
+                if isinstance(chunk, memoryview):
+                    if assembler is None:
+                        raise PayloadError("data arrived before the model's header")
+                    assembler.feed(chunk)
+                    continue
                 kind = chunk.WhichOneof("kind")
                 if kind == "not_modified":
                     nm = chunk.not_modified

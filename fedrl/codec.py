@@ -164,33 +164,44 @@ def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
 
 
 class Assembler:
-    """Collects the chunks of one payload into a preallocated buffer and decodes it."""
+    """Collects the chunks of one payload into a preallocated buffer and decodes it.
 
-    def __init__(self, meta: PayloadMeta, *, max_bytes: int) -> None:
+    With ``keep=False`` it only checks them (size, checksum) and keeps no copy: for a
+    receiver that stores the chunks elsewhere (the server writes an update's file as it
+    arrives and maps the arrays from there)."""
+
+    def __init__(self, meta: PayloadMeta, *, max_bytes: int, keep: bool = True) -> None:
         validate_meta(meta, max_bytes=max_bytes)
         self.meta = meta
         # np.empty, not bytearray: no zero-fill pass over a buffer about to be overwritten
-        self._buffer = np.empty(meta.total_bytes, dtype=np.uint8)
-        self._view = self._buffer.data
+        self._buffer = np.empty(meta.total_bytes if keep else 0, dtype=np.uint8)
+        self._keep = keep
         self._filled = 0
         self._digest = xxhash.xxh3_128()  # updated per chunk: hashing overlaps the transfer
 
-    def feed(self, chunk: bytes) -> None:
+    def feed(self, chunk: bytes | memoryview) -> None:
         end = self._filled + len(chunk)
         if end > self.meta.total_bytes:
             raise PayloadError(f"received more than the announced {self.meta.total_bytes} bytes")
-        self._view[self._filled : end] = chunk
+        if self._keep:  # (a numpy copy releases the GIL, a memoryview one does not)
+            self._buffer[self._filled : end] = np.frombuffer(chunk, dtype=np.uint8)
         self._digest.update(chunk)
         self._filled = end
 
-    def finish(self) -> dict[str, NDArray]:
-        """Check completeness and checksum, then return the arrays (views of one buffer)."""
+    def verify(self) -> None:
+        """Check that the whole payload arrived intact (size and checksum)."""
         if self._filled != self.meta.total_bytes:
             raise PayloadError(
                 f"transfer truncated: got {self._filled} of {self.meta.total_bytes} bytes"
             )
         if self._digest.digest() != self.meta.checksum:
             raise PayloadError("checksum mismatch: the payload was corrupted in transit")
+
+    def finish(self) -> dict[str, NDArray]:
+        """Check completeness and checksum, then return the arrays (views of one buffer)."""
+        if not self._keep:
+            raise ValueError("this Assembler keeps no copy of the payload (keep=False)")
+        self.verify()
         return decode(self.meta, self._buffer)
 
 

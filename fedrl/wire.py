@@ -6,7 +6,8 @@ description is encoded in exactly one place.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 from google.protobuf.message import Message
 
@@ -60,6 +61,38 @@ def encode_data_chunk(parts: Sequence[memoryview | bytes]) -> bytes:
     most of the CPU time of a large transfer."""
     size = sum(memoryview(p).nbytes for p in parts)
     return b"".join((_DATA_TAG, _varint(size), *parts))
+
+
+M = TypeVar("M", bound=Message)
+
+
+def _read_varint(data: memoryview, offset: int) -> tuple[int, int]:
+    """The varint at ``offset`` and the offset after it (-1, -1 if it does not end in time)."""
+    value = shift = 0
+    for i in range(offset, min(offset + 10, len(data))):
+        byte = data[i]
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return value, i + 1
+        shift += 7
+    return -1, -1
+
+
+def chunk_parser(message: type[M]) -> Callable[[bytes], M | memoryview]:
+    """Deserializer for a chunk stream of ``message`` (``ModelChunk`` or ``UpdateChunk``):
+    a message made of its ``data`` field alone comes back as a memoryview of that field's
+    bytes inside the received buffer (no copy; the parsed message's ``data`` would be a copy,
+    made again on each access), anything else as the parsed message."""
+
+    def parse(raw: bytes) -> M | memoryview:
+        view = memoryview(raw)
+        if view[:1] == _DATA_TAG:
+            size, start = _read_varint(view, 1)
+            if start > 0 and start + size == len(view):
+                return view[start:]
+        return message.FromString(raw)
+
+    return parse
 
 
 def serialize_chunk(message: Message | bytes) -> bytes:

@@ -38,6 +38,7 @@ import ctypes
 import fcntl
 import itertools
 import json
+import mmap
 import os
 import sqlite3
 import struct
@@ -120,6 +121,7 @@ _MAGIC_V1 = b"FEDRLT1\n"
 _MAGIC = b"FEDRLT2\n"
 _DIGEST = 16
 _MAX_HEADER = 64 << 20
+_ALIGN = 64
 
 
 class CorruptFileError(ValueError):
@@ -131,12 +133,16 @@ class StateDirLockedError(OSError):
 
 
 def _file_header(meta: PayloadMeta) -> bytes:
+    """The file's header, its JSON padded with spaces so the data starts on a 64-byte
+    boundary (arrays mapped from the file are aligned for every dtype)."""
     header = json.dumps(
         {
             "tensors": [[t.name, t.dtype, list(t.shape)] for t in meta.tensors],
             "checksum": meta.checksum.hex(),
         }
     ).encode()
+    fixed = len(_MAGIC) + 8 + _DIGEST
+    header += b" " * (-(fixed + len(header)) % _ALIGN)
     digest = xxhash.xxh3_128_digest(header)
     return _MAGIC + struct.pack("<Q", len(header)) + digest + header
 
@@ -190,6 +196,8 @@ class TensorFileWriter:
         self.sync = sync
         """False: commit renames without fsync (the data survives the process, not the OS)."""
         header = _file_header(meta)
+        self.meta = meta
+        self._data_offset = len(header)
         self.expected = len(header) + meta.total_bytes
         self._tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -212,6 +220,23 @@ class TensorFileWriter:
             self._offset += n
         if self.sync and _SYNC_FILE_RANGE is not None:
             _SYNC_FILE_RANGE(self._fd, start, self._offset - start, _SYNC_FILE_RANGE_WRITE)
+
+    def arrays(self) -> Arrays:
+        """The tensors as written, mapped read-only from the file (no copy in memory: the
+        pages are the ones the writes put in the page cache). Call once every byte is
+        written, before or after :meth:`commit`; the mapping outlives a rename or removal."""
+        if self._offset != self.expected:
+            raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
+        fd = os.open(self.path if self._committed else self._tmp, os.O_RDONLY)
+        try:
+            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+            mapped = mmap.mmap(fd, self.expected, flags=flags, prot=mmap.PROT_READ)
+        finally:
+            os.close(fd)
+        arrays = decode(self.meta, memoryview(mapped)[self._data_offset :])
+        for array in arrays.values():
+            array.flags.writeable = False  # (the pages are mapped read-only: a write would crash)
+        return arrays
 
     def commit(self) -> None:
         """Make the file durable under its final name (all announced bytes must be written)."""

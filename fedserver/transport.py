@@ -31,6 +31,7 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    chunk_parser,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -231,7 +232,7 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def UploadUpdate(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         async def run() -> pb.UploadResponse:
@@ -248,12 +249,12 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def _upload(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         identity = self._identify(context)  # before reading anything a stranger sends
         first = await self._next_message(request_iterator)
-        if first is None or first.WhichOneof("kind") != "header":
+        if not isinstance(first, pb.UpdateChunk) or first.WhichOneof("kind") != "header":
             raise errors.InvalidUpdateError("an upload must start with an UpdateHeader message")
         action: Action = (
             "upload_initial" if first.header.kind == pb.UPDATE_KIND_INITIAL else "upload_trained"
@@ -265,13 +266,20 @@ class FederationServicer(pb_grpc.FederationServicer):
             if early is not None:  # a retry of an accepted update: do not read it again
                 return _upload_response(early.round, early.global_version, True, early.message)
             with self.upload_memory.reserve(header.meta.total_bytes):
-                try:
-                    assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
-                except PayloadError as exc:
-                    raise errors.InvalidUpdateError(str(exc)) from exc
-                # The update's file fills as chunks arrive, so its durable write overlaps the
-                # transfer; it is committed only if the update is accepted as sent.
+                # The update's file fills as chunks arrive, so its write overlaps the transfer,
+                # and its arrays are mapped from it (no copy in memory); it is committed only
+                # if the update is accepted as sent.
                 written = _storage(self.coord.open_update_file, header)
+                try:
+                    assembler = Assembler(
+                        header.meta,
+                        max_bytes=self.coord.config.max_upload_bytes,
+                        keep=written is None,
+                    )
+                except PayloadError as exc:
+                    if written is not None:
+                        written.abort()
+                    raise errors.InvalidUpdateError(str(exc)) from exc
                 handed_over = False
                 try:
                     arrays = await self._receive(request_iterator, assembler, written)
@@ -287,25 +295,29 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def _receive(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         assembler: Assembler,
         written: TensorFileWriter | None,
     ) -> dict[str, Any]:
         try:
             while (message := await self._next_message(request_iterator)) is not None:
-                if message.WhichOneof("kind") != "data":
+                if isinstance(message, memoryview):
+                    data: memoryview | bytes = message
+                elif message.WhichOneof("kind") == "data":  # (data among other fields)
+                    data = message.data
+                else:
                     raise errors.CorruptTransferError("a second header arrived mid-transfer")
-                data = message.data
                 assembler.feed(data)
                 if written is not None:
                     _storage(written.write, data)
-            return assembler.finish()
+            assembler.verify()
+            return assembler.finish() if written is None else written.arrays()
         except PayloadError as exc:
             raise errors.CorruptTransferError(str(exc)) from exc
 
     async def _next_message(
-        self, request_iterator: AsyncIterator[pb.UpdateChunk]
-    ) -> pb.UpdateChunk | None:
+        self, request_iterator: AsyncIterator[pb.UpdateChunk | memoryview]
+    ) -> pb.UpdateChunk | memoryview | None:
         idle = self.limits.stream_idle_timeout
         try:
             async with asyncio.timeout(idle):
@@ -436,7 +448,9 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
 
     What the generated ``add_FederationServicer_to_server`` does, built from the service
     descriptor, except that DownloadModel's chunks may be pre-encoded bytes
-    (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download.
+    (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download,
+    and that UploadUpdate's data chunks arrive as views of the received bytes
+    (:func:`fedrl.wire.chunk_parser`), which saves two more per upload.
     """
     service = pb.DESCRIPTOR.services_by_name["Federation"]
     handlers = {}
@@ -446,7 +460,11 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
         factory = _HANDLER_FACTORIES[(method.client_streaming, method.server_streaming)]
         handlers[method.name] = factory(
             getattr(servicer, method.name),
-            request_deserializer=request.FromString,
+            request_deserializer=(
+                chunk_parser(pb.UpdateChunk)
+                if method.name == "UploadUpdate"
+                else request.FromString
+            ),
             response_serializer=(
                 serialize_chunk if method.name == "DownloadModel" else response.SerializeToString
             ),

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from google.protobuf.message import DecodeError
 
 from fedrl.codec import (
     Assembler,
@@ -17,7 +18,7 @@ from fedrl.codec import (
     prepare,
 )
 from fedrl.v1 import federation_pb2 as pb
-from fedrl.wire import DATA_FIELD_NUMBER, encode_data_chunk, serialize_chunk
+from fedrl.wire import DATA_FIELD_NUMBER, chunk_parser, encode_data_chunk, serialize_chunk
 
 
 def _roundtrip(arrays: dict[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
@@ -147,3 +148,50 @@ def test_chunk_parts_copy_nothing_and_join_to_the_chunks() -> None:
     assert [b"".join(p) for p in parts] == list(iter_chunks(views, 64))
     assert all(isinstance(piece, memoryview) for p in parts for piece in p)
     assert all(sum(piece.nbytes for piece in p) == 64 for p in parts[:-1])
+
+
+@pytest.mark.parametrize("size", [0, 1, 127, 128, 16_384, (1 << 20) + 3])
+@pytest.mark.parametrize("message", [pb.UpdateChunk, pb.ModelChunk])
+def test_chunk_parser_returns_data_without_a_copy_and_other_messages_parsed(
+    size: int, message: Any
+) -> None:
+    # Prepare: a data chunk as the sender encodes it, and messages that are not data alone
+    data = np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes()
+    raw = encode_data_chunk([memoryview(data)])
+    parse = chunk_parser(message)
+    # Execute
+    got = parse(raw)
+    # Assert: the data chunk is a view into the received bytes; the others parse as usual
+    assert isinstance(got, memoryview) and got.tobytes() == data and got.obj is raw
+    twice = raw + message(data=b"xy").SerializeToString()  # data, then data again
+    parsed = parse(twice)
+    assert isinstance(parsed, message) and parsed.data == b"xy"
+    truncated = raw[:-1] if size else raw + b"\x00"
+    with pytest.raises(DecodeError):
+        parse(truncated)
+    header = message(header={}).SerializeToString()
+    parsed = parse(header)
+    assert isinstance(parsed, message) and parsed.WhichOneof("kind") == "header"
+
+
+def test_assembler_without_a_copy_checks_size_and_checksum() -> None:
+    # Prepare
+    meta, views = prepare({"x": np.arange(100, dtype=np.float32)})
+    chunks = list(iter_chunks(views, 64))
+    # Execute / Assert: a whole payload verifies, but gives no arrays (it kept none)
+    whole = Assembler(meta, max_bytes=1 << 20, keep=False)
+    for c in chunks:
+        whole.feed(c)
+    whole.verify()
+    with pytest.raises(ValueError, match="keeps no copy"):
+        whole.finish()
+    short = Assembler(meta, max_bytes=1 << 20, keep=False)
+    short.feed(chunks[0])
+    with pytest.raises(PayloadError, match="truncated"):
+        short.verify()
+    flipped = Assembler(meta, max_bytes=1 << 20, keep=False)
+    flipped.feed(bytes([chunks[0][0] ^ 1]) + chunks[0][1:])
+    for c in chunks[1:]:
+        flipped.feed(c)
+    with pytest.raises(PayloadError, match="checksum"):
+        flipped.verify()

@@ -33,6 +33,34 @@ def test_streamed_file_reads_back_as_the_arrays_in_any_chunking(tmp_path: Path) 
     assert [p.name for p in tmp_path.iterdir()] == ["u.fedrlt"]
 
 
+def test_arrays_are_mapped_from_the_file_aligned_and_outlive_its_removal(tmp_path: Path) -> None:
+    # Prepare: a model with an odd-sized tensor name list (so the raw header is unaligned)
+    model = {"w" * 7: np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.ones(5, "<f8")}
+    meta, views = prepare(model)
+    writer = TensorFileWriter(tmp_path / "u.fedrlt", meta, sync=False)
+    for chunk in iter_chunks(views, 5):
+        writer.write(chunk)
+    # Execute: map before commit, then commit, then the file goes away
+    mapped = writer.arrays()
+    writer.commit()
+    (tmp_path / "u.fedrlt").unlink()
+    # Assert: the same arrays, read-only, aligned (the data starts on 64 bytes), still there
+    for name, array in model.items():
+        np.testing.assert_array_equal(mapped[name], array)
+        assert not mapped[name].flags.writeable and mapped[name].flags.aligned
+        assert mapped[name].dtype == array.dtype
+    assert mapped["w" * 7].ctypes.data % 64 == 0
+
+
+def test_arrays_need_every_byte_written(tmp_path: Path) -> None:
+    meta, views = prepare(make_model(4))
+    writer = TensorFileWriter(tmp_path / "u.fedrlt", meta)
+    writer.write(next(iter_chunks(views, 64)))
+    with pytest.raises(ValueError, match="wrote"):
+        writer.arrays()
+    writer.abort()
+
+
 def test_short_write_cannot_commit_and_abort_leaves_nothing(tmp_path: Path) -> None:
     # Prepare
     meta, views = prepare(make_model(4))
