@@ -16,6 +16,13 @@ retried every second until the disk takes it. An aggregation that fails (the str
 the batch, or its result is not finite) publishes nothing: the round stays open, with its
 updates, until its batch changes (another update arrives, or a robot leaves or expires).
 
+With a mean rule (FedAvg's and FedBuff's default ``aggregator = "mean"``) each accepted update
+is folded into a running sum as it arrives and not kept in memory (its file keeps it): a round
+holds one copy of the model whatever the number of robots, and closes without a pass over its
+updates. The norm bound below is applied at close by a correction term per bounded update.
+Robust rules take the whole batch, held in memory up to ``pending_memory_mb`` and read back
+from the files past it.
+
 Updates are not trusted blindly: ``num_samples`` is capped (``max_num_samples``), and every
 delta longer than ``norm_bound`` times the lower median norm of the batch and of the last
 ``norm_bound_window`` accepted deltas is scaled down to that length before the strategy sees it
@@ -32,7 +39,7 @@ import math
 import re
 import sqlite3
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar, cast
 
@@ -59,6 +66,7 @@ from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord, 
 from fedserver.strategies import (
     AggregationError,
     ClientUpdate,
+    RunningMean,
     Strategy,
     clip_update_norm,
     global_norm,
@@ -176,6 +184,11 @@ class Coordinator:
         self._snapshot: ModelSnapshot | None = None
         self._bases: dict[int, list[npt.NDArray[np.floating]]] = {}
         self._pending: list[_Pending] = []
+        self._streaming = strategy.stream_weights(1, 0) is not None
+        """The strategy's rule is a mean: updates are folded into ``_stream`` as they arrive
+        and not kept in memory (fedserver.strategies.streaming)."""
+        self._stream: RunningMean | None = None
+        """The running sum of the pending updates; None: rebuilt from their files at close."""
         self._pending_bytes = 0
         """Bytes of pending updates held in memory (the spilled ones are not counted)."""
         self._active: set[str] = set()
@@ -583,7 +596,29 @@ class Coordinator:
             received=time.time(),
         )
         self.store.save_update(record, dict(zip(self._names, weights, strict=True)), written)
+        if self._streaming:
+            if self._stream is None and not self._pending:
+                self._stream = RunningMean(self._weights)
+            if self._stream is not None:
+                self._fold(self._stream, record, weights, base)
         return record, weights, norm
+
+    def _fold(
+        self,
+        stream: RunningMean,
+        record: UpdateRecord,
+        weights: list[npt.NDArray[np.floating]],
+        base: list[npt.NDArray[np.floating]],
+    ) -> None:
+        coeff, weight = self._stream_weights(record)
+        stream.fold(record.update_id, weights, base, coeff, weight)
+
+    def _stream_weights(self, record: UpdateRecord) -> tuple[float, float]:
+        staleness = self._version - record.base_version
+        weights = self.strategy.stream_weights(record.num_samples, staleness)
+        if weights is None:
+            raise RuntimeError(f"strategy {self.config.strategy!r} does not stream")
+        return weights
 
     def _delta_norm(
         self, weights: list[npt.NDArray[np.floating]], base: list[npt.NDArray[np.floating]]
@@ -757,9 +792,12 @@ class Coordinator:
         batch the strategy cannot take, returns the reason instead."""
         bound = self._norm_bound([p.norm for p in batch])
         try:
-            updates = [self._client_update(p, bound) for p in batch]
             with np.errstate(over="ignore", invalid="ignore"):  # non-finite is checked below
-                result = self.strategy.aggregate(self._weights, updates)
+                if self._streaming:
+                    result = self._aggregate_stream(batch, bound)
+                else:
+                    updates = [self._client_update(p, bound) for p in batch]
+                    result = self.strategy.aggregate(self._weights, updates)
                 out = [
                     np.asarray(r, dtype=g.dtype) for r, g in zip(result, self._weights, strict=True)
                 ]
@@ -768,6 +806,28 @@ class Coordinator:
         if not all(np.isfinite(a).all() for a in out):
             return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
         return _Outcome(out, "", [min(p.norm, bound) for p in batch if p.norm > 0])
+
+    def _aggregate_stream(self, batch: list[_Pending], bound: float) -> list[Any]:
+        """The mean rule from the running sum: the updates folded in as they arrived, the
+        ones longer than ``bound`` scaled down to it by a correction term each (read back
+        from their files, one at a time)."""
+        stream = self._stream
+        if stream is None or stream.ids != {p.record.update_id for p in batch}:
+            stream = RunningMean(self._weights)  # after a restart, or an update was dropped
+            for p in batch:
+                weights = p.weights or self._ordered(self.store.load_update(p.record))
+                self._fold(stream, p.record, weights, self._base_weights(p.record.base_version))
+            self._stream = stream
+
+        def corrections() -> Iterator[tuple[list[Any], list[Any], float]]:
+            for p in batch:
+                if p.norm > bound:
+                    _log_bounded(p, bound)
+                    weights = p.weights or self._ordered(self.store.load_update(p.record))
+                    coeff = self._stream_weights(p.record)[0] * (bound / p.norm - 1.0)
+                    yield weights, self._base_weights(p.record.base_version), coeff
+
+        return self.strategy.apply(self._weights, stream.mean(corrections()))
 
     def _norm_bound(self, norms: list[float]) -> float:
         """The longest delta this batch may contribute (inf when the bound is off)."""
@@ -898,14 +958,7 @@ class Coordinator:
             scale = bound / pending.norm
             delta = [d * np.asarray(scale, dtype=d.dtype) for d in delta]
             weights = [(b + d).astype(b.dtype) for b, d in zip(base, delta, strict=True)]
-            log_event(
-                log,
-                "update_bounded",
-                client=record.client_id,
-                update=record.update_id,
-                norm=f"{pending.norm:.6g}",
-                bound=f"{bound:.6g}",
-            )
+            _log_bounded(pending, bound)
         return ClientUpdate(
             client_id=record.client_id,
             weights=weights,
@@ -919,12 +972,14 @@ class Coordinator:
     ) -> None:
         nbytes = sum(w.nbytes for w in weights)
         budget = self.config.limits.pending_memory_mb * (1 << 20)
-        keep = self._pending_bytes + nbytes <= budget
+        # (a streamed update is in the running sum: only its file keeps it whole)
+        keep = not self._streaming and self._pending_bytes + nbytes <= budget
         if keep:
             self._pending_bytes += nbytes
         self._pending.append(_Pending(record, weights if keep else None, norm, nbytes))
 
     def _remove_pending(self, update_ids: set[str] | frozenset[str]) -> None:
+        self._stream = None  # (a new version, or fewer updates: the next close starts anew)
         kept = []
         for p in self._pending:
             if p.record.update_id not in update_ids:
@@ -958,6 +1013,17 @@ def _distance(a: list[npt.NDArray[np.floating]], b: list[npt.NDArray[np.floating
                 d = (fx[i : i + _BLOCK] - fy[i : i + _BLOCK]).astype(np.float64)
                 total += float(np.dot(d, d))
     return math.sqrt(total)
+
+
+def _log_bounded(pending: _Pending, bound: float) -> None:
+    log_event(
+        log,
+        "update_bounded",
+        client=pending.record.client_id,
+        update=pending.record.update_id,
+        norm=f"{pending.norm:.6g}",
+        bound=f"{bound:.6g}",
+    )
 
 
 def _log_dropped(event: str, record: UpdateRecord, why: Exception) -> None:

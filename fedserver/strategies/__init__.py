@@ -81,6 +81,7 @@ from fedserver.strategies.staleness import (
     hinge_staleness,
     polynomial_staleness,
 )
+from fedserver.strategies.streaming import RunningMean
 from fedserver.strategies.synchronous import FedAvg, FedAvgConfig, PseudoGradientStrategy
 from fedserver.strategies.tensors import clip_update_norm, global_norm, is_finite
 
@@ -108,6 +109,7 @@ __all__ = [
     "Median",
     "PolynomialStaleness",
     "PseudoGradientStrategy",
+    "RunningMean",
     "ServerOptimiser",
     "StalenessFunction",
     "Strategy",

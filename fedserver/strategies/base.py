@@ -66,6 +66,18 @@ class Strategy(ABC):
     def aggregate(self, global_weights: Weights, updates: Sequence[ClientUpdate]) -> Weights:
         """Return the next global weights (new arrays; inputs are not modified)."""
 
+    def stream_weights(self, num_samples: int, staleness: int) -> tuple[float, float] | None:
+        """For a rule that is a weighted mean of the deltas, ``(c, t)``: the update's delta
+        enters the running sum with coefficient ``c`` and the normaliser with ``t``
+        (``fedserver.strategies.streaming``), and :meth:`apply` finishes the aggregate.
+        None (the default): the rule needs the whole batch (``aggregate``)."""
+        return None
+
+    def apply(self, global_weights: Weights, pseudo_grad: Weights) -> Weights:
+        """The next global weights from a mean streamed by the server (see
+        :meth:`stream_weights`); state changes as in ``aggregate``."""
+        raise NotImplementedError(f"strategy {self.name!r} does not stream")
+
     def accepts_staleness(self, staleness: int) -> bool:
         """Whether an update this many versions behind may be used at all."""
         return self.max_staleness is None or staleness <= self.max_staleness

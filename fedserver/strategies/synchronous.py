@@ -95,6 +95,17 @@ class PseudoGradientStrategy(Strategy):
                 )
         deltas = [_scaled(u.delta, self.staleness(u.staleness)) for u in updates]
         pseudo_grad = self.aggregator(deltas, [u.num_samples for u in updates], self._previous)
+        return self.apply(global_weights, pseudo_grad)
+
+    def stream_weights(self, num_samples: int, staleness: int) -> tuple[float, float] | None:
+        """With the mean rule: the update's ``(c_i, t_i)`` in the running sum
+        (``fedserver.strategies.streaming``); None with any other rule."""
+        if not isinstance(self.aggregator, Mean):
+            return None
+        weight = float(num_samples) if self.aggregator.weighted else 1.0
+        return weight * self.staleness(staleness), weight
+
+    def apply(self, global_weights: Weights, pseudo_grad: Weights) -> Weights:
         new_weights, new_state = self.optimiser.step(global_weights, pseudo_grad, self._opt_state)
         self._opt_state = new_state
         if self.aggregator.uses_history:

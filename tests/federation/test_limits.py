@@ -71,13 +71,25 @@ async def test_last_seen_is_kept_up_to_date(
     assert seen >= joined + 0.4
 
 
+@pytest.mark.parametrize(
+    ("aggregator", "held_expected", "result"),
+    [("median", [True, False], 2.0), ("mean", [False, False], 3.0)],
+    ids=["batch-rule", "streamed-mean"],
+)
 async def test_accepted_updates_past_the_memory_budget_wait_on_disk(
-    server_factory: Any,
+    server_factory: Any, aggregator: str, held_expected: list[bool], result: float
 ) -> None:
     # Prepare: a 256 KiB model and room for one update in memory; three robots report
+    # (the mean is folded into a running sum as updates arrive: it holds none of them)
     model = {"w": np.zeros(1 << 16, np.float32), "b": np.zeros(4, np.float32)}
     limits = Limits(pending_memory_mb=0.3)
-    async with server_factory(rounds=1, min_clients=3, limits=limits) as srv:
+    async with server_factory(
+        rounds=1,
+        min_clients=3,
+        limits=limits,
+        norm_bound=0,
+        strategy_params={"aggregator": aggregator},
+    ) as srv:
         await srv.publish_initial(model)
         robots = [srv.client(f"r{i}") for i in range(3)]
         for r in robots:
@@ -90,9 +102,11 @@ async def test_accepted_updates_past_the_memory_budget_wait_on_disk(
         v1 = await robots[0].wait_for_model(0, timeout=10)
         for r in robots:
             await r.close()
-    # Assert: one update held in memory, the other read back from its file; the mean is exact
-    assert held == [True, False] and in_memory == sum(a.nbytes for a in model.values())
-    np.testing.assert_allclose(v1.weights["w"], 3.0)
+    # Assert: with the batch rule one update held in memory, the other read back from its
+    # file; the streamed mean holds none; both exact
+    assert held == held_expected
+    assert in_memory == sum(a.nbytes for a in model.values()) * held_expected.count(True)
+    np.testing.assert_allclose(v1.weights["w"], result)
 
 
 async def test_idle_and_old_connections_are_recycled(server_factory: Any) -> None:

@@ -1,0 +1,153 @@
+"""Streaming aggregation: the mean rule folded into a running sum as updates arrive
+(``fedserver.strategies.streaming``) gives the batch rule's result, holding no update."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fed_helpers import Model, make_model
+from live_server import LiveServer
+
+from fedserver.config import ServerConfig
+from fedserver.strategies import ClientUpdate, RunningMean, make_strategy
+from fedserver.strategies.aggregate import fedavg
+
+
+def _trained(base: Model, seed: int, scale: float) -> Model:
+    rng = np.random.default_rng(seed)
+    return {
+        k: v + (rng.standard_normal(v.shape) * scale).astype(np.float32) for k, v in base.items()
+    }
+
+
+def test_running_mean_with_corrections_is_the_weighted_mean_of_scaled_deltas() -> None:
+    # Prepare: 5 updates of a 3-tensor model, sample weights, one delta to scale by 0.25
+    base = [np.asarray(a) for a in make_model(1).values()]
+    updates = [
+        [np.asarray(a) for a in _trained(make_model(1), i, i + 1.0).values()] for i in range(5)
+    ]
+    samples = [3.0, 1.0, 4.0, 1.0, 5.0]
+    deltas = [[w - b for w, b in zip(u, base, strict=True)] for u in updates]
+    deltas[2] = [d * np.float32(0.25) for d in deltas[2]]
+    # Execute: fold each, correct the third at the end
+    stream = RunningMean(base)
+    for i, (u, n) in enumerate(zip(updates, samples, strict=True)):
+        stream.fold(f"u{i}", u, base, n, n)
+    got = stream.mean([(updates[2], base, samples[2] * (0.25 - 1.0))])
+    # Assert: the batch rule's weighted mean, to float32 rounding; the sum itself unchanged
+    expected = fedavg(deltas, samples)
+    for g, e in zip(got, expected, strict=True):
+        assert g.dtype == e.dtype and g.shape == e.shape
+        np.testing.assert_allclose(g, e, rtol=1e-6, atol=1e-6)
+    again = stream.mean()
+    assert not np.allclose(again[0], got[0])
+    with pytest.raises(ValueError, match="already folded"):
+        stream.fold("u0", updates[0], base, 1.0, 1.0)
+
+
+async def _fedavg_run(tmp_path: Path, streaming: bool) -> tuple[list[Model], Any]:
+    """Two weighted FedAvg rounds of 4 robots (one update far longer than the others, so the
+    norm bound scales it) with a server restart in the middle of round 2."""
+    config = ServerConfig(
+        state_dir=tmp_path / ("stream" if streaming else "batch"),
+        listen="127.0.0.1:0",
+        rounds=2,
+        min_clients=4,
+        strategy_params={"aggregator": "mean", "weighted": "true"},
+    )
+    versions: list[Model] = []
+    srv = LiveServer(config)
+    srv.coordinator._streaming = streaming
+    await srv.start()
+    robots = [srv.client(f"r{i}") for i in range(4)]
+    for r in robots:
+        await r.join()
+    initial = make_model(11)
+    await srv.publish_initial(initial)
+    for i, r in enumerate(robots):
+        update = _trained(initial, i, 20.0 if i == 3 else 0.1 * (i + 1))
+        await r.push(update, base_version=0, num_samples=10 * (i + 1))
+    versions.append((await robots[0].wait_for_model(0, timeout=10)).weights)
+    for i, r in enumerate(robots[:2]):
+        await r.push(_trained(versions[0], 10 + i, 0.2), base_version=1, num_samples=7 + i)
+    memory = srv.coordinator._pending_bytes
+    for r in robots:
+        await r.close()
+    await srv.stop()  # a restart in mid-round: the running sum is rebuilt from the files
+    srv = LiveServer(config)
+    srv.coordinator._streaming = streaming
+    await srv.start()
+    robots = [srv.client(f"r{i}") for i in range(4)]
+    try:
+        for i, r in enumerate(robots[2:]):
+            await r.push(_trained(versions[0], 20 + i, 0.3), base_version=1, num_samples=3 + i)
+        versions.append((await robots[0].wait_for_model(1, timeout=10)).weights)
+    finally:
+        for r in robots:
+            await r.close()
+        await srv.stop()
+    return versions, memory
+
+
+@pytest.mark.asyncio
+async def test_streamed_fedavg_equals_the_batch_rule_across_a_restart(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Execute: the same two rounds with the running sum and with the batch rule
+    with caplog.at_level("INFO", logger="fedserver"):
+        streamed, memory_streamed = await _fedavg_run(tmp_path, streaming=True)
+    bounded = [r for r in caplog.records if r.getMessage() == "update_bounded"]
+    batch, memory_batch = await _fedavg_run(tmp_path, streaming=False)
+    # Assert: the same versions (to float32 rounding); the streamed rounds held no update
+    for s, b in zip(streamed, batch, strict=True):
+        for name in s:
+            np.testing.assert_allclose(s[name], b[name], rtol=2e-6, atol=2e-6)
+    assert memory_streamed == 0 and memory_batch > 0
+    assert len(bounded) == 1  # r3's long update was scaled down to the bound
+    assert not np.allclose(streamed[1]["fc1.bias"], streamed[0]["fc1.bias"])
+
+
+@pytest.mark.asyncio
+async def test_streamed_fedbuff_equals_the_batch_rule_with_stale_updates(
+    server_factory: Any,
+) -> None:
+    # Prepare: FedBuff with a buffer of 2 and s(t) = (1 + t)^-0.5
+    params = {"buffer_size": 2, "staleness": "polynomial", "a": 0.5}
+    strategy = make_strategy("fedbuff", params)
+    async with server_factory(strategy="fedbuff", strategy_params=params, rounds=10) as srv:
+        fast, other, slow = srv.client("f"), srv.client("o"), srv.client("s")
+        for c in (fast, other, slow):
+            await c.join()
+        initial = make_model(4)
+        await srv.publish_initial(initial)
+        # Execute: v1 from two fresh updates, then a slow one on v0 shares a buffer with a
+        # fresh one on v1
+        a, b = _trained(initial, 1, 0.1), _trained(initial, 2, 0.2)
+        await fast.push(a, base_version=0, num_samples=1)
+        await other.push(b, base_version=0, num_samples=1)
+        v1 = (await fast.wait_for_model(0, timeout=10)).weights
+        c, d = _trained(initial, 3, 0.15), _trained(v1, 4, 0.1)
+        await slow.push(c, base_version=0, num_samples=1)
+        await fast.push(d, base_version=1, num_samples=1)
+        v2 = (await fast.wait_for_model(1, timeout=10)).weights
+        for x in (fast, other, slow):
+            await x.close()
+
+    # Assert: what the batch rule gives on the same deltas and stalenesses
+    def update(cid: str, w: Model, base: Model, staleness: int) -> ClientUpdate:
+        ws = [np.asarray(w[k]) for k in initial]
+        bs = [np.asarray(base[k]) for k in initial]
+        delta = [x - y for x, y in zip(ws, bs, strict=True)]
+        return ClientUpdate(
+            client_id=cid, weights=ws, delta=delta, num_samples=1, staleness=staleness
+        )
+
+    g0 = [np.asarray(initial[k]) for k in initial]
+    e1 = strategy.aggregate(g0, [update("f", a, initial, 0), update("o", b, initial, 0)])
+    e2 = strategy.aggregate(e1, [update("s", c, initial, 1), update("f", d, v1, 0)])
+    for name, x1, x2 in zip(initial, e1, e2, strict=True):
+        np.testing.assert_allclose(v1[name], x1, rtol=2e-6, atol=2e-6)
+        np.testing.assert_allclose(v2[name], x2, rtol=2e-6, atol=2e-6)
