@@ -85,19 +85,37 @@ class ServerProcess:
             self.proc.kill()
             raise RuntimeError("fedserver did not start")
         self.peak_rss = 0
+        self.cpu_seconds = 0.0
+        """User + system CPU time of the server so far (sampled with the memory)."""
+        self.cpu_samples: list[tuple[float, float]] = []
+        """(Unix time, CPU seconds so far), every 0.2 s."""
         self._sampler = threading.Thread(target=self._sample, daemon=True)
         self._sampler.start()
 
     def _sample(self) -> None:
+        tick = os.sysconf("SC_CLK_TCK")
         while self.proc.poll() is None:
             try:
                 with open(f"/proc/{self.proc.pid}/status") as fh:
                     for line in fh:
                         if line.startswith("VmHWM:"):
                             self.peak_rss = max(self.peak_rss, int(line.split()[1]) << 10)
-            except OSError:
+                with open(f"/proc/{self.proc.pid}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+                self.cpu_seconds = (int(fields[11]) + int(fields[12])) / tick
+                self.cpu_samples.append((time.time(), self.cpu_seconds))
+            except (OSError, IndexError, ValueError):
                 return
             time.sleep(0.2)
+
+    def cpu_between(self, start: float, end: float) -> float:
+        """Server CPU seconds used between two Unix times (to the sampling's 0.2 s)."""
+
+        def at(t: float) -> float:
+            before = [cpu for when, cpu in self.cpu_samples if when <= t]
+            return before[-1] if before else 0.0
+
+        return at(end) - at(start)
 
     def events(self, name: str) -> list[dict[str, Any]]:
         """The server's log events called ``name`` (JSON lines), in order."""

@@ -9,6 +9,7 @@ the next version, "train", upload (an idempotent update id), repeat, leave. The 
 paper's Q-network shape unless ``--params`` asks for a flat one of that size.
 
     python bench/fleet_load.py --robots 200 --processes 4 --rounds 5
+    python bench/fleet_load.py --robots 1000 --train 0 --rounds 6     # federation overhead only
     python bench/fleet_load.py --robots 200 --auth none        # the same without tokens
     python bench/fleet_load.py --auth-cost                     # per-call cost of auth
 
@@ -74,7 +75,9 @@ async def _robot(
                 break
             await asyncio.sleep(train * rng.uniform(0.8, 1.2))
             step = np.float32(rng.normal(0, 1e-3))
-            trained = {k: np.asarray(v, np.float32) + step for k, v in model.weights.items()}
+            trained = model.weights  # trained in place: one model per robot in memory
+            for v in trained.values():
+                np.add(v, step, out=v)
             uid = f"{cid}-v{model.version}"
             t0 = time.perf_counter()
             await client.push(trained, base_version=model.version, num_samples=100, update_id=uid)
@@ -145,7 +148,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         else:
             tokens = dict(provision_tokens(state, ids))
             tokens.pop(OPERATOR)
-        extra = ["--no-sync-updates"] if args.no_sync_updates else []
+        extra = ["--sync-updates"] if args.sync_updates else []
         if args.auth == "none":
             extra += ["--auth", "none"]
         server = ServerProcess(
@@ -168,24 +171,34 @@ def run_fleet(args: argparse.Namespace) -> int:
     rounds = [b - a for a, b in itertools.pairwise(stamps)]
     uploads = [u for r in results for u in r["uploads"]]
     nbytes = sum(a.nbytes for a in model.values())
+    moved = 2 * nbytes * args.robots  # every robot downloads and uploads the model once
     print(
         f"fleet: {args.robots} robots in {args.processes} processes, {args.rounds} rounds, "
         f"model {sum(a.size for a in model.values()):,} params ({nbytes / 1e3:.0f} kB), "
         f"train {args.train:g} s, auth {args.auth}, "
-        f"{'no-sync-updates' if args.no_sync_updates else 'fsync per update'}"
+        f"{'fsync per update' if args.sync_updates else 'group commit'}"
     )
     print(f"  wall time            {wall:8.1f} s")
     if rounds:
+        p50, p99 = np.percentile(rounds, 50), np.percentile(rounds, 99)
         print(
-            f"  round time           median {statistics.median(rounds):6.2f} s  "
-            f"(min {min(rounds):.2f}, max {max(rounds):.2f}; rounds 2..{args.rounds}, "
-            f"train {args.train:g} s of it)"
+            f"  round time           p50 {p50:6.2f} s  p99 {p99:.2f} s  (min {min(rounds):.2f}; "
+            f"rounds 2..{args.rounds}, train {args.train:g} s of it)"
+        )
+        print(
+            f"  bytes moved          {moved / 1e6:8.1f} MB per round = "
+            f"{moved / 1e6 / (p50 - args.train):.0f} MB/s over the round's non-training time"
         )
     print(
         f"  upload latency       median {statistics.median(uploads) * 1e3:6.0f} ms  "
         f"p95 {np.percentile(uploads, 95) * 1e3:.0f} ms"
     )
     print(f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB")
+    per_round = server.cpu_between(stamps[1], stamps[-1]) / max(1, len(stamps) - 2)
+    print(
+        f"  server CPU           {per_round:8.2f} s per round (rounds 2..{args.rounds}); "
+        f"{server.cpu_seconds:.1f} s in all, joins included"
+    )
     print(
         f"  versions published   {len(aggregated)} of {args.rounds}; acknowledged updates "
         f"{len(acked)}; lost {missing}; every version has all {args.robots}: {complete}"
@@ -194,7 +207,9 @@ def run_fleet(args: argparse.Namespace) -> int:
         Path(args.json).write_text(
             json.dumps(
                 {"rounds": rounds, "uploads": uploads, "peak_rss": server.peak_rss,
-                 "wall": wall, "lost": missing, "complete": complete}
+                 "cpu": server.cpu_seconds, "cpu_per_round": per_round, "wall": wall,
+                 "lost": missing,
+                 "complete": complete, "bytes_per_round": moved}
             )
         )  # fmt: skip
     return 0 if missing == 0 and complete and len(aggregated) == args.rounds else 1
@@ -324,7 +339,7 @@ def main() -> int:
     p.add_argument("--train", type=float, default=1.0, help="seconds a robot 'trains' per round")
     p.add_argument("--params", type=int, default=0, help="a flat model of this many floats")
     p.add_argument("--auth", choices=["token", "none"], default="token")
-    p.add_argument("--no-sync-updates", action="store_true")
+    p.add_argument("--sync-updates", action="store_true", help="fsync each update (not grouped)")
     p.add_argument("--state-root", help="put the state dir under this directory (e.g. /dev/shm)")
     p.add_argument("--json", help="also write the raw figures here")
     p.add_argument("--auth-cost", action="store_true", help="measure the per-call auth cost")

@@ -83,6 +83,13 @@ _SEEN_FLUSH = 30.0
 """Seconds between writes of the clients' ``last_seen`` to the database."""
 _NORM_HISTORY_KEY = "norm_history"
 _COMMIT_RETRY = 0.5
+_REMOVE_INLINE = 64
+"""Batches up to this many updates have their files removed with the commit; larger ones
+in a worker thread after the lock is released (1,000 unlinks took ~0.4 s on this VM's disk
+under load, which held the next round's uploads)."""
+_INLINE_BYTES = 256 << 10
+"""Updates up to this size are checked and stored in the event loop, not a worker thread
+(the paper's Q-network is 133 kB: ~0.1 ms of work, less than two thread hops)."""
 """Seconds between attempts to commit a version after the disk failed one."""
 
 
@@ -184,6 +191,10 @@ class Coordinator:
         self._snapshot: ModelSnapshot | None = None
         self._bases: dict[int, list[npt.NDArray[np.floating]]] = {}
         self._pending: list[_Pending] = []
+        self._by_client: dict[str, list[int]] = {}
+        """Client id -> base versions of its pending updates (O(1) checks per upload)."""
+        self._cleanup: set[asyncio.Task[None]] = set()
+        """Removals of folded updates' files, run after the lock is released."""
         self._streaming = strategy.stream_weights(1, 0) is not None
         """The strategy's rule is a mean: updates are folded into ``_stream`` as they arrive
         and not kept in memory (fedserver.strategies.streaming)."""
@@ -237,6 +248,8 @@ class Coordinator:
         self._timer = asyncio.create_task(self._deadline_loop(), name="round-deadline")
 
     async def close(self) -> None:
+        if self._cleanup:
+            await asyncio.wait(set(self._cleanup))
         if self._timer is not None:
             self._timer.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -473,7 +486,10 @@ class Coordinator:
                 return early
             if header.kind == "initial":
                 return await self._submit_initial(header, arrays)
-            record, weights, norm = await _persist(self._accept, header, arrays, written)
+            small = header.meta.total_bytes <= _INLINE_BYTES
+            record, weights, norm = await _persist(
+                self._accept, header, arrays, written, inline=small
+            )
             self._add_pending(record, weights, norm)
             if self.metrics:
                 self.metrics.update_accepted(header.meta.total_bytes)
@@ -512,8 +528,7 @@ class Coordinator:
             seconds_to_deadline=remaining if self.synchronous else math.inf,
             rounds_total=self.config.rounds,
             registered=client_id in self._active,
-            reported_this_round=bool(client_id)
-            and any(p.record.client_id == client_id for p in self._pending),
+            reported_this_round=bool(client_id) and client_id in self._by_client,
             missed_rounds=list(self._missed.get(client_id, [])),
         )
 
@@ -551,14 +566,12 @@ class Coordinator:
                 f"update is {staleness} versions stale (base {base}, global {self._version}); "
                 f"strategy {self.config.strategy!r} accepts at most {self.strategy.max_staleness}"
             )
-        for p in self._pending:
-            if p.record.client_id == header.client_id and (
-                self.synchronous or p.record.base_version == base
-            ):
-                what = f"round {self.round}" if self.synchronous else f"base version {base}"
-                raise DuplicateUpdateError(
-                    f"client {header.client_id!r} already submitted an update for {what}"
-                )
+        bases = self._by_client.get(header.client_id, [])
+        if bases and (self.synchronous or base in bases):
+            what = f"round {self.round}" if self.synchronous else f"base version {base}"
+            raise DuplicateUpdateError(
+                f"client {header.client_id!r} already submitted an update for {what}"
+            )
         if header.meta.signature() != self._signature:
             raise InvalidUpdateError(_signature_mismatch(self._signature, header.meta))
 
@@ -673,17 +686,20 @@ class Coordinator:
     def _ready(self) -> bool:
         if self._version < 0 or self.run_complete or not self._pending:
             return False
-        if self._failed_batch == frozenset(p.record.update_id for p in self._pending):
+        if self._failed_batch is not None and self._failed_batch == frozenset(
+            p.record.update_id for p in self._pending
+        ):
             return False  # the strategy refused exactly this batch: wait until it changes
         if self._commit_failed and time.monotonic() < self._commit_retry_at:
             return False  # the disk failed the last commit: retry at most twice a second
         if not self.synchronous:
             return len(self._pending) >= self.strategy.buffer_size
-        reported = {p.record.client_id for p in self._pending}
+        reported = self._by_client.keys()
         if len(reported) < self.config.min_clients:
             return False
         overdue = time.monotonic() >= self._round_opened + self.config.round_deadline
-        return overdue or self._active <= reported
+        # (the subset test runs only once as many clients reported as are active)
+        return overdue or (len(reported) >= len(self._active) and self._active <= reported)
 
     async def _maybe_aggregate(self) -> None:
         """Aggregate the pending batch if it is complete; called under the lock. Memory is
@@ -730,6 +746,8 @@ class Coordinator:
             return
         self._norms = norms
         self._remove_pending(ids)
+        if len(ids) > _REMOVE_INLINE:
+            self._remove_files(ids)
         await self._published(arrays, len(batch), reported, missed, time.perf_counter() - started)
 
     async def _published(
@@ -782,6 +800,7 @@ class Coordinator:
             applied=sorted(applied),
             strategy_state=state,
             meta={_NORM_HISTORY_KEY: json.dumps([round(n, 9) for n in norms])},
+            remove_applied=len(applied) <= _REMOVE_INLINE,  # else after the lock is released
         )
         if missed:
             self.store.record_missed(self.round, missed)
@@ -840,6 +859,20 @@ class Coordinator:
         reference = pool[(len(pool) - 1) // 2]  # the lower median
         return self.config.norm_bound * reference
 
+    def _remove_files(self, update_ids: frozenset[str]) -> None:
+        """Delete folded updates' files in a worker thread, off the lock: a round of a
+        thousand robots would otherwise hold the next round's first uploads for it."""
+
+        async def remove() -> None:
+            try:
+                await asyncio.to_thread(self.store.remove_update_files, update_ids)
+            except OSError as exc:  # left for the next start's cleanup
+                log_event(log, "update_files_not_removed", level=logging.WARNING, error=str(exc))
+
+        task = asyncio.create_task(remove(), name="remove-update-files")
+        self._cleanup.add(task)
+        task.add_done_callback(self._cleanup.discard)
+
     async def _publish(self) -> None:
         async with self._changed:
             self._changed.notify_all()
@@ -867,7 +900,7 @@ class Coordinator:
         if time.monotonic() < self._round_opened + self.config.round_deadline:
             return
         async with self._lock:
-            reported = {p.record.client_id for p in self._pending}
+            reported = self._by_client.keys()
             if len(reported) < self.config.min_clients and not self._deadline_warned:
                 self._deadline_warned = True
                 log_event(
@@ -977,6 +1010,7 @@ class Coordinator:
         if keep:
             self._pending_bytes += nbytes
         self._pending.append(_Pending(record, weights if keep else None, norm, nbytes))
+        self._by_client.setdefault(record.client_id, []).append(record.base_version)
 
     def _remove_pending(self, update_ids: set[str] | frozenset[str]) -> None:
         self._stream = None  # (a new version, or fewer updates: the next close starts anew)
@@ -987,6 +1021,9 @@ class Coordinator:
             elif p.weights is not None:
                 self._pending_bytes -= p.nbytes
         self._pending = kept
+        self._by_client = {}
+        for p in kept:
+            self._by_client.setdefault(p.record.client_id, []).append(p.record.base_version)
 
     def _drop_client(self, client_id: str) -> None:
         self._active.discard(client_id)
@@ -1059,11 +1096,12 @@ def _check_fields(what: str, fields: Mapping[str, object], max_bytes: int) -> No
         )
 
 
-async def _persist(fn: Callable[..., T], *args: Any) -> T:
-    """Run a store write in a worker thread; disk and database errors become
-    ``StorageError`` (UNAVAILABLE to the client: nothing was kept, retry)."""
+async def _persist(fn: Callable[..., T], *args: Any, inline: bool = False) -> T:
+    """Run a store write in a worker thread (``inline``: in the event loop, for work shorter
+    than the hop to a thread); disk and database errors become ``StorageError``
+    (UNAVAILABLE to the client: nothing was kept, retry)."""
     try:
-        return await asyncio.to_thread(fn, *args)
+        return fn(*args) if inline else await asyncio.to_thread(fn, *args)
     except (OSError, sqlite3.Error) as exc:
         log_event(log, "storage_error", level=logging.ERROR, error=f"{type(exc).__name__}: {exc}")
         raise StorageError(

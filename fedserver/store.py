@@ -386,9 +386,12 @@ class StateStore:
         applied: Iterable[str] = (),
         strategy_state: Mapping[str, npt.NDArray[np.generic]] | None = None,
         meta: Mapping[str, str] | None = None,
+        remove_applied: bool = True,
     ) -> None:
         """Persist a new global version and mark the updates folded into it, atomically
-        (``meta`` entries are written in the same transaction)."""
+        (``meta`` entries are written in the same transaction). Their files are removed
+        then, or with ``remove_applied=False`` left to :meth:`remove_update_files` (a crash
+        before that leaves them to the next start's cleanup)."""
         latest = self.latest_version()
         if latest is not None and version <= latest:
             raise ValueError(f"version {version} would not advance past {latest}")
@@ -409,7 +412,13 @@ class StateStore:
             for key, value in (meta or {}).items():
                 self.set_meta(key, value)
         self._unsynced.clear()
-        for update_id in applied:
+        if remove_applied:
+            self.remove_update_files(applied)
+
+    def remove_update_files(self, update_ids: Iterable[str]) -> None:
+        """Delete the files of updates already folded into a committed version (touches no
+        database row: safe beside the store's other calls)."""
+        for update_id in update_ids:
             self._update_path(update_id).unlink(missing_ok=True)
 
     def _sync_update_files(self, update_ids: Iterable[str]) -> None:

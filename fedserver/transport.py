@@ -40,7 +40,7 @@ from fedrl.wire import (
 from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
 from fedserver.config import ServerConfig
-from fedserver.coordinator import Coordinator, Status, UpdateHeader
+from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
 from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
@@ -52,6 +52,9 @@ SERVICE_NAME = "fedrl.v1.Federation"
 _HEADER_ROOM = 1 << 20
 """Largest message = one data chunk plus this (an update header describing many tensors)."""
 _REFRESH_SECONDS = 0.5
+_MAP_MIN_BYTES = 1 << 20
+"""Uploads from this size on are mapped from their file instead of copied into a buffer
+(below it, mapping a file costs more system calls than the copy it saves)."""
 """How often the credentials are re-read from the database (revocation without restart)."""
 
 
@@ -92,6 +95,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.joins = JoinLimiter(
             lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
         )
+        self._encoding: tuple[ModelSnapshot, list[bytes]] | None = None
 
     # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
@@ -215,20 +219,29 @@ class FederationServicer(pb_grpc.FederationServicer):
                 )
             )
             return
-        await context.write(
-            pb.ModelChunk(
-                header=pb.ModelHeader(
-                    version=snapshot.version,
-                    round=snapshot.round,
-                    payload=meta_to_pb(snapshot.meta),
-                    run_complete=snapshot.run_complete,
-                )
-            )
-        )
-        for parts in iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes):
-            await context.write(encode_data_chunk(parts))  # a pre-encoded ModelChunk
+        for message in self._encoded(snapshot):
+            await context.write(message)
         if self.metrics:
             self.metrics.model_sent(snapshot.meta.total_bytes)
+
+    def _encoded(self, snapshot: ModelSnapshot) -> list[bytes]:
+        """The download's messages (header, then data chunks) as wire bytes, encoded once
+        per published version and shared by every robot that downloads it."""
+        cached = self._encoding
+        if cached is not None and cached[0] is snapshot:
+            return cached[1]
+        header = pb.ModelChunk(
+            header=pb.ModelHeader(
+                version=snapshot.version,
+                round=snapshot.round,
+                payload=meta_to_pb(snapshot.meta),
+                run_complete=snapshot.run_complete,
+            )
+        )
+        chunks = iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes)
+        messages = [header.SerializeToString(), *(encode_data_chunk(p) for p in chunks)]
+        self._encoding = (snapshot, messages)
+        return messages
 
     async def UploadUpdate(
         self,
@@ -274,7 +287,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                     assembler = Assembler(
                         header.meta,
                         max_bytes=self.coord.config.max_upload_bytes,
-                        keep=written is None,
+                        keep=written is None or header.meta.total_bytes < _MAP_MIN_BYTES,
                     )
                 except PayloadError as exc:
                     if written is not None:
@@ -311,7 +324,9 @@ class FederationServicer(pb_grpc.FederationServicer):
                 if written is not None:
                     _storage(written.write, data)
             assembler.verify()
-            return assembler.finish() if written is None else written.arrays()
+            if written is not None and assembler.meta.total_bytes >= _MAP_MIN_BYTES:
+                return written.arrays()
+            return assembler.finish()
         except PayloadError as exc:
             raise errors.CorruptTransferError(str(exc)) from exc
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ import pytest
 from fed_helpers import Model, make_model
 from live_server import LiveServer
 
+from fedserver import coordinator
 from fedserver.config import ServerConfig
 from fedserver.strategies import ClientUpdate, RunningMean, make_strategy
 from fedserver.strategies.aggregate import fedavg
@@ -151,3 +153,30 @@ async def test_streamed_fedbuff_equals_the_batch_rule_with_stale_updates(
     for name, x1, x2 in zip(initial, e1, e2, strict=True):
         np.testing.assert_allclose(v1[name], x1, rtol=2e-6, atol=2e-6)
         np.testing.assert_allclose(v2[name], x2, rtol=2e-6, atol=2e-6)
+
+
+@pytest.mark.asyncio
+async def test_a_large_batch_has_its_files_removed_after_the_commit(
+    server_factory: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Prepare: every batch counts as large
+    monkeypatch.setattr(coordinator, "_REMOVE_INLINE", 0)
+    async with server_factory(rounds=1, min_clients=2) as srv:
+        a, b = srv.client("a"), srv.client("b")
+        await a.join()
+        await b.join()
+        initial = make_model(6)
+        await srv.publish_initial(initial)
+        # Execute
+        await a.push(_trained(initial, 1, 0.1), base_version=0, num_samples=1)
+        await b.push(_trained(initial, 2, 0.1), base_version=0, num_samples=1)
+        v1 = await a.wait_for_model(0, timeout=10)
+        for _ in range(100):  # bounded: 10 s
+            if not list(srv.store.updates.iterdir()):
+                break
+            await asyncio.sleep(0.1)
+        leftovers = list(srv.store.updates.iterdir())
+        await a.close()
+        await b.close()
+    # Assert: version 1 published, and both files gone once the removal ran
+    assert v1.version == 1 and leftovers == []
