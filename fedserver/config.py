@@ -65,6 +65,9 @@ class Limits:
     been noticed dead yet)."""
     upload_memory_mb: float = 1024.0
     """Receive buffers of all uploads in flight together; an upload beyond it is refused."""
+    download_memory_mb: float = 512.0
+    """Send buffers of all downloads in flight together; a download beyond it waits its
+    turn (one always goes through)."""
     pending_memory_mb: float = 2048.0
     """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
     (they always are on disk) and are read back when the round closes."""

@@ -1,4 +1,4 @@
-"""Admission control: rate limits, per-identity call counts and a memory budget.
+"""Admission control: rate limits, per-identity call counts, memory budgets.
 
 Each refusal raises ``ServerBusyError`` (``RESOURCE_EXHAUSTED`` on the wire), which clients
 treat as "retry later" with backoff. Everything here is event-loop-only (no locks needed).
@@ -6,9 +6,11 @@ treat as "retry later" with backoff. Everything here is event-loop-only (no lock
 
 from __future__ import annotations
 
+import asyncio
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections import deque
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager, contextmanager
 
 from fedserver.errors import ServerBusyError
 
@@ -115,3 +117,47 @@ class MemoryBudget:
             yield
         finally:
             self.used -= nbytes
+
+
+class SendQueue:
+    """Bytes that may sit in the send buffers of downloads in flight at once. A download
+    past it waits its turn (first come, first served) instead of being refused; one always
+    goes through, whatever its size. Without it a thousand robots downloading a 4 MB model
+    at once had the server buffer 4 GB."""
+
+    def __init__(self, limit_bytes: int) -> None:
+        self.limit = limit_bytes
+        self.used = 0
+        self._waiters: deque[tuple[int, asyncio.Future[None]]] = deque()
+
+    def _fits(self, nbytes: int) -> bool:
+        return self.used == 0 or self.used + nbytes <= self.limit
+
+    def _wake(self) -> None:
+        while self._waiters and self._fits(self._waiters[0][0]):
+            nbytes, waiter = self._waiters.popleft()
+            if not waiter.done():
+                self.used += nbytes
+                waiter.set_result(None)
+
+    @asynccontextmanager
+    async def hold(self, nbytes: int) -> AsyncIterator[None]:
+        if not self._waiters and self._fits(nbytes):
+            self.used += nbytes
+        else:
+            waiter = asyncio.get_running_loop().create_future()
+            self._waiters.append((nbytes, waiter))
+            try:
+                await waiter
+            except asyncio.CancelledError:
+                if waiter.done() and not waiter.cancelled():  # granted as it was cancelled
+                    self.used -= nbytes
+                    self._wake()
+                elif (nbytes, waiter) in self._waiters:
+                    self._waiters.remove((nbytes, waiter))
+                raise
+        try:
+            yield
+        finally:
+            self.used -= nbytes
+            self._wake()

@@ -41,7 +41,7 @@ from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
-from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget
+from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget, SendQueue
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.store import TensorFileWriter
@@ -96,6 +96,7 @@ class FederationServicer(pb_grpc.FederationServicer):
             lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
         )
         self._encoding: tuple[ModelSnapshot, list[bytes]] | None = None
+        self.download_memory = SendQueue(int(lim.download_memory_mb * (1 << 20)))
 
     # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
@@ -219,8 +220,9 @@ class FederationServicer(pb_grpc.FederationServicer):
                 )
             )
             return
-        for message in self._encoded(snapshot):
-            await context.write(message)
+        async with self.download_memory.hold(snapshot.meta.total_bytes):
+            for message in self._encoded(snapshot):
+                await context.write(message)
         if self.metrics:
             self.metrics.model_sent(snapshot.meta.total_bytes)
 

@@ -19,6 +19,7 @@ from fedclient.client import FederationClient, PermissionDeniedError
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedserver.config import Limits
+from fedserver.limits import SendQueue
 
 
 def _plus(model: Model, amount: float) -> Model:
@@ -234,3 +235,31 @@ async def test_oversized_metadata_is_refused(server_factory: Any) -> None:
         ok = await stub.GetStatus(pb.StatusRequest(), metadata=srv.metadata("m"), timeout=5)
     assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert ok.global_version == -1
+
+
+@pytest.mark.asyncio
+async def test_downloads_past_the_send_budget_wait_their_turn_in_order() -> None:
+    # Prepare: room for two 4-byte downloads; a fifth larger than the whole budget
+    queue = SendQueue(8)
+    order: list[str] = []
+    gate = asyncio.Event()
+
+    async def download(name: str, nbytes: int) -> None:
+        async with queue.hold(nbytes):
+            order.append(name)
+            await gate.wait()
+
+    # Execute: four downloads start, two get in; one waiter is cancelled; then all finish
+    tasks = {n: asyncio.create_task(download(n, 4)) for n in "abcd"}
+    await asyncio.sleep(0.01)
+    in_flight = (list(order), queue.used)
+    tasks["c"].cancel()
+    big = asyncio.create_task(download("big", 100))
+    await asyncio.sleep(0.01)
+    gate.set()
+    await asyncio.gather(*(t for n, t in tasks.items() if n != "c"), big)
+    # Assert: at most the budget at once, first come first served, the cancelled one
+    # skipped, the oversized one served alone; nothing left held
+    assert in_flight == (["a", "b"], 8)
+    assert order == ["a", "b", "d", "big"] and tasks["c"].cancelled()
+    assert queue.used == 0
