@@ -10,7 +10,9 @@ It subscribes to ``cmd_vel`` (``geometry_msgs/Twist``, or ``TwistStamped`` with
 wall or an obstacle), one tick at a time. A command older than ``--cmd-timeout`` stops the base,
 as real bases do (0 switches that off). ``--latency``, ``--accel`` / ``--angular-accel`` and
 ``--odom-noise`` / ``--odom-drift`` add a real base's imperfections
-(:class:`bridges.imperfections.Imperfections`).
+(:class:`bridges.imperfections.Imperfections`). With ``--operator SECONDS`` it also plays a site
+operator: a driver that cannot get its base clear and asks for one (``operator_needed`` in its
+diagnostics) has the base carried to a free place that many seconds later.
 
 **Time.** Without ``--clock`` the robot runs in real time. With ``--clock`` it publishes its
 simulated time on ``--clock-topic`` (``/clock``) and runs in lockstep with whoever drives it:
@@ -40,6 +42,7 @@ import numpy as np
 import rclpy
 import rclpy.context
 import rclpy.executors
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
@@ -80,6 +83,8 @@ class SimBase:
         imperfections: Imperfections | None = None,
         pose_rate: float = 0.0,
         pose_noise: float = 0.0,
+        operator: float = 0.0,
+        operator_topic: str = "status",
     ) -> None:
         self.world, self.rate, self.cmd_timeout = world, rate, cmd_timeout
         self.clock, self.lease, self.strict = clock, lease, strict and clock
@@ -88,6 +93,7 @@ class SimBase:
         self.sim_time = 0.0
         self.commands = 0
         self._cmd_at = -math.inf
+        self._anchor = time.monotonic()
         self._cond = threading.Condition()
         self._stopping = False
         self._context = rclpy.context.Context()
@@ -107,6 +113,13 @@ class SimBase:
         self.pose_rate, self.pose_noise = pose_rate, pose_noise
         self._pose_due = 0.0
         self._pose_rng = np.random.default_rng(imperfections.seed if imperfections else 0)
+        self.operator = operator
+        self.carried = 0
+        """Times the stand-in's operator carried the base clear."""
+        self._carry_at = math.inf  # wall time the operator gets to a stuck base
+        self._carry_rng = np.random.default_rng((imperfections.seed if imperfections else 0) + 1)
+        if operator > 0:
+            self.node.create_subscription(DiagnosticArray, operator_topic, self._on_diagnostics, 10)
         stamped = cmd_vel_type == "twist_stamped"
         self.node.create_subscription(
             TwistStamped if stamped else Twist,
@@ -156,11 +169,38 @@ class SimBase:
             self.imperfections.command(self.sim_time, float(twist.linear.x), float(twist.angular.z))
             self._cond.notify_all()
 
+    def _on_diagnostics(self, msg: Any) -> None:
+        """A driver asking for an operator (``state: operator_needed`` in its diagnostics) gets
+        one ``operator`` wall-clock seconds later."""
+        asking = any(
+            v.key == "state" and v.value == "operator_needed" for s in msg.status for v in s.values
+        )
+        with self._cond:
+            if asking and self._carry_at == math.inf:
+                self._carry_at = time.monotonic() + self.operator
+                self._cond.notify_all()
+
+    def _carry_if_due(self) -> None:
+        """The operator sets the base down at rest somewhere clear, and sets its pose (as with
+        an initial pose in RViz): odometry restarts at the true pose (lock held)."""
+        if time.monotonic() < self._carry_at:
+            return
+        self._carry_at = math.inf
+        x, y, yaw = self.world.carry(self._carry_rng)
+        self.imperfections.restart()
+        self.carried += 1
+        print(
+            f"sim_base: operator carried the base to ({x:.2f}, {y:.2f}, {yaw:.2f}) "
+            f"[{self.carried}]",
+            file=sys.stderr,
+            flush=True,
+        )
+
     # -- the world's loop --------------------------------------------------------------------------
 
     def _run(self) -> None:
         tick = 1.0 / self.rate
-        anchor = time.monotonic()  # wall time at which sim time 0 passed, for real-time pace
+        self._anchor = time.monotonic()  # wall time at which sim time 0 passed (real-time pace)
         ticks = 0
         with self._cond:
             while not self._stopping:
@@ -171,10 +211,11 @@ class SimBase:
                         self._emit(*self._last)
                     continue
                 if not driven:  # keep real-time pace (woken early by a command)
-                    due = anchor + self.sim_time + tick
+                    due = self._anchor + self.sim_time + tick
                     if time.monotonic() < due:
                         self._cond.wait(due - time.monotonic())
                         continue
+                self._carry_if_due()
                 fresh = self.cmd_timeout <= 0 or self.sim_time - self._cmd_at <= self.cmd_timeout
                 if not fresh:
                     self.imperfections.command(self.sim_time, 0.0, 0.0)
@@ -187,7 +228,7 @@ class SimBase:
                 ticks += 1
                 self.sim_time = ticks / self.rate  # counted, not summed: no drift off the grid
                 if driven:
-                    anchor = time.monotonic() - self.sim_time
+                    self._anchor = time.monotonic() - self.sim_time
                 self._publish(sensed, tick)
 
     def _publish(self, sensed: Sensed, tick: float) -> None:
@@ -207,7 +248,11 @@ class SimBase:
         )
 
     def _emit(self, sensed: Sensed, odometry: tuple[float, float, float, float, float]) -> None:
-        stamp = _stamp(self.sim_time) if self.clock else self.node.get_clock().now().to_msg()
+        if self.clock:
+            stamp = _stamp(self.sim_time)
+        else:  # the wall time the tick stands for: a starved loop catching up is not late data
+            late = time.monotonic() - (self._anchor + self.sim_time)
+            stamp = _stamp(time.time() - max(0.0, late))
         x, y, yaw, linear, angular = odometry
         odom = Odometry()
         odom.header.stamp = stamp
@@ -327,6 +372,17 @@ def main(argv: list[str] | None = None) -> int:
         "pose: what AMCL would give) at this rate, Hz (0: none)",
     )
     p.add_argument("--pose-noise", type=float, default=0.0, help="its noise, m (and rad)")
+    p.add_argument(
+        "--operator",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="play a site operator: when the driver asks for one (state operator_needed on its "
+        "diagnostics), carry the base to a free place this many seconds later (0: nobody comes)",
+    )
+    p.add_argument(
+        "--operator-topic", default="status", help="the driver's diagnostics (DiagnosticArray)"
+    )
     p.set_defaults(rate=None, start=None)
     args = p.parse_args(argv)
     pybullet = args.world == "pybullet"
@@ -335,8 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     args.scan_range = args.scan_range or (2.0 if pybullet else 6.0)
     args.lease = args.lease or 1 / 20
     check_standin_args(p, args)
-    if args.rays < 0 or args.lease <= 0 or args.scan_range <= 0:
-        p.error("--rays must be >= 0, --lease and --scan-range > 0")
+    if args.rays < 0 or args.lease <= 0 or args.scan_range <= 0 or args.operator < 0:
+        p.error("--rays and --operator must be >= 0, --lease and --scan-range > 0")
     try:
         imperfections = Imperfections(
             latency=args.latency,
@@ -361,6 +417,8 @@ def main(argv: list[str] | None = None) -> int:
         imperfections=imperfections,
         pose_rate=args.pose_rate,
         pose_noise=args.pose_noise,
+        operator=args.operator,
+        operator_topic=args.operator_topic,
     ).start()
     banner = (
         f"sim_base: {args.world} world serving {base.node.get_namespace()} at {args.rate:g} Hz"
