@@ -84,7 +84,9 @@ class ServerSection:
     """Seconds of failed retries (server down) before the robot gives up."""
     status_poll: float = 2.0
     """Seconds between status queries while training, so a robot stops a round that nobody
-    will aggregate once the run completes (one small RPC each)."""
+    will aggregate once the run completes (one small RPC each); and, while it waits for the
+    version after its acknowledged update, between checks that the server still holds that
+    update (a server that lost it in a power cut gets it again)."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
