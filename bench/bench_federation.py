@@ -89,15 +89,18 @@ async def bench_transfer(
             await operator.push(model, base_version=-1, num_samples=0, initial=True)
             await operator.close()
             await clients[0].pull(-1)  # warm up the channel
+            cpu = [(server.cpu_now(), time.process_time())]
             t0 = time.perf_counter()
             for _ in range(repeats):
                 got = await clients[0].pull(-1)
                 assert got is not None
             down = (time.perf_counter() - t0) / repeats
+            cpu.append((server.cpu_now(), time.process_time()))
             t0 = time.perf_counter()
             for c in clients[1:]:
                 await c.push(model, base_version=0, num_samples=1)
             up = (time.perf_counter() - t0) / repeats
+            cpu.append((server.cpu_now(), time.process_time()))
             for c in clients:
                 await c.close()
         finally:
@@ -107,6 +110,12 @@ async def bench_transfer(
     print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
     print(f"    upload              {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
     print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
+    (s0, c0), (s1, c1), (s2, c2) = cpu
+    print(
+        f"    CPU per transfer    download: server {(s1 - s0) / repeats * 1e3:.0f} ms, robot "
+        f"{(c1 - c0) / repeats * 1e3:.0f} ms; upload: server {(s2 - s1) / repeats * 1e3:.0f} ms, "
+        f"robot {(c2 - c1) / repeats * 1e3:.0f} ms"
+    )
 
 
 async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:

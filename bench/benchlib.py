@@ -108,6 +108,12 @@ class ServerProcess:
                 return
             time.sleep(0.2)
 
+    def cpu_now(self) -> float:
+        """The server's user + system CPU seconds, read now."""
+        with open(f"/proc/{self.proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def cpu_between(self, start: float, end: float) -> float:
         """Server CPU seconds used between two Unix times (to the sampling's 0.2 s)."""
 
