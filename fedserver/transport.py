@@ -31,6 +31,7 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    chunk_parser,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -39,8 +40,8 @@ from fedrl.wire import (
 from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
 from fedserver.config import ServerConfig
-from fedserver.coordinator import Coordinator, Status, UpdateHeader
-from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget
+from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
+from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget, SendQueue
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.store import TensorFileWriter
@@ -51,6 +52,9 @@ SERVICE_NAME = "fedrl.v1.Federation"
 _HEADER_ROOM = 1 << 20
 """Largest message = one data chunk plus this (an update header describing many tensors)."""
 _REFRESH_SECONDS = 0.5
+_MAP_MIN_BYTES = 1 << 20
+"""Uploads from this size on are mapped from their file instead of copied into a buffer
+(below it, mapping a file costs more system calls than the copy it saves)."""
 """How often the credentials are re-read from the database (revocation without restart)."""
 
 
@@ -91,6 +95,8 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.joins = JoinLimiter(
             lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
         )
+        self._encoding: tuple[ModelSnapshot, list[bytes]] | None = None
+        self.download_memory = SendQueue(int(lim.download_memory_mb * (1 << 20)))
 
     # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
@@ -214,24 +220,34 @@ class FederationServicer(pb_grpc.FederationServicer):
                 )
             )
             return
-        await context.write(
-            pb.ModelChunk(
-                header=pb.ModelHeader(
-                    version=snapshot.version,
-                    round=snapshot.round,
-                    payload=meta_to_pb(snapshot.meta),
-                    run_complete=snapshot.run_complete,
-                )
-            )
-        )
-        for parts in iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes):
-            await context.write(encode_data_chunk(parts))  # a pre-encoded ModelChunk
+        async with self.download_memory.hold(snapshot.meta.total_bytes):
+            for message in self._encoded(snapshot):
+                await context.write(message)
         if self.metrics:
             self.metrics.model_sent(snapshot.meta.total_bytes)
 
+    def _encoded(self, snapshot: ModelSnapshot) -> list[bytes]:
+        """The download's messages (header, then data chunks) as wire bytes, encoded once
+        per published version and shared by every robot that downloads it."""
+        cached = self._encoding
+        if cached is not None and cached[0] is snapshot:
+            return cached[1]
+        header = pb.ModelChunk(
+            header=pb.ModelHeader(
+                version=snapshot.version,
+                round=snapshot.round,
+                payload=meta_to_pb(snapshot.meta),
+                run_complete=snapshot.run_complete,
+            )
+        )
+        chunks = iter_chunk_parts(snapshot.views, self.coord.config.chunk_bytes)
+        messages = [header.SerializeToString(), *(encode_data_chunk(p) for p in chunks)]
+        self._encoding = (snapshot, messages)
+        return messages
+
     async def UploadUpdate(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         async def run() -> pb.UploadResponse:
@@ -248,12 +264,12 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def _upload(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         identity = self._identify(context)  # before reading anything a stranger sends
         first = await self._next_message(request_iterator)
-        if first is None or first.WhichOneof("kind") != "header":
+        if not isinstance(first, pb.UpdateChunk) or first.WhichOneof("kind") != "header":
             raise errors.InvalidUpdateError("an upload must start with an UpdateHeader message")
         action: Action = (
             "upload_initial" if first.header.kind == pb.UPDATE_KIND_INITIAL else "upload_trained"
@@ -265,13 +281,20 @@ class FederationServicer(pb_grpc.FederationServicer):
             if early is not None:  # a retry of an accepted update: do not read it again
                 return _upload_response(early.round, early.global_version, True, early.message)
             with self.upload_memory.reserve(header.meta.total_bytes):
-                try:
-                    assembler = Assembler(header.meta, max_bytes=self.coord.config.max_upload_bytes)
-                except PayloadError as exc:
-                    raise errors.InvalidUpdateError(str(exc)) from exc
-                # The update's file fills as chunks arrive, so its durable write overlaps the
-                # transfer; it is committed only if the update is accepted as sent.
+                # The update's file fills as chunks arrive, so its write overlaps the transfer,
+                # and its arrays are mapped from it (no copy in memory); it is committed only
+                # if the update is accepted as sent.
                 written = _storage(self.coord.open_update_file, header)
+                try:
+                    assembler = Assembler(
+                        header.meta,
+                        max_bytes=self.coord.config.max_upload_bytes,
+                        keep=written is None or header.meta.total_bytes < _MAP_MIN_BYTES,
+                    )
+                except PayloadError as exc:
+                    if written is not None:
+                        written.abort()
+                    raise errors.InvalidUpdateError(str(exc)) from exc
                 handed_over = False
                 try:
                     arrays = await self._receive(request_iterator, assembler, written)
@@ -287,25 +310,31 @@ class FederationServicer(pb_grpc.FederationServicer):
 
     async def _receive(
         self,
-        request_iterator: AsyncIterator[pb.UpdateChunk],
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         assembler: Assembler,
         written: TensorFileWriter | None,
     ) -> dict[str, Any]:
         try:
             while (message := await self._next_message(request_iterator)) is not None:
-                if message.WhichOneof("kind") != "data":
+                if isinstance(message, memoryview):
+                    data: memoryview | bytes = message
+                elif message.WhichOneof("kind") == "data":  # (data among other fields)
+                    data = message.data
+                else:
                     raise errors.CorruptTransferError("a second header arrived mid-transfer")
-                data = message.data
                 assembler.feed(data)
                 if written is not None:
                     _storage(written.write, data)
+            assembler.verify()
+            if written is not None and assembler.meta.total_bytes >= _MAP_MIN_BYTES:
+                return written.arrays()
             return assembler.finish()
         except PayloadError as exc:
             raise errors.CorruptTransferError(str(exc)) from exc
 
     async def _next_message(
-        self, request_iterator: AsyncIterator[pb.UpdateChunk]
-    ) -> pb.UpdateChunk | None:
+        self, request_iterator: AsyncIterator[pb.UpdateChunk | memoryview]
+    ) -> pb.UpdateChunk | memoryview | None:
         idle = self.limits.stream_idle_timeout
         try:
             async with asyncio.timeout(idle):
@@ -436,7 +465,9 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
 
     What the generated ``add_FederationServicer_to_server`` does, built from the service
     descriptor, except that DownloadModel's chunks may be pre-encoded bytes
-    (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download.
+    (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download,
+    and that UploadUpdate's data chunks arrive as views of the received bytes
+    (:func:`fedrl.wire.chunk_parser`), which saves two more per upload.
     """
     service = pb.DESCRIPTOR.services_by_name["Federation"]
     handlers = {}
@@ -446,7 +477,11 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
         factory = _HANDLER_FACTORIES[(method.client_streaming, method.server_streaming)]
         handlers[method.name] = factory(
             getattr(servicer, method.name),
-            request_deserializer=request.FromString,
+            request_deserializer=(
+                chunk_parser(pb.UpdateChunk)
+                if method.name == "UploadUpdate"
+                else request.FromString
+            ),
             response_serializer=(
                 serialize_chunk if method.name == "DownloadModel" else response.SerializeToString
             ),
