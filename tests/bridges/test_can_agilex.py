@@ -109,7 +109,7 @@ def test_the_standin_ignores_motion_until_can_mode_and_stops_after_its_own_timeo
 
 def test_an_estop_holds_the_base_and_the_next_episode_waits_for_its_release() -> None:
     with rig_on("agilex") as rig, rig.bridge(operator_wait=10.0) as bridge:
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env = NavigationEnv(bridge, config={"control_period": PERIOD})
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(0)
         # Execute: someone presses the e-stop

@@ -51,7 +51,7 @@ def test_commands_stream_at_the_profiles_rate_and_stop_when_nobody_drives(kind: 
 @pytest.mark.parametrize("kind", ["agilex", "cia402"])
 def test_lost_feedback_stops_the_base_and_truncates_the_episode(kind: str) -> None:
     with rig_on(kind) as rig, rig.bridge(odom_timeout=0.3) as bridge:
-        env = NavigationEnv(bridge, config={"control_period": PERIOD, "max_steps": 50})
+        env = NavigationEnv(bridge, config={"control_period": PERIOD})
         env.reset(options={"target": (-1.5, -1.5)})
         env.step(1)
         # Execute: the base stops answering (its odometry frames stop)
