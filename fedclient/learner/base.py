@@ -59,7 +59,10 @@ class EpisodeRecord:
     is_success: bool | None
     """``info.get("is_success")`` of the last step (Gymnasium's convention), if reported."""
     stats: Mapping[str, float] = field(default_factory=dict)
-    """The learner's own figures at the episode's end, logged with it (the DDQN: epsilon)."""
+    """The learner's own figures at the episode's end, logged with it (the DDQN: epsilon, its
+    mean loss and Q value; PPO: mean value and entropy, the latest update's losses)."""
+    seconds: float = 0.0
+    """Wall-clock time the episode took, learning included (0.0 if not measured)."""
 
     @property
     def succeeded(self) -> bool:
@@ -127,6 +130,29 @@ class Learner(Protocol):
 
     def metrics(self) -> dict[str, float]:
         """Figures reported with each update (e.g. an exploration rate); may be empty."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExportedPolicy:
+    """A learner's greedy policy as one module, for ``fedclient export`` (ONNX, TorchScript)."""
+
+    module: Any
+    """A ``torch.nn.Module``: float32 observations ``(B, obs_dim)`` -> ``(action, values)``,
+    the action as the environment takes it (int64 ``(B,)``, or float32 ``(B, A)`` within the
+    action box) and ``values`` float32 ``(B, K)``, the network output it was chosen from."""
+    values: str
+    """What ``values`` holds: ``q_values``, ``logits`` or ``action_mean``."""
+    normalisation: Mapping[str, Any] | None = None
+    """The observation normalisation the module applies first (recorded in the file's
+    metadata; None: observations go in as the environment gives them)."""
+
+
+@runtime_checkable
+class PolicyExporter(Protocol):
+    """A learner whose policy can be exported (an optional part of the protocol)."""
+
+    def export_policy(self) -> ExportedPolicy:
+        """The current greedy policy as a module (sharing the learner's parameters)."""
 
 
 @runtime_checkable

@@ -9,6 +9,7 @@ here is the end of a ``steps`` budget, recorded as a truncation.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -54,10 +55,16 @@ def play(
     records: list[EpisodeRecord] = []
     budget = steps
     while (episodes is None or len(records) < episodes) and (budget is None or budget > 0):
+        started = time.perf_counter()
         ended = _episode(env, act, observe, seed, budget)
         seed = None
         stats = dict(end_episode()) if end_episode is not None else {}
-        record = EpisodeRecord(**ended, episode=first_episode + len(records), stats=stats)
+        record = EpisodeRecord(
+            **ended,
+            episode=first_episode + len(records),
+            stats=stats,
+            seconds=time.perf_counter() - started,
+        )
         records.append(record)
         if budget is not None:
             budget -= record.steps

@@ -6,7 +6,7 @@ are its options (its ``Config`` dataclass). A name maps to an import string
 declaring an entry point::
 
     [project.entry-points."fedrl.learners"]
-    ppo = "my_ppo:PPOLearner"
+    sac = "my_sac:SACLearner"
 
 Built-in names take precedence over entry points of the same name (as for bridges).
 """
@@ -27,7 +27,10 @@ from fedrl.options import build_options
 ENTRY_POINT_GROUP = "fedrl.learners"
 DEFAULT_LEARNER = "ddqn"
 
-_BUILTIN: dict[str, str] = {"ddqn": "fedclient.learner.ddqn:DQNLearner"}
+_BUILTIN: dict[str, str] = {
+    "ddqn": "fedclient.learner.ddqn:DQNLearner",
+    "ppo": "fedclient.learner.ppo:PPOLearner",
+}
 
 
 def registered_learners() -> dict[str, str]:

@@ -9,7 +9,10 @@ must reach a target without colliding. By default this module implements exactly
   to the robot's left, so a policy knows which way to turn (the paper's observation carries no
   heading otherwise).
 * **Actions** (``Discrete(3)``): 0 forward at ``forward_speed``, 1 rotate left and 2 rotate right
-  at ``turn_speed``, each held for one control period.
+  at ``turn_speed``, each held for one control period. With ``actions = "continuous"`` the
+  action is instead a ``Box`` of two values, ``(linear, angular)`` in m/s and rad/s, within
+  ``[-reverse_speed, forward_speed]`` and ``[-turn_speed, turn_speed]`` (both within the
+  bridge's velocity limits, checked at construction); a value outside is clipped to the box.
 * **Reward**: ``+1`` when the goal is reached (distance <= ``goal_radius``), ``-1`` on a
   collision (contact with anything but the floor and the target), ``+0.1`` when the distance
   AND the absolute angle are both below their values at the episode's first step,
@@ -69,9 +72,11 @@ from fedrl.options import (
 )
 
 FORWARD, LEFT, RIGHT = 0, 1, 2
-"""The three actions."""
+"""The three discrete actions."""
 
 Observation = npt.NDArray[np.float32]
+Action = Any
+"""A discrete action index, or a continuous ``(linear, angular)`` pair (an array)."""
 
 _SPAWN_ATTEMPTS = 200
 """Robot poses tried before a spawn that meets every rule is given up (``ValueError``)."""
@@ -96,9 +101,11 @@ class NavigationConfig:
     control_period: float = 0.2
     """Seconds each action is held (the bridge's period must match)."""
     forward_speed: float = 0.5
-    """Speed of the forward action, m/s (0.1 m per default period)."""
+    """Speed of the forward action, m/s (0.1 m per default period); with continuous actions,
+    the fastest forward command."""
     turn_speed: float = 1.5
-    """Yaw rate of the rotate actions, rad/s (~17 degrees per default period)."""
+    """Yaw rate of the rotate actions, rad/s (~17 degrees per default period); with continuous
+    actions, the fastest turn either way."""
     goal_radius: float = 0.3
     """The goal is reached when the robot's centre is this close to the target, metres."""
     arena_size: float = 4.0
@@ -134,12 +141,22 @@ class NavigationConfig:
     """Append this many range readings to the observation (0: the paper's 7 values only)."""
     range_max: float = 2.0
     """Range of the rays, metres."""
+    actions: str = "discrete"
+    """``discrete``: the paper's three actions (forward, rotate left, rotate right);
+    ``continuous``: any ``(linear, angular)`` velocity pair in
+    ``[-reverse_speed, forward_speed] x [-turn_speed, turn_speed]`` (for Gaussian policies)."""
+    reverse_speed: float = 0.0
+    """With ``actions = "continuous"``: the fastest backward speed a policy may command, m/s
+    (0: forward only, as the discrete robot; the paper's observation sees nothing behind)."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
         for key in ("control_period", "forward_speed", "turn_speed", "goal_radius", "arena_size"):
             require_positive(key, getattr(self, key))
         require_positive("range_max", self.range_max)
+        require_choice("actions", self.actions, ("discrete", "continuous"))
+        speed = self.reverse_speed
+        require(math.isfinite(speed) and speed >= 0, "reverse_speed", "must be >= 0", speed)
         require(self.range_rays >= 0, "range_rays", "must be >= 0", self.range_rays)
         for key in ("min_target_distance", "spawn_margin", "path_margin"):
             value = getattr(self, key)
@@ -169,7 +186,7 @@ _TASK_OWNED = {
 }
 
 
-class NavigationEnv(gym.Env[Observation, np.int64]):
+class NavigationEnv(gym.Env[Observation, Any]):
     """The navigation task (see the module docstring) on ``bridge``.
 
     ``bridge=None`` builds a PyBullet bridge (``make_bridge("sim", **bridge_options)``) that the
@@ -217,7 +234,7 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
             LEFT: (0.0, config.turn_speed),
             RIGHT: (0.0, -config.turn_speed),
         }
-        self.action_space = gym.spaces.Discrete(3)
+        self.action_space: gym.spaces.Discrete | gym.spaces.Box = _action_space(config)
         self._low, self._high, self._scale = self._bounds()
         self.observation_space = gym.spaces.Box(self._low, self._high, dtype=np.float32)
         self._state: RobotState | None = None
@@ -372,18 +389,15 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         result: npt.NDArray[np.bool_] = np.all(clear > width, axis=1)
         return result
 
-    def step(
-        self, action: np.int64 | int
-    ) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Action) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]:
         """Hold ``action`` for one control period; returns the Gymnasium 5-tuple."""
         if self._state is None or self._done:
             raise RuntimeError("call reset() before step() (the episode is over or not started)")
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be 0 (forward), 1 (left) or 2 (right), got {action!r}")
+        twist = self._twist(action)
         cfg = self.config
         previous = self._state
         try:
-            state = self.bridge.step(*self._twists[int(action)])
+            state = self.bridge.step(*twist)
         except EpisodeInterrupted as exc:  # the bridge stopped the base: truncate, say why
             return self._interrupted(exc, previous)
         self._state = state
@@ -403,6 +417,21 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
             info["outcome"] = "goal" if goal else "collision" if collided else "timeout"
             self._ended(info["outcome"])
         return obs, reward, terminated, truncated, info
+
+    def _twist(self, action: Action) -> tuple[float, float]:
+        """The ``(linear, angular)`` command of ``action`` (``ValueError`` if it is none)."""
+        if isinstance(self.action_space, gym.spaces.Discrete):
+            if not self.action_space.contains(action):
+                raise ValueError(
+                    f"action must be 0 (forward), 1 (left) or 2 (right), got {action!r}"
+                )
+            return self._twists[int(action)]
+        pair = np.asarray(action, dtype=np.float64).reshape(-1)
+        if pair.shape != (2,) or not np.isfinite(pair).all():
+            raise ValueError(f"action must be a finite (linear, angular) pair, got {action!r}")
+        low, high = self.action_space.low, self.action_space.high
+        linear, angular = np.clip(pair, low, high)
+        return float(linear), float(angular)
 
     def _ended(self, outcome: str) -> None:
         """Count the episode, and tell operators through the bridge's status."""
@@ -495,6 +524,15 @@ class NavigationEnv(gym.Env[Observation, np.int64]):
         return self._target
 
 
+def _action_space(cfg: NavigationConfig) -> gym.spaces.Discrete | gym.spaces.Box:
+    """``Discrete(3)``, or the box of ``(linear, angular)`` commands (see ``actions``)."""
+    if cfg.actions == "discrete":
+        return gym.spaces.Discrete(3)
+    low = np.array([-cfg.reverse_speed, -cfg.turn_speed], dtype=np.float32)
+    high = np.array([cfg.forward_speed, cfg.turn_speed], dtype=np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
+
 def _check_bridge(bridge: RobotBridge, cfg: NavigationConfig) -> None:
     """The bridge's world must agree with the task's configuration."""
     problems = []
@@ -516,6 +554,10 @@ def _check_bridge(bridge: RobotBridge, cfg: NavigationConfig) -> None:
     if cfg.forward_speed > bridge.max_linear:
         problems.append(
             f"forward_speed={cfg.forward_speed} exceeds the bridge's max_linear {bridge.max_linear}"
+        )
+    if cfg.actions == "continuous" and cfg.reverse_speed > bridge.max_linear:
+        problems.append(
+            f"reverse_speed={cfg.reverse_speed} exceeds the bridge's max_linear {bridge.max_linear}"
         )
     if cfg.turn_speed > bridge.max_angular:
         problems.append(

@@ -40,8 +40,8 @@ def test_bridge_section_is_type_plus_options(tmp_path: Path) -> None:
         ("[server]\naddress = 'nowhere'\n", r"\[server\]: address must be HOST:PORT"),
         ("[train]\nmax_episode_steps = 0\n", r"\[train\]: max_episode_steps must be a positive"),
         (
-            "[learner]\ntype = 'ppo'\n",
-            r"\[learner\]: unknown learner 'ppo'; registered learners: ddqn",
+            "[learner]\ntype = 'sac'\n",
+            r"\[learner\]: unknown learner 'sac'; registered learners: ddqn, ppo",
         ),
         ("[learner]\ngamma = 1.5\n", r"\[learner\]: .*gamma"),
         ("[learner]\nwidth = 3\n", r"\[learner\]: .*width"),
