@@ -6,6 +6,7 @@ Sim-to-real is a change of the ``[bridge]`` section only::
     id = "robot-1"              # client id at the server (letters, digits, _.:@-)
     seed = 1                    # seeds the environment (the learner has its own seed)
     out = "runs/robot-1"        # model, logs, checkpoint (relative to this file)
+    tensorboard = "runs/tb/robot-1"   # optional: TensorBoard scalars (needs fedrl[tensorboard])
 
     [server]
     address = "127.0.0.1:50051"
@@ -51,6 +52,9 @@ class RobotSection:
     """Seed of the environment (spawns, layouts)."""
     out: str = "runs/robot"
     """Output directory: model, logs, checkpoint (relative paths: to the config file)."""
+    tensorboard: str | None = None
+    """A directory for this robot's TensorBoard scalars (relative paths: to the config file;
+    ``--tensorboard DIR`` overrides it). None: no TensorBoard."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -129,10 +133,18 @@ class RobotConfig:
 
     @property
     def out_dir(self) -> Path:
-        out = Path(self.robot.out)
-        if out.is_absolute() or self.source is None:
-            return out
-        return self.source.parent / out
+        return self._path(self.robot.out)
+
+    @property
+    def tensorboard_dir(self) -> Path | None:
+        """``[robot] tensorboard`` (None when unset), relative to the file."""
+        return None if self.robot.tensorboard is None else self._path(self.robot.tensorboard)
+
+    def _path(self, value: str) -> Path:
+        path = Path(value)
+        if path.is_absolute() or self.source is None:
+            return path
+        return self.source.parent / path
 
 
 _SECTIONS: dict[str, type] = {
@@ -172,8 +184,12 @@ def _typed(section: dict[str, Any], what: str, default: str, prefix: str) -> str
     return kind
 
 
-def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> RobotConfig:
-    """Validate a parsed TOML document (see the module docstring)."""
+def parse_robot_config(
+    data: Mapping[str, Any], source: Path | None = None, *, learner: bool = True
+) -> RobotConfig:
+    """Validate a parsed TOML document (see the module docstring). ``learner=False`` leaves
+    the ``[learner]`` options unvalidated (``RobotConfig.learner`` is then their raw mapping):
+    ``fedclient drive`` runs an exported policy and imports no learner (nor torch)."""
     prefix = f"{source}: " if source is not None else ""
     unknown = sorted(set(data) - set(_ALL_SECTIONS))
     if unknown:
@@ -184,7 +200,9 @@ def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> R
         for name, cls in _SECTIONS.items()
     }
     learner_type = _typed(tables["learner"], "learner", DEFAULT_LEARNER, prefix)
-    learner = learner_config(learner_type, tables["learner"], owner=f"{prefix}[learner]")
+    options: Any = tables["learner"]
+    if learner:
+        options = learner_config(learner_type, options, owner=f"{prefix}[learner]")
     task = build_options(NavigationConfig, tables["task"], owner=f"{prefix}[task]")
     bridge_type = _typed(tables["bridge"], "bridge", "sim", prefix)
     return RobotConfig(
@@ -192,7 +210,7 @@ def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> R
         server=sections["server"],
         train=sections["train"],
         learner_type=learner_type,
-        learner=learner,
+        learner=options,
         task=task,
         bridge_type=bridge_type,
         bridge_options=tables["bridge"],
@@ -200,7 +218,7 @@ def parse_robot_config(data: Mapping[str, Any], source: Path | None = None) -> R
     )
 
 
-def load_robot_config(path: Path) -> RobotConfig:
-    """Read and validate a robot TOML file."""
+def load_robot_config(path: Path, *, learner: bool = True) -> RobotConfig:
+    """Read and validate a robot TOML file (``learner``: see :func:`parse_robot_config`)."""
     data = read_toml(path)
-    return parse_robot_config(data, source=path)
+    return parse_robot_config(data, source=path, learner=learner)

@@ -50,10 +50,10 @@ from fedclient.learner.base import (
     ProximalLearner,
     Weights,
 )
-from fedclient.logs import append_jsonl, train_rows
-from fedclient.model_io import as_weights, load_model, save_model
+from fedclient.model_io import as_weights, load_model, save_model, save_model_card
 from fedclient.progress import Progress
 from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore_run, save_run
+from fedclient.tracking import TrainingLog
 
 log = logging.getLogger("fedclient")
 
@@ -66,12 +66,15 @@ class RoundAbandoned(Exception):
         self.records = list(records)
 
 
-def _watched(progress: Progress, stop: threading.Event | None) -> EpisodeCallback:
-    """Episode callback: report progress; with ``stop``, raise :class:`RoundAbandoned` after
-    the first episode that ends once ``stop`` is set."""
+def _watched(
+    progress: Progress, log: TrainingLog, round_: int, stop: threading.Event | None
+) -> EpisodeCallback:
+    """Episode callback: report progress and metrics; with ``stop``, raise
+    :class:`RoundAbandoned` after the first episode that ends once ``stop`` is set."""
 
     def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
         progress.on_episode(record, records)
+        log.on_episode(record, round_)
         if stop is not None and stop.is_set():
             raise RoundAbandoned(records)
 
@@ -91,7 +94,8 @@ class FederatedRun:
         self.learner = make_learner(
             cfg.learner_type, cfg.learner, env.observation_space, env.action_space
         )
-        if has_checkpoint(self.ckpt):
+        resuming = has_checkpoint(self.ckpt)
+        if resuming:
             self.state = restore_run(self.ckpt, self.learner)
             log.info("resuming from %s: %s", self.ckpt, self.state)
         else:
@@ -101,7 +105,7 @@ class FederatedRun:
                     "resume; move it away to start this robot afresh"
                 )
             self.state = RunState()
-            (out / "train.jsonl").unlink(missing_ok=True)
+        self.log = TrainingLog(out, cfg.tensorboard_dir, fresh=not resuming)
 
     def client(self) -> FederationClient:
         s = self.cfg.server
@@ -245,24 +249,29 @@ class FederatedRun:
         round_ = self.state.round
         self._tell_operators("training", model_version=version)
         progress = Progress(
-            cfg.robot.id, cfg.train.episodes_per_round, every=cfg.train.progress_every
+            cfg.robot.id,
+            cfg.train.episodes_per_round,
+            every=cfg.train.progress_every,
+            round_=round_,
+            context=f"round={round_} base=v{version}",
+            observer=self.hooks.progress,
         )
-        progress.context = f"round={round_} base=v{version}"
+        self.log.federation({"round": round_, "model_version": version})
         try:
             records = learner.train(
                 self.train_env,
                 episodes=cfg.train.episodes_per_round,
                 seed=cfg.robot.seed if round_ == 1 else None,
-                on_episode=_watched(progress, stop),
+                on_episode=_watched(progress, self.log, round_, stop),
             )
         except RoundAbandoned as abandoned:
-            append_jsonl(self.out / "train.jsonl", train_rows(abandoned.records, round_))
+            self.log.append(abandoned.records, round_)
             self.state = replace(self.state, held_version=version, pending=None)
             self._checkpoint()
             return
         finally:
             progress.close()
-        append_jsonl(self.out / "train.jsonl", train_rows(records, round_))
+        self.log.append(records, round_)
         stats = summarize(records)
         save_model(
             self.out / "pending_update.npz", self.hooks.update(learner.get_weights(), weights)
@@ -295,12 +304,18 @@ def run_federated(
         )
     )
     env = make_env(cfg)
+    loop: FederatedRun | None = None
     try:
         loop = FederatedRun(cfg, out, env, hooks)
         final = asyncio.run(loop.run())
         loop.learner.set_weights(final)
         save_model(out / "model.npz", final)
+        save_model_card(out / "model.json", cfg, env)
         (out / "pending_update.npz").unlink(missing_ok=True)
-        return run_evaluation(cfg, loop.learner, out, eval_episodes, env=env)
+        return run_evaluation(
+            cfg, loop.learner, out, eval_episodes, env=env, log=loop.log, hooks=loop.hooks
+        )
     finally:
+        if loop is not None:
+            loop.log.close()
         env.close()

@@ -2,7 +2,8 @@
 
 A production robot runs with no hooks: ``fedclient`` installs none and its TOML has no key for
 them. ``fedsim``'s own robot entry point (``python -m fedsim.robot``) installs an update
-transform for Byzantine robots and an environment wrapper for stragglers.
+transform for Byzantine robots, an environment wrapper for stragglers and a progress observer
+(the fleet's progress display reads what it writes).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from fedclient.learner.base import Env, Weights
+from fedclient.progress import ProgressObserver
 
 UpdateTransform = Callable[[Weights, Weights], Weights]
 """``(trained, base) -> sent``: what the robot sends instead of its trained weights, given the
@@ -27,6 +29,8 @@ class Hooks:
     """Applied to every update before it is checkpointed and pushed."""
     wrap_training_env: EnvWrapper | None = None
     """Applied once to the training environment."""
+    progress: ProgressObserver | None = None
+    """Told where training and evaluation stand after every episode."""
 
     def training_env(self, env: Env) -> Env:
         """The environment to train on: ``env``, wrapped if a wrapper is installed."""

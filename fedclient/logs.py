@@ -1,9 +1,12 @@
 """The robot's JSON-lines logs: one line per training episode, one per evaluation episode.
 
-``train.jsonl``: ``round`` (0 for local training), ``episode``, ``return``, ``steps``,
-``outcome`` (None when the environment said nothing), then the learner's own figures (the DDQN:
-``epsilon``). ``eval.jsonl``: ``agent``, ``episode``, ``reward``, ``steps``, ``outcome`` (an
-episode without one ended at a limit: ``"timeout"``).
+``train.jsonl``: ``round`` (0 for local training), ``episode``, ``return``, ``steps`` (the
+episode's length), ``success``, ``outcome`` (None when the environment said nothing),
+``seconds`` (wall time, learning included) and ``steps_per_s``, then the learner's own
+figures (the DDQN: ``epsilon``, ``loss``, ``q``; PPO: ``value``, ``entropy``, ``loss``,
+``policy_loss``, ``value_loss``, ``entropy_loss``, ``approx_kl``, ``clip_fraction``,
+``explained_variance``). ``eval.jsonl``: ``agent``, ``episode``, ``reward``, ``steps``,
+``outcome`` (an episode without one ended at a limit: ``"timeout"``).
 """
 
 from __future__ import annotations
@@ -33,7 +36,10 @@ def train_rows(records: Sequence[EpisodeRecord], round_: int) -> list[dict[str, 
             "episode": r.episode,
             "return": r.total_return,
             "steps": r.steps,
+            "success": r.succeeded,
             "outcome": r.outcome,
+            "seconds": round(r.seconds, 6),
+            "steps_per_s": round(r.steps / r.seconds, 3) if r.seconds > 0 else 0.0,
             **r.stats,
         }
         for r in records

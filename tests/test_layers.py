@@ -2,7 +2,8 @@
 
 ``fedrl`` is the leaf everybody may use; the server uses only it; the robot side uses it and
 the bridges; the bridges use only ``fedrl``'s option helpers; ``fedsim`` sits on top of both
-sides (and of the bridges: it starts stand-in robots for ``--bridge ros2``). Only each side's transport (and ``fedrl.wire``) touches the generated protobuf code.
+sides (and of the bridges: it starts stand-in robots for ``--bridge ros2``). Only each side's
+transport (and ``fedrl.wire``) touches the generated protobuf code.
 """
 
 from __future__ import annotations

@@ -52,8 +52,30 @@ def test_train_on_any_gymnasium_env_prints_mean_return_last(tmp_path: Path) -> N
     mean = float(result.stdout.strip().splitlines()[-1])
     rows = [json.loads(line) for line in (tmp_path / "cp" / "eval.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and mean == sum(r["reward"] for r in rows) / 2
-    with np.load(tmp_path / "cp" / "model.npz") as model:
+    with np.load(tmp_path / "cp" / "model.npz") as model:  # the preset: PPO's defaults
+        assert model["policy.hidden1.weight"].shape == (64, 4)
+    card = json.loads((tmp_path / "cp" / "model.json").read_text())
+    assert card["env"] == "CartPole-v1" and card["learner"]["type"] == "ppo"
+
+
+def test_train_env_takes_box_actions_and_another_learner(tmp_path: Path) -> None:
+    box = fedclient("train", "--env", "Pendulum-v1", "--steps", "400", "--eval-episodes", "1",
+                    "--out", str(tmp_path / "pe"), cwd=tmp_path)  # fmt: skip
+    assert box.returncode == 0, box.stderr
+    card = json.loads((tmp_path / "pe" / "model.json").read_text())
+    assert card["action_space"]["type"] == "Box" and card["learner"]["gamma"] == 0.9  # preset
+    rows = [json.loads(line) for line in (tmp_path / "pe" / "train.jsonl").read_text().splitlines()]
+    assert sum(r["steps"] for r in rows) == 400 and {"entropy", "value", "steps_per_s"} <= set(
+        rows[0]
+    )
+    dqn = fedclient("train", "--env", "CartPole-v1", "--learner", "ddqn", "--steps", "200",
+                    "--eval-episodes", "1", "--out", str(tmp_path / "dq"), cwd=tmp_path)  # fmt: skip
+    assert dqn.returncode == 0, dqn.stderr
+    with np.load(tmp_path / "dq" / "model.npz") as model:
         assert model["hidden1.weight"].shape == (128, 4)
+    wrong = fedclient("train", "--env", "Pendulum-v1", "--learner", "ddqn", "--steps", "10",
+                      cwd=tmp_path)  # fmt: skip
+    assert wrong.returncode == 2 and "Discrete(n) from 0" in wrong.stderr
 
 
 def test_train_then_eval_on_the_navigation_task(tmp_path: Path) -> None:

@@ -9,75 +9,41 @@ from __future__ import annotations
 
 import asyncio
 import json
-import re
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fed_helpers import FAST_RETRY, make_model
+from isolation import blocking_site, requirements
 
 from fedclient.client import FederationClient
 from fedserver.process import ServerProcess
 
-ROOT = Path(__file__).resolve().parents[2]
-HEAVY = ("torch", "gymnasium", "pybullet", "rclpy", "can", "cantools", "matplotlib")
+HEAVY = ("torch", "gymnasium", "pybullet", "rclpy", "can", "cantools", "matplotlib", "tensorboard")
 """Top-level modules of the robot side and the tools, none of which a server may need."""
-HEAVY_DISTRIBUTIONS = ("torch", "gymnasium", "pybullet", "python-can", "cantools", "matplotlib")
-
-
-def _requirements(*extras: str) -> set[str]:
-    """Distribution names ``fedrl[extras]`` installs (base dependencies included), following
-    extras that name other extras (``fedrl[server,client]``)."""
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    specs, todo, seen = list(project["dependencies"]), list(extras), set()
-    while todo:
-        extra = todo.pop()
-        if extra in seen:
-            continue
-        seen.add(extra)
-        for spec in project["optional-dependencies"][extra]:
-            others = re.fullmatch(r"fedrl\[(.*)\]", spec.strip())
-            if others:
-                todo += others.group(1).split(",")
-            else:
-                specs.append(spec)
-    names = [re.match(r"[A-Za-z0-9_.-]+", spec) for spec in specs]
-    return {n.group(0).lower() for n in names if n is not None}
+HEAVY_DISTRIBUTIONS = (
+    "torch",
+    "gymnasium",
+    "pybullet",
+    "python-can",
+    "cantools",
+    "matplotlib",
+    "tensorboard",
+)
+"""``tensorboard`` included: ``fedserver --tensorboard`` imports it only when asked."""
 
 
 def test_the_server_extra_requires_nothing_of_the_robot_side() -> None:
-    server = _requirements("server")
+    server = requirements("server")
     assert "prometheus-client" in server and "grpcio" in server
     assert not [d for d in server if d in HEAVY_DISTRIBUTIONS or d.startswith("ros-")]
-    assert {"torch", "pybullet"} <= _requirements("all")  # the check can see them at all
-
-
-_BLOCKER = """
-import atexit, importlib.abc, json, os, sys
-
-HEAVY = {heavy!r}
-
-
-class Blocked(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in HEAVY:
-            raise ModuleNotFoundError(f"{{name}} is blocked: a server must not need it", name=name)
-        return None
-
-
-sys.meta_path.insert(0, Blocked())
-report = os.environ["FEDRL_IMPORT_REPORT"]
-atexit.register(lambda: open(report, "w").write(json.dumps(sorted(sys.modules))))
-"""
+    assert {"torch", "pybullet"} <= requirements("all")  # the check can see them at all
 
 
 @pytest.mark.asyncio
 async def test_a_server_without_the_robot_side_completes_a_round(tmp_path: Path) -> None:
     # Prepare: a fedserver process in which importing torch, rclpy, pybullet, ... fails
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(_BLOCKER.format(heavy=HEAVY))
+    site = blocking_site(tmp_path / "site", HEAVY)
     report = tmp_path / "imported.json"
     server = ServerProcess(
         ["--listen", "127.0.0.1:0", "--rounds", "1", "--min-clients", "1",

@@ -140,3 +140,28 @@ def test_evaluation_epsilon_explores_with_its_own_rng(corridor: Any) -> None:
     assert [r.steps for r in again] == [r.steps for r in records]
     with pytest.raises(ValueError, match="epsilon"):
         evaluate(corridor, agent, 1, epsilon=1.5)
+
+
+def test_each_record_carries_the_mean_loss_and_q_of_its_gradient_steps(corridor: Any) -> None:
+    agent = DQNAgent.for_env(corridor, DQNConfig(**{**CONFIG.to_dict(), "burn_in": 30}))
+    seen: list[tuple[float, float]] = []
+    update = agent.update
+
+    def spy(batch: Any) -> Any:
+        loss = update(batch)
+        assert agent._q is not None
+        seen.append((float(loss), float(agent._q)))
+        return loss
+
+    agent.update = spy  # type: ignore[method-assign]
+    records = []
+    for _ in range(4):
+        seen.clear()
+        [record] = train(corridor, agent, episodes=1)
+        records.append((record, list(seen)))
+    assert "loss" not in records[0][0].stats  # 20 steps: still burning in
+    learnt = [(r, s) for r, s in records if s]
+    assert learnt, "no episode learnt"
+    for record, steps in learnt:
+        assert record.stats["loss"] == pytest.approx(np.mean([s[0] for s in steps]), rel=1e-5)
+        assert record.stats["q"] == pytest.approx(np.mean([s[1] for s in steps]), rel=1e-5)

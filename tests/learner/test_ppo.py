@@ -139,7 +139,7 @@ def test_a_gaussian_policy_learns_where_the_best_action_is() -> None:
     assert float(env.actions[-1]) == pytest.approx(1.5, abs=0.1)
     assert greedy[0].total_return > -0.01
     assert learner.agent.net.log_std is not None
-    assert float(learner.agent.net.log_std.max()) < 0.0  # it grew surer
+    assert float(learner.agent.net.log_std.detach().max()) < 0.0  # it grew surer
 
 
 def test_spaces_it_cannot_handle_are_refused() -> None:

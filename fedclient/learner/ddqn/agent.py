@@ -70,6 +70,8 @@ class DQNAgent:
         self._anchor: list[torch.Tensor] | None = None
         self._mu = 0.0
         self._last_loss: torch.Tensor | None = None
+        self._q: torch.Tensor | None = None
+        self._sums: list[torch.Tensor] = []  # this episode's losses and mean Q values
 
     @classmethod
     def for_env(cls, env: gym.Env[Any, Any], config: DQNConfig | None = None) -> DQNAgent:
@@ -150,6 +152,7 @@ class DQNAgent:
         """The differentiable training loss on ``batch``, FedProx term included while set."""
         obs, actions = _tensors(batch.obs, batch.actions)
         q = self.online(obs.reshape(len(obs), -1)).gather(1, actions.unsqueeze(1)).squeeze(1)
+        self._q = q.detach().mean()
         target = self.td_target(batch)
         loss_fn = F.smooth_l1_loss if self.config.loss == "huber" else F.mse_loss
         loss = loss_fn(q, target)
@@ -171,7 +174,19 @@ class DQNAgent:
             nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
         self.optimizer.step()
         self.updates += 1
-        return loss.detach()
+        detached = loss.detach()
+        if self._q is not None:
+            self._sums.append(torch.stack((detached, self._q)))
+        return detached
+
+    def episode_figures(self) -> dict[str, float]:
+        """The mean loss and mean Q(s, a) of the gradient steps since the last call (empty if
+        none), for the episode's record; starts the next episode's sums."""
+        sums, self._sums = self._sums, []
+        if not sums:
+            return {}
+        loss, q = torch.stack(sums).mean(dim=0).tolist()
+        return {"loss": loss, "q": q}
 
     def sync_target(self, tau: float | None = None) -> None:
         """``target <- tau * online + (1 - tau) * target`` (default: the config's ``tau``)."""

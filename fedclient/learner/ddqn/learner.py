@@ -9,11 +9,12 @@ from typing import Any
 import gymnasium as gym
 import numpy.typing as npt
 
-from fedclient.learner.base import Env, EpisodeCallback, EpisodeRecord, Weights
+from fedclient.learner.base import Env, EpisodeCallback, EpisodeRecord, ExportedPolicy, Weights
 from fedclient.learner.ddqn.agent import DQNAgent
 from fedclient.learner.ddqn.checkpoint import load_checkpoint, save_checkpoint
 from fedclient.learner.ddqn.config import DQNConfig
 from fedclient.learner.ddqn.loop import evaluate, train
+from fedclient.learner.ddqn.network import GreedyQPolicy
 
 
 class DQNLearner:
@@ -71,3 +72,6 @@ class DQNLearner:
 
     def set_proximal_anchor(self, weights: Mapping[str, npt.ArrayLike] | None, mu: float) -> None:
         self.agent.set_proximal_anchor(weights, mu)
+
+    def export_policy(self) -> ExportedPolicy:
+        return ExportedPolicy(module=GreedyQPolicy(self.agent.online), values="q_values")

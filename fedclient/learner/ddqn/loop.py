@@ -1,7 +1,8 @@
 """The DDQN's training and greedy evaluation loops over any Gymnasium environment.
 
-Both return one ``EpisodeRecord`` per episode (``stats``: the epsilon the episode ended with, or
-in evaluation the one it used); :func:`fedclient.learner.episodes.play` runs the episodes.
+Both return one ``EpisodeRecord`` per episode (``stats``: the epsilon the episode ended with and,
+once learning has started, the mean loss and mean Q(s, a) of its gradient steps; in evaluation
+the epsilon it used); :func:`fedclient.learner.episodes.play` runs the episodes.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def train(
 
     def end_episode() -> dict[str, float]:
         agent.end_episode()
-        return {"epsilon": agent.epsilon}
+        return {"epsilon": agent.epsilon, **agent.episode_figures()}
 
     return play(
         env,

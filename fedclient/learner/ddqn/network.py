@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Sequence
 
+import torch
 from torch import nn
 
 
@@ -29,3 +30,16 @@ class QNetwork(nn.Sequential):
         super().__init__(layers)
         self.obs_dim = obs_dim
         self.n_actions = n_actions
+
+
+class GreedyQPolicy(nn.Module):
+    """``obs (B, obs_dim) -> (argmax_a Q (B,) int64, Q (B, n_actions))``: what
+    ``fedclient export`` writes to a policy file."""
+
+    def __init__(self, q: QNetwork) -> None:
+        super().__init__()
+        self.q = q
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        values: torch.Tensor = self.q(obs)
+        return values.argmax(dim=-1), values
