@@ -34,7 +34,10 @@ class TrainingLog:
         self.steps = _logged_steps(self.path)
         self.writer = None
         if tensorboard is not None:
-            self.writer = ScalarWriter(tensorboard, purge_step=self.steps or None)
+            # what a crashed round logged after the last committed episode is dropped
+            self.writer = ScalarWriter(
+                tensorboard, purge_step=self.steps + 1 if self.steps else None
+            )
 
     def on_episode(self, record: EpisodeRecord, round_: int = 0) -> None:
         """An episode just ended: count its steps, send its figures to TensorBoard."""

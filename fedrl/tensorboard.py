@@ -22,8 +22,8 @@ EXTRA_HINT = "pip install 'fedrl[tensorboard]'"
 class ScalarWriter:
     """Scalars into a TensorBoard event file in ``logdir`` (created if missing).
 
-    ``purge_step``: a run resumed from a checkpoint taken at that step; TensorBoard then drops
-    whatever an earlier life of the run logged at that step or later (torch's
+    ``purge_step``: a run resumed from a checkpoint; TensorBoard then drops whatever an earlier
+    life of the run logged at that step or later (torch's
     ``SummaryWriter(purge_step=...)`` does the same), so a crash does not leave a doubled curve.
     """
 

@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         "SIGKILL but not a power cut",
     )
     p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on 127.0.0.1:PORT")
+    p.add_argument("--tensorboard", type=Path, help="per-round TensorBoard scalars into DIR")
     p.add_argument("--log-format", choices=["text", "json"], help="log line format (stderr)")
     p.add_argument("--port-file", type=Path, help="write the bound port here once serving")
     p.add_argument(
@@ -168,11 +169,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 2
     configure(config.log_format)
+    tracking = None
+    if args.tensorboard is not None:  # per-round scalars from the log events (fedserver.tracking)
+        from fedserver.tracking import attach
+
+        try:
+            tracking = attach(args.tensorboard)
+        except ValueError as exc:
+            print(f"fedserver: error: {exc}", file=sys.stderr)
+            return 2
     try:
         asyncio.run(run(config, port_file=args.port_file, exit_when_done=args.exit_when_done))
     except OSError as exc:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if tracking is not None:
+            tracking.close()
     return 0
 
 

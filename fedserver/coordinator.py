@@ -42,6 +42,7 @@ from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord
 from fedserver.strategies import AggregationError, ClientUpdate, Strategy, clip_update_norm
+from fedserver.tracking import round_figures
 
 log = logging.getLogger("fedserver")
 
@@ -137,6 +138,7 @@ class Coordinator:
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         self._timer: asyncio.Task[None] | None = None
+        self._round_figures: dict[str, Any] = {}  # of the last batch: the "aggregated" event
         # Base versions an accepted update may be built on must stay loadable.
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
@@ -530,6 +532,7 @@ class Coordinator:
             seconds=round(elapsed, 4),
             error=error or "-",
             complete=self.run_complete,
+            **self._round_figures,  # update norms and staleness (fedserver.tracking reads them)
         )
         await self._publish()
 
@@ -537,6 +540,7 @@ class Coordinator:
         """Run the strategy; on failure keep the global weights and return the reason."""
         try:
             updates = [self._client_update(p.record, p.weights) for p in batch]
+            self._round_figures = round_figures(updates)
             result = self.strategy.aggregate(self._weights, updates)
         except AggregationError as exc:
             log_event(log, "aggregation_failed", level=logging.ERROR, reason=str(exc))

@@ -64,6 +64,7 @@ def _common(args: argparse.Namespace) -> dict[str, Any]:
         "bridge": _assignments([b for b in args.bridge if "=" in b], "--bridge"),
         "bridge_type": _bridge_type(args.bridge),
         "standin": _assignments(args.standin, "--standin"),
+        "tensorboard": str(args.tensorboard.resolve()) if args.tensorboard else None,
     }
 
 
@@ -125,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the paper's exact reward (+1 goal) and gamma 0.9 instead of fedsim's tuned "
         "goal_reward=10, gamma=0.95",
+    )
+    p.add_argument(
+        "--tensorboard",
+        type=Path,
+        help="TensorBoard log directory: every robot's and the server's scalars below it "
+        "(<configuration>/<agent>, <configuration>/server); needs fedrl[tensorboard]",
     )
     p.add_argument("--no-report", action="store_true", help="skip the report")
     return p

@@ -23,7 +23,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from fedserver.process import ServerProcess
-from fedsim.specs import FleetSpec, robot_args, robot_toml, standin_args
+from fedsim.fleet import FleetProgress
+from fedsim.specs import FleetSpec, robot_args, robot_toml, standin_args, tensorboard_dir
 
 _PR_SET_PDEATHSIG = 1
 CHILD_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
@@ -97,8 +98,10 @@ def processes() -> Iterator[Processes]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
-    """Wait for the named processes, printing one progress line per finished agent."""
+def _wait_all(
+    group: Processes, names: Sequence[str], label: str, progress: FleetProgress | None = None
+) -> None:
+    """Wait for the named processes, showing the fleet's progress (one line per agent)."""
     pending = {n: p for n, p in group.procs if n in names}
     while pending:
         for name, proc in list(pending.items()):
@@ -108,8 +111,23 @@ def _wait_all(group: Processes, names: Sequence[str], label: str) -> None:
             del pending[name]
             if code != 0:
                 raise RuntimeError(f"{label}: {name} failed with exit code {code}")
-            print(f"[{label}] {name} finished", file=sys.stderr, flush=True)
+            if progress is not None:
+                progress.finished(name, label)
+            else:
+                print(f"[{label}] {name} finished", file=sys.stderr, flush=True)
+        if progress is not None:
+            progress.poll()
         time.sleep(0.2)
+
+
+def fleet_progress(batch: Sequence[tuple[FleetSpec, Path]]) -> FleetProgress:
+    """The progress display of a batch's agents (``fedsim.fleet``)."""
+    progress = FleetProgress()
+    for spec, out in batch:
+        for aid in spec.agent_ids():
+            label = aid if spec.name == "." else f"{spec.name}/{aid}"
+            progress.add(aid, out / "agents" / aid, spec.episodes, spec.round_every, label)
+    return progress
 
 
 def server_args(spec: FleetSpec, state: Path) -> list[str]:
@@ -123,6 +141,9 @@ def server_args(spec: FleetSpec, state: Path) -> list[str]:
         "--strategy", spec.strategy,
         "--exit-when-done",
     ]  # fmt: skip
+    server_tb = tensorboard_dir(spec, "server")
+    if server_tb is not None:
+        args += ["--tensorboard", server_tb]
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
     return args
@@ -208,8 +229,10 @@ def run_specs(batches: Sequence[Sequence[FleetSpec]], root: Path) -> float:
     for batch in batches:
         with processes() as group:
             waits = [(spec, launch(spec, root / spec.name, group)) for spec in batch]
+            progress = fleet_progress([(spec, root / spec.name) for spec in batch])
             for spec, names in waits:
-                _wait_all(group, names, spec.name)
+                _wait_all(group, names, spec.name, progress)
+            progress.close()
             evals = [(spec, evaluate_elsewhere(spec, root / spec.name, group)) for spec in batch]
             for spec, names in evals:
                 _wait_all(group, names, spec.name)

@@ -25,6 +25,7 @@ from fedclient.federated import run_federated
 from fedclient.hooks import Hooks
 from fedclient.learner import Weights, make_learner
 from fedclient.local import train_local
+from fedsim.fleet import PROGRESS_FILE, ProgressFile
 from fedsim.hooks import ATTACKS, attack, straggler
 
 
@@ -58,7 +59,11 @@ def hooks_for(cfg: RobotConfig, args: argparse.Namespace) -> Hooks:
         rng=np.random.default_rng(cfg.robot.seed),
         fresh=fresh,
     )
-    return Hooks(transform_update=transform, wrap_training_env=straggler(args.episode_delay))
+    return Hooks(
+        transform_update=transform,
+        wrap_training_env=straggler(args.episode_delay),
+        progress=ProgressFile(cfg.out_dir / PROGRESS_FILE),
+    )
 
 
 def _run(args: argparse.Namespace) -> float:

@@ -66,6 +66,9 @@ class FleetSpec:
     standin: dict[str, Any] = field(default_factory=dict)
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
     ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``)."""
+    tensorboard: str | None = None
+    """A TensorBoard log directory: every robot's and the server's runs go below it
+    (:func:`tensorboard_dir`), so one ``tensorboard --logdir`` shows the whole fleet."""
 
     def __post_init__(self) -> None:
         for name in ("agents", "episodes", "round_every", "eval_episodes"):
@@ -141,6 +144,9 @@ def robot_toml(
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
+    board = tensorboard_dir(spec, aid)
+    if board is not None:
+        robot["tensorboard"] = board
     train: dict[str, Any] = {
         "episodes": spec.episodes,
         "episodes_per_round": spec.round_every,
@@ -171,6 +177,14 @@ def robot_toml(
             _section("bridge", bridge),
         ]
     )
+
+
+def tensorboard_dir(spec: FleetSpec, who: str) -> str | None:
+    """Where ``who`` (an agent id, or ``server``) of ``spec`` writes its TensorBoard scalars:
+    ``<tensorboard>/<configuration>/<who>`` (None without ``--tensorboard``)."""
+    if spec.tensorboard is None:
+        return None
+    return str((Path(spec.tensorboard) / spec.name / who).resolve())
 
 
 def _world(spec: FleetSpec) -> dict[str, Any]:

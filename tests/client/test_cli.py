@@ -59,22 +59,28 @@ def test_train_on_any_gymnasium_env_prints_mean_return_last(tmp_path: Path) -> N
 
 
 def test_train_env_takes_box_actions_and_another_learner(tmp_path: Path) -> None:
-    box = fedclient("train", "--env", "Pendulum-v1", "--steps", "400", "--eval-episodes", "1",
-                    "--out", str(tmp_path / "pe"), cwd=tmp_path)  # fmt: skip
+    box = fedclient(
+        *("train", "--env", "Pendulum-v1", "--steps", "400", "--eval-episodes", "1"),
+        *("--out", str(tmp_path / "pe")),
+        cwd=tmp_path,
+    )
     assert box.returncode == 0, box.stderr
     card = json.loads((tmp_path / "pe" / "model.json").read_text())
     assert card["action_space"]["type"] == "Box" and card["learner"]["gamma"] == 0.9  # preset
     rows = [json.loads(line) for line in (tmp_path / "pe" / "train.jsonl").read_text().splitlines()]
-    assert sum(r["steps"] for r in rows) == 400 and {"entropy", "value", "steps_per_s"} <= set(
-        rows[0]
+    assert sum(r["steps"] for r in rows) == 400
+    assert {"entropy", "value", "steps_per_s"} <= set(rows[0])
+    dqn = fedclient(
+        *("train", "--env", "CartPole-v1", "--learner", "ddqn", "--steps", "200"),
+        *("--eval-episodes", "1", "--out", str(tmp_path / "dq")),
+        cwd=tmp_path,
     )
-    dqn = fedclient("train", "--env", "CartPole-v1", "--learner", "ddqn", "--steps", "200",
-                    "--eval-episodes", "1", "--out", str(tmp_path / "dq"), cwd=tmp_path)  # fmt: skip
     assert dqn.returncode == 0, dqn.stderr
     with np.load(tmp_path / "dq" / "model.npz") as model:
         assert model["hidden1.weight"].shape == (128, 4)
-    wrong = fedclient("train", "--env", "Pendulum-v1", "--learner", "ddqn", "--steps", "10",
-                      cwd=tmp_path)  # fmt: skip
+    wrong = fedclient(
+        "train", "--env", "Pendulum-v1", "--learner", "ddqn", "--steps", "10", cwd=tmp_path
+    )
     assert wrong.returncode == 2 and "Discrete(n) from 0" in wrong.stderr
 
 

@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from tb_helpers import scalars
 
 from fedclient.config import load_robot_config
 from fedsim.report import mean_ci, moving_average, wilson
@@ -44,6 +45,8 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
             "default,corridor",
             "--group",
             "two-robots",
+            "--tensorboard",
+            "tb",
             "--out",
             "run",  # relative, as in the README: resolved against the working directory
         ],
@@ -80,6 +83,14 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
     configs = sorted(p.name for p in (out / "configs").iterdir())
     assert configs == ["agent-1.toml", "agent-2.toml"]
     assert 'layout = "corridor"' in (out / "configs" / "agent-2.toml").read_text()
+    # one TensorBoard log dir for the fleet: each robot's run and the server's side by side
+    runs = {p.name: scalars(p) for p in (tmp_path / "tb").iterdir()}
+    assert set(runs) == {"agent-1", "agent-2", "server"}
+    assert [s for s, _ in runs["server"]["round/participants"]] == [1, 2]
+    assert len(runs["agent-2"]["train/return"]) == 4 and "eval/success_rate" in runs["agent-1"]
+    # the fleet's progress, off a terminal: plain lines per robot and phase
+    assert "[agent-1] train round 1" in result.stderr and "[agent-2] eval" in result.stderr
+    assert "[.] agent-2 finished" in result.stderr
 
 
 def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> None:

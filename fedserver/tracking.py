@@ -1,0 +1,120 @@
+"""Per-round TensorBoard scalars of the server (``fedserver --tensorboard DIR``).
+
+The coordinator already logs every round as structured events (``fedserver.logfmt``); the
+:class:`RoundScalars` handler, attached to the ``fedserver`` logger, turns them into scalars
+at step = the global version each round published:
+
+* ``round/participants`` (updates aggregated), ``round/missed_clients``,
+  ``round/aggregation_seconds``, ``round/failed`` (1 when the strategy failed and the model
+  was kept);
+* ``round/update_norm_mean`` and ``round/update_norm_max`` (L2 norms of the updates' deltas),
+  ``round/staleness_mean`` and ``round/staleness_max`` (versions behind, at aggregation);
+* ``round/rejected_updates`` (uploads refused since the previous round: stale, invalid,
+  duplicate, too large, out of order) and ``round/rejected_requests`` (every refusal);
+* ``clients/<metric>``: the mean of what the round's robots reported with their updates
+  (``mean_return``, ``success_rate``, the learner's own figures).
+
+``tensorboard`` is imported only when this is used (``fedrl.tensorboard``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fedrl.tensorboard import ScalarWriter
+from fedserver.strategies import ClientUpdate
+
+UPDATE_REFUSALS = frozenset(
+    {
+        "InvalidUpdateError",
+        "StaleUpdateError",
+        "DuplicateUpdateError",
+        "PayloadTooLargeError",
+        "OutOfOrderError",
+    }
+)
+"""The refusals that reject an uploaded update (the others refuse other calls too)."""
+
+
+def round_figures(updates: Sequence[ClientUpdate]) -> dict[str, float]:
+    """The L2 norms of a batch's update deltas and its staleness (mean and max of each): the
+    coordinator logs them with its ``aggregated`` event."""
+    if not updates:
+        return {}
+    norms = [math.sqrt(sum(float(np.vdot(d, d)) for d in u.delta)) for u in updates]
+    staleness = [float(u.staleness) for u in updates]
+    return {
+        "update_norm_mean": round(sum(norms) / len(norms), 6),
+        "update_norm_max": round(max(norms), 6),
+        "staleness_mean": round(sum(staleness) / len(staleness), 3),
+        "staleness_max": max(staleness),
+    }
+
+
+class RoundScalars(logging.Handler):
+    """A logging handler writing the per-round scalars (see the module docstring)."""
+
+    def __init__(self, logdir: Path) -> None:
+        super().__init__(level=logging.INFO)
+        self.writer = ScalarWriter(logdir)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.rejected_updates = 0
+        self.rejected_requests = 0
+        self.client_metrics: dict[str, list[float]] = defaultdict(list)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        fields: dict[str, Any] = getattr(record, "fedrl_fields", {})
+        event = record.getMessage()
+        try:
+            if event == "request_rejected":
+                self.rejected_requests += 1
+                self.rejected_updates += fields.get("error") in UPDATE_REFUSALS
+            elif event == "update_accepted":
+                for key, value in fields.items():
+                    if key.startswith("m_") and isinstance(value, int | float):
+                        self.client_metrics[key[2:]].append(float(value))
+            elif event == "aggregated":
+                self._round(fields)
+        except Exception:  # tracking must never take the server down
+            self.handleError(record)
+
+    def _round(self, fields: dict[str, Any]) -> None:
+        missed = str(fields.get("missed", "-"))
+        values: dict[str, float] = {
+            "participants": fields.get("updates", 0),
+            "missed_clients": 0 if missed == "-" else len(missed.split(",")),
+            "aggregation_seconds": fields.get("seconds", 0.0),
+            "failed": 0 if fields.get("error", "-") == "-" else 1,
+            "rejected_updates": self.rejected_updates,
+            "rejected_requests": self.rejected_requests,
+        }
+        for key in ("update_norm_mean", "update_norm_max", "staleness_mean", "staleness_max"):
+            if key in fields:
+                values[key] = fields[key]
+        step = int(fields["version"])
+        self.writer.scalars(values, step, prefix="round/")
+        means = {k: sum(v) / len(v) for k, v in self.client_metrics.items() if v}
+        self.writer.scalars(means, step, prefix="clients/")
+        self.writer.flush()
+        self._reset()
+
+    def close(self) -> None:
+        self.writer.close()
+        super().close()
+
+
+def attach(logdir: Path, logger: logging.Logger | None = None) -> RoundScalars:
+    """Start writing the server's per-round scalars into ``logdir`` (``ValueError`` without
+    the tensorboard package); ``handler.close()`` and removing it from the logger stop it."""
+    handler = RoundScalars(logdir)
+    (logger or logging.getLogger("fedserver")).addHandler(handler)
+    return handler

@@ -1,0 +1,78 @@
+"""``fedserver --tensorboard DIR``: per-round scalars from a real server process."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fed_helpers import FAST_RETRY, make_model
+from tb_helpers import scalars
+
+from fedclient.client import FederationClient, InvalidRequestError
+from fedserver.process import ServerProcess
+
+
+def _norm(delta: dict[str, np.ndarray]) -> float:
+    return math.sqrt(sum(float(np.sum(d.astype(np.float64) ** 2)) for d in delta.values()))
+
+
+@pytest.mark.asyncio
+async def test_each_round_writes_participants_norms_rejections_and_client_metrics(
+    tmp_path: Path,
+) -> None:
+    # Prepare: a 2-round, 2-robot server writing TensorBoard scalars
+    board = tmp_path / "tb"
+    server = ServerProcess(
+        ["--listen", "127.0.0.1:0", "--rounds", "2", "--min-clients", "2",
+         "--state-dir", str(tmp_path / "state"), "--exit-when-done", "--tensorboard", str(board)],
+        log=tmp_path / "server.log", port_file=tmp_path / "port",
+    )  # fmt: skip
+    await asyncio.to_thread(server.start)
+    a, b = (FederationClient(server.target, n, retry=FAST_RETRY, call_timeout=10) for n in "ab")
+    shifts = {1: (1.0, 3.0), 2: (0.5, 0.5)}
+    try:
+        await a.join()
+        await b.join()
+        base = make_model(0)
+        await a.push(base, base_version=-1, num_samples=0, initial=True)
+        # Execute: round 1 with one refused upload (wrong shape), then round 2
+        bad = {**base, "fc1.bias": np.zeros(3, dtype=np.float32)}
+        with pytest.raises(InvalidRequestError):
+            await a.push(bad, base_version=0, num_samples=1)
+        for version, (sa, sb) in shifts.items():
+            for client, shift, reported in ((a, sa, 1.0), (b, sb, 3.0)):
+                await client.push(
+                    {k: v + np.float32(shift) for k, v in base.items()},
+                    base_version=version - 1,
+                    num_samples=5,
+                    metrics={"mean_return": reported},
+                )
+            model = await a.wait_for_model(version - 1, timeout=30)
+            base = dict(model.weights)
+        await a.leave("done")
+        await b.leave("done")
+    finally:
+        await a.close()
+        await b.close()
+        assert server.proc is not None
+        code = server.proc.wait(timeout=30)
+        server.kill()
+    assert code == 0, server.log.read_text()[-2000:]
+    # Assert: one point per published version with the round's figures
+    got = scalars(board)
+    assert got["round/participants"] == [(1, 2.0), (2, 2.0)]
+    assert got["round/rejected_updates"] == [(1, 1.0), (2, 0.0)]
+    assert got["round/staleness_max"] == [(1, 0.0), (2, 0.0)]
+    assert got["round/failed"] == [(1, 0.0), (2, 0.0)]
+    assert all(v > 0 for _, v in got["round/aggregation_seconds"])
+    size = sum(v.size for v in make_model(0).values())
+    for version, (sa, sb) in shifts.items():
+        norms = [_norm({"x": np.full(size, s)}) for s in (sa, sb)]
+        assert got["round/update_norm_max"][version - 1][1] == pytest.approx(max(norms), rel=1e-4)
+        assert got["round/update_norm_mean"][version - 1][1] == pytest.approx(
+            np.mean(norms), rel=1e-4
+        )
+    assert got["clients/mean_return"] == [(1, 2.0), (2, 2.0)]
