@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--env", help="a registered Gymnasium environment id instead of the task")
     t.add_argument("--learner-config", type=Path, help="with --env: TOML whose [learner] is used")
     t.add_argument("--learner", help="with --env: this learner with its defaults (ddqn, ppo...)")
+    t.add_argument("--seed", type=int, help="with --env: seed of the environment and the learner")
     budget = t.add_mutually_exclusive_group()
     budget.add_argument("--episodes", type=int, help="training episodes ([train].episodes)")
     budget.add_argument("--steps", type=int, help="training environment steps")
@@ -137,8 +138,11 @@ def _gym_env(env_id: str, args: argparse.Namespace) -> tuple[RobotConfig, Env, P
     preset = preset_for(env_id)
     if args.learner is not None and args.learner_config is not None:
         raise ValueError("give --learner or --learner-config, not both")
-    learner = {"type": args.learner} if args.learner is not None else preset.learner
-    cfg = parse_robot_config({"robot": {"id": env_id.replace("/", "_")}, "learner": learner})
+    learner = {"type": args.learner} if args.learner is not None else dict(preset.learner)
+    robot: dict[str, object] = {"id": env_id.replace("/", "_")}
+    if args.seed is not None:
+        robot["seed"] = learner["seed"] = args.seed
+    cfg = parse_robot_config({"robot": robot, "learner": learner})
     if args.learner_config is not None:
         given = load_robot_config(args.learner_config)
         cfg = replace(
@@ -156,6 +160,10 @@ def _cmd_train(args: argparse.Namespace) -> float:
     _positive("steps", args.steps)
     _positive("eval-episodes", args.eval_episodes)
     steps = args.steps
+    if args.env is None and args.seed is not None:
+        raise ValueError(
+            "--seed goes with --env (a robot file has [robot] seed and [learner] seed)"
+        )
     if args.env is not None:
         if args.ros_args:
             raise ValueError("--ros-args needs --config with a ros2 bridge, not --env")
