@@ -174,6 +174,30 @@ class LearnerType(Protocol):
     ) -> Learner: ...
 
 
+def checked_weights(
+    weights: Mapping[str, npt.ArrayLike], shapes: Mapping[str, tuple[int, ...]]
+) -> list[npt.NDArray[np.float32]]:
+    """``weights`` as float32 copies in the order of ``shapes`` (name -> shape); a
+    ``ValueError`` for missing or extra names, a wrong shape or non-finite values (what
+    ``set_weights`` refuses)."""
+    missing = [name for name in shapes if name not in weights]
+    extra = sorted(set(weights) - set(shapes))
+    if missing or extra:
+        raise ValueError(
+            f"weights do not match the network: missing {missing or 'none'}, "
+            f"extra {extra or 'none'}"
+        )
+    arrays = []
+    for name, shape in shapes.items():
+        array = np.array(weights[name], dtype=np.float32)  # a copy
+        if array.shape != tuple(shape):
+            raise ValueError(f"weight {name} has shape {array.shape}, expected {tuple(shape)}")
+        if not np.isfinite(array).all():
+            raise ValueError(f"weight {name} has non-finite values")
+        arrays.append(array)
+    return arrays
+
+
 def check_budget(episodes: int | None, steps: int | None) -> None:
     """``ValueError`` unless at least one of the budgets is given and each is a positive int."""
     if episodes is None and steps is None:

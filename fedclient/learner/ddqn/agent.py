@@ -29,7 +29,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from fedclient.learner.base import Weights
+from fedclient.learner.base import Weights, checked_weights
 from fedclient.learner.ddqn.config import DQNConfig, epsilon_at
 from fedclient.learner.ddqn.network import QNetwork
 from fedclient.learner.ddqn.replay import ReplayBatch, ReplayBuffer
@@ -245,25 +245,8 @@ class DQNAgent:
         return {n: a.numpy().copy() for n, a in zip(names, self._anchor, strict=True)}, self._mu
 
     def _checked_tensors(self, weights: Mapping[str, npt.ArrayLike]) -> list[torch.Tensor]:
-        params = dict(self.online.named_parameters())
-        missing = [name for name in params if name not in weights]
-        extra = sorted(set(weights) - set(params))
-        if missing or extra:
-            raise ValueError(
-                f"weights do not match the network: missing {missing or 'none'}, "
-                f"extra {extra or 'none'}"
-            )
-        tensors = []
-        for name, p in params.items():
-            array = np.asarray(weights[name], dtype=np.float32)
-            if array.shape != tuple(p.shape):
-                raise ValueError(
-                    f"weight {name} has shape {array.shape}, expected {tuple(p.shape)}"
-                )
-            if not np.isfinite(array).all():
-                raise ValueError(f"weight {name} has non-finite values")
-            tensors.append(torch.from_numpy(array.copy()))
-        return tensors
+        shapes = {name: tuple(p.shape) for name, p in self.online.named_parameters()}
+        return [torch.from_numpy(a) for a in checked_weights(weights, shapes)]
 
 
 def _tensors(*arrays: np.ndarray) -> tuple[torch.Tensor, ...]:

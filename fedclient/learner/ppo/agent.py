@@ -33,7 +33,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-from fedclient.learner.base import Weights
+from fedclient.learner.base import Weights, checked_weights
 from fedclient.learner.episodes import Transition
 from fedclient.learner.ppo.config import PPOConfig
 from fedclient.learner.ppo.network import ActorCritic
@@ -339,22 +339,8 @@ class PPOAgent:
     def _checked(
         weights: Mapping[str, npt.ArrayLike], params: Mapping[str, nn.Parameter]
     ) -> list[torch.Tensor]:
-        missing = [name for name in params if name not in weights]
-        extra = sorted(set(weights) - set(params))
-        if missing or extra:
-            raise ValueError(
-                f"weights do not match the network: missing {missing or 'none'}, "
-                f"extra {extra or 'none'}"
-            )
-        tensors = []
-        for name, p in params.items():
-            array = np.asarray(weights[name], dtype=np.float32)
-            if array.shape != tuple(p.shape):
-                raise ValueError(f"weight {name} has shape {array.shape}, expected {p.shape}")
-            if not np.isfinite(array).all():
-                raise ValueError(f"weight {name} has non-finite values")
-            tensors.append(torch.from_numpy(array.copy()))
-        return tensors
+        shapes = {name: tuple(p.shape) for name, p in params.items()}
+        return [torch.from_numpy(a) for a in checked_weights(weights, shapes)]
 
 
 def _log_prob(dist: torch.distributions.Distribution, actions: torch.Tensor) -> torch.Tensor:
