@@ -6,6 +6,7 @@
     fedclient eval   --config ROBOT.toml --model FILE --episodes N --out DIR
     fedclient export --model DIR/model.npz --format onnx|torchscript [--out FILE]
     fedclient drive  --config ROBOT.toml --policy policy.onnx [--episodes N]   (no torch)
+    fedclient init-model --config ROBOT.toml --out init.npz    (for fedserver --initial-model)
 
 ``train`` and ``run`` take ``--tensorboard DIR`` (or ``[robot] tensorboard``): per-episode
 TensorBoard scalars. ``train --env`` starts from the id's preset (``fedclient/presets.toml``:
@@ -80,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--policy", type=Path, required=True, help="a policy.onnx (fedclient export)")
     d.add_argument("--episodes", type=int, help="episodes to drive ([train].eval_episodes)")
     d.add_argument("--out", type=Path, help="where drive.jsonl is written ([robot].out)")
+
+    i = sub.add_parser(
+        "init-model", help="write the learner's initial network (for fedserver --initial-model)"
+    )
+    i.add_argument("--config", type=Path, required=True, help="robot TOML ([learner], [task])")
+    i.add_argument("--out", type=Path, required=True, help="the .npz to write")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -246,6 +253,26 @@ def _cmd_drive(args: argparse.Namespace) -> float:
     return summary["mean_return"]
 
 
+def _cmd_init_model(args: argparse.Namespace) -> None:
+    """The operator's initial global model: the network the robots' learner starts from
+    (seeded by its [learner] options), so the server never takes it from a robot."""
+    from fedclient.envs import make_env
+    from fedclient.learner import make_learner
+    from fedclient.model_io import save_model
+
+    cfg = _load_config(args)
+    env = make_env(cfg)
+    try:
+        learner = make_learner(
+            cfg.learner_type, cfg.learner, env.observation_space, env.action_space
+        )
+        weights = learner.get_weights()
+    finally:
+        env.close()
+    save_model(args.out, weights)
+    print(f"fedclient: initial model ({len(weights)} tensors) -> {args.out}", file=sys.stderr)
+
+
 def report(summary: dict[str, float], out: Path, *, what: str = "eval") -> None:
     """The one-line evaluation summary on stderr (what every robot command ends with)."""
     print(
@@ -267,7 +294,7 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 
 def run_command(
-    command: Callable[[], float | str],
+    command: Callable[[], float | str | None],
     *,
     prog: str = "fedclient",
     verbose: bool = False,
@@ -277,10 +304,10 @@ def run_command(
 
     SIGTERM is handled like Ctrl-C (so every ``finally`` runs and a real base is stopped), logs
     go to stderr, torch uses one thread, and the command's result (the evaluation's mean return)
-    is the last line of stdout. Bad configuration or input exits 2, a federation server that
-    refuses or cannot be reached 1, an interruption 130 (143 for SIGTERM). ``fedsim``'s robot
-    entry point runs its commands through this too. ``uses_torch=False`` (``drive``) leaves
-    torch unimported.
+    is the last line of stdout (a command returning None prints nothing). Bad configuration or
+    input exits 2, a federation server that refuses or cannot be reached 1, an interruption 130
+    (143 for SIGTERM). ``fedsim``'s robot entry point runs its commands through this too.
+    ``uses_torch=False`` (``drive``) leaves torch unimported.
     """
     signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(
@@ -312,7 +339,8 @@ def run_command(
             file=sys.stderr,
         )
         return 143 if isinstance(exc, _Terminated) else 130
-    print(mean if isinstance(mean, str) else f"{mean:.6f}")
+    if mean is not None:
+        print(mean if isinstance(mean, str) else f"{mean:.6f}")
     return 0
 
 
@@ -320,12 +348,13 @@ def main(argv: list[str] | None = None) -> int:
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
     args.ros_args = ros_args
-    commands: dict[str, Callable[[argparse.Namespace], float | str]] = {
+    commands: dict[str, Callable[[argparse.Namespace], float | str | None]] = {
         "train": _cmd_train,
         "run": _cmd_run,
         "eval": _cmd_eval,
         "export": _cmd_export,
         "drive": _cmd_drive,
+        "init-model": _cmd_init_model,
     }
     return run_command(
         lambda: commands[args.command](args),

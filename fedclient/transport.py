@@ -3,19 +3,26 @@
 One call per RPC, no retries (``fedclient.client`` owns those). Server refusals arrive as
 ``RejectedError`` subclasses chosen from the ``fedrl-error`` trailing metadata the server sets
 (the shared vocabulary ``fedrl.errors.Refusal``), so callers can tell a stale update from a
-bad one without parsing messages.
+bad one without parsing messages; a server that is busy (a limit reached), cut a stalled
+transfer or whose storage failed answers with a ``RetryLaterError``, which the client library
+retries like a transport failure.
+
+The channel is TLS when the credentials carry a CA (mTLS with a client certificate), and every
+call carries the robot's token if it has one. Keepalive pings (every 30 s during a call) find
+a half-open connection, so a call on a dead link fails instead of waiting for its deadline.
 """
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import grpc
 import numpy as np
 import numpy.typing as npt
 
+from fedclient.credentials import ClientCredentials
 from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
 from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
@@ -62,7 +69,12 @@ class RejectedError(FederationClientError):
 class InvalidRequestError(RejectedError):
     """Bad input: wrong tensors, NaN/Inf, bad ids, oversized or corrupted payload."""
 
-    refusals = (Refusal.INVALID_UPDATE, Refusal.PAYLOAD_TOO_LARGE, Refusal.CORRUPT_TRANSFER)
+    refusals = (
+        Refusal.INVALID_UPDATE,
+        Refusal.PAYLOAD_TOO_LARGE,
+        Refusal.CORRUPT_TRANSFER,
+        Refusal.INVALID_REQUEST,
+    )
 
 
 class StaleUpdateError(RejectedError):
@@ -95,6 +107,25 @@ class RunCompleteError(RejectedError):
     refusals = (Refusal.RUN_COMPLETE,)
 
 
+class AuthenticationError(RejectedError):
+    """The server did not accept this robot's credential (none sent, or unknown)."""
+
+    refusals = (Refusal.UNAUTHENTICATED,)
+
+
+class PermissionDeniedError(RejectedError):
+    """The credential is valid but not for this call (another robot's id, revoked, ...)."""
+
+    refusals = (Refusal.PERMISSION_DENIED,)
+
+
+class RetryLaterError(RejectedError):
+    """The server cannot take the request now (a limit reached, a stalled transfer cut, its
+    disk failing); the same request may succeed later: the client library retries it."""
+
+    refusals = (Refusal.SERVER_BUSY, Refusal.TRANSFER_TIMEOUT, Refusal.STORAGE_ERROR)
+
+
 REJECTIONS: dict[Refusal, type[RejectedError]] = {
     refusal: cls for cls in RejectedError.__subclasses__() for refusal in cls.refusals
 }
@@ -112,10 +143,15 @@ _RETRYABLE = {
 def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
     code = exc.code()
     details = exc.details() or ""
+    trailing = exc.trailing_metadata() or ()
+    name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
+    refusal = Refusal.from_wire(name)
+    if refusal is not None and refusal.retry_later and refusal.code == code:
+        return RetryLaterError(code, details, refusal)
     if code in _RETRYABLE:
         return TransportError(code, details)
-    trailing = exc.trailing_metadata() or ()
-    refusal = Refusal.from_wire(next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), ""))
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and not name:
+        return TransportError(code, details)  # gRPC's own limits (concurrent calls, ...)
     cls = REJECTIONS.get(refusal, RejectedError) if refusal is not None else RejectedError
     return cls(code, details, refusal)
 
@@ -179,19 +215,48 @@ _STATE_NAMES = {
 }
 
 
+def open_channel(
+    target: str, credentials: ClientCredentials | None = None, *, keepalive: float = 30.0
+) -> grpc.aio.Channel:
+    """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings."""
+    options: list[tuple[str, Any]] = [
+        # one client, one connection: robots simulated in one process do not share a socket
+        ("grpc.use_local_subchannel_pool", 1),
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.keepalive_time_ms", int(keepalive * 1000)),
+        ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
+        ("grpc.keepalive_permit_without_calls", 0),
+        ("grpc.http2.max_pings_without_data", 0),
+    ]
+    if credentials is None or not credentials.tls:
+        return grpc.aio.insecure_channel(target, options=options)
+    if credentials.tls_server_name:
+        options.append(("grpc.ssl_target_name_override", credentials.tls_server_name))
+    ssl = grpc.ssl_channel_credentials(
+        root_certificates=credentials.tls_ca,
+        private_key=credentials.tls_key,
+        certificate_chain=credentials.tls_cert,
+    )
+    return grpc.aio.secure_channel(target, ssl, options=options)
+
+
 class Transport:
     """An open channel to one server."""
 
-    def __init__(self, target: str, *, chunk_bytes: int = 1 << 20) -> None:
+    def __init__(
+        self,
+        target: str,
+        *,
+        chunk_bytes: int = 1 << 20,
+        credentials: ClientCredentials | None = None,
+        keepalive: float = 30.0,
+    ) -> None:
         self.target = target
         self.chunk_bytes = chunk_bytes
-        self._channel = grpc.aio.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ],
-        )
+        token = credentials.token if credentials is not None else None
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
+        self._channel = open_channel(target, credentials, keepalive=keepalive)
         self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]
         # The generated stub's UploadUpdate, but data chunks go out pre-encoded
         # (fedrl.wire.encode_data_chunk): two copies of the model fewer per upload.
@@ -212,6 +277,7 @@ class Transport:
             r = await self._stub.Join(
                 pb.JoinRequest(client_id=client_id, capabilities=dict(capabilities)),
                 timeout=timeout,
+                metadata=self._metadata,
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
@@ -236,7 +302,7 @@ class Transport:
             client_id=client_id, after_version=after_version, wait_seconds=wait
         )
         try:
-            call = self._stub.DownloadModel(request, timeout=timeout)
+            call = self._stub.DownloadModel(request, timeout=timeout, metadata=self._metadata)
             header: pb.ModelHeader | None = None
             assembler: Assembler | None = None
             async for chunk in call:
@@ -248,7 +314,15 @@ class Transport:
                     )
                 if kind == "header":
                     header = chunk.header
-                    assembler = Assembler(meta_from_pb(header.payload), max_bytes=max_bytes)
+                    meta = meta_from_pb(header.payload)
+                    if meta.total_bytes > max_bytes:
+                        call.cancel()
+                        raise InvalidRequestError(
+                            grpc.StatusCode.RESOURCE_EXHAUSTED,
+                            f"the server offers a model of {meta.total_bytes} bytes, more than "
+                            f"this robot accepts ({max_bytes}); refused",
+                        )
+                    assembler = Assembler(meta, max_bytes=max_bytes)
                 elif assembler is not None:
                     assembler.feed(chunk.data)
             if header is None or assembler is None:
@@ -294,7 +368,7 @@ class Transport:
                 yield encode_data_chunk(parts)  # a pre-encoded UpdateChunk
 
         try:
-            r = await self._upload(messages(), timeout=timeout)
+            r = await self._upload(messages(), timeout=timeout, metadata=self._metadata)
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         return PushResult(
@@ -306,7 +380,9 @@ class Transport:
 
     async def status(self, client_id: str, timeout: float) -> StatusInfo:
         try:
-            r = await self._stub.GetStatus(pb.StatusRequest(client_id=client_id), timeout=timeout)
+            r = await self._stub.GetStatus(
+                pb.StatusRequest(client_id=client_id), timeout=timeout, metadata=self._metadata
+            )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         return StatusInfo(
@@ -325,7 +401,9 @@ class Transport:
     async def leave(self, client_id: str, reason: str, timeout: float) -> None:
         try:
             await self._stub.Leave(
-                pb.LeaveRequest(client_id=client_id, reason=reason), timeout=timeout
+                pb.LeaveRequest(client_id=client_id, reason=reason),
+                timeout=timeout,
+                metadata=self._metadata,
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc

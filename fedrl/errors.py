@@ -39,10 +39,30 @@ class Refusal(enum.Enum):
     """The call does not fit the run's current state (e.g. no global model yet)."""
     RUN_COMPLETE = ("RunCompleteError", grpc.StatusCode.FAILED_PRECONDITION)
     """The run has produced all its versions and takes no more updates."""
+    INVALID_REQUEST = ("InvalidRequestError", grpc.StatusCode.INVALID_ARGUMENT)
+    """A request field other than the update is malformed or too large (capabilities,
+    metrics, a leave reason)."""
+    UNAUTHENTICATED = ("UnauthenticatedError", grpc.StatusCode.UNAUTHENTICATED)
+    """The call carries no valid credential (no token or client certificate, or an unknown
+    one)."""
+    PERMISSION_DENIED = ("PermissionDeniedError", grpc.StatusCode.PERMISSION_DENIED)
+    """The credential does not allow the call: another robot's id, a revoked credential, a
+    robot uploading the initial model, an operator training."""
+    SERVER_BUSY = ("ServerBusyError", grpc.StatusCode.RESOURCE_EXHAUSTED)
+    """A limit was reached (join rate, calls in flight, upload memory): retry later."""
+    TRANSFER_TIMEOUT = ("TransferTimeoutError", grpc.StatusCode.DEADLINE_EXCEEDED)
+    """An upload stalled or a transfer took too long, and was cut: retry."""
+    STORAGE_ERROR = ("StorageError", grpc.StatusCode.UNAVAILABLE)
+    """The server's disk failed (full, I/O error); nothing was kept: retry later."""
 
     def __init__(self, wire_name: str, code: grpc.StatusCode) -> None:
         self.wire_name = wire_name
         self.code = code
+
+    @property
+    def retry_later(self) -> bool:
+        """Whether the same request may succeed if sent again later (clients retry it)."""
+        return self in _RETRY_LATER
 
     @classmethod
     def from_wire(cls, name: str) -> Refusal | None:
@@ -51,3 +71,4 @@ class Refusal(enum.Enum):
 
 
 _BY_WIRE_NAME = {r.wire_name: r for r in Refusal}
+_RETRY_LATER = frozenset({Refusal.SERVER_BUSY, Refusal.TRANSFER_TIMEOUT, Refusal.STORAGE_ERROR})

@@ -8,12 +8,22 @@ TOML layout (every key optional; flags given on the command line win)::
     rounds = 4
     round_deadline = 600.0      # seconds
     state_dir = "state"
-    initial_model = "init.npz"  # optional; otherwise the first client uploads it
+    initial_model = "init.npz"  # optional; otherwise an operator credential uploads it
     max_upload_mb = 1024
-    clip_norm = 10.0            # optional L2 bound on every update's delta
+    clip_norm = 10.0            # optional absolute L2 bound on every update's delta
+    norm_bound = 3.0            # adaptive bound: a multiple of the median update norm (0: off)
+    max_num_samples = 1000000   # largest num_samples an update may claim
     sync_updates = true         # fsync each update before acknowledging it (see below)
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
+    tls_cert = "certs/server.pem"   # TLS (required off loopback unless insecure = true)
+    tls_key = "certs/server.key"
+    client_ca = "certs/ca.pem"      # mTLS: robots authenticate with certificates
+    auth = "token"              # "mtls" (the default with client_ca), "token", or "none"
+    insecure = false            # allow plaintext / no auth on a non-loopback address
+
+    [limits]                    # fedserver.config.Limits; the defaults suit most fleets
+    client_timeout = 300.0
 
     [strategy]
     name = "fedavg"
@@ -23,15 +33,89 @@ TOML layout (every key optional; flags given on the command line win)::
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from fedrl.options import check_field_types, require, require_choice
+from fedrl.netaddr import is_loopback, split_host_port
+from fedrl.options import check_field_types, require, require_choice, require_positive
 from fedrl.tomlfile import read_toml
 from fedserver.strategies import make_strategy
 
 _MB = 1 << 20
+AUTH_MODES = ("mtls", "token", "none")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Limits:
+    """What one client (or many) may hold of the server. The defaults let 1,000 robots
+    (each with at most a download long-poll, a status call and an upload in flight) run on one
+    server while no client, authenticated or not, can exhaust its memory, disk, registry or
+    threads; a robot that trips a limit is told ``RESOURCE_EXHAUSTED`` and retries later."""
+
+    max_concurrent_rpcs: int = 4096
+    """RPCs in flight on the whole server; gRPC refuses the next with RESOURCE_EXHAUSTED."""
+    max_streams_per_connection: int = 100
+    """HTTP/2 streams one connection may open at once (a robot uses at most 3; 100 is
+    HTTP/2's recommended minimum and grpc-go's default since the Rapid Reset attacks)."""
+    calls_per_identity: int = 8
+    """RPCs one identity may have in flight at once (a robot uses at most 3)."""
+    uploads_per_identity: int = 2
+    """Uploads one identity may have in flight (one, plus a retry of a connection that has not
+    been noticed dead yet)."""
+    upload_memory_mb: float = 1024.0
+    """Receive buffers of all uploads in flight together; an upload beyond it is refused."""
+    pending_memory_mb: float = 2048.0
+    """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
+    (they always are on disk) and are read back when the round closes."""
+    stream_idle_timeout: float = 30.0
+    """An upload that sends nothing for this long is cut (slow-loris), its file deleted."""
+    upload_timeout: float = 900.0
+    """Longest one upload may take in total (a 1 GiB model at 2 MB/s)."""
+    download_timeout: float = 900.0
+    """Longest one download may take, long-poll included."""
+    keepalive_time: float = 60.0
+    """Seconds between the server's pings on an idle connection."""
+    keepalive_timeout: float = 20.0
+    """A connection whose ping is unanswered this long is closed (half-open peers)."""
+    min_ping_interval: float = 10.0
+    """Clients may ping at most this often (robots ping every 30 s); more is abuse."""
+    connection_idle: float = 300.0
+    """A connection with no call for this long is closed (robots reconnect transparently)."""
+    connection_age: float = 3600.0
+    """Connections are recycled after this long (a new handshake, gRPC's A9)."""
+    connection_age_grace: float = 900.0
+    """Calls in flight on a recycled connection get this long to finish."""
+    join_rate: float = 50.0
+    """Joins per second the whole server accepts (sustained)..."""
+    join_burst: int = 1000
+    """...and at once (a whole fleet starting together)."""
+    joins_per_identity: int = 5
+    """Joins one identity may make at once..."""
+    identity_join_interval: float = 10.0
+    """...and then one per this many seconds."""
+    client_timeout: float = 300.0
+    """A robot not heard from for this long (a fedclient robot calls at least every 20 s) is
+    deregistered, so rounds stop waiting for it; it rejoins automatically when it returns."""
+    max_capabilities_bytes: int = 4096
+    """Total size of the capabilities a robot reports at join (keys and values)."""
+    max_metadata_bytes: int = 16384
+    """Size of a call's metadata (headers), enforced by gRPC."""
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, int):
+                require(value >= 1, f.name, "must be a positive integer", value)
+            else:
+                require_positive(f.name, value)
+        require(
+            self.keepalive_time >= self.min_ping_interval,
+            "keepalive_time",
+            f"must be >= min_ping_interval ({self.min_ping_interval:g})",
+            self.keepalive_time,
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,14 +138,27 @@ class ServerConfig:
     state_dir: Path = Path("state")
     """Directory of the durable state (SQLite + model files); created if missing."""
     initial_model: Path | None = None
-    """An ``.npz`` of named float arrays to start from; without it the first client's initial
-    model becomes version 0."""
+    """An ``.npz`` of named float arrays to start from; without it an operator credential
+    uploads version 0 (a robot never may)."""
     max_upload_bytes: int = 1024 * _MB
     """Largest update payload accepted."""
     chunk_bytes: int = _MB
     """Size of the data chunks the server streams (clients are told to use the same)."""
     clip_norm: float | None = None
     """If set, every update's delta is scaled down to at most this global L2 norm."""
+    norm_bound: float = 3.0
+    """Adaptive bound on every update: a delta longer than this multiple of the (lower)
+    median of the non-zero delta norms of the round and of the last ``norm_bound_window``
+    accepted updates is scaled down to it. 0 turns it off (logged as a warning). SECURITY.md
+    says why 3."""
+    norm_bound_window: int = 16
+    """Accepted (non-zero) update norms remembered for the bound's median: enough for a
+    robust median when a batch is small (asynchronous strategies), few enough to follow the
+    shrinking updates of a converging model within a few rounds."""
+    max_num_samples: int = 1_000_000
+    """Largest ``num_samples`` an update may claim (sample-weighted strategies trust it up to
+    here). 25x the paper's largest round (200 episodes of at most 200 steps); a robot at 20 Hz
+    needs 14 h for a million steps."""
     max_wait: float = 30.0
     """Longest a download long-poll is held before answering NotModified."""
     sync_updates: bool = True
@@ -77,12 +174,38 @@ class ServerConfig:
     """Serve Prometheus metrics on 127.0.0.1:PORT when set."""
     log_format: str = "text"
     """``text`` (key=value) or ``json`` log lines."""
+    tls_cert: Path | None = None
+    """PEM certificate chain of the server (``fedserver certs init``); with ``tls_key``."""
+    tls_key: Path | None = None
+    """PEM private key of ``tls_cert``."""
+    client_ca: Path | None = None
+    """PEM CA that robot certificates must be signed by (mTLS; identity = subject CN)."""
+    auth: Literal["mtls", "token", "none"] | None = None
+    """``mtls`` (the default with ``client_ca``), ``token`` (the default otherwise: per-robot
+    tokens from ``fedserver robots add``) or ``none`` (anyone is whoever they claim)."""
+    insecure: bool = False
+    """Allow plaintext or ``auth = "none"`` on a non-loopback address (logged loudly)."""
+    limits: Limits = field(default_factory=Limits)
+    """Resource limits ([limits] in TOML)."""
+
+    @property
+    def auth_mode(self) -> str:
+        return self.auth or ("mtls" if self.client_ca is not None else "token")
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+    @property
+    def loopback(self) -> bool:
+        """Whether ``listen`` binds only the loopback interface."""
+        return is_loopback(self.listen.rpartition(":")[0])
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        host, sep, port = self.listen.rpartition(":")
-        valid = bool(sep and host) and port.isdigit() and int(port) <= 65535
-        require(valid, "listen", "must be HOST:PORT", self.listen)
+        require(
+            split_host_port(self.listen) is not None, "listen", "must be HOST:PORT", self.listen
+        )
         for name in ("min_clients", "rounds", "max_upload_bytes", "chunk_bytes", "keep_versions"):
             value = getattr(self, name)
             require(value >= 1, name, "must be a positive integer", value)
@@ -95,22 +218,69 @@ class ServerConfig:
             port_ok = 0 <= self.metrics_port <= 65535
             require(port_ok, "metrics_port", "must be 0..65535", self.metrics_port)
         require_choice("log_format", self.log_format, ("text", "json"))
+        self._check_trust()
+        self._check_transport()
+
+    def _check_trust(self) -> None:
+        bound = self.norm_bound
+        require(
+            bound == 0 or bound >= 1,
+            "norm_bound",
+            "is a multiple of the median norm: use 0 (off) or >= 1",
+            bound,
+        )
+        require(
+            self.norm_bound_window >= 1,
+            "norm_bound_window",
+            "must be a positive integer",
+            self.norm_bound_window,
+        )
+        cap = self.max_num_samples
+        require(
+            1 <= cap < 1 << 63, "max_num_samples", "must be a positive integer below 2**63", cap
+        )
+
+    def _check_transport(self) -> None:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: give both or neither")
+        if self.client_ca is not None and self.tls_cert is None:
+            raise ValueError("client_ca (mTLS) needs tls_cert and tls_key")
+        if self.auth == "mtls" and self.client_ca is None:
+            raise ValueError("auth = 'mtls' needs client_ca (the CA robot certificates come from)")
+        if self.auth in ("token", "none") and self.client_ca is not None:
+            raise ValueError(
+                f"client_ca given: robots authenticate by certificate, not {self.auth}"
+            )
+        if not self.loopback and not self.insecure:
+            if not self.tls:
+                raise ValueError(
+                    f"refusing to listen on {self.listen} in plaintext: anyone on the network "
+                    "could read the models and the robots' tokens. Give tls_cert and tls_key "
+                    "(fedserver certs init), or insecure = true (--insecure) to accept that"
+                )
+            if self.auth_mode == "none":
+                raise ValueError(
+                    f"refusing auth = 'none' on {self.listen}: anyone on the network could "
+                    "upload as any robot; use tokens or mTLS, or insecure = true (--insecure)"
+                )
 
 
-_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params"}
+_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params", "limits"}
+_LIMIT_KEYS = {f.name for f in fields(Limits)}
 _TOML_ALIASES = {"max_upload_mb": "max_upload_bytes"}
+_PATH_KEYS = ("state_dir", "initial_model", "tls_cert", "tls_key", "client_ca")
 
 
 def load_toml(path: Path) -> dict[str, Any]:
     """Read a server TOML file into ``ServerConfig`` keyword arguments (errors name the key)."""
     data = read_toml(path)
-    unknown_sections = set(data) - {"server", "strategy"}
+    unknown_sections = set(data) - {"server", "strategy", "limits"}
     if unknown_sections:
         raise ValueError(
             f"{path}: unknown section(s) {sorted(unknown_sections)}; "
-            "expected [server] and [strategy]"
+            "expected [server], [limits] and [strategy]"
         )
-    for name in ("server", "strategy"):
+    for name in ("server", "strategy", "limits"):
         if not isinstance(data.get(name, {}), Mapping):
             raise ValueError(f"{path}: [{name}] must be a table")
     kwargs: dict[str, Any] = {}
@@ -123,11 +293,23 @@ def load_toml(path: Path) -> dict[str, Any]:
             )
         if key == "max_upload_mb":
             value = int(value * _MB) if isinstance(value, int | float) else value
-        if target in ("state_dir", "initial_model") and isinstance(value, str):
+        if target in _PATH_KEYS and isinstance(value, str):
             value = (
                 (path.parent / value).resolve() if not Path(value).is_absolute() else Path(value)
             )
         kwargs[target] = value
+    limits = dict(data.get("limits", {}))
+    unknown = sorted(set(limits) - _LIMIT_KEYS)
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown key(s) [limits].{', '.join(unknown)}; "
+            f"valid keys: {sorted(_LIMIT_KEYS)}"
+        )
+    if limits:
+        try:
+            kwargs["limits"] = Limits(**limits)
+        except ValueError as exc:
+            raise ValueError(f"{path}: [limits]: {exc}") from exc
     strategy = dict(data.get("strategy", {}))
     if "name" in strategy:
         if not isinstance(strategy["name"], str):
@@ -146,15 +328,13 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
     """
     from_file: dict[str, Any] = load_toml(path) if path is not None else {}
     file_params = dict(from_file.pop("strategy_params", {}))
-    try:
-        config = ServerConfig(**from_file, strategy_params=file_params)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: [server]: {exc}") from exc
     flags = {k: v for k, v in overrides.items() if k != "strategy_params" and v is not None}
     flag_params = dict(overrides.get("strategy_params") or {})
-    try:
-        config = replace(config, **flags, strategy_params={**file_params, **flag_params})
-    except TypeError as exc:
+    try:  # one construction from both: a flag may resolve a file value (e.g. --insecure)
+        config = ServerConfig(**{**from_file, **flags}, strategy_params=file_params | flag_params)
+    except (TypeError, ValueError) as exc:
+        if path is not None and _fails_alone(from_file, file_params, str(exc)):
+            raise ValueError(f"{path}: [server]: {exc}") from exc
         raise ValueError(str(exc)) from exc
     try:
         make_strategy(config.strategy, config.strategy_params)
@@ -164,3 +344,12 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
             raise ValueError(f"{path}: [strategy]: {exc}") from exc
         raise
     return config
+
+
+def _fails_alone(from_file: dict[str, Any], params: dict[str, Any], message: str) -> bool:
+    """Whether the file's values by themselves fail with ``message`` (to name the file)."""
+    try:
+        ServerConfig(**from_file, strategy_params=params)
+    except (TypeError, ValueError) as exc:
+        return str(exc) == message
+    return False

@@ -5,12 +5,12 @@ The coordinator already logs every round as structured events (``fedserver.logfm
 at step = the global version each round published:
 
 * ``round/participants`` (updates aggregated), ``round/missed_clients``,
-  ``round/aggregation_seconds``, ``round/failed`` (1 when the strategy failed and the model
-  was kept);
+  ``round/aggregation_seconds``, ``round/failed_aggregations`` (batches the strategy could not
+  aggregate since the previous round: nothing was published for them);
 * ``round/update_norm_mean`` and ``round/update_norm_max`` (L2 norms of the updates' deltas),
   ``round/staleness_mean`` and ``round/staleness_max`` (versions behind, at aggregation);
 * ``round/rejected_updates`` (uploads refused since the previous round: stale, invalid,
-  duplicate, too large, out of order) and ``round/rejected_requests`` (every refusal);
+  duplicate, too large, corrupt, out of order) and ``round/rejected_requests`` (every refusal);
 * ``clients/<metric>``: the mean of what the round's robots reported with their updates
   (``mean_return``, ``success_rate``, the learner's own figures).
 
@@ -34,6 +34,7 @@ from fedserver.strategies import ClientUpdate
 UPDATE_REFUSALS = frozenset(
     {
         "InvalidUpdateError",
+        "CorruptTransferError",
         "StaleUpdateError",
         "DuplicateUpdateError",
         "PayloadTooLargeError",
@@ -69,6 +70,7 @@ class RoundScalars(logging.Handler):
     def _reset(self) -> None:
         self.rejected_updates = 0
         self.rejected_requests = 0
+        self.failed_aggregations = 0
         self.client_metrics: dict[str, list[float]] = defaultdict(list)
 
     def emit(self, record: logging.LogRecord) -> None:
@@ -82,6 +84,8 @@ class RoundScalars(logging.Handler):
                 for key, value in fields.items():
                     if key.startswith("m_") and isinstance(value, int | float):
                         self.client_metrics[key[2:]].append(float(value))
+            elif event == "aggregation_failed":
+                self.failed_aggregations += 1
             elif event == "aggregated":
                 self._round(fields)
         except Exception:  # tracking must never take the server down
@@ -93,7 +97,7 @@ class RoundScalars(logging.Handler):
             "participants": fields.get("updates", 0),
             "missed_clients": 0 if missed == "-" else len(missed.split(",")),
             "aggregation_seconds": fields.get("seconds", 0.0),
-            "failed": 0 if fields.get("error", "-") == "-" else 1,
+            "failed_aggregations": self.failed_aggregations,
             "rejected_updates": self.rejected_updates,
             "rejected_requests": self.rejected_requests,
         }

@@ -24,7 +24,7 @@ TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
 BRIDGE_TYPES = ("sim", "ros2")
 STANDIN_OPTIONS = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "robot",
-                   "cmd_timeout")  # fmt: skip
+                   "cmd_timeout", "pose_rate", "pose_noise")  # fmt: skip
 """The stand-in robots' options fedsim passes on (``python -m bridges.ros2.sim_base --KEY``)."""
 
 
@@ -65,7 +65,8 @@ class FleetSpec:
     rehearsal on one machine."""
     standin: dict[str, Any] = field(default_factory=dict)
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
-    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``)."""
+    ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
+    ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
     tensorboard: str | None = None
     """A TensorBoard log directory: every robot's and the server's runs go below it
     (:func:`tensorboard_dir`), so one ``tensorboard --logdir`` shows the whole fleet."""
@@ -126,7 +127,8 @@ def _toml_value(value: Any) -> str:
     return json.dumps(str(value))
 
 
-def _section(name: str, values: dict[str, Any]) -> str:
+def toml_section(name: str, values: dict[str, Any]) -> str:
+    """A TOML ``[name]`` section holding ``values`` (TOML-friendly scalars and lists)."""
     return f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
 
 
@@ -137,10 +139,12 @@ def robot_toml(
     port: int,
     layout: str | None = None,
     namespace: str | None = None,
+    token_file: Path | None = None,
 ) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
 
-    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves."""
+    With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot serves;
+    ``token_file`` is its credential, for a federated run."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
@@ -166,15 +170,20 @@ def robot_toml(
     if spec.bridge_type == "ros2":
         bridge = {**ros2_bridge(spec, world, seed, namespace or ""), **spec.bridge}
     else:
-        bridge = {"type": "sim", "layout": world, "layout_seed": seed, **spec.bridge}
+        bridge = {"type": "sim", "layout": world, "layout_seed": seed, "randomisation_seed": seed}
+        bridge.update(spec.bridge)
     return "\n".join(
         [
-            _section("robot", robot),
-            _section("server", {"address": f"127.0.0.1:{port}"}),
-            _section("train", train),
-            _section("learner", {"seed": seed, **spec.learner}),
-            _section("task", task),
-            _section("bridge", bridge),
+            toml_section("robot", robot),
+            toml_section(
+                "server",
+                {"address": f"127.0.0.1:{port}"}
+                | ({"token_file": str(token_file)} if token_file else {}),
+            ),
+            toml_section("train", train),
+            toml_section("learner", {"seed": seed, **spec.learner}),
+            toml_section("task", task),
+            toml_section("bridge", bridge),
         ]
     )
 
@@ -222,6 +231,8 @@ def ros2_bridge(spec: FleetSpec, layout: str, seed: int, namespace: str) -> dict
     }
     if world["rays"]:
         bridge.update(scan_topic="scan", rays=world["rays"], ray_length=world["ray_length"])
+    if spec.standin.get("pose_rate"):  # the stand-in plays a localisation system too
+        bridge["pose_topic"] = "amcl_pose"
     return bridge
 
 

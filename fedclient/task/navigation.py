@@ -31,8 +31,9 @@ teleport, ``reset`` first has the bridge recover (back away from what the last e
 into, see :meth:`bridges.RobotBridge.recover`).
 
 Optional extensions, all off by default: ``normalize_observations``, range-sensor rays
-(``range_rays``) appended to the observation, and the ``progress_reference = "previous"``
-shaping the paper compared against (distance compared with the previous step's, not the first).
+(``range_rays``) and the measured twist (``observe_velocity``) appended to the observation,
+and the ``progress_reference = "previous"`` shaping the paper compared against (distance
+compared with the previous step's, not the first).
 
 Robot and target spawn at random collision-free places drawn from the environment's seeded
 ``np_random``, so an episode is reproducible from ``reset(seed=...)``. By default the target is
@@ -137,6 +138,11 @@ class NavigationConfig:
     normalize_observations: bool = False
     """Scale positions by the arena half side, the angle by pi, the distance by the arena
     diagonal and ranges by ``range_max``, so every value lies in about [-1, 1]."""
+    observe_velocity: bool = False
+    """Append the base's measured forward speed and yaw rate (from the bridge's state) to the
+    observation. A memoryless policy cannot otherwise tell how its base is still moving: with
+    command latency or acceleration limits (a real base, or domain randomisation) that
+    matters."""
     range_rays: int = 0
     """Append this many range readings to the observation (0: the paper's 7 values only)."""
     range_max: float = 2.0
@@ -273,6 +279,11 @@ class NavigationEnv(gym.Env[Observation, Any]):
         high = [pos, pos, half, half, math.pi, diagonal + 1.0, 1.0]
         high += [cfg.range_max] * cfg.range_rays
         scale = [half] * 4 + [math.pi, diagonal, 1.0] + [cfg.range_max] * cfg.range_rays
+        if cfg.observe_velocity:
+            speeds = [self.bridge.max_linear, self.bridge.max_angular]
+            low += [-v for v in speeds]
+            high += speeds
+            scale += speeds
         lo, hi, sc = (np.asarray(v, dtype=np.float32) for v in (low, high, scale))
         if cfg.normalize_observations:
             lo, hi = lo / sc, hi / sc
@@ -346,13 +357,21 @@ class NavigationEnv(gym.Env[Observation, Any]):
         )
 
     def _sample_target(self, x: float, y: float) -> tuple[float, float]:
-        target = self._find_target(x, y)
-        if target is None:
-            raise ValueError(f"no target place found around ({x:.2f}, {y:.2f})")
-        return target
+        """A target for a robot that stays where it is (a real base). One that ended its last
+        episode close to an obstacle cannot have a straight way whose start clears it, so the
+        rules relax rather than fail: first the way's start (within the footprint) is not
+        checked, then the way is not checked at all."""
+        for relax in (0, 1, 2):
+            target = self._find_target(x, y, relax=relax)
+            if target is not None:
+                return target
+        raise ValueError(f"no target place found around ({x:.2f}, {y:.2f})")
 
-    def _find_target(self, x: float, y: float) -> tuple[float, float] | None:
-        """A target place for a robot at ``(x, y)``, drawn in batches; ``None`` if none found."""
+    def _find_target(self, x: float, y: float, relax: int = 0) -> tuple[float, float] | None:
+        """A target place for a robot at ``(x, y)``, drawn in batches; ``None`` if none found.
+
+        ``relax``: 0 the full rules; 1 the straight way's first footprint radius unchecked; 2
+        the straight way unchecked."""
         cfg, arena = self.config, self.arena
         clearance = self.bridge.robot_radius + cfg.spawn_margin
         limit = arena.half - clearance
@@ -361,20 +380,26 @@ class NavigationEnv(gym.Env[Observation, Any]):
             ok = arena.clearances(candidates) > clearance
             ok &= np.hypot(candidates[:, 0] - x, candidates[:, 1] - y) >= cfg.min_target_distance
             hits = np.flatnonzero(ok)[:16]  # the first clear one is taken: check a few
-            if hits.size:
-                hits = hits[self._paths_clear(x, y, candidates[hits])]
+            if hits.size and relax < 2:
+                hits = hits[self._paths_clear(x, y, candidates[hits], skip_start=relax == 1)]
             if hits.size:
                 tx, ty = candidates[hits[0]]
                 return float(tx), float(ty)
         return None
 
     def _paths_clear(
-        self, x: float, y: float, targets: npt.NDArray[np.float64]
+        self,
+        x: float,
+        y: float,
+        targets: npt.NDArray[np.float64],
+        *,
+        skip_start: bool = False,
     ) -> npt.NDArray[np.bool_]:
         """For each target, whether the robot's footprint can drive straight to it from (x, y).
 
         No obstacle may touch the footprint along the whole way, and between 0.2 m after the
         start and the goal radius before the target ``path_margin`` more is kept on each side.
+        ``skip_start``: the way's first footprint radius is not checked (the robot is there).
         """
         if not self.config.spawn_clear_path or not self.arena.obstacles:
             return np.ones(len(targets), dtype=bool)
@@ -386,6 +411,8 @@ class NavigationEnv(gym.Env[Observation, Any]):
         inner = (s > 0.2) & (s < s[:, -1:] - self.config.goal_radius)
         radius = self.bridge.robot_radius
         width = np.where(inner, radius + self.config.path_margin, radius)
+        if skip_start:
+            width = np.where(s < radius, -np.inf, width)
         result: npt.NDArray[np.bool_] = np.all(clear > width, axis=1)
         return result
 
@@ -503,6 +530,8 @@ class NavigationEnv(gym.Env[Observation, Any]):
         values = [state.x, state.y, *self._target, angle, distance, 1.0 if goal else 0.0]
         if self.config.range_rays:
             values.extend(state.ranges or ())
+        if self.config.observe_velocity:
+            values += [state.linear, state.angular]
         obs: Observation = np.clip(
             np.asarray(values, dtype=np.float32) / self._scale, self._low, self._high
         )

@@ -14,16 +14,22 @@ import pytest
 from fedclient.config import load_robot_config, parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun, run_federated
+from fedclient.learner import make_learner
 from fedclient.model_io import load_model
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
-def _robot(tmp_path: Path, address: str, rid: str) -> Any:
+def _robot(tmp_path: Path, srv: Any, rid: str) -> Any:
     return parse_robot_config(
         {
             "robot": {"id": rid, "seed": 1, "out": str(tmp_path / rid)},
-            "server": {"address": address, "retry_max_elapsed": 10.0, "status_poll": 0.5},
+            "server": {
+                "address": srv.target,
+                "retry_max_elapsed": 10.0,
+                "status_poll": 0.5,
+                "token_file": str(srv.token_file(rid)),
+            },
             "train": {"episodes_per_round": 3, "eval_episodes": 2, "max_episode_steps": 30},
             "learner": {"type": "ppo", "hidden_sizes": [16], "rollout_steps": 32},
             "task": {"actions": "continuous"},
@@ -40,7 +46,15 @@ async def test_ppo_federates_with_the_strategies(
     async with server_factory(
         rounds=2, min_clients=2, strategy=strategy, strategy_params=params
     ) as srv:
-        robots = [_robot(tmp_path, srv.target, rid) for rid in ("p1", "p2")]
+        robots = [_robot(tmp_path, srv, rid) for rid in ("p1", "p2")]
+        env = make_env(robots[0])  # the operator's initial model: the robots' learner's
+        try:
+            learner = make_learner(
+                "ppo", robots[0].learner, env.observation_space, env.action_space
+            )
+        finally:
+            env.close()
+        await srv.publish_initial(learner.get_weights())
         summaries = await asyncio.gather(
             *(asyncio.to_thread(run_federated, cfg, tmp_path / cfg.robot.id, 2) for cfg in robots)
         )

@@ -49,6 +49,12 @@ EXPECTED = {
     "UnknownClientError": client.UnknownClientError,
     "OutOfOrderError": client.OutOfOrderError,
     "RunCompleteError": client.RunCompleteError,
+    "InvalidRequestError": client.InvalidRequestError,
+    "UnauthenticatedError": client.AuthenticationError,
+    "PermissionDeniedError": client.PermissionDeniedError,
+    "ServerBusyError": client.RetryLaterError,
+    "TransferTimeoutError": client.RetryLaterError,
+    "StorageError": client.RetryLaterError,
 }
 
 
@@ -83,3 +89,15 @@ def test_a_refusal_this_client_does_not_know_is_a_generic_rejection() -> None:
 def test_transient_failures_stay_retryable_whatever_the_metadata() -> None:
     raised = client._translate(_refused("StaleUpdateError", grpc.StatusCode.UNAVAILABLE))
     assert isinstance(raised, client.TransportError)
+
+
+def test_retry_later_refusals_are_retried_by_the_library() -> None:
+    for refusal in (Refusal.SERVER_BUSY, Refusal.TRANSFER_TIMEOUT, Refusal.STORAGE_ERROR):
+        raised = client._translate(_refused(refusal.wire_name, refusal.code))
+        assert isinstance(raised, client.RetryLaterError) and refusal.retry_later
+    assert not Refusal.PERMISSION_DENIED.retry_later
+    # gRPC's own RESOURCE_EXHAUSTED (no fedrl-error: e.g. the concurrent-RPC limit) is retried
+    own = grpc.aio.AioRpcError(
+        grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.aio.Metadata(), grpc.aio.Metadata()
+    )
+    assert isinstance(client._translate(own), client.TransportError)

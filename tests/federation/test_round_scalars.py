@@ -8,11 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fed_helpers import FAST_RETRY, make_model
+from fed_helpers import ServerProcess, make_model
 from tb_helpers import scalars
 
-from fedclient.client import FederationClient, InvalidRequestError
-from fedserver.process import ServerProcess
+from fedclient.client import InvalidRequestError
 
 
 def _norm(delta: dict[str, np.ndarray]) -> float:
@@ -23,21 +22,22 @@ def _norm(delta: dict[str, np.ndarray]) -> float:
 async def test_each_round_writes_participants_norms_rejections_and_client_metrics(
     tmp_path: Path,
 ) -> None:
-    # Prepare: a 2-round, 2-robot server writing TensorBoard scalars
+    # Prepare: a 2-round, 2-robot server writing TensorBoard scalars (the norm bound off: the
+    # deltas are exactly the shifts), the operator's initial model
     board = tmp_path / "tb"
     server = ServerProcess(
-        ["--listen", "127.0.0.1:0", "--rounds", "2", "--min-clients", "2",
+        ["--listen", "127.0.0.1:0", "--rounds", "2", "--min-clients", "2", "--norm-bound", "0",
          "--state-dir", str(tmp_path / "state"), "--exit-when-done", "--tensorboard", str(board)],
-        log=tmp_path / "server.log", port_file=tmp_path / "port",
+        tmp_path,
     )  # fmt: skip
     await asyncio.to_thread(server.start)
-    a, b = (FederationClient(server.target, n, retry=FAST_RETRY, call_timeout=10) for n in "ab")
+    a, b = (server.client(n) for n in "ab")
     shifts = {1: (1.0, 3.0), 2: (0.5, 0.5)}
     try:
         await a.join()
         await b.join()
         base = make_model(0)
-        await a.push(base, base_version=-1, num_samples=0, initial=True)
+        await server.publish_initial(base)
         # Execute: round 1 with one refused upload (wrong shape), then round 2
         bad = {**base, "fc1.bias": np.zeros(3, dtype=np.float32)}
         with pytest.raises(InvalidRequestError):
@@ -66,7 +66,7 @@ async def test_each_round_writes_participants_norms_rejections_and_client_metric
     assert got["round/participants"] == [(1, 2.0), (2, 2.0)]
     assert got["round/rejected_updates"] == [(1, 1.0), (2, 0.0)]
     assert got["round/staleness_max"] == [(1, 0.0), (2, 0.0)]
-    assert got["round/failed"] == [(1, 0.0), (2, 0.0)]
+    assert got["round/failed_aggregations"] == [(1, 0.0), (2, 0.0)]
     assert all(v > 0 for _, v in got["round/aggregation_seconds"])
     size = sum(v.size for v in make_model(0).values())
     for version, (sa, sb) in shifts.items():

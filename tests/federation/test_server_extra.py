@@ -16,7 +16,8 @@ import pytest
 from fed_helpers import FAST_RETRY, make_model
 from isolation import blocking_site, requirements
 
-from fedclient.client import FederationClient
+from fedclient.client import ClientCredentials, FederationClient
+from fedserver.auth import CredentialDB
 from fedserver.process import ServerProcess
 
 HEAVY = ("torch", "gymnasium", "pybullet", "rclpy", "can", "cantools", "matplotlib", "tensorboard")
@@ -45,6 +46,9 @@ async def test_a_server_without_the_robot_side_completes_a_round(tmp_path: Path)
     # Prepare: a fedserver process in which importing torch, rclpy, pybullet, ... fails
     site = blocking_site(tmp_path / "site", HEAVY)
     report = tmp_path / "imported.json"
+    db = CredentialDB(tmp_path / "state")  # the operator's provisioning, before the server
+    robot, admin = db.add("robot"), db.add("admin", "operator")
+    db.close()
     server = ServerProcess(
         ["--listen", "127.0.0.1:0", "--rounds", "1", "--min-clients", "1",
          "--state-dir", str(tmp_path / "state"), "--exit-when-done"],
@@ -52,18 +56,28 @@ async def test_a_server_without_the_robot_side_completes_a_round(tmp_path: Path)
         env={"PYTHONPATH": str(site), "FEDRL_IMPORT_REPORT": str(report)},
     )  # fmt: skip
     await asyncio.to_thread(server.start)
-    client = FederationClient(server.target, "robot", retry=FAST_RETRY, call_timeout=10)
+    client = FederationClient(
+        server.target,
+        "robot",
+        retry=FAST_RETRY,
+        call_timeout=10,
+        credentials=ClientCredentials(token=robot),
+    )
+    operator = FederationClient(
+        server.target, "admin", retry=FAST_RETRY, credentials=ClientCredentials(token=admin)
+    )
     try:
-        # Execute: an initial model, one update, the final model, leave
+        # Execute: an initial model (the operator's), one update, the final model, leave
         initial = make_model(0)
         await client.join()
-        await client.push(initial, base_version=-1, num_samples=0, initial=True)
+        await operator.push(initial, base_version=-1, num_samples=0, initial=True)
         update = {k: v + np.float32(1.0) for k, v in initial.items()}
         await client.push(update, base_version=0, num_samples=5)
         final = await client.wait_for_model(0, timeout=30)
         await client.leave("done")
     finally:
         await client.close()
+        await operator.close()
         assert server.proc is not None
         code = server.proc.wait(timeout=30)  # --exit-when-done: every client has left
         server.kill()

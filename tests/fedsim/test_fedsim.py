@@ -79,7 +79,14 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
     report = (out / "report.md").read_text()
     assert "Table 1" in report and "Wilson" in report
     # the server produced episodes / round_every = 2 versions and every process is gone
-    assert "event=aggregated version=2" in (out / "server" / "server.log").read_text()
+    server_log = (out / "server" / "server.log").read_text()
+    assert "event=aggregated version=2" in server_log
+    # fedsim provisioned its fleet: the operator's initial model, a token per robot
+    assert "event=initial_model source=" in server_log and "init.npz" in server_log
+    assert "auth=token" in server_log and "request_rejected" not in server_log
+    tokens = sorted((out / "server" / "tokens").iterdir())
+    assert [t.name for t in tokens] == ["agent-1.token", "agent-2.token"]
+    assert all(t.stat().st_mode & 0o077 == 0 for t in tokens)
     configs = sorted(p.name for p in (out / "configs").iterdir())
     assert configs == ["agent-1.toml", "agent-2.toml"]
     assert 'layout = "corridor"' in (out / "configs" / "agent-2.toml").read_text()
@@ -88,8 +95,10 @@ def test_short_fedsim_run_writes_results_summary_and_figures(tmp_path: Path) -> 
     assert set(runs) == {"agent-1", "agent-2", "server"}
     assert [s for s, _ in runs["server"]["round/participants"]] == [1, 2]
     assert len(runs["agent-2"]["train/return"]) == 4 and "eval/success_rate" in runs["agent-1"]
-    # the fleet's progress, off a terminal: plain lines per robot and phase
-    assert "[agent-1] train round 1" in result.stderr and "[agent-2] eval" in result.stderr
+    # the fleet's progress, off a terminal: plain lines per robot and phase (fedsim polls the
+    # robots' progress files, so on a loaded machine it may miss a short round, never the end)
+    assert "] train round " in result.stderr
+    assert "[agent-1] eval 3/3" in result.stderr and "[agent-2] eval 3/3" in result.stderr
     assert "[.] agent-2 finished" in result.stderr
 
 

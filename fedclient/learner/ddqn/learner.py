@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import numpy.typing as npt
 
 from fedclient.learner.base import Env, EpisodeCallback, EpisodeRecord, ExportedPolicy, Weights
@@ -75,3 +76,7 @@ class DQNLearner:
 
     def export_policy(self) -> ExportedPolicy:
         return ExportedPolicy(module=GreedyQPolicy(self.agent.online), values="q_values")
+
+    def outputs(self, observations: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """The Q-values of a batch of observations (``fedclient.model_check.OutputProbe``)."""
+        return self.agent.q_values(observations)

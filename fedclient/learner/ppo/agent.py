@@ -184,6 +184,15 @@ class PPOAgent:
         return self.actions.to_env(raw.numpy().astype(np.float32))
 
     @torch.no_grad()
+    def outputs(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """For a batch of observations: the policy head (logits or the Gaussian's mean) and
+        V, side by side, shape (n, action_dim + 1)."""
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(-1, self.obs_dim))
+        features = self.net.features(x)
+        values = self.net.state_value(features).unsqueeze(-1)
+        return torch.cat([self.net.policy(features), values], dim=-1).numpy()
+
+    @torch.no_grad()
     def value(self, obs: npt.ArrayLike) -> float:
         """V(obs) with the current normalisation (not updated)."""
         return float(self.net.state_value(self.net.features(self._obs(obs))))

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import numpy.typing as npt
 import torch
 
@@ -101,6 +102,10 @@ class PPOLearner:
 
     def set_proximal_anchor(self, weights: Mapping[str, npt.ArrayLike] | None, mu: float) -> None:
         self.agent.set_proximal_anchor(weights, mu)
+
+    def outputs(self, observations: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Policy head and value of a batch (``fedclient.model_check.OutputProbe``)."""
+        return self.agent.outputs(observations)
 
     def export_policy(self) -> ExportedPolicy:
         agent = self.agent
