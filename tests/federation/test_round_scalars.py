@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 from pathlib import Path
 
@@ -12,6 +13,8 @@ from fed_helpers import ServerProcess, make_model
 from tb_helpers import scalars
 
 from fedclient.client import InvalidRequestError
+from fedserver.logfmt import log_event
+from fedserver.tracking import attach
 
 
 def _norm(delta: dict[str, np.ndarray]) -> float:
@@ -76,3 +79,27 @@ async def test_each_round_writes_participants_norms_rejections_and_client_metric
             np.mean(norms), rel=1e-4
         )
     assert got["clients/mean_return"] == [(1, 2.0), (2, 2.0)]
+
+
+def test_failed_aggregations_and_refusals_are_counted_until_the_next_round(
+    tmp_path: Path,
+) -> None:
+    # Prepare: the handler on a logger of its own, fed the coordinator's events
+    logger = logging.getLogger(f"fedserver.test.{tmp_path.name}")
+    logger.setLevel(logging.INFO)
+    handler = attach(tmp_path / "tb", logger)
+    try:
+        log_event(logger, "request_rejected", error="StaleUpdateError", code="FAILED_PRECONDITION")
+        log_event(logger, "request_rejected", error="UnauthenticatedError", code="UNAUTHENTICATED")
+        log_event(logger, "aggregation_failed", round=1, updates=2, reason="NaN")
+        log_event(logger, "aggregation_failed", round=1, updates=3, reason="NaN")
+        log_event(logger, "aggregated", version=1, updates=3, missed="c", seconds=0.5)
+        log_event(logger, "aggregated", version=2, updates=2, missed="-", seconds=0.25)
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+    got = scalars(tmp_path / "tb")
+    assert got["round/failed_aggregations"] == [(1, 2.0), (2, 0.0)]
+    assert got["round/rejected_updates"] == [(1, 1.0), (2, 0.0)]  # a bad token is no update
+    assert got["round/rejected_requests"] == [(1, 2.0), (2, 0.0)]
+    assert got["round/missed_clients"] == [(1, 1.0), (2, 0.0)]
