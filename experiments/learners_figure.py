@@ -7,7 +7,8 @@ output directory ``learners.png`` and ``learners.json``:
 
 * sample efficiency: each robot's training success (the share of its last 50 episodes that
   reached the goal) against the environment steps it has taken, averaged over a fleet's 3
-  robots, then the median and range over seeds at every step count;
+  robots, then the median and range over seeds at every step count (drawn only as far as
+  every robot of every seed got: robots that reach the goal sooner take fewer steps);
 * the steps each robot needed before that success first reached 80% (median and range);
 * the final model's greedy success: every robot's 200 evaluation episodes, pooled over the
   seeds, with a 95% Wilson interval, and each seed's own rate.
@@ -15,9 +16,9 @@ output directory ``learners.png`` and ``learners.json``:
 
 from __future__ import annotations
 
+import io
 import json
 import sys
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -94,9 +95,7 @@ def collect(root: Path) -> dict[str, Any]:
                 steps, success = _curve(_train_rows(agent))
                 fleet.append(np.interp(grid, steps, success, left=np.nan, right=np.nan))
                 reach.append(_steps_to(steps, success))
-            with warnings.catch_warnings():  # beyond a robot's last step: no value
-                warnings.simplefilter("ignore", RuntimeWarning)
-                curves.append(np.nanmean(fleet, axis=0))
+            curves.append(np.mean(fleet, axis=0))  # NaN beyond any robot's last step
             per_seed.append(success_rate(config.rows))
         rows = [r for c in configs for r in c.rows]
         goals = sum(r["outcome"] == "goal" for r in rows)
@@ -123,15 +122,14 @@ def collect(root: Path) -> dict[str, Any]:
 
 
 def _bands(grid: np.ndarray, curves: np.ndarray) -> dict[str, list[float | None]]:
-    """Median and range over seeds at every grid point (None where no seed got that far)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return {
-            "steps": grid.tolist(),
-            "median": _nan_to_none(np.nanmedian(curves, axis=0)),
-            "min": _nan_to_none(np.nanmin(curves, axis=0)),
-            "max": _nan_to_none(np.nanmax(curves, axis=0)),
-        }
+    """Median and range over seeds at every grid point (None where a seed did not get that
+    far)."""
+    return {
+        "steps": grid.tolist(),
+        "median": _nan_to_none(np.median(curves, axis=0)),
+        "min": _nan_to_none(np.min(curves, axis=0)),
+        "max": _nan_to_none(np.max(curves, axis=0)),
+    }
 
 
 def plot(groups: dict[str, Any], path: Path) -> None:
@@ -143,6 +141,7 @@ def plot(groups: dict[str, Any], path: Path) -> None:
     colours = {"ddqn": "tab:blue", "ppo": "tab:orange", "ppo-continuous": "tab:green"}
     fig, (curves, bars) = plt.subplots(1, 2, figsize=(13, 4.8), width_ratios=[3, 2])
     names = [g for g in LABELS if g in groups] + [g for g in groups if g not in LABELS]
+    seeds = max(g["seeds"] for g in groups.values())
     for name in names:
         g = groups[name]
         learner, _, kind = name.rpartition("-")
@@ -155,7 +154,7 @@ def plot(groups: dict[str, Any], path: Path) -> None:
     curves.set(
         xlabel="environment steps per robot (thousands)",
         ylabel=f"training success, last {WINDOW} episodes",
-        title="Sample efficiency (median and range over 3 seeds)",
+        title=f"Sample efficiency (median and range over {seeds} seeds)",
         ylim=(0, 1.02),
     )
     curves.axhline(THRESHOLD, color="grey", lw=0.6, ls=":")
@@ -171,12 +170,19 @@ def plot(groups: dict[str, Any], path: Path) -> None:
         bars.errorbar(i, rate, yerr=[[rate - low], [high - rate]], color="black", capsize=4)
         per_seed = g["greedy_success_per_seed"]
         bars.plot([i] * len(per_seed), per_seed, "k.", ms=5)
-    bars.set_xticks(x, [groups[n]["label"].replace(", ", "\n") for n in names], fontsize=7)
+    ticks = [groups[n]["label"].replace("PPO continuous", "PPO cont.") for n in names]
+    bars.set_xticks(x, [t.replace(", ", "\n").replace(" FedAvg", "\nFedAvg") for t in ticks],
+                    fontsize=7)  # fmt: skip
     bars.set(ylabel="greedy success (pooled, 95% Wilson; dots: seeds)", ylim=(0, 1.02),
              title="Final model, 200 evaluation episodes per robot")  # fmt: skip
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=90)
     plt.close(fig)
+    from PIL import Image  # (matplotlib's own dependency)
+
+    with Image.open(buffer) as image:  # a palette PNG: a few tens of kB in the repository
+        image.convert("RGB").quantize(colors=64).save(path, optimize=True)
 
 
 def main(argv: list[str]) -> int:
