@@ -3,11 +3,12 @@
 A model from the server (or from a man in the middle, or a poisoned aggregation) is refused
 when its tensors do not fit the robot's learner (names, shapes: the learner's ``set_weights``
 refuses them on a scratch copy), hold NaN/Inf, or, for a learner that can show its raw outputs
-(:class:`OutputProbe`; the DDQN's Q-values), give non-finite outputs on a fixed set of probe
-observations: finite 1e30 weights pass the first checks but give NaN Q-values, and argmax then
-picks action 0, "forward", every step. Large but finite outputs still rank actions, so they are
-not refused: whether a model is any good is the aggregation's business (robust strategies),
-not this check's. A refused model is logged; the robot keeps its last good one.
+(:class:`OutputProbe`; the DDQN's Q-values, PPO's policy head and value), give non-finite
+outputs on a fixed set of probe observations: finite 1e30 weights pass the first checks but
+give NaN Q-values, and argmax then picks action 0, "forward", every step. Large but finite
+outputs still rank actions, so they are not refused: whether a model is any good is the
+aggregation's business (robust strategies), not this check's. A refused model is logged;
+the robot keeps its last good one.
 """
 
 from __future__ import annotations
@@ -58,5 +59,5 @@ class ModelCheck:
             return str(exc)
         probe = self._scratch if isinstance(self._scratch, OutputProbe) else None
         if probe is not None and not np.isfinite(probe.outputs(self._probes)).all():
-            return "it gives non-finite outputs (Q-values) on probe observations"
+            return "it gives non-finite outputs (Q-values, policy or value) on probe observations"
         return None

@@ -71,6 +71,7 @@ from fedserver.strategies import (
     clip_update_norm,
     global_norm,
 )
+from fedserver.tracking import round_figures
 
 log = logging.getLogger("fedserver")
 T = TypeVar("T")
@@ -216,6 +217,7 @@ class Coordinator:
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         self._timer: asyncio.Task[None] | None = None
+        self._round_figures: dict[str, Any] = {}  # of the last batch: the "aggregated" event
         # Base versions an accepted update may be built on must stay loadable.
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
@@ -780,6 +782,7 @@ class Coordinator:
             missed=",".join(missed) or "-",
             seconds=round(elapsed, 4),
             complete=self.run_complete,
+            **self._round_figures,  # update norms and staleness (fedserver.tracking reads them)
         )
         await self._publish()
 
@@ -811,6 +814,11 @@ class Coordinator:
         batch the strategy cannot take, returns the reason instead."""
         bound = self._norm_bound([p.norm for p in batch])
         try:
+            # (from the pending records: a streamed batch never holds its deltas)
+            self._round_figures = round_figures(
+                [min(p.norm, bound) for p in batch],
+                [self._version - p.record.base_version for p in batch],
+            )
             with np.errstate(over="ignore", invalid="ignore"):  # non-finite is checked below
                 if self._streaming:
                     result = self._aggregate_stream(batch, bound)

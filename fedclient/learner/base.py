@@ -59,7 +59,10 @@ class EpisodeRecord:
     is_success: bool | None
     """``info.get("is_success")`` of the last step (Gymnasium's convention), if reported."""
     stats: Mapping[str, float] = field(default_factory=dict)
-    """The learner's own figures at the episode's end, logged with it (the DDQN: epsilon)."""
+    """The learner's own figures at the episode's end, logged with it (the DDQN: epsilon, its
+    mean loss and Q value; PPO: mean value and entropy, the latest update's losses)."""
+    seconds: float = 0.0
+    """Wall-clock time the episode took, learning included (0.0 if not measured)."""
 
     @property
     def succeeded(self) -> bool:
@@ -129,6 +132,29 @@ class Learner(Protocol):
         """Figures reported with each update (e.g. an exploration rate); may be empty."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class ExportedPolicy:
+    """A learner's greedy policy as one module, for ``fedclient export`` (ONNX, TorchScript)."""
+
+    module: Any
+    """A ``torch.nn.Module``: float32 observations ``(B, obs_dim)`` -> ``(action, values)``,
+    the action as the environment takes it (int64 ``(B,)``, or float32 ``(B, A)`` within the
+    action box) and ``values`` float32 ``(B, K)``, the network output it was chosen from."""
+    values: str
+    """What ``values`` holds: ``q_values``, ``logits`` or ``action_mean``."""
+    normalisation: Mapping[str, Any] | None = None
+    """The observation normalisation the module applies first (recorded in the file's
+    metadata; None: observations go in as the environment gives them)."""
+
+
+@runtime_checkable
+class PolicyExporter(Protocol):
+    """A learner whose policy can be exported (an optional part of the protocol)."""
+
+    def export_policy(self) -> ExportedPolicy:
+        """The current greedy policy as a module (sharing the learner's parameters)."""
+
+
 @runtime_checkable
 class ProximalLearner(Learner, Protocol):
     """A learner that supports FedProx (an optional part of the protocol)."""
@@ -146,6 +172,30 @@ class LearnerType(Protocol):
     def __call__(
         self, observation_space: gym.Space[Any], action_space: gym.Space[Any], config: Any, /
     ) -> Learner: ...
+
+
+def checked_weights(
+    weights: Mapping[str, npt.ArrayLike], shapes: Mapping[str, tuple[int, ...]]
+) -> list[npt.NDArray[np.float32]]:
+    """``weights`` as float32 copies in the order of ``shapes`` (name -> shape); a
+    ``ValueError`` for missing or extra names, a wrong shape or non-finite values (what
+    ``set_weights`` refuses)."""
+    missing = [name for name in shapes if name not in weights]
+    extra = sorted(set(weights) - set(shapes))
+    if missing or extra:
+        raise ValueError(
+            f"weights do not match the network: missing {missing or 'none'}, "
+            f"extra {extra or 'none'}"
+        )
+    arrays = []
+    for name, shape in shapes.items():
+        array = np.array(weights[name], dtype=np.float32)  # a copy
+        if array.shape != tuple(shape):
+            raise ValueError(f"weight {name} has shape {array.shape}, expected {tuple(shape)}")
+        if not np.isfinite(array).all():
+            raise ValueError(f"weight {name} has non-finite values")
+        arrays.append(array)
+    return arrays
 
 
 def check_budget(episodes: int | None, steps: int | None) -> None:
