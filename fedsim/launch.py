@@ -12,7 +12,11 @@ backend starts, watches and stops.
 
 Every path a robot is given is relative (to the run directory on its command line, to its
 TOML in the TOML), so a job runs the same in the results directory itself or in a copy of it
-on another machine. Everything fedsim starts is stopped when its batch ends, fails or is
+on another machine; the one exception is ``--tensorboard``'s directory on a backend that runs
+jobs in place (processes), which the robots write straight into (elsewhere they write it
+among their outputs and fedsim copies it there: :func:`robot_tensorboard`). While the robots
+run, fedsim shows the fleet's progress from the progress file each writes among its outputs
+(``fedsim.fleet``). Everything fedsim starts is stopped when its batch ends, fails or is
 interrupted.
 """
 
@@ -31,8 +35,17 @@ from pathlib import Path
 
 from fedsim.backends import Backend, Command, Job, Started
 from fedsim.backends.processes import ProcessBackend, Processes
+from fedsim.backends.transfer import mirror
+from fedsim.fleet import FleetProgress
 from fedsim.provision import Provisioned, provision
-from fedsim.specs import FleetSpec, host_port, robot_args, robot_toml, standin_args
+from fedsim.specs import (
+    FleetSpec,
+    host_port,
+    robot_args,
+    robot_toml,
+    standin_args,
+    tensorboard_dir,
+)
 
 RUN_DIR_FROM_CONFIGS = Path("..")
 """The run directory as the robot files in ``configs/`` name it."""
@@ -51,9 +64,12 @@ def processes() -> Iterator[Processes]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def wait_all(backend: Backend, started: Sequence[Started]) -> None:
-    """Wait for the jobs, printing one progress line per finished one; the first failure
-    raises ``RuntimeError``."""
+def wait_all(
+    backend: Backend, started: Sequence[Started], progress: FleetProgress | None = None
+) -> None:
+    """Wait for the jobs, showing the fleet's ``progress`` (else one line per finished job)
+    and copying each job's :attr:`~fedsim.backends.Job.mirrors` as its outputs come back;
+    the first failure raises ``RuntimeError``."""
     pending = list(started)
     while pending:
         for running, code in zip(list(pending), backend.poll(pending), strict=True):
@@ -63,9 +79,35 @@ def wait_all(backend: Backend, started: Sequence[Started]) -> None:
             job = running.job
             if code != 0:
                 raise RuntimeError(f"{job.label}: {job.name} failed with exit code {code}")
-            print(f"[{job.label}] {job.name} finished", file=sys.stderr, flush=True)
+            _mirror(job)
+            if progress is not None:
+                progress.finished(job.name, job.label)
+            else:
+                print(f"[{job.label}] {job.name} finished", file=sys.stderr, flush=True)
+        for running in pending:
+            _mirror(running.job)
+        if progress is not None:
+            progress.poll()
         if pending:
             time.sleep(POLL_PERIOD)
+
+
+def _mirror(job: Job) -> None:
+    for source, target in job.mirrors:
+        mirror(job.run_dir / source, Path(target))
+
+
+def fleet_progress(batch: Sequence[tuple[FleetSpec, Path]]) -> FleetProgress:
+    """The progress display of a batch's agents (``fedsim.fleet``), from the progress file
+    each robot writes among its outputs (on Ray: as its outputs come back)."""
+    progress = FleetProgress()
+    for spec, out in batch:
+        for aid in spec.agent_ids():
+            label = aid if spec.name == "." else f"{spec.name}/{aid}"
+            progress.add(
+                aid, out / "agents" / aid, spec.episodes, spec.round_every, label, spec.name
+            )
+    return progress
 
 
 def server_args(
@@ -77,7 +119,8 @@ def server_args(
 ) -> list[str]:
     """The fedserver options of ``spec``'s run: with ``exit_when_done`` it exits once every
     robot has left, else fedsim stops it once every robot's job has ended; ``provisioned``:
-    the options of what fedsim provisioned (the initial model, TLS)."""
+    the options of what fedsim provisioned (the initial model, TLS). The server runs where
+    fedsim runs: its TensorBoard directory is ``--tensorboard``'s own."""
     args = [
         "--listen", host_port(host, 0),
         "--state-dir", str(state),
@@ -88,6 +131,9 @@ def server_args(
         *(["--exit-when-done"] if exit_when_done else []),
     ]  # fmt: skip
     args += provisioned
+    server_tb = tensorboard_dir(spec, "server")
+    if server_tb is not None:
+        args += ["--tensorboard", server_tb]
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
     return args
@@ -117,17 +163,20 @@ def robot_job(
     host: str,
     port: int,
     fleet: Provisioned | None = None,
+    in_place: bool = True,
 ) -> Job:
     """Agent ``index``'s robot: writes its file ``configs/<id>.toml`` and returns its job
-    (``fleet``: its credentials, for a federated run)."""
+    (``fleet``: its credentials, for a federated run; ``in_place``: the backend runs it in
+    ``out`` itself, see :func:`robot_tensorboard`)."""
     aid = spec.agent_ids()[index]
     layout = spec.layouts[index % len(spec.layouts)]
     namespace, helpers = standin(spec, index, layout)
     config = f"configs/{aid}.toml"
     credentials = fleet.credentials[aid] if fleet else None
+    board, mirrors = robot_tensorboard(spec, aid, in_place)
     text = robot_toml(
         spec, index, RUN_DIR_FROM_CONFIGS, port, namespace=namespace, host=host,
-        credentials=credentials,
+        credentials=credentials, tensorboard=board,
     )  # fmt: skip
     _write(out / config, text)
     args = ("fedsim.robot", "run" if spec.federated else "train", "--config", config)
@@ -139,7 +188,23 @@ def robot_job(
         helpers=helpers,
         inputs=(config, *(fleet.files[aid] if fleet else ())),
         outputs=(f"agents/{aid}",),
+        mirrors=mirrors,
     )
+
+
+def robot_tensorboard(
+    spec: FleetSpec, aid: str, in_place: bool
+) -> tuple[str | None, tuple[tuple[str, str], ...]]:
+    """Where agent ``aid`` writes its TensorBoard scalars (its file's ``[robot]
+    tensorboard``) and what fedsim copies where: with a backend that runs it ``in_place``,
+    straight into ``--tensorboard``'s directory (:func:`~fedsim.specs.tensorboard_dir`), on
+    another (a Ray node) into ``agents/<id>/tensorboard`` among its outputs, which fedsim
+    copies into that directory as they come back (None, (): no ``--tensorboard``)."""
+    board = tensorboard_dir(spec, aid)
+    if board is None or in_place:
+        return board, ()
+    among_outputs = f"agents/{aid}/tensorboard"
+    return str(RUN_DIR_FROM_CONFIGS / among_outputs), ((among_outputs, board),)
 
 
 def eval_job(spec: FleetSpec, index: int, out: Path, layout: str) -> Job:
@@ -182,7 +247,10 @@ def launch(spec: FleetSpec, out: Path, servers: Processes, backend: Backend) -> 
         state = out / "server" / "state"
         args = server_args(spec, state, host, not backend.restarts, fleet.server_args)
         port = servers.start_server(args, out / "server")
-    return [backend.start(robot_job(spec, i, out, host, port, fleet)) for i in range(spec.agents)]
+    return [
+        backend.start(robot_job(spec, i, out, host, port, fleet, backend.in_place))
+        for i in range(spec.agents)
+    ]
 
 
 def evaluate_elsewhere(spec: FleetSpec, out: Path, backend: Backend) -> list[Started]:
@@ -196,7 +264,12 @@ def run_batch(batch: Sequence[FleetSpec], root: Path, servers: Processes, backen
     """Run the specs of one batch side by side: robots, then evaluations elsewhere."""
     backend.prepare(sum(spec.agents for spec in batch))
     runs = [(spec, root / spec.name) for spec in batch]
-    wait_all(backend, [s for spec, out in runs for s in launch(spec, out, servers, backend)])
+    robots = [s for spec, out in runs for s in launch(spec, out, servers, backend)]
+    progress = fleet_progress(runs)
+    try:
+        wait_all(backend, robots, progress)
+    finally:
+        progress.close()
     wait_all(backend, [s for spec, out in runs for s in evaluate_elsewhere(spec, out, backend)])
     for name, proc in servers.procs:
         if name == "server" and proc.poll() is None:

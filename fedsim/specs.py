@@ -68,6 +68,9 @@ class FleetSpec:
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
     ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
     ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
+    tensorboard: str | None = None
+    """A TensorBoard log directory: every robot's and the server's runs go below it
+    (:func:`tensorboard_dir`), so one ``tensorboard --logdir`` shows the whole fleet."""
 
     def __post_init__(self) -> None:
         for name in ("agents", "episodes", "round_every", "eval_episodes"):
@@ -144,6 +147,7 @@ def robot_toml(
     namespace: str | None = None,
     host: str = "127.0.0.1",
     credentials: Mapping[str, str] | None = None,
+    tensorboard: str | None = None,
 ) -> str:
     """The robot file of agent ``index`` (0-based) of ``spec``: nothing but robot settings.
 
@@ -151,10 +155,13 @@ def robot_toml(
     directory), the server is at ``host:port``; ``credentials`` are the robot's ``[server]``
     credential keys (``token_file``, ``tls_ca``: paths as the file names them), for a
     federated run. With a ``ros2`` fleet, ``namespace`` is where the agent's stand-in robot
-    serves."""
+    serves. ``tensorboard``: the robot's TensorBoard directory, as the file names it (fedsim
+    chooses it: ``fedsim.launch.robot_tensorboard``)."""
     aid = spec.agent_ids()[index]
     seed = spec.agent_seed(index)
     robot = {"id": aid, "seed": seed, "out": str(out / "agents" / aid)}
+    if tensorboard is not None:
+        robot["tensorboard"] = tensorboard
     train: dict[str, Any] = {
         "episodes": spec.episodes,
         "episodes_per_round": spec.round_every,
@@ -186,6 +193,14 @@ def robot_toml(
             toml_section("bridge", bridge),
         ]
     )
+
+
+def tensorboard_dir(spec: FleetSpec, who: str) -> str | None:
+    """Where ``who`` (an agent id, or ``server``) of ``spec`` writes its TensorBoard scalars:
+    ``<tensorboard>/<configuration>/<who>`` (None without ``--tensorboard``)."""
+    if spec.tensorboard is None:
+        return None
+    return str((Path(spec.tensorboard) / spec.name / who).resolve())
 
 
 def _world(spec: FleetSpec) -> dict[str, Any]:

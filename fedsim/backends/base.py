@@ -49,6 +49,10 @@ class Job:
     outputs: tuple[str, ...] = ()
     """Directories the job writes, relative to ``run_dir`` (its logs may lie inside)."""
     env: Mapping[str, str] = field(default_factory=dict)
+    mirrors: tuple[tuple[str, str], ...] = ()
+    """(a directory among ``outputs``, an absolute directory on fedsim's machine): fedsim
+    copies the first into the second as the outputs come back and once the job has ended
+    (``fedsim.backends.transfer.mirror``: files that only grow, such as TensorBoard's)."""
 
     @property
     def logs(self) -> tuple[str, ...]:
@@ -71,6 +75,9 @@ class Backend(ABC):
     tls = False
     """Whether the robots reach the server over a network: fedsim then gives it a
     certificate for ``server_host`` and the robots the CA to check it (``fedsim.provision``)."""
+    in_place = True
+    """Whether jobs run in fedsim's run directory itself, on this machine (a path outside
+    the run directory then reaches the same file); else in a copy of it, elsewhere."""
     restarts = False
     """Whether a robot may be started again after a failure of its machine, even once it
     has left the federation (then its server runs until every robot's job has ended)."""

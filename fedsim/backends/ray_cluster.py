@@ -148,6 +148,7 @@ class RayBackend(Backend):
         self.server_host = options.server_host or node
         self.restarts = options.restarts > 0
         self.tls = True  # the robots may be on other machines: never plaintext
+        self.in_place = False  # each job runs in a copy of its files on its node
         self.robots: list[_Robot] = []
 
     def capacity(self) -> int:

@@ -72,3 +72,42 @@ def stamp(root: Path, paths: Iterable[str], exclude: Collection[str] = ()) -> st
             continue
         parts.append(f"{name}:{info.st_size}:{info.st_mtime_ns}")
     return hashlib.blake2b("\n".join(parts).encode(), digest_size=16).hexdigest()
+
+
+MIRROR_CHECK = 4096
+"""Bytes at the end of a mirrored copy compared with the source before it is appended to."""
+
+
+def mirror(source: Path, target: Path) -> list[str]:
+    """Bring ``target`` up to date with the regular files under ``source`` (missing: nothing
+    to do); returns the names (relative) of the files it wrote. Files that only grow (a
+    TensorBoard event file) are appended to in place, so a reader following ``target``
+    (``tensorboard --logdir``) sees them grow as it would the writer's own; a file whose
+    copy no longer matches the source's start is copied anew."""
+    written = []
+    for name in _files(source, ["."], ()):
+        src, dst = source / name, target / name
+        try:
+            with open(src, "rb") as fh:
+                have = dst.stat().st_size if dst.is_file() else -1
+                size = os.fstat(fh.fileno()).st_size
+                if have == size:
+                    continue
+                grows = 0 <= have < size and _same_end(fh, dst, have)
+                fh.seek(have if grows else 0)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                with open(dst, "ab" if grows else "wb") as out:
+                    out.write(fh.read(size - (have if grows else 0)))
+        except FileNotFoundError:  # removed meanwhile: the next mirror tells
+            continue
+        written.append(name)
+    return written
+
+
+def _same_end(fh: io.BufferedReader, copy: Path, size: int) -> bool:
+    """Whether the last bytes of ``copy`` (``size`` bytes long) are ``fh``'s at that place."""
+    start = max(0, size - MIRROR_CHECK)
+    fh.seek(start)
+    with open(copy, "rb") as other:
+        other.seek(start)
+        return fh.read(size - start) == other.read(size - start)

@@ -9,6 +9,8 @@ import sys
 import tarfile
 import tempfile
 import time
+import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -16,8 +18,11 @@ import pytest
 from fedsim.backends import Command, Job, transfer
 from fedsim.backends.processes import ProcessBackend
 from fedsim.backends.ray_node import RobotNode
-from fedsim.backends.transfer import pack, stamp, unpack
+from fedsim.backends.transfer import mirror, pack, stamp, unpack
 from fedsim.cli import main
+from fedsim.fleet import FleetProgress
+from fedsim.launch import robot_job, wait_all
+from fedsim.specs import FleetSpec
 
 
 def _tree(root: Path, files: dict[str, str]) -> None:
@@ -76,6 +81,45 @@ def test_the_stamp_of_outputs_changes_with_them_and_ignores_the_logs(tmp_path: P
     assert stamp(tmp_path, ["agents/a"], exclude={"agents/a/client.log"}) == before
     (tmp_path / "agents" / "a" / "train.jsonl").write_text("1\n2\n")
     assert stamp(tmp_path, ["agents/a"], exclude={"agents/a/client.log"}) != before
+
+
+def test_a_mirror_follows_growing_files_and_copies_a_rewritten_one_anew(tmp_path: Path) -> None:
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    assert mirror(src, dst) == [] and not dst.exists()  # nothing written yet: nothing to do
+    _tree(src, {"events.1": "abc", "run/events.2": "x"})
+    assert mirror(src, dst) == ["events.1", "run/events.2"]
+    # Execute: one file grows (an event file), the other is rewritten shorter
+    with open(src / "events.1", "a") as fh:
+        fh.write("def")
+    assert mirror(src, dst) == ["events.1"]  # an unchanged file is left alone
+    (src / "run" / "events.2").write_text("")
+    (src / "events.1").write_text("XYZdefg")  # longer, but not what the copy began with
+    # Assert
+    assert mirror(src, dst) == ["events.1", "run/events.2"]
+    assert (dst / "events.1").read_text() == "XYZdefg" and (dst / "run/events.2").read_text() == ""
+
+
+def _spec(tmp_path: Path) -> FleetSpec:
+    return FleetSpec(name="cfg", agents=1, episodes=2, round_every=1, tensorboard=str(tmp_path))
+
+
+def test_a_robot_elsewhere_writes_tensorboard_among_its_outputs(tmp_path: Path) -> None:
+    # Execute: agent-1's job on a backend that runs it in place (processes), and on one
+    # that runs it in a copy elsewhere (Ray)
+    here = robot_job(_spec(tmp_path / "tb"), 0, tmp_path / "here", "127.0.0.1", 1)
+    away = robot_job(_spec(tmp_path / "tb"), 0, tmp_path / "away", "10.0.0.1", 1, in_place=False)
+    # Assert: in place, straight into --tensorboard's directory; elsewhere, among its
+    # outputs (as its file names them), copied into that directory as they come back
+    board = str(tmp_path / "tb" / "cfg" / "agent-1")
+    robot = [tomllib.loads((j.run_dir / "configs/agent-1.toml").read_text())["robot"]
+             for j in (here, away)]  # fmt: skip
+    assert robot[0]["tensorboard"] == board and here.mirrors == ()
+    assert robot[1]["tensorboard"] == "../agents/agent-1/tensorboard"
+    assert away.mirrors == (("agents/agent-1/tensorboard", board),)
+    assert any(out == "agents/agent-1" for out in away.outputs)
+    no_board = robot_job(FleetSpec(name="cfg", agents=1), 0, tmp_path / "none", "h", 1, None, False)
+    assert no_board.mirrors == ()
+    assert "tensorboard" not in (tmp_path / "none/configs/agent-1.toml").read_text()
 
 
 def _json_job(run_dir: Path) -> Job:
@@ -185,6 +229,29 @@ def test_the_processes_backend_stops_a_jobs_helpers_once_it_has_exited(tmp_path:
         assert len(helpers) == 1 and helpers[0].poll() is not None
     finally:
         backend.stop_all()
+
+
+def test_waiting_shows_the_fleets_progress_and_mirrors_each_job(tmp_path: Path) -> None:
+    # Prepare: a job that writes its output and its progress file, mirrored elsewhere
+    _tree(tmp_path, {"configs/in.json": '{"phase": "eval", "round": 0, "done": 2, "total": 2}'})
+    job = _json_job(tmp_path)
+    command = replace(
+        job.command, args=("json.tool", "configs/in.json", "agents/agent-1/progress.json")
+    )
+    job = replace(job, command=command, mirrors=(("agents/agent-1", str(tmp_path / "copy")),))
+    stream = io.StringIO()
+    progress = FleetProgress(stream)
+    progress.add("agent-1", tmp_path / "agents/agent-1", 2, 1, "x/agent-1", "x")
+    backend = ProcessBackend()
+    try:
+        # Execute
+        wait_all(backend, [backend.start(job)], progress)
+    finally:
+        backend.stop_all()
+    # Assert: the robot's last progress, then its end; what it wrote is in the mirror
+    assert stream.getvalue().splitlines() == ["[x/agent-1] eval 2/2", "[x] agent-1 finished"]
+    assert json.loads((tmp_path / "copy" / "progress.json").read_text())["done"] == 2
+    assert (tmp_path / "copy" / "client.log").exists()  # a directory's copy holds its logs
 
 
 @pytest.mark.parametrize(

@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 from ray_rig import HEAD, Cluster, Namespace, alive, ppid, ray_env
+from tb_helpers import scalars
 
 pytest.importorskip("ray")
 
@@ -77,16 +78,30 @@ def test_a_fleet_on_two_nodes_writes_the_results_of_the_process_backend(
         env=ray_env(ray_cluster.root), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
         text=True,
     )  # fmt: skip
-    out = tmp_path / "ray"
-    on_ray = _on_ray(ray_cluster, out, *ENV_FLEET)
+    out, board = tmp_path / "ray", tmp_path / "tb"
+    on_ray = _on_ray(ray_cluster, out, *ENV_FLEET, "--tensorboard", str(board))
     code, err = _finish(on_ray)
     assert code == 0, err[-3000:]
     code, local_err = _finish(local)
     assert code == 0, local_err[-3000:]
-    # Assert: the same results directory and report, plus where each robot ran and the
-    # server's certificate (the robots reach it over the cluster's network: TLS)
+    # Assert: the same results directory and report, plus where each robot ran, the
+    # server's certificate (the robots reach it over the cluster's network: TLS) and each
+    # robot's TensorBoard run, which came back with its outputs
     certs = {f"server/certs/{name}" for name in ("ca.pem", "server.pem", "server.key")}
-    assert _layout(out) == _layout(tmp_path / "processes") | {"ray.json"} | certs
+    events = {p for p in _layout(out) if "/tensorboard/events." in p}
+    assert {p.split("/")[1] for p in events} == {"agent-1", "agent-2"}
+    assert _layout(out) - events == _layout(tmp_path / "processes") | {"ray.json"} | certs
+    # --tensorboard's directory: the server's run and each robot's, copied as they came back
+    runs = {p.name: scalars(p) for p in board.iterdir()}
+    assert set(runs) == {"agent-1", "agent-2", "server"}
+    assert [s for s, _ in runs["server"]["round/participants"]] == [1, 2]
+    assert all(len(runs[aid]["train/return"]) == 4 for aid in ("agent-1", "agent-2"))
+    for aid in ("agent-1", "agent-2"):
+        (event,) = (out / "agents" / aid / "tensorboard").iterdir()
+        assert (board / aid / event.name).read_bytes() == event.read_bytes()
+    # the fleet's progress, from the progress files as they came back
+    assert "[agent-1] eval 3/3" in err and "[agent-2] eval 3/3" in err
+    assert "[.] agent-1 finished" in err and "[.] agent-2-eval finished" in err
     summaries = [
         json.loads((d / "summary.json").read_text()) for d in (out, tmp_path / "processes")
     ]
