@@ -336,6 +336,7 @@ def test_a_localisation_fix_keeps_poses_right_while_odometry_drifts(
     try:
         rec = Recorder(base.namespace)
         recorders.append(rec)
+        rec.wait_for(lambda r: len(r.fixes) > 0, timeout=30)  # discovery can take seconds
 
         def drive(bridge: Ros2Bridge) -> float:
             """Metres between where the bridge says the base is and where it is, after a drive."""
