@@ -43,10 +43,10 @@ class _Watched(Ros2Bridge):
         self._record = threading.Lock()
         super().__init__(**options)
 
-    def _odometry_arrived(self, sample: Any) -> None:
+    def _odometry_arrived(self, sample: Any, age: float = 0.0) -> None:
         with self._record:
             self.arrivals.append((time.monotonic(), float(sample.twist.twist.linear.x)))
-        super()._odometry_arrived(sample)
+        super()._odometry_arrived(sample, age)
 
     def _send(self, linear: float, angular: float) -> None:
         super()._send(linear, angular)

@@ -237,10 +237,13 @@ class RealtimeBridge(RobotBridge):
 
     # -- called by the receive thread ------------------------------------------------------------
 
-    def _odometry_arrived(self, sample: Any) -> None:
+    def _odometry_arrived(self, sample: Any, age: float = 0.0) -> None:
+        """A new odometry sample, received ``age`` seconds ago (a transport that timestamps
+        frames on arrival says how long the sample waited before its receive thread got to it:
+        a sample older than a step's command must not pass for that step's result)."""
         with self._cond:
             self._sample = sample
-            self._received = self._now()
+            self._received = self._now() - max(0.0, age)
             self._cond.notify_all()
 
     def _note_contact(self, touching: bool) -> None:

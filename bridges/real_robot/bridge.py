@@ -53,6 +53,8 @@ SEND_TIMEOUT = 0.05
 """Seconds a send may wait for room in the transmit queue before it counts as failed."""
 CAN_ERR_BUSOFF = 0x40
 """SocketCAN error class (in the error frame's identifier): the controller went bus-off."""
+_STAMP_TRUSTED = 5.0
+"""A frame timestamp within this many seconds of the host's wall clock is on that clock."""
 _LOG_FIRST = 10
 _LOG_EVERY = 100
 
@@ -174,7 +176,7 @@ class CanBridge(RealtimeBridge):
         self._quit = threading.Event()
         link = Link(
             send=self._send_frame,
-            odometry=self._odometry_arrived,
+            odometry=self._odometry_from_bus,
             contact=self._note_contact,
             estop=self._note_estop,
             fault=self._note_fault,
@@ -239,6 +241,17 @@ class CanBridge(RealtimeBridge):
                 "can: profile %s failed on frame 0x%X", self.profile.name, msg.arbitration_id
             )
             self._reject(msg, f"{type(exc).__name__}: {exc}")
+
+    def _odometry_from_bus(self, sample: Odometry) -> None:
+        """A profile's odometry sample, aged by the bus timestamp of the frame that completed it.
+
+        python-can timestamps frames on the host's wall clock when they arrive (the kernel's for
+        SocketCAN, the driver's for USB adapters); the Notifier thread can hand a frame over
+        well after that on a busy computer, and a frame the base sent before a step's command
+        must not count as odometry after it. A timestamp far from the host's clock (an adapter
+        that stamps with its own counter) says nothing about age: arrival time is used then."""
+        age = time.time() - sample.stamp
+        self._odometry_arrived(sample, age if -_STAMP_TRUSTED < age < _STAMP_TRUSTED else 0.0)
 
     def _reject(self, msg: can.Message, why: str) -> None:
         self.frames_rejected += 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import statistics
+import threading
 import time
 
 import pytest
@@ -17,7 +18,9 @@ pytest.importorskip("canopen")
 import can
 from can_rig import PERIOD, rig_on
 
-from bridges import BridgeError
+from bridges import BridgeError, FeedbackLostError
+from bridges.real_robot import default_dbc
+from bridges.real_robot.dbc import load_frames
 from fedclient.task import NavigationEnv, TimeLimit
 
 ALL = ["dbc", "agilex", "cia402"]
@@ -65,6 +68,39 @@ def test_lost_feedback_stops_the_base_and_truncates_the_episode(kind: str) -> No
     assert "odom_timeout" in result[4]["message"]
     assert zero_at - lost <= 0.3 + 0.15
     assert all(v == 0.0 and w == 0.0 for _, v, w in rig.since(zero_at))
+
+
+def test_odometry_the_base_sent_before_the_command_is_not_the_steps_result() -> None:
+    # Prepare: the base stops answering; a frame it sent before the next step's command (so
+    # stamped then by the bus) reaches the bridge only during that step, as when the receive
+    # thread runs late on a busy computer
+    _, pose, motion = load_frames(default_dbc(), "Command", "Pose", "Motion")
+    with rig_on("dbc") as rig, rig.bridge(odom_timeout=0.3) as bridge:
+        late = can.Bus(interface="virtual", channel=rig.channel, preserve_timestamps=True)
+        bridge.step(0.0, 0.0)
+        rig.base.stop()
+        st, counter = rig.base.state, rig.base._counter
+        stamped = time.time()
+
+        def deliver() -> None:
+            for frame, values in (
+                (pose, {"x": st.x, "y": st.y}),
+                (motion, {"yaw": st.yaw, "linear": 0.0, "angular": 0.0, "contact": 0,
+                          "counter": (counter + 1) % 256}),
+            ):  # fmt: skip
+                late.send(can.Message(arbitration_id=frame.frame_id, data=frame.encode(values),
+                                      is_extended_id=False, timestamp=stamped))  # fmt: skip
+
+        time.sleep(0.05)
+        timer = threading.Timer(0.02, deliver)
+        timer.start()
+        # Execute / Assert: the step does not take that frame for odometry after its command
+        try:
+            with pytest.raises(FeedbackLostError, match="odom_timeout"):
+                bridge.step(0.0, 0.0)
+        finally:
+            timer.join()
+            late.shutdown()
 
 
 @pytest.mark.parametrize("kind", ALL)

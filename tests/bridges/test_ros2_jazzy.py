@@ -256,9 +256,12 @@ def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
     assert all(g == pytest.approx(0.2, abs=0.1) for g in gaps), gaps
     simulated = states[-1].stamp - states[0].stamp
     assert simulated > 2 * wall, (simulated, wall)
-    # a stopped clock is lost feedback: a clear error within about a second, and zero (the
-    # last command; with the clock stopped, no simulated time passes to re-send it)
-    assert raised < 3.0
+    # a stopped clock is lost feedback: a clear error once the clock has been silent for a
+    # second (1.00 s here when idle), and zero (the last command; with the clock stopped, no
+    # simulated time passes to re-send it). The bound is loose: the zero and the diagnostics
+    # go out before the error is raised, and a DDS write towards a stopped process's
+    # shared-memory port can block for Fast DDS's port health check (CI saw 3.1 s once)
+    assert 0.95 < raised < 6.0
     assert commands and (commands[-1].linear, commands[-1].angular) == (0.0, 0.0)
 
 
