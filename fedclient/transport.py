@@ -79,7 +79,8 @@ class InvalidRequestError(RejectedError):
 
 
 class StaleUpdateError(RejectedError):
-    """The update's base version is too old: download the current model and train again."""
+    """The update does not count: its base version is too old, or (a server sampling its
+    robots) this robot is not in the round's cohort. Download the next model and train again."""
 
     refusals = (Refusal.STALE_UPDATE,)
 
@@ -207,6 +208,11 @@ class StatusInfo:
     registered: bool
     reported_this_round: bool
     missed_rounds: list[int] = field(default_factory=list)
+    not_selected: bool = False
+    """The open round trains a sampled cohort without this robot: wait for the next version
+    (always False from a server that does not sample, or predates sampling)."""
+    cohort_size: int = 0
+    """Robots sampled for the open round (0: no sampling)."""
 
 
 _STATE_NAMES = {
@@ -409,6 +415,8 @@ class Transport:
             registered=r.registered,
             reported_this_round=r.reported_this_round,
             missed_rounds=list(r.missed_rounds),
+            not_selected=r.not_selected,
+            cohort_size=r.cohort_size,
         )
 
     async def leave(self, client_id: str, reason: str, timeout: float) -> None:

@@ -30,7 +30,10 @@ class Refusal(enum.Enum):
     CORRUPT_TRANSFER = ("CorruptTransferError", grpc.StatusCode.DATA_LOSS)
     """The transfer was truncated, over-long or failed its checksum."""
     STALE_UPDATE = ("StaleUpdateError", grpc.StatusCode.FAILED_PRECONDITION)
-    """The update was built on a global version the strategy no longer accepts."""
+    """The update was built on a global version the strategy no longer accepts, or (client
+    sampling) its robot is not in the open round's cohort: either way it does not count, and
+    the robot waits for the next version. (One refusal for both, so robots older than
+    sampling wait too instead of stopping at a refusal they do not know.)"""
     DUPLICATE_UPDATE = ("DuplicateUpdateError", grpc.StatusCode.ALREADY_EXISTS)
     """The client already contributed to this round (or from this base version)."""
     UNKNOWN_CLIENT = ("UnknownClientError", grpc.StatusCode.NOT_FOUND)

@@ -28,6 +28,7 @@ from fedrl.options import parse_key_value
 from fedserver.config import ServerConfig, build_config
 from fedserver.coordinator import Coordinator
 from fedserver.logfmt import configure, log_event
+from fedserver.sampling import parse_sample
 from fedserver.store import StateStore
 from fedserver.strategies import describe_strategies, make_strategy, parameter_help
 
@@ -37,6 +38,13 @@ log = logging.getLogger("fedserver")
 def _key_value(text: str) -> tuple[str, str]:
     try:
         return parse_key_value(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _sample(text: str) -> int | float:
+    try:
+        return parse_sample(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -65,6 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-clients", type=int, help="updates a round needs to close (default 1)")
     p.add_argument("--rounds", type=int, help="global versions to produce (default 4)")
     p.add_argument("--round-deadline", type=float, help="seconds per round (default 600)")
+    p.add_argument(
+        "--sample",
+        type=_sample,
+        metavar="K|FRACTION",
+        help="each synchronous round trains K sampled robots (an integer), or this fraction of "
+        "the available ones (e.g. 0.3, rounded up); the others wait (default: all robots)",
+    )
+    p.add_argument("--sample-seed", type=int, help="seed of the per-round draw (default 0)")
+    p.add_argument(
+        "--min-battery",
+        type=float,
+        help="with --sample: robots reporting a battery fraction below this are not sampled "
+        "(default 0.2)",
+    )
     p.add_argument("--state-dir", type=Path, help="durable state directory (default ./state)")
     p.add_argument("--initial-model", type=Path, help=".npz of the initial global model")
     p.add_argument("--max-upload-mb", type=float, help="largest accepted update (default 1024)")
@@ -119,6 +141,9 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         "min_clients": args.min_clients,
         "rounds": args.rounds,
         "round_deadline": args.round_deadline,
+        "sample": args.sample,
+        "sample_seed": args.sample_seed,
+        "min_battery": args.min_battery,
         "state_dir": args.state_dir,
         "initial_model": args.initial_model,
         "max_upload_bytes": None if args.max_upload_mb is None else int(args.max_upload_mb * 2**20),
@@ -164,6 +189,7 @@ async def run(
             strategy=config.strategy,
             rounds=config.rounds,
             min_clients=config.min_clients,
+            sample="-" if config.sample is None else config.sample,
             tls="mtls" if config.client_ca else ("tls" if config.tls else "off"),
             auth=config.auth_mode,
             metrics_port=metrics.port if metrics else "-",

@@ -7,6 +7,8 @@ TOML layout (every key optional; flags given on the command line win)::
     min_clients = 2
     rounds = 4
     round_deadline = 600.0      # seconds
+    sample = 5                  # optional: each round trains 5 sampled robots (or 0.3: 30 %)
+    sample_seed = 0             # the draw's seed; min_battery = 0.2 (see fedserver.sampling)
     state_dir = "state"
     initial_model = "init.npz"  # optional; otherwise an operator credential uploads it
     max_upload_mb = 1024
@@ -40,6 +42,7 @@ from typing import Any, Literal
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import check_field_types, require, require_choice, require_positive
 from fedrl.tomlfile import read_toml
+from fedserver.sampling import check_sample
 from fedserver.strategies import make_strategy
 
 _MB = 1 << 20
@@ -138,6 +141,17 @@ class ServerConfig:
     round_deadline: float = 600.0
     """Seconds a synchronous round waits for all registered clients before closing with at
     least ``min_clients`` updates (it keeps waiting, past the deadline, until it has them)."""
+    sample: int | float | None = None
+    """Client sampling (``fedserver.sampling``): each synchronous round trains this many of
+    the available robots (an integer >= 1), or this fraction of them (a float in (0, 1],
+    rounded up); the others wait for the next round. None (the default): every registered
+    robot takes part. ``1.0`` samples every *available* robot (only the availability filter).
+    Asynchronous strategies refuse it."""
+    sample_seed: int = 0
+    """Seed of the sampling draw: round r's cohort is a function of (seed, r, robot ids)."""
+    min_battery: float = 0.2
+    """With ``sample``: a robot reporting ``battery`` (a fraction) below this is not sampled
+    (0 turns the check off)."""
     state_dir: Path = Path("state")
     """Directory of the durable state (SQLite + model files); created if missing."""
     initial_model: Path | None = None
@@ -228,8 +242,29 @@ class ServerConfig:
             port_ok = 0 <= self.metrics_port <= 65535
             require(port_ok, "metrics_port", "must be 0..65535", self.metrics_port)
         require_choice("log_format", self.log_format, ("text", "json"))
+        self._check_sampling()
         self._check_trust()
         self._check_transport()
+
+    def _check_sampling(self) -> None:
+        if self.sample is not None:
+            check_sample(self.sample)
+            require(
+                not isinstance(self.sample, int) or self.sample >= self.min_clients,
+                "sample",
+                f"must be >= min_clients ({self.min_clients}): a round of fewer robots "
+                "never closes",
+                self.sample,
+            )
+        require(
+            0 <= self.sample_seed < 1 << 63,
+            "sample_seed",
+            "must be in 0..2**63-1",
+            self.sample_seed,
+        )
+        require(
+            0 <= self.min_battery <= 1, "min_battery", "is a fraction in [0, 1]", self.min_battery
+        )
 
     def _check_trust(self) -> None:
         bound = self.norm_bound
@@ -347,13 +382,24 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
             raise ValueError(f"{path}: [server]: {exc}") from exc
         raise ValueError(str(exc)) from exc
     try:
-        make_strategy(config.strategy, config.strategy_params)
+        strategy = make_strategy(config.strategy, config.strategy_params)
     except ValueError as exc:
         from_toml = "strategy" in from_file and "strategy" not in flags
         if path is not None and (from_toml or set(file_params) - set(flag_params)):
             raise ValueError(f"{path}: [strategy]: {exc}") from exc
         raise
+    check_sampling_strategy(config, strategy.synchronous)
     return config
+
+
+def check_sampling_strategy(config: ServerConfig, synchronous: bool) -> None:
+    """Client sampling picks the robots of a synchronous round; an asynchronous strategy has
+    no rounds to pick for, so ``sample`` with one is an error (not silently ignored)."""
+    if config.sample is not None and not synchronous:
+        raise ValueError(
+            f"sample: strategy {config.strategy!r} is asynchronous (every update is applied as "
+            "it arrives); client sampling (--sample) works with synchronous strategies only"
+        )
 
 
 def _fails_alone(from_file: dict[str, Any], params: dict[str, Any], message: str) -> bool:

@@ -48,7 +48,7 @@ import numpy.typing as npt
 
 from fedrl.codec import PayloadMeta, prepare
 from fedrl.ids import ID_RULE, is_valid_id
-from fedserver.config import ServerConfig
+from fedserver.config import ServerConfig, check_sampling_strategy
 from fedserver.errors import (
     DuplicateUpdateError,
     InvalidRequestError,
@@ -62,6 +62,7 @@ from fedserver.errors import (
 )
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
+from fedserver.sampling import Cohort, Sampler, unavailable_reason
 from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord, read_npz
 from fedserver.strategies import (
     AggregationError,
@@ -83,6 +84,9 @@ _MAX_REASON = 256
 _SEEN_FLUSH = 30.0
 """Seconds between writes of the clients' ``last_seen`` to the database."""
 _NORM_HISTORY_KEY = "norm_history"
+_COHORT_KEY = "cohort"
+"""Meta key of the open round's sampled cohort (written with the version that opens it)."""
+_LOGGED_MEMBERS = 64
 _COMMIT_RETRY = 0.5
 _REMOVE_INLINE = 64
 """Batches up to this many updates have their files removed with the commit; larger ones
@@ -144,6 +148,10 @@ class Status:
     registered: bool = False
     reported_this_round: bool = False
     missed_rounds: list[int] = field(default_factory=list)
+    not_selected: bool = False
+    """The open round trains a sampled cohort without this client (it should wait)."""
+    cohort_size: int = 0
+    """Clients sampled for the open round (0: no sampling)."""
 
 
 @dataclass
@@ -221,6 +229,16 @@ class Coordinator:
         # Base versions an accepted update may be built on must stay loadable.
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
+        check_sampling_strategy(config, strategy.synchronous)
+        self._sampler = (
+            Sampler(sample=config.sample, seed=config.sample_seed, min_battery=config.min_battery)
+            if config.sample is not None
+            else None
+        )
+        self._cohort: Cohort | None = None
+        """The open round's sampled clients (fedserver.sampling); None: everyone takes part."""
+        self._unavailable: dict[str, str] = {}
+        """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
 
     # -- lifecycle ----------------------------------------------------------------------------
     @property
@@ -276,6 +294,10 @@ class Coordinator:
         self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
         for record in self.store.pending_updates():
             self._load_pending(record)
+        if self._sampler is not None:
+            for c in clients:
+                self._note_availability(c.client_id, c.capabilities)
+            self._cohort = self._restore_cohort()
         self._round_opened = time.monotonic()
         log_event(
             log,
@@ -360,12 +382,16 @@ class Coordinator:
     async def join(self, client_id: str, capabilities: Mapping[str, str]) -> JoinResult:
         _check_id("client_id", client_id)
         _check_fields("capabilities", capabilities, self.config.limits.max_capabilities_bytes)
+        unavailable = self._availability(capabilities)  # (refuses a malformed value)
         async with self._lock:
             rejoined = await _persist(self.store.upsert_client, client_id, capabilities)
             self._active.add(client_id)
             self._seen[client_id] = time.monotonic()
             self._missed.setdefault(client_id, [])
             self._gauge_clients()
+            if self._sampler is not None:
+                self._set_unavailable(client_id, unavailable)
+                await self._refill_cohort()
         caps: dict[str, Any] = {f"cap_{k}": v for k, v in capabilities.items()}
         log_event(
             log, "client_joined", client=client_id, rejoined=rejoined, version=self._version, **caps
@@ -532,6 +558,12 @@ class Coordinator:
             registered=client_id in self._active,
             reported_this_round=bool(client_id) and client_id in self._by_client,
             missed_rounds=list(self._missed.get(client_id, [])),
+            not_selected=(
+                self._cohort is not None
+                and bool(client_id)
+                and client_id not in self._cohort.members
+            ),
+            cohort_size=0 if self._cohort is None else len(self._cohort.members),
         )
 
     # -- validation ---------------------------------------------------------------------------
@@ -562,6 +594,13 @@ class Coordinator:
             raise StaleUpdateError(
                 f"round {missed} closed without this update (it was built on version {base}); "
                 f"the global model is now version {self._version}: download it and train again"
+            )
+        if self._cohort is not None and header.client_id not in self._cohort.members:
+            raise StaleUpdateError(
+                f"client {header.client_id!r} was not selected for round {self.round} (the "
+                f"server samples {len(self._cohort.members)} robot(s) per round, --sample): "
+                "this update is not counted; wait for the next version, whose round may "
+                "select this robot"
             )
         if not self.strategy.accepts_staleness(staleness):
             raise StaleUpdateError(
@@ -660,12 +699,24 @@ class Coordinator:
             received=time.time(),
         )
 
+        cohort = self._draw_cohort(0)
+        meta = (
+            {}
+            if cohort is None or self._sampler is None
+            else {_COHORT_KEY: self._sampler.encode(cohort)}
+        )
+
         def persist() -> None:
             self.store.save_update(record, arrays)
-            self.store.commit_version(0, arrays, round_number=0, applied=[record.update_id])
+            self.store.commit_version(
+                0, arrays, round_number=0, applied=[record.update_id], meta=meta
+            )
 
         await _persist(persist)
         self._install(0, arrays)
+        self._cohort = cohort
+        if cohort is not None:
+            self._log_cohort("cohort_selected", cohort)
         self._round_opened = time.monotonic()
         log_event(
             log,
@@ -700,12 +751,15 @@ class Coordinator:
         if len(reported) < self.config.min_clients:
             return False
         overdue = time.monotonic() >= self._round_opened + self.config.round_deadline
+        if self._cohort is not None:  # a sampled round waits for its (active) members only
+            return overdue or self._cohort.members & self._active <= reported
         # (the subset test runs only once as many clients reported as are active)
         return overdue or (len(reported) >= len(self._active) and self._active <= reported)
 
     async def _maybe_aggregate(self) -> None:
         """Aggregate the pending batch if it is complete; called under the lock. Memory is
         changed only once the new version is durable (see the module docstring)."""
+        await self._refill_cohort()  # (a client left or expired: its place goes to another)
         if not self._ready():
             return
         batch = list(self._pending)
@@ -727,12 +781,16 @@ class Coordinator:
             )
             return
         reported = {p.record.client_id for p in batch}
-        missed = sorted(self._active - reported) if self.synchronous else []
+        expected = self._active if self._cohort is None else self._cohort.members & self._active
+        missed = sorted(expected - reported) if self.synchronous else []
         arrays = dict(zip(self._names, outcome.weights, strict=True))
         norms = (self._norms + outcome.norms)[-self.config.norm_bound_window :]
         state = self.strategy.state_dict()
+        cohort = self._draw_cohort(self._version + 1)
         try:
-            await _persist(self._commit, self._version + 1, arrays, ids, state, missed, norms)
+            await _persist(
+                self._commit, self._version + 1, arrays, ids, state, missed, norms, cohort
+            )
         except StorageError as exc:
             self.strategy.load_state_dict(before)
             self._commit_failed = True
@@ -750,7 +808,9 @@ class Coordinator:
         self._remove_pending(ids)
         if len(ids) > _REMOVE_INLINE:
             self._remove_files(ids)
-        await self._published(arrays, len(batch), reported, missed, time.perf_counter() - started)
+        await self._published(
+            arrays, len(batch), reported, missed, time.perf_counter() - started, cohort
+        )
 
     async def _published(
         self,
@@ -759,6 +819,7 @@ class Coordinator:
         reported: set[str],
         missed: list[str],
         elapsed: float,
+        cohort: Cohort | None,
     ) -> None:
         """Memory follows the committed version: install it, open the next round, tell."""
         self._commit_failed = False
@@ -767,6 +828,7 @@ class Coordinator:
         for client in missed:
             self._missed.setdefault(client, []).append(closed_round)
         self._install(self._version + 1, arrays)
+        self._cohort = cohort
         self._round_opened = time.monotonic()
         self._deadline_warned = False
         if self.metrics:
@@ -784,6 +846,8 @@ class Coordinator:
             complete=self.run_complete,
             **self._round_figures,  # update norms and staleness (fedserver.tracking reads them)
         )
+        if cohort is not None:
+            self._log_cohort("cohort_selected", cohort)
         await self._publish()
 
     def _commit(
@@ -794,15 +858,20 @@ class Coordinator:
         state: Arrays,
         missed: list[str],
         norms: list[float],
+        cohort: Cohort | None,
     ) -> None:
-        """Worker-thread part of an aggregation: the new version, durably."""
+        """Worker-thread part of an aggregation: the new version, durably (with the sampled
+        cohort of the round it opens, if any)."""
+        meta = {_NORM_HISTORY_KEY: json.dumps([round(n, 9) for n in norms])}
+        if cohort is not None and self._sampler is not None:
+            meta[_COHORT_KEY] = self._sampler.encode(cohort)
         self.store.commit_version(
             version,
             arrays,
             round_number=self.round,
             applied=sorted(applied),
             strategy_state=state,
-            meta={_NORM_HISTORY_KEY: json.dumps([round(n, 9) for n in norms])},
+            meta=meta,
             remove_applied=len(applied) <= _REMOVE_INLINE,  # else after the lock is released
         )
         if missed:
@@ -950,6 +1019,106 @@ class Coordinator:
             self.store.touch_clients(seen)
         for cid in silent:
             self.store.deactivate_client(cid)
+
+    # -- client sampling (fedserver.sampling) -------------------------------------------------
+    def _availability(self, capabilities: Mapping[str, str]) -> str | None:
+        """Why a client reporting ``capabilities`` may not be sampled (None: it may, or there
+        is no sampling); a malformed availability value is refused."""
+        if self._sampler is None:
+            return None
+        try:
+            return unavailable_reason(capabilities, self._sampler.min_battery)
+        except ValueError as exc:
+            raise InvalidRequestError(f"capabilities: {exc}") from exc
+
+    def _note_availability(self, client_id: str, capabilities: Mapping[str, str]) -> None:
+        """At start: a stored value this server cannot read makes the client unavailable
+        (it was accepted when sampling was off; its next join is checked)."""
+        try:
+            reason = self._availability(capabilities)
+        except InvalidRequestError as exc:
+            reason = str(exc)
+        self._unavailable.pop(client_id, None)
+        if reason is not None:
+            self._unavailable[client_id] = reason
+
+    def _set_unavailable(self, client_id: str, reason: str | None) -> None:
+        was = self._unavailable.get(client_id)
+        if reason is None:
+            self._unavailable.pop(client_id, None)
+        else:
+            self._unavailable[client_id] = reason
+        if was != reason:
+            log_event(
+                log,
+                "client_availability",
+                client=client_id,
+                available=reason is None,
+                reason=reason or "-",
+            )
+
+    def _available(self) -> set[str]:
+        """Active clients that may be sampled."""
+        return {c for c in self._active if c not in self._unavailable}
+
+    def _draw_cohort(self, version: int) -> Cohort | None:
+        """The cohort of the round that publishing ``version`` opens (None: no sampling, or
+        the run is complete at ``version``)."""
+        if self._sampler is None or version >= self.config.rounds:
+            return None
+        return self._sampler.open(version + 1, self._available())
+
+    def _restore_cohort(self) -> Cohort | None:
+        """At start (worker thread): the open round's stored cohort, or one drawn now."""
+        if self._sampler is None or self._version < 0 or self.run_complete:
+            return None
+        stored = self._sampler.decode(self.store.get_meta(_COHORT_KEY), self.round)
+        if stored is not None:
+            self._log_cohort("cohort_restored", stored)
+            return stored
+        cohort = self._sampler.open(self.round, self._available(), self._by_client.keys())
+        self.store.set_meta(_COHORT_KEY, self._sampler.encode(cohort))
+        self._log_cohort("cohort_selected", cohort)
+        return cohort
+
+    async def _refill_cohort(self) -> None:
+        """Give the places of members that left or became unavailable (before reporting),
+        and places not filled yet, to available clients; under the lock. A failed write
+        leaves the cohort as it was (the next change retries)."""
+        if self._sampler is None or self._cohort is None:
+            return
+        cohort = self._sampler.refill(self._cohort, self._available(), self._by_client.keys())
+        if cohort is None:
+            return
+        try:
+            await _persist(self.store.set_meta, _COHORT_KEY, self._sampler.encode(cohort))
+        except StorageError as exc:
+            log_event(log, "cohort_not_saved", level=logging.WARNING, error=str(exc))
+            return
+        self._cohort = cohort
+        self._log_cohort("cohort_changed", cohort)
+
+    def _log_cohort(self, event: str, cohort: Cohort) -> None:
+        members = sorted(cohort.members)
+        shown = ",".join(members[:_LOGGED_MEMBERS]) + (
+            f",...(+{len(members) - _LOGGED_MEMBERS})" if len(members) > _LOGGED_MEMBERS else ""
+        )
+        short = self._sampler is not None and self._sampler.short(cohort)
+        log_event(
+            log,
+            event,
+            level=logging.WARNING if short else logging.INFO,
+            round=cohort.round,
+            selected=len(members),
+            available=len(self._available()),
+            registered=len(self._active),
+            members=shown or "-",
+            **(
+                {"note": "fewer robots available than --sample: the round takes all"}
+                if short
+                else {}
+            ),
+        )
 
     # -- helpers ------------------------------------------------------------------------------
     def _install(self, version: int, arrays: Mapping[str, npt.NDArray[Any]]) -> None:

@@ -39,7 +39,8 @@ class CorruptTransferError(FederationError):
 
 
 class StaleUpdateError(FederationError):
-    """The update was built on a global version the strategy no longer accepts."""
+    """The update was built on a global version the strategy no longer accepts, or its robot
+    was not sampled for the open round (``fedserver.sampling``)."""
 
     refusal = Refusal.STALE_UPDATE
 

@@ -421,6 +421,8 @@ def _status_to_pb(s: Status) -> pb.StatusResponse:
         missed_rounds=s.missed_rounds,
         reported_this_round=s.reported_this_round,
         registered=s.registered,
+        not_selected=s.not_selected,
+        cohort_size=s.cohort_size,
     )
 
 

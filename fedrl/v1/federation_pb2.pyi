@@ -202,7 +202,7 @@ class StatusRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ...) -> None: ...
 
 class StatusResponse(_message.Message):
-    __slots__ = ("global_version", "round", "state", "registered_clients", "pending_updates", "seconds_to_deadline", "rounds_total", "missed_rounds", "reported_this_round", "registered")
+    __slots__ = ("global_version", "round", "state", "registered_clients", "pending_updates", "seconds_to_deadline", "rounds_total", "missed_rounds", "reported_this_round", "registered", "not_selected", "cohort_size")
     GLOBAL_VERSION_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
@@ -213,6 +213,8 @@ class StatusResponse(_message.Message):
     MISSED_ROUNDS_FIELD_NUMBER: _ClassVar[int]
     REPORTED_THIS_ROUND_FIELD_NUMBER: _ClassVar[int]
     REGISTERED_FIELD_NUMBER: _ClassVar[int]
+    NOT_SELECTED_FIELD_NUMBER: _ClassVar[int]
+    COHORT_SIZE_FIELD_NUMBER: _ClassVar[int]
     global_version: int
     round: int
     state: RoundState
@@ -223,7 +225,9 @@ class StatusResponse(_message.Message):
     missed_rounds: _containers.RepeatedScalarFieldContainer[int]
     reported_this_round: bool
     registered: bool
-    def __init__(self, global_version: _Optional[int] = ..., round: _Optional[int] = ..., state: _Optional[_Union[RoundState, str]] = ..., registered_clients: _Optional[int] = ..., pending_updates: _Optional[int] = ..., seconds_to_deadline: _Optional[float] = ..., rounds_total: _Optional[int] = ..., missed_rounds: _Optional[_Iterable[int]] = ..., reported_this_round: _Optional[bool] = ..., registered: _Optional[bool] = ...) -> None: ...
+    not_selected: bool
+    cohort_size: int
+    def __init__(self, global_version: _Optional[int] = ..., round: _Optional[int] = ..., state: _Optional[_Union[RoundState, str]] = ..., registered_clients: _Optional[int] = ..., pending_updates: _Optional[int] = ..., seconds_to_deadline: _Optional[float] = ..., rounds_total: _Optional[int] = ..., missed_rounds: _Optional[_Iterable[int]] = ..., reported_this_round: _Optional[bool] = ..., registered: _Optional[bool] = ..., not_selected: _Optional[bool] = ..., cohort_size: _Optional[int] = ...) -> None: ...
 
 class LeaveRequest(_message.Message):
     __slots__ = ("client_id", "reason")
