@@ -1,0 +1,192 @@
+"""Client sampling over real gRPC on 127.0.0.1: cohorts of K robots per round, robots left out
+waiting (not dropped), availability from join capabilities, and restarts."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fed_helpers import Model, make_model
+
+from fedclient.client import FederationClient, StaleUpdateError
+from fedserver.sampling import select
+
+pytestmark = pytest.mark.asyncio
+
+
+def _shifted(model: Model, amount: float) -> Model:
+    return {k: (v + np.float32(amount)).astype(np.float32) for k, v in model.items()}
+
+
+async def _robot(client: FederationClient, offset: float) -> list[int]:
+    """A light robot: for each version, train (shift the weights) and push if its status
+    says it is selected, else wait for the next version; returns the rounds it trained."""
+    trained: list[int] = []
+    version = -1
+    while True:
+        model = await client.wait_for_model(version, timeout=30)
+        if model.run_complete:
+            return trained
+        status = await client.status()
+        if status.global_version == model.version and not status.not_selected:
+            await client.push(
+                _shifted(model.weights, offset), base_version=model.version, num_samples=1
+            )
+            trained.append(model.round)
+        version = model.version
+
+
+def _aggregated(state_dir: Path) -> dict[int, set[str]]:
+    """Version -> the clients whose updates the server folded into it (its store)."""
+    db = sqlite3.connect(state_dir / "state.db")
+    try:
+        rows = db.execute(
+            "SELECT applied_version, client_id FROM updates WHERE applied_version > 0"
+        ).fetchall()
+    finally:
+        db.close()
+    out: dict[int, set[str]] = defaultdict(set)
+    for version, client in rows:
+        out[version].add(client)
+    return dict(out)
+
+
+async def test_each_round_aggregates_the_k_sampled_robots_and_the_others_wait(
+    server_factory: Any, tmp_path: Path
+) -> None:
+    # Prepare: 5 available robots and a docked one, 2 sampled per round, 6 rounds
+    seed, rounds = 3, 6
+    names = [f"robot-{i}" for i in range(5)]
+    async with server_factory(
+        rounds=rounds, min_clients=1, sample=2, sample_seed=seed, round_deadline=600
+    ) as srv:
+        robots = [srv.client(n, capabilities={"battery": "0.9", "bridge": "sim"}) for n in names]
+        docked = srv.client("robot-docked", capabilities={"docked": "true", "battery": "0.5"})
+        for c in [*robots, docked]:
+            await c.join()
+        await srv.publish_initial(make_model(0))
+        docked_status = await docked.status()
+        # Execute
+        trained = await asyncio.wait_for(
+            asyncio.gather(*(_robot(c, 1.0) for c in robots)), timeout=60
+        )
+        final = await robots[0].wait_for_model(rounds - 1, timeout=10)
+        statuses = [await c.status() for c in [*robots, docked]]
+        for c in [*robots, docked]:
+            await c.leave("done")
+            await c.close()
+    aggregated = _aggregated(tmp_path / "state")
+    # Assert: every round aggregated exactly 2 updates, those of the robots the seeded draw
+    # picks for it (never the docked robot)
+    assert final.version == rounds and final.run_complete
+    expected = {r: set(select(names, 2, seed=seed, round_number=r)) for r in range(1, rounds + 1)}
+    assert aggregated == expected
+    assert all(len(v) == 2 for v in aggregated.values())
+    by_robot = {n: [r for r in range(1, rounds + 1) if n in expected[r]] for n in names}
+    assert dict(zip(names, trained, strict=True)) == by_robot
+    # the robots left out of a round stayed registered and took part in later ones
+    left_out_then_picked = [
+        n
+        for n in names
+        if any(r not in by_robot[n] and r < max(by_robot[n], default=0) for r in range(1, rounds))
+    ]
+    assert left_out_then_picked
+    assert docked_status.not_selected and docked_status.registered
+    assert docked_status.cohort_size == 2
+    assert all(s.registered and s.missed_rounds == [] for s in statuses)  # waiting is no miss
+
+
+async def test_an_upload_from_outside_the_cohort_is_refused_and_not_counted(
+    server_factory: Any, tmp_path: Path
+) -> None:
+    names = ["a", "b", "c"]
+    async with server_factory(rounds=1, min_clients=1, sample=1, sample_seed=0) as srv:
+        clients = {n: srv.client(n) for n in names}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(1))
+        (chosen,) = select(names, 1, seed=0, round_number=1)
+        outsider = next(n for n in names if n != chosen)
+        base = await clients[outsider].wait_for_model(-1, timeout=10)
+        # Execute: the outsider trains anyway (an old robot would) and pushes
+        with pytest.raises(StaleUpdateError, match="was not selected for round 1"):
+            await clients[outsider].push(_shifted(base.weights, 5.0), base_version=0, num_samples=1)
+        pending = (await clients[chosen].status()).pending_updates
+        await clients[chosen].push(_shifted(base.weights, 1.0), base_version=0, num_samples=1)
+        final = await clients[outsider].wait_for_model(0, timeout=10)
+        for c in clients.values():
+            await c.close()
+    # Assert: the round took the chosen robot's update alone
+    assert pending == 0
+    assert _aggregated(tmp_path / "state") == {1: {chosen}}
+    np.testing.assert_allclose(final.weights["fc1.bias"], base.weights["fc1.bias"] + 1.0, rtol=1e-6)
+
+
+async def test_a_robot_that_docks_gives_up_its_place_and_returns_when_undocked(
+    server_factory: Any,
+) -> None:
+    # Prepare: 3 robots, 2 per round
+    names = ["a", "b", "c"]
+    async with server_factory(rounds=3, min_clients=1, sample=2, sample_seed=1) as srv:
+        clients = {n: srv.client(n, capabilities={"battery": "0.8"}) for n in names}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(2))
+        cohort = set(select(names, 2, seed=1, round_number=1))
+        leaving = sorted(cohort)[0]
+        (spare,) = set(names) - cohort
+        spare_before = await clients[spare].status()
+        # Execute: a member's battery runs low before it reports (it joins again to say so)
+        clients[leaving].capabilities["battery"] = "0.1"
+        await clients[leaving].join()
+        after = {n: await c.status() for n, c in clients.items()}
+        # round 1 closes with the two robots now in the cohort
+        base = await clients[spare].wait_for_model(-1, timeout=10)
+        for n in set(names) - {leaving}:
+            await clients[n].push(_shifted(base.weights, 1.0), base_version=0, num_samples=1)
+        v1 = await clients[leaving].wait_for_model(0, timeout=10)
+        round2 = {n: (await c.status()).not_selected for n, c in clients.items()}
+        # recharged: it may be sampled again from the next round on
+        clients[leaving].capabilities["battery"] = "0.95"
+        await clients[leaving].join()
+        round2_after = {n: (await c.status()).not_selected for n, c in clients.items()}
+        for c in clients.values():
+            await c.close()
+    # Assert
+    assert spare_before.not_selected
+    assert after[leaving].not_selected and not after[spare].not_selected
+    assert v1.version == 1
+    assert round2[leaving] and not any(v for n, v in round2.items() if n != leaving)
+    assert round2_after == round2  # the open round's cohort was full: nobody displaced
+
+
+async def test_a_restart_keeps_the_open_rounds_cohort(server_factory: Any) -> None:
+    # Prepare: round 1 opens with a, b, c available; d joins later. A fresh draw among all
+    # four would pick d (the seed is chosen so): the stored cohort must win.
+    seed = next(s for s in range(1000) if "d" in select("abcd", 2, seed=s, round_number=1))
+    config = {"rounds": 2, "min_clients": 1, "sample": 2, "sample_seed": seed}
+    async with server_factory(**config) as srv:
+        for n in "abc":
+            async with srv.client(n) as c:
+                await c.join()
+        await srv.publish_initial(make_model(3))
+        async with srv.client("d") as d:
+            await d.join()
+        before = {n: srv.coordinator.status(n).not_selected for n in "abcd"}
+    # Execute
+    async with server_factory(**config) as srv:
+        after = {n: srv.coordinator.status(n).not_selected for n in "abcd"}
+        chosen = [n for n in "abcd" if not after[n]]
+        async with srv.client(chosen[0]) as c:
+            base = await c.wait_for_model(-1, timeout=10)
+            await c.push(_shifted(base.weights, 1.0), base_version=0, num_samples=1)
+            status = await c.status()
+    # Assert
+    assert before == after
+    assert set(chosen) == set(select("abc", 2, seed=seed, round_number=1)) and before["d"]
+    assert status.reported_this_round and status.global_version == 0  # waits for the other
