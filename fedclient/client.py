@@ -148,6 +148,14 @@ class FederationClient:
         self._transport.chunk_bytes = self.run.chunk_bytes
         return self.run
 
+    async def report(self, capabilities: Mapping[str, str]) -> RunInfo:
+        """Replace the capabilities this client reports and join again to tell the server
+        (e.g. ``{"docked": "true"}`` when the robot docks: a sampling server then leaves it
+        out of its rounds; see ``fedserver.sampling``). Joins are rate-limited per robot by
+        the server (a few at once, then about one per 10 s)."""
+        self.capabilities = dict(capabilities)
+        return await self.join()
+
     async def pull(self, after_version: int = -1, wait: float = 0.0) -> GlobalModel | None:
         """The global model if a version newer than ``after_version`` exists (long-polls up to
         ``wait`` seconds on the server); None if none appeared in time."""

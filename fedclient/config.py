@@ -12,6 +12,7 @@ Sim-to-real is a change of the ``[bridge]`` section only::
     address = "127.0.0.1:50051"
     token_file = "robot-1.token"  # from `fedserver robots add robot-1`, or mTLS:
     tls_ca = "certs/ca.pem"       # the fleet's CA (TLS); with tls_cert / tls_key: mTLS
+    capabilities_file = "/run/robot-1/state.toml"  # optional: docked = true, battery = 0.15
 
     [train]
     episodes = 800              # local training (``fedclient train``)
@@ -91,6 +92,12 @@ class ServerSection:
     will aggregate once the run completes (one small RPC each); and, while it waits for the
     version after its acknowledged update, between checks that the server still holds that
     update (a server that lost it in a power cut gets it again)."""
+    capabilities_file: str = ""
+    """A TOML file of facts the robot reports to the server (``docked = true``,
+    ``battery = 0.15``, ``available = false``), written by whatever knows them (a dock or
+    battery monitor, an operator) and re-read before each round; a server that samples robots
+    (``fedserver --sample``) picks only available ones. See ``fedclient.availability``.
+    Relative paths: to the config file. Empty: none."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -187,6 +194,12 @@ class RobotConfig:
     @property
     def out_dir(self) -> Path:
         return self._path(self.robot.out)
+
+    @property
+    def capabilities_path(self) -> Path | None:
+        """``[server] capabilities_file`` (None when unset), relative to the file."""
+        file = self.server.capabilities_file
+        return self._path(file) if file else None
 
     @property
     def tensorboard_dir(self) -> Path | None:

@@ -23,6 +23,14 @@ the run completes meanwhile (asynchronous strategies finish on the fast robots' 
 synchronous round may close at its deadline without a straggler), the robot abandons its
 round at the next episode boundary instead of finishing training nobody will aggregate, and
 goes straight to the final model. The episodes it did are still logged in ``train.jsonl``.
+
+A server that samples its robots (``fedserver --sample``) trains each synchronous round with a
+cohort of them. Before it trains on a version, the robot asks the server's status; if the round
+that version opens did not select it (``not_selected``), it trains nothing and waits for the
+next version (re-asking every ``status_poll`` seconds: a place may free up), then asks again.
+Its update would not count anyway (the server refuses it as stale). What the robot reports
+about its availability (docked, battery) comes from ``[server] capabilities_file``
+(``fedclient.availability``), re-read before each round and while it waits.
 """
 
 from __future__ import annotations
@@ -32,13 +40,16 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import threading
+import time
 import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from fedclient.availability import REPORT_INTERVAL, read_capabilities
 from fedclient.client import (
     DuplicateUpdateError,
     FederationClient,
@@ -122,13 +133,17 @@ class FederatedRun:
         """The last acknowledged update and the global version at its acknowledgement, until
         a later version shows the server committed it (see the module docstring)."""
         self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
+        self._facts: dict[str, str] = {}
+        """The capabilities file's entries last read well (``fedclient.availability``)."""
+        self._facts_error = ""
+        self._reported_at = -math.inf
 
     def client(self) -> FederationClient:
         s = self.cfg.server
         return FederationClient(
             s.address,
             self.cfg.robot.id,
-            capabilities={"bridge": self.cfg.bridge_type, "learner": self.cfg.learner_type},
+            capabilities=self._capabilities(),
             retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
             call_timeout=s.call_timeout,
             credentials=self.cfg.credentials(),
@@ -137,6 +152,36 @@ class FederatedRun:
 
     def _checkpoint(self) -> None:
         save_run(self.ckpt, self.learner, self.state)
+
+    def _capabilities(self) -> dict[str, str]:
+        """What the robot reports at join: its bridge and learner, and the entries of the
+        capabilities file (the last good ones while it cannot be read; logged once)."""
+        path = self.cfg.capabilities_path
+        if path is not None:
+            try:
+                self._facts = read_capabilities(path)
+                self._facts_error = ""
+            except ValueError as exc:
+                if str(exc) != self._facts_error:
+                    log.warning("%s; still reporting %s", exc, self._facts or "nothing")
+                self._facts_error = str(exc)
+        return {"bridge": self.cfg.bridge_type, "learner": self.cfg.learner_type, **self._facts}
+
+    async def _report_changes(self, client: FederationClient) -> None:
+        """Join again if the capabilities file says something new (the robot docked, its
+        battery ran low or recharged); at most once per ``REPORT_INTERVAL`` seconds."""
+        if self.cfg.capabilities_path is None:
+            return
+        current = self._capabilities()
+        if current == client.capabilities:
+            return
+        if time.monotonic() - self._reported_at < REPORT_INTERVAL:
+            return  # (the next check reports it)
+        changed = {k: v for k, v in current.items() if client.capabilities.get(k) != v}
+        gone = sorted(set(client.capabilities) - set(current))
+        log.info("reporting to the server: %s%s", changed, f", no more {gone}" if gone else "")
+        self._reported_at = time.monotonic()
+        await client.report(current)
 
     def _tell_operators(self, federation: str, **values: object) -> None:
         """Put the robot's federation state in its bridge's status (a ROS 2 bridge publishes
@@ -223,10 +268,13 @@ class FederatedRun:
                 )
             self._tell_operators("joined", server=self.cfg.server.address, rounds=info.rounds)
             while await self._push_pending(client):
+                await self._report_changes(client)
                 # (no global model yet: the operator's initial model is awaited here)
                 after = self.state.held_version if info.synchronous else -1
                 self._tell_operators("waiting for the server", model_version=after)
                 model = await self._wait_for_model(client, after)
+                if info.synchronous:
+                    model = await self._await_selection(client, model)
                 if model.run_complete:
                     return await self._finish(client, model.version, model.weights)
                 if not info.synchronous and model.version == self.state.trained_on:
@@ -267,6 +315,37 @@ class FederatedRun:
                 self.state = replace(self.state, pending=pending)
                 await self._push_pending(client)  # sets _sent again once acknowledged
         return await client.wait_for_model(after)
+
+    async def _await_selection(self, client: FederationClient, model: GlobalModel) -> GlobalModel:
+        """``model`` if this robot may train on it; if the server sampled the round it opens
+        without this robot, the first later version that selects it (or the final model),
+        waited for in long-polls of ``status_poll`` seconds. A server that does not sample
+        says ``not_selected = false``: one status call per round."""
+        poll = self.cfg.server.status_poll
+        told = -1
+        while not model.run_complete:
+            status = await client.status()
+            if not status.registered:  # (expired while it waited): back into the pool
+                await client.join()
+                continue
+            if status.global_version == model.version:
+                if not status.not_selected:
+                    return model
+                if told != model.version:
+                    told = model.version
+                    log.info(
+                        "round %d: not selected (the server samples %d robots per round); "
+                        "waiting for version %d",
+                        model.round,
+                        status.cohort_size,
+                        model.version + 1,
+                    )
+                    self._tell_operators("not selected: waiting", model_version=model.version)
+            newer = await client.pull(model.version, wait=poll)
+            await self._report_changes(client)
+            if newer is not None:
+                model = newer
+        return model
 
     async def _finish(
         self, client: FederationClient, version: int, weights: Mapping[str, Any]

@@ -1,0 +1,132 @@
+"""The federated loop against a server that samples its robots: a robot left out of a round
+trains nothing and waits for the next version; what it reports about its availability comes
+from its capabilities file."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fedclient.availability import read_capabilities
+from fedclient.config import parse_robot_config
+from fedclient.envs import make_env
+from fedclient.federated import FederatedRun
+from fedserver.sampling import select
+
+
+def _robot(tmp_path: Path, srv: Any, **server: Any) -> Any:
+    return parse_robot_config(
+        {
+            "robot": {"id": "r", "seed": 1, "out": str(tmp_path / "r")},
+            "server": {
+                "address": srv.target,
+                "token_file": str(srv.token_file("r")),
+                "status_poll": 0.2,
+                "retry_max_elapsed": 10.0,
+                **server,
+            },
+            "train": {"episodes_per_round": 2, "eval_episodes": 1, "max_episode_steps": 40},
+            "learner": {"burn_in": 64},
+        }
+    )
+
+
+@pytest.mark.asyncio
+async def test_a_robot_left_out_of_a_round_waits_and_trains_in_the_next(
+    tmp_path: Path, server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: 1 robot per round. x joins before the initial model, so round 1 is x's (r
+    # joins after it opened, to a full cohort); the seed makes the draw of round 2 pick r
+    seed = next(s for s in range(1000) if select("rx", 1, seed=s, round_number=2) == ["r"])
+    async with server_factory(rounds=2, min_clients=1, sample=1, sample_seed=seed) as srv:
+        cfg = _robot(tmp_path, srv)
+        x = srv.client("x")
+        await x.join()
+        env: Any = make_env(cfg)
+        try:
+            run = FederatedRun(cfg, tmp_path / "r", env)
+            await srv.publish_initial(run.learner.get_weights())
+            with caplog.at_level(logging.INFO, logger="fedclient"):
+                task = asyncio.create_task(run.run())
+                for _ in range(600):  # until r says it waits (bounded: 60 s)
+                    if any("not selected" in m.getMessage() for m in caplog.records):
+                        break
+                    await asyncio.sleep(0.1)
+                waited_at = run.state.round
+                # Execute: x's update closes round 1; round 2 is r's
+                g0 = await x.wait_for_model(-1, timeout=10)
+                x_weights = {k: v + np.float32(0.5) for k, v in g0.weights.items()}
+                await x.push(x_weights, base_version=0, num_samples=10)
+                final = await asyncio.wait_for(task, 120)
+        finally:
+            env.close()
+            await x.close()
+        rows = srv.store._db.execute(
+            "SELECT client_id, base_version, applied_version FROM updates WHERE base_version >= 0"
+        ).fetchall()
+        v2 = srv.store.load_model(2)
+    # Assert: r waited through round 1 without training, then trained once, on version 1
+    assert waited_at == 0
+    assert sorted(rows) == [("r", 1, 2), ("x", 0, 1)]
+    assert run.state.round == 1 and run.state.held_version == 1
+    for name, array in v2.items():
+        np.testing.assert_array_equal(final[name], array)
+    rounds = [m.getMessage() for m in caplog.records if "not selected" in m.getMessage()]
+    assert rounds and all(m.startswith("round 1: not selected") for m in rounds)
+
+
+@pytest.mark.asyncio
+async def test_the_capabilities_file_reports_docking_and_undocking(
+    tmp_path: Path, server_factory: Any
+) -> None:
+    # Prepare: 2 robots per round; r starts docked, so round 1 has x alone
+    state = tmp_path / "r-state.toml"
+    state.write_text("docked = true\nbattery = 0.9\n")
+    async with server_factory(rounds=2, min_clients=1, sample=2) as srv:
+        cfg = _robot(tmp_path, srv, capabilities_file=str(state))
+        env: Any = make_env(cfg)
+        x = srv.client("x")
+        try:
+            await x.join()
+            run = FederatedRun(cfg, tmp_path / "r", env)
+            client = run.client()
+            await client.join()
+            await srv.publish_initial(run.learner.get_weights())
+            docked = await client.status()
+            # Execute: the robot leaves its dock (its dock monitor rewrites the file)
+            state.write_text("docked = false\nbattery = 0.85\n")
+            await run._report_changes(client)
+            undocked = await client.status()
+            stored = {c.client_id: c.capabilities for c in srv.store.clients()}
+            await client.close()
+        finally:
+            env.close()
+            await x.close()
+    # Assert: docked, it was left out; undocked, it filled round 1's empty place
+    assert docked.not_selected and docked.cohort_size == 1
+    assert not undocked.not_selected and undocked.cohort_size == 2
+    assert stored["r"]["docked"] == "false" and stored["r"]["battery"] == "0.85"
+    assert stored["r"]["bridge"] == "sim"
+
+
+def test_capabilities_file_values_become_strings(tmp_path: Path) -> None:
+    path = tmp_path / "state.toml"
+    assert read_capabilities(path) == {}  # no file: nothing to report
+    path.write_text('docked = false\nbattery = 0.15\ncycles = 3\nsite = "lab-2"\n')
+    assert read_capabilities(path) == {
+        "docked": "false",
+        "battery": "0.15",
+        "cycles": "3",
+        "site": "lab-2",
+    }
+    path.write_text("[dock]\nid = 1\n")
+    with pytest.raises(ValueError, match="dock must be a string, true/false or a number"):
+        read_capabilities(path)
+    path.write_text("docked = \n")
+    with pytest.raises(ValueError, match="invalid TOML"):
+        read_capabilities(path)
