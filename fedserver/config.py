@@ -43,7 +43,7 @@ from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import check_field_types, require, require_choice, require_positive
 from fedrl.tomlfile import read_toml
 from fedserver.sampling import check_sample
-from fedserver.strategies import make_strategy
+from fedserver.strategies import Strategy, make_strategy
 
 _MB = 1 << 20
 AUTH_MODES = ("mtls", "token", "none")
@@ -388,17 +388,29 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
         if path is not None and (from_toml or set(file_params) - set(flag_params)):
             raise ValueError(f"{path}: [strategy]: {exc}") from exc
         raise
-    check_sampling_strategy(config, strategy.synchronous)
+    check_sampling_strategy(config, strategy)
     return config
 
 
-def check_sampling_strategy(config: ServerConfig, synchronous: bool) -> None:
+def check_sampling_strategy(config: ServerConfig, strategy: Strategy) -> None:
     """Client sampling picks the robots of a synchronous round; an asynchronous strategy has
-    no rounds to pick for, so ``sample`` with one is an error (not silently ignored)."""
-    if config.sample is not None and not synchronous:
+    no rounds to pick for, so ``sample`` with one is an error (not silently ignored). A
+    cohort of K robots must also be a batch the strategy's rule can aggregate (Krum needs
+    2f + 3 updates, trimmed means enough to trim)."""
+    if config.sample is None:
+        return
+    if not strategy.synchronous:
         raise ValueError(
             f"sample: strategy {config.strategy!r} is asynchronous (every update is applied as "
             "it arrives); client sampling (--sample) works with synchronous strategies only"
+        )
+    aggregator = getattr(strategy, "aggregator", None)
+    needed = int(aggregator.min_updates()) if aggregator is not None else 1
+    if isinstance(config.sample, int) and config.sample < needed:
+        raise ValueError(
+            f"sample = {config.sample} robots per round is too few for strategy "
+            f"{config.strategy!r}: its aggregator {aggregator!r} needs at least {needed} "
+            "updates per round"
         )
 
 

@@ -229,7 +229,7 @@ class Coordinator:
         # Base versions an accepted update may be built on must stay loadable.
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
-        check_sampling_strategy(config, strategy.synchronous)
+        check_sampling_strategy(config, strategy)
         self._sampler = (
             Sampler(sample=config.sample, seed=config.sample_seed, min_battery=config.min_battery)
             if config.sample is not None
@@ -1103,7 +1103,10 @@ class Coordinator:
         shown = ",".join(members[:_LOGGED_MEMBERS]) + (
             f",...(+{len(members) - _LOGGED_MEMBERS})" if len(members) > _LOGGED_MEMBERS else ""
         )
-        short = self._sampler is not None and self._sampler.short(cohort)
+        # (said when a round opens: a cohort filling up as robots join is no news)
+        short = (
+            event != "cohort_changed" and self._sampler is not None and self._sampler.short(cohort)
+        )
         log_event(
             log,
             event,

@@ -56,14 +56,20 @@ def _aggregated(state_dir: Path) -> dict[int, set[str]]:
     return dict(out)
 
 
+@pytest.mark.parametrize("strategy", ["fedavg", "fedprox", "median"])
 async def test_each_round_aggregates_the_k_sampled_robots_and_the_others_wait(
-    server_factory: Any, tmp_path: Path
+    server_factory: Any, tmp_path: Path, strategy: str
 ) -> None:
     # Prepare: 5 available robots and a docked one, 2 sampled per round, 6 rounds
     seed, rounds = 3, 6
     names = [f"robot-{i}" for i in range(5)]
     async with server_factory(
-        rounds=rounds, min_clients=1, sample=2, sample_seed=seed, round_deadline=600
+        rounds=rounds,
+        min_clients=1,
+        sample=2,
+        sample_seed=seed,
+        round_deadline=600,
+        strategy=strategy,
     ) as srv:
         robots = [srv.client(n, capabilities={"battery": "0.9", "bridge": "sim"}) for n in names]
         docked = srv.client("robot-docked", capabilities={"docked": "true", "battery": "0.5"})

@@ -243,4 +243,11 @@ def test_sampling_with_an_asynchronous_strategy_is_an_error(strategy: str) -> No
 
 @pytest.mark.parametrize("strategy", ["fedavg", "fedprox", "median", "krum"])
 def test_sampling_works_with_synchronous_strategies(strategy: str) -> None:
-    assert build_config(None, {"strategy": strategy, "sample": 2}).sample == 2
+    assert build_config(None, {"strategy": strategy, "sample": 5}).sample == 5
+
+
+def test_a_cohort_too_small_for_the_robust_rule_is_an_error() -> None:
+    # Krum with f = 1 needs 2f + 3 = 5 updates: 4 sampled robots could never be aggregated
+    with pytest.raises(ValueError, match=r"sample = 4 robots per round is too few.*at least 5"):
+        build_config(None, {"strategy": "krum", "sample": 4})
+    assert build_config(None, {"strategy": "median", "sample": 1}).sample == 1
