@@ -27,7 +27,7 @@ goes straight to the final model. The episodes it did are still logged in ``trai
 A server that samples its robots (``fedserver --sample``) trains each synchronous round with a
 cohort of them. Before it trains on a version, the robot asks the server's status; if the round
 that version opens did not select it (``not_selected``), it trains nothing and waits for the
-next version (re-asking every ``status_poll`` seconds: a place may free up), then asks again.
+next version (re-asking every 20 s: a place may free up), then asks again.
 Its update would not count anyway (the server refuses it as stale). What the robot reports
 about its availability (docked, battery) comes from ``[server] capabilities_file``
 (``fedclient.availability``), re-read before each round and while it waits.
@@ -79,6 +79,10 @@ from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore
 from fedclient.tracking import TrainingLog
 
 log = logging.getLogger("fedclient")
+_SELECTION_POLL = 20.0
+"""Seconds a robot left out of a sampled round long-polls for the next version before it asks
+again whether a place in the round freed up (and re-reads its capabilities file): a thousand
+waiting robots cost the server a hundred small calls a second, not a thousand."""
 
 
 class RoundAbandoned(Exception):
@@ -319,9 +323,8 @@ class FederatedRun:
     async def _await_selection(self, client: FederationClient, model: GlobalModel) -> GlobalModel:
         """``model`` if this robot may train on it; if the server sampled the round it opens
         without this robot, the first later version that selects it (or the final model),
-        waited for in long-polls of ``status_poll`` seconds. A server that does not sample
+        waited for in long-polls of ``_SELECTION_POLL`` seconds. A server that does not sample
         says ``not_selected = false``: one status call per round."""
-        poll = self.cfg.server.status_poll
         told = -1
         while not model.run_complete:
             status = await client.status()
@@ -341,7 +344,7 @@ class FederatedRun:
                         model.version + 1,
                     )
                     self._tell_operators("not selected: waiting", model_version=model.version)
-            newer = await client.pull(model.version, wait=poll)
+            newer = await client.pull(model.version, wait=_SELECTION_POLL)
             await self._report_changes(client)
             if newer is not None:
                 model = newer
