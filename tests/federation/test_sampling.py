@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from fedserver.cli import build_parser, config_from_args
+from fedserver.cli import build_parser, config_from_args, main
 from fedserver.config import ServerConfig, build_config
 from fedserver.sampling import (
     Cohort,
@@ -251,3 +251,14 @@ def test_a_cohort_too_small_for_the_robust_rule_is_an_error() -> None:
     with pytest.raises(ValueError, match=r"sample = 4 robots per round is too few.*at least 5"):
         build_config(None, {"strategy": "krum", "sample": 4})
     assert build_config(None, {"strategy": "median", "sample": 1}).sample == 1
+
+
+def test_fedserver_refuses_sampling_an_asynchronous_run_before_serving(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["--sample", "3", "--strategy", "fedbuff", "--state-dir", str(tmp_path / "s")])
+    assert code == 2
+    assert "client sampling (--sample) works with synchronous strategies only" in (
+        capsys.readouterr().err
+    )
+    assert not (tmp_path / "s").exists()  # nothing was started
