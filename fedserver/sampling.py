@@ -145,13 +145,10 @@ def unavailable_reason(capabilities: Mapping[str, str], min_battery: float) -> s
 
 @dataclass(frozen=True)
 class Cohort:
-    """The robots round ``round`` trains with, and how many it wants."""
+    """The robots round ``round`` trains with."""
 
     round: int
     members: frozenset[str]
-    wanted: int
-    """The cohort size for the robots available when it was last filled (``len(members)``
-    may be smaller: not enough were available)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -168,7 +165,7 @@ class Sampler:
     ) -> Cohort:
         """The cohort of a round that opens with ``available`` robots available. Robots that
         already ``reported`` for it (a server restarted with sampling newly on) are members."""
-        return self._fill(Cohort(round_number, frozenset(reported), 0), available, reported)
+        return self._fill(Cohort(round_number, frozenset(reported)), available, reported)
 
     def refill(
         self, cohort: Cohort, available: Collection[str], reported: Collection[str]
@@ -200,7 +197,7 @@ class Sampler:
                     round_number=cohort.round,
                 )
             )
-        return Cohort(cohort.round, frozenset(members), wanted)
+        return Cohort(cohort.round, frozenset(members))
 
     def encode(self, cohort: Cohort) -> str:
         """The cohort as stored (JSON, with the options that drew it)."""
@@ -208,7 +205,6 @@ class Sampler:
             {
                 "round": cohort.round,
                 "members": sorted(cohort.members),
-                "wanted": cohort.wanted,
                 "sample": self.sample,
                 "seed": self.seed,
             }
@@ -228,6 +224,6 @@ class Sampler:
                 or data["seed"] != self.seed
             ):
                 return None
-            return Cohort(round_number, frozenset(map(str, data["members"])), int(data["wanted"]))
+            return Cohort(round_number, frozenset(map(str, data["members"])))
         except (ValueError, KeyError, TypeError):
             return None

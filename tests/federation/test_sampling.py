@@ -175,7 +175,7 @@ def test_a_member_that_leaves_before_reporting_is_replaced_one_that_reported_sta
 
 def test_a_stored_cohort_is_restored_only_for_its_round_and_options() -> None:
     sampler = Sampler(sample=2, seed=9)
-    cohort = Cohort(4, frozenset({"a", "b"}), 2)
+    cohort = Cohort(4, frozenset({"a", "b"}))
     text = sampler.encode(cohort)
     assert sampler.decode(text, 4) == cohort
     assert sampler.decode(text, 5) is None
