@@ -196,3 +196,47 @@ async def test_a_restart_keeps_the_open_rounds_cohort(server_factory: Any) -> No
     assert before == after
     assert set(chosen) == set(select("abc", 2, seed=seed, round_number=1)) and before["d"]
     assert status.reported_this_round and status.global_version == 0  # waits for the other
+
+
+async def test_a_fedserver_process_keeps_its_cohort_across_sigkill(
+    server_process: Any, tmp_path: Path
+) -> None:
+    # Prepare: `fedserver --sample 2`; round 1 opens with a, b, c, then d joins (a fresh draw
+    # among all four would pick d: the seed is chosen so); one member reports
+    seed = next(s for s in range(1000) if "d" in select("abcd", 2, seed=s, round_number=1))
+    proc = server_process(
+        ["--listen", "127.0.0.1:0", "--state-dir", str(tmp_path / "state"), "--rounds", "2",
+         "--min-clients", "1", "--sample", "2", "--sample-seed", str(seed)]
+    )  # fmt: skip
+    proc.start()
+    early = {n: proc.client(n) for n in "abc"}
+    for c in early.values():
+        await c.join()
+    await proc.publish_initial(make_model(4))
+    late = proc.client("d")
+    await late.join()
+    before = {n: (await c.status()).not_selected for n, c in {**early, "d": late}.items()}
+    first, second = (n for n in "abcd" if not before[n])
+    base = await early[first].wait_for_model(-1, timeout=20)
+    await early[first].push(_shifted(base.weights, 1.0), base_version=0, num_samples=1)
+    for c in [*early.values(), late]:
+        await c.close()
+    # Execute: kill -9 mid-round, restart on the same state
+    proc.kill()
+    proc.start()
+    robots = {n: proc.client(n) for n in "abcd"}
+    after = {n: (await c.status()).not_selected for n, c in robots.items()}
+    await robots[second].push(_shifted(base.weights, 1.0), base_version=0, num_samples=1)
+    v1 = await robots[first].wait_for_model(0, timeout=20)
+    round2 = {n: (await c.status()).not_selected for n, c in robots.items()}
+    for c in robots.values():
+        await c.close()
+    proc.kill()
+    # Assert: the restarted server kept round 1's cohort (without d), closed it with its two
+    # members, and drew round 2 among all four
+    assert after == before and before["d"]
+    assert {first, second} == set(select("abc", 2, seed=seed, round_number=1))
+    assert v1.version == 1
+    assert {n for n in "abcd" if not round2[n]} == set(select("abcd", 2, seed=seed, round_number=2))
+    assert _aggregated(tmp_path / "state") == {1: {first, second}}
+    assert "event=cohort_restored round=1" in (tmp_path / "server.log").read_text()
