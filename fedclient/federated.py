@@ -330,7 +330,7 @@ class FederatedRun:
             status = await client.status()
             if not status.registered:  # (expired while it waited): back into the pool
                 await client.join()
-                continue
+                status = await client.status()
             if status.global_version == model.version:
                 if not status.not_selected:
                     return model
