@@ -109,7 +109,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="exit once the run is complete and every client has left",
     )
     p.add_argument("--list-strategies", action="store_true", help="print strategies and exit")
+    _add_upstream_flags(p)
     return p
+
+
+def _add_upstream_flags(p: argparse.ArgumentParser) -> None:
+    """The site options (``fedserver.upstream``); ``[upstream]`` in TOML, key by key."""
+    g = p.add_argument_group(
+        "sites",
+        "run as a site of another server: aggregate this server's robots, send the "
+        "result upstream as one update, serve the upstream's versions (README: Sites)",
+    )
+    g.add_argument("--upstream", metavar="HOST:PORT", help="the upstream (global) server")
+    g.add_argument("--upstream-tls-ca", type=Path, help="CA of the upstream's certificate (TLS)")
+    g.add_argument("--upstream-tls-cert", type=Path, help="this site's certificate there (mTLS)")
+    g.add_argument("--upstream-tls-key", type=Path, help="its private key")
+    g.add_argument(
+        "--upstream-token-file",
+        type=Path,
+        help="file holding this site's token at the upstream (`fedserver robots add SITE` there)",
+    )
+    g.add_argument(
+        "--upstream-id", help="this site's client id upstream (default: its credential's)"
+    )
+
+
+def _upstream_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "address": args.upstream,
+        "tls_ca": args.upstream_tls_ca,
+        "tls_cert": args.upstream_tls_cert,
+        "tls_key": args.upstream_tls_key,
+        "token_file": args.upstream_token_file,
+        "client_id": args.upstream_id,
+    }
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
@@ -134,6 +167,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         "metrics_port": args.metrics_port,
         "log_format": args.log_format,
         "strategy_params": dict(args.strategy_param),
+        "upstream": _upstream_overrides(args),
     }
     return build_config(args.config, overrides)
 
@@ -149,6 +183,12 @@ async def run(
     metrics = Metrics(config.metrics_port) if config.metrics_port is not None else None
     store = StateStore(config.state_dir, sync_updates=config.sync_updates)
     coordinator = Coordinator(config, strategy, store, metrics=metrics)
+    upstream = None
+    if config.upstream is not None:  # a site server (fedserver.upstream)
+        from fedserver.upstream import Upstream
+
+        upstream = Upstream(config.upstream, config.state_dir)
+        upstream.attach(coordinator)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -162,16 +202,19 @@ async def run(
             listen=config.listen,
             port=port,
             strategy=config.strategy,
-            rounds=config.rounds,
+            rounds=coordinator.config.rounds,  # (a site's: its upstream's)
             min_clients=config.min_clients,
             tls="mtls" if config.client_ca else ("tls" if config.tls else "off"),
             auth=config.auth_mode,
             metrics_port=metrics.port if metrics else "-",
+            upstream=config.upstream.address if config.upstream else "-",
         )
         if port_file is not None:  # whoever polls for it never reads a half-written file
             write_atomic(port_file, lambda f: f.write(f"{port}\n".encode()), sync=False)
 
     server = await serve(coordinator, config.listen, metrics=metrics, on_ready=ready)
+    if upstream is not None:
+        await upstream.start()
     try:
         while not stop.is_set():
             if (
@@ -185,6 +228,8 @@ async def run(
                 await asyncio.wait_for(stop.wait(), timeout=0.5)
     finally:
         log_event(log, "stopping", version=coordinator.version)
+        if upstream is not None:
+            await upstream.close()
         await server.stop(grace=3.0)
         await coordinator.close()
         store.close()
@@ -209,6 +254,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 2
+    if config.upstream is not None:
+        from fedserver.upstream import read_credentials
+
+        try:
+            read_credentials(config.upstream)  # unreadable files fail here, before serving
+        except ValueError as exc:
+            print(f"fedserver: error: {exc}", file=sys.stderr)
+            return 2
     configure(config.log_format)
     tracking = None
     if args.tensorboard is not None:  # per-round scalars from the log events (fedserver.tracking)

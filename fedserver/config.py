@@ -28,6 +28,11 @@ TOML layout (every key optional; flags given on the command line win)::
     [strategy]
     name = "fedavg"
     weighted = true             # every other key is a parameter of the strategy
+
+    [upstream]                  # optional: this server is a site of another (see UpstreamConfig)
+    address = "global.example:50051"
+    tls_ca = "certs/global-ca.pem"
+    token_file = "site-a.token"  # or tls_cert / tls_key (mTLS)
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from fedrl.ids import ID_RULE, is_valid_id
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import check_field_types, require, require_choice, require_positive
 from fedrl.tomlfile import read_toml
@@ -122,6 +128,66 @@ class Limits:
 
 
 @dataclass(frozen=True, kw_only=True)
+class UpstreamConfig:
+    """The server this one is a *site* of (``--upstream HOST:PORT``, or ``[upstream]``).
+
+    A site server is a robot of its upstream server: it presents the credential given here
+    (a token from the upstream's ``fedserver robots add SITE``, or a certificate from its
+    ``fedserver certs robot SITE``), aggregates its own robots' round and sends the result
+    upstream as one update weighted by the site's samples (``fedserver.upstream``)."""
+
+    address: str
+    """``HOST:PORT`` of the upstream server."""
+    tls_ca: Path | None = None
+    """PEM CA the upstream server's certificate must be signed by; None: plaintext."""
+    tls_cert: Path | None = None
+    """This site's certificate at the upstream (mTLS; its CN is the site's id), with
+    ``tls_key``."""
+    tls_key: Path | None = None
+    """The private key of ``tls_cert``."""
+    tls_server_name: str = ""
+    """Expect this name in the upstream's certificate instead of the address's host."""
+    token_file: Path | None = None
+    """File holding this site's token at the upstream (a file, not a flag: a token on the
+    command line is visible to every user of the host in the process list)."""
+    client_id: str = ""
+    """This site's client id at the upstream; empty: the id its credential names (needed only
+    when the upstream runs with ``auth = "none"``)."""
+    insecure: bool = False
+    """Allow a plaintext connection to a non-loopback upstream (its token travels in clear)."""
+    call_timeout: float = 30.0
+    """Seconds one call to the upstream may take (a download: on top of its long-poll)."""
+    poll: float = 20.0
+    """Seconds one long-poll for a new upstream version lasts. Between two, the site also
+    asks the upstream's status; the calls keep the site from expiring at the upstream (its
+    ``client_timeout``, 300 s by default, must be longer than this)."""
+    retry_max_delay: float = 30.0
+    """Longest pause between two attempts while the upstream is unreachable (the site keeps
+    trying, logging ``upstream_unreachable`` at each failure, and serves its robots the last
+    version it has meanwhile)."""
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        split = split_host_port(self.address)
+        require(split is not None, "upstream.address", "must be HOST:PORT", self.address)
+        for name in ("call_timeout", "poll", "retry_max_delay"):
+            require_positive(f"upstream.{name}", getattr(self, name))
+        if self.client_id:
+            require(is_valid_id(self.client_id), "upstream.client_id", f"must be {ID_RULE}", "")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("upstream tls_cert and tls_key go together: give both or neither")
+        if self.tls_cert is not None and self.tls_ca is None:
+            raise ValueError("upstream tls_cert (mTLS) needs tls_ca, the upstream server's CA")
+        plaintext = split is not None and self.tls_ca is None and not is_loopback(split[0])
+        if plaintext and not self.insecure:
+            raise ValueError(
+                f"refusing a plaintext connection to upstream {self.address}: give the "
+                "upstream's CA (--upstream-tls-ca), or insecure = true in [upstream] to "
+                "accept that anyone on the network can read the models and the token"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
 class ServerConfig:
     """Everything the server needs to run; validated on construction."""
 
@@ -197,6 +263,8 @@ class ServerConfig:
     """Allow plaintext or ``auth = "none"`` on a non-loopback address (logged loudly)."""
     limits: Limits = field(default_factory=Limits)
     """Resource limits ([limits] in TOML)."""
+    upstream: UpstreamConfig | None = None
+    """The server this one is a site of ([upstream] in TOML); None: a standalone server."""
 
     @property
     def auth_mode(self) -> str:
@@ -228,6 +296,10 @@ class ServerConfig:
             port_ok = 0 <= self.metrics_port <= 65535
             require(port_ok, "metrics_port", "must be 0..65535", self.metrics_port)
         require_choice("log_format", self.log_format, ("text", "json"))
+        if self.upstream is not None and self.initial_model is not None:
+            raise ValueError(
+                "a site server (upstream) takes its model from upstream: drop initial_model"
+            )
         self._check_trust()
         self._check_transport()
 
@@ -275,8 +347,16 @@ class ServerConfig:
                 )
 
 
-_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {"strategy", "strategy_params", "limits"}
+_SECTIONS = ("server", "strategy", "limits", "upstream")
+_SERVER_KEYS = {f.name for f in fields(ServerConfig)} - {
+    "strategy",
+    "strategy_params",
+    "limits",
+    "upstream",
+}
 _LIMIT_KEYS = {f.name for f in fields(Limits)}
+_UPSTREAM_KEYS = {f.name for f in fields(UpstreamConfig)}
+_UPSTREAM_PATHS = ("tls_ca", "tls_cert", "tls_key", "token_file")
 _TOML_ALIASES = {"max_upload_mb": "max_upload_bytes"}
 _PATH_KEYS = ("state_dir", "initial_model", "tls_cert", "tls_key", "client_ca")
 
@@ -284,13 +364,13 @@ _PATH_KEYS = ("state_dir", "initial_model", "tls_cert", "tls_key", "client_ca")
 def load_toml(path: Path) -> dict[str, Any]:
     """Read a server TOML file into ``ServerConfig`` keyword arguments (errors name the key)."""
     data = read_toml(path)
-    unknown_sections = set(data) - {"server", "strategy", "limits"}
+    unknown_sections = set(data) - set(_SECTIONS)
     if unknown_sections:
         raise ValueError(
             f"{path}: unknown section(s) {sorted(unknown_sections)}; "
-            "expected [server], [limits] and [strategy]"
+            "expected [server], [limits], [strategy] and [upstream]"
         )
-    for name in ("server", "strategy", "limits"):
+    for name in _SECTIONS:
         if not isinstance(data.get(name, {}), Mapping):
             raise ValueError(f"{path}: [{name}] must be a table")
     kwargs: dict[str, Any] = {}
@@ -326,7 +406,26 @@ def load_toml(path: Path) -> dict[str, Any]:
             raise ValueError(f"{path}: [strategy].name must be a string, got {strategy['name']!r}")
         kwargs["strategy"] = strategy.pop("name")
     kwargs["strategy_params"] = strategy
+    if "upstream" in data:
+        kwargs["upstream"] = _upstream_table(path, data["upstream"])
     return kwargs
+
+
+def _upstream_table(path: Path, table: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``[upstream]`` table as ``UpstreamConfig`` keyword arguments (paths resolved
+    relative to the file); built into the config by :func:`build_config`, after the flags."""
+    unknown = sorted(set(table) - _UPSTREAM_KEYS)
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown key(s) [upstream].{', '.join(unknown)}; "
+            f"valid keys: {sorted(_UPSTREAM_KEYS)}"
+        )
+    out = dict(table)
+    for key in _UPSTREAM_PATHS:
+        value = out.get(key)
+        if isinstance(value, str) and not Path(value).is_absolute():
+            out[key] = (path.parent / value).resolve()
+    return out
 
 
 def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfig:
@@ -338,8 +437,15 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
     """
     from_file: dict[str, Any] = load_toml(path) if path is not None else {}
     file_params = dict(from_file.pop("strategy_params", {}))
-    flags = {k: v for k, v in overrides.items() if k != "strategy_params" and v is not None}
+    flags = {
+        k: v
+        for k, v in overrides.items()
+        if k not in ("strategy_params", "upstream") and v is not None
+    }
     flag_params = dict(overrides.get("strategy_params") or {})
+    upstream = _upstream(path, from_file.pop("upstream", {}), overrides.get("upstream") or {})
+    if upstream is not None:
+        flags["upstream"] = upstream
     try:  # one construction from both: a flag may resolve a file value (e.g. --insecure)
         config = ServerConfig(**{**from_file, **flags}, strategy_params=file_params | flag_params)
     except (TypeError, ValueError) as exc:
@@ -354,6 +460,22 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
             raise ValueError(f"{path}: [strategy]: {exc}") from exc
         raise
     return config
+
+
+def _upstream(
+    path: Path | None, from_file: Mapping[str, Any], flags: Mapping[str, Any]
+) -> UpstreamConfig | None:
+    """``[upstream]`` overridden key by key by the ``--upstream*`` flags (None: no upstream)."""
+    merged = {**from_file, **{k: v for k, v in flags.items() if v is not None}}
+    if not merged:
+        return None
+    if "address" not in merged:
+        where = f"{path}: [upstream]" if from_file and path is not None else "--upstream-*"
+        raise ValueError(f"{where}: the upstream's address is missing (--upstream HOST:PORT)")
+    try:
+        return UpstreamConfig(**merged)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: [upstream]: {exc}" if from_file and path else str(exc)) from exc
 
 
 def _fails_alone(from_file: dict[str, Any], params: dict[str, Any], message: str) -> bool:

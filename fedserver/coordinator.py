@@ -39,9 +39,10 @@ import math
 import re
 import sqlite3
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar, cast
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -72,6 +73,9 @@ from fedserver.strategies import (
     global_norm,
 )
 from fedserver.tracking import round_figures
+
+if TYPE_CHECKING:
+    from fedserver.upstream import Upstream
 
 log = logging.getLogger("fedserver")
 T = TypeVar("T")
@@ -221,6 +225,9 @@ class Coordinator:
         # Base versions an accepted update may be built on must stay loadable.
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
+        self.upstream: Upstream | None = None
+        """Set by ``Upstream.attach``: this server is a site; its rounds close into a sealed
+        aggregate for the upstream, and its versions come from :meth:`adopt`."""
 
     # -- lifecycle ----------------------------------------------------------------------------
     @property
@@ -451,6 +458,8 @@ class Coordinator:
         previous = self.store.find_update(header.update_id)
         if previous is not None:
             return self._duplicate_result(previous)
+        if self.upstream is not None:
+            self._check_site(header)
         if header.kind == "initial":
             if self._version >= 0:
                 raise OutOfOrderError(
@@ -539,6 +548,20 @@ class Coordinator:
         if client_id not in self._active:
             raise UnknownClientError(
                 f"client {client_id!r} is not registered (never joined, or left): call Join first"
+            )
+
+    def _check_site(self, header: UpdateHeader) -> None:
+        """What a site server refuses: an initial model (its models come from upstream), and
+        updates while its closed round waits for the upstream's next version."""
+        if header.kind == "initial":
+            raise OutOfOrderError(
+                "this is a site server: its models come from its upstream server, not from an "
+                "initial upload"
+            )
+        if self.upstream is not None and self.upstream.sealed is not None:
+            raise StaleUpdateError(
+                f"round {self.round} closed at this site (version {self._version}); its "
+                "aggregate is with the upstream server: download the next version"
             )
 
     def _check_trained_header(self, header: UpdateHeader) -> None:
@@ -688,6 +711,8 @@ class Coordinator:
     def _ready(self) -> bool:
         if self._version < 0 or self.run_complete or not self._pending:
             return False
+        if self.upstream is not None and self.upstream.sealed is not None:
+            return False  # a site's closed round waits for the upstream's next version
         if self._failed_batch is not None and self._failed_batch == frozenset(
             p.record.update_id for p in self._pending
         ):
@@ -730,6 +755,9 @@ class Coordinator:
         missed = sorted(self._active - reported) if self.synchronous else []
         arrays = dict(zip(self._names, outcome.weights, strict=True))
         norms = (self._norms + outcome.norms)[-self.config.norm_bound_window :]
+        if self.upstream is not None:
+            await self._seal(batch, arrays, missed, norms, before)
+            return
         state = self.strategy.state_dict()
         try:
             await _persist(self._commit, self._version + 1, arrays, ids, state, missed, norms)
@@ -751,6 +779,135 @@ class Coordinator:
         if len(ids) > _REMOVE_INLINE:
             self._remove_files(ids)
         await self._published(arrays, len(batch), reported, missed, time.perf_counter() - started)
+
+    async def _seal(
+        self,
+        batch: list[_Pending],
+        arrays: Mapping[str, npt.NDArray[Any]],
+        missed: list[str],
+        norms: list[float],
+        before: dict[str, npt.NDArray[np.floating]],
+    ) -> None:
+        """A site's round closed: persist its aggregate for the upstream (``fedserver.
+        upstream``) instead of publishing it; the robots' updates stay pending until the
+        upstream's next version is adopted. A failed write is retried like a failed commit."""
+        from fedserver.upstream import SiteAggregate
+
+        assert self.upstream is not None
+        agg = SiteAggregate(
+            update_id=f"site-{uuid.uuid4().hex}",
+            base_version=self._version,
+            round=self.round,
+            num_samples=sum(p.record.num_samples for p in batch),
+            applied=tuple(sorted(p.record.update_id for p in batch)),
+            missed=tuple(missed),
+            arrays=dict(arrays),
+        )
+        try:
+            await _persist(self.upstream.seal, agg)
+        except StorageError as exc:
+            self.strategy.load_state_dict(before)
+            self._commit_failed = True
+            self._commit_retry_at = time.monotonic() + _COMMIT_RETRY
+            log_event(log, "site_seal_failed", level=logging.ERROR, error=str(exc))
+            return
+        self._commit_failed = False
+        self._norms = norms
+        log_event(
+            log,
+            "site_round_closed",
+            round=agg.round,
+            base=agg.base_version,
+            updates=len(batch),
+            samples=agg.num_samples,
+            missed=",".join(missed) or "-",
+            update=agg.update_id,
+            **self._round_figures,
+        )
+        self.upstream.wake()
+
+    def set_rounds(self, rounds: int) -> None:
+        """A site runs as many rounds as its upstream (``Upstream.attach``, before start)."""
+        if rounds != self.config.rounds:
+            self.config = replace(self.config, rounds=rounds)
+
+    async def adopt(
+        self, version: int, arrays: Mapping[str, npt.NDArray[Any]], *, rounds: int, counted: bool
+    ) -> bool:
+        """Publish the upstream's ``version`` as this site's own (a site's only way to a new
+        version); False if the site has it already.
+
+        A sealed round built on an older version is committed with it: its robots' updates
+        as applied to ``version`` when the upstream took the aggregate (``counted``), else
+        dropped; so are, in synchronous mode, updates of an open round the upstream moved
+        past. The sealed aggregate is removed only after the commit (a crash between: it is
+        older than the latest version at the next start, and dropped then)."""
+        async with self._lock:
+            if version <= self._version:
+                return False
+            named = dict(arrays)
+            self._check_initial(named)
+            sealed = self.upstream.sealed if self.upstream is not None else None
+            if sealed is not None and sealed.base_version >= version:
+                sealed = None
+            pending = {p.record.update_id: p for p in self._pending}
+            applied = [u for u in sealed.applied if u in pending] if sealed and counted else []
+            dropped = [
+                u
+                for u, p in pending.items()
+                if u not in applied
+                and (
+                    (sealed is not None and u in sealed.applied)
+                    or (self.synchronous and p.record.base_version < version)
+                )
+            ]
+            config = replace(self.config, rounds=rounds) if rounds != self.config.rounds else None
+            closed = sealed.round if sealed is not None else 0
+            state = self.strategy.state_dict()
+            norms = [round(n, 9) for n in self._norms]
+
+            def persist() -> None:
+                self.store.commit_version(
+                    version,
+                    named,
+                    round_number=min(version, rounds),
+                    applied=applied,
+                    strategy_state=state,
+                    meta={_NORM_HISTORY_KEY: json.dumps(norms)},
+                )
+                if dropped:
+                    self.store.discard_updates(dropped)
+                if sealed is not None and sealed.missed:
+                    self.store.record_missed(closed, sealed.missed)
+                self.store.prune_models(version - self._keep + 1)
+                if self.upstream is not None:
+                    self.upstream.unseal()
+
+            await _persist(persist)
+            if config is not None:
+                self.config = config
+            self._remove_pending(set(applied) | set(dropped))
+            if sealed is not None:
+                for client in sealed.missed:
+                    self._missed.setdefault(client, []).append(closed)
+            self._install(version, named)
+            self._commit_failed = False
+            self._failed_batch = None
+            self._round_opened = time.monotonic()
+            self._deadline_warned = False
+            if self.metrics:
+                self.metrics.version_published(version, 0.0)
+            log_event(
+                log,
+                "upstream_version",
+                version=version,
+                round=closed,
+                applied=len(applied),
+                dropped=len(dropped),
+                complete=self.run_complete,
+            )
+            await self._publish()
+            return True
 
     async def _published(
         self,

@@ -21,6 +21,7 @@ from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
 from fedserver.strategies import make_strategy
 from fedserver.transport import RunningServer, serve
+from fedserver.upstream import Upstream
 
 FAST_RETRY = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=20.0)
 OPERATOR = "operator"
@@ -37,6 +38,11 @@ class LiveServer:
         )
         self.server: RunningServer | None = None
         self._tokens: dict[str, str] = {}
+        self.upstream: Upstream | None = None
+        """A site server's link to its upstream (``config.upstream`` set), as the CLI's."""
+        if config.upstream is not None:
+            self.upstream = Upstream(config.upstream, config.state_dir)
+            self.upstream.attach(self.coordinator)
 
     @property
     def target(self) -> str:
@@ -46,8 +52,12 @@ class LiveServer:
     async def start(self) -> None:
         await self.coordinator.start()
         self.server = await serve(self.coordinator, self.config.listen)
+        if self.upstream is not None:
+            await self.upstream.start()
 
     async def stop(self) -> None:
+        if self.upstream is not None:
+            await self.upstream.close()
         if self.server is not None:
             await self.server.stop(grace=0.5)
         await self.coordinator.close()

@@ -3,7 +3,9 @@
 ``fedrl`` is the leaf everybody may use; the server uses only it; the robot side uses it and
 the bridges; the bridges use only ``fedrl``'s option helpers; ``fedsim`` sits on top of both
 sides (and of the bridges: it starts stand-in robots for ``--bridge ros2``). Only each side's
-transport (and ``fedrl.wire``) touches the generated protobuf code.
+transport (and ``fedrl.wire``) touches the generated protobuf code; the server's transport is
+two modules: ``fedserver.transport`` (serving) and ``fedserver.uplink`` (a site server calling
+its upstream).
 """
 
 from __future__ import annotations
@@ -22,7 +24,12 @@ MAY_IMPORT = {
     "fedclient": {"fedrl", "bridges", "fedclient"},
     "fedsim": {"fedrl", "fedserver", "fedclient", "bridges", "fedsim"},
 }
-GENERATED_CODE_USERS = {"fedrl/wire.py", "fedserver/transport.py", "fedclient/transport.py"}
+GENERATED_CODE_USERS = {
+    "fedrl/wire.py",
+    "fedserver/transport.py",
+    "fedserver/uplink.py",  # a site server's client side, toward its upstream
+    "fedclient/transport.py",
+}
 
 
 def _imports(path: Path) -> set[str]:

@@ -1,0 +1,466 @@
+"""Sites: a federation server that is a robot of another server (``fedserver --upstream``).
+
+A fleet spread over several sites runs one *site server* per site and one *global* server. A
+site server serves its own robots exactly as a standalone server does, except where its
+versions come from:
+
+1. it joins the upstream with its credential (the upstream sees one robot per site), downloads
+   the upstream's version ``v`` and publishes exactly that as its own version ``v`` (a site's
+   versions are the upstream's, and so is its number of rounds);
+2. its robots' round closes under its own strategy and rules (deadline, ``min_clients``, norm
+   bound); instead of publishing the result, the coordinator *seals* it: the site aggregate
+   ``a`` (the site's model built on ``v``), the total ``n`` of its robots' ``num_samples`` and
+   the ids of their updates are written to ``STATE/upstream/`` (fsynced) before anything else
+   happens, and the site takes no more updates for that round;
+3. this module sends ``a`` upstream as one trained update on base ``v`` with
+   ``num_samples = n``, under an update id chosen when it was sealed, and long-polls for the
+   upstream's next version, which it publishes to its robots as its version ``v + 1``
+   (committing its robots' updates as applied to it, and only then removing the sealed
+   aggregate).
+
+With sample-weighted FedAvg at both levels that is flat FedAvg: the site's delta is
+``sum_i n_i d_i / n``, and the upstream's weighted mean of the sites' deltas is
+``sum_sites n (sum_i n_i d_i / n) / sum n = sum_i n_i d_i / N``, the mean over all robots.
+
+Restarts lose nothing: the robots' updates stay in the site's state until the upstream's next
+version is committed, and the sealed aggregate is on disk before the upstream hears of it. A
+site that restarts sends a sealed aggregate again with the same update id; the upstream
+answers a repeat as a duplicate (``Coordinator._duplicate_result``), so it counts once. While
+it waits, the site asks the upstream's status between long-polls, like a robot: an upstream
+that no longer holds the aggregate (a power cut under group commit) gets it again.
+
+An upstream that is unreachable (or refuses the credential) is retried with backoff, each
+failure logged as ``upstream_unreachable`` (``upstream_refused``), up to
+``UpstreamConfig.retry_max_delay`` between attempts; meanwhile the site serves its last
+version (before the first contact, none: its robots wait for one). If the upstream moves on
+without the site (its synchronous round closed at its deadline, or it refused the aggregate
+as stale), the site publishes the newer version and its robots' updates for the old round
+are dropped, as in a flat server whose round closed without them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import random
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy.typing as npt
+
+from fedrl.errors import Refusal
+from fedrl.files import write_atomic
+from fedserver.config import UpstreamConfig
+from fedserver.logfmt import log_event
+from fedserver.store import read_tensors, write_tensors_atomic
+from fedserver.uplink import Uplink, UplinkCredentials, UplinkError, UpstreamModel, UpstreamRun
+
+if TYPE_CHECKING:
+    from fedserver.coordinator import Coordinator
+
+log = logging.getLogger("fedserver")
+T = TypeVar("T")
+Arrays = dict[str, npt.NDArray[Any]]
+
+_INITIAL_DELAY = 0.5
+_MAX_MODEL_BYTES = 1 << 62
+"""No cap of our own on the upstream's model: the upstream is trusted by the operator."""
+_GIVE_UP = frozenset({Refusal.STALE_UPDATE, Refusal.DUPLICATE_UPDATE, Refusal.OUT_OF_ORDER})
+"""Refusals of a sealed aggregate that mean the upstream moved on without it (it is dropped)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SiteAggregate:
+    """A closed site round, waiting for the upstream's next version."""
+
+    update_id: str
+    """The id it is sent upstream under (chosen once: a resend is a duplicate there)."""
+    base_version: int
+    """The upstream (= site) version the round was built on."""
+    round: int
+    num_samples: int
+    """Sum of the robots' ``num_samples``: the aggregate's weight upstream."""
+    applied: tuple[str, ...]
+    """Ids of the robots' updates folded into it (committed as applied to the next version)."""
+    missed: tuple[str, ...]
+    """Robots that were registered but did not report in this round."""
+    arrays: Arrays
+
+
+class SiteFiles:
+    """``STATE/upstream/``: the sealed aggregate (``sealed.fedrlt`` + ``sealed.json``, the
+    JSON written last and removed first, so it names only a complete tensor file) and what
+    the upstream announced (``run.json``)."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.root = Path(state_dir) / "upstream"
+        self._tensors = self.root / "sealed.fedrlt"
+        self._record = self.root / "sealed.json"
+        self._run = self.root / "run.json"
+
+    def save(self, agg: SiteAggregate) -> None:
+        write_tensors_atomic(self._tensors, agg.arrays, sync=True)
+        record = {
+            "update_id": agg.update_id,
+            "base_version": agg.base_version,
+            "round": agg.round,
+            "num_samples": agg.num_samples,
+            "applied": list(agg.applied),
+            "missed": list(agg.missed),
+        }
+        write_atomic(self._record, lambda f: f.write(json.dumps(record).encode()), sync=True)
+
+    def load(self) -> SiteAggregate | None:
+        """The sealed aggregate, or None; a damaged one (a bad disk) is logged and dropped:
+        the robots' updates it came from are still pending and build it again."""
+        if not self._record.exists():
+            return None
+        try:
+            record = json.loads(self._record.read_text())
+            return SiteAggregate(
+                update_id=str(record["update_id"]),
+                base_version=int(record["base_version"]),
+                round=int(record["round"]),
+                num_samples=int(record["num_samples"]),
+                applied=tuple(str(u) for u in record["applied"]),
+                missed=tuple(str(c) for c in record["missed"]),
+                arrays=read_tensors(self._tensors),
+            )
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log_event(log, "site_aggregate_lost", level=logging.ERROR, error=str(exc))
+            self.clear()
+            return None
+
+    def clear(self) -> None:
+        self._record.unlink(missing_ok=True)
+        self._tensors.unlink(missing_ok=True)
+
+    def save_rounds(self, rounds: int) -> None:
+        write_atomic(self._run, lambda f: f.write(json.dumps({"rounds": rounds}).encode()))
+
+    def load_rounds(self) -> int | None:
+        try:
+            return int(json.loads(self._run.read_text())["rounds"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+
+def read_credentials(config: UpstreamConfig) -> UplinkCredentials:
+    """The credential files ``config`` names, read once (errors name the file)."""
+
+    def read(path: Path | None) -> bytes | None:
+        if path is None:
+            return None
+        try:
+            return path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read upstream credential file: {exc}") from exc
+
+    token = read(config.token_file)
+    text = None if token is None else token.decode().strip()
+    if text is not None and (not text or any(c.isspace() for c in text)):
+        raise ValueError(f"{config.token_file}: the upstream token is empty or has whitespace")
+    return UplinkCredentials(
+        tls_ca=read(config.tls_ca),
+        tls_cert=read(config.tls_cert),
+        tls_key=read(config.tls_key),
+        tls_server_name=config.tls_server_name,
+        token=text,
+    )
+
+
+class Upstream:
+    """The site server's link to its upstream: :meth:`attach` to the coordinator before it
+    starts, :meth:`start` once it has, :meth:`close` at the end.
+
+    The coordinator calls :meth:`seal` (in a worker thread, under its lock) when a round
+    closes and reads :attr:`sealed`; everything else happens in this object's task, which
+    calls :meth:`Coordinator.adopt` to publish an upstream version."""
+
+    def __init__(self, config: UpstreamConfig, state_dir: Path) -> None:
+        self.config = config
+        self.files = SiteFiles(state_dir)
+        self._credentials = read_credentials(config)
+        self._sealed: SiteAggregate | None = None
+        self._sent: str | None = None
+        """Update id of the sealed aggregate the upstream acknowledged (or refused)."""
+        self._counted = True
+        """Whether the upstream took the sealed aggregate (False: refused, it moved on)."""
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._coordinator: Coordinator | None = None
+        self._run: UpstreamRun | None = None
+        self._rng = random.Random()
+
+    @property
+    def sealed(self) -> SiteAggregate | None:
+        """The closed round waiting for the upstream's next version (None: the round is open)."""
+        return self._sealed
+
+    def attach(self, coordinator: Coordinator) -> None:
+        """Make ``coordinator`` a site of the upstream: load the sealed aggregate and the
+        upstream's number of rounds left by an earlier run of this site (call before
+        ``coordinator.start()``)."""
+        self._coordinator = coordinator
+        coordinator.upstream = self
+        rounds = self.files.load_rounds()
+        if rounds is not None:
+            coordinator.set_rounds(rounds)
+        sealed = self.files.load()
+        latest = coordinator.store.latest_version()
+        if sealed is not None and latest is not None and sealed.base_version < latest:
+            self.files.clear()  # its next version was committed just before a crash
+            sealed = None
+        self._sealed = sealed
+        if sealed is not None:
+            log_event(
+                log,
+                "site_aggregate_loaded",
+                base=sealed.base_version,
+                update=sealed.update_id,
+                samples=sealed.num_samples,
+                note="sending it upstream again (a duplicate there if it had arrived)",
+            )
+
+    def seal(self, agg: SiteAggregate) -> None:
+        """Persist a closed round's aggregate (worker thread; raises ``OSError``)."""
+        self.files.save(agg)
+        self._sealed = agg
+        self._sent = None
+        self._counted = True
+
+    def wake(self) -> None:
+        """Thread-safe enough for the event loop: called by the coordinator after a seal."""
+        self._wake.set()
+
+    def unseal(self) -> None:
+        """The sealed round is committed (or dropped): forget it, and remove its files (a
+        file left by a failing disk is dropped at the next start: older than the latest
+        version)."""
+        self._sealed = None
+        self._sent = None
+        try:
+            self.files.clear()
+        except OSError as exc:
+            log_event(log, "site_aggregate_not_removed", level=logging.WARNING, error=str(exc))
+
+    async def start(self) -> None:
+        self._task = asyncio.create_task(self._loop(), name="upstream")
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    # -- the loop -----------------------------------------------------------------------------
+    async def _loop(self) -> None:
+        uplink = Uplink(self.config.address, self.config.client_id, self._credentials)
+        try:
+            while True:
+                try:
+                    await self._follow(uplink)
+                    return
+                except asyncio.CancelledError:
+                    raise
+                except Exception:  # logged; the site keeps serving what it has, and retries
+                    log.exception("upstream_loop_failed")
+                    await asyncio.sleep(self.config.retry_max_delay)
+        finally:
+            await uplink.close()
+
+    async def _follow(self, uplink: Uplink) -> None:
+        """Join, then forever: send a sealed aggregate, wait for a newer upstream version,
+        publish it; until the upstream's run is complete (then leave it)."""
+        coord = self._require()
+        await self._join(uplink)
+        while True:
+            sealed = self._sealed
+            if sealed is not None and self._sent != sealed.update_id:
+                await self._push(uplink, sealed)
+            self._wake.clear()
+            model = await self._next_model(uplink, coord.version)
+            if model is None:
+                await self._check_held(uplink)
+                continue
+            await self._adopt(model)
+            if model.run_complete:
+                with contextlib.suppress(UplinkError):
+                    await uplink.leave("run complete", self.config.call_timeout)
+                log_event(log, "upstream_run_complete", version=model.version)
+                return
+
+    async def _next_model(self, uplink: Uplink, after: int) -> UpstreamModel | None:
+        """One long-poll for a version newer than ``after``; cut short (None) when a round
+        is sealed meanwhile, so the aggregate goes out at once."""
+        download = asyncio.ensure_future(
+            self._retrying(
+                "download",
+                lambda: uplink.download(
+                    after, self.config.poll, self.config.call_timeout, _MAX_MODEL_BYTES
+                ),
+                uplink,
+            )
+        )
+        woken = asyncio.ensure_future(self._wake.wait())
+        try:
+            await asyncio.wait({download, woken}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in (download, woken):
+                if not task.done():
+                    task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.gather(download, woken, return_exceptions=True)
+        if download.cancelled():
+            return None
+        return download.result()
+
+    async def _join(self, uplink: Uplink) -> None:
+        caps = {"kind": "site", "software": "fedserver"}
+        run = await self._retrying("join", lambda: uplink.join(caps, self.config.call_timeout))
+        self._run = run
+        log_event(
+            log,
+            "upstream_joined",
+            upstream=self.config.address,
+            version=run.global_version,
+            rounds=run.rounds,
+            strategy=run.strategy,
+            mode="sync" if run.synchronous else "async",
+        )
+        coord = self._require()
+        if run.rounds != coord.config.rounds:
+            await asyncio.to_thread(self.files.save_rounds, run.rounds)
+
+    async def _push(self, uplink: Uplink, sealed: SiteAggregate) -> None:
+        """Send the sealed aggregate (same id on every attempt); a refusal that says the
+        upstream moved on drops it (the next version then replaces the round)."""
+        try:
+            duplicate = await self._retrying(
+                "upload",
+                lambda: uplink.upload(
+                    update_id=sealed.update_id,
+                    weights=sealed.arrays,
+                    base_version=sealed.base_version,
+                    num_samples=sealed.num_samples,
+                    metrics={"site_updates": float(len(sealed.applied))},
+                    timeout=self.config.call_timeout,
+                ),
+                uplink,
+            )
+        except UplinkError as exc:
+            if exc.refusal not in _GIVE_UP and exc.refusal is not Refusal.RUN_COMPLETE:
+                # an upstream that refuses the aggregate itself (tensors, num_samples over
+                # its max_num_samples): an operator's problem; retry slowly, said loudly
+                log_event(
+                    log,
+                    "site_aggregate_refused",
+                    level=logging.ERROR,
+                    update=sealed.update_id,
+                    error=str(exc),
+                    note=f"retrying in {self.config.retry_max_delay:g} s",
+                )
+                await asyncio.sleep(self.config.retry_max_delay)
+                return
+            log_event(
+                log,
+                "site_aggregate_refused",
+                level=logging.WARNING,
+                update=sealed.update_id,
+                base=sealed.base_version,
+                error=str(exc),
+                note="the upstream moved on without this site's round",
+            )
+            self._sent, self._counted = sealed.update_id, False
+            return
+        self._sent, self._counted = sealed.update_id, True
+        log_event(
+            log,
+            "site_aggregate_sent",
+            update=sealed.update_id,
+            base=sealed.base_version,
+            samples=sealed.num_samples,
+            robots=len(sealed.applied),
+            duplicate=duplicate,
+        )
+
+    async def _check_held(self, uplink: Uplink) -> None:
+        """Between long-polls while an acknowledged aggregate waits: if the upstream no
+        longer holds it and published nothing since, send it again (same id)."""
+        sealed = self._sealed
+        if sealed is None or self._sent != sealed.update_id or not self._counted:
+            return
+        status = await self._retrying(
+            "status", lambda: uplink.status(self.config.call_timeout), uplink
+        )
+        if (
+            status.global_version == sealed.base_version
+            and not status.complete
+            and not status.reported_this_round
+        ):
+            log_event(
+                log,
+                "site_aggregate_resent",
+                level=logging.WARNING,
+                update=sealed.update_id,
+                note="the upstream no longer holds it (restarted after a power cut?)",
+            )
+            self._sent = None
+
+    async def _adopt(self, model: UpstreamModel) -> bool:
+        coord = self._require()
+        run = self._run
+        rounds = run.rounds if run is not None else coord.config.rounds
+        sealed = self._sealed
+        counted = self._counted and sealed is not None and self._sent == sealed.update_id
+        return await coord.adopt(model.version, model.weights, rounds=rounds, counted=counted)
+
+    # -- retries ------------------------------------------------------------------------------
+    async def _retrying(
+        self, what: str, call: Callable[[], Awaitable[T]], uplink: Uplink | None = None
+    ) -> T:
+        """``call`` until it succeeds or fails with a refusal the caller handles. Transport
+        failures and "retry later" refusals are retried with backoff, a refused credential
+        too (slowly: the operator may fix it), an unknown client after joining again; every
+        failure is logged, so an unreachable upstream shows in the log, never as a hang."""
+        delay = _INITIAL_DELAY
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return await call()
+            except UplinkError as exc:
+                refusal = exc.refusal
+                if refusal is Refusal.UNKNOWN_CLIENT and uplink is not None:
+                    log_event(log, "upstream_rejoin", level=logging.WARNING, call=what)
+                    await self._join(uplink)
+                    continue
+                auth = refusal in (Refusal.UNAUTHENTICATED, Refusal.PERMISSION_DENIED)
+                if not exc.retryable and not auth:
+                    raise
+                event = "upstream_refused" if auth else "upstream_unreachable"
+                if auth:
+                    delay = self.config.retry_max_delay
+                pause = delay * self._rng.uniform(0.8, 1.2)
+                log_event(
+                    log,
+                    event,
+                    level=logging.ERROR if auth else logging.WARNING,
+                    upstream=self.config.address,
+                    call=what,
+                    attempt=attempt,
+                    error=str(exc)[:300],
+                    retry_in=round(pause, 2),
+                )
+                await asyncio.sleep(pause)
+                delay = min(delay * 2, self.config.retry_max_delay)
+
+    def _require(self) -> Coordinator:
+        if self._coordinator is None:
+            raise RuntimeError("Upstream.attach(coordinator) was not called")
+        return self._coordinator

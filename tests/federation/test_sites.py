@@ -1,0 +1,270 @@
+"""Sites (``fedserver --upstream``): a site server is a robot of a global server.
+
+Real gRPC on 127.0.0.1 throughout: a global server, two site servers (in-process, or one of
+them a ``fedserver`` subprocess that is SIGKILLed), three light robots per site that send
+fixed updates with fixed sample counts, and for comparison one flat server of the same six
+robots. Sample-weighted FedAvg at both levels must give the flat server's model.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fed_helpers import LiveServer, Model, make_model
+
+from fedclient.client import FederationClient, StaleUpdateError
+from fedserver.config import ServerConfig, UpstreamConfig, build_config
+
+SITES = {"site-a": ["a1", "a2", "a3"], "site-b": ["b1", "b2", "b3"]}
+ROBOTS = [r for robots in SITES.values() for r in robots]
+SAMPLES = {r: 10 * (i + 1) for i, r in enumerate(ROBOTS)}  # 10..60: weighting matters
+WEIGHTED: dict[str, Any] = {"strategy": "fedavg", "strategy_params": {"weighted": True}}
+
+
+def delta(robot: str, round_: int) -> Model:
+    """The fixed change robot ``robot`` makes in round ``round_`` (same in every topology)."""
+    seed = 1000 * round_ + ROBOTS.index(robot)
+    return {k: v * np.float32(0.5) for k, v in make_model(seed).items()}
+
+
+def expected(initial: Model, rounds: int) -> Model:
+    """Flat sample-weighted FedAvg of the fixed updates, in float64."""
+    model = {k: v.astype(np.float64) for k, v in initial.items()}
+    total = sum(SAMPLES.values())
+    for r in range(1, rounds + 1):
+        model = {
+            k: v + sum(SAMPLES[c] * delta(c, r)[k].astype(np.float64) for c in ROBOTS) / total
+            for k, v in model.items()
+        }
+    return model
+
+
+async def robot_round(client: FederationClient, after: int, round_: int) -> int:
+    """Pull the version after ``after``, push this round's fixed update on it."""
+    model = await client.wait_for_model(after, timeout=60)
+    weights = {k: v + delta(client.client_id, round_)[k] for k, v in model.weights.items()}
+    await client.push(weights, base_version=model.version, num_samples=SAMPLES[client.client_id])
+    return model.version
+
+
+async def robot(client: FederationClient, rounds: int) -> Model:
+    """A light robot: ``rounds`` rounds of its fixed updates, then the final model."""
+    async with client:
+        await client.join()
+        held = -1
+        for r in range(1, rounds + 1):
+            held = await robot_round(client, held, r)
+        final = await client.wait_for_model(held, timeout=60)
+        assert final.run_complete
+        await client.leave("done")
+        return {k: np.asarray(v) for k, v in final.weights.items()}
+
+
+def site_config(state: Path, upstream: LiveServer, site: str, **extra: Any) -> ServerConfig:
+    link = UpstreamConfig(
+        address=upstream.target,
+        token_file=upstream.token_file(site),
+        poll=2.0,
+        retry_max_delay=0.5,
+    )
+    return ServerConfig(
+        state_dir=state,
+        listen="127.0.0.1:0",
+        min_clients=len(SITES[site]),
+        upstream=link,
+        **WEIGHTED,
+        **extra,
+    )
+
+
+@asynccontextmanager
+async def running(config: ServerConfig) -> AsyncIterator[LiveServer]:
+    srv = LiveServer(config)
+    await srv.start()
+    try:
+        yield srv
+    finally:
+        await srv.stop()
+
+
+async def flat_run(state: Path, initial: Model, rounds: int) -> Model:
+    """One server, the six robots, the same updates."""
+    config = ServerConfig(
+        state_dir=state, listen="127.0.0.1:0", rounds=rounds, min_clients=6, **WEIGHTED
+    )
+    async with running(config) as flat:
+        await flat.publish_initial(initial)
+        finals = await asyncio.gather(*(robot(flat.client(r), rounds) for r in ROBOTS))
+    return finals[0]
+
+
+async def test_two_sites_give_the_flat_servers_model(tmp_path: Path) -> None:
+    # Prepare: a global server of 2 sites x 3 robots, 2 rounds; the flat reference
+    initial = make_model(0)
+    flat = await flat_run(tmp_path / "flat", initial, rounds=2)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=2, min_clients=2, **WEIGHTED
+    )
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        async with (
+            running(site_config(tmp_path / "site-a", top, "site-a")) as a,
+            running(site_config(tmp_path / "site-b", top, "site-b")) as b,
+        ):
+            # Execute: every robot runs against its own site only
+            sites = {"site-a": a, "site-b": b}
+            finals = await asyncio.gather(
+                *(robot(sites[s].client(r), 2) for s, robots in SITES.items() for r in robots)
+            )
+            site_versions = [a.coordinator.version, b.coordinator.version]
+            site_rounds = [a.coordinator.config.rounds, b.coordinator.config.rounds]
+        status = top.coordinator.status()
+        top_final: Model = {k: np.asarray(v) for k, v in top.store.load_model(2).items()}
+        top_v1_bias = np.asarray(top.store.load_model(1)["fc1.bias"])
+    # Assert: the global model is flat weighted FedAvg; every robot got exactly it
+    want = expected(initial, 2)
+    for name in initial:
+        np.testing.assert_allclose(flat[name], want[name], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(top_final[name], flat[name], rtol=1e-6, atol=1e-6)
+        for final in finals:
+            np.testing.assert_array_equal(final[name], top_final[name])
+    uniform = {  # (a weighting bug would have given the plain mean)
+        k: initial[k] + sum(delta(c, 1)[k] for c in ROBOTS) / 6 for k in initial
+    }
+    assert not np.allclose(top_v1_bias, uniform["fc1.bias"], atol=1e-3)
+    assert status.global_version == 2 and status.state == "complete"
+    assert status.registered_clients == 0  # both sites left once the run was complete
+    assert site_versions == [2, 2] and site_rounds == [2, 2]  # (the site's default is 4)
+
+
+async def test_a_closed_site_round_refuses_late_updates_until_the_upstream_moves_on(
+    tmp_path: Path,
+) -> None:
+    # Prepare: a global server waiting for 2 sites; site A's 2 robots report (min_clients 2,
+    # a third robot is registered but never reports), so A's round closes at its deadline
+    initial = make_model(0)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=1, min_clients=2, **WEIGHTED
+    )
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        cfg = site_config(tmp_path / "site-a", top, "site-a", round_deadline=0.5)
+        cfg = replace(cfg, min_clients=2)
+        async with running(cfg) as a:
+            clients = [a.client(r) for r in SITES["site-a"]]
+            for c in clients:
+                await c.join()
+            for c in clients[:2]:
+                await robot_round(c, -1, 1)
+            for _ in range(200):  # bounded: the deadline is 0.5 s
+                if a.upstream is not None and a.upstream.sealed is not None:
+                    break
+                await asyncio.sleep(0.05)
+            sealed = a.upstream.sealed if a.upstream is not None else None
+            # Execute: the late robot uploads while the round waits for the upstream
+            late = clients[2]
+            model = await late.wait_for_model(-1, timeout=10)
+            with pytest.raises(StaleUpdateError, match="closed at this site"):
+                await late.push(model.weights, base_version=0, num_samples=5)
+            top_status = top.coordinator.status()
+            for c in clients:
+                await c.close()
+    # Assert: sealed with both reporters' samples, acknowledged upstream as one update
+    assert sealed is not None and sealed.base_version == 0
+    assert sealed.num_samples == SAMPLES["a1"] + SAMPLES["a2"]
+    assert len(sealed.applied) == 2 and sealed.missed == ("a3",)
+    assert top_status.global_version == 0 and top_status.pending_updates == 1
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def test_an_unreachable_upstream_is_logged_and_retried_not_a_hang(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: an upstream address where nothing listens
+    caplog.set_level(logging.WARNING, logger="fedserver")
+    token = tmp_path / "site.token"
+    token.write_text("not-checked-by-anyone\n")
+    link = UpstreamConfig(
+        address=f"127.0.0.1:{_free_port()}",
+        token_file=token,
+        call_timeout=1.0,
+        retry_max_delay=0.2,
+    )
+    config = ServerConfig(state_dir=tmp_path / "site", listen="127.0.0.1:0", upstream=link)
+    # Execute: the site serves meanwhile; its robots see no model yet
+    site = LiveServer(config)
+    await site.start()
+    try:
+        failures: list[logging.LogRecord] = []
+        for _ in range(200):  # bounded: a refused connection fails at once
+            failures = [r for r in caplog.records if r.getMessage() == "upstream_unreachable"]
+            if len(failures) >= 2:
+                break
+            await asyncio.sleep(0.05)
+        async with site.client("r1") as r1:
+            await r1.join()
+            status = await r1.status()
+    finally:
+        await asyncio.wait_for(site.stop(), timeout=10)  # stops promptly, mid-retry
+    # Assert: each failed attempt logged with the address, the call and the retry pause
+    assert len(failures) >= 2
+    fields = getattr(failures[0], "fedrl_fields", {})
+    assert fields["upstream"] == link.address and fields["call"] == "join"
+    assert fields["retry_in"] > 0 and "UNAVAILABLE" in fields["error"]
+    assert status.state == "waiting_for_model" and status.global_version == -1
+
+
+def test_upstream_options_from_toml_and_flags(tmp_path: Path) -> None:
+    # Prepare: a server file with an [upstream] table, relative credential paths
+    (tmp_path / "server.toml").write_text(
+        '[server]\nmin_clients = 3\n[upstream]\naddress = "127.0.0.1:7000"\n'
+        'token_file = "site.token"\npoll = 5.0\n'
+    )
+    # Execute
+    from_file = build_config(tmp_path / "server.toml", {})
+    flagged = build_config(
+        tmp_path / "server.toml", {"upstream": {"address": "127.0.0.1:7001", "client_id": "s"}}
+    )
+    # Assert: paths relative to the file, flags override key by key
+    assert from_file.upstream is not None
+    assert from_file.upstream.token_file == (tmp_path / "site.token").resolve()
+    assert from_file.upstream.poll == 5.0
+    assert flagged.upstream is not None and flagged.upstream.address == "127.0.0.1:7001"
+    assert flagged.upstream.token_file == from_file.upstream.token_file
+    assert flagged.upstream.client_id == "s"
+    assert build_config(None, {"upstream": {"address": None}}).upstream is None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"address": "global.example:50051"}, "refusing a plaintext connection"),
+        ({"address": "nowhere"}, "HOST:PORT"),
+        ({"address": "127.0.0.1:1", "tls_cert": Path("c.pem")}, "go together"),
+        ({"address": "127.0.0.1:1", "poll": 0.0}, "poll"),
+    ],
+)
+def test_bad_upstream_options_are_refused(kwargs: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        UpstreamConfig(**kwargs)
+
+
+def test_a_site_takes_no_initial_model(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="takes its model from upstream"):
+        ServerConfig(
+            initial_model=tmp_path / "init.npz", upstream=UpstreamConfig(address="127.0.0.1:1")
+        )
