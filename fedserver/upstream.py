@@ -280,10 +280,10 @@ class Upstream:
         coord = self._require()
         await self._join(uplink)
         while True:
+            self._wake.clear()  # (before the check: a seal from now on cuts the poll short)
             sealed = self._sealed
             if sealed is not None and self._sent != sealed.update_id:
                 await self._push(uplink, sealed)
-            self._wake.clear()
             model = await self._next_model(uplink, coord.version)
             if model is None:
                 await self._check_held(uplink)
@@ -333,8 +333,7 @@ class Upstream:
             strategy=run.strategy,
             mode="sync" if run.synchronous else "async",
         )
-        coord = self._require()
-        if run.rounds != coord.config.rounds:
+        if self.files.load_rounds() != run.rounds:  # (a restart knows them before contact)
             await asyncio.to_thread(self.files.save_rounds, run.rounds)
 
     async def _push(self, uplink: Uplink, sealed: SiteAggregate) -> None:

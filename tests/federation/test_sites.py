@@ -268,3 +268,98 @@ def test_a_site_takes_no_initial_model(tmp_path: Path) -> None:
         ServerConfig(
             initial_model=tmp_path / "init.npz", upstream=UpstreamConfig(address="127.0.0.1:1")
         )
+
+
+async def _until(check: Any, what: str, timeout: float = 30.0) -> None:
+    """Poll ``check()`` every 50 ms until it is true (bounded)."""
+    for _ in range(int(timeout / 0.05)):
+        if check():
+            return
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
+    tmp_path: Path, server_process: Any
+) -> None:
+    """Round 1: the upstream is down when site A seals; A is SIGKILLed before it could send.
+    Round 2: A is SIGKILLed after the upstream acknowledged its aggregate. Both times A
+    restarts from its state directory and the global model is the flat one."""
+    # Prepare: the global server (in-process, restarted on the same port), site B in-process,
+    # site A a `fedserver --config site-a.toml` subprocess
+    initial = make_model(0)
+    flat = await flat_run(tmp_path / "flat", initial, rounds=2)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=2, min_clients=2, **WEIGHTED
+    )
+    top = LiveServer(global_cfg)
+    await top.start()
+    await top.publish_initial(initial)
+    port = top.server.port if top.server is not None else 0
+    global_cfg = replace(global_cfg, listen=f"127.0.0.1:{port}")
+    (tmp_path / "site-a.toml").write_text(
+        '[server]\nmin_clients = 3\n[strategy]\nname = "fedavg"\nweighted = true\n'
+        f'[upstream]\naddress = "{top.target}"\n'
+        f'token_file = "{top.token_file("site-a")}"\npoll = 2.0\nretry_max_delay = 0.5\n'
+    )
+    state_a = tmp_path / "site-a"
+    a = server_process(
+        ["--config", str(tmp_path / "site-a.toml"), "--listen", "127.0.0.1:0"]
+        + ["--state-dir", str(state_a)]
+    )
+    a.start()
+    b = LiveServer(site_config(tmp_path / "site-b", top, "site-b"))
+    await b.start()
+    b_robots = [b.client(r) for r in SITES["site-b"]]
+    sealed = state_a / "upstream" / "sealed.json"
+    try:
+        for c in b_robots:
+            await c.join()
+
+        async def a_round(round_: int, after: int) -> None:
+            for r in SITES["site-a"]:
+                async with a.client(r) as c:
+                    await c.join()
+                    await robot_round(c, after, round_)
+
+        # Execute round 1: the upstream goes down, A's robots report, A seals, A is killed
+        async with a.client("a1") as probe:
+            await probe.join()
+            await probe.wait_for_model(-1, timeout=30)  # A serves the upstream's version 0
+        await top.stop()
+        await a_round(1, -1)
+        await _until(sealed.exists, "site A to seal round 1")
+        a.kill()
+        top = LiveServer(global_cfg)
+        await top.start()
+        a.start()  # sends its sealed round 1 (never acknowledged) again
+        await asyncio.gather(*(robot_round(c, -1, 1) for c in b_robots))
+        # Execute round 2: A's aggregate is acknowledged upstream, then A is killed
+        await a_round(2, 0)
+        await _until(lambda: top.coordinator.status().pending_updates == 1, "A's round 2")
+        a.kill()
+        a.start()  # sends its sealed round 2 again: a duplicate upstream
+        await asyncio.gather(*(robot_round(c, 0, 2) for c in b_robots))
+        finals = []
+        for r in SITES["site-a"]:
+            async with a.client(r) as c:
+                finals.append(await c.wait_for_model(1, timeout=60))
+        for c in b_robots:
+            finals.append(await c.wait_for_model(1, timeout=60))
+        top_final = {k: np.asarray(v) for k, v in top.store.load_model(2).items()}
+    finally:
+        for c in b_robots:
+            await c.close()
+        await b.stop()
+        a.kill()
+        await top.stop()
+    # Assert: the global model is the one without restarts; every robot got it
+    for name in initial:
+        np.testing.assert_allclose(top_final[name], flat[name], rtol=1e-6, atol=1e-6)
+        for final in finals:
+            assert final.version == 2 and final.run_complete
+            np.testing.assert_array_equal(np.asarray(final.weights[name]), top_final[name])
+    log = a.log.read_text()
+    assert log.count("event=site_aggregate_loaded") == 2
+    assert "event=site_aggregate_sent" in log and "duplicate=True" in log
+    assert not sealed.exists()
