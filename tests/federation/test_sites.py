@@ -22,6 +22,7 @@ import pytest
 from fed_helpers import LiveServer, Model, make_model
 
 from fedclient.client import FederationClient, StaleUpdateError
+from fedserver.cli import build_parser, config_from_args
 from fedserver.config import ServerConfig, UpstreamConfig, build_config
 
 SITES = {"site-a": ["a1", "a2", "a3"], "site-b": ["b1", "b2", "b3"]}
@@ -185,6 +186,10 @@ async def test_a_closed_site_round_refuses_late_updates_until_the_upstream_moves
     assert top_status.global_version == 0 and top_status.pending_updates == 1
 
 
+def build_parser_config(argv: list[str]) -> ServerConfig:
+    return config_from_args(build_parser().parse_args(argv))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -247,6 +252,17 @@ def test_upstream_options_from_toml_and_flags(tmp_path: Path) -> None:
     assert flagged.upstream.token_file == from_file.upstream.token_file
     assert flagged.upstream.client_id == "s"
     assert build_config(None, {"upstream": {"address": None}}).upstream is None
+    args = build_parser().parse_args(
+        ["--upstream", "127.0.0.1:7002", "--upstream-token-file", "t", "--upstream-id", "s2"]
+    )
+    cli = config_from_args(args).upstream
+    assert cli is not None and cli.address == "127.0.0.1:7002"
+    assert cli.token_file == Path("t") and cli.client_id == "s2"
+    (tmp_path / "bad.toml").write_text('[upstream]\naddress = "127.0.0.1:1"\ntoken = "x"\n')
+    with pytest.raises(ValueError, match=r"bad.toml: unknown key\(s\) \[upstream\].token"):
+        build_config(tmp_path / "bad.toml", {})
+    with pytest.raises(ValueError, match="address is missing"):
+        build_parser_config(["--upstream-token-file", "t"])
 
 
 @pytest.mark.parametrize(
@@ -303,10 +319,8 @@ async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
         f'token_file = "{top.token_file("site-a")}"\npoll = 2.0\nretry_max_delay = 0.5\n'
     )
     state_a = tmp_path / "site-a"
-    a = server_process(
-        ["--config", str(tmp_path / "site-a.toml"), "--listen", "127.0.0.1:0"]
-        + ["--state-dir", str(state_a)]
-    )
+    toml = str(tmp_path / "site-a.toml")
+    a = server_process(["--config", toml, "--listen", "127.0.0.1:0", "--state-dir", str(state_a)])
     a.start()
     b = LiveServer(site_config(tmp_path / "site-b", top, "site-b"))
     await b.start()
@@ -346,7 +360,7 @@ async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
                 finals.append(await c.wait_for_model(1, timeout=60))
         for c in b_robots:
             finals.append(await c.wait_for_model(1, timeout=60))
-        top_final = {k: np.asarray(v) for k, v in top.store.load_model(2).items()}
+        top_final: Model = {k: np.asarray(v) for k, v in top.store.load_model(2).items()}
     finally:
         for c in b_robots:
             await c.close()
