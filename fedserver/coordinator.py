@@ -880,7 +880,7 @@ class Coordinator:
                 if sealed is not None and sealed.missed:
                     self.store.record_missed(closed, sealed.missed)
                 self.store.prune_models(version - self._keep + 1)
-                if self.upstream is not None:
+                if sealed is not None and self.upstream is not None:
                     self.upstream.unseal()
 
             await _persist(persist)

@@ -35,7 +35,10 @@ failure logged as ``upstream_unreachable`` (``upstream_refused``), up to
 version (before the first contact, none: its robots wait for one). If the upstream moves on
 without the site (its synchronous round closed at its deadline, or it refused the aggregate
 as stale), the site publishes the newer version and its robots' updates for the old round
-are dropped, as in a flat server whose round closed without them.
+are dropped, as in a flat server whose round closed without them. An *asynchronous* upstream
+publishes versions whenever other sites' updates arrive: the site then holds newer versions
+back until its open round is closed and sent on its own base (the upstream weighs it by
+staleness), and then publishes the newest.
 """
 
 from __future__ import annotations
@@ -194,6 +197,9 @@ class Upstream:
         self._task: asyncio.Task[None] | None = None
         self._coordinator: Coordinator | None = None
         self._run: UpstreamRun | None = None
+        self._held: UpstreamModel | None = None
+        """A newer version of an asynchronous upstream, held back while the site's round is
+        open (:meth:`_defers`)."""
         self._rng = random.Random()
 
     @property
@@ -284,10 +290,25 @@ class Upstream:
             sealed = self._sealed
             if sealed is not None and self._sent != sealed.update_id:
                 await self._push(uplink, sealed)
-            model = await self._next_model(uplink, coord.version)
+            held = self._held
+            if held is not None and not self._defers(held):  # the newest, at once
+                model = await self._next_model(uplink, coord.version, wait=0.0)
+            else:
+                after = held.version if held is not None else coord.version
+                model = await self._next_model(uplink, after, wait=self.config.poll)
             if model is None:
                 await self._check_held(uplink)
                 continue
+            if self._defers(model):
+                self._held = model
+                log_event(
+                    log,
+                    "upstream_version_deferred",
+                    version=model.version,
+                    note="the site's open round is finished and sent first (async upstream)",
+                )
+                continue
+            self._held = None
             await self._adopt(model)
             if model.run_complete:
                 with contextlib.suppress(UplinkError):
@@ -295,15 +316,27 @@ class Upstream:
                 log_event(log, "upstream_run_complete", version=model.version)
                 return
 
-    async def _next_model(self, uplink: Uplink, after: int) -> UpstreamModel | None:
-        """One long-poll for a version newer than ``after``; cut short (None) when a round
-        is sealed meanwhile, so the aggregate goes out at once."""
+    def _defers(self, model: UpstreamModel) -> bool:
+        """Whether to hold a newer upstream version back. Never with a synchronous upstream
+        (a newer version there means its round closed without this site: the site's round is
+        void). With an asynchronous one, a site round that is open (with updates) or sealed
+        but not yet sent is finished and sent first, on its own base (the upstream weighs it
+        by staleness), instead of being dropped; then the newest version is adopted."""
+        run = self._run
+        if run is None or run.synchronous or model.run_complete:
+            return False
+        sealed = self._sealed
+        if sealed is not None:
+            return self._sent != sealed.update_id
+        return self._require().status().pending_updates > 0
+
+    async def _next_model(self, uplink: Uplink, after: int, *, wait: float) -> UpstreamModel | None:
+        """One long-poll (``wait`` seconds) for a version newer than ``after``; cut short
+        (None) when a round is sealed meanwhile, so the aggregate goes out at once."""
         download = asyncio.ensure_future(
             self._retrying(
                 "download",
-                lambda: uplink.download(
-                    after, self.config.poll, self.config.call_timeout, _MAX_MODEL_BYTES
-                ),
+                lambda: uplink.download(after, wait, self.config.call_timeout, _MAX_MODEL_BYTES),
                 uplink,
             )
         )

@@ -377,3 +377,54 @@ async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
     assert log.count("event=site_aggregate_loaded") == 2
     assert "event=site_aggregate_sent" in log and "duplicate=True" in log
     assert not sealed.exists()
+
+
+async def test_with_an_asynchronous_upstream_a_site_finishes_its_round_before_moving_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: an async upstream (FedBuff, a version per update) with site A (2 robots) and
+    # one robot of its own; A's round is half reported when the upstream moves on
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global",
+        listen="127.0.0.1:0",
+        rounds=3,
+        strategy="fedbuff",
+        strategy_params={"buffer_size": 1},
+    )
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        cfg = replace(site_config(tmp_path / "site-a", top, "site-a"), min_clients=2)
+        async with running(cfg) as a, top.client("b1") as solo:  # (b1: a robot of its own)
+            a1, a2 = a.client("a1"), a.client("a2")
+            for c in (a1, a2, solo):
+                await c.join()
+            await robot_round(a1, -1, 1)
+            await robot_round(solo, -1, 1)  # the upstream publishes version 1 without A
+
+            def deferred() -> bool:
+                return any(r.getMessage() == "upstream_version_deferred" for r in caplog.records)
+
+            await _until(deferred, "site A to hold version 1 back")
+            # Execute: A's second robot reports on version 0 (the site still serves it)
+            await robot_round(a2, -1, 1)
+            model = await a1.wait_for_model(0, timeout=30)
+            left = a.store.pending_updates()
+            top_v1 = top.store.load_model(1)
+            top_v2 = top.store.load_model(2)
+            site_version = a.coordinator.version
+            await a1.close()
+            await a2.close()
+    # Assert: A's round reached the upstream (version 2 is v1 moved by the site's delta) and A
+    # went straight to the newest version, its robots' updates applied, none dropped
+    assert model.version == 2 and site_version == 2
+    adopted = [
+        getattr(r, "fedrl_fields", {})
+        for r in caplog.records
+        if r.getMessage() == "upstream_version"
+    ]
+    assert adopted[-1] == {"version": 2, "round": 1, "applied": 2, "dropped": 0, "complete": False}
+    assert left == []
+    assert not np.allclose(top_v2["fc1.bias"], top_v1["fc1.bias"])
+    np.testing.assert_array_equal(np.asarray(model.weights["fc1.bias"]), top_v2["fc1.bias"])
