@@ -867,16 +867,20 @@ class Coordinator:
             norms = [round(n, 9) for n in self._norms]
 
             def persist() -> None:
-                self.store.commit_version(
-                    version,
-                    named,
-                    round_number=min(version, rounds),
-                    applied=applied,
-                    strategy_state=state,
-                    meta={_NORM_HISTORY_KEY: json.dumps(norms)},
-                )
+                # (the dropped updates first: void whatever happens next, and none may be
+                # loaded back as pending once the version is committed)
                 if dropped:
                     self.store.discard_updates(dropped)
+                latest = self.store.latest_version()
+                if latest is None or latest < version:  # (else a retry after a failed prune)
+                    self.store.commit_version(
+                        version,
+                        named,
+                        round_number=min(version, rounds),
+                        applied=applied,
+                        strategy_state=state,
+                        meta={_NORM_HISTORY_KEY: json.dumps(norms)},
+                    )
                 if sealed is not None and sealed.missed:
                     self.store.record_missed(closed, sealed.missed)
                 self.store.prune_models(version - self._keep + 1)

@@ -240,7 +240,8 @@ class Upstream:
         self._counted = True
 
     def wake(self) -> None:
-        """Thread-safe enough for the event loop: called by the coordinator after a seal."""
+        """Cut the loop's long-poll short: a round was sealed (the coordinator calls it on
+        the event loop, once :meth:`seal` returned)."""
         self._wake.set()
 
     def unseal(self) -> None:

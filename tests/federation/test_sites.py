@@ -428,3 +428,40 @@ async def test_with_an_asynchronous_upstream_a_site_finishes_its_round_before_mo
     assert left == []
     assert not np.allclose(top_v2["fc1.bias"], top_v1["fc1.bias"])
     np.testing.assert_array_equal(np.asarray(model.weights["fc1.bias"]), top_v2["fc1.bias"])
+
+
+async def test_a_site_authenticates_upstream_with_its_robot_certificate(
+    tmp_path: Path, mtls_server: Any, fleet_ca: Path
+) -> None:
+    # Prepare: an mTLS global server; the site holds the fleet's CA and a robot certificate
+    # for "site-a" (fedserver certs robot site-a), and no token
+    from fedserver.certs import issue_robot
+
+    initial = make_model(0)
+    cert = issue_robot(fleet_ca, "site-a")
+    async with mtls_server(state_dir=tmp_path / "global", rounds=1, **WEIGHTED) as top:
+        await top.publish_initial(initial)
+        link = UpstreamConfig(
+            address=f"localhost:{top.server.port if top.server else 0}",
+            tls_ca=fleet_ca / "ca.pem",
+            tls_cert=cert.cert,
+            tls_key=cert.key,
+        )
+        config = ServerConfig(
+            state_dir=tmp_path / "site-a",
+            listen="127.0.0.1:0",
+            min_clients=3,
+            upstream=link,
+            **WEIGHTED,
+        )
+        # Execute: one round of site A's three robots
+        async with running(config) as a:
+            finals = await asyncio.gather(*(robot(a.client(r), 1) for r in SITES["site-a"]))
+        clients = {c.client_id: c for c in top.store.clients()}
+    # Assert: the upstream knows the site by its certificate's name; the model is the
+    # weighted mean of the site's three robots
+    assert set(clients) == {"site-a"} and clients["site-a"].capabilities["kind"] == "site"
+    total = sum(SAMPLES[r] for r in SITES["site-a"])
+    for name in initial:
+        want = initial[name] + sum(SAMPLES[r] * delta(r, 1)[name] for r in SITES["site-a"]) / total
+        np.testing.assert_allclose(finals[0][name], want, rtol=1e-6, atol=1e-6)
