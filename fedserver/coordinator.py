@@ -756,7 +756,7 @@ class Coordinator:
         arrays = dict(zip(self._names, outcome.weights, strict=True))
         norms = (self._norms + outcome.norms)[-self.config.norm_bound_window :]
         if self.upstream is not None:
-            await self._seal(batch, arrays, missed, norms, before)
+            await self._seal(batch, arrays, missed, norms, before, started)
             return
         state = self.strategy.state_dict()
         try:
@@ -787,6 +787,7 @@ class Coordinator:
         missed: list[str],
         norms: list[float],
         before: dict[str, npt.NDArray[np.floating]],
+        started: float,
     ) -> None:
         """A site's round closed: persist its aggregate for the upstream (``fedserver.
         upstream``) instead of publishing it; the robots' updates stay pending until the
@@ -822,7 +823,8 @@ class Coordinator:
             samples=agg.num_samples,
             missed=",".join(missed) or "-",
             update=agg.update_id,
-            **self._round_figures,
+            seconds=round(time.perf_counter() - started, 4),
+            **self._round_figures,  # (fedserver.tracking: the round's scalars, step = round)
         )
         self.upstream.wake()
 

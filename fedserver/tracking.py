@@ -2,7 +2,8 @@
 
 The coordinator already logs every round as structured events (``fedserver.logfmt``); the
 :class:`RoundScalars` handler, attached to the ``fedserver`` logger, turns them into scalars
-at step = the global version each round published:
+at step = the global version each round published (on a site server, ``fedserver --upstream``,
+at step = the round, when it closes and its aggregate goes upstream):
 
 * ``round/participants`` (updates aggregated), ``round/missed_clients``,
   ``round/aggregation_seconds``, ``round/failed_aggregations`` (batches the strategy could not
@@ -80,7 +81,7 @@ class RoundScalars(logging.Handler):
                         self.client_metrics[key[2:]].append(float(value))
             elif event == "aggregation_failed":
                 self.failed_aggregations += 1
-            elif event == "aggregated":
+            elif event in ("aggregated", "site_round_closed"):  # (a site: fedserver.upstream)
                 self._round(fields)
         except Exception:  # tracking must never take the server down
             self.handleError(record)
@@ -98,7 +99,7 @@ class RoundScalars(logging.Handler):
         for key in ("update_norm_mean", "update_norm_max", "staleness_mean", "staleness_max"):
             if key in fields:
                 values[key] = fields[key]
-        step = int(fields["version"])
+        step = int(fields["version"] if "version" in fields else fields["round"])
         self.writer.scalars(values, step, prefix="round/")
         means = {k: sum(v) / len(v) for k, v in self.client_metrics.items() if v}
         self.writer.scalars(means, step, prefix="clients/")

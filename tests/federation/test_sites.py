@@ -465,3 +465,53 @@ async def test_a_site_authenticates_upstream_with_its_robot_certificate(
     for name in initial:
         want = initial[name] + sum(SAMPLES[r] * delta(r, 1)[name] for r in SITES["site-a"]) / total
         np.testing.assert_allclose(finals[0][name], want, rtol=1e-6, atol=1e-6)
+
+
+def test_a_sites_rounds_become_tensorboard_scalars(tmp_path: Path) -> None:
+    # Prepare: the --tensorboard handler on a logger of its own
+    from tb_helpers import scalars
+
+    from fedserver.logfmt import log_event
+    from fedserver.tracking import attach
+
+    logger = logging.getLogger(f"fedserver.test.{tmp_path.name}")
+    logger.setLevel(logging.INFO)
+    handler = attach(tmp_path / "tb", logger)
+    # Execute: a site's events (it publishes no "aggregated" event of its own)
+    try:
+        log_event(logger, "update_accepted", client="a1", m_mean_return=2.0)
+        log_event(logger, "site_round_closed", round=1, updates=3, missed="a4", seconds=0.1)
+        log_event(logger, "site_round_closed", round=2, updates=2, missed="-", seconds=0.1)
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+    # Assert: one point per site round
+    got = scalars(tmp_path / "tb")
+    assert got["round/participants"] == [(1, 3.0), (2, 2.0)]
+    assert got["round/missed_clients"] == [(1, 1.0), (2, 0.0)]
+    assert got["clients/mean_return"] == [(1, 2.0)]
+
+
+async def test_a_refused_site_credential_is_logged_as_such_and_retried(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a global server; the site's token was never issued there
+    caplog.set_level(logging.WARNING, logger="fedserver")
+    async with running(ServerConfig(state_dir=tmp_path / "global", listen="127.0.0.1:0")) as top:
+        token = tmp_path / "wrong.token"
+        token.write_text("fedrl-not-a-token\n")
+        link = UpstreamConfig(address=top.target, token_file=token, retry_max_delay=0.2)
+        # Execute
+        async with running(
+            ServerConfig(state_dir=tmp_path / "site", listen="127.0.0.1:0", upstream=link)
+        ):
+            refused: list[logging.LogRecord] = []
+            for _ in range(200):  # bounded
+                refused = [r for r in caplog.records if r.getMessage() == "upstream_refused"]
+                if len(refused) >= 2:
+                    break
+                await asyncio.sleep(0.05)
+    # Assert: an error naming the refusal, retried (the operator may fix the credential)
+    assert len(refused) >= 2 and refused[0].levelno == logging.ERROR
+    fields = getattr(refused[0], "fedrl_fields", {})
+    assert fields["call"] == "join" and "UNAUTHENTICATED" in fields["error"]
