@@ -178,9 +178,9 @@ class Uplink:
 
     async def download(
         self, after_version: int, wait: float, timeout: float, max_bytes: int
-    ) -> UpstreamModel | None:
+    ) -> UpstreamModel | int:
         """The upstream's model if a version newer than ``after_version`` appears within
-        ``wait`` seconds (or the run is complete); None otherwise."""
+        ``wait`` seconds (or the run is complete); otherwise its current version."""
         request = pb.DownloadRequest(
             client_id=self.client_id, after_version=after_version, wait_seconds=wait
         )
@@ -196,7 +196,7 @@ class Uplink:
                     continue
                 kind = chunk.WhichOneof("kind")
                 if kind == "not_modified":
-                    return None
+                    return int(chunk.not_modified.current_version)
                 if kind == "header":
                     header = chunk.header
                     assembler = Assembler(meta_from_pb(header.payload), max_bytes=max_bytes)

@@ -73,7 +73,8 @@ _INITIAL_DELAY = 0.5
 _MAX_MODEL_BYTES = 1 << 62
 """No cap of our own on the upstream's model: the upstream is trusted by the operator."""
 _GIVE_UP = frozenset({Refusal.STALE_UPDATE, Refusal.DUPLICATE_UPDATE, Refusal.OUT_OF_ORDER})
-"""Refusals of a sealed aggregate that mean the upstream moved on without it (it is dropped)."""
+"""Refusals of a sealed aggregate that end its sending: the upstream moved on without it (it is
+dropped), or holds another aggregate of this site for the round (a duplicate: it counted)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -201,6 +202,7 @@ class Upstream:
         """A newer version of an asynchronous upstream, held back while the site's round is
         open (:meth:`_defers`)."""
         self._rng = random.Random()
+        self._behind_logged = False
 
     @property
     def sealed(self) -> SiteAggregate | None:
@@ -332,8 +334,9 @@ class Upstream:
         return self._require().status().pending_updates > 0
 
     async def _next_model(self, uplink: Uplink, after: int, *, wait: float) -> UpstreamModel | None:
-        """One long-poll (``wait`` seconds) for a version newer than ``after``; cut short
-        (None) when a round is sealed meanwhile, so the aggregate goes out at once."""
+        """One long-poll (``wait`` seconds) for a version newer than ``after``; None if none
+        came, or when a round was sealed meanwhile (cut short: the aggregate goes out at
+        once). An upstream whose version is behind this site's is logged (once)."""
         download = asyncio.ensure_future(
             self._retrying(
                 "download",
@@ -352,7 +355,22 @@ class Upstream:
                 await asyncio.gather(download, woken, return_exceptions=True)
         if download.cancelled():
             return None
-        return download.result()
+        result = download.result()
+        if not isinstance(result, int):
+            return result
+        if result < after and not self._behind_logged:
+            self._behind_logged = True
+            log_event(
+                log,
+                "upstream_behind",
+                level=logging.ERROR,
+                upstream=self.config.address,
+                upstream_version=result,
+                site_version=after,
+                note="the upstream is at an older version than this site (its state was "
+                "reset?); the site waits for it to pass this site's version",
+            )
+        return None
 
     async def _join(self, uplink: Uplink) -> None:
         caps = {"kind": "site", "software": "fedserver"}
@@ -387,6 +405,7 @@ class Upstream:
                 uplink,
             )
         except UplinkError as exc:
+            duplicate = exc.refusal is Refusal.DUPLICATE_UPDATE  # (then the round counted)
             if exc.refusal not in _GIVE_UP and exc.refusal is not Refusal.RUN_COMPLETE:
                 # an upstream that refuses the aggregate itself (tensors, num_samples over
                 # its max_num_samples): an operator's problem; retry slowly, said loudly
@@ -407,9 +426,12 @@ class Upstream:
                 update=sealed.update_id,
                 base=sealed.base_version,
                 error=str(exc),
-                note="the upstream moved on without this site's round",
+                note="an earlier aggregate of this round (another id) is there already"
+                if duplicate
+                else "the upstream moved on without this site's round",
             )
-            self._sent, self._counted = sealed.update_id, False
+            self._sent = sealed.update_id
+            self._counted = duplicate
             return
         self._sent, self._counted = sealed.update_id, True
         log_event(

@@ -515,3 +515,52 @@ async def test_a_refused_site_credential_is_logged_as_such_and_retried(
     assert len(refused) >= 2 and refused[0].levelno == logging.ERROR
     fields = getattr(refused[0], "fedrl_fields", {})
     assert fields["call"] == "join" and "UNAUTHENTICATED" in fields["error"]
+
+
+async def test_when_the_upstream_round_closes_without_a_site_the_site_moves_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a global server whose rounds close 0.5 s after their deadline with one site;
+    # site B (one robot) reports, site A (three robots) has one report when the round closes
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global",
+        listen="127.0.0.1:0",
+        rounds=2,
+        round_deadline=0.5,
+        **WEIGHTED,
+    )
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        b_cfg = replace(site_config(tmp_path / "site-b", top, "site-b"), min_clients=1)
+        async with (
+            running(site_config(tmp_path / "site-a", top, "site-a")) as a,
+            running(b_cfg) as b,
+            a.client("a1") as a1,
+            a.client("a2") as a2,
+            b.client("b1") as b1,
+        ):
+            for c in (a1, a2, b1):
+                await c.join()
+            await robot_round(a1, -1, 1)
+            await robot_round(b1, -1, 1)  # B's round closes at once (its only robot)
+            # Execute: the global round closes at its deadline without A
+            model = await a2.wait_for_model(0, timeout=30)
+            with pytest.raises(StaleUpdateError):
+                await a2.push(model.weights, base_version=0, num_samples=5)
+            top_v1: Model = dict(top.store.load_model(1))
+            left = a.store.pending_updates()
+    # Assert: version 1 is B's robot alone; A serves it, its robot's update for round 1 dropped
+    for name in initial:
+        np.testing.assert_allclose(top_v1[name], initial[name] + delta("b1", 1)[name], rtol=1e-6)
+    assert model.version == 1
+    adopted = [
+        getattr(r, "fedrl_fields", {})
+        for r in caplog.records
+        if r.getMessage() == "upstream_version" and getattr(r, "fedrl_fields", {})["version"] == 1
+    ]
+    assert {"applied": 0, "dropped": 1} in [
+        {"applied": f["applied"], "dropped": f["dropped"]} for f in adopted
+    ]
+    assert left == []
