@@ -121,16 +121,23 @@ def _add_upstream_flags(p: argparse.ArgumentParser) -> None:
         "result upstream as one update, serve the upstream's versions (README: Sites)",
     )
     g.add_argument("--upstream", metavar="HOST:PORT", help="the upstream (global) server")
-    g.add_argument("--upstream-tls-ca", type=Path, help="CA of the upstream's certificate (TLS)")
-    g.add_argument("--upstream-tls-cert", type=Path, help="this site's certificate there (mTLS)")
-    g.add_argument("--upstream-tls-key", type=Path, help="its private key")
+    g.add_argument(
+        "--upstream-tls-ca", type=Path, metavar="PEM", help="CA of the upstream's certificate"
+    )
+    g.add_argument(
+        "--upstream-tls-cert", type=Path, metavar="PEM", help="this site's certificate there (mTLS)"
+    )
+    g.add_argument("--upstream-tls-key", type=Path, metavar="PEM", help="its private key")
     g.add_argument(
         "--upstream-token-file",
         type=Path,
+        metavar="FILE",
         help="file holding this site's token at the upstream (`fedserver robots add SITE` there)",
     )
     g.add_argument(
-        "--upstream-id", help="this site's client id upstream (default: its credential's)"
+        "--upstream-id",
+        metavar="ID",
+        help="this site's client id upstream (default: its credential's)",
     )
 
 

@@ -176,6 +176,7 @@ async def test_a_closed_site_round_refuses_late_updates_until_the_upstream_moves
             model = await late.wait_for_model(-1, timeout=10)
             with pytest.raises(StaleUpdateError, match="closed at this site"):
                 await late.push(model.weights, base_version=0, num_samples=5)
+            await _until(lambda: top.coordinator.status().pending_updates == 1, "the push")
             top_status = top.coordinator.status()
             for c in clients:
                 await c.close()
