@@ -1278,9 +1278,13 @@ class Coordinator:
         shown = ",".join(members[:_LOGGED_MEMBERS]) + (
             f",...(+{len(members) - _LOGGED_MEMBERS})" if len(members) > _LOGGED_MEMBERS else ""
         )
-        # (said when a round opens: a cohort filling up as robots join is no news)
+        # (said when a round opens: a cohort filling up as robots join is no news, nor is a
+        # round that opens before any robot joined: its places fill as they do)
         short = (
-            event != "cohort_changed" and self._sampler is not None and self._sampler.short(cohort)
+            event != "cohort_changed"
+            and bool(self._active)
+            and self._sampler is not None
+            and self._sampler.short(cohort)
         )
         log_event(
             log,

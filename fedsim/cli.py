@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from fedrl.options import parse_key_value, toml_value
+from fedserver.sampling import SampleSpec, parse_sample
 from fedsim.backends import BACKENDS, RayOptions, open_backend
 from fedsim.hooks import ATTACKS
 from fedsim.launch import run_specs
@@ -188,6 +189,13 @@ def _ray_options(args: argparse.Namespace) -> RayOptions | None:
     return RayOptions(**given)
 
 
+def _sample(text: str) -> SampleSpec:
+    try:
+        return parse_sample(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _run_parser() -> argparse.ArgumentParser:
     p = build_parser()
     p.add_argument("--agents", type=int, default=3, help="number of robots")
@@ -195,6 +203,12 @@ def _run_parser() -> argparse.ArgumentParser:
         "--strategy", default="fedavg", help="server strategy (fedserver --list-strategies)"
     )
     p.add_argument("-S", "--strategy-param", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--sample",
+        type=_sample,
+        help="client sampling: each round trains K of the agents (an integer) or a fraction "
+        "of them (e.g. 0.5), drawn with --seed (fedserver --sample)",
+    )
     p.add_argument("--local", action="store_true", help="train each agent alone (no server)")
     p.add_argument(
         "--layouts", default="default", help="comma-separated layouts, cycled over agents"
@@ -235,6 +249,7 @@ def _run_spec(args: argparse.Namespace) -> FleetSpec:
         malicious=args.malicious,
         attack=args.attack,
         attack_scale=args.attack_scale,
+        sample=args.sample,
         **_common(args),
     )
 

@@ -125,7 +125,7 @@ def server_args(
         "--listen", host_port(host, 0),
         "--state-dir", str(state),
         "--rounds", str(spec.rounds),
-        "--min-clients", str(spec.agents),
+        "--min-clients", str(spec.round_size),
         "--round-deadline", "7200",
         "--strategy", spec.strategy,
         *(["--exit-when-done"] if exit_when_done else []),
@@ -136,6 +136,8 @@ def server_args(
         args += ["--tensorboard", server_tb]
     for key, value in spec.strategy_params.items():
         args += ["-S", f"{key}={value}"]
+    if spec.sample is not None:
+        args += ["--sample", str(spec.sample), "--sample-seed", str(spec.seed)]
     return args
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fedserver.sampling import SampleSpec, check_sample, cohort_size
 from fedsim.hooks import ATTACKS
 
 TUNED_TASK: dict[str, Any] = {"goal_reward": 10.0}
@@ -68,6 +69,9 @@ class FleetSpec:
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
     ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
     ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
+    sample: SampleSpec | None = None
+    """Client sampling (``fedserver --sample``): each round trains this many of the agents
+    (an integer) or this fraction of them, drawn with the fleet's seed; None: every agent."""
     tensorboard: str | None = None
     """A TensorBoard log directory: every robot's and the server's runs go below it
     (:func:`tensorboard_dir`), so one ``tensorboard --logdir`` shows the whole fleet."""
@@ -101,10 +105,23 @@ class FleetSpec:
             )
         if self.standin and self.bridge_type != "ros2":
             raise ValueError("--standin needs --bridge ros2 (it sets up the ROS 2 stand-ins)")
+        if self.sample is not None:
+            check_sample(self.sample)
+            if not self.federated:
+                raise ValueError("--sample needs a federated run (not --local)")
+            if isinstance(self.sample, int) and self.sample > self.agents:
+                raise ValueError(
+                    f"--sample ({self.sample}) must not exceed --agents ({self.agents})"
+                )
         if self.attack not in ATTACKS[1:]:
             raise ValueError(
                 f"--attack must be one of {', '.join(ATTACKS[1:])}, got {self.attack!r}"
             )
+
+    @property
+    def round_size(self) -> int:
+        """Robots whose updates close a round: every agent, or the sampled cohort."""
+        return self.agents if self.sample is None else cohort_size(self.sample, self.agents)
 
     @property
     def rounds(self) -> int:

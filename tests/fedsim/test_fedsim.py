@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -147,6 +148,47 @@ def test_fleet_spec_validation() -> None:
         FleetSpec(name="x", attack="none")
     with pytest.raises(ValueError, match=r"--max-episode-steps must be >= 1"):
         FleetSpec(name="x", max_episode_steps=0)
+    with pytest.raises(ValueError, match=r"--sample \(4\) must not exceed --agents \(3\)"):
+        FleetSpec(name="x", agents=3, sample=4)
+    with pytest.raises(ValueError, match="--sample needs a federated run"):
+        FleetSpec(name="x", sample=2, federated=False)
+    with pytest.raises(ValueError, match="fraction in"):
+        FleetSpec(name="x", sample=1.5)
+
+
+def test_a_sampled_fleet_closes_rounds_on_its_cohort() -> None:
+    from fedsim.launch import server_args
+
+    # Prepare / Execute: 5 agents, 2 of them per round, and 40% of them
+    by_count = server_args(FleetSpec(name="x", agents=5, sample=2, seed=7), Path("st"))
+    by_share = server_args(FleetSpec(name="x", agents=5, sample=0.4), Path("st"))
+    everyone = server_args(FleetSpec(name="x", agents=5), Path("st"))
+    # Assert: the server samples with the fleet's seed and a round closes on the cohort
+    flag = {k: v for k, v in itertools.pairwise(by_count) if k.startswith("--")}
+    assert flag["--sample"] == "2" and flag["--sample-seed"] == "7"
+    assert flag["--min-clients"] == "2"
+    assert by_share[by_share.index("--min-clients") + 1] == "2"
+    assert "--sample" not in everyone and everyone[everyone.index("--min-clients") + 1] == "5"
+
+
+@pytest.mark.slow
+def test_a_sampled_fedsim_run_trains_k_robots_per_round(tmp_path: Path) -> None:
+    # Prepare / Execute: 3 robots, 2 per round, 2 rounds of 2 episodes
+    result = subprocess.run(
+        [sys.executable, "-m", "fedsim", "--agents", "3", "--sample", "2", "--episodes", "4",
+         "--round-every", "2", "--eval-episodes", "2", "--max-episode-steps", "40",
+         "--learner", "burn_in=64", "--out", str(tmp_path / "run")],
+        env=ENV, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    # Assert: each round aggregated exactly 2 updates; robots left out trained nothing then
+    assert result.returncode == 0, result.stderr[-3000:]
+    log = (tmp_path / "run" / "server" / "server.log").read_text()
+    aggregated = [line for line in log.splitlines() if "event=aggregated" in line]
+    assert len(aggregated) == 2 and all(" updates=2 " in line for line in aggregated), aggregated
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    (config,) = summary["configurations"].values()
+    episodes = sorted(a["train_episodes"] for a in config["per_agent"].values())
+    assert sum(episodes) == 2 * 2 * 2 and all(e in (0, 2, 4) for e in episodes), episodes
 
 
 def test_wilson_interval_and_moving_average() -> None:
