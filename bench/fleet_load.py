@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -165,6 +166,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         wall = time.perf_counter() - started
         server.wait(timeout=120)
         aggregated = server.events("aggregated")
+        refused = Counter(e.get("error", "?") for e in server.events("request_rejected"))
         acked = {uid for r in results for uid in r["acked"]}
         missing, complete = _lost(state, acked, args.rounds, args.robots)
     stamps = [e["ts"] for e in aggregated]
@@ -194,6 +196,8 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"p95 {np.percentile(uploads, 95) * 1e3:.0f} ms"
     )
     print(f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB")
+    shown = ", ".join(f"{n} {name}" for name, n in refused.most_common()) or "none"
+    print(f"  calls refused        {shown} (the robots retried them)")
     per_round = server.cpu_between(stamps[1], stamps[-1]) / max(1, len(stamps) - 2)
     print(
         f"  server CPU           {per_round:8.2f} s per round (rounds 2..{args.rounds}); "

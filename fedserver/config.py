@@ -73,7 +73,11 @@ class Limits:
     """Uploads one identity may have in flight (one, plus a retry of a connection that has not
     been noticed dead yet)."""
     upload_memory_mb: float = 1024.0
-    """Receive buffers of all uploads in flight together; an upload beyond it is refused."""
+    """Receive buffers of all uploads in flight together; an upload beyond it waits its turn
+    (first come, first served), at most ``upload_queue_wait``."""
+    upload_queue_wait: float = 10.0
+    """Longest an upload waits for room in ``upload_memory_mb``; then it is refused
+    (``RESOURCE_EXHAUSTED``) and the robot retries later."""
     download_memory_mb: float = 512.0
     """Send buffers of all downloads in flight together; a download beyond it waits its
     turn (one always goes through)."""

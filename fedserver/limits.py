@@ -97,33 +97,14 @@ class CallLimiter:
                 del self._active[identity]
 
 
-class MemoryBudget:
-    """Bytes that may be reserved at once (receive buffers of uploads in flight)."""
-
-    def __init__(self, limit_bytes: int, what: str) -> None:
-        self.limit = limit_bytes
-        self.what = what
-        self.used = 0
-
-    @contextmanager
-    def reserve(self, nbytes: int) -> Iterator[None]:
-        if self.used + nbytes > self.limit:
-            raise ServerBusyError(
-                f"{self.what} is full ({self.used / _MB:.0f} of {self.limit / _MB:.0f} MiB in "
-                "use); retry in a moment"
-            )
-        self.used += nbytes
-        try:
-            yield
-        finally:
-            self.used -= nbytes
-
-
 class SendQueue:
-    """Bytes that may sit in the send buffers of downloads in flight at once. A download
-    past it waits its turn (first come, first served) instead of being refused; one always
-    goes through, whatever its size. Without it a thousand robots downloading a 4 MB model
-    at once had the server buffer 4 GB."""
+    """Bytes that transfers in flight may hold at once (the send buffers of downloads, the
+    receive buffers of uploads). A transfer past it waits its turn (first come, first served)
+    instead of being refused; one always goes through, whatever its size. Without it a
+    thousand robots downloading a 4 MB model at once had the server buffer 4 GB; a thousand
+    uploading one had a third of them refused each round, each refusal a call and a partial
+    send repeated (an upload that waits is held back by gRPC's flow control instead: the
+    robot's sends block once the stream's window is full)."""
 
     def __init__(self, limit_bytes: int) -> None:
         self.limit = limit_bytes
@@ -142,22 +123,45 @@ class SendQueue:
 
     @asynccontextmanager
     async def hold(self, nbytes: int) -> AsyncIterator[None]:
-        if not self._waiters and self._fits(nbytes):
-            self.used += nbytes
-        else:
-            waiter = asyncio.get_running_loop().create_future()
-            self._waiters.append((nbytes, waiter))
-            try:
-                await waiter
-            except asyncio.CancelledError:
-                if waiter.done() and not waiter.cancelled():  # granted as it was cancelled
-                    self.used -= nbytes
-                    self._wake()
-                elif (nbytes, waiter) in self._waiters:
-                    self._waiters.remove((nbytes, waiter))
-                raise
+        await self.acquire(nbytes)
         try:
             yield
         finally:
-            self.used -= nbytes
-            self._wake()
+            self.release(nbytes)
+
+    async def acquire(self, nbytes: int) -> None:
+        """Wait until ``nbytes`` fit (a cancelled wait leaves nothing held)."""
+        if not self._waiters and self._fits(nbytes):
+            self.used += nbytes
+            return
+        waiter = asyncio.get_running_loop().create_future()
+        self._waiters.append((nbytes, waiter))
+        try:
+            await waiter
+        except asyncio.CancelledError:
+            if waiter.done() and not waiter.cancelled():  # granted as it was cancelled
+                self.release(nbytes)
+            elif (nbytes, waiter) in self._waiters:
+                self._waiters.remove((nbytes, waiter))
+            raise
+
+    def release(self, nbytes: int) -> None:
+        self.used -= nbytes
+        self._wake()
+
+    @asynccontextmanager
+    async def hold_within(self, nbytes: int, wait: float, what: str) -> AsyncIterator[None]:
+        """:meth:`hold`, waiting at most ``wait`` seconds for room; past that the caller is
+        refused (``ServerBusyError``: retry later), ``what`` naming the budget."""
+        try:
+            async with asyncio.timeout(wait):
+                await self.acquire(nbytes)
+        except TimeoutError:
+            raise ServerBusyError(
+                f"{what} is full ({self.used / _MB:.0f} of {self.limit / _MB:.0f} MiB in use, "
+                f"{len(self._waiters)} waiting) and stayed full for {wait:g} s; retry in a moment"
+            ) from None
+        try:
+            yield
+        finally:
+            self.release(nbytes)

@@ -41,7 +41,7 @@ from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
-from fedserver.limits import CallLimiter, JoinLimiter, MemoryBudget, SendQueue
+from fedserver.limits import CallLimiter, JoinLimiter, SendQueue
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.store import TensorFileWriter
@@ -89,9 +89,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.limits = lim
         self.calls = CallLimiter(lim.calls_per_identity, "calls")
         self.uploads = CallLimiter(lim.uploads_per_identity, "uploads")
-        self.upload_memory = MemoryBudget(
-            int(lim.upload_memory_mb * (1 << 20)), "the server's upload memory"
-        )
+        self.upload_memory = SendQueue(int(lim.upload_memory_mb * (1 << 20)))
         self.joins = JoinLimiter(
             lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
         )
@@ -280,7 +278,9 @@ class FederationServicer(pb_grpc.FederationServicer):
             early = self.coord.check_header(header)
             if early is not None:  # a retry of an accepted update: do not read it again
                 return _upload_response(early.round, early.global_version, True, early.message)
-            with self.upload_memory.reserve(header.meta.total_bytes):
+            async with self.upload_memory.hold_within(
+                header.meta.total_bytes, self.limits.upload_queue_wait, "the server's upload memory"
+            ):
                 # The update's file fills as chunks arrive, so its write overlaps the transfer,
                 # and its arrays are mapped from it (no copy in memory); it is committed only
                 # if the update is accepted as sent.

@@ -263,3 +263,59 @@ async def test_downloads_past_the_send_budget_wait_their_turn_in_order() -> None
     assert in_flight == (["a", "b"], 8)
     assert order == ["a", "b", "d", "big"] and tasks["c"].cancelled()
     assert queue.used == 0
+
+
+@pytest.mark.parametrize("wait", [10.0, 0.3])
+async def test_an_upload_past_the_upload_memory_waits_its_turn_then_is_refused(
+    server_factory: Any, wait: float
+) -> None:
+    # Prepare: room for one 1 MiB upload; "first" sends half of its update and holds it
+    model = {"w": np.zeros(1 << 18, np.float32)}
+    limits = Limits(upload_memory_mb=1.5, upload_queue_wait=wait)
+    async with server_factory(rounds=2, min_clients=2, limits=limits) as srv:
+        await srv.publish_initial(model)
+        for name in ("first", "second"):
+            async with srv.client(name) as robot:
+                await robot.join()
+        async with srv.channel() as channel:
+            stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
+            release = asyncio.Event()
+
+            async def held(name: str) -> Any:
+                messages = upload_messages(_plus(model, 1.0), chunk=1 << 16, client_id=name,
+                                           update_id=f"u-{name}")  # fmt: skip
+                for i, m in enumerate(messages):
+                    if name == "first" and i == len(messages) // 2:
+                        await release.wait()
+                    yield m
+
+            async def upload(name: str) -> Any:
+                return await stub.UploadUpdate(held(name), metadata=srv.metadata(name), timeout=30)
+
+            first = asyncio.create_task(upload("first"))
+            await asyncio.sleep(0.3)  # (its header is in: it holds the upload memory)
+            # Execute: a second upload arrives while the memory is taken
+            started = time.monotonic()
+            second = asyncio.create_task(upload("second"))
+            await asyncio.sleep(wait + 0.5 if wait < 1 else 0.5)
+            waiting = not second.done()
+            release.set()
+            first_result = await first
+            try:
+                second_result: Any = await second
+            except grpc.aio.AioRpcError as exc:
+                second_result = exc
+            took = time.monotonic() - started
+    # Assert: the second upload waited rather than being refused at once; within the wait
+    # it got in when the first was done, past the wait it was refused (retry later)
+    assert first_result.message == "accepted", first_result
+    if wait > 1:
+        assert waiting, "the second upload was answered before the memory was free"
+        assert not isinstance(second_result, grpc.aio.AioRpcError), second_result
+        assert second_result.message == "accepted"
+    else:
+        assert not waiting
+        assert isinstance(second_result, grpc.aio.AioRpcError)
+        assert second_result.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert f"stayed full for {wait:g} s" in (second_result.details() or "")
+        assert wait <= took < wait + 5
