@@ -97,7 +97,7 @@ class CallLimiter:
                 del self._active[identity]
 
 
-class SendQueue:
+class TransferQueue:
     """Bytes that transfers in flight may hold at once (the send buffers of downloads, the
     receive buffers of uploads). A transfer past it waits its turn (first come, first served)
     instead of being refused; one always goes through, whatever its size. Without it a

@@ -41,7 +41,7 @@ from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
-from fedserver.limits import CallLimiter, JoinLimiter, SendQueue
+from fedserver.limits import CallLimiter, JoinLimiter, TransferQueue
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.store import TensorFileWriter
@@ -89,12 +89,12 @@ class FederationServicer(pb_grpc.FederationServicer):
         self.limits = lim
         self.calls = CallLimiter(lim.calls_per_identity, "calls")
         self.uploads = CallLimiter(lim.uploads_per_identity, "uploads")
-        self.upload_memory = SendQueue(int(lim.upload_memory_mb * (1 << 20)))
+        self.upload_memory = TransferQueue(int(lim.upload_memory_mb * (1 << 20)))
         self.joins = JoinLimiter(
             lim.join_rate, lim.join_burst, lim.joins_per_identity, lim.identity_join_interval
         )
         self._encoding: tuple[ModelSnapshot, list[bytes]] | None = None
-        self.download_memory = SendQueue(int(lim.download_memory_mb * (1 << 20)))
+        self.download_memory = TransferQueue(int(lim.download_memory_mb * (1 << 20)))
 
     # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:

@@ -19,7 +19,7 @@ from fedclient.client import FederationClient, PermissionDeniedError
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedserver.config import Limits
-from fedserver.limits import SendQueue
+from fedserver.limits import TransferQueue
 
 
 def _plus(model: Model, amount: float) -> Model:
@@ -240,7 +240,7 @@ async def test_oversized_metadata_is_refused(server_factory: Any) -> None:
 @pytest.mark.asyncio
 async def test_downloads_past_the_send_budget_wait_their_turn_in_order() -> None:
     # Prepare: room for two 4-byte downloads; a fifth larger than the whole budget
-    queue = SendQueue(8)
+    queue = TransferQueue(8)
     order: list[str] = []
     gate = asyncio.Event()
 
