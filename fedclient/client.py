@@ -55,6 +55,7 @@ __all__ = [
     "FederationClientError",
     "GlobalModel",
     "InvalidRequestError",
+    "LeftOut",
     "OutOfOrderError",
     "PermissionDeniedError",
     "PushResult",
@@ -73,6 +74,14 @@ log = logging.getLogger("fedclient")
 T = TypeVar("T")
 DEFAULT_MAX_MODEL_BYTES = 1 << 30
 """Largest global model a client accepts unless told its expected size (1 GiB)."""
+
+
+@dataclass(frozen=True)
+class LeftOut:
+    """:meth:`FederationClient.pull_if_selected`'s answer for a newer version whose round
+    did not select this robot: the version, without its weights."""
+
+    version: int
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -170,6 +179,28 @@ class FederationClient:
             ),
         )
         return None if isinstance(result, NotModified) else result
+
+    async def pull_if_selected(
+        self, after_version: int = -1, wait: float = 0.0
+    ) -> GlobalModel | LeftOut | None:
+        """:meth:`pull`, but the weights of a newer version come only if its round selected
+        this robot (a sampling server, ``fedserver --sample``) or it is the final model;
+        otherwise :class:`LeftOut` names the version, and nothing else was sent. A server
+        older than this option sends the model either way."""
+        result = await self._retrying(
+            "download",
+            lambda: self._transport.download(
+                self.client_id,
+                after_version,
+                wait,
+                timeout=wait + self.call_timeout,
+                max_bytes=self.max_model_bytes,
+                only_if_selected=True,
+            ),
+        )
+        if isinstance(result, NotModified):
+            return LeftOut(result.current_version) if result.not_selected else None
+        return result
 
     async def wait_for_model(
         self, after_version: int = -1, *, timeout: float | None = None, poll: float = 20.0

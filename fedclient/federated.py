@@ -55,6 +55,7 @@ from fedclient.client import (
     FederationClient,
     GlobalModel,
     InvalidRequestError,
+    LeftOut,
     OutOfOrderError,
     RetryPolicy,
     RunCompleteError,
@@ -326,28 +327,41 @@ class FederatedRun:
         waited for in long-polls of ``_SELECTION_POLL`` seconds. A server that does not sample
         says ``not_selected = false``: one status call per round."""
         told = -1
+        known = model.version  # the newest version known to exist (its weights maybe not here)
         while not model.run_complete:
             status = await client.status()
             if not status.registered:  # (expired while it waited): back into the pool
                 await client.join()
                 status = await client.status()
-            if status.global_version == model.version:
-                if not status.not_selected:
+            current = status.global_version
+            if not status.not_selected and current >= model.version:
+                if current == model.version:
                     return model
-                if told != model.version:
-                    told = model.version
-                    log.info(
+                newer = await client.pull(model.version)  # selected for a version not held
+                if newer is not None:
+                    model, known = newer, newer.version
+                continue
+            if status.not_selected:
+                known = max(known, current)
+                if told != current:
+                    told = current
+                    log.info(  # (in synchronous mode version v opens round v + 1)
                         "round %d: not selected (the server samples %d robots per round); "
                         "waiting for version %d",
-                        model.round,
+                        current + 1,
                         status.cohort_size,
-                        model.version + 1,
+                        current + 1,
                     )
-                    self._tell_operators("not selected: waiting", model_version=model.version)
-            newer = await client.pull(model.version, wait=_SELECTION_POLL)
+                    self._tell_operators("not selected: waiting", model_version=current)
+            # the next version's weights only if its round selects this robot (or it is the
+            # final model): robots left out download nothing
+            answer = await client.pull_if_selected(known, wait=_SELECTION_POLL)
             await self._report_changes(client)
-            if newer is not None:
-                model = newer
+            if isinstance(answer, LeftOut):
+                known = answer.version
+            elif answer is not None:
+                model = answer
+                known = max(known, model.version)
         return model
 
     async def _finish(

@@ -186,6 +186,9 @@ class GlobalModel:
 class NotModified:
     current_version: int
     run_complete: bool
+    not_selected: bool = False
+    """Asked ``only_if_selected``: ``current_version`` is newer, but its round left this
+    robot out, so its weights were not sent."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -310,10 +313,19 @@ class Transport:
         )
 
     async def download(
-        self, client_id: str, after_version: int, wait: float, timeout: float, max_bytes: int
+        self,
+        client_id: str,
+        after_version: int,
+        wait: float,
+        timeout: float,
+        max_bytes: int,
+        only_if_selected: bool = False,
     ) -> GlobalModel | NotModified:
         request = pb.DownloadRequest(
-            client_id=client_id, after_version=after_version, wait_seconds=wait
+            client_id=client_id,
+            after_version=after_version,
+            wait_seconds=wait,
+            only_if_selected=only_if_selected,
         )
         try:
             call = self._download(request, timeout=timeout, metadata=self._metadata)
@@ -329,7 +341,9 @@ class Transport:
                 if kind == "not_modified":
                     nm = chunk.not_modified
                     return NotModified(
-                        current_version=nm.current_version, run_complete=nm.run_complete
+                        current_version=nm.current_version,
+                        run_complete=nm.run_complete,
+                        not_selected=nm.not_selected,
                     )
                 if kind == "header":
                     header = chunk.header

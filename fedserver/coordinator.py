@@ -567,12 +567,18 @@ class Coordinator:
             registered=client_id in self._active,
             reported_this_round=bool(client_id) and client_id in self._by_client,
             missed_rounds=list(self._missed.get(client_id, [])),
-            not_selected=(
-                self._cohort is not None
-                and bool(client_id)
-                and client_id not in self._cohort.members
-            ),
+            not_selected=self.left_out(client_id, self._version),
             cohort_size=0 if self._cohort is None else len(self._cohort.members),
+        )
+
+    def left_out(self, client_id: str, version: int) -> bool:
+        """Whether the round that ``version`` opens is sampled and its cohort (as it stands
+        now: places may still be refilled) leaves ``client_id`` out."""
+        return (
+            version == self._version
+            and self._cohort is not None
+            and bool(client_id)
+            and client_id not in self._cohort.members
         )
 
     # -- validation ---------------------------------------------------------------------------

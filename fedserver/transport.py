@@ -192,11 +192,11 @@ class FederationServicer(pb_grpc.FederationServicer):
         every write (a client that stops reading cannot hold the call open)."""
 
         async def run() -> None:
-            _, key = self._caller(context, "download", request.client_id)
+            client_id, key = self._caller(context, "download", request.client_id)
             with self.calls.hold(key):
                 try:
                     async with asyncio.timeout(self.limits.download_timeout):
-                        await self._send_model(request, context)
+                        await self._send_model(request, context, client_id)
                 except TimeoutError:
                     raise errors.TransferTimeoutError(
                         f"the download took longer than {self.limits.download_timeout:g} s "
@@ -206,7 +206,10 @@ class FederationServicer(pb_grpc.FederationServicer):
         await self._guard(context, run())
 
     async def _send_model(
-        self, request: pb.DownloadRequest, context: grpc.aio.ServicerContext[Any, Any]
+        self,
+        request: pb.DownloadRequest,
+        context: grpc.aio.ServicerContext[Any, Any],
+        client_id: str,
     ) -> None:
         snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
         if snapshot is None:
@@ -214,6 +217,19 @@ class FederationServicer(pb_grpc.FederationServicer):
                 pb.ModelChunk(
                     not_modified=pb.NotModified(
                         current_version=self.coord.version, run_complete=self.coord.run_complete
+                    )
+                )
+            )
+            return
+        if (
+            request.only_if_selected
+            and not snapshot.run_complete
+            and self.coord.left_out(client_id, snapshot.version)
+        ):  # (a robot the round did not sample needs to know of the version, not its weights)
+            await context.write(
+                pb.ModelChunk(
+                    not_modified=pb.NotModified(
+                        current_version=snapshot.version, run_complete=False, not_selected=True
                     )
                 )
             )

@@ -111,14 +111,16 @@ class JoinResponse(_message.Message):
     def __init__(self, config: _Optional[_Union[RunConfig, _Mapping]] = ..., global_version: _Optional[int] = ..., rejoined: _Optional[bool] = ...) -> None: ...
 
 class DownloadRequest(_message.Message):
-    __slots__ = ("client_id", "after_version", "wait_seconds")
+    __slots__ = ("client_id", "after_version", "wait_seconds", "only_if_selected")
     CLIENT_ID_FIELD_NUMBER: _ClassVar[int]
     AFTER_VERSION_FIELD_NUMBER: _ClassVar[int]
     WAIT_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    ONLY_IF_SELECTED_FIELD_NUMBER: _ClassVar[int]
     client_id: str
     after_version: int
     wait_seconds: float
-    def __init__(self, client_id: _Optional[str] = ..., after_version: _Optional[int] = ..., wait_seconds: _Optional[float] = ...) -> None: ...
+    only_if_selected: bool
+    def __init__(self, client_id: _Optional[str] = ..., after_version: _Optional[int] = ..., wait_seconds: _Optional[float] = ..., only_if_selected: _Optional[bool] = ...) -> None: ...
 
 class ModelHeader(_message.Message):
     __slots__ = ("version", "round", "payload", "run_complete")
@@ -133,12 +135,14 @@ class ModelHeader(_message.Message):
     def __init__(self, version: _Optional[int] = ..., round: _Optional[int] = ..., payload: _Optional[_Union[Payload, _Mapping]] = ..., run_complete: _Optional[bool] = ...) -> None: ...
 
 class NotModified(_message.Message):
-    __slots__ = ("current_version", "run_complete")
+    __slots__ = ("current_version", "run_complete", "not_selected")
     CURRENT_VERSION_FIELD_NUMBER: _ClassVar[int]
     RUN_COMPLETE_FIELD_NUMBER: _ClassVar[int]
+    NOT_SELECTED_FIELD_NUMBER: _ClassVar[int]
     current_version: int
     run_complete: bool
-    def __init__(self, current_version: _Optional[int] = ..., run_complete: _Optional[bool] = ...) -> None: ...
+    not_selected: bool
+    def __init__(self, current_version: _Optional[int] = ..., run_complete: _Optional[bool] = ..., not_selected: _Optional[bool] = ...) -> None: ...
 
 class ModelChunk(_message.Message):
     __slots__ = ("header", "data", "not_modified")

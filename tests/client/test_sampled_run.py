@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from fedclient.availability import read_capabilities
+from fedclient.client import GlobalModel, LeftOut
 from fedclient.config import parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun
@@ -130,3 +131,53 @@ def test_capabilities_file_values_become_strings(tmp_path: Path) -> None:
     path.write_text("docked = \n")
     with pytest.raises(ValueError, match="invalid TOML"):
         read_capabilities(path)
+
+
+@pytest.mark.asyncio
+async def test_a_robot_left_out_of_two_rounds_downloads_only_the_version_it_trains_on(
+    tmp_path: Path, server_factory: Any
+) -> None:
+    # Prepare: 1 robot per round, drawn x, then y, then r (the seed is found for that)
+    seed = next(
+        s
+        for s in range(5000)
+        if [select("rxy", 1, seed=s, round_number=n) for n in (1, 2, 3)] == [["x"], ["y"], ["r"]]
+    )
+    async with server_factory(rounds=3, min_clients=1, sample=1, sample_seed=seed) as srv:
+        cfg = _robot(tmp_path, srv)
+        env: Any = make_env(cfg)
+        others = {n: srv.client(n) for n in ("x", "y")}
+        try:
+            run = FederatedRun(cfg, tmp_path / "r", env)
+            client = run.client()
+            for c in (client, *others.values()):
+                await c.join()
+            await srv.publish_initial(run.learner.get_weights())
+            answers: list[Any] = []
+            ask = client.pull_if_selected
+
+            async def recorded(after: int = -1, wait: float = 0.0) -> Any:
+                answers.append(await ask(after, wait))
+                return answers[-1]
+
+            client.pull_if_selected = recorded  # type: ignore[method-assign,assignment]
+            v0 = await client.wait_for_model(-1, timeout=10)
+            # Execute: r waits for a round that selects it while x, then y, train
+            waiting = asyncio.create_task(run._await_selection(client, v0))
+            for name, base in (("x", 0), ("y", 1)):
+                model = await others[name].wait_for_model(base - 1, timeout=10)
+                await others[name].push(
+                    {k: v + np.float32(0.5) for k, v in model.weights.items()},
+                    base_version=model.version, num_samples=1,
+                )  # fmt: skip
+            chosen = await asyncio.wait_for(waiting, 60)
+            await client.close()
+        finally:
+            env.close()
+            for c in others.values():
+                await c.close()
+    # Assert: r was told of version 1 without its weights, and got version 2's
+    assert chosen.version == 2 and not chosen.run_complete
+    told = [a.version for a in answers if isinstance(a, LeftOut)]
+    got = [a.version for a in answers if isinstance(a, GlobalModel)]
+    assert told == [1] and got == [2], answers

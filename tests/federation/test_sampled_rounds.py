@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from fed_helpers import Model, make_model
 
-from fedclient.client import FederationClient, StaleUpdateError
+from fedclient.client import FederationClient, GlobalModel, LeftOut, StaleUpdateError
 from fedserver.sampling import select
 
 pytestmark = pytest.mark.asyncio
@@ -240,3 +240,36 @@ async def test_a_fedserver_process_keeps_its_cohort_across_sigkill(
     assert {n for n in "abcd" if not round2[n]} == set(select("abcd", 2, seed=seed, round_number=2))
     assert _aggregated(tmp_path / "state") == {1: {first, second}}
     assert "event=cohort_restored round=1" in (tmp_path / "server.log").read_text()
+
+
+async def test_a_robot_left_out_is_told_of_the_version_without_its_weights(
+    server_factory: Any,
+) -> None:
+    # Prepare: 2 robots, 1 per round, 2 rounds
+    async with server_factory(rounds=2, min_clients=1, sample=1, round_deadline=600) as srv:
+        robots = {n: srv.client(n) for n in ("a", "b")}
+        for c in robots.values():
+            await c.join()
+        await srv.publish_initial(make_model(0))
+        answers: list[dict[str, Any]] = []
+        # Execute: each version, both ask for its weights only if its round selected them;
+        # the one selected trains on it
+        for after in (-1, 0, 1):
+            got = {n: await c.pull_if_selected(after, wait=5) for n, c in robots.items()}
+            answers.append(got)
+            for c in robots.values():
+                model = got[c.client_id]
+                if isinstance(model, GlobalModel) and not model.run_complete:
+                    await c.push(_shifted(model.weights, 1.0), base_version=model.version,
+                                 num_samples=1)  # fmt: skip
+        for c in robots.values():
+            await c.close()
+    # Assert: versions 0 and 1 went to exactly one robot each, the other was told the
+    # version and got no weights; the final model (version 2) went to both
+    for version, got in enumerate(answers[:2]):
+        kinds = sorted(type(a).__name__ for a in got.values())
+        assert kinds == ["GlobalModel", "LeftOut"], got
+        assert all(a.version == version for a in got.values() if isinstance(a, LeftOut))
+    final = answers[2]
+    assert all(isinstance(a, GlobalModel) and a.run_complete and a.version == 2
+               for a in final.values())  # fmt: skip
