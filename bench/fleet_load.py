@@ -5,7 +5,8 @@ acknowledged to a robot is not in the final versions).
 
 A light robot is a real ``FederationClient`` (its own connection and credential) that does
 what a fedclient robot does on the wire, with the training replaced by a sleep: join, long-poll
-the next version, "train", upload (an idempotent update id), repeat, leave. The model has the
+the next version, "train", upload (an idempotent update id) and long-poll the next version in
+the same call (``Exchange``; ``--separate``: two calls, as before), repeat, leave. The model has the
 paper's Q-network shape unless ``--params`` asks for a flat one of that size.
 
     python bench/fleet_load.py --robots 200 --processes 4 --rounds 5
@@ -45,7 +46,7 @@ from benchlib import (
     token_credentials,
 )
 
-from fedclient.client import ClientCredentials, FederationClient, RetryPolicy
+from fedclient.client import ClientCredentials, FederationClient, GlobalModel, RetryPolicy
 from fedserver.store import StateStore
 
 HERE = Path(__file__).resolve().parent
@@ -53,7 +54,12 @@ HERE = Path(__file__).resolve().parent
 
 # -- one worker process: a slice of the fleet -------------------------------------------------
 async def _robot(
-    cid: str, target: str, creds: ClientCredentials | None, train: float, seed: int
+    cid: str,
+    target: str,
+    creds: ClientCredentials | None,
+    train: float,
+    seed: int,
+    exchange: bool,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     client = FederationClient(
@@ -67,9 +73,13 @@ async def _robot(
     async with client:
         await client.join()
         held = -1
+        prefetched: GlobalModel | None = None
         while True:
             t0 = time.perf_counter()
-            model = await client.wait_for_model(held, timeout=1800, poll=20)
+            if prefetched is not None and prefetched.version > held:
+                model, prefetched = prefetched, None
+            else:
+                model = await client.wait_for_model(held, timeout=1800, poll=20)
             downloads.append(time.perf_counter() - t0)
             if model.run_complete:
                 await client.leave("done")
@@ -81,7 +91,15 @@ async def _robot(
                 np.add(v, step, out=v)
             uid = f"{cid}-v{model.version}"
             t0 = time.perf_counter()
-            await client.push(trained, base_version=model.version, num_samples=100, update_id=uid)
+            if exchange:  # the upload and the long-poll for the next version in one call
+                _, following = await client.push_and_pull(
+                    trained, base_version=model.version, num_samples=100, update_id=uid, wait=20
+                )
+                prefetched = following if isinstance(following, GlobalModel) else None
+            else:
+                await client.push(
+                    trained, base_version=model.version, num_samples=100, update_id=uid
+                )
             uploads.append(time.perf_counter() - t0)
             acked.append(uid)
             held = model.version
@@ -92,7 +110,7 @@ async def _worker(spec: dict[str, Any]) -> list[dict[str, Any]]:
     tokens: dict[str, str | None] = spec["tokens"]
     return await asyncio.gather(
         *(
-            _robot(cid, spec["target"], token_credentials(tok), spec["train"], i)
+            _robot(cid, spec["target"], token_credentials(tok), spec["train"], i, spec["exchange"])
             for i, (cid, tok) in enumerate(tokens.items())
         )
     )
@@ -100,14 +118,21 @@ async def _worker(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 # -- the fleet ---------------------------------------------------------------------------------
 def _start_workers(
-    target: str, tokens: dict[str, str | None], processes: int, train: float, workdir: Path
+    target: str,
+    tokens: dict[str, str | None],
+    processes: int,
+    train: float,
+    workdir: Path,
+    exchange: bool,
 ) -> list[subprocess.Popen[bytes]]:
     ids = sorted(tokens)
     procs = []
     for p in range(processes):
         share = {cid: tokens[cid] for cid in ids[p::processes]}
         spec = workdir / f"worker{p}.json"
-        spec.write_text(json.dumps({"target": target, "tokens": share, "train": train}))
+        spec.write_text(
+            json.dumps({"target": target, "tokens": share, "train": train, "exchange": exchange})
+        )
         procs.append(
             subprocess.Popen(
                 [sys.executable, str(HERE / "fleet_load.py"), "--worker", str(spec)],
@@ -158,7 +183,9 @@ def run_fleet(args: argparse.Namespace) -> int:
             *extra, state_dir=state,
         )  # fmt: skip
         started = time.perf_counter()
-        workers = _start_workers(server.target, tokens, args.processes, args.train, workdir)
+        workers = _start_workers(
+            server.target, tokens, args.processes, args.train, workdir, not args.separate
+        )
         results: list[dict[str, Any]] = []
         for w in workers:
             out, _ = w.communicate(timeout=3600)
@@ -178,7 +205,8 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"fleet: {args.robots} robots in {args.processes} processes, {args.rounds} rounds, "
         f"model {sum(a.size for a in model.values()):,} params ({nbytes / 1e3:.0f} kB), "
         f"train {args.train:g} s, auth {args.auth}, "
-        f"{'fsync per update' if args.sync_updates else 'group commit'}"
+        f"{'fsync per update' if args.sync_updates else 'group commit'}, "
+        f"{'upload and download apart' if args.separate else 'Exchange'}"
     )
     print(f"  wall time            {wall:8.1f} s")
     if rounds:
@@ -346,6 +374,11 @@ def main() -> int:
     p.add_argument("--sync-updates", action="store_true", help="fsync each update (not grouped)")
     p.add_argument("--state-root", help="put the state dir under this directory (e.g. /dev/shm)")
     p.add_argument("--json", help="also write the raw figures here")
+    p.add_argument(
+        "--separate",
+        action="store_true",
+        help="upload and long-poll in two calls per round (as before Exchange) instead of one",
+    )
     p.add_argument("--auth-cost", action="store_true", help="measure the per-call auth cost")
     p.add_argument("--calls", type=int, default=2000, help="--auth-cost: calls per measurement")
     p.add_argument("--repeats", type=int, default=3, help="--auth-cost: measurements per mode")

@@ -137,6 +137,7 @@ class FederationClient:
         self.run: RunInfo | None = None
         self._transport = Transport(target, credentials=credentials, keepalive=keepalive)
         self._rng = random.Random()
+        self._exchange_supported = True
 
     async def __aenter__(self) -> FederationClient:
         return self
@@ -247,6 +248,63 @@ class FederationClient:
                 timeout=self.call_timeout,
             ),
         )
+
+    async def push_and_pull(
+        self,
+        weights: Mapping[str, npt.NDArray[np.generic]],
+        *,
+        base_version: int,
+        num_samples: int,
+        metrics: Mapping[str, float] | None = None,
+        update_id: str | None = None,
+        wait: float = 0.0,
+        only_if_selected: bool = False,
+    ) -> tuple[PushResult, GlobalModel | LeftOut | None]:
+        """:meth:`push` a trained update, then :meth:`pull` the version after
+        ``base_version`` (long-polling up to ``wait`` s), in one call (the server's
+        ``Exchange``): the server handles one call per round instead of two.
+
+        The model is None if no newer version appeared in time, or if the download half
+        failed after the update was acknowledged (the update stands: pull as usual). With
+        ``only_if_selected``, a newer version whose round left this robot out comes as
+        :class:`LeftOut` (see :meth:`pull_if_selected`). Against a server without Exchange
+        this is :meth:`push` alone, and the model is None.
+        """
+        uid = update_id or uuid.uuid4().hex
+        if self._exchange_supported:
+            answer = await self._retrying(
+                "upload",
+                lambda: self._transport.exchange(
+                    client_id=self.client_id,
+                    update_id=uid,
+                    weights=weights,
+                    base_version=base_version,
+                    num_samples=num_samples,
+                    metrics=metrics or {},
+                    after_version=base_version,
+                    wait=wait,
+                    only_if_selected=only_if_selected,
+                    timeout=wait + self.call_timeout,
+                    max_bytes=self.max_model_bytes,
+                ),
+            )
+            if answer is not None:
+                result, model = answer
+                if isinstance(model, NotModified):
+                    return result, LeftOut(model.current_version) if model.not_selected else None
+                return result, model
+            log.info(
+                "the server at %s has no Exchange: uploading and downloading apart", self.target
+            )
+            self._exchange_supported = False
+        result = await self.push(
+            weights,
+            base_version=base_version,
+            num_samples=num_samples,
+            metrics=metrics,
+            update_id=uid,
+        )
+        return result, None
 
     async def status(self) -> StatusInfo:
         return await self._retrying(

@@ -137,6 +137,8 @@ class FederatedRun:
         self._sent: tuple[PendingUpdate, int] | None = None
         """The last acknowledged update and the global version at its acknowledgement, until
         a later version shows the server committed it (see the module docstring)."""
+        self._prefetched: GlobalModel | None = None
+        """The version after the last update, when its upload brought it back."""
         self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
         self._facts: dict[str, str] = {}
         """The capabilities file's entries last read well (``fedclient.availability``)."""
@@ -195,20 +197,36 @@ class FederatedRun:
         if bridge is not None:
             bridge.annotate(federation=federation, round=self.state.round, **values)
 
-    async def _push_pending(self, client: FederationClient) -> bool:
-        """Send the update recorded in the checkpoint; False once the run is complete."""
+    async def _push_pending(self, client: FederationClient, *, then_pull: bool = False) -> bool:
+        """Send the update recorded in the checkpoint; False once the run is complete.
+
+        ``then_pull`` (synchronous runs): the same call long-polls for the version after
+        the update's base (one call per round instead of two); a version that comes back is
+        kept for :meth:`_wait_for_model`."""
         pending = self.state.pending
         if pending is None:
             return True
         weights = load_model(self.out / "pending_update.npz")
         try:
-            result = await client.push(
-                weights,
-                base_version=pending.base,
-                num_samples=pending.samples,
-                metrics=pending.metrics,
-                update_id=pending.id,
-            )
+            if then_pull:
+                result, following = await client.push_and_pull(
+                    weights,
+                    base_version=pending.base,
+                    num_samples=pending.samples,
+                    metrics=pending.metrics,
+                    update_id=pending.id,
+                    wait=self.cfg.server.status_poll,
+                )
+                if isinstance(following, GlobalModel):
+                    self._prefetched = following
+            else:
+                result = await client.push(
+                    weights,
+                    base_version=pending.base,
+                    num_samples=pending.samples,
+                    metrics=pending.metrics,
+                    update_id=pending.id,
+                )
             log.info(
                 "round %d: pushed update on version %d (%s)",
                 result.round,
@@ -272,7 +290,7 @@ class FederatedRun:
                     f"(proximal_mu={mu}), which learner {self.cfg.learner_type!r} does not support"
                 )
             self._tell_operators("joined", server=self.cfg.server.address, rounds=info.rounds)
-            while await self._push_pending(client):
+            while await self._push_pending(client, then_pull=info.synchronous):
                 await self._report_changes(client)
                 # (no global model yet: the operator's initial model is awaited here)
                 after = self.state.held_version if info.synchronous else -1
@@ -299,6 +317,11 @@ class FederatedRun:
     async def _wait_for_model(self, client: FederationClient, after: int) -> GlobalModel:
         """``client.wait_for_model(after)``, making sure meanwhile that the server still holds
         the last acknowledged update until a version after its acknowledgement appears."""
+        prefetched, self._prefetched = self._prefetched, None
+        if prefetched is not None and prefetched.version > after:
+            if self._sent is not None and prefetched.version > self._sent[1]:
+                self._sent = None
+            return prefetched
         while self._sent is not None:
             pending, acked = self._sent
             model = await client.pull(after, wait=self.cfg.server.status_poll)

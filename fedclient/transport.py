@@ -14,7 +14,8 @@ a half-open connection, so a call on a dead link fails instead of waiting for it
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Mapping
+import logging
+from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -23,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fedclient.credentials import ClientCredentials
-from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
+from fedrl.codec import Assembler, PayloadError, PayloadMeta, iter_chunk_parts, prepare
 from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
@@ -38,6 +39,7 @@ from fedrl.wire import (
 )
 
 Arrays = dict[str, npt.NDArray[np.generic]]
+log = logging.getLogger("fedclient")
 
 
 class FederationClientError(Exception):
@@ -284,6 +286,14 @@ class Transport:
             _registered_method=True,
         )
 
+        # UploadUpdate then DownloadModel in one call (a server without it says UNIMPLEMENTED)
+        self._exchange = self._channel.stream_stream(
+            "/fedrl.v1.Federation/Exchange",
+            request_serializer=serialize_chunk,
+            response_deserializer=chunk_parser(pb.ModelChunk),
+            _registered_method=True,
+        )
+
     async def close(self) -> None:
         await self._channel.close()
 
@@ -329,48 +339,9 @@ class Transport:
         )
         try:
             call = self._download(request, timeout=timeout, metadata=self._metadata)
-            header: pb.ModelHeader | None = None
-            assembler: Assembler | None = None
-            async for chunk in call:
-                if isinstance(chunk, memoryview):
-                    if assembler is None:
-                        raise PayloadError("data arrived before the model's header")
-                    assembler.feed(chunk)
-                    continue
-                kind = chunk.WhichOneof("kind")
-                if kind == "not_modified":
-                    nm = chunk.not_modified
-                    return NotModified(
-                        current_version=nm.current_version,
-                        run_complete=nm.run_complete,
-                        not_selected=nm.not_selected,
-                    )
-                if kind == "header":
-                    header = chunk.header
-                    meta = meta_from_pb(header.payload)
-                    if meta.total_bytes > max_bytes:
-                        call.cancel()
-                        raise InvalidRequestError(
-                            grpc.StatusCode.RESOURCE_EXHAUSTED,
-                            f"the server offers a model of {meta.total_bytes} bytes, more than "
-                            f"this robot accepts ({max_bytes}); refused",
-                        )
-                    assembler = Assembler(meta, max_bytes=max_bytes)
-                elif assembler is not None:
-                    assembler.feed(chunk.data)
-            if header is None or assembler is None:
-                raise TransportError(grpc.StatusCode.DATA_LOSS, "download ended without a model")
-            weights = assembler.finish()
+            return await _read_model(aiter(call), call.cancel, max_bytes)
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
-        except PayloadError as exc:
-            raise TransportError(grpc.StatusCode.DATA_LOSS, f"download corrupted: {exc}") from exc
-        return GlobalModel(
-            version=header.version,
-            round=header.round,
-            weights=weights,
-            run_complete=header.run_complete,
-        )
 
     async def upload(
         self,
@@ -385,31 +356,83 @@ class Transport:
         timeout: float,
     ) -> PushResult:
         meta, views = prepare(weights)
-        header = pb.UpdateHeader(
-            client_id=client_id,
-            update_id=update_id,
-            kind=pb.UPDATE_KIND_INITIAL if initial else pb.UPDATE_KIND_TRAINED,
-            base_version=base_version,
-            num_samples=num_samples,
-            metrics={k: float(v) for k, v in metrics.items()},
-            payload=meta_to_pb(meta),
+        header = _update_header(
+            client_id, update_id, meta, base_version, num_samples, metrics, initial
         )
+        try:
+            r = await self._upload(
+                self._update_messages(header, views), timeout=timeout, metadata=self._metadata
+            )
+        except grpc.aio.AioRpcError as exc:
+            raise _translate(exc) from exc
+        return _push_result(r)
+
+    async def exchange(
+        self,
+        *,
+        client_id: str,
+        update_id: str,
+        weights: Mapping[str, npt.NDArray[np.generic]],
+        base_version: int,
+        num_samples: int,
+        metrics: Mapping[str, float],
+        after_version: int,
+        wait: float,
+        only_if_selected: bool,
+        timeout: float,
+        max_bytes: int,
+    ) -> tuple[PushResult, GlobalModel | NotModified | None] | None:
+        """Upload a trained update and download what follows ``after_version`` in one call.
+
+        None: the server has no Exchange (an older server; nothing was sent). Errors before
+        the acknowledgement are the upload's; once the update is acknowledged, a failure of
+        the download half gives ``(result, None)`` (the update stands; download as usual).
+        """
+        meta, views = prepare(weights)
+        header = _update_header(client_id, update_id, meta, base_version, num_samples, metrics)
+        header.next.CopyFrom(
+            pb.DownloadRequest(
+                client_id=client_id,
+                after_version=after_version,
+                wait_seconds=wait,
+                only_if_selected=only_if_selected,
+            )
+        )
+        call = self._exchange(
+            self._update_messages(header, views), timeout=timeout, metadata=self._metadata
+        )
+        chunks = aiter(call)
+        try:
+            first = await anext(chunks, None)
+        except grpc.aio.AioRpcError as exc:
+            if exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+                return None
+            raise _translate(exc) from exc
+        if not isinstance(first, pb.ModelChunk) or first.WhichOneof("kind") != "uploaded":
+            call.cancel()
+            raise TransportError(
+                grpc.StatusCode.DATA_LOSS, "Exchange answered without acknowledging the upload"
+            )
+        result = _push_result(first.uploaded)
+        try:
+            return result, await _read_model(chunks, call.cancel, max_bytes)
+        except grpc.aio.AioRpcError as exc:
+            log.info("exchange: the update stands; its download failed (%s)", exc.code().name)
+        except FederationClientError as exc:
+            log.info("exchange: the update stands; its download failed (%s)", exc)
+        return result, None
+
+    def _update_messages(
+        self, header: pb.UpdateHeader, views: list[memoryview]
+    ) -> AsyncIterator[pb.UpdateChunk | bytes]:
+        chunk_bytes = self.chunk_bytes
 
         async def messages() -> AsyncIterator[pb.UpdateChunk | bytes]:
             yield pb.UpdateChunk(header=header)
-            for parts in iter_chunk_parts(views, self.chunk_bytes):
+            for parts in iter_chunk_parts(views, chunk_bytes):
                 yield encode_data_chunk(parts)  # a pre-encoded UpdateChunk
 
-        try:
-            r = await self._upload(messages(), timeout=timeout, metadata=self._metadata)
-        except grpc.aio.AioRpcError as exc:
-            raise _translate(exc) from exc
-        return PushResult(
-            round=r.round,
-            global_version=r.global_version,
-            duplicate=r.duplicate,
-            message=r.message,
-        )
+        return messages()
 
     async def status(self, client_id: str, timeout: float) -> StatusInfo:
         try:
@@ -442,3 +465,81 @@ class Transport:
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
+
+
+async def _read_model(
+    chunks: AsyncIterator[pb.ModelChunk | memoryview],
+    cancel: Callable[[], object],
+    max_bytes: int,
+) -> GlobalModel | NotModified:
+    """The answer of a DownloadModel (or of Exchange after its ``uploaded``): a model
+    assembled from its header and data chunks, or NotModified."""
+    try:
+        header: pb.ModelHeader | None = None
+        assembler: Assembler | None = None
+        async for chunk in chunks:
+            if isinstance(chunk, memoryview):
+                if assembler is None:
+                    raise PayloadError("data arrived before the model's header")
+                assembler.feed(chunk)
+                continue
+            kind = chunk.WhichOneof("kind")
+            if kind == "not_modified":
+                nm = chunk.not_modified
+                return NotModified(
+                    current_version=nm.current_version,
+                    run_complete=nm.run_complete,
+                    not_selected=nm.not_selected,
+                )
+            if kind == "header":
+                header = chunk.header
+                meta = meta_from_pb(header.payload)
+                if meta.total_bytes > max_bytes:
+                    cancel()
+                    raise InvalidRequestError(
+                        grpc.StatusCode.RESOURCE_EXHAUSTED,
+                        f"the server offers a model of {meta.total_bytes} bytes, more than "
+                        f"this robot accepts ({max_bytes}); refused",
+                    )
+                assembler = Assembler(meta, max_bytes=max_bytes)
+            elif kind == "data" and assembler is not None:
+                assembler.feed(chunk.data)
+            else:
+                raise PayloadError(f"unexpected {kind or 'empty'} message in a model download")
+        if header is None or assembler is None:
+            raise TransportError(grpc.StatusCode.DATA_LOSS, "download ended without a model")
+        weights = assembler.finish()
+    except PayloadError as exc:
+        raise TransportError(grpc.StatusCode.DATA_LOSS, f"download corrupted: {exc}") from exc
+    return GlobalModel(
+        version=header.version,
+        round=header.round,
+        weights=weights,
+        run_complete=header.run_complete,
+    )
+
+
+def _update_header(
+    client_id: str,
+    update_id: str,
+    meta: PayloadMeta,
+    base_version: int,
+    num_samples: int,
+    metrics: Mapping[str, float],
+    initial: bool = False,
+) -> pb.UpdateHeader:
+    return pb.UpdateHeader(
+        client_id=client_id,
+        update_id=update_id,
+        kind=pb.UPDATE_KIND_INITIAL if initial else pb.UPDATE_KIND_TRAINED,
+        base_version=base_version,
+        num_samples=num_samples,
+        metrics={k: float(v) for k, v in metrics.items()},
+        payload=meta_to_pb(meta),
+    )
+
+
+def _push_result(r: pb.UploadResponse) -> PushResult:
+    return PushResult(
+        round=r.round, global_version=r.global_version, duplicate=r.duplicate, message=r.message
+    )

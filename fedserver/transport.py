@@ -193,17 +193,26 @@ class FederationServicer(pb_grpc.FederationServicer):
 
         async def run() -> None:
             client_id, key = self._caller(context, "download", request.client_id)
-            with self.calls.hold(key):
-                try:
-                    async with asyncio.timeout(self.limits.download_timeout):
-                        await self._send_model(request, context, client_id)
-                except TimeoutError:
-                    raise errors.TransferTimeoutError(
-                        f"the download took longer than {self.limits.download_timeout:g} s "
-                        "(download_timeout); it was cut"
-                    ) from None
+            await self._download(request, context, client_id, key)
 
         await self._guard(context, run())
+
+    async def _download(
+        self,
+        request: pb.DownloadRequest,
+        context: grpc.aio.ServicerContext[Any, Any],
+        client_id: str,
+        key: str,
+    ) -> None:
+        with self.calls.hold(key):
+            try:
+                async with asyncio.timeout(self.limits.download_timeout):
+                    await self._send_model(request, context, client_id)
+            except TimeoutError:
+                raise errors.TransferTimeoutError(
+                    f"the download took longer than {self.limits.download_timeout:g} s "
+                    "(download_timeout); it was cut"
+                ) from None
 
     async def _send_model(
         self,
@@ -265,22 +274,54 @@ class FederationServicer(pb_grpc.FederationServicer):
         context: grpc.aio.ServicerContext[Any, Any],
     ) -> pb.UploadResponse:
         async def run() -> pb.UploadResponse:
-            try:
-                async with asyncio.timeout(self.limits.upload_timeout):
-                    return await self._upload(request_iterator, context)
-            except TimeoutError:
-                raise errors.TransferTimeoutError(
-                    f"the upload took longer than {self.limits.upload_timeout:g} s "
-                    "(upload_timeout); it was cut, nothing was kept"
-                ) from None
+            response, _, _ = await self._timed_upload(request_iterator, context, exchange=False)
+            return response
 
         return await self._guard(context, run())
+
+    async def Exchange(
+        self,
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> None:
+        """UploadUpdate, then DownloadModel of ``UpdateHeader.next``, in one call: a robot
+        that uploads and then waits for the next version costs the server one call setup,
+        one authentication and one stream instead of two of each per round."""
+
+        async def run() -> None:
+            response, following, (client_id, key) = await self._timed_upload(
+                request_iterator, context, exchange=True
+            )
+            await context.write(pb.ModelChunk(uploaded=response))
+            await self._download(following, context, client_id, key)
+
+        await self._guard(context, run())
+
+    async def _timed_upload(
+        self,
+        request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
+        context: grpc.aio.ServicerContext[Any, Any],
+        *,
+        exchange: bool,
+    ) -> tuple[pb.UploadResponse, pb.DownloadRequest, tuple[str, str]]:
+        try:
+            async with asyncio.timeout(self.limits.upload_timeout):
+                return await self._upload(request_iterator, context, exchange)
+        except TimeoutError:
+            raise errors.TransferTimeoutError(
+                f"the upload took longer than {self.limits.upload_timeout:g} s "
+                "(upload_timeout); it was cut, nothing was kept"
+            ) from None
 
     async def _upload(
         self,
         request_iterator: AsyncIterator[pb.UpdateChunk | memoryview],
         context: grpc.aio.ServicerContext[Any, Any],
-    ) -> pb.UploadResponse:
+        exchange: bool,
+    ) -> tuple[pb.UploadResponse, pb.DownloadRequest, tuple[str, str]]:
+        """Take in one update; returns the answer, the header's ``next`` download (checked
+        and authorised here, before any data is read, when ``exchange``) and the caller's
+        client id and limiter key."""
         identity = self._identify(context)  # before reading anything a stranger sends
         first = await self._next_message(request_iterator)
         if not isinstance(first, pb.UpdateChunk) or first.WhichOneof("kind") != "header":
@@ -289,11 +330,23 @@ class FederationServicer(pb_grpc.FederationServicer):
             "upload_initial" if first.header.kind == pb.UPDATE_KIND_INITIAL else "upload_trained"
         )
         client_id, key = self._caller(context, action, first.header.client_id, identity)
+        following = first.header.next
+        if exchange:
+            if not first.header.HasField("next"):
+                raise errors.InvalidUpdateError(
+                    "Exchange needs UpdateHeader.next (the download to run after the upload); "
+                    "use UploadUpdate to upload alone"
+                )
+            if authorize(identity, "download", following.client_id) != client_id:
+                raise errors.InvalidUpdateError(
+                    "UpdateHeader.next.client_id names another client than the upload"
+                )
         header = _update_header(first.header, client_id)
         with self.calls.hold(key), self.uploads.hold(key):
             early = self.coord.check_header(header)
             if early is not None:  # a retry of an accepted update: do not read it again
-                return _upload_response(early.round, early.global_version, True, early.message)
+                answer = _upload_response(early.round, early.global_version, True, early.message)
+                return answer, following, (client_id, key)
             async with self.upload_memory.hold_within(
                 header.meta.total_bytes, self.limits.upload_queue_wait, "the server's upload memory"
             ):
@@ -320,9 +373,10 @@ class FederationServicer(pb_grpc.FederationServicer):
                 finally:
                     if written is not None and not handed_over:
                         written.abort()
-        return _upload_response(
+        answer = _upload_response(
             result.round, result.global_version, result.duplicate, result.message
         )
+        return answer, following, (client_id, key)
 
     async def _receive(
         self,
@@ -482,9 +536,9 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
     """Register ``servicer`` for every method of ``fedrl.v1.Federation``.
 
     What the generated ``add_FederationServicer_to_server`` does, built from the service
-    descriptor, except that DownloadModel's chunks may be pre-encoded bytes
+    descriptor, except that DownloadModel's (and Exchange's) chunks may be pre-encoded bytes
     (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download,
-    and that UploadUpdate's data chunks arrive as views of the received bytes
+    and that UploadUpdate's (and Exchange's) data chunks arrive as views of the received bytes
     (:func:`fedrl.wire.chunk_parser`), which saves two more per upload.
     """
     service = pb.DESCRIPTOR.services_by_name["Federation"]
@@ -497,11 +551,13 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
             getattr(servicer, method.name),
             request_deserializer=(
                 chunk_parser(pb.UpdateChunk)
-                if method.name == "UploadUpdate"
+                if method.name in ("UploadUpdate", "Exchange")
                 else request.FromString
             ),
             response_serializer=(
-                serialize_chunk if method.name == "DownloadModel" else response.SerializeToString
+                serialize_chunk
+                if method.name in ("DownloadModel", "Exchange")
+                else response.SerializeToString
             ),
         )
     server.add_generic_rpc_handlers(

@@ -8,6 +8,9 @@ model. Tests of what a stranger can do build their clients by hand."""
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +23,13 @@ from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
 from fedserver.strategies import make_strategy
-from fedserver.transport import RunningServer, serve
+from fedserver.transport import (
+    FederationServicer,
+    RunningServer,
+    add_federation_servicer,
+    make_authenticator,
+    serve,
+)
 from fedserver.upstream import Upstream
 
 FAST_RETRY = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=20.0)
@@ -136,3 +145,38 @@ class LiveServer:
 def _ca_beside(cert: Path) -> Path | None:
     ca = Path(cert).parent / "ca.pem"
     return ca if ca.exists() else None
+
+
+class CountingInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[misc]
+    """Counts a server's calls by method; ``without`` makes one method unknown to it
+    (UNIMPLEMENTED), as on a server older than that method."""
+
+    def __init__(self, without: str | None = None) -> None:
+        self.without = without
+        self.calls: Counter[str] = Counter()
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
+        method = handler_call_details.method.rsplit("/", 1)[-1]
+        self.calls[method] += 1
+        if method == self.without:
+            return None
+        return await continuation(handler_call_details)
+
+
+@asynccontextmanager
+async def second_face(srv: LiveServer, interceptor: CountingInterceptor) -> AsyncIterator[str]:
+    """Another gRPC server over ``srv``'s coordinator and credentials, behind
+    ``interceptor``; yields its target."""
+    server = grpc.aio.server(interceptors=[interceptor])
+    servicer = FederationServicer(srv.coordinator, make_authenticator(srv.config), None)
+    add_federation_servicer(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    await server.start()
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        await server.stop(None)

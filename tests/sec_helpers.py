@@ -36,13 +36,17 @@ async def call(
     """One raw RPC; returns its status code (OK if it succeeded)."""
     stub = pb_grpc.FederationStub(channel)  # type: ignore[no-untyped-call]
     try:
-        if method == "UploadUpdate":
+        if method in ("UploadUpdate", "Exchange"):
 
             async def gen() -> AsyncIterator[pb.UpdateChunk]:
                 for m in request:
                     yield m
 
-            await stub.UploadUpdate(gen(), timeout=10, metadata=metadata)
+            if method == "UploadUpdate":
+                await stub.UploadUpdate(gen(), timeout=10, metadata=metadata)
+            else:
+                async for _ in stub.Exchange(gen(), timeout=10, metadata=metadata):
+                    pass
         elif method == "DownloadModel":
             async for _ in stub.DownloadModel(request, timeout=10, metadata=metadata):
                 pass
@@ -59,6 +63,14 @@ def every_rpc(model: Model, client_id: str) -> list[tuple[str, Any]]:
         ("Join", pb.JoinRequest(client_id=client_id)),
         ("DownloadModel", pb.DownloadRequest(client_id=client_id, after_version=-1)),
         ("UploadUpdate", upload_messages(model, client_id=client_id)),
+        (
+            "Exchange",
+            upload_messages(
+                model,
+                client_id=client_id,
+                next=pb.DownloadRequest(client_id=client_id, after_version=0),
+            ),
+        ),
         ("GetStatus", pb.StatusRequest(client_id=client_id)),
         ("Leave", pb.LeaveRequest(client_id=client_id)),
     ]

@@ -145,17 +145,19 @@ class NotModified(_message.Message):
     def __init__(self, current_version: _Optional[int] = ..., run_complete: _Optional[bool] = ..., not_selected: _Optional[bool] = ...) -> None: ...
 
 class ModelChunk(_message.Message):
-    __slots__ = ("header", "data", "not_modified")
+    __slots__ = ("header", "data", "not_modified", "uploaded")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     NOT_MODIFIED_FIELD_NUMBER: _ClassVar[int]
+    UPLOADED_FIELD_NUMBER: _ClassVar[int]
     header: ModelHeader
     data: bytes
     not_modified: NotModified
-    def __init__(self, header: _Optional[_Union[ModelHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., not_modified: _Optional[_Union[NotModified, _Mapping]] = ...) -> None: ...
+    uploaded: UploadResponse
+    def __init__(self, header: _Optional[_Union[ModelHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., not_modified: _Optional[_Union[NotModified, _Mapping]] = ..., uploaded: _Optional[_Union[UploadResponse, _Mapping]] = ...) -> None: ...
 
 class UpdateHeader(_message.Message):
-    __slots__ = ("client_id", "update_id", "kind", "base_version", "num_samples", "metrics", "payload")
+    __slots__ = ("client_id", "update_id", "kind", "base_version", "num_samples", "metrics", "payload", "next")
     class MetricsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -170,6 +172,7 @@ class UpdateHeader(_message.Message):
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]
+    NEXT_FIELD_NUMBER: _ClassVar[int]
     client_id: str
     update_id: str
     kind: UpdateKind
@@ -177,7 +180,8 @@ class UpdateHeader(_message.Message):
     num_samples: int
     metrics: _containers.ScalarMap[str, float]
     payload: Payload
-    def __init__(self, client_id: _Optional[str] = ..., update_id: _Optional[str] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., base_version: _Optional[int] = ..., num_samples: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., payload: _Optional[_Union[Payload, _Mapping]] = ...) -> None: ...
+    next: DownloadRequest
+    def __init__(self, client_id: _Optional[str] = ..., update_id: _Optional[str] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., base_version: _Optional[int] = ..., num_samples: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., payload: _Optional[_Union[Payload, _Mapping]] = ..., next: _Optional[_Union[DownloadRequest, _Mapping]] = ...) -> None: ...
 
 class UpdateChunk(_message.Message):
     __slots__ = ("header", "data")

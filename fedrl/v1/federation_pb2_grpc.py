@@ -49,6 +49,11 @@ class FederationStub:
                 request_serializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
                 response_deserializer=fedrl_dot_v1_dot_federation__pb2.UploadResponse.FromString,
                 _registered_method=True)
+        self.Exchange = channel.stream_stream(
+                '/fedrl.v1.Federation/Exchange',
+                request_serializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
+                response_deserializer=fedrl_dot_v1_dot_federation__pb2.ModelChunk.FromString,
+                _registered_method=True)
         self.GetStatus = channel.unary_unary(
                 '/fedrl.v1.Federation/GetStatus',
                 request_serializer=fedrl_dot_v1_dot_federation__pb2.StatusRequest.SerializeToString,
@@ -86,6 +91,18 @@ class FederationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Exchange(self, request_iterator, context):
+        """UploadUpdate then DownloadModel in one call, one call fewer per robot per round. The
+        client sends what UploadUpdate takes, with UpdateHeader.next set, and half-closes; the
+        server answers with one ModelChunk carrying `uploaded` (what UploadUpdate returns), then
+        exactly what DownloadModel answers to `next`. A refused update ends the call with
+        UploadUpdate's error, before any answer; an error after `uploaded` leaves the update
+        accepted (the client then downloads as usual). Without `next` the call is refused.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetStatus(self, request, context):
         """The round / version state, and this client's standing in it.
         """
@@ -117,6 +134,11 @@ def add_FederationServicer_to_server(servicer, server):
                     servicer.UploadUpdate,
                     request_deserializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.FromString,
                     response_serializer=fedrl_dot_v1_dot_federation__pb2.UploadResponse.SerializeToString,
+            ),
+            'Exchange': grpc.stream_stream_rpc_method_handler(
+                    servicer.Exchange,
+                    request_deserializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.FromString,
+                    response_serializer=fedrl_dot_v1_dot_federation__pb2.ModelChunk.SerializeToString,
             ),
             'GetStatus': grpc.unary_unary_rpc_method_handler(
                     servicer.GetStatus,
@@ -210,6 +232,33 @@ class Federation:
             '/fedrl.v1.Federation/UploadUpdate',
             fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
             fedrl_dot_v1_dot_federation__pb2.UploadResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Exchange(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/fedrl.v1.Federation/Exchange',
+            fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
+            fedrl_dot_v1_dot_federation__pb2.ModelChunk.FromString,
             options,
             channel_credentials,
             insecure,

@@ -224,6 +224,6 @@ async def test_unknown_callers_get_nothing(server_factory: Any) -> None:
             ]
         await assert_model(srv, 0, model)
         registered = srv.coordinator.status().registered_clients
-    assert anonymous == [grpc.StatusCode.UNAUTHENTICATED] * 5  # downloads and status too
-    assert forged == [grpc.StatusCode.UNAUTHENTICATED] * 5
+    assert anonymous == [grpc.StatusCode.UNAUTHENTICATED] * 6  # downloads and status too
+    assert forged == [grpc.StatusCode.UNAUTHENTICATED] * 6
     assert registered == 0

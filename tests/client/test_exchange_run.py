@@ -1,0 +1,66 @@
+"""The federated loop uploads each round's update and receives the next version in one call
+(Exchange) where the server has it, and in two calls where it does not."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from live_server import CountingInterceptor, second_face
+
+from fedclient.config import parse_robot_config
+from fedclient.envs import make_env
+from fedclient.federated import FederatedRun
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("server_has_exchange", [True, False])
+async def test_each_round_is_one_call_where_the_server_has_exchange(
+    tmp_path: Path, server_factory: Any, server_has_exchange: bool
+) -> None:
+    async with server_factory(rounds=2, min_clients=1) as srv:
+        counting = CountingInterceptor(without=None if server_has_exchange else "Exchange")
+        async with second_face(srv, counting) as target:
+            final = await _run(tmp_path, srv, target)
+        rows = srv.store._db.execute(
+            "SELECT base_version, applied_version FROM updates WHERE base_version >= 0"
+        ).fetchall()
+        v2 = srv.store.load_model(2)
+    assert sorted(rows) == [(0, 1), (1, 2)]
+    for name, array in v2.items():
+        np.testing.assert_array_equal(final[name], array)
+    if server_has_exchange:
+        # both updates went up in Exchange calls, which brought back versions 1 and 2: the
+        # only download is the initial model's
+        assert counting.calls["Exchange"] == 2 and counting.calls["UploadUpdate"] == 0
+        assert counting.calls["DownloadModel"] == 1
+    else:
+        assert counting.calls["Exchange"] == 1  # tried once, then not again
+        assert counting.calls["UploadUpdate"] == 2
+        assert counting.calls["DownloadModel"] >= 3
+
+
+async def _run(tmp_path: Path, srv: Any, target: str) -> Any:
+    cfg = parse_robot_config(
+        {
+            "robot": {"id": "r", "seed": 1, "out": str(tmp_path / "r")},
+            "server": {
+                "address": target,
+                "token_file": str(srv.token_file("r")),
+                "status_poll": 0.5,
+                "retry_max_elapsed": 10.0,
+            },
+            "train": {"episodes_per_round": 2, "eval_episodes": 1, "max_episode_steps": 30},
+            "learner": {"burn_in": 32},
+        }
+    )
+    env: Any = make_env(cfg)
+    try:
+        run = FederatedRun(cfg, tmp_path / "r", env)
+        await srv.publish_initial(run.learner.get_weights())
+        return await asyncio.wait_for(run.run(), 120)
+    finally:
+        env.close()
