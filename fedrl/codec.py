@@ -13,6 +13,7 @@ the wire messages.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -128,11 +129,30 @@ def iter_chunks(views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES)
 
 def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
     """Reject descriptions that are inconsistent or larger than ``max_bytes``."""
-    if not meta.tensors:
+    tensors = meta.tensors
+    small = len(tensors) <= 1024 and sum(len(t.name) for t in tensors) <= 1 << 16
+    expected = _cached_tensors_bytes(tensors) if small else _tensors_bytes(tensors)
+    if expected != meta.total_bytes:
+        raise PayloadError(
+            f"header says {meta.total_bytes} bytes but its tensors need {expected} bytes"
+        )
+    if meta.total_bytes > max_bytes:
+        raise PayloadError(f"payload of {meta.total_bytes} bytes exceeds the limit of {max_bytes}")
+    if meta.algorithm != CHECKSUM_ALGORITHM:
+        raise PayloadError(
+            f"checksum algorithm {meta.algorithm!r} is not supported (use {CHECKSUM_ALGORITHM!r})"
+        )
+    if len(meta.checksum) != _DIGEST_BYTES:
+        raise PayloadError(f"the payload checksum must be {_DIGEST_BYTES} bytes")
+
+
+def _tensors_bytes(tensors: tuple[TensorMeta, ...]) -> int:
+    """The bytes ``tensors`` need, once they are checked."""
+    if not tensors:
         raise PayloadError("the payload describes no tensors")
     seen: set[str] = set()
     expected = 0
-    for t in meta.tensors:
+    for t in tensors:
         if not t.name or t.name in seen:
             raise PayloadError(f"tensor names must be unique and non-empty, got {t.name!r}")
         seen.add(t.name)
@@ -149,18 +169,12 @@ def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:
         if math.prod(max(d, 1) for d in t.shape) * dtype.itemsize >= _MAX_TENSOR_BYTES:
             raise PayloadError(f"tensor {t.name!r}: shape {list(t.shape)} is impossibly large")
         expected += t.nbytes
-    if expected != meta.total_bytes:
-        raise PayloadError(
-            f"header says {meta.total_bytes} bytes but its tensors need {expected} bytes"
-        )
-    if meta.total_bytes > max_bytes:
-        raise PayloadError(f"payload of {meta.total_bytes} bytes exceeds the limit of {max_bytes}")
-    if meta.algorithm != CHECKSUM_ALGORITHM:
-        raise PayloadError(
-            f"checksum algorithm {meta.algorithm!r} is not supported (use {CHECKSUM_ALGORITHM!r})"
-        )
-    if len(meta.checksum) != _DIGEST_BYTES:
-        raise PayloadError(f"the payload checksum must be {_DIGEST_BYTES} bytes")
+    return expected
+
+
+_cached_tensors_bytes = functools.lru_cache(maxsize=16)(_tensors_bytes)
+""":func:`_tensors_bytes` remembering the last valid descriptions (a fleet sends the same
+model's with every update); only small ones are passed to it, so it holds little memory."""
 
 
 class Assembler:

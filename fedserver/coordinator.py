@@ -203,6 +203,8 @@ class Coordinator:
         self._signature: tuple[tuple[str, str, tuple[int, ...]], ...] = ()
         self._snapshot: ModelSnapshot | None = None
         self._bases: dict[int, list[npt.NDArray[np.floating]]] = {}
+        self._flat_bases: dict[int, npt.NDArray[np.floating]] = {}
+        """Base versions as one flat array each, for models of many small tensors."""
         self._pending: list[_Pending] = []
         self._by_client: dict[str, list[int]] = {}
         """Client id -> base versions of its pending updates (O(1) checks per upload)."""
@@ -660,12 +662,16 @@ class Coordinator:
         """Worker-thread part of submit: finiteness, delta, clipping, persistence."""
         weights = self._ordered(arrays)
         base = self._base_weights(header.base_version)  # raises if no longer kept
-        norm = self._delta_norm(weights, base)
+        # (a model of many small tensors is worked on as one: a few numpy calls, not a few
+        # per tensor; same values)
+        flat = self._flattened(weights, header.base_version, base)
+        norm = self._delta_norm(weights, base, flat)
         if self.config.clip_norm is not None and norm > self.config.clip_norm:
             delta = [w - b for w, b in zip(weights, base, strict=True)]
             clipped = clip_update_norm(delta, self.config.clip_norm)
             weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
             norm = global_norm(clipped)
+            flat = None  # (of the upload as sent)
             if written is not None:  # the streamed file holds the unclipped upload
                 written.abort()
                 written = None
@@ -683,7 +689,7 @@ class Coordinator:
             if self._stream is None and not self._pending:
                 self._stream = RunningMean(self._weights)
             if self._stream is not None:
-                self._fold(self._stream, record, weights, base)
+                self._fold(self._stream, record, *(flat or (weights, base)))
         return record, weights, norm
 
     def _fold(
@@ -703,12 +709,37 @@ class Coordinator:
             raise RuntimeError(f"strategy {self.config.strategy!r} does not stream")
         return weights
 
+    def _flattened(
+        self,
+        weights: list[npt.NDArray[np.floating]],
+        version: int,
+        base: list[npt.NDArray[np.floating]],
+    ) -> tuple[list[npt.NDArray[np.floating]], list[npt.NDArray[np.floating]]] | None:
+        """``([weights], [base])`` each as one flat array, for a model whose tensors average
+        under ``_FLAT_TENSOR_BYTES`` (the copy costs less than the per-tensor numpy calls it
+        saves) and share one dtype; None otherwise."""
+        nbytes = sum(w.nbytes for w in weights)
+        if len(weights) < 2 or nbytes > _FLAT_TENSOR_BYTES * len(weights):
+            return None
+        if len({w.dtype for w in weights}) != 1:
+            return None
+        flat_base = self._flat_bases.get(version)
+        if flat_base is None:
+            flat_base = np.concatenate([b.reshape(-1) for b in base])
+            if version in self._bases:
+                self._flat_bases[version] = flat_base
+        return [np.concatenate([w.reshape(-1) for w in weights])], [flat_base]
+
     def _delta_norm(
-        self, weights: list[npt.NDArray[np.floating]], base: list[npt.NDArray[np.floating]]
+        self,
+        weights: list[npt.NDArray[np.floating]],
+        base: list[npt.NDArray[np.floating]],
+        flat: tuple[list[npt.NDArray[np.floating]], list[npt.NDArray[np.floating]]] | None,
     ) -> float:
-        """The L2 norm of ``weights - base``, which also proves every weight finite (NaN
-        and Inf propagate into it); refuses the update otherwise."""
-        norm = _distance(weights, base)
+        """The L2 norm of ``weights - base`` (computed on ``flat`` if given), which also
+        proves every weight finite (NaN and Inf propagate into it); refuses the update
+        otherwise."""
+        norm = _distance(*(flat or (weights, base)))
         if math.isfinite(norm):
             return norm
         for name, w in zip(self._names, weights, strict=True):
@@ -1320,6 +1351,7 @@ class Coordinator:
         # A few recent bases stay in memory; older ones are read back from disk when needed.
         for old in [v for v in self._bases if v <= version - _BASES_IN_MEMORY]:
             del self._bases[old]
+            self._flat_bases.pop(old, None)
         if self.metrics:
             self.metrics.set_version(version)
 
@@ -1401,6 +1433,8 @@ class Coordinator:
 
 
 _BLOCK = 1 << 16
+_FLAT_TENSOR_BYTES = 64 << 10
+"""Models whose tensors average up to this size are folded and measured as one flat array."""
 """Elements per block of the norm computation (small temporaries that stay in cache)."""
 
 

@@ -38,7 +38,8 @@ class RunningMean:
     def __init__(self, template: Weights) -> None:
         self._shapes = [t.shape for t in template]
         self._dtypes = [t.dtype for t in template]
-        self._sums = [np.zeros(t.size, dtype=np.float64) for t in template]
+        self._ends = np.cumsum([t.size for t in template]).tolist()
+        self._sum = np.zeros(self._ends[-1] if self._ends else 0, dtype=np.float64)
         self.total = 0.0
         """Sum of the folded updates' normalising weights ``t_i``."""
         self.ids: set[str] = set()
@@ -47,10 +48,13 @@ class RunningMean:
     def fold(
         self, update_id: str, weights: Weights, base: Weights, coeff: float, weight: float
     ) -> None:
-        """Add ``coeff * (weights - base)`` to the sum and ``weight`` to the total."""
+        """Add ``coeff * (weights - base)`` to the sum and ``weight`` to the total.
+
+        ``weights`` and ``base`` are the model's tensors, or each the whole model as one flat
+        array (in the template's order): the same sum, in fewer numpy calls."""
         if update_id in self.ids:
             raise ValueError(f"update {update_id!r} is already folded in")
-        _accumulate(self._sums, weights, base, coeff)
+        _accumulate(self._targets(self._sum, weights), weights, base, coeff)
         self.total += weight
         self.ids.add(update_id)
 
@@ -59,14 +63,23 @@ class RunningMean:
         as it was, so a failed aggregation can be tried again)."""
         if self.total <= 0:
             raise ValueError("nothing folded in (or every weight is zero): no mean")
-        sums = [s.copy() for s in self._sums]
+        total = self._sum.copy()
         for weights, base, coeff in corrections:
-            _accumulate(sums, weights, base, coeff)
-        out: Weights = []
-        for s, shape, dtype in zip(sums, self._shapes, self._dtypes, strict=True):
-            s /= self.total
-            out.append(s.astype(dtype).reshape(shape))
-        return out
+            _accumulate(self._targets(total, weights), weights, base, coeff)
+        total /= self.total
+        return [
+            s.astype(dtype).reshape(shape)
+            for s, shape, dtype in zip(self._split(total), self._shapes, self._dtypes, strict=True)
+        ]
+
+    def _split(self, flat: np.ndarray) -> list[np.ndarray]:
+        """Views of ``flat``, one per tensor of the template."""
+        return np.split(flat, self._ends[:-1])
+
+    def _targets(self, flat: np.ndarray, weights: Weights) -> list[np.ndarray]:
+        if len(weights) == 1 and len(self._ends) > 1 and weights[0].size == flat.size:
+            return [flat]  # a flat update
+        return self._split(flat)
 
 
 def _accumulate(sums: list[np.ndarray], weights: Weights, base: Weights, coeff: float) -> None:

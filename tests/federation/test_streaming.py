@@ -94,6 +94,45 @@ async def _fedavg_run(tmp_path: Path, streaming: bool) -> tuple[list[Model], Any
     return versions, memory
 
 
+def test_a_model_folded_as_one_flat_array_gives_the_same_sum_exactly() -> None:
+    # Prepare: the server folds a model of many small tensors as one flat array
+    base = [np.asarray(a) for a in make_model(2).values()]
+    updates = [[np.asarray(a) for a in _trained(make_model(2), i, 0.5).values()] for i in range(4)]
+
+    def flat(arrays: list[np.ndarray]) -> list[np.ndarray]:
+        return [np.concatenate([a.reshape(-1) for a in arrays])]
+
+    # Execute: one stream per tensor, one flat, one mixing both
+    per_tensor, flattened, mixed = RunningMean(base), RunningMean(base), RunningMean(base)
+    for i, u in enumerate(updates):
+        per_tensor.fold(f"u{i}", u, base, i + 1.0, 1.0)
+        flattened.fold(f"u{i}", flat(u), flat(base), i + 1.0, 1.0)
+        if i % 2:
+            mixed.fold(f"u{i}", flat(u), flat(base), i + 1.0, 1.0)
+        else:
+            mixed.fold(f"u{i}", u, base, i + 1.0, 1.0)
+    # Assert: the same float64 sums, so bit-identical means, in the model's shapes
+    expected = per_tensor.mean()
+    for got in (flattened.mean(), mixed.mean()):
+        for e, g in zip(expected, got, strict=True):
+            assert g.shape == e.shape and g.dtype == e.dtype
+            np.testing.assert_array_equal(g, e)
+    with pytest.raises(ValueError, match="elements"):
+        per_tensor.fold("bad", [np.zeros(3, np.float32)], [np.zeros(3, np.float32)], 1.0, 1.0)
+
+
+def test_the_coordinator_measures_a_flattened_update_as_it_measures_its_tensors() -> None:
+    base = [np.asarray(a) for a in make_model(3).values()]
+    update = [np.asarray(a) for a in _trained(make_model(3), 9, 0.5).values()]
+    flat_u = [np.concatenate([a.reshape(-1) for a in update])]
+    flat_b = [np.concatenate([a.reshape(-1) for a in base])]
+    per_tensor = coordinator._distance(update, base)
+    deltas = [(u - b).astype(np.float64).reshape(-1) for u, b in zip(update, base, strict=True)]
+    reference = float(np.sqrt(sum(float(np.dot(d, d)) for d in deltas)))  # (float32 deltas)
+    assert coordinator._distance(flat_u, flat_b) == pytest.approx(per_tensor, rel=1e-12)
+    assert per_tensor == pytest.approx(reference, rel=1e-12)
+
+
 @pytest.mark.asyncio
 async def test_streamed_fedavg_equals_the_batch_rule_across_a_restart(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
