@@ -26,6 +26,7 @@ import asyncio
 import itertools
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -136,7 +137,6 @@ def _start_workers(
         procs.append(
             subprocess.Popen(
                 [sys.executable, str(HERE / "fleet_load.py"), "--worker", str(spec)],
-                stdout=subprocess.PIPE,
                 env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
             )
         )
@@ -188,8 +188,10 @@ def run_fleet(args: argparse.Namespace) -> int:
         )
         results: list[dict[str, Any]] = []
         for w in workers:
-            out, _ = w.communicate(timeout=3600)
-            results += json.loads(out)
+            if w.wait(timeout=3600) != 0:
+                raise SystemExit(f"a robot process failed (exit {w.returncode}); see above")
+        for p in range(args.processes):  # (a file: a library's stray print cannot corrupt it)
+            results += json.loads((workdir / f"worker{p}.out.json").read_text())
         wall = time.perf_counter() - started
         server.wait(timeout=120)
         aggregated = server.events("aggregated")
@@ -227,9 +229,14 @@ def run_fleet(args: argparse.Namespace) -> int:
     shown = ", ".join(f"{n} {name}" for name, n in refused.most_common()) or "none"
     print(f"  calls refused        {shown} (the robots retried them)")
     per_round = server.cpu_between(stamps[1], stamps[-1]) / max(1, len(stamps) - 2)
+    robots_cpu = sum(r.get("process_cpu", 0.0) for r in results)
     print(
         f"  server CPU           {per_round:8.2f} s per round (rounds 2..{args.rounds}); "
         f"{server.cpu_seconds:.1f} s in all, joins included"
+    )
+    print(
+        f"  robots' CPU          {robots_cpu / args.rounds:8.2f} s per round on average "
+        f"(all {args.processes} processes, joins included)"
     )
     print(
         f"  versions published   {len(aggregated)} of {args.rounds}; acknowledged updates "
@@ -386,7 +393,10 @@ def main() -> int:
     args = p.parse_args()
     if args.worker:
         spec = json.loads(Path(args.worker).read_text())
-        print(json.dumps(asyncio.run(_worker(spec))))
+        results = asyncio.run(_worker(spec))
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        results[0]["process_cpu"] = usage.ru_utime + usage.ru_stime
+        Path(args.worker).with_suffix(".out.json").write_text(json.dumps(results))
         return 0
     if args.auth_cost:
         return run_auth_cost(args)
