@@ -236,7 +236,7 @@ def run_fleet(args: argparse.Namespace) -> int:
     )
     print(
         f"  robots' CPU          {robots_cpu / args.rounds:8.2f} s per round on average "
-        f"(all {args.processes} processes, joins included)"
+        f"(all {args.processes} processes; joins included, imports not)"
     )
     print(
         f"  versions published   {len(aggregated)} of {args.rounds}; acknowledged updates "
@@ -393,9 +393,12 @@ def main() -> int:
     args = p.parse_args()
     if args.worker:
         spec = json.loads(Path(args.worker).read_text())
+        before = resource.getrusage(resource.RUSAGE_SELF)  # (after the imports)
         results = asyncio.run(_worker(spec))
-        usage = resource.getrusage(resource.RUSAGE_SELF)
-        results[0]["process_cpu"] = usage.ru_utime + usage.ru_stime
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        results[0]["process_cpu"] = (
+            after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+        )
         Path(args.worker).with_suffix(".out.json").write_text(json.dumps(results))
         return 0
     if args.auth_cost:
