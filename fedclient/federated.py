@@ -208,7 +208,8 @@ class FederatedRun:
             return True
         weights = load_model(self.out / "pending_update.npz")
         try:
-            if then_pull:
+            if then_pull:  # (the call lasts until the round closes, or status_poll)
+                self._tell_operators("waiting for the server", model_version=pending.base)
                 result, following = await client.push_and_pull(
                     weights,
                     base_version=pending.base,
