@@ -139,6 +139,8 @@ class FederatedRun:
         a later version shows the server committed it (see the module docstring)."""
         self._prefetched: GlobalModel | None = None
         """The version after the last update, when its upload brought it back."""
+        self._left_out: LeftOut | None = None
+        """Or the version after it, when its round left this robot out (no weights came)."""
         self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
         self._facts: dict[str, str] = {}
         """The capabilities file's entries last read well (``fedclient.availability``)."""
@@ -202,7 +204,8 @@ class FederatedRun:
 
         ``then_pull`` (synchronous runs): the same call long-polls for the version after
         the update's base (one call per round instead of two); a version that comes back is
-        kept for :meth:`_wait_for_model`."""
+        kept for :meth:`_wait_for_model`, as is the :class:`LeftOut` that comes instead of
+        its weights when its round leaves this robot out."""
         pending = self.state.pending
         if pending is None:
             return True
@@ -217,9 +220,12 @@ class FederatedRun:
                     metrics=pending.metrics,
                     update_id=pending.id,
                     wait=self.cfg.server.status_poll,
+                    only_if_selected=True,  # a robot the next round leaves out needs no weights
                 )
                 if isinstance(following, GlobalModel):
                     self._prefetched = following
+                elif isinstance(following, LeftOut) and following.version > result.global_version:
+                    self._left_out = following
             else:
                 result = await client.push(
                     weights,
@@ -296,13 +302,17 @@ class FederatedRun:
                 # (no global model yet: the operator's initial model is awaited here)
                 after = self.state.held_version if info.synchronous else -1
                 self._tell_operators("waiting for the server", model_version=after)
-                model = await self._wait_for_model(client, after)
-                if info.synchronous:
-                    model = await self._await_selection(client, model)
+                # (synchronous: a version whose round leaves this robot out comes without
+                # its weights, as LeftOut, and the wait goes on for one that selects it)
+                found = await self._wait_for_model(client, after, sampled=info.synchronous)
+                if info.synchronous or isinstance(found, LeftOut):
+                    model = await self._await_selection(client, found)
+                else:
+                    model = found
                 if model.run_complete:
                     return await self._finish(client, model.version, model.weights)
                 if not info.synchronous and model.version == self.state.trained_on:
-                    model = await self._wait_for_model(client, model.version)
+                    model = await self._wait_for_weights(client, model.version)
                     if model.run_complete:
                         return await self._finish(client, model.version, model.weights)
                 weights = self._usable(model)
@@ -315,21 +325,37 @@ class FederatedRun:
             final = await client.wait_for_model(-1)
             return await self._finish(client, final.version, final.weights)
 
-    async def _wait_for_model(self, client: FederationClient, after: int) -> GlobalModel:
+    async def _wait_for_weights(self, client: FederationClient, after: int) -> GlobalModel:
+        found = await self._wait_for_model(client, after, sampled=False)
+        if isinstance(found, LeftOut):  # (not asked for: only_if_selected was off)
+            raise TypeError("a download without only_if_selected answered LeftOut")
+        return found
+
+    async def _wait_for_model(
+        self, client: FederationClient, after: int, *, sampled: bool
+    ) -> GlobalModel | LeftOut:
         """``client.wait_for_model(after)``, making sure meanwhile that the server still holds
-        the last acknowledged update until a version after its acknowledgement appears."""
-        prefetched, self._prefetched = self._prefetched, None
-        if prefetched is not None and prefetched.version > after:
-            if self._sent is not None and prefetched.version > self._sent[1]:
+        the last acknowledged update until a version after its acknowledgement appears.
+
+        ``sampled``: the weights only if the version's round selects this robot (or it is
+        the final model); otherwise :class:`LeftOut` names it (see ``pull_if_selected``)."""
+        found: GlobalModel | LeftOut | None
+        found, self._prefetched, self._left_out = (
+            self._prefetched or self._left_out,
+            None,
+            None,
+        )
+        if found is not None and found.version > after:
+            if self._sent is not None and found.version > self._sent[1]:
                 self._sent = None
-            return prefetched
+            return found
         while self._sent is not None:
             pending, acked = self._sent
-            model = await client.pull(after, wait=self.cfg.server.status_poll)
-            if model is not None:
-                if model.version > acked:
+            found = await self._pull(client, after, self.cfg.server.status_poll, sampled)
+            if found is not None:
+                if found.version > acked:
                     self._sent = None
-                return model
+                return found
             status = await client.status()
             if status.global_version > acked or status.state == "complete":
                 self._sent = None  # committed with a version (or the run is over)
@@ -343,27 +369,44 @@ class FederatedRun:
                 self._sent = None
                 self.state = replace(self.state, pending=pending)
                 await self._push_pending(client)  # sets _sent again once acknowledged
-        return await client.wait_for_model(after)
+        while (found := await self._pull(client, after, _SELECTION_POLL, sampled)) is None:
+            pass
+        return found
 
-    async def _await_selection(self, client: FederationClient, model: GlobalModel) -> GlobalModel:
+    @staticmethod
+    async def _pull(
+        client: FederationClient, after: int, wait: float, sampled: bool
+    ) -> GlobalModel | LeftOut | None:
+        if sampled:
+            return await client.pull_if_selected(after, wait=wait)
+        return await client.pull(after, wait=wait)
+
+    async def _await_selection(
+        self, client: FederationClient, model: GlobalModel | LeftOut
+    ) -> GlobalModel:
         """``model`` if this robot may train on it; if the server sampled the round it opens
-        without this robot, the first later version that selects it (or the final model),
-        waited for in long-polls of ``_SELECTION_POLL`` seconds. A server that does not sample
-        says ``not_selected = false``: one status call per round."""
+        without this robot (or ``model`` is a :class:`LeftOut`: a version whose weights were
+        not sent for that reason), the first later version that selects it (or the final
+        model), waited for in long-polls of ``_SELECTION_POLL`` seconds. A server that does
+        not sample says ``not_selected = false``: one status call per round."""
         told = -1
         known = model.version  # the newest version known to exist (its weights maybe not here)
-        while not model.run_complete:
+        held = model if isinstance(model, GlobalModel) else None
+        while held is None or not held.run_complete:
             status = await client.status()
             if not status.registered:  # (expired while it waited): back into the pool
                 await client.join()
                 status = await client.status()
             current = status.global_version
-            if not status.not_selected and current >= model.version:
-                if current == model.version:
-                    return model
-                newer = await client.pull(model.version)  # selected for a version not held
+            target = held.version if held is not None else known
+            if not status.not_selected and current >= target:
+                if held is not None and current == held.version:
+                    return held
+                # selected for a version not held (a newer one, or the left-out one's round
+                # refilled with this robot)
+                newer = await client.pull(target if held is not None else target - 1)
                 if newer is not None:
-                    model, known = newer, newer.version
+                    held, known = newer, max(known, newer.version)
                 continue
             if status.not_selected:
                 known = max(known, current)
@@ -384,9 +427,9 @@ class FederatedRun:
             if isinstance(answer, LeftOut):
                 known = answer.version
             elif answer is not None:
-                model = answer
-                known = max(known, model.version)
-        return model
+                held = answer
+                known = max(known, held.version)
+        return held
 
     async def _finish(
         self, client: FederationClient, version: int, weights: Mapping[str, Any]

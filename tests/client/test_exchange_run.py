@@ -32,15 +32,15 @@ async def test_each_round_is_one_call_where_the_server_has_exchange(
     assert sorted(rows) == [(0, 1), (1, 2)]
     for name, array in v2.items():
         np.testing.assert_array_equal(final[name], array)
+    calls = counting.calls
     if server_has_exchange:
-        # both updates went up in Exchange calls, which brought back versions 1 and 2: the
-        # only download is the initial model's
-        assert counting.calls["Exchange"] == 2 and counting.calls["UploadUpdate"] == 0
-        assert counting.calls["DownloadModel"] == 1
+        # both updates went up in Exchange calls, which brought back versions 1 and 2 (each
+        # call may wait status_poll for them: ample here): the only download is version 0's
+        assert calls["Exchange"] == 2 and calls["UploadUpdate"] == 0, calls
+        assert calls["DownloadModel"] == 1, calls
     else:
-        assert counting.calls["Exchange"] == 1  # tried once, then not again
-        assert counting.calls["UploadUpdate"] == 2
-        assert counting.calls["DownloadModel"] >= 3
+        assert calls["Exchange"] == 1, calls  # tried once, then not again
+        assert calls["UploadUpdate"] >= 2 and calls["DownloadModel"] >= 3, calls
 
 
 async def _run(tmp_path: Path, srv: Any, target: str) -> Any:
@@ -50,7 +50,7 @@ async def _run(tmp_path: Path, srv: Any, target: str) -> Any:
             "server": {
                 "address": target,
                 "token_file": str(srv.token_file("r")),
-                "status_poll": 0.5,
+                "status_poll": 5.0,  # (how long an Exchange may wait for the next version)
                 "retry_max_elapsed": 10.0,
             },
             "train": {"episodes_per_round": 2, "eval_episodes": 1, "max_episode_steps": 30},

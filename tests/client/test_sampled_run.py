@@ -5,6 +5,7 @@ from its capabilities file."""
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import logging
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from fedclient.config import parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun
 from fedserver.sampling import select
+from fedserver.transport import FederationServicer
 
 
 def _robot(tmp_path: Path, srv: Any, **server: Any) -> Any:
@@ -181,3 +183,64 @@ async def test_a_robot_left_out_of_two_rounds_downloads_only_the_version_it_trai
     told = [a.version for a in answers if isinstance(a, LeftOut)]
     got = [a.version for a in answers if isinstance(a, GlobalModel)]
     assert told == [1] and got == [2], answers
+
+
+@pytest.mark.asyncio
+async def test_a_robot_the_next_round_leaves_out_is_sent_no_weights_of_it(
+    tmp_path: Path, server_factory: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Prepare: 1 of r and x per round; the seed's draws: round 1 r, round 2 x, round 3 r.
+    # The server records whose download carried which version's weights.
+    seed = next(
+        s
+        for s in range(5000)
+        if [select("rx", 1, seed=s, round_number=n) for n in (1, 2, 3)] == [["r"], ["x"], ["r"]]
+    )
+    who: contextvars.ContextVar[str] = contextvars.ContextVar("who")
+    weights_sent: list[tuple[str, int]] = []
+    send_model, encoded = FederationServicer._send_model, FederationServicer._encoded
+
+    async def recording_send(self: Any, request: Any, context: Any, client_id: str) -> None:
+        who.set(client_id)
+        await send_model(self, request, context, client_id)
+
+    def recording_encoded(self: Any, snapshot: Any) -> Any:
+        weights_sent.append((who.get(), snapshot.version))
+        return encoded(self, snapshot)
+
+    monkeypatch.setattr(FederationServicer, "_send_model", recording_send)
+    monkeypatch.setattr(FederationServicer, "_encoded", recording_encoded)
+    async with server_factory(rounds=3, min_clients=1, sample=1, sample_seed=seed) as srv:
+        cfg = _robot(tmp_path, srv)
+        x = srv.client("x")
+        await x.join()
+        env: Any = make_env(cfg)
+        try:
+            run = FederatedRun(cfg, tmp_path / "r", env)
+            task = asyncio.create_task(run.run())
+            for _ in range(300):  # both registered before round 1 opens (bounded: 30 s)
+                if srv.coordinator.status().registered_clients == 2:
+                    break
+                await asyncio.sleep(0.1)
+            await srv.publish_initial(run.learner.get_weights())
+            # Execute: r trains round 1 and learns with its upload that round 2 is x's
+            for _ in range(600):
+                if srv.coordinator.status().global_version == 1 and run.state.round == 1:
+                    break
+                await asyncio.sleep(0.1)
+            v1 = await x.wait_for_model(0, timeout=30)
+            await x.push(v1.weights, base_version=1, num_samples=10)
+            final = await asyncio.wait_for(task, 120)
+        finally:
+            env.close()
+            await x.close()
+        rows = srv.store._db.execute(
+            "SELECT client_id, base_version FROM updates WHERE base_version >= 0"
+        ).fetchall()
+        v3 = srv.store.load_model(3)
+    # Assert: r trained on versions 0 and 2; version 1's weights went to x alone
+    assert sorted(rows) == [("r", 0), ("r", 2), ("x", 1)]
+    assert [v for c, v in weights_sent if c == "r"] == [0, 2, 3]
+    assert ("x", 1) in weights_sent
+    for name, array in v3.items():
+        np.testing.assert_array_equal(final[name], array)
