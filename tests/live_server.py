@@ -154,6 +154,8 @@ class CountingInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[misc]
     def __init__(self, without: str | None = None) -> None:
         self.without = without
         self.calls: Counter[str] = Counter()
+        self.order: list[str] = []
+        """The methods called, in order."""
 
     async def intercept_service(
         self,
@@ -162,6 +164,7 @@ class CountingInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[misc]
     ) -> grpc.RpcMethodHandler | None:
         method = handler_call_details.method.rsplit("/", 1)[-1]
         self.calls[method] += 1
+        self.order.append(method)
         if method == self.without:
             return None
         return await continuation(handler_call_details)

@@ -39,7 +39,11 @@ async def test_each_round_is_one_call_where_the_server_has_exchange(
         assert calls["Exchange"] == 2 and calls["UploadUpdate"] == 0, calls
         assert calls["DownloadModel"] == 1, calls
     else:
-        assert calls["Exchange"] == 1, calls  # tried once, then not again
+        # tried until the server said it has no such method, then never again (a first try
+        # may end INTERNAL instead: grpc.aio reports a write that loses the race with the
+        # server's status so, grpc/grpc#36066; that try is retried)
+        first_upload = counting.order.index("UploadUpdate")
+        assert calls["Exchange"] >= 1 and "Exchange" not in counting.order[first_upload:], calls
         assert calls["UploadUpdate"] >= 2 and calls["DownloadModel"] >= 3, calls
 
 

@@ -236,7 +236,9 @@ async def test_against_a_server_without_exchange_it_uploads_alone(server_factory
     assert first[1] is None and second[1] is None
     assert not first[0].duplicate and not second[0].duplicate
     assert status.global_version == 2  # both updates made their versions
-    assert old.calls["Exchange"] == 1  # tried once, then uploads apart
+    # tried until the server said it has no such method (a first try may end INTERNAL:
+    # grpc/grpc#36066, retried), then uploads apart
+    assert "Exchange" not in old.order[old.order.index("UploadUpdate") :], old.order
     assert old.calls["UploadUpdate"] == 2
 
 
