@@ -137,10 +137,9 @@ class FederatedRun:
         self._sent: tuple[PendingUpdate, int] | None = None
         """The last acknowledged update and the global version at its acknowledgement, until
         a later version shows the server committed it (see the module docstring)."""
-        self._prefetched: GlobalModel | None = None
-        """The version after the last update, when its upload brought it back."""
-        self._left_out: LeftOut | None = None
-        """Or the version after it, when its round left this robot out (no weights came)."""
+        self._following: GlobalModel | LeftOut | None = None
+        """The version after the last update, when its upload brought it back (as LeftOut if
+        its round leaves this robot out: no weights came)."""
         self.check = ModelCheck(cfg, env, self.learner, seed=cfg.robot.seed)
         self._facts: dict[str, str] = {}
         """The capabilities file's entries last read well (``fedclient.availability``)."""
@@ -222,10 +221,7 @@ class FederatedRun:
                     wait=self.cfg.server.status_poll,
                     only_if_selected=True,  # a robot the next round leaves out needs no weights
                 )
-                if isinstance(following, GlobalModel):
-                    self._prefetched = following
-                elif isinstance(following, LeftOut) and following.version > result.global_version:
-                    self._left_out = following
+                self._following = following
             else:
                 result = await client.push(
                     weights,
@@ -339,12 +335,7 @@ class FederatedRun:
 
         ``sampled``: the weights only if the version's round selects this robot (or it is
         the final model); otherwise :class:`LeftOut` names it (see ``pull_if_selected``)."""
-        found: GlobalModel | LeftOut | None
-        found, self._prefetched, self._left_out = (
-            self._prefetched or self._left_out,
-            None,
-            None,
-        )
+        found, self._following = self._following, None
         if found is not None and found.version > after:
             if self._sent is not None and found.version > self._sent[1]:
                 self._sent = None

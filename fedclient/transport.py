@@ -384,9 +384,12 @@ class Transport:
     ) -> tuple[PushResult, GlobalModel | NotModified | None] | None:
         """Upload a trained update and download what follows ``after_version`` in one call.
 
-        None: the server has no Exchange (an older server; nothing was sent). Errors before
-        the acknowledgement are the upload's; once the update is acknowledged, a failure of
-        the download half gives ``(result, None)`` (the update stands; download as usual).
+        None: the server has no Exchange (an older server; it took nothing in). Errors
+        before the acknowledgement are the upload's; once the update is acknowledged, a
+        failure of the download half gives ``(result, None)`` (the update stands; download
+        as usual). (grpc.aio may report a server's early refusal, UNIMPLEMENTED included, as
+        INTERNAL when a request write loses the race with it, grpc/grpc#36066: that comes as
+        a retryable TransportError.)
         """
         meta, views = prepare(weights)
         header = _update_header(client_id, update_id, meta, base_version, num_samples, metrics)
