@@ -114,13 +114,13 @@ def server_args(
     spec: FleetSpec,
     state: Path,
     host: str = "127.0.0.1",
-    exit_when_done: bool = True,
     provisioned: Sequence[str] = (),
 ) -> list[str]:
-    """The fedserver options of ``spec``'s run: with ``exit_when_done`` it exits once every
-    robot has left, else fedsim stops it once every robot's job has ended; ``provisioned``:
-    the options of what fedsim provisioned (the initial model, TLS). The server runs where
-    fedsim runs: its TensorBoard directory is ``--tensorboard``'s own."""
+    """The fedserver options of ``spec``'s run (fedsim stops the server once every robot's
+    job has ended: a robot that starts late, or is restarted, still finds it, even after
+    the run completed); ``provisioned``: the options of what fedsim provisioned (the initial
+    model, TLS). The server runs where fedsim runs: its TensorBoard directory is
+    ``--tensorboard``'s own."""
     args = [
         "--listen", host_port(host, 0),
         "--state-dir", str(state),
@@ -128,7 +128,6 @@ def server_args(
         "--min-clients", str(spec.round_size),
         "--round-deadline", "7200",
         "--strategy", spec.strategy,
-        *(["--exit-when-done"] if exit_when_done else []),
     ]  # fmt: skip
     args += provisioned
     server_tb = tensorboard_dir(spec, "server")
@@ -247,7 +246,7 @@ def launch(spec: FleetSpec, out: Path, servers: Processes, backend: Backend) -> 
         tls_host = host if backend.tls else None
         fleet = provision(spec, out, tls_host)
         state = out / "server" / "state"
-        args = server_args(spec, state, host, not backend.restarts, fleet.server_args)
+        args = server_args(spec, state, host, fleet.server_args)
         port = servers.start_server(args, out / "server")
     return [
         backend.start(robot_job(spec, i, out, host, port, fleet, backend.in_place))
@@ -275,9 +274,8 @@ def run_batch(batch: Sequence[FleetSpec], root: Path, servers: Processes, backen
     wait_all(backend, [s for spec, out in runs for s in evaluate_elsewhere(spec, out, backend)])
     for name, proc in servers.procs:
         if name == "server" and proc.poll() is None:
-            if backend.restarts:  # a robot restarted after it left needs its server
-                proc.terminate()
-            proc.wait(timeout=60)  # the others exit once every agent has left
+            proc.terminate()  # (every robot's job has ended)
+            proc.wait(timeout=60)
 
 
 def merge_batches(
