@@ -6,8 +6,9 @@ acknowledged to a robot is not in the final versions).
 A light robot is a real ``FederationClient`` (its own connection and credential) that does
 what a fedclient robot does on the wire, with the training replaced by a sleep: join, long-poll
 the next version, "train", upload (an idempotent update id) and long-poll the next version in
-the same call (``Exchange``; ``--separate``: two calls, as before), repeat, leave. The model has the
-paper's Q-network shape unless ``--params`` asks for a flat one of that size.
+the same call (``ExchangeSmall`` for a model of up to 1 MiB, else ``Exchange``; ``--stream``:
+``Exchange`` whatever the size; ``--separate``: two calls, as before), repeat, leave. The
+model has the paper's Q-network shape unless ``--params`` asks for a flat one of that size.
 
     python bench/fleet_load.py --robots 200 --processes 4 --rounds 5
     python bench/fleet_load.py --robots 1000 --train 0 --rounds 6     # federation overhead only
@@ -48,6 +49,7 @@ from benchlib import (
 )
 
 from fedclient.client import ClientCredentials, FederationClient, GlobalModel, RetryPolicy
+from fedrl.wire import SMALL_EXCHANGE_BYTES
 from fedserver.store import StateStore
 
 HERE = Path(__file__).resolve().parent
@@ -61,6 +63,7 @@ async def _robot(
     train: float,
     seed: int,
     exchange: bool,
+    small: bool,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     client = FederationClient(
@@ -69,6 +72,7 @@ async def _robot(
         credentials=creds,
         retry=RetryPolicy(initial=0.2, max_delay=2.0, max_elapsed=300),
         call_timeout=120,
+        small_exchange_bytes=SMALL_EXCHANGE_BYTES if small else 0,
     )
     acked, uploads, downloads = [], [], []
     async with client:
@@ -111,7 +115,15 @@ async def _worker(spec: dict[str, Any]) -> list[dict[str, Any]]:
     tokens: dict[str, str | None] = spec["tokens"]
     return await asyncio.gather(
         *(
-            _robot(cid, spec["target"], token_credentials(tok), spec["train"], i, spec["exchange"])
+            _robot(
+                cid,
+                spec["target"],
+                token_credentials(tok),
+                spec["train"],
+                i,
+                spec["mode"] != "separate",
+                spec["mode"] == "small",
+            )
             for i, (cid, tok) in enumerate(tokens.items())
         )
     )
@@ -124,7 +136,7 @@ def _start_workers(
     processes: int,
     train: float,
     workdir: Path,
-    exchange: bool,
+    mode: str,
 ) -> list[subprocess.Popen[bytes]]:
     ids = sorted(tokens)
     procs = []
@@ -132,7 +144,7 @@ def _start_workers(
         share = {cid: tokens[cid] for cid in ids[p::processes]}
         spec = workdir / f"worker{p}.json"
         spec.write_text(
-            json.dumps({"target": target, "tokens": share, "train": train, "exchange": exchange})
+            json.dumps({"target": target, "tokens": share, "train": train, "mode": mode})
         )
         procs.append(
             subprocess.Popen(
@@ -160,6 +172,17 @@ def _lost(state_dir: Path, acked: set[str], rounds: int, robots: int) -> tuple[i
     return missing, complete
 
 
+_MODES = {
+    "small": "ExchangeSmall (Exchange past 1 MiB)",
+    "stream": "Exchange",
+    "separate": "upload and download apart",
+}
+
+
+def _mode(args: argparse.Namespace) -> str:
+    return "separate" if args.separate else "stream" if args.stream else "small"
+
+
 def run_fleet(args: argparse.Namespace) -> int:
     ids = [f"robot-{i:04d}" for i in range(args.robots)]
     with tempfile.TemporaryDirectory(dir=args.state_root) as tmp:
@@ -184,7 +207,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         )  # fmt: skip
         started = time.perf_counter()
         workers = _start_workers(
-            server.target, tokens, args.processes, args.train, workdir, not args.separate
+            server.target, tokens, args.processes, args.train, workdir, _mode(args)
         )
         results: list[dict[str, Any]] = []
         for w in workers:
@@ -208,7 +231,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"model {sum(a.size for a in model.values()):,} params ({nbytes / 1e3:.0f} kB), "
         f"train {args.train:g} s, auth {args.auth}, "
         f"{'fsync per update' if args.sync_updates else 'group commit'}, "
-        f"{'upload and download apart' if args.separate else 'Exchange'}"
+        f"{_MODES[_mode(args)]}"
     )
     print(f"  wall time            {wall:8.1f} s")
     if rounds:
@@ -385,6 +408,11 @@ def main() -> int:
         "--separate",
         action="store_true",
         help="upload and long-poll in two calls per round (as before Exchange) instead of one",
+    )
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="stream every update (Exchange), also those ExchangeSmall would carry",
     )
     p.add_argument("--auth-cost", action="store_true", help="measure the per-call auth cost")
     p.add_argument("--calls", type=int, default=2000, help="--auth-cost: calls per measurement")

@@ -7,8 +7,11 @@ acknowledgement, a 200-byte header and the model's bytes down once all N robots 
 uploaded. The server only counts the uploads: no authentication, checksums, files, SQLite,
 aggregation or logging. What a round costs here is what any server written on gRPC Python
 pays on this machine before doing anything; compare with ``fleet_load.py --train 0``.
+``--unary``: one unary call per robot per round instead, as ``ExchangeSmall`` makes (the
+header and the model up in one message; the acknowledgement, a header and the model down in
+another).
 
-    python bench/grpc_floor.py --robots 1000 --processes 4 --rounds 8
+    python bench/grpc_floor.py --robots 1000 --processes 4 --rounds 8 [--unary]
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from typing import Any
 import grpc
 
 METHOD = "/floor.Floor/Exchange"
+UNARY_METHOD = "/floor.Floor/Unary"
 HEADER = b"h" * 200
 ACK = b"a" * 20
 OPTIONS = [
@@ -51,12 +55,10 @@ async def _serve(robots: int, rounds: int, model_bytes: int, port_file: Path) ->
     closes: list[tuple[float, float]] = []  # (wall clock, server CPU) at each round's close
     done = asyncio.Event()
 
-    async def exchange(requests: AsyncIterator[bytes], context: Any) -> AsyncIterator[bytes]:
-        async for _ in requests:
-            pass
+    def counted() -> asyncio.Event:
+        """Count one upload (closing the round with the last); the gate of its round."""
         gate = gates.setdefault(state["round"], asyncio.Event())
         state["uploads"] += 1
-        yield ACK
         if state["uploads"] == robots:
             closes.append((time.perf_counter(), _cpu()))
             state["uploads"] = 0
@@ -64,14 +66,27 @@ async def _serve(robots: int, rounds: int, model_bytes: int, port_file: Path) ->
             gate.set()
             if state["round"] == rounds:
                 done.set()
-        await gate.wait()
+        return gate
+
+    async def exchange(requests: AsyncIterator[bytes], context: Any) -> AsyncIterator[bytes]:
+        async for _ in requests:
+            pass
+        yield ACK
+        await counted().wait()
         yield HEADER
         yield model
 
+    async def unary(request: bytes, context: Any) -> bytes:
+        await counted().wait()
+        return ACK + HEADER + model
+
     server = grpc.aio.server(options=OPTIONS)
-    handler = grpc.stream_stream_rpc_method_handler(exchange)
+    handlers = {
+        "Exchange": grpc.stream_stream_rpc_method_handler(exchange),
+        "Unary": grpc.unary_unary_rpc_method_handler(unary),
+    }
     server.add_generic_rpc_handlers(
-        (grpc.method_handlers_generic_handler("floor.Floor", {"Exchange": handler}),)
+        (grpc.method_handlers_generic_handler("floor.Floor", handlers),)
     )
     port = server.add_insecure_port("127.0.0.1:0")
     await server.start()
@@ -82,26 +97,43 @@ async def _serve(robots: int, rounds: int, model_bytes: int, port_file: Path) ->
     print(json.dumps(closes))
 
 
-async def _robot(target: str, rounds: int, model_bytes: int) -> None:
+async def _robot(
+    target: str, rounds: int, model_bytes: int, unary: bool, timeout: float | None
+) -> None:
     model = b"m" * model_bytes
     channel = grpc.aio.insecure_channel(
         target, options=[*OPTIONS, ("grpc.use_local_subchannel_pool", 1)]
     )
     call_of = channel.stream_stream(METHOD)
+    unary_of = channel.unary_unary(UNARY_METHOD)
     async with channel:
         for _ in range(rounds):
+            if unary:
+                answer = await unary_of(
+                    HEADER + model, metadata=(("authorization", "x"),), timeout=timeout
+                )
+                if len(answer) != len(ACK) + len(HEADER) + model_bytes:
+                    raise RuntimeError(f"unexpected answer of {len(answer)} bytes")
+                continue
 
             async def messages() -> AsyncIterator[bytes]:
                 yield HEADER
                 yield model
 
-            got = [m async for m in call_of(messages(), metadata=(("authorization", "x"),))]
+            call = call_of(messages(), metadata=(("authorization", "x"),), timeout=timeout)
+            got = [m async for m in call]
             if len(got) != 3 or len(got[2]) != model_bytes:
                 raise RuntimeError(f"unexpected answer: {[len(m) for m in got]}")
 
 
-async def _worker(target: str, robots: int, rounds: int, model_bytes: int) -> None:
-    await asyncio.gather(*(_robot(target, rounds, model_bytes) for _ in range(robots)))
+async def _worker(args: argparse.Namespace) -> None:
+    timeout = args.timeout or None
+    await asyncio.gather(
+        *(
+            _robot(args.target, args.rounds, args.bytes, args.unary, timeout)
+            for _ in range(args.robots)
+        )
+    )
     print(_cpu())
 
 
@@ -111,6 +143,10 @@ def main() -> int:
     p.add_argument("--processes", type=int, default=4)
     p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--bytes", type=int, default=132_748, help="model size (the paper's MLP)")
+    p.add_argument("--unary", action="store_true", help="one unary call per round (ExchangeSmall)")
+    p.add_argument(
+        "--timeout", type=float, default=0, help="a deadline on each call, seconds (0: none)"
+    )
     p.add_argument("--role", choices=["server", "worker"], help=argparse.SUPPRESS)
     p.add_argument("--target", help=argparse.SUPPRESS)
     p.add_argument("--port-file", help=argparse.SUPPRESS)
@@ -119,7 +155,7 @@ def main() -> int:
         asyncio.run(_serve(args.robots, args.rounds, args.bytes, Path(args.port_file)))
         return 0
     if args.role == "worker":
-        asyncio.run(_worker(args.target, args.robots, args.rounds, args.bytes))
+        asyncio.run(_worker(args))
         return 0
     me = [sys.executable, str(Path(__file__).resolve())]
     with tempfile.TemporaryDirectory() as tmp:
@@ -153,6 +189,9 @@ def main() -> int:
                     str(args.rounds),
                     "--bytes",
                     str(args.bytes),
+                    "--timeout",
+                    str(args.timeout),
+                    *(["--unary"] if args.unary else []),
                 ],
                 stdout=subprocess.PIPE,
             )
@@ -171,7 +210,9 @@ def main() -> int:
     cpu = [b[1] - a[1] for a, b in itertools.pairwise(closes)]
     print(
         f"grpc floor: {args.robots} robots in {args.processes} processes, {args.rounds} rounds, "
-        f"{args.bytes / 1e3:.0f} kB up and down per robot per round"
+        f"{args.bytes / 1e3:.0f} kB up and down per robot per round, "
+        f"{'one unary call' if args.unary else 'one bidirectional call'} each, "
+        f"{f'deadline {args.timeout:g} s' if args.timeout else 'no deadline'}"
     )
     print(f"  round time           p50 {statistics.median(rounds):6.2f} s  (rounds 2..)")
     print(f"  server CPU           {statistics.median(cpu):6.2f} s per round")

@@ -46,6 +46,7 @@ from fedclient.transport import (
     TransportError,
     UnknownClientError,
 )
+from fedrl.wire import SMALL_EXCHANGE_BYTES
 
 __all__ = [
     "AuthenticationError",
@@ -124,7 +125,11 @@ class FederationClient:
         credentials: ClientCredentials | None = None,
         max_model_bytes: int = DEFAULT_MAX_MODEL_BYTES,
         keepalive: float = 30.0,
+        small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
     ) -> None:
+        """``small_exchange_bytes``: :meth:`push_and_pull` sends updates of up to this many
+        tensor bytes in one message each way (the server's ExchangeSmall), larger ones
+        streamed (Exchange); 0 streams every update."""
         if max_model_bytes < 1:
             raise ValueError(f"max_model_bytes must be positive, got {max_model_bytes}")
         self.target = target
@@ -135,7 +140,12 @@ class FederationClient:
         self.max_model_bytes = max_model_bytes
         """A download announcing more bytes is refused before anything is allocated."""
         self.run: RunInfo | None = None
-        self._transport = Transport(target, credentials=credentials, keepalive=keepalive)
+        self._transport = Transport(
+            target,
+            credentials=credentials,
+            keepalive=keepalive,
+            small_exchange_bytes=small_exchange_bytes,
+        )
         self._rng = random.Random()
         self._exchange_supported = True
 
@@ -262,7 +272,8 @@ class FederationClient:
     ) -> tuple[PushResult, GlobalModel | LeftOut | None]:
         """:meth:`push` a trained update, then :meth:`pull` the version after
         ``base_version`` (long-polling up to ``wait`` s), in one call (the server's
-        ``Exchange``): the server handles one call per round instead of two.
+        ``ExchangeSmall`` for a small model, else ``Exchange``): the server handles one call
+        per round instead of two.
 
         The model is None if no newer version appeared in time, or if the download half
         failed after the update was acknowledged (the update stands: pull as usual). With

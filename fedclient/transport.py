@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import grpc
 import numpy as np
@@ -31,7 +31,11 @@ from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
     MAX_MESSAGE_BYTES,
+    SMALL_EXCHANGE_BYTES,
+    chunk_list_parser,
+    chunk_list_parts,
     chunk_parser,
+    data_chunk_parts,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
@@ -40,6 +44,10 @@ from fedrl.wire import (
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 log = logging.getLogger("fedclient")
+T = TypeVar("T")
+_SMALL_HEADER_BYTES = 64 << 10
+"""An update whose header is larger (a model of very many tensors) goes in Exchange, which
+sends the header as a message of its own."""
 
 
 class FederationClientError(Exception):
@@ -263,6 +271,7 @@ class Transport:
         chunk_bytes: int = 1 << 20,
         credentials: ClientCredentials | None = None,
         keepalive: float = 30.0,
+        small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
     ) -> None:
         self.target = target
         self.chunk_bytes = chunk_bytes
@@ -293,6 +302,16 @@ class Transport:
             response_deserializer=chunk_parser(pb.ModelChunk),
             _registered_method=True,
         )
+        # ... and, for a small model, in one message each way
+        self._exchange_small = self._channel.unary_unary(
+            "/fedrl.v1.Federation/ExchangeSmall",
+            request_serializer=serialize_chunk,
+            response_deserializer=chunk_list_parser(pb.ModelChunks, pb.ModelChunk),
+            _registered_method=True,
+        )
+        self.small_exchange_bytes = small_exchange_bytes
+        """Updates of up to this many tensor bytes go in ExchangeSmall (0: never); set to 0
+        by itself once the server says it has no ExchangeSmall."""
 
     async def close(self) -> None:
         await self._channel.close()
@@ -382,7 +401,8 @@ class Transport:
         timeout: float,
         max_bytes: int,
     ) -> tuple[PushResult, GlobalModel | NotModified | None] | None:
-        """Upload a trained update and download what follows ``after_version`` in one call.
+        """Upload a trained update and download what follows ``after_version`` in one call
+        (ExchangeSmall for an update of up to ``small_exchange_bytes``, else Exchange).
 
         None: the server has no Exchange (an older server; it took nothing in). Errors
         before the acknowledgement are the upload's; once the update is acknowledged, a
@@ -401,6 +421,14 @@ class Transport:
                 only_if_selected=only_if_selected,
             )
         )
+        if meta.total_bytes <= self.small_exchange_bytes:
+            head = pb.UpdateChunk(header=header).SerializeToString()
+            if len(head) <= _SMALL_HEADER_BYTES:
+                answer = await self._small(head, views, timeout, max_bytes)
+                if answer is not None:
+                    return answer
+                log.info("the server at %s has no ExchangeSmall: using Exchange", self.target)
+                self.small_exchange_bytes = 0
         call = self._exchange(
             self._update_messages(header, views), timeout=timeout, metadata=self._metadata
         )
@@ -421,6 +449,35 @@ class Transport:
             return result, await _read_model(chunks, call.cancel, max_bytes)
         except grpc.aio.AioRpcError as exc:
             log.info("exchange: the update stands; its download failed (%s)", exc.code().name)
+        except FederationClientError as exc:
+            log.info("exchange: the update stands; its download failed (%s)", exc)
+        return result, None
+
+    async def _small(
+        self, head: bytes, views: list[memoryview], timeout: float, max_bytes: int
+    ) -> tuple[PushResult, GlobalModel | NotModified | None] | None:
+        """:meth:`exchange` through ExchangeSmall; None if the server does not have it."""
+        request = b"".join(
+            chunk_list_parts(
+                [[head], *(data_chunk_parts(p) for p in iter_chunk_parts(views, self.chunk_bytes))]
+            )
+        )
+        try:
+            chunks = await self._exchange_small(request, timeout=timeout, metadata=self._metadata)
+        except grpc.aio.AioRpcError as exc:
+            if exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+                return None
+            raise _translate(exc) from exc
+        first = chunks[0] if chunks else None
+        if not isinstance(first, pb.ModelChunk) or first.WhichOneof("kind") != "uploaded":
+            raise TransportError(
+                grpc.StatusCode.DATA_LOSS, "ExchangeSmall answered without acknowledging the upload"
+            )
+        result = _push_result(first.uploaded)
+        if len(chunks) == 1:  # (the server left the model to a download)
+            return result, None
+        try:
+            return result, await _read_model(_replay(chunks[1:]), _nothing, max_bytes)
         except FederationClientError as exc:
             log.info("exchange: the update stands; its download failed (%s)", exc)
         return result, None
@@ -468,6 +525,15 @@ class Transport:
             )
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
+
+
+async def _replay(items: list[T]) -> AsyncIterator[T]:
+    for item in items:
+        yield item
+
+
+def _nothing() -> None:
+    """(No call to cancel: ExchangeSmall's answer has arrived whole.)"""
 
 
 async def _read_model(

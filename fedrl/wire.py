@@ -7,7 +7,7 @@ description is encoded in exactly one place.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar, cast
 
 from google.protobuf.message import Message
 
@@ -54,13 +54,40 @@ def _varint(value: int) -> bytes:
         out.append(low | 0x80)
 
 
+def data_chunk_parts(parts: Sequence[memoryview | bytes]) -> list[memoryview | bytes]:
+    """:func:`encode_data_chunk`'s bytes as a list of pieces, not yet joined."""
+    size = sum(memoryview(p).nbytes for p in parts)
+    return [_DATA_TAG, _varint(size), *parts]
+
+
 def encode_data_chunk(parts: Sequence[memoryview | bytes]) -> bytes:
     """The wire bytes of a ``ModelChunk`` / ``UpdateChunk`` whose ``data`` is the
     concatenation of ``parts``: exactly what ``SerializeToString`` gives, with one copy of the
     payload instead of three (slice to bytes, message construction, serialization), which was
     most of the CPU time of a large transfer."""
-    size = sum(memoryview(p).nbytes for p in parts)
-    return b"".join((_DATA_TAG, _varint(size), *parts))
+    return b"".join(data_chunk_parts(parts))
+
+
+SMALL_EXCHANGE_BYTES = 1 << 20
+"""Largest model (tensor bytes) that ``ExchangeSmall`` carries in one message: a robot sends
+updates up to this size through it, and the server puts a version up to this size in the
+answer (a larger one is left to a download). Both sides' message limits leave room for it
+and a header."""
+CHUNKS_FIELD_NUMBER = 1
+"""``chunks`` is field 1 of both ``UpdateChunks`` and ``ModelChunks`` (a test holds the proto
+to it)."""
+_CHUNKS_TAG = bytes([CHUNKS_FIELD_NUMBER << 3 | 2])
+
+
+def chunk_list_parts(chunks: Sequence[Sequence[memoryview | bytes]]) -> list[memoryview | bytes]:
+    """The wire bytes, as pieces, of an ``UpdateChunks`` / ``ModelChunks`` whose chunks are
+    the serialized chunk messages given, each as the list of its pieces (so a chunk's data
+    is copied once, when the pieces are joined)."""
+    out: list[memoryview | bytes] = []
+    for pieces in chunks:
+        size = sum(memoryview(p).nbytes for p in pieces)
+        out += (_CHUNKS_TAG, _varint(size), *pieces)
+    return out
 
 
 M = TypeVar("M", bound=Message)
@@ -85,12 +112,38 @@ def chunk_parser(message: type[M]) -> Callable[[bytes], M | memoryview]:
     made again on each access), anything else as the parsed message."""
 
     def parse(raw: bytes) -> M | memoryview:
+        return _parse_chunk(message, memoryview(raw), raw)
+
+    return parse
+
+
+def _parse_chunk(message: type[M], view: memoryview, raw: bytes | None = None) -> M | memoryview:
+    """``view`` (all of ``raw`` if given) as :func:`chunk_parser` describes."""
+    if view[:1] == _DATA_TAG:
+        size, start = _read_varint(view, 1)
+        if start > 0 and start + size == len(view):
+            return view[start:]
+    return message.FromString(raw if raw is not None else view.tobytes())  # (headers: small)
+
+
+def chunk_list_parser(
+    container: type[Message], message: type[M]
+) -> Callable[[bytes], list[M | memoryview]]:
+    """Deserializer for ``ExchangeSmall``'s ``UpdateChunks`` / ``ModelChunks``: the chunks, each
+    as :func:`chunk_parser` gives it (a data chunk as a view of the received bytes). A message
+    with anything but its chunks in it is parsed by protobuf instead."""
+
+    def parse(raw: bytes) -> list[M | memoryview]:
         view = memoryview(raw)
-        if view[:1] == _DATA_TAG:
-            size, start = _read_varint(view, 1)
-            if start > 0 and start + size == len(view):
-                return view[start:]
-        return message.FromString(raw)
+        chunks: list[M | memoryview] = []
+        at, end = 0, len(view)
+        while at < end:
+            size, start = (-1, -1) if view[at] != _CHUNKS_TAG[0] else _read_varint(view, at + 1)
+            if start < 0 or start + size > end:
+                return list(cast(Any, container.FromString(raw)).chunks)
+            chunks.append(_parse_chunk(message, view[start : start + size]))
+            at = start + size
+        return chunks
 
     return parse
 

@@ -31,6 +31,9 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
+    SMALL_EXCHANGE_BYTES,
+    chunk_list_parser,
+    chunk_list_parts,
     chunk_parser,
     encode_data_chunk,
     meta_from_pb,
@@ -220,34 +223,39 @@ class FederationServicer(pb_grpc.FederationServicer):
         context: grpc.aio.ServicerContext[Any, Any],
         client_id: str,
     ) -> None:
+        found = await self._resolve(request, client_id)
+        if isinstance(found, pb.ModelChunk):
+            await context.write(found)
+            return
+        async with self.download_memory.hold(found.meta.total_bytes):
+            for message in self._encoded(found):
+                await context.write(message)
+        if self.metrics:
+            self.metrics.model_sent(found.meta.total_bytes)
+
+    async def _resolve(
+        self, request: pb.DownloadRequest, client_id: str
+    ) -> ModelSnapshot | pb.ModelChunk:
+        """What a download of ``request`` answers (after its long-poll): the version to
+        send, or the NotModified message that stands for it."""
         snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
         if snapshot is None:
-            await context.write(
-                pb.ModelChunk(
-                    not_modified=pb.NotModified(
-                        current_version=self.coord.version, run_complete=self.coord.run_complete
-                    )
+            return pb.ModelChunk(
+                not_modified=pb.NotModified(
+                    current_version=self.coord.version, run_complete=self.coord.run_complete
                 )
             )
-            return
         if (
             request.only_if_selected
             and not snapshot.run_complete
             and self.coord.left_out(client_id, snapshot.version)
         ):  # (a robot the round did not sample needs to know of the version, not its weights)
-            await context.write(
-                pb.ModelChunk(
-                    not_modified=pb.NotModified(
-                        current_version=snapshot.version, run_complete=False, not_selected=True
-                    )
+            return pb.ModelChunk(
+                not_modified=pb.NotModified(
+                    current_version=snapshot.version, run_complete=False, not_selected=True
                 )
             )
-            return
-        async with self.download_memory.hold(snapshot.meta.total_bytes):
-            for message in self._encoded(snapshot):
-                await context.write(message)
-        if self.metrics:
-            self.metrics.model_sent(snapshot.meta.total_bytes)
+        return snapshot
 
     def _encoded(self, snapshot: ModelSnapshot) -> list[bytes]:
         """The download's messages (header, then data chunks) as wire bytes, encoded once
@@ -296,6 +304,49 @@ class FederationServicer(pb_grpc.FederationServicer):
             await self._download(following, context, client_id, key)
 
         await self._guard(context, run())
+
+    async def ExchangeSmall(
+        self,
+        request: list[pb.UpdateChunk | memoryview],
+        context: grpc.aio.ServicerContext[Any, Any],
+    ) -> bytes:
+        """Exchange with the update in one message and the answer in another: for small
+        models, where a unary call costs gRPC Python about half of a bidirectional one.
+
+        The answer never fails once the update is taken in: if the download half is
+        refused or times out, or the version has more than ``SMALL_EXCHANGE_BYTES``, the
+        answer is ``uploaded`` alone and the robot downloads as usual. (The answer is built
+        in memory, at most one small model per call, outside ``download_memory_mb``.)
+        """
+
+        async def run() -> bytes:
+            response, following, (client_id, key) = await self._timed_upload(
+                _Arrived(request), context, exchange=True
+            )
+            answer: list[list[bytes]] = [[pb.ModelChunk(uploaded=response).SerializeToString()]]
+            found: ModelSnapshot | pb.ModelChunk | None = None
+            try:
+                with self.calls.hold(key):
+                    async with asyncio.timeout(self.limits.download_timeout):
+                        found = await self._resolve(following, client_id)
+            except (errors.FederationError, TimeoutError) as exc:
+                log_event(
+                    log,
+                    "exchange_download_skipped",
+                    level=logging.WARNING,
+                    client=client_id,
+                    error=type(exc).__name__,
+                    message=str(exc),
+                )
+            if isinstance(found, pb.ModelChunk):
+                answer.append([found.SerializeToString()])
+            elif found is not None and found.meta.total_bytes <= SMALL_EXCHANGE_BYTES:
+                answer += ([m] for m in self._encoded(found))
+                if self.metrics:
+                    self.metrics.model_sent(found.meta.total_bytes)
+            return b"".join(chunk_list_parts(answer))
+
+        return await self._guard(context, run())
 
     async def _timed_upload(
         self,
@@ -405,6 +456,8 @@ class FederationServicer(pb_grpc.FederationServicer):
     async def _next_message(
         self, request_iterator: AsyncIterator[pb.UpdateChunk | memoryview]
     ) -> pb.UpdateChunk | memoryview | None:
+        if isinstance(request_iterator, _Arrived):
+            return request_iterator.next_now()
         idle = self.limits.stream_idle_timeout
         try:
             async with asyncio.timeout(idle):
@@ -444,6 +497,23 @@ class FederationServicer(pb_grpc.FederationServicer):
             return pb.LeaveResponse()
 
         return await self._guard(context, run())
+
+
+class _Arrived(AsyncIterator[T]):
+    """ExchangeSmall's chunks as the request stream the upload path reads: all arrived, so
+    read without the idle timeout each message of a real stream waits under."""
+
+    def __init__(self, items: list[T]) -> None:
+        self._items = iter(items)
+
+    async def __anext__(self) -> T:
+        try:
+            return next(self._items)
+        except StopIteration:
+            raise StopAsyncIteration from None
+
+    def next_now(self) -> T | None:
+        return next(self._items, None)
 
 
 def _storage(fn: Callable[..., T], *args: Any) -> T:
@@ -539,7 +609,8 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
     descriptor, except that DownloadModel's (and Exchange's) chunks may be pre-encoded bytes
     (:func:`fedrl.wire.encode_data_chunk`), which saves two copies of the model per download,
     and that UploadUpdate's (and Exchange's) data chunks arrive as views of the received bytes
-    (:func:`fedrl.wire.chunk_parser`), which saves two more per upload.
+    (:func:`fedrl.wire.chunk_parser`), which saves two more per upload. ExchangeSmall's
+    messages are handled the same way (:func:`fedrl.wire.chunk_list_parser`).
     """
     service = pb.DESCRIPTOR.services_by_name["Federation"]
     handlers = {}
@@ -552,11 +623,13 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
             request_deserializer=(
                 chunk_parser(pb.UpdateChunk)
                 if method.name in ("UploadUpdate", "Exchange")
+                else chunk_list_parser(pb.UpdateChunks, pb.UpdateChunk)
+                if method.name == "ExchangeSmall"
                 else request.FromString
             ),
             response_serializer=(
                 serialize_chunk
-                if method.name in ("DownloadModel", "Exchange")
+                if method.name in ("DownloadModel", "Exchange", "ExchangeSmall")
                 else response.SerializeToString
             ),
         )

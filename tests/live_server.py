@@ -148,11 +148,11 @@ def _ca_beside(cert: Path) -> Path | None:
 
 
 class CountingInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[misc]
-    """Counts a server's calls by method; ``without`` makes one method unknown to it
-    (UNIMPLEMENTED), as on a server older than that method."""
+    """Counts a server's calls by method; ``without`` makes methods unknown to it
+    (UNIMPLEMENTED), as on a server older than them."""
 
-    def __init__(self, without: str | None = None) -> None:
-        self.without = without
+    def __init__(self, without: str | tuple[str, ...] = ()) -> None:
+        self.without = (without,) if isinstance(without, str) else without
         self.calls: Counter[str] = Counter()
         self.order: list[str] = []
         """The methods called, in order."""
@@ -165,7 +165,7 @@ class CountingInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[misc]
         method = handler_call_details.method.rsplit("/", 1)[-1]
         self.calls[method] += 1
         self.order.append(method)
-        if method == self.without:
+        if method in self.without:
             return None
         return await continuation(handler_call_details)
 

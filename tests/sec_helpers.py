@@ -47,6 +47,8 @@ async def call(
             else:
                 async for _ in stub.Exchange(gen(), timeout=10, metadata=metadata):
                     pass
+        elif method == "ExchangeSmall":
+            await stub.ExchangeSmall(pb.UpdateChunks(chunks=request), timeout=10, metadata=metadata)
         elif method == "DownloadModel":
             async for _ in stub.DownloadModel(request, timeout=10, metadata=metadata):
                 pass
@@ -65,6 +67,14 @@ def every_rpc(model: Model, client_id: str) -> list[tuple[str, Any]]:
         ("UploadUpdate", upload_messages(model, client_id=client_id)),
         (
             "Exchange",
+            upload_messages(
+                model,
+                client_id=client_id,
+                next=pb.DownloadRequest(client_id=client_id, after_version=0),
+            ),
+        ),
+        (
+            "ExchangeSmall",
             upload_messages(
                 model,
                 client_id=client_id,

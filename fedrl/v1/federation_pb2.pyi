@@ -191,6 +191,18 @@ class UpdateChunk(_message.Message):
     data: bytes
     def __init__(self, header: _Optional[_Union[UpdateHeader, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
+class UpdateChunks(_message.Message):
+    __slots__ = ("chunks",)
+    CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    chunks: _containers.RepeatedCompositeFieldContainer[UpdateChunk]
+    def __init__(self, chunks: _Optional[_Iterable[_Union[UpdateChunk, _Mapping]]] = ...) -> None: ...
+
+class ModelChunks(_message.Message):
+    __slots__ = ("chunks",)
+    CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    chunks: _containers.RepeatedCompositeFieldContainer[ModelChunk]
+    def __init__(self, chunks: _Optional[_Iterable[_Union[ModelChunk, _Mapping]]] = ...) -> None: ...
+
 class UploadResponse(_message.Message):
     __slots__ = ("round", "global_version", "duplicate", "message")
     ROUND_FIELD_NUMBER: _ClassVar[int]

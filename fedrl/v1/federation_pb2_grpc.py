@@ -54,6 +54,11 @@ class FederationStub:
                 request_serializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
                 response_deserializer=fedrl_dot_v1_dot_federation__pb2.ModelChunk.FromString,
                 _registered_method=True)
+        self.ExchangeSmall = channel.unary_unary(
+                '/fedrl.v1.Federation/ExchangeSmall',
+                request_serializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunks.SerializeToString,
+                response_deserializer=fedrl_dot_v1_dot_federation__pb2.ModelChunks.FromString,
+                _registered_method=True)
         self.GetStatus = channel.unary_unary(
                 '/fedrl.v1.Federation/GetStatus',
                 request_serializer=fedrl_dot_v1_dot_federation__pb2.StatusRequest.SerializeToString,
@@ -103,6 +108,19 @@ class FederationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ExchangeSmall(self, request, context):
+        """Exchange with each side's messages in one message: the request holds the UpdateChunks
+        Exchange takes, the answer the ModelChunks it sends back, in the same order. For small
+        models (fedrl robots use it for updates of up to 1 MiB): a unary call costs gRPC about
+        half of a streaming one. Same checks and errors as Exchange, with one difference: the
+        answer never fails after the update is accepted. If the download half fails, or the
+        version is too large for one message (over 1 MiB of tensor bytes), the answer is
+        `uploaded` alone and the client downloads as usual.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetStatus(self, request, context):
         """The round / version state, and this client's standing in it.
         """
@@ -139,6 +157,11 @@ def add_FederationServicer_to_server(servicer, server):
                     servicer.Exchange,
                     request_deserializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunk.FromString,
                     response_serializer=fedrl_dot_v1_dot_federation__pb2.ModelChunk.SerializeToString,
+            ),
+            'ExchangeSmall': grpc.unary_unary_rpc_method_handler(
+                    servicer.ExchangeSmall,
+                    request_deserializer=fedrl_dot_v1_dot_federation__pb2.UpdateChunks.FromString,
+                    response_serializer=fedrl_dot_v1_dot_federation__pb2.ModelChunks.SerializeToString,
             ),
             'GetStatus': grpc.unary_unary_rpc_method_handler(
                     servicer.GetStatus,
@@ -259,6 +282,33 @@ class Federation:
             '/fedrl.v1.Federation/Exchange',
             fedrl_dot_v1_dot_federation__pb2.UpdateChunk.SerializeToString,
             fedrl_dot_v1_dot_federation__pb2.ModelChunk.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ExchangeSmall(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/fedrl.v1.Federation/ExchangeSmall',
+            fedrl_dot_v1_dot_federation__pb2.UpdateChunks.SerializeToString,
+            fedrl_dot_v1_dot_federation__pb2.ModelChunks.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,5 +1,6 @@
 """The federated loop uploads each round's update and receives the next version in one call
-(Exchange) where the server has it, and in two calls where it does not."""
+(ExchangeSmall for a small model, else Exchange) where the server has it, and in two calls
+where it does not."""
 
 from __future__ import annotations
 
@@ -17,12 +18,12 @@ from fedclient.federated import FederatedRun
 
 
 @pytest.mark.asyncio
-@pytest.mark.parametrize("server_has_exchange", [True, False])
+@pytest.mark.parametrize("missing", [(), ("ExchangeSmall",), ("ExchangeSmall", "Exchange")])
 async def test_each_round_is_one_call_where_the_server_has_exchange(
-    tmp_path: Path, server_factory: Any, server_has_exchange: bool
+    tmp_path: Path, server_factory: Any, missing: tuple[str, ...]
 ) -> None:
     async with server_factory(rounds=2, min_clients=1) as srv:
-        counting = CountingInterceptor(without=None if server_has_exchange else "Exchange")
+        counting = CountingInterceptor(without=missing)
         async with second_face(srv, counting) as target:
             final = await _run(tmp_path, srv, target)
         rows = srv.store._db.execute(
@@ -32,18 +33,27 @@ async def test_each_round_is_one_call_where_the_server_has_exchange(
     assert sorted(rows) == [(0, 1), (1, 2)]
     for name, array in v2.items():
         np.testing.assert_array_equal(final[name], array)
-    calls = counting.calls
-    if server_has_exchange:
-        # both updates went up in Exchange calls, which brought back versions 1 and 2 (each
-        # call may wait status_poll for them: ample here): the only download is version 0's
+    calls, order = counting.calls, counting.order
+    if not missing:
+        # both updates (the paper's network: 133 kB) went up in ExchangeSmall calls, which
+        # brought back versions 1 and 2 (each call may wait status_poll for them: ample
+        # here): the only download is version 0's
+        assert calls["ExchangeSmall"] == 2 and calls["UploadUpdate"] == calls["Exchange"] == 0
+        assert calls["DownloadModel"] == 1, calls
+    elif missing == ("ExchangeSmall",):
+        # asked once, then streamed: one Exchange per round
+        assert calls["ExchangeSmall"] == 1 and order.index("ExchangeSmall") < order.index(
+            "Exchange"
+        )
         assert calls["Exchange"] == 2 and calls["UploadUpdate"] == 0, calls
         assert calls["DownloadModel"] == 1, calls
     else:
         # tried until the server said it has no such method, then never again (a first try
-        # may end INTERNAL instead: grpc.aio reports a write that loses the race with the
-        # server's status so, grpc/grpc#36066; that try is retried)
-        first_upload = counting.order.index("UploadUpdate")
-        assert calls["Exchange"] >= 1 and "Exchange" not in counting.order[first_upload:], calls
+        # of Exchange may end INTERNAL instead: grpc.aio reports a write that loses the race
+        # with the server's status so, grpc/grpc#36066; that try is retried)
+        first_upload = order.index("UploadUpdate")
+        assert calls["ExchangeSmall"] == 1 and calls["Exchange"] >= 1
+        assert not {"Exchange", "ExchangeSmall"} & set(order[first_upload:]), calls
         assert calls["UploadUpdate"] >= 2 and calls["DownloadModel"] >= 3, calls
 
 

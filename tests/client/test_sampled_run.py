@@ -198,17 +198,17 @@ async def test_a_robot_the_next_round_leaves_out_is_sent_no_weights_of_it(
     )
     who: contextvars.ContextVar[str] = contextvars.ContextVar("who")
     weights_sent: list[tuple[str, int]] = []
-    send_model, encoded = FederationServicer._send_model, FederationServicer._encoded
+    resolve, encoded = FederationServicer._resolve, FederationServicer._encoded
 
-    async def recording_send(self: Any, request: Any, context: Any, client_id: str) -> None:
-        who.set(client_id)
-        await send_model(self, request, context, client_id)
+    async def recording_resolve(self: Any, request: Any, client_id: str) -> Any:
+        who.set(client_id)  # (every download, streamed or in ExchangeSmall, resolves first)
+        return await resolve(self, request, client_id)
 
     def recording_encoded(self: Any, snapshot: Any) -> Any:
         weights_sent.append((who.get(), snapshot.version))
         return encoded(self, snapshot)
 
-    monkeypatch.setattr(FederationServicer, "_send_model", recording_send)
+    monkeypatch.setattr(FederationServicer, "_resolve", recording_resolve)
     monkeypatch.setattr(FederationServicer, "_encoded", recording_encoded)
     async with server_factory(rounds=3, min_clients=1, sample=1, sample_seed=seed) as srv:
         cfg = _robot(tmp_path, srv)

@@ -18,7 +18,16 @@ from fedrl.codec import (
     prepare,
 )
 from fedrl.v1 import federation_pb2 as pb
-from fedrl.wire import DATA_FIELD_NUMBER, chunk_parser, encode_data_chunk, serialize_chunk
+from fedrl.wire import (
+    CHUNKS_FIELD_NUMBER,
+    DATA_FIELD_NUMBER,
+    chunk_list_parser,
+    chunk_list_parts,
+    chunk_parser,
+    data_chunk_parts,
+    encode_data_chunk,
+    serialize_chunk,
+)
 
 
 def _roundtrip(arrays: dict[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
@@ -172,6 +181,48 @@ def test_chunk_parser_returns_data_without_a_copy_and_other_messages_parsed(
     header = message(header={}).SerializeToString()
     parsed = parse(header)
     assert isinstance(parsed, message) and parsed.WhichOneof("kind") == "header"
+
+
+@pytest.mark.parametrize(
+    ("container", "message"), [(pb.UpdateChunks, pb.UpdateChunk), (pb.ModelChunks, pb.ModelChunk)]
+)
+def test_a_chunk_list_is_the_protobuf_encoding_and_parses_back_without_copies(
+    container: Any, message: Any
+) -> None:
+    # Prepare: a header, then two data chunks (one of them in two pieces), as ExchangeSmall
+    rng = np.random.default_rng(4)
+    first, second = (rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in (300, 129))
+    head = message(header={}).SerializeToString()
+    pieces = [[head], data_chunk_parts([memoryview(first)[:100], memoryview(first)[100:]])]
+    pieces.append(data_chunk_parts([second]))
+    # Execute
+    raw = b"".join(chunk_list_parts(pieces))
+    got = chunk_list_parser(container, message)(raw)
+    # Assert: what the generated code encodes, and the data come back as views into it
+    expected = container(chunks=[message(header={}), message(data=first), message(data=second)])
+    assert raw == expected.SerializeToString()
+    assert isinstance(got[0], message) and got[0].WhichOneof("kind") == "header"
+    assert [bytes(g) for g in got[1:]] == [first, second]
+    assert all(isinstance(g, memoryview) and g.obj is raw for g in got[1:])
+    assert chunk_list_parser(container, message)(b"") == []
+
+
+def test_a_chunk_list_with_other_fields_or_cut_short_is_left_to_protobuf() -> None:
+    parse = chunk_list_parser(pb.UpdateChunks, pb.UpdateChunk)
+    raw = pb.UpdateChunks(chunks=[pb.UpdateChunk(data=b"abc")]).SerializeToString()
+    unknown = raw + bytes([2 << 3 | 0, 5])  # a field 2 (a later addition) after the chunks
+    got = parse(unknown)
+    assert len(got) == 1 and isinstance(got[0], pb.UpdateChunk) and got[0].data == b"abc"
+    with pytest.raises(DecodeError):
+        parse(raw[:-1])
+
+
+def test_chunks_is_field_1_in_both_chunk_lists() -> None:
+    for container in (pb.UpdateChunks, pb.ModelChunks):
+        field = container.DESCRIPTOR.fields_by_name["chunks"]
+        assert field.number == CHUNKS_FIELD_NUMBER and field.is_repeated
+        assert field.message_type is not None
+        assert field.message_type.name == container.__name__.removesuffix("s")
 
 
 def test_assembler_without_a_copy_checks_size_and_checksum() -> None:

@@ -1,4 +1,6 @@
-"""Exchange (UploadUpdate then DownloadModel in one call) over real gRPC on 127.0.0.1."""
+"""Exchange and ExchangeSmall (UploadUpdate then DownloadModel in one call) over real gRPC on
+127.0.0.1. Each test runs twice: with the model in one message each way (ExchangeSmall, what a
+robot uses for a small model) and streamed (Exchange, what it uses for a large one)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import grpc
 import numpy as np
 import pytest
 from fed_helpers import Model, make_model
-from live_server import CountingInterceptor, second_face
+from live_server import CountingInterceptor, LiveServer, second_face
 from sec_helpers import upload_messages
 
 from fedclient.client import (
@@ -23,15 +25,36 @@ from fedclient.client import (
 )
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
+from fedrl.wire import SMALL_EXCHANGE_BYTES
 
 pytestmark = pytest.mark.asyncio
+
+
+@pytest.fixture(params=["ExchangeSmall", "Exchange"])
+def rpc(request: Any, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The call the robots of a test that asks for it make (``srv.client`` robots, and those
+    built with :func:`_small`): the test runs once with each."""
+    if request.param == "Exchange":
+        original = LiveServer.client
+
+        def streaming(self: LiveServer, client_id: str, **kwargs: Any) -> FederationClient:
+            return original(self, client_id, **{"small_exchange_bytes": 0, **kwargs})
+
+        monkeypatch.setattr(LiveServer, "client", streaming)
+    return str(request.param)
+
+
+def _small(rpc: str) -> int:
+    return SMALL_EXCHANGE_BYTES if rpc == "ExchangeSmall" else 0
 
 
 def _shifted(model: Model, amount: float) -> Model:
     return {k: (v + np.float32(amount)).astype(np.float32) for k, v in model.items()}
 
 
-async def test_the_upload_brings_back_the_version_its_round_made(server_factory: Any) -> None:
+async def test_the_upload_brings_back_the_version_its_round_made(
+    server_factory: Any, rpc: str
+) -> None:
     initial = make_model(0)
     async with server_factory(rounds=3, min_clients=2) as srv:
         a, b = srv.client("robot-a"), srv.client("robot-b")
@@ -59,7 +82,7 @@ async def test_the_upload_brings_back_the_version_its_round_made(server_factory:
 
 
 async def test_a_resent_exchange_counts_once_and_still_brings_the_model(
-    server_factory: Any,
+    server_factory: Any, rpc: str
 ) -> None:
     initial = make_model(1)
     async with server_factory(rounds=3, min_clients=1) as srv:
@@ -82,7 +105,7 @@ async def test_a_resent_exchange_counts_once_and_still_brings_the_model(
 
 
 async def test_no_newer_version_in_time_gives_the_acknowledgement_alone(
-    server_factory: Any,
+    server_factory: Any, rpc: str
 ) -> None:
     initial = make_model(2)
     async with server_factory(rounds=3, min_clients=2) as srv:
@@ -98,7 +121,9 @@ async def test_no_newer_version_in_time_gives_the_acknowledgement_alone(
     assert status.pending_updates == 1  # the update stands
 
 
-async def test_a_failed_download_half_leaves_the_update_accepted(server_factory: Any) -> None:
+async def test_a_failed_download_half_leaves_the_update_accepted(
+    server_factory: Any, rpc: str
+) -> None:
     initial = make_model(3)
     size = sum(a.nbytes for a in initial.values())
     async with server_factory(rounds=3, min_clients=1) as srv:
@@ -115,7 +140,7 @@ async def test_a_failed_download_half_leaves_the_update_accepted(server_factory:
 
 
 async def test_a_refused_update_raises_before_anything_is_acknowledged(
-    server_factory: Any,
+    server_factory: Any, rpc: str
 ) -> None:
     initial = make_model(4)
     async with server_factory(rounds=3, min_clients=1) as srv:
@@ -135,7 +160,7 @@ async def test_a_refused_update_raises_before_anything_is_acknowledged(
 
 
 async def test_left_out_robots_learn_of_the_version_without_its_weights(
-    server_factory: Any,
+    server_factory: Any, rpc: str
 ) -> None:
     initial = make_model(5)
     ids = [f"robot-{i}" for i in range(4)]
@@ -169,7 +194,7 @@ async def test_left_out_robots_learn_of_the_version_without_its_weights(
 
 
 async def test_exchange_refuses_a_call_without_next_or_naming_another_robot(
-    server_factory: Any,
+    server_factory: Any, rpc: str
 ) -> None:
     initial = make_model(6)
 
@@ -179,8 +204,11 @@ async def test_exchange_refuses_a_call_without_next_or_naming_another_robot(
                 yield m
 
         try:
-            async for _ in stub.Exchange(gen(), timeout=10, metadata=md):
-                pass
+            if rpc == "ExchangeSmall":
+                await stub.ExchangeSmall(pb.UpdateChunks(chunks=messages), timeout=10, metadata=md)
+            else:
+                async for _ in stub.Exchange(gen(), timeout=10, metadata=md):
+                    pass
         except grpc.aio.AioRpcError as exc:
             return exc.code()
         return grpc.StatusCode.OK
@@ -217,13 +245,20 @@ async def test_exchange_refuses_a_call_without_next_or_naming_another_robot(
     assert status.pending_updates == 1  # only the good one was taken in
 
 
-async def test_against_a_server_without_exchange_it_uploads_alone(server_factory: Any) -> None:
+async def test_against_a_server_without_exchange_it_uploads_alone(
+    server_factory: Any, rpc: str
+) -> None:
     initial = make_model(7)
     async with server_factory(rounds=3, min_clients=1) as srv:
         await srv.publish_initial(initial)
-        old = CountingInterceptor(without="Exchange")
+        old = CountingInterceptor(without=("Exchange", "ExchangeSmall"))
         async with second_face(srv, old) as target:
-            robot = FederationClient(target, "robot-a", credentials=srv.credentials("robot-a"))
+            robot = FederationClient(
+                target,
+                "robot-a",
+                credentials=srv.credentials("robot-a"),
+                small_exchange_bytes=_small(rpc),
+            )
             await robot.join()
             first = await robot.push_and_pull(
                 _shifted(initial, 1.0), base_version=0, num_samples=1, wait=5
@@ -238,16 +273,73 @@ async def test_against_a_server_without_exchange_it_uploads_alone(server_factory
     assert status.global_version == 2  # both updates made their versions
     # tried until the server said it has no such method (a first try may end INTERNAL:
     # grpc/grpc#36066, retried), then uploads apart
-    assert "Exchange" not in old.order[old.order.index("UploadUpdate") :], old.order
+    later = old.order[old.order.index("UploadUpdate") :]
+    assert "Exchange" not in later and "ExchangeSmall" not in later, old.order
     assert old.calls["UploadUpdate"] == 2
+    assert old.calls["ExchangeSmall"] == (1 if rpc == "ExchangeSmall" else 0), old.order
 
 
-async def test_impersonating_through_exchange_is_refused(server_factory: Any) -> None:
+async def test_against_a_server_without_exchange_small_it_streams(server_factory: Any) -> None:
+    initial = make_model(9)
+    async with server_factory(rounds=3, min_clients=1) as srv:
+        await srv.publish_initial(initial)
+        old = CountingInterceptor(without="ExchangeSmall")
+        async with second_face(srv, old) as target:
+            robot = FederationClient(target, "robot-a", credentials=srv.credentials("robot-a"))
+            await robot.join()
+            answers = [
+                await robot.push_and_pull(
+                    _shifted(initial, 1.0), base_version=v, num_samples=1, wait=5
+                )
+                for v in (0, 1)
+            ]
+            await robot.close()
+    # asked once, told UNIMPLEMENTED, then streamed both updates, each bringing its version
+    assert old.order.count("ExchangeSmall") == 1 and old.order.index("ExchangeSmall") == 1
+    assert old.calls["Exchange"] == 2 and old.calls["UploadUpdate"] == 0, old.order
+    assert [m.version for _, m in answers if isinstance(m, GlobalModel)] == [1, 2]
+
+
+async def test_a_version_too_large_for_one_message_is_left_to_a_download(
+    server_factory: Any,
+) -> None:
+    # a model of 1.5 MiB, sent by a robot that puts up to 2 MiB in one message
+    initial = {"w": np.zeros(3 << 17, dtype=np.float32)}
+    assert SMALL_EXCHANGE_BYTES < initial["w"].nbytes <= 2 * SMALL_EXCHANGE_BYTES
+    async with server_factory(rounds=3, min_clients=1) as srv:
+        await srv.publish_initial(initial)
+        counting = CountingInterceptor()
+        async with second_face(srv, counting) as target:
+            robot = FederationClient(
+                target,
+                "robot-a",
+                credentials=srv.credentials("robot-a"),
+                small_exchange_bytes=2 * SMALL_EXCHANGE_BYTES,
+            )
+            await robot.join()
+            result, model = await robot.push_and_pull(
+                _shifted(initial, 1.0), base_version=0, num_samples=1, wait=5
+            )
+            pulled = await robot.pull(0)
+            await robot.close()
+    # the update went up in one message and made version 1; its weights came by DownloadModel
+    assert counting.calls["ExchangeSmall"] == 1 and counting.calls["Exchange"] == 0
+    assert result.round == 1 and not result.duplicate and model is None
+    assert pulled is not None and pulled.version == 1
+    np.testing.assert_allclose(np.asarray(pulled.weights["w"], dtype=np.float32), 1.0)
+
+
+async def test_impersonating_through_exchange_is_refused(server_factory: Any, rpc: str) -> None:
     initial = make_model(8)
     async with server_factory(rounds=3, min_clients=2) as srv:
         await srv.publish_initial(initial)
         # robot-a's credential, robot-b's name
-        robot = FederationClient(srv.target, "robot-b", credentials=srv.credentials("robot-a"))
+        robot = FederationClient(
+            srv.target,
+            "robot-b",
+            credentials=srv.credentials("robot-a"),
+            small_exchange_bytes=_small(rpc),
+        )
         with pytest.raises(PermissionDeniedError):
             await robot.push_and_pull(initial, base_version=0, num_samples=1, wait=1)
         await robot.close()

@@ -5,6 +5,7 @@ network namespace, where only a loopback interface exists)."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import shutil
 import subprocess
 import sys
@@ -210,20 +211,34 @@ async def test_revoking_a_token_deregisters_the_robot_and_drops_its_update(
         assert (v1.weights[name] == array + 1).all()  # b's +100 was dropped
 
 
-async def test_unknown_callers_get_nothing(server_factory: Any) -> None:
+async def test_unknown_callers_get_nothing(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
     from sec_helpers import every_rpc
 
+    caplog.set_level(logging.WARNING, logger="fedserver")
     model = make_model(3)
     async with server_factory(rounds=2) as srv:
         await srv.publish_initial(model)
         async with srv.channel() as channel:
-            anonymous = [await call(channel, m, r) for m, r in every_rpc(model, "a")]
-            forged = [
-                await call(channel, m, r, (("authorization", "Bearer fedrl_guessed"),))
+            anonymous = {m: await call(channel, m, r) for m, r in every_rpc(model, "a")}
+            forged = {
+                m: await call(channel, m, r, (("authorization", "Bearer fedrl_guessed"),))
                 for m, r in every_rpc(model, "a")
-            ]
+            }
         await assert_model(srv, 0, model)
         registered = srv.coordinator.status().registered_clients
-    assert anonymous == [grpc.StatusCode.UNAUTHENTICATED] * 6  # downloads and status too
-    assert forged == [grpc.StatusCode.UNAUTHENTICATED] * 6
+    service = pb.DESCRIPTOR.services_by_name["Federation"]
+    assert set(anonymous) == {m.name for m in service.methods}  # every RPC was tried
+    # the server refused every call as unauthenticated ...
+    refused = [r for r in caplog.records if r.getMessage() == "request_rejected"]
+    assert [getattr(r, "fedrl_fields", {}).get("code") for r in refused] == ["UNAUTHENTICATED"] * (
+        len(anonymous) + len(forged)
+    )
+    # ... and said so, except that a call still writing its request when the refusal comes
+    # may read INTERNAL instead (grpc.aio, grpc/grpc#36066)
+    for seen in (anonymous, forged):
+        for method, code in seen.items():
+            racing = method in ("UploadUpdate", "Exchange") and code == grpc.StatusCode.INTERNAL
+            assert code == grpc.StatusCode.UNAUTHENTICATED or racing, (method, code)
     assert registered == 0
