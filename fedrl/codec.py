@@ -81,17 +81,25 @@ def prepare(arrays: Mapping[str, NDArray]) -> tuple[PayloadMeta, list[memoryview
     """Describe ``arrays`` (in mapping order) and return their byte views for sending."""
     if not arrays:
         raise PayloadError("a model needs at least one tensor")
-    metas: list[TensorMeta] = []
+    layout: list[tuple[str, str, tuple[int, ...]]] = []
     views: list[memoryview] = []
     digest = xxhash.xxh3_128()
     for name, raw in arrays.items():
         array = _wire_array(name, raw)
-        metas.append(TensorMeta(name, array.dtype.str, tuple(int(d) for d in array.shape)))
+        layout.append((name, array.dtype.str, array.shape))
         view = _as_bytes(array)
         digest.update(view)
         views.append(view)
     total = sum(v.nbytes for v in views)
-    return PayloadMeta(tuple(metas), total, digest.digest()), views
+    return PayloadMeta(_described(tuple(layout)), total, digest.digest()), views
+
+
+@functools.lru_cache(maxsize=16)
+def _described(layout: tuple[tuple[str, str, tuple[int, ...]], ...]) -> tuple[TensorMeta, ...]:
+    """The TensorMeta of each (name, dtype, shape), remembered for the last layouts: a robot
+    sends the same model's every round, and the same tuple each time lets later caches
+    (``fedrl.wire.meta_to_pb``) find it by identity."""
+    return tuple(TensorMeta(n, dtype, tuple(int(d) for d in shape)) for n, dtype, shape in layout)
 
 
 def iter_chunk_parts(

@@ -6,6 +6,7 @@ description is encoded in exactly one place.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar, cast
 
@@ -21,18 +22,54 @@ MAX_MESSAGE_BYTES = 16 << 20
 """gRPC message size limit of both sides: chunks are ~1 MiB; this leaves room for headers."""
 
 
+_REMEMBERED = 16
+"""Model descriptions each direction's conversion remembers: a fleet moves the same model's
+description with every transfer, and building it field by field in Python cost more than
+the rest of a small model's header (~50 us for the paper's 14 tensors, against ~3 us)."""
+_TO_PB: dict[tuple[TensorMeta, ...], pb.Payload] = {}
+_FROM_PB: dict[bytes, tuple[TensorMeta, ...]] = {}
+_REMEMBER_BYTES = 64 << 10
+"""Descriptions larger than this (a model of thousands of tensors) are not remembered."""
+
+
+_REMEMBERING = threading.Lock()
+
+
+def _remember(cache: dict[Any, Any], key: Any, value: Any) -> None:
+    with _REMEMBERING:  # (the server converts in its worker threads too)
+        while len(cache) >= _REMEMBERED:
+            del cache[next(iter(cache))]  # (the oldest)
+        cache[key] = value
+
+
 def meta_to_pb(meta: PayloadMeta) -> pb.Payload:
-    return pb.Payload(
-        tensors=[pb.TensorSpec(name=t.name, dtype=t.dtype, shape=t.shape) for t in meta.tensors],
-        total_bytes=meta.total_bytes,
-        checksum=meta.checksum,
-        checksum_algorithm=meta.algorithm,
-    )
+    tensors = _TO_PB.get(meta.tensors)
+    if tensors is None:
+        tensors = pb.Payload(
+            tensors=[pb.TensorSpec(name=t.name, dtype=t.dtype, shape=t.shape) for t in meta.tensors]
+        )
+        if tensors.ByteSize() <= _REMEMBER_BYTES:
+            _remember(_TO_PB, meta.tensors, tensors)
+    payload = pb.Payload()
+    payload.MergeFrom(tensors)  # (a copy in C: the remembered message is never handed out)
+    payload.total_bytes = meta.total_bytes
+    payload.checksum = meta.checksum
+    payload.checksum_algorithm = meta.algorithm
+    return payload
 
 
 def meta_from_pb(payload: pb.Payload) -> PayloadMeta:
+    probe = pb.Payload()
+    probe.CopyFrom(payload)
+    probe.checksum = b""  # the key: everything but what differs between two transfers
+    key = probe.SerializeToString()
+    tensors = _FROM_PB.get(key)
+    if tensors is None:
+        tensors = tuple(TensorMeta(t.name, t.dtype, tuple(t.shape)) for t in payload.tensors)
+        if len(key) <= _REMEMBER_BYTES:
+            _remember(_FROM_PB, key, tensors)
     return PayloadMeta(
-        tensors=tuple(TensorMeta(t.name, t.dtype, tuple(t.shape)) for t in payload.tensors),
+        tensors=tensors,
         total_bytes=payload.total_bytes,
         checksum=payload.checksum,
         algorithm=payload.checksum_algorithm,

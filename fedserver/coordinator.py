@@ -92,6 +92,7 @@ _COHORT_KEY = "cohort"
 """Meta key of the open round's sampled cohort (written with the version that opens it)."""
 _LOGGED_MEMBERS = 64
 _COMMIT_RETRY = 0.5
+"""Seconds between attempts to commit a version after the disk failed one."""
 _REMOVE_INLINE = 64
 """Batches up to this many updates have their files removed with the commit; larger ones
 in a worker thread after the lock is released (1,000 unlinks took ~0.4 s on this VM's disk
@@ -99,7 +100,6 @@ under load, which held the next round's uploads)."""
 _INLINE_BYTES = 256 << 10
 """Updates up to this size are checked and stored in the event loop, not a worker thread
 (the paper's Q-network is 133 kB: ~0.1 ms of work, less than two thread hops)."""
-"""Seconds between attempts to commit a version after the disk failed one."""
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import functools
 import itertools
 import json
 import mmap
@@ -135,16 +136,19 @@ class StateDirLockedError(OSError):
 def _file_header(meta: PayloadMeta) -> bytes:
     """The file's header, its JSON padded with spaces so the data starts on a 64-byte
     boundary (arrays mapped from the file are aligned for every dtype)."""
-    header = json.dumps(
-        {
-            "tensors": [[t.name, t.dtype, list(t.shape)] for t in meta.tensors],
-            "checksum": meta.checksum.hex(),
-        }
-    ).encode()
+    # = json.dumps({"tensors": [[name, dtype, shape], ...], "checksum": hex}), its tensors'
+    # part remembered: every update of a run describes the same tensors
+    tensors, checksum = _tensors_json(meta.tensors), meta.checksum.hex()
+    header = f'{{"tensors": {tensors}, "checksum": "{checksum}"}}'.encode()
     fixed = len(_MAGIC) + 8 + _DIGEST
     header += b" " * (-(fixed + len(header)) % _ALIGN)
     digest = xxhash.xxh3_128_digest(header)
     return _MAGIC + struct.pack("<Q", len(header)) + digest + header
+
+
+@functools.lru_cache(maxsize=16)
+def _tensors_json(tensors: tuple[TensorMeta, ...]) -> str:
+    return json.dumps([[t.name, t.dtype, list(t.shape)] for t in tensors])
 
 
 def write_tensors_atomic(

@@ -55,10 +55,10 @@ SERVICE_NAME = "fedrl.v1.Federation"
 _HEADER_ROOM = 1 << 20
 """Largest message = one data chunk plus this (an update header describing many tensors)."""
 _REFRESH_SECONDS = 0.5
+"""How often the credentials are re-read from the database (revocation without restart)."""
 _MAP_MIN_BYTES = 1 << 20
 """Uploads from this size on are mapped from their file instead of copied into a buffer
 (below it, mapping a file costs more system calls than the copy it saves)."""
-"""How often the credentials are re-read from the database (revocation without restart)."""
 
 
 _ROUND_STATE = {

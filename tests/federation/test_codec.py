@@ -26,6 +26,8 @@ from fedrl.wire import (
     chunk_parser,
     data_chunk_parts,
     encode_data_chunk,
+    meta_from_pb,
+    meta_to_pb,
     serialize_chunk,
 )
 
@@ -246,3 +248,36 @@ def test_assembler_without_a_copy_checks_size_and_checksum() -> None:
         flipped.feed(c)
     with pytest.raises(PayloadError, match="checksum"):
         flipped.verify()
+
+
+def test_remembered_descriptions_convert_exactly_whatever_the_order_of_models() -> None:
+    # Prepare: more layouts than the conversions remember, each sent twice with other values
+    rng = np.random.default_rng(11)
+    layouts = [{"w": (k + 1, 3), "b": (k + 1,)} for k in range(20)]
+    for _ in range(2):
+        for layout in [*layouts, *reversed(layouts)]:
+            model = {n: rng.normal(size=s).astype(np.float32) for n, s in layout.items()}
+            # Execute
+            meta, _ = prepare(model)
+            message = meta_to_pb(meta)
+            back = meta_from_pb(pb.Payload.FromString(message.SerializeToString()))
+            # Assert: exactly this model's description both ways, its own checksum included
+            assert [(t.name, t.shape) for t in meta.tensors] == list(layout.items())
+            assert [(t.name, tuple(t.shape)) for t in message.tensors] == list(layout.items())
+            assert message.checksum == meta.checksum and message.total_bytes == meta.total_bytes
+            assert back == meta
+            message.tensors[0].name = "changed"  # (a caller's message is its own)
+            assert meta_to_pb(meta).tensors[0].name == "w"
+
+
+def test_a_description_differing_only_in_dtype_or_order_is_not_taken_for_another() -> None:
+    base = {"a": np.zeros(4, np.float32), "b": np.zeros(2, np.float32)}
+    metas = [
+        prepare(base)[0],
+        prepare({"a": np.zeros(4, np.float64), "b": base["b"]})[0],
+        prepare({"b": base["b"], "a": base["a"]})[0],
+    ]
+    again = prepare(dict(base))[0]
+    assert again.tensors is metas[0].tensors  # (remembered: the same tuple)
+    parsed = [meta_from_pb(meta_to_pb(m)) for m in metas]
+    assert parsed == metas and len({p.tensors for p in parsed}) == 3

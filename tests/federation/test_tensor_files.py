@@ -113,3 +113,20 @@ async def test_clipped_update_is_stored_clipped_and_small_one_exactly(server_fac
     assert np.linalg.norm(delta) == pytest.approx(1.0, rel=1e-4)
     for name, array in small.items():
         np.testing.assert_array_equal(stored_small[name], array)
+
+
+def test_files_of_one_layout_keep_their_own_checksums_and_odd_names(tmp_path: Path) -> None:
+    # Prepare: the same tensors (names needing JSON escapes) with other values, twice
+    names = ['q"uote', "back\\slash", "é", "new\nline"]
+    models = [
+        {n: np.full(3 + i, float(k), np.float32) for i, n in enumerate(names)} for k in (1, 2)
+    ]
+    # Execute
+    for k, model in enumerate(models):
+        write_tensors_atomic(tmp_path / f"{k}.fedrlt", model, sync=False)
+    # Assert: each file reads back as its own model (its header's checksum is its own)
+    for k, model in enumerate(models):
+        back = read_tensors(tmp_path / f"{k}.fedrlt")
+        assert list(back) == names
+        for name, array in model.items():
+            np.testing.assert_array_equal(back[name], array)
