@@ -74,7 +74,11 @@ def _wire_array(name: str, array: NDArray) -> NDArray:
 
 
 def _as_bytes(array: NDArray) -> memoryview:
-    return array.reshape(-1).view(np.uint8).data
+    """The bytes of a C-contiguous array (a quarter of the cost of a uint8 view's ``.data``,
+    which memoryview cannot give for an empty array)."""
+    if array.size == 0:
+        return memoryview(b"")
+    return array.data.cast("B")
 
 
 def prepare(arrays: Mapping[str, NDArray]) -> tuple[PayloadMeta, list[memoryview]]:

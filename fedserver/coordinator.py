@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar, cast
 import numpy as np
 import numpy.typing as npt
 
-from fedrl.codec import PayloadMeta, prepare
+from fedrl.codec import PayloadMeta, TensorMeta, prepare
 from fedrl.ids import ID_RULE, is_valid_id
 from fedserver.config import ServerConfig, check_sampling_strategy
 from fedserver.errors import (
@@ -201,6 +201,10 @@ class Coordinator:
         self._names: list[str] = []
         self._weights: list[npt.NDArray[np.floating]] = []
         self._signature: tuple[tuple[str, str, tuple[int, ...]], ...] = ()
+        self._signed: tuple[TensorMeta, ...] | None = None
+        """The description an update last matched ``_signature`` with (descriptions of one
+        layout are one remembered tuple: ``fedrl.wire.meta_from_pb``), checked again only
+        when another comes."""
         self._snapshot: ModelSnapshot | None = None
         self._bases: dict[int, list[npt.NDArray[np.floating]]] = {}
         self._flat_bases: dict[int, npt.NDArray[np.floating]] = {}
@@ -644,8 +648,10 @@ class Coordinator:
             raise DuplicateUpdateError(
                 f"client {header.client_id!r} already submitted an update for {what}"
             )
-        if header.meta.signature() != self._signature:
-            raise InvalidUpdateError(_signature_mismatch(self._signature, header.meta))
+        if header.meta.tensors is not self._signed:  # (else: the layout that matched last)
+            if header.meta.signature() != self._signature:
+                raise InvalidUpdateError(_signature_mismatch(self._signature, header.meta))
+            self._signed = header.meta.tensors
 
     def _check_initial(self, arrays: Arrays) -> None:
         for name, array in arrays.items():
@@ -1346,6 +1352,7 @@ class Coordinator:
         self._weights = [np.asarray(a) for a in arrays.values()]
         meta, views = prepare(arrays)
         self._signature = meta.signature()
+        self._signed = None
         self._snapshot = ModelSnapshot(version, self.round, meta, views, self.run_complete)
         self._bases[version] = self._weights
         # A few recent bases stay in memory; older ones are read back from disk when needed.
