@@ -58,6 +58,20 @@ class RunningMean:
         self.total += weight
         self.ids.add(update_id)
 
+    def fold_delta(self, update_id: str, delta: np.ndarray, coeff: float, weight: float) -> None:
+        """:meth:`fold` of an update whose ``weights - base`` is ``delta``, the whole model as
+        one flat float64 array (in the template's order); ``delta`` is scaled in place."""
+        if update_id in self.ids:
+            raise ValueError(f"update {update_id!r} is already folded in")
+        if delta.shape != self._sum.shape or delta.dtype != np.float64:
+            raise ValueError(
+                f"a delta of {delta.shape} {delta.dtype} for a sum of {self._sum.size}"
+            )
+        delta *= coeff
+        self._sum += delta
+        self.total += weight
+        self.ids.add(update_id)
+
     def mean(self, corrections: Iterable[Term] = ()) -> Weights:
         """``(sum + corrections) / total`` in the model's dtypes (the running sum itself is left
         as it was, so a failed aggregation can be tried again)."""

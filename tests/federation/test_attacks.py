@@ -431,3 +431,20 @@ async def test_zero_deltas_do_not_shrink_the_norm_bound(
         if r.getMessage() == "update_bounded"
     ]
     assert bounded == ["z2"]
+
+
+async def test_a_model_of_many_tensors_whose_delta_overflows_float32_is_refused(
+    server_factory: Any,
+) -> None:
+    # (a model of small tensors is measured as one flat float64 delta: the same refusal)
+    model = {f"w{i}": np.full(8, 3e38, np.float32) for i in range(4)}
+    async with server_factory(rounds=2, min_clients=1) as srv:
+        await srv.publish_initial(model)
+        robot = srv.client("robot-a")
+        await robot.join()
+        far = {k: np.full(8, -3e38, np.float32) for k in model}
+        with pytest.raises(InvalidRequestError, match="too far"):
+            await robot.push(far, base_version=0, num_samples=1)
+        await robot.close()
+        status = srv.coordinator.status()
+    assert status.pending_updates == 0 and status.global_version == 0

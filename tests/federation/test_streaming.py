@@ -102,8 +102,9 @@ def test_a_model_folded_as_one_flat_array_gives_the_same_sum_exactly() -> None:
     def flat(arrays: list[np.ndarray]) -> list[np.ndarray]:
         return [np.concatenate([a.reshape(-1) for a in arrays])]
 
-    # Execute: one stream per tensor, one flat, one mixing both
+    # Execute: one stream per tensor, one flat, one mixing both, one of float64 flat deltas
     per_tensor, flattened, mixed = RunningMean(base), RunningMean(base), RunningMean(base)
+    deltas = RunningMean(base)
     for i, u in enumerate(updates):
         per_tensor.fold(f"u{i}", u, base, i + 1.0, 1.0)
         flattened.fold(f"u{i}", flat(u), flat(base), i + 1.0, 1.0)
@@ -111,14 +112,20 @@ def test_a_model_folded_as_one_flat_array_gives_the_same_sum_exactly() -> None:
             mixed.fold(f"u{i}", flat(u), flat(base), i + 1.0, 1.0)
         else:
             mixed.fold(f"u{i}", u, base, i + 1.0, 1.0)
+        delta = np.subtract(flat(u)[0], flat(base)[0], dtype=np.float64)
+        deltas.fold_delta(f"u{i}", delta, i + 1.0, 1.0)
     # Assert: the same float64 sums, so bit-identical means, in the model's shapes
     expected = per_tensor.mean()
-    for got in (flattened.mean(), mixed.mean()):
+    for got in (flattened.mean(), mixed.mean(), deltas.mean()):
         for e, g in zip(expected, got, strict=True):
             assert g.shape == e.shape and g.dtype == e.dtype
             np.testing.assert_array_equal(g, e)
     with pytest.raises(ValueError, match="elements"):
         per_tensor.fold("bad", [np.zeros(3, np.float32)], [np.zeros(3, np.float32)], 1.0, 1.0)
+    with pytest.raises(ValueError, match="delta"):
+        deltas.fold_delta("bad", np.zeros(3), 1.0, 1.0)
+    with pytest.raises(ValueError, match="already folded"):
+        deltas.fold_delta("u0", np.zeros_like(delta), 1.0, 1.0)
 
 
 def test_the_coordinator_measures_a_flattened_update_as_it_measures_its_tensors() -> None:
