@@ -17,6 +17,7 @@ import functools
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -36,9 +37,10 @@ class PayloadError(ValueError):
     """A payload or its description is malformed, truncated, oversized or corrupted."""
 
 
-@dataclass(frozen=True, slots=True)
-class TensorMeta:
-    """Name, dtype string (e.g. ``"<f4"``) and shape of one tensor."""
+class TensorMeta(NamedTuple):
+    """Name, dtype string (e.g. ``"<f4"``) and shape of one tensor. (A tuple, so that a
+    model's description is hashed and compared in C: the caches of descriptions do both for
+    every transfer.)"""
 
     name: str
     dtype: str
@@ -60,7 +62,7 @@ class PayloadMeta:
 
     def signature(self) -> tuple[tuple[str, str, tuple[int, ...]], ...]:
         """The (name, dtype, shape) list, for comparing two models' layouts."""
-        return tuple((t.name, t.dtype, t.shape) for t in self.tensors)
+        return self.tensors
 
 
 def _wire_array(name: str, array: NDArray) -> NDArray:
