@@ -89,11 +89,13 @@ async def _robot(
             if model.run_complete:
                 await client.leave("done")
                 break
-            await asyncio.sleep(train * rng.uniform(0.8, 1.2))
-            step = np.float32(rng.normal(0, 1e-3))
-            trained = model.weights  # trained in place: one model per robot in memory
-            for v in trained.values():
-                np.add(v, step, out=v)
+            if train:
+                await asyncio.sleep(train * rng.uniform(0.8, 1.2))
+            # "trained" in place (one model per robot in memory): one weight moved, as what
+            # the federation does with an update costs the same whatever its values
+            trained = model.weights
+            moved = next(iter(trained.values())).reshape(-1)
+            moved[0] = moved[0] + rng.normal(0, 1e-3)
             uid = f"{cid}-v{model.version}"
             t0 = time.perf_counter()
             if exchange:  # the upload and the long-poll for the next version in one call
