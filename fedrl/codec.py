@@ -196,14 +196,21 @@ class Assembler:
 
     With ``keep=False`` it only checks them (size, checksum) and keeps no copy: for a
     receiver that stores the chunks elsewhere (the server writes an update's file as it
-    arrives and maps the arrays from there)."""
+    arrives and maps the arrays from there). With ``borrow``, a payload that arrives in one
+    chunk is not copied either: the arrays are read-only views of that chunk (the server's
+    small updates; a robot needs arrays it can train in place)."""
 
-    def __init__(self, meta: PayloadMeta, *, max_bytes: int, keep: bool = True) -> None:
+    def __init__(
+        self, meta: PayloadMeta, *, max_bytes: int, keep: bool = True, borrow: bool = False
+    ) -> None:
         validate_meta(meta, max_bytes=max_bytes)
         self.meta = meta
-        # np.empty, not bytearray: no zero-fill pass over a buffer about to be overwritten
-        self._buffer = np.empty(meta.total_bytes if keep else 0, dtype=np.uint8)
         self._keep = keep
+        self._borrow = keep and borrow
+        self._borrowed: bytes | memoryview | None = None
+        # np.empty, not bytearray: no zero-fill pass over a buffer about to be overwritten
+        # (allocated at the first chunk, which a borrowing assembler may not need it for)
+        self._buffer: npt.NDArray[np.uint8] | None = None
         self._filled = 0
         self._digest = xxhash.xxh3_128()  # updated per chunk: hashing overlaps the transfer
 
@@ -211,7 +218,11 @@ class Assembler:
         end = self._filled + len(chunk)
         if end > self.meta.total_bytes:
             raise PayloadError(f"received more than the announced {self.meta.total_bytes} bytes")
-        if self._keep:  # (a numpy copy releases the GIL, a memoryview one does not)
+        if self._borrow and self._filled == 0 and end == self.meta.total_bytes:
+            self._borrowed = chunk  # the whole payload at once: kept as it came
+        elif self._keep:  # (a numpy copy releases the GIL, a memoryview one does not)
+            if self._buffer is None:
+                self._buffer = np.empty(self.meta.total_bytes, dtype=np.uint8)
             self._buffer[self._filled : end] = np.frombuffer(chunk, dtype=np.uint8)
         self._digest.update(chunk)
         self._filled = end
@@ -230,6 +241,10 @@ class Assembler:
         if not self._keep:
             raise ValueError("this Assembler keeps no copy of the payload (keep=False)")
         self.verify()
+        if self._borrowed is not None:
+            return decode(self.meta, self._borrowed)
+        if self._buffer is None:  # (an empty payload)
+            self._buffer = np.empty(0, dtype=np.uint8)
         return decode(self.meta, self._buffer)
 
 

@@ -207,17 +207,22 @@ class TensorFileWriter:
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._offset = 0
         self._committed = False
-        try:
-            self.write(header)
-        except BaseException:  # e.g. ENOSPC: leave no temporary file behind
-            self.abort()
-            raise
+        self._header: bytes | None = header
+        """Written with the first data (one system call fewer for a small update)."""
 
     def write(self, data: bytes | memoryview) -> None:
         if self._fd is None:
             raise ValueError(f"{self.path}: writer is closed")
         view = memoryview(data).cast("B")
         start = self._offset
+        if self._header is not None:
+            header, self._header = self._header, None
+            n = os.writev(self._fd, [header, view])
+            if n < len(header):  # (a short write: the rest goes the slow way)
+                view = memoryview(header[n:] + bytes(view))
+            else:
+                view = view[n - len(header) :]
+            self._offset += n
         while view:
             n = os.write(self._fd, view)
             view = view[n:]
@@ -229,6 +234,8 @@ class TensorFileWriter:
         """The tensors as written, mapped read-only from the file (no copy in memory: the
         pages are the ones the writes put in the page cache). Call once every byte is
         written, before or after :meth:`commit`; the mapping outlives a rename or removal."""
+        if self._header is not None and self._fd is not None:  # (a payload of no bytes)
+            self.write(b"")
         if self._offset != self.expected:
             raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
         fd = os.open(self.path if self._committed else self._tmp, os.O_RDONLY)
@@ -246,6 +253,8 @@ class TensorFileWriter:
         """Make the file durable under its final name (all announced bytes must be written)."""
         if self._fd is None:
             raise ValueError(f"{self.path}: writer is closed")
+        if self._header is not None:  # (a payload of no bytes)
+            self.write(b"")
         if self._offset != self.expected:
             raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
         fd, self._fd = self._fd, None

@@ -410,6 +410,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                         header.meta,
                         max_bytes=self.coord.config.max_upload_bytes,
                         keep=written is None or header.meta.total_bytes < _MAP_MIN_BYTES,
+                        borrow=True,  # (the coordinator only reads an update's arrays)
                     )
                 except PayloadError as exc:
                     if written is not None:

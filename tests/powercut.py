@@ -44,6 +44,10 @@ class PowerCut:
         self.unsynced.add(self._fds[fd])
         return os.write(fd, data)
 
+    def _writev(self, fd: int, buffers: Any) -> int:
+        self.unsynced.add(self._fds[fd])
+        return os.writev(fd, buffers)
+
     def _fsync(self, fd: int) -> None:
         os.fsync(fd)
         if fd in self._fds:
@@ -68,6 +72,7 @@ class PowerCut:
             **{name: getattr(os, name) for name in dir(os) if not name.startswith("__")}
         )
         layer.open, layer.write, layer.fsync = self._open, self._write, self._fsync
+        layer.writev = self._writev
         layer.close, layer.replace = self._close, self._replace
         monkeypatch.setattr(store_module, "os", layer)
         commit, save = StateStore.commit_version, StateStore.save_update

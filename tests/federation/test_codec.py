@@ -281,3 +281,29 @@ def test_a_description_differing_only_in_dtype_or_order_is_not_taken_for_another
     assert again.tensors is metas[0].tensors  # (remembered: the same tuple)
     parsed = [meta_from_pb(meta_to_pb(m)) for m in metas]
     assert parsed == metas and len({p.tensors for p in parsed}) == 3
+
+
+def test_a_borrowing_assembler_keeps_a_whole_payload_as_it_came_and_copies_a_cut_one() -> None:
+    model: dict[str, Any] = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(2)}
+    meta, views = prepare(model)
+    whole = b"".join(views)
+    # Execute: the payload in one chunk, borrowed; in two chunks, borrowed; in one, owned
+    borrowed = Assembler(meta, max_bytes=1 << 20, borrow=True)
+    borrowed.feed(memoryview(whole))
+    cut = Assembler(meta, max_bytes=1 << 20, borrow=True)
+    for piece in iter_chunks(views, 10):
+        cut.feed(piece)
+    owned = Assembler(meta, max_bytes=1 << 20)
+    owned.feed(whole)
+    got = [a.finish() for a in (borrowed, cut, owned)]
+    # Assert: the same arrays; only the whole borrowed one is a read-only view of the chunk
+    for arrays in got:
+        for name, array in model.items():
+            np.testing.assert_array_equal(arrays[name], array)
+    assert all(not a.flags.writeable and np.shares_memory(a, np.frombuffer(whole, np.uint8))
+               for a in got[0].values())  # fmt: skip
+    assert all(a.flags.writeable for arrays in got[1:] for a in arrays.values())
+    corrupt = Assembler(meta, max_bytes=1 << 20, borrow=True)
+    corrupt.feed(bytes([whole[0] ^ 1]) + whole[1:])
+    with pytest.raises(PayloadError, match="checksum"):
+        corrupt.finish()
