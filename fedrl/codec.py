@@ -259,5 +259,5 @@ def decode(
         count = math.prod(t.shape)
         array = np.frombuffer(buffer, dtype=dtype, count=count, offset=offset)
         out[t.name] = array.reshape(t.shape)
-        offset += t.nbytes
+        offset += count * dtype.itemsize  # (t.nbytes would make its dtype again)
     return out

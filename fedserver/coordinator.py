@@ -477,8 +477,16 @@ class Coordinator:
                 return None
         return self._snapshot
 
-    def check_header(self, header: UpdateHeader) -> UploadResult | None:
-        """Early checks before the data is received; returns the old result for a retry."""
+    @property
+    def updates_saved(self) -> int:
+        """A count that changes whenever an update is saved: pass the value read before
+        :meth:`check_header` to :meth:`submit`, which then looks for an earlier copy of the
+        update again only if one may have been saved meanwhile."""
+        return self.store.updates_saved
+
+    def check_header(self, header: UpdateHeader, *, lookup: bool = True) -> UploadResult | None:
+        """Early checks before the data is received; returns the old result for a retry
+        (``lookup=False``: known not to be one)."""
         _check_id("client_id", header.client_id)
         _check_id("update_id", header.update_id)
         _check_fields("metrics", header.metrics, self.config.limits.max_capabilities_bytes)
@@ -487,7 +495,7 @@ class Coordinator:
                 f"update of {header.meta.total_bytes} bytes exceeds this server's limit of "
                 f"{self.config.max_upload_bytes} bytes (max_upload_mb)"
             )
-        previous = self.store.find_update(header.update_id)
+        previous = self.store.find_update(header.update_id) if lookup else None
         if previous is not None:
             return self._duplicate_result(previous)
         if self.upstream is not None:
@@ -516,7 +524,12 @@ class Coordinator:
         return self.store.open_update(header.update_id, header.meta)
 
     async def submit(
-        self, header: UpdateHeader, arrays: Arrays, written: TensorFileWriter | None = None
+        self,
+        header: UpdateHeader,
+        arrays: Arrays,
+        written: TensorFileWriter | None = None,
+        *,
+        checked_at: int | None = None,
     ) -> UploadResult:
         """Validate, persist and take in one update; aggregate if that completes a batch.
 
@@ -524,7 +537,8 @@ class Coordinator:
         committed if the update is accepted as sent. The caller aborts it in every case (a
         no-op after commit), so a refused update leaves no file behind."""
         async with self._lock:
-            early = self.check_header(header)
+            # (the duplicate lookup again only if an update was saved since the early check)
+            early = self.check_header(header, lookup=checked_at != self.updates_saved)
             if early is not None:
                 return early
             if header.kind == "initial":

@@ -339,6 +339,9 @@ class StateStore:
         otherwise updates are group-committed with the next version. Versions always are."""
         self._unsynced: set[str] = set()
         """Updates whose files have not been fsynced yet (group commit)."""
+        self.updates_saved = 0
+        """Update rows :meth:`save_update` began to write (since this store was opened): no
+        new update_id can be found while it stays the same."""
         self.models = self.root / "models"
         self.updates = self.root / "updates"
         for d in (self.root, self.models, self.updates):
@@ -537,6 +540,7 @@ class StateStore:
 
         ``written`` is the update's file, already filled with exactly ``arrays`` (streamed
         during the upload); it is committed instead of writing ``arrays`` again."""
+        self.updates_saved += 1
         path = self._update_path(record.update_id)
         if written is None:
             write_tensors_atomic(path, arrays, sync=self.sync_updates)

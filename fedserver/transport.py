@@ -394,6 +394,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 )
         header = _update_header(first.header, client_id)
         with self.calls.hold(key), self.uploads.hold(key):
+            checked_at = self.coord.updates_saved
             early = self.coord.check_header(header)
             if early is not None:  # a retry of an accepted update: do not read it again
                 answer = _upload_response(early.round, early.global_version, True, early.message)
@@ -421,7 +422,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                     arrays = await self._receive(request_iterator, assembler, written)
                     handed_over = True
                     # the update's fate is decided whole, even if the client goes away now
-                    result = await asyncio.shield(self._submit(header, arrays, written))
+                    result = await asyncio.shield(self._submit(header, arrays, written, checked_at))
                 finally:
                     if written is not None and not handed_over:
                         written.abort()
@@ -470,10 +471,14 @@ class FederationServicer(pb_grpc.FederationServicer):
             ) from None
 
     async def _submit(
-        self, header: UpdateHeader, arrays: dict[str, Any], written: TensorFileWriter | None
+        self,
+        header: UpdateHeader,
+        arrays: dict[str, Any],
+        written: TensorFileWriter | None,
+        checked_at: int,
     ) -> Any:
         try:
-            return await self.coord.submit(header, arrays, written)
+            return await self.coord.submit(header, arrays, written, checked_at=checked_at)
         finally:
             if written is not None:
                 written.abort()  # a no-op once committed

@@ -23,9 +23,11 @@ from fedclient.client import (
     PermissionDeniedError,
     StaleUpdateError,
 )
+from fedrl.codec import prepare
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import SMALL_EXCHANGE_BYTES
+from fedserver.coordinator import UpdateHeader
 
 pytestmark = pytest.mark.asyncio
 
@@ -345,3 +347,48 @@ async def test_impersonating_through_exchange_is_refused(server_factory: Any, rp
         await robot.close()
         status = srv.coordinator.status()
     assert status.pending_updates == 0
+
+
+async def test_an_update_saved_between_its_two_checks_is_answered_as_a_duplicate(
+    server_factory: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Prepare: two calls carrying one update; both pass the early check before either is in
+    initial = make_model(10)
+    async with server_factory(rounds=3, min_clients=2) as srv:
+        robot = srv.client("robot-a")
+        await robot.join()
+        await srv.publish_initial(initial)
+        coord = srv.coordinator
+        trained = _shifted(initial, 1.0)
+        meta, _ = prepare(trained)
+        header = UpdateHeader(
+            client_id="robot-a",
+            update_id="u-twice",
+            kind="trained",
+            base_version=0,
+            num_samples=1,
+            metrics={},
+            meta=meta,
+        )
+        lookups: list[str] = []
+        find = coord.store.find_update
+
+        def counted(update_id: str) -> Any:
+            lookups.append(update_id)
+            return find(update_id)
+
+        monkeypatch.setattr(coord.store, "find_update", counted)
+        first_seen, second_seen = coord.updates_saved, coord.updates_saved
+        assert coord.check_header(header) is None and coord.check_header(header) is None
+        lookups.clear()
+        # Execute
+        first = await coord.submit(header, dict(trained), checked_at=first_seen)
+        after_first = list(lookups)
+        second = await coord.submit(header, dict(trained), checked_at=second_seen)
+        status = coord.status()
+        await robot.close()
+    # Assert: the first skipped the second lookup (nothing was saved since its check), the
+    # second looked again and found the first
+    assert after_first == [] and lookups == ["u-twice"]
+    assert not first.duplicate and second.duplicate
+    assert status.pending_updates == 1
