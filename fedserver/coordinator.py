@@ -683,17 +683,17 @@ class Coordinator:
         weights = self._ordered(arrays)
         base = self._base_weights(header.base_version)  # raises if no longer kept
         # (a model of many small tensors is worked on as one: a few numpy calls, not a few
-        # per tensor; same values)
+        # per tensor; same values;
+        # and its delta is taken once, in float64, for both the norm and the fold)
         flat = self._flattened(weights, header.base_version, base)
-        # (and then its delta is taken once, in float64, for both the norm and the fold)
         delta = None if flat is None else np.subtract(flat[0][0], flat[1][0], dtype=np.float64)
-        norm = self._delta_norm(weights, base, flat, delta)
+        norm = self._delta_norm(weights, base, delta)
         if self.config.clip_norm is not None and norm > self.config.clip_norm:
-            delta = [w - b for w, b in zip(weights, base, strict=True)]
-            clipped = clip_update_norm(delta, self.config.clip_norm)
+            raw = [w - b for w, b in zip(weights, base, strict=True)]
+            clipped = clip_update_norm(raw, self.config.clip_norm)
             weights = [(b + d).astype(b.dtype) for b, d in zip(base, clipped, strict=True)]
             norm = global_norm(clipped)
-            flat = delta = None  # (of the upload as sent)
+            delta = None  # (of the upload as sent)
             if written is not None:  # the streamed file holds the unclipped upload
                 written.abort()
                 written = None
@@ -714,7 +714,7 @@ class Coordinator:
                 coeff, weight = self._stream_weights(record)
                 self._stream.fold_delta(record.update_id, delta, coeff, weight)
             elif self._stream is not None:
-                self._fold(self._stream, record, *(flat or (weights, base)))
+                self._fold(self._stream, record, weights, base)
         return record, weights, norm
 
     def _fold(
@@ -759,20 +759,18 @@ class Coordinator:
         self,
         weights: list[npt.NDArray[np.floating]],
         base: list[npt.NDArray[np.floating]],
-        flat: tuple[list[npt.NDArray[np.floating]], list[npt.NDArray[np.floating]]] | None,
         delta: npt.NDArray[np.float64] | None = None,
     ) -> float:
         """The L2 norm of ``weights - base`` (of ``delta``, the flat model's float64 delta,
-        if given; else computed on ``flat`` if given), which also proves every weight finite
-        (NaN and Inf propagate into it); refuses the update otherwise, and one whose delta
-        does not fit in float32 (as the float32 difference of the per-tensor path would
-        overflow)."""
+        if given), which also proves every weight finite (NaN and Inf propagate into it);
+        refuses the update otherwise, and one whose delta does not fit in float32 (as the
+        float32 difference of the per-tensor path would overflow)."""
         if delta is not None:
             norm = math.sqrt(float(np.dot(delta, delta)))
             if norm > _FLOAT32_MAX:
                 norm = math.inf
         else:
-            norm = _distance(*(flat or (weights, base)))
+            norm = _distance(weights, base)
         if math.isfinite(norm):
             return norm
         for name, w in zip(self._names, weights, strict=True):
