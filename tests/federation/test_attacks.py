@@ -199,7 +199,10 @@ async def test_slow_loris_uploads_are_cut_and_leave_nothing(server_factory: Any)
     limits = Limits(stream_idle_timeout=1.0, upload_memory_mb=4)
     async with server_factory(rounds=2, min_clients=1, round_deadline=1.0, limits=limits) as srv:
         await srv.publish_initial(model)
-        honest = srv.client("honest")
+        # (the honest upload may queue for room behind the stalled ones for up to
+        # upload_queue_wait, 10 s: a call deadline of as much let it be taken in just as its
+        # caller gave up, and its retry was then answered as a duplicate)
+        honest = srv.client("honest", call_timeout=30.0)
         await honest.join()
         tokens = {}
         for i in range(20):
