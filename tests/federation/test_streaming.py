@@ -94,6 +94,28 @@ async def _fedavg_run(tmp_path: Path, streaming: bool) -> tuple[list[Model], Any
     return versions, memory
 
 
+def test_tensors_of_many_blocks_fold_to_the_exact_float64_sum() -> None:
+    # Prepare: a tensor of several fold blocks and a ragged tail, and a small one after it
+    from fedserver.strategies.streaming import _STEP
+
+    rng = np.random.default_rng(7)
+    base = [rng.standard_normal(3 * _STEP + 5, dtype=np.float32), np.ones(3, np.float32)]
+    updates = [[b + rng.standard_normal(b.shape, dtype=np.float32) for b in base] for _ in range(3)]
+    coeffs = [1.0, 0.5, 3.0]  # (1: the case that multiplies nothing)
+    # Execute
+    stream = RunningMean(base)
+    for i, (u, c) in enumerate(zip(updates, coeffs, strict=True)):
+        stream.fold(f"u{i}", u, base, c, 1.0)
+    # Assert: each element is sum_i c_i * (w_i - b) in float64, in fold order, bit for bit
+    expected = np.zeros(base[0].size + 3)
+    for u, c in zip(updates, coeffs, strict=True):
+        expected += c * np.subtract(np.concatenate(u), np.concatenate(base), dtype=np.float64)
+    got = stream.mean()
+    exact = np.split(expected / 3.0, [base[0].size])
+    for g, e, b in zip(got, exact, base, strict=True):
+        np.testing.assert_array_equal(g, e.astype(b.dtype))
+
+
 def test_a_model_folded_as_one_flat_array_gives_the_same_sum_exactly() -> None:
     # Prepare: the server folds a model of many small tensors as one flat array
     base = [np.asarray(a) for a in make_model(2).values()]
