@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 from benchlib import OPERATOR, ServerProcess, flat_model, provision_tokens, token_credentials
 
 from fedclient.client import FederationClient
+from fedrl.memory import tune_malloc
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,17 +92,20 @@ async def bench_transfer(
             await operator.close()
             await clients[0].pull(-1)  # warm up the channel
             cpu = [(server.cpu_now(), time.process_time())]
+            faults = [(server.faults_now(), _faults())]
             t0 = time.perf_counter()
             for _ in range(repeats):
                 got = await clients[0].pull(-1)
                 assert got is not None
             down = (time.perf_counter() - t0) / repeats
             cpu.append((server.cpu_now(), time.process_time()))
+            faults.append((server.faults_now(), _faults()))
             t0 = time.perf_counter()
             for c in clients[1:]:
                 await c.push(model, base_version=0, num_samples=1)
             up = (time.perf_counter() - t0) / repeats
             cpu.append((server.cpu_now(), time.process_time()))
+            faults.append((server.faults_now(), _faults()))
             for c in clients:
                 await c.close()
         finally:
@@ -116,6 +121,17 @@ async def bench_transfer(
         f"{(c1 - c0) / repeats * 1e3:.0f} ms; upload: server {(s2 - s1) / repeats * 1e3:.0f} ms, "
         f"robot {(c2 - c1) / repeats * 1e3:.0f} ms"
     )
+    (s0, c0), (s1, c1), (s2, c2) = faults
+    print(
+        f"    page faults         download: server {(s1 - s0) // repeats}, robot "
+        f"{(c1 - c0) // repeats}; upload: server {(s2 - s1) // repeats}, robot "
+        f"{(c2 - c1) // repeats}"
+    )
+
+
+def _faults() -> int:
+    """This process's minor page faults so far."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 async def bench_rounds(clients_n: int, params: int, rounds: int) -> None:
@@ -162,6 +178,7 @@ def main() -> None:
         help="run one of the three measurements",
     )
     args = parser.parse_args()
+    tune_malloc()  # this process is the robots: as the fedclient and fedsim.robot commands do
     run = {args.only} if args.only else {"fedavg", "transfer", "rounds"}
     q = args.quick
     print(

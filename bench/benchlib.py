@@ -114,6 +114,11 @@ class ServerProcess:
             fields = fh.read().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
+    def faults_now(self) -> int:
+        """The server's minor page faults so far (a page the kernel had to map in)."""
+        with open(f"/proc/{self.proc.pid}/stat") as fh:
+            return int(fh.read().rsplit(")", 1)[1].split()[7])
+
     def cpu_between(self, start: float, end: float) -> float:
         """Server CPU seconds used between two Unix times (to the sampling's 0.2 s)."""
 

@@ -49,6 +49,7 @@ from benchlib import (
 )
 
 from fedclient.client import ClientCredentials, FederationClient, GlobalModel, RetryPolicy
+from fedrl.memory import tune_malloc
 from fedrl.wire import SMALL_EXCHANGE_BYTES
 from fedserver.store import StateStore
 
@@ -422,6 +423,7 @@ def main() -> int:
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
+        tune_malloc()  # (a robots' process: as the fedclient and fedsim.robot commands do)
         spec = json.loads(Path(args.worker).read_text())
         before = resource.getrusage(resource.RUSAGE_SELF)  # (after the imports)
         results = asyncio.run(_worker(spec))

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 
 from fedclient.config import RobotConfig, load_robot_config, parse_robot_config
 from fedclient.learner.base import Env
+from fedrl.memory import tune_malloc
 
 if TYPE_CHECKING:
     from fedclient.presets import Preset
@@ -345,6 +346,7 @@ def run_command(
 
 
 def main(argv: list[str] | None = None) -> int:
+    tune_malloc()  # (fedrl.memory: a model's download faults no pages in)
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
     args.ros_args = ros_args

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from fedrl.files import write_atomic
+from fedrl.memory import tune_malloc
 from fedrl.options import parse_key_value
 from fedserver.config import ServerConfig, build_config
 from fedserver.coordinator import Coordinator
@@ -270,6 +271,7 @@ async def run(
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    tune_malloc()  # (fedrl.memory: uploads fault no pages in)
     if argv and argv[0] in ("certs", "robots"):
         from fedserver.admin import main as admin_main
 

@@ -25,6 +25,7 @@ from fedclient.federated import run_federated
 from fedclient.hooks import Hooks
 from fedclient.learner import Weights, make_learner
 from fedclient.local import train_local
+from fedrl.memory import tune_malloc
 from fedsim.fleet import PROGRESS_FILE, ProgressFile
 from fedsim.hooks import ATTACKS, attack, straggler
 
@@ -93,6 +94,7 @@ def _run(args: argparse.Namespace) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    tune_malloc()  # (fedrl.memory: as the fedclient command does)
     args = build_parser().parse_args(argv)
     return run_command(lambda: _run(args), prog="fedsim.robot")
 
