@@ -34,6 +34,7 @@ to the previous kept version (see ``Coordinator.start``).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import fcntl
 import functools
@@ -195,20 +196,27 @@ class TensorFileWriter:
     :meth:`abort` (a no-op after commit) removes the temporary file.
     """
 
-    def __init__(self, path: Path, meta: PayloadMeta, *, sync: bool = True) -> None:
-        self.path = path
+    def __init__(self, path: Path | str, meta: PayloadMeta, *, sync: bool = True) -> None:
+        # (paths kept as strings: pathlib's joins cost more than the small update's write)
+        self._final = os.fspath(path)
         self.sync = sync
         """False: commit renames without fsync (the data survives the process, not the OS)."""
         header = _file_header(meta)
         self.meta = meta
         self._data_offset = len(header)
         self.expected = len(header) + meta.total_bytes
-        self._tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
+        folder, name = os.path.split(self._final)
+        self._tmp = os.path.join(folder, f".{name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
         self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._offset = 0
         self._committed = False
         self._header: bytes | None = header
         """Written with the first data (one system call fewer for a small update)."""
+
+    @property
+    def path(self) -> Path:
+        """The file's final name."""
+        return Path(self._final)
 
     def write(self, data: bytes | memoryview) -> None:
         if self._fd is None:
@@ -238,7 +246,7 @@ class TensorFileWriter:
             self.write(b"")
         if self._offset != self.expected:
             raise ValueError(f"{self.path}: wrote {self._offset} of {self.expected} bytes")
-        fd = os.open(self.path if self._committed else self._tmp, os.O_RDONLY)
+        fd = os.open(self._final if self._committed else self._tmp, os.O_RDONLY)
         try:
             flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
             mapped = mmap.mmap(fd, self.expected, flags=flags, prot=mmap.PROT_READ)
@@ -263,17 +271,18 @@ class TensorFileWriter:
                 os.fsync(fd)
         finally:
             os.close(fd)
-        os.replace(self._tmp, self.path)
+        os.replace(self._tmp, self._final)
         self._committed = True
         if self.sync:
-            fsync_dir(self.path.parent)
+            fsync_dir(Path(self._final).parent)
 
     def abort(self) -> None:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
         if not self._committed:
-            self._tmp.unlink(missing_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._tmp)
 
 
 def read_tensors(path: Path) -> Arrays:
@@ -344,6 +353,7 @@ class StateStore:
         new update_id can be found while it stays the same."""
         self.models = self.root / "models"
         self.updates = self.root / "updates"
+        self._updates_dir = os.fspath(self.updates)
         for d in (self.root, self.models, self.updates):
             d.mkdir(parents=True, exist_ok=True)
         self._lock_fd: int | None = _lock_directory(self.root)
@@ -435,7 +445,8 @@ class StateStore:
         """Delete the files of updates already folded into a committed version (touches no
         database row: safe beside the store's other calls)."""
         for update_id in update_ids:
-            self._update_path(update_id).unlink(missing_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._update_file(update_id))
 
     def _sync_update_files(self, update_ids: Iterable[str]) -> None:
         """fsync the files of accepted updates that were written without (group commit)."""
@@ -525,10 +536,14 @@ class StateStore:
     def _update_path(self, update_id: str) -> Path:
         return self.updates / f"{update_id}.fedrlt"
 
+    def _update_file(self, update_id: str) -> str:
+        """:meth:`_update_path` as a string, for the per-update hot path."""
+        return f"{self._updates_dir}/{update_id}.fedrlt"
+
     def open_update(self, update_id: str, meta: PayloadMeta) -> TensorFileWriter:
         """A writer for update ``update_id``'s file, to fill while its chunks arrive; pass it
         to :meth:`save_update` (or ``abort()`` it if the update is refused)."""
-        return TensorFileWriter(self._update_path(update_id), meta, sync=self.sync_updates)
+        return TensorFileWriter(self._update_file(update_id), meta, sync=self.sync_updates)
 
     def save_update(
         self,
@@ -541,11 +556,11 @@ class StateStore:
         ``written`` is the update's file, already filled with exactly ``arrays`` (streamed
         during the upload); it is committed instead of writing ``arrays`` again."""
         self.updates_saved += 1
-        path = self._update_path(record.update_id)
+        path = self._update_file(record.update_id)
         if written is None:
-            write_tensors_atomic(path, arrays, sync=self.sync_updates)
+            write_tensors_atomic(Path(path), arrays, sync=self.sync_updates)
         else:
-            if written.path != path:
+            if written._final != path:
                 raise ValueError(f"writer for {written.path} passed for update {path}")
             written.commit()
         if not self.sync_updates:
