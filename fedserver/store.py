@@ -44,7 +44,9 @@ import mmap
 import os
 import sqlite3
 import struct
+import threading
 import time
+import weakref
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -134,13 +136,17 @@ class StateDirLockedError(OSError):
     """Another server holds the state directory."""
 
 
-def _file_header(meta: PayloadMeta) -> bytes:
+def _file_header(meta: PayloadMeta, update_id: str = "") -> bytes:
     """The file's header, its JSON padded with spaces so the data starts on a 64-byte
-    boundary (arrays mapped from the file are aligned for every dtype)."""
+    boundary (arrays mapped from the file are aligned for every dtype). An update's file
+    names its update (``"update"``), which :func:`read_tensors` checks when asked: a file
+    overwritten in place (a recycled spare) could otherwise be found after a power cut
+    holding, whole and valid, the update it held before."""
     # = json.dumps({"tensors": [[name, dtype, shape], ...], "checksum": hex}), its tensors'
     # part remembered: every update of a run describes the same tensors
     tensors, checksum = _tensors_json(meta.tensors), meta.checksum.hex()
-    header = f'{{"tensors": {tensors}, "checksum": "{checksum}"}}'.encode()
+    named = f', "update": {json.dumps(update_id)}' if update_id else ""
+    header = f'{{"tensors": {tensors}, "checksum": "{checksum}"{named}}}'.encode()
     fixed = len(_MAGIC) + 8 + _DIGEST
     header += b" " * (-(fixed + len(header)) % _ALIGN)
     digest = xxhash.xxh3_128_digest(header)
@@ -196,18 +202,36 @@ class TensorFileWriter:
     :meth:`abort` (a no-op after commit) removes the temporary file.
     """
 
-    def __init__(self, path: Path | str, meta: PayloadMeta, *, sync: bool = True) -> None:
+    def __init__(
+        self,
+        path: Path | str,
+        meta: PayloadMeta,
+        *,
+        sync: bool = True,
+        header: bytes | None = None,
+        reuse: str | None = None,
+    ) -> None:
+        """``header``: the file's header if already made (:func:`_file_header`); ``reuse``: a
+        file of exactly the size this one will have, overwritten in place instead of a new
+        file (:meth:`StateStore.open_update`'s spares)."""
         # (paths kept as strings: pathlib's joins cost more than the small update's write)
         self._final = os.fspath(path)
         self.sync = sync
         """False: commit renames without fsync (the data survives the process, not the OS)."""
-        header = _file_header(meta)
+        if header is None:
+            header = _file_header(meta)
         self.meta = meta
         self._data_offset = len(header)
         self.expected = len(header) + meta.total_bytes
-        folder, name = os.path.split(self._final)
-        self._tmp = os.path.join(folder, f".{name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
-        self._fd: int | None = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        if reuse is not None:
+            self._tmp = reuse
+            self._fd: int | None = os.open(reuse, os.O_WRONLY)
+        else:
+            folder, name = os.path.split(self._final)
+            self._tmp = os.path.join(folder, f".{name}.{os.getpid()}.{next(_tmp_ids)}.tmp")
+            self._fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self.mapping: weakref.ref[mmap.mmap] | None = None
+        """The last mapping :meth:`arrays` made, while any array of it lives."""
         self._offset = 0
         self._committed = False
         self._header: bytes | None = header
@@ -252,6 +276,7 @@ class TensorFileWriter:
             mapped = mmap.mmap(fd, self.expected, flags=flags, prot=mmap.PROT_READ)
         finally:
             os.close(fd)
+        self.mapping = weakref.ref(mapped)
         arrays = decode(self.meta, memoryview(mapped)[self._data_offset :])
         for array in arrays.values():
             array.flags.writeable = False  # (the pages are mapped read-only: a write would crash)
@@ -285,20 +310,21 @@ class TensorFileWriter:
                 os.unlink(self._tmp)
 
 
-def read_tensors(path: Path) -> Arrays:
+def read_tensors(path: Path, *, update_id: str | None = None) -> Arrays:
     """Read a file written by ``write_tensors_atomic`` (tensor order preserved).
 
     Raises ``FileNotFoundError`` if it is missing and ``CorruptFileError`` (a ``ValueError``)
-    if it is truncated, malformed or fails a checksum. (Files of the first format, ``FEDRLT1``,
-    carry no checksum; they are still read.)"""
+    if it is truncated, malformed or fails a checksum, or, given ``update_id``, if it names
+    another update. (Files of the first format, ``FEDRLT1``, carry no checksum, and files
+    written before updates were named name none; they are still read.)"""
     data = path.read_bytes()
     try:
-        return _parse_tensors(data)
+        return _parse_tensors(data, update_id)
     except CorruptFileError as exc:
         raise CorruptFileError(f"{path}: {exc}") from None
 
 
-def _parse_tensors(data: bytes) -> Arrays:
+def _parse_tensors(data: bytes, update_id: str | None = None) -> Arrays:
     magic = data[: len(_MAGIC)]
     if magic not in (_MAGIC, _MAGIC_V1):
         raise CorruptFileError("not a fedrl tensor file")
@@ -317,8 +343,11 @@ def _parse_tensors(data: bytes) -> Arrays:
         specs = parsed["tensors"] if v2 else parsed
         tensors = tuple(TensorMeta(str(n), str(d), tuple(int(x) for x in sh)) for n, d, sh in specs)
         checksum = bytes.fromhex(parsed["checksum"]) if v2 else b""
-    except (ValueError, TypeError, KeyError) as exc:
+        named = parsed.get("update") if v2 else None
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
         raise CorruptFileError(f"malformed header ({exc})") from None
+    if update_id is not None and named is not None and named != update_id:
+        raise CorruptFileError(f"the file holds update {named!r}, not {update_id!r}")
     body = memoryview(data)[start + length :]
     meta = PayloadMeta(tensors, body.nbytes, checksum)
     try:
@@ -354,6 +383,13 @@ class StateStore:
         self.models = self.root / "models"
         self.updates = self.root / "updates"
         self._updates_dir = os.fspath(self.updates)
+        self._spares: dict[int, list[str]] = {}
+        """Files of updates folded into the last version, by size, kept to be overwritten by
+        the next round's updates (see :meth:`remove_update_files`)."""
+        self._spare_lock = threading.Lock()
+        self._spare_ids = itertools.count()
+        self._written: dict[str, tuple[int, weakref.ref[mmap.mmap] | None]] = {}
+        """Update files saved by this store: their size and the mapping of their arrays."""
         for d in (self.root, self.models, self.updates):
             d.mkdir(parents=True, exist_ok=True)
         self._lock_fd: int | None = _lock_directory(self.root)
@@ -368,6 +404,12 @@ class StateStore:
         self._remove_orphans()
 
     def close(self) -> None:
+        with self._spare_lock:
+            spares, self._spares = self._spares, {}
+        for paths in spares.values():
+            for spare in paths:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(spare)
         self._db.close()
         if self._lock_fd is not None:
             os.close(self._lock_fd)  # releases the flock
@@ -442,11 +484,36 @@ class StateStore:
             self.remove_update_files(applied)
 
     def remove_update_files(self, update_ids: Iterable[str]) -> None:
-        """Delete the files of updates already folded into a committed version (touches no
-        database row: safe beside the store's other calls)."""
+        """Retire the files of updates already folded into a committed version (touches no
+        database row: safe beside the store's other calls, from a worker thread too).
+
+        A file this store wrote, whose arrays are no longer mapped anywhere, is renamed to a
+        spare (``updates/.spare.N.tmp``) that the next update of the same file size
+        overwrites in place (:meth:`open_update`): its disk blocks and page cache stay
+        allocated, which makes a 4 MB update's file ~3x cheaper to write and a 133 kB one's
+        ~2x. The spares this call finds unused since the previous one are deleted, so the
+        spares never hold more than one version's updates. A restart deletes them (they are
+        temporary files)."""
+        recycled: dict[int, list[str]] = {}
         for update_id in update_ids:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self._update_file(update_id))
+            path = self._update_file(update_id)
+            size, mapping = self._written.pop(update_id, (-1, None))
+            if size < 0 or (mapping is not None and mapping() is not None):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(path)  # (not ours, or still mapped: overwriting it would show)
+                continue
+            spare = f"{self._updates_dir}/.spare.{next(self._spare_ids)}.tmp"
+            try:
+                os.replace(path, spare)
+            except FileNotFoundError:
+                continue
+            recycled.setdefault(size, []).append(spare)
+        with self._spare_lock:
+            unused, self._spares = self._spares, recycled
+        for paths in unused.values():
+            for spare in paths:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(spare)
 
     def _sync_update_files(self, update_ids: Iterable[str]) -> None:
         """fsync the files of accepted updates that were written without (group commit)."""
@@ -543,7 +610,14 @@ class StateStore:
     def open_update(self, update_id: str, meta: PayloadMeta) -> TensorFileWriter:
         """A writer for update ``update_id``'s file, to fill while its chunks arrive; pass it
         to :meth:`save_update` (or ``abort()`` it if the update is refused)."""
-        return TensorFileWriter(self._update_file(update_id), meta, sync=self.sync_updates)
+        header = _file_header(meta, update_id)
+        size = len(header) + meta.total_bytes
+        with self._spare_lock:
+            spares = self._spares.get(size)
+            spare = spares.pop() if spares else None
+        return TensorFileWriter(
+            self._update_file(update_id), meta, sync=self.sync_updates, header=header, reuse=spare
+        )
 
     def save_update(
         self,
@@ -563,6 +637,7 @@ class StateStore:
             if written._final != path:
                 raise ValueError(f"writer for {written.path} passed for update {path}")
             written.commit()
+            self._written[record.update_id] = (written.expected, written.mapping)
         if not self.sync_updates:
             self._unsynced.add(record.update_id)
         self._db.execute(
@@ -589,7 +664,7 @@ class StateStore:
         return [self._record(r) for r in rows]
 
     def load_update(self, record: UpdateRecord) -> Arrays:
-        return read_tensors(self._update_path(record.update_id))
+        return read_tensors(self._update_path(record.update_id), update_id=record.update_id)
 
     def discard_updates(self, update_ids: Iterable[str]) -> None:
         """Drop pending updates that can no longer be used (marked applied to version -1)."""
@@ -598,12 +673,14 @@ class StateStore:
             "UPDATE updates SET applied_version = -1 WHERE update_id = ?", [(u,) for u in ids]
         )
         for update_id in ids:
+            self._written.pop(update_id, None)
             self._update_path(update_id).unlink(missing_ok=True)
 
     def forget_update(self, update_id: str) -> None:
         """Delete an update's row and file, as if it had never arrived (a lost file: the same
         update sent again is then accepted, not answered as a duplicate)."""
         self._db.execute("DELETE FROM updates WHERE update_id = ?", (update_id,))
+        self._written.pop(update_id, None)
         self._update_path(update_id).unlink(missing_ok=True)
 
     # -- missed rounds ------------------------------------------------------------------------

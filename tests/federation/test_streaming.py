@@ -240,11 +240,13 @@ async def test_a_large_batch_has_its_files_removed_after_the_commit(
         await b.push(_trained(initial, 2, 0.1), base_version=0, num_samples=1)
         v1 = await a.wait_for_model(0, timeout=10)
         for _ in range(100):  # bounded: 10 s
-            if not list(srv.store.updates.iterdir()):
+            if not list(srv.store.updates.glob("*.fedrlt")):
                 break
             await asyncio.sleep(0.1)
-        leftovers = list(srv.store.updates.iterdir())
+        leftovers = list(srv.store.updates.glob("*.fedrlt"))
+        spares = list(srv.store.updates.glob(".spare.*.tmp"))
         await a.close()
         await b.close()
-    # Assert: version 1 published, and both files gone once the removal ran
-    assert v1.version == 1 and leftovers == []
+    # Assert: version 1 published, and both files gone once the removal ran (kept as spares
+    # for the next round's updates at most)
+    assert v1.version == 1 and leftovers == [] and len(spares) <= 2
