@@ -7,7 +7,10 @@ Layout of a state directory::
                              meta, and the credentials (fedserver.auth)
     models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
     models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
-    updates/<update_id>.fedrlt  an accepted update not yet folded into a version
+    updates/<update_id>.fedrlt  an accepted update not yet folded into a version (its header
+                             names the update)
+    updates/.spare.N.tmp     a folded update's file, kept for one version to be overwritten
+                             in place by the next update of its size (removed at start)
     corrupt/                 files that failed their checksum at start, kept for inspection
 
 Crash safety comes from ordering: a tensor file is written to a temporary name and renamed
