@@ -618,9 +618,15 @@ class StateStore:
         with self._spare_lock:
             spares = self._spares.get(size)
             spare = spares.pop() if spares else None
-        return TensorFileWriter(
-            self._update_file(update_id), meta, sync=self.sync_updates, header=header, reuse=spare
-        )
+        path = self._update_file(update_id)
+        if spare is not None:
+            try:
+                return TensorFileWriter(
+                    path, meta, sync=self.sync_updates, header=header, reuse=spare
+                )
+            except FileNotFoundError:  # (removed meanwhile, by hand or by close: a new file)
+                pass
+        return TensorFileWriter(path, meta, sync=self.sync_updates, header=header)
 
     def save_update(
         self,

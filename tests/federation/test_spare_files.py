@@ -113,6 +113,23 @@ def test_spares_last_one_version_and_a_size_only_takes_its_own(tmp_path: Path) -
         store.close()
 
 
+def test_a_spare_that_vanished_gives_a_new_file(tmp_path: Path) -> None:
+    # Prepare: a spare, then removed behind the store's back
+    store = StateStore(tmp_path / "state")
+    try:
+        _save(store, "u1", _model(1))
+        store.remove_update_files(["u1"])
+        (spare,) = _spares(store)
+        (store.updates / spare).unlink()
+        # Execute: the next update of that size
+        second = _model(2)
+        _save(store, "u2", second)
+        # Assert: written to a new file, whole
+        _assert_equal(store.load_update(_record(store, "u2")), second)
+    finally:
+        store.close()
+
+
 def test_a_file_whose_arrays_are_still_mapped_is_deleted_not_recycled(tmp_path: Path) -> None:
     store = StateStore(tmp_path / "state")
     try:
