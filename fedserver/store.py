@@ -318,8 +318,8 @@ def read_tensors(path: Path, *, update_id: str | None = None) -> Arrays:
 
     Raises ``FileNotFoundError`` if it is missing and ``CorruptFileError`` (a ``ValueError``)
     if it is truncated, malformed or fails a checksum, or, given ``update_id``, if it names
-    another update. (Files of the first format, ``FEDRLT1``, carry no checksum, and files
-    written before updates were named name none; they are still read.)"""
+    another update. (Files of the first format, ``FEDRLT1``, carry no checksum, and update
+    files written before updates were named carry no name; both are still read.)"""
     data = path.read_bytes()
     try:
         return _parse_tensors(data, update_id)
