@@ -346,7 +346,7 @@ def run_command(
 
 
 def main(argv: list[str] | None = None) -> int:
-    tune_malloc()  # (fedrl.memory: a model's download faults no pages in)
+    tune_malloc()  # (fedrl.memory: freed messages reused, not faulted in again)
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
     args.ros_args = ros_args

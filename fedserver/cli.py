@@ -271,7 +271,7 @@ async def run(
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    tune_malloc()  # (fedrl.memory: uploads fault no pages in)
+    tune_malloc()  # (fedrl.memory: freed messages reused, not faulted in again)
     if argv and argv[0] in ("certs", "robots"):
         from fedserver.admin import main as admin_main
 
