@@ -1,11 +1,21 @@
 """A running weighted sum of deltas: the mean rule folded one update at a time.
 
 The mean of FedAvg and FedBuff is linear, so the server need not hold a round's updates to
-compute it: each accepted update is folded in as it arrives, ``sum += c_i * (w_i - base_i)``
-and ``total += t_i``, with ``c_i = t_i * s(staleness_i)`` and ``t_i`` 1 (uniform) or
-``num_samples`` (weighted), and the round's pseudo-gradient is ``sum / total``. Memory is one
-float64 copy of the model however many robots report, and closing a round costs one pass over
-the model instead of one per update.
+compute it: each accepted update is folded in as it arrives, and the round's pseudo-gradient
+is ``sum_i c_i * (w_i - base_i) / sum_i t_i``, with ``c_i = t_i * s(staleness_i)`` and ``t_i``
+1 (uniform) or ``num_samples`` (weighted). Memory is one float64 copy of the model however
+many robots report, and closing a round costs one pass over the model per distinct base
+instead of one per update.
+
+An update is folded as ``sum += c_i * w_i``, and ``C_b = sum of c_i`` is kept per base: the
+``C_b * base`` terms are taken off once, at :meth:`RunningMean.mean`. That reads the update
+alone, once, where ``c_i * (w_i - base_i)`` read the base too and cast both: ~40% less time
+per fold of a large model. It is as exact: a float32 weight is exact in float64, so a sum of
+float32 weights of one coordinate with integer coefficients (uniform or sample weights) is
+exact unless they span more than ~29 binary orders of magnitude, and so is ``C_b * base``; the
+difference is then the exact sum of the deltas, as ``sum_i (w_i - base_i)`` in float64 was.
+With other coefficients (FedBuff's staleness discount) each product rounds at 2**-53 of the
+weight, far below the float32 rounding of the result.
 
 A term can be added to the mean at close without counting in ``total``
 (:meth:`RunningMean.mean`'s ``corrections``): the server scales a delta longer than the
@@ -44,6 +54,10 @@ class RunningMean:
         """Sum of the folded updates' normalising weights ``t_i``."""
         self.ids: set[str] = set()
         """Ids of the updates folded in."""
+        self._bases: dict[tuple[int, ...], tuple[Weights, float]] = {}
+        """Each base that :meth:`fold` met (by the identity of its arrays, which it holds), with
+        the sum of its updates' coefficients: ``coefficient sum * base`` is what :meth:`mean`
+        takes off the sum."""
 
     def fold(
         self, update_id: str, weights: Weights, base: Weights, coeff: float, weight: float
@@ -51,10 +65,17 @@ class RunningMean:
         """Add ``coeff * (weights - base)`` to the sum and ``weight`` to the total.
 
         ``weights`` and ``base`` are the model's tensors, or each the whole model as one flat
-        array (in the template's order): the same sum, in fewer numpy calls."""
+        array (in the template's order): the same sum, in fewer numpy calls. ``base`` is held,
+        not copied, until :meth:`mean` takes it off: it must not change in between."""
         if update_id in self.ids:
             raise ValueError(f"update {update_id!r} is already folded in")
-        _accumulate(self._targets(self._sum, weights), weights, base, coeff)
+        sums = self._targets(self._sum, weights)
+        _check_sizes(sums, weights)
+        _check_sizes(self._targets(self._sum, base), base)
+        _add_scaled(sums, weights, coeff)
+        key = tuple(id(b) for b in base)
+        held, coeffs = self._bases.get(key, (base, 0.0))
+        self._bases[key] = (held, coeffs + coeff)
         self.total += weight
         self.ids.add(update_id)
 
@@ -78,6 +99,8 @@ class RunningMean:
         if self.total <= 0:
             raise ValueError("nothing folded in (or every weight is zero): no mean")
         total = self._sum.copy()
+        for base, coeffs in self._bases.values():
+            _add_scaled(self._targets(total, base), base, -coeffs)
         for weights, base, coeff in corrections:
             _accumulate(self._targets(total, weights), weights, base, coeff)
         total /= self.total
@@ -94,6 +117,34 @@ class RunningMean:
         if len(weights) == 1 and len(self._ends) > 1 and weights[0].size == flat.size:
             return [flat]  # a flat update
         return self._split(flat)
+
+
+def _check_sizes(sums: list[np.ndarray], arrays: Weights) -> None:
+    """Refuse, before anything is added, arrays that do not match the sums they go into."""
+    for acc, a in zip(sums, arrays, strict=False):
+        if a.size != acc.size:
+            raise ValueError(f"tensor of {a.size} elements folded into one of {acc.size}")
+    if len(arrays) != len(sums):
+        raise ValueError(f"{len(arrays)} tensor(s) folded into a sum of {len(sums)}")
+
+
+def _add_scaled(sums: list[np.ndarray], arrays: Weights, coeff: float) -> None:
+    """``sums += coeff * arrays`` block by block, in float64 (no model-sized temporary); a
+    coefficient of 1 or -1 is a plain add or subtract (numpy casts each block as it goes)."""
+    scratch = np.empty(min(_STEP, max((a.size for a in sums), default=0)), dtype=np.float64)
+    for acc, a in zip(sums, arrays, strict=True):
+        fa = a.reshape(-1)
+        for i in range(0, acc.size, _STEP):
+            part = acc[i : i + _STEP]
+            if coeff == 1.0:
+                np.add(part, fa[i : i + _STEP], out=part)
+            elif coeff == -1.0:
+                np.subtract(part, fa[i : i + _STEP], out=part)
+            else:
+                d = scratch[: part.size]
+                d[...] = fa[i : i + _STEP]
+                d *= coeff
+                np.add(part, d, out=part)
 
 
 def _accumulate(sums: list[np.ndarray], weights: Weights, base: Weights, coeff: float) -> None:

@@ -116,6 +116,55 @@ def test_tensors_of_many_blocks_fold_to_the_exact_float64_sum() -> None:
         np.testing.assert_array_equal(g, e.astype(b.dtype))
 
 
+def test_updates_on_several_bases_fold_to_the_sum_of_their_own_deltas() -> None:
+    # Prepare: FedBuff's case: updates built on three versions, staleness-discounted weights
+    rng = np.random.default_rng(3)
+    bases = [[rng.standard_normal(1000, dtype=np.float32) * 50, np.ones(7, np.float32)]]
+    for _ in range(2):
+        bases.append([b + rng.standard_normal(b.shape, dtype=np.float32) for b in bases[-1]])
+    folds = []
+    for i in range(6):
+        base = bases[i % 3]
+        update = [b + (rng.standard_normal(b.shape) * 1e-3).astype(np.float32) for b in base]
+        folds.append((update, base, 1.0 / np.sqrt(1.0 + i % 3)))
+    # Execute
+    stream = RunningMean(bases[0])
+    for i, (update, base, coeff) in enumerate(folds):
+        stream.fold(f"u{i}", update, base, coeff, 1.0)
+    got = stream.mean()
+    # Assert: each update's own delta, weighted; exact to far below float32 rounding of the
+    # deltas (a sum of the weights that lost the bases' terms would be off by ~50 / 6)
+    for t, g in enumerate(got):
+        expected = sum(c * np.subtract(u[t], b[t], dtype=np.float64) for u, b, c in folds) / len(
+            folds
+        )
+        np.testing.assert_allclose(g, expected.astype(np.float32), rtol=1e-6, atol=1e-12)
+
+
+def test_tiny_deltas_of_large_weights_keep_their_precision() -> None:
+    # Prepare: weights of ~1e3 moved by ~1e-4 (a few float32 ulps), sample weights
+    rng = np.random.default_rng(5)
+    base = [(rng.standard_normal(5000) * 1e3).astype(np.float32)]
+    updates = []
+    for _ in range(4):
+        toward = (rng.choice([-1.0, 1.0], 5000) * np.inf).astype(np.float32)
+        updates.append([np.nextafter(base[0], toward)])
+    assert updates[0][0].dtype == np.float32 and np.all(updates[0][0] != base[0])
+    samples = [3.0, 10.0, 1.0, 7.0]
+    # Execute
+    stream = RunningMean(base)
+    for i, (u, n) in enumerate(zip(updates, samples, strict=True)):
+        stream.fold(f"u{i}", u, base, n, n)
+    got = stream.mean()[0]
+    # Assert: the exact weighted mean of the one-ulp deltas, to float32 rounding of it
+    exact = np.zeros(base[0].size)
+    for u, n in zip(updates, samples, strict=True):
+        exact += n * np.subtract(u[0], base[0], dtype=np.float64)
+    exact /= sum(samples)
+    np.testing.assert_allclose(got, exact.astype(np.float32), rtol=1e-6, atol=0)
+    assert np.count_nonzero(got) > 4000  # (the deltas did not vanish into the weights)
+
+
 def test_a_model_folded_as_one_flat_array_gives_the_same_sum_exactly() -> None:
     # Prepare: the server folds a model of many small tensors as one flat array
     base = [np.asarray(a) for a in make_model(2).values()]
