@@ -24,7 +24,14 @@ import numpy as np
 import numpy.typing as npt
 
 from fedclient.credentials import ClientCredentials
-from fedrl.codec import Assembler, PayloadError, PayloadMeta, iter_chunk_parts, prepare
+from fedrl.codec import (
+    Assembler,
+    BufferPool,
+    PayloadError,
+    PayloadMeta,
+    iter_chunk_parts,
+    prepare,
+)
 from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
@@ -312,8 +319,10 @@ class Transport:
         self.small_exchange_bytes = small_exchange_bytes
         """Updates of up to this many tensor bytes go in ExchangeSmall (0: never); set to 0
         by itself once the server says it has no ExchangeSmall."""
+        self._buffers = BufferPool()  # (a download reuses the buffer of a model let go of)
 
     async def close(self) -> None:
+        self._buffers.clear()
         await self._channel.close()
 
     async def join(
@@ -358,7 +367,7 @@ class Transport:
         )
         try:
             call = self._download(request, timeout=timeout, metadata=self._metadata)
-            return await _read_model(aiter(call), call.cancel, max_bytes)
+            return await _read_model(aiter(call), call.cancel, max_bytes, self._buffers)
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
 
@@ -446,7 +455,7 @@ class Transport:
             )
         result = _push_result(first.uploaded)
         try:
-            return result, await _read_model(chunks, call.cancel, max_bytes)
+            return result, await _read_model(chunks, call.cancel, max_bytes, self._buffers)
         except grpc.aio.AioRpcError as exc:
             log.info("exchange: the update stands; its download failed (%s)", exc.code().name)
         except FederationClientError as exc:
@@ -477,7 +486,9 @@ class Transport:
         if len(chunks) == 1:  # (the server left the model to a download)
             return result, None
         try:
-            return result, await _read_model(_replay(chunks[1:]), _nothing, max_bytes)
+            return result, await _read_model(
+                _replay(chunks[1:]), _nothing, max_bytes, self._buffers
+            )
         except FederationClientError as exc:
             log.info("exchange: the update stands; its download failed (%s)", exc)
         return result, None
@@ -540,6 +551,7 @@ async def _read_model(
     chunks: AsyncIterator[pb.ModelChunk | memoryview],
     cancel: Callable[[], object],
     max_bytes: int,
+    buffers: BufferPool | None = None,
 ) -> GlobalModel | NotModified:
     """The answer of a DownloadModel (or of Exchange after its ``uploaded``): a model
     assembled from its header and data chunks, or NotModified."""
@@ -570,7 +582,7 @@ async def _read_model(
                         f"the server offers a model of {meta.total_bytes} bytes, more than "
                         f"this robot accepts ({max_bytes}); refused",
                     )
-                assembler = Assembler(meta, max_bytes=max_bytes)
+                assembler = Assembler(meta, max_bytes=max_bytes, pool=buffers)
             elif kind == "data" and assembler is not None:
                 assembler.feed(chunk.data)
             else:

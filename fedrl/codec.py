@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
+import sysconfig
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -191,6 +193,48 @@ _cached_tensors_bytes = functools.lru_cache(maxsize=16)(_tensors_bytes)
 model's with every update); only small ones are passed to it, so it holds little memory."""
 
 
+class BufferPool:
+    """Large receive buffers kept for the next payload of the same size.
+
+    A fresh buffer above glibc's mmap threshold is mapped anew, so each of its pages costs a
+    fault and a zero-fill (~4 ms for 40 MB on the reference VM, an eighth of a download's CPU).
+    A kept buffer is handed out again only once nothing else refers to it: every array decoded
+    from it, and every view, slice or memoryview of one of those, holds a reference to it, so
+    CPython's reference count says when the model it held is gone. It keeps the newest
+    ``slots`` buffers: two let a caller hold the previous model while the next one arrives.
+    Buffers under ``min_bytes`` come from the allocator's heap at no such cost and are not
+    kept. Where the reference count cannot be trusted for this (an interpreter other than
+    CPython, or a free-threaded build), nothing is kept."""
+
+    def __init__(self, slots: int = 2, min_bytes: int = 1 << 20) -> None:
+        self._slots = slots if _REFCOUNT_EXACT else 0
+        self._min_bytes = min_bytes
+        self._held: list[npt.NDArray[np.uint8]] = []
+
+    def get(self, nbytes: int) -> npt.NDArray[np.uint8]:
+        """A buffer of ``nbytes``: a kept one that nothing uses any more, or a new one (kept
+        if large enough). Its contents are undefined."""
+        for buffer in self._held:
+            # (the references of a free buffer: this list, `buffer`, getrefcount's argument)
+            if buffer.nbytes == nbytes and sys.getrefcount(buffer) <= 3:
+                return buffer
+        buffer = np.empty(nbytes, dtype=np.uint8)
+        if self._slots and nbytes >= self._min_bytes:
+            self._held.append(buffer)
+            del self._held[: -self._slots]
+        return buffer
+
+    def clear(self) -> None:
+        """Let go of every kept buffer (arrays still using one keep it alive)."""
+        self._held.clear()
+
+
+_REFCOUNT_EXACT = sys.implementation.name == "cpython" and not sysconfig.get_config_var(
+    "Py_GIL_DISABLED"
+)
+"""Whether an object's reference count is its number of holders (BufferPool relies on it)."""
+
+
 class Assembler:
     """Collects the chunks of one payload into a preallocated buffer and decodes it.
 
@@ -198,13 +242,21 @@ class Assembler:
     receiver that stores the chunks elsewhere (the server writes an update's file as it
     arrives and maps the arrays from there). With ``borrow``, a payload that arrives in one
     chunk is not copied either: the arrays are read-only views of that chunk (the server's
-    small updates; a robot needs arrays it can train in place)."""
+    small updates; a robot needs arrays it can train in place). With ``pool``, the buffer
+    comes from it (a robot's downloads, model after model)."""
 
     def __init__(
-        self, meta: PayloadMeta, *, max_bytes: int, keep: bool = True, borrow: bool = False
+        self,
+        meta: PayloadMeta,
+        *,
+        max_bytes: int,
+        keep: bool = True,
+        borrow: bool = False,
+        pool: BufferPool | None = None,
     ) -> None:
         validate_meta(meta, max_bytes=max_bytes)
         self.meta = meta
+        self._pool = pool
         self._keep = keep
         self._borrow = keep and borrow
         self._borrowed: bytes | memoryview | None = None
@@ -222,7 +274,10 @@ class Assembler:
             self._borrowed = chunk  # the whole payload at once: kept as it came
         elif self._keep:  # (a numpy copy releases the GIL, a memoryview one does not)
             if self._buffer is None:
-                self._buffer = np.empty(self.meta.total_bytes, dtype=np.uint8)
+                total = self.meta.total_bytes
+                self._buffer = (
+                    np.empty(total, dtype=np.uint8) if self._pool is None else self._pool.get(total)
+                )
             self._buffer[self._filled : end] = np.frombuffer(chunk, dtype=np.uint8)
         self._digest.update(chunk)
         self._filled = end

@@ -10,9 +10,11 @@ from google.protobuf.message import DecodeError
 
 from fedrl.codec import (
     Assembler,
+    BufferPool,
     PayloadError,
     PayloadMeta,
     TensorMeta,
+    decode,
     iter_chunk_parts,
     iter_chunks,
     prepare,
@@ -307,3 +309,41 @@ def test_a_borrowing_assembler_keeps_a_whole_payload_as_it_came_and_copies_a_cut
     corrupt.feed(bytes([whole[0] ^ 1]) + whole[1:])
     with pytest.raises(PayloadError, match="checksum"):
         corrupt.finish()
+
+
+def test_a_pooled_buffer_is_handed_out_again_only_once_nothing_refers_to_it() -> None:
+    # Prepare: a pool of two slots; a model of 2 MiB decoded from its first buffer
+    pool = BufferPool(slots=2, min_bytes=1 << 20)
+    size = 2 << 20
+    meta = PayloadMeta((TensorMeta("w", "<f4", (size // 4,)),), size, b"")
+    first = pool.get(size)
+    address = first.ctypes.data
+    model = decode(meta, first)
+    del first
+    # Execute / Assert: while a view of one of its arrays lives, the buffer is not given out
+    view = model["w"][10:20].data  # (a memoryview)
+    del model
+    second = pool.get(size)
+    assert second.ctypes.data != address
+    del view  # ... and once nothing refers to it, it is
+    again = pool.get(size)
+    assert again.ctypes.data == address
+    del again
+    # a third size pushes the oldest buffer out (two slots): the second is what is left
+    kept = second.ctypes.data
+    other = pool.get(3 << 20)
+    del second
+    assert pool.get(size).ctypes.data == kept
+    assert pool.get(3 << 20).ctypes.data != other.ctypes.data  # (in use: never handed out)
+
+
+def test_a_pool_keeps_no_small_buffer_and_clear_lets_go_of_all() -> None:
+    pool = BufferPool(slots=2, min_bytes=1 << 20)
+    assert pool.get(1000) is not pool.get(1000)
+    large = pool.get(2 << 20)
+    assert pool.get(2 << 20) is not large  # (in use: `large` holds it)
+    address = large.ctypes.data
+    del large
+    assert pool.get(2 << 20).ctypes.data == address
+    pool.clear()
+    assert all(pool.get(2 << 20) is not pool.get(2 << 20) for _ in range(3))
