@@ -6,7 +6,11 @@
    in its own process, three ways: state dir on disk under the default durability (group
    commit: updates are fsynced with the next version), on disk with ``--sync-updates`` (an
    fsync per update before its ack), and on tmpfs (the transport alone). Targets: upload +
-   download >= 1 GB/s on tmpfs, >= 800 MB/s on disk under the default.
+   download >= 1 GB/s on tmpfs, >= 800 MB/s on disk under the default. Each way is measured
+   twice: cold (uploads into one open round: every update is a new file, as in a server's
+   first round) and in steady state (rounds of 5 robots that each download the new version
+   and upload: from the second round on, an update overwrites a file the round before left,
+   as in every round after a server's first). Figures are medians of a run's transfers.
 3. Per-round overhead of a no-compute synchronous round: 10 clients, a 1M-parameter model.
 
 Robots authenticate with tokens (the server's default); the operator uploads the initial model.
@@ -18,11 +22,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import platform
 import resource
+import statistics
 import tempfile
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import numpy as np
@@ -67,54 +74,71 @@ def _clients(
     return robots, operator
 
 
-async def bench_transfer(
-    params: int, repeats: int, state_root: str | None, label: str, *extra: str
-) -> None:
-    model = flat_model(params)
-    nbytes = sum(a.nbytes for a in model.values())
+@contextlib.asynccontextmanager
+async def _federation(
+    model: dict[str, np.ndarray],
+    state_root: str | None,
+    rounds: int,
+    min_clients: int,
+    ids: list[str],
+    *extra: str,
+) -> AsyncIterator[tuple[ServerProcess, list[FederationClient]]]:
+    """A server in its own process (state dir under ``state_root``), ``ids`` joined as robots,
+    ``model`` published as version 0; the robots are closed and the server stopped after."""
     with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory(dir=state_root) as st:
         server = ServerProcess(
             Path(tmp),
             "--rounds",
-            "1000",
+            str(rounds),
             "--min-clients",
-            str(repeats + 2),
+            str(min_clients),
             "--max-upload-mb",
             "4096",
             *extra,
             state_dir=Path(st),
         )
         try:
-            clients, operator = _clients(server, [f"c{i}" for i in range(repeats + 1)])
+            clients, operator = _clients(server, ids)
             for c in clients:
                 await c.join()
             await operator.push(model, base_version=-1, num_samples=0, initial=True)
             await operator.close()
-            await clients[0].pull(-1)  # warm up the channel
-            cpu = [(server.cpu_now(), time.process_time())]
-            faults = [(server.faults_now(), _faults())]
-            t0 = time.perf_counter()
-            for _ in range(repeats):
-                got = await clients[0].pull(-1)
-                assert got is not None
-            down = (time.perf_counter() - t0) / repeats
-            cpu.append((server.cpu_now(), time.process_time()))
-            faults.append((server.faults_now(), _faults()))
-            t0 = time.perf_counter()
-            for c in clients[1:]:
-                await c.push(model, base_version=0, num_samples=1)
-            up = (time.perf_counter() - t0) / repeats
-            cpu.append((server.cpu_now(), time.process_time()))
-            faults.append((server.faults_now(), _faults()))
+            yield server, clients
             for c in clients:
                 await c.close()
         finally:
             server.stop()
+
+
+async def bench_transfer(
+    params: int, repeats: int, state_root: str | None, label: str, *extra: str
+) -> None:
+    model = flat_model(params)
+    nbytes = sum(a.nbytes for a in model.values())
+    ids = [f"c{i}" for i in range(repeats + 1)]
+    async with _federation(model, state_root, 1000, repeats + 2, ids, *extra) as (server, clients):
+        await clients[0].pull(-1)  # warm up the channel
+        cpu = [(server.cpu_now(), time.process_time())]
+        faults = [(server.faults_now(), _faults())]
+        downs: list[float] = []
+        ups: list[float] = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            got = await clients[0].pull(-1)
+            downs.append(time.perf_counter() - t0)
+            assert got is not None
+        cpu.append((server.cpu_now(), time.process_time()))
+        faults.append((server.faults_now(), _faults()))
+        for c in clients[1:]:
+            t0 = time.perf_counter()
+            await c.push(model, base_version=0, num_samples=1)
+            ups.append(time.perf_counter() - t0)
+        cpu.append((server.cpu_now(), time.process_time()))
+        faults.append((server.faults_now(), _faults()))
     mb = nbytes / 1e6
     print(f"\n[2] Transfer of a {params:,}-parameter model ({mb:.0f} MB) over loopback, {label}")
-    print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
-    print(f"    upload              {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
-    print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
+    print("    cold: uploads into one open round (each a new file)")
+    _print_pair(mb, statistics.median(downs), statistics.median(ups))
     (s0, c0), (s1, c1), (s2, c2) = cpu
     print(
         f"    CPU per transfer    download: server {(s1 - s0) / repeats * 1e3:.0f} ms, robot "
@@ -126,6 +150,50 @@ async def bench_transfer(
         f"    page faults         download: server {(s1 - s0) // repeats}, robot "
         f"{(c1 - c0) // repeats}; upload: server {(s2 - s1) // repeats}, robot "
         f"{(c2 - c1) // repeats}"
+    )
+
+
+def _print_pair(mb: float, down: float, up: float) -> None:
+    print(f"    download            {down * 1e3:8.1f} ms   {mb / down:7.0f} MB/s")
+    print(f"    upload              {up * 1e3:8.1f} ms   {mb / up:7.0f} MB/s")
+    print(f"    upload + download   {(up + down) * 1e3:8.1f} ms   {2 * mb / (up + down):7.0f} MB/s")
+
+
+async def bench_steady(
+    params: int, robots: int, rounds: int, state_root: str | None, *extra: str
+) -> None:
+    """A robot's transfers in steady state: ``rounds`` rounds of ``robots`` robots, each
+    downloading the new version and uploading its update in turn. Times every download and
+    every upload that does not close its round (the closing one waits for the aggregation and
+    the commit, which [3] measures), from the second round on: the store then writes each
+    update over a file the round before left (its spares)."""
+    model = flat_model(params)
+    nbytes = sum(a.nbytes for a in model.values())
+    ids = [f"s{i}" for i in range(robots)]
+    async with _federation(model, state_root, rounds + 1, robots, ids, *extra) as (_, clients):
+        downs: list[float] = []
+        ups: list[float] = []
+        closing: list[float] = []
+        for version in range(rounds):
+            for i, c in enumerate(clients):
+                t0 = time.perf_counter()
+                got = await c.pull(-1)
+                t1 = time.perf_counter()
+                assert got is not None and got.version == version
+                await c.push(model, base_version=version, num_samples=1)
+                t2 = time.perf_counter()
+                del got
+                if version > 0:
+                    downs.append(t1 - t0)
+                    (closing if i == robots - 1 else ups).append(t2 - t1)
+    print(
+        f"    steady state: {robots} robots, rounds 2..{rounds} (an update overwrites a file of "
+        "the round before)"
+    )
+    _print_pair(nbytes / 1e6, statistics.median(downs), statistics.median(ups))
+    print(
+        f"    the upload closing each round, with its aggregation and commit: "
+        f"{statistics.median(closing) * 1e3:.0f} ms"
     )
 
 
@@ -190,18 +258,15 @@ def main() -> None:
     params = 1_000_000 if q else 10_000_000
     repeats = 2 if q else 5
     if "transfer" in run:
-        asyncio.run(
-            bench_transfer(params, repeats, None, "state dir on disk, group commit (default)")
-        )
-        asyncio.run(
-            bench_transfer(
-                params, repeats, None, "state dir on disk, --sync-updates", "--sync-updates"
-            )
-        )
+        ways: list[tuple[str | None, str, tuple[str, ...]]] = [
+            (None, "state dir on disk, group commit (default)", ()),
+            (None, "state dir on disk, --sync-updates", ("--sync-updates",)),
+        ]
         if Path("/dev/shm").is_dir():
-            asyncio.run(
-                bench_transfer(params, repeats, "/dev/shm", "state dir on tmpfs (transport)")
-            )
+            ways.append(("/dev/shm", "state dir on tmpfs (transport)", ()))
+        for root, label, extra in ways:
+            asyncio.run(bench_transfer(params, repeats, root, label, *extra))
+            asyncio.run(bench_steady(params, 5, 2 if q else 4, root, *extra))
     if "rounds" in run:
         asyncio.run(
             bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
