@@ -28,6 +28,7 @@ updates' dtype) to float32 rounding, and is the more exact of the two.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
 
 import numpy as np
@@ -98,16 +99,57 @@ class RunningMean:
         as it was, so a failed aggregation can be tried again)."""
         if self.total <= 0:
             raise ValueError("nothing folded in (or every weight is zero): no mean")
+        terms = iter(corrections)
+        first = next(terms, None)
+        if first is None:
+            return self._mean_by_blocks()
         total = self._sum.copy()
         for base, coeffs in self._bases.values():
             _add_scaled(self._targets(total, base), base, -coeffs)
-        for weights, base, coeff in corrections:
+        for weights, base, coeff in itertools.chain((first,), terms):
             _accumulate(self._targets(total, weights), weights, base, coeff)
         total /= self.total
         return [
             s.astype(dtype).reshape(shape)
             for s, shape, dtype in zip(self._split(total), self._shapes, self._dtypes, strict=True)
         ]
+
+    def _mean_by_blocks(self) -> Weights:
+        """:meth:`mean` with no corrections, one cache-sized block at a time: the same values
+        bit for bit (the same operations on each element), without the float64 copy of the
+        whole sum and the passes over it (~42 -> ~30 ms for 10M parameters here)."""
+        out = [
+            np.empty(shape, dtype) for shape, dtype in zip(self._shapes, self._dtypes, strict=True)
+        ]
+        bases = [(self._per_tensor(base), coeffs) for base, coeffs in self._bases.values()]
+        d = np.empty(min(_STEP, max((o.size for o in out), default=0)), dtype=np.float64)
+        scaled = np.empty_like(d)
+        for t, (o, part) in enumerate(zip(out, self._split(self._sum), strict=True)):
+            flat = o.reshape(-1)
+            for i in range(0, flat.size, _STEP):
+                j = min(i + _STEP, flat.size)
+                block = d[: j - i]
+                source = part[i:j]  # (the first term reads the sum; the next ones, the block)
+                for tensors, coeffs in bases:
+                    b = tensors[t][i:j]
+                    if coeffs == 1.0:
+                        np.subtract(source, b, out=block)
+                    else:  # (as _add_scaled's ``sum + (-coeffs) * base``: the same rounding)
+                        term = scaled[: j - i]
+                        term[...] = b
+                        term *= -coeffs
+                        np.add(source, term, out=block)
+                    source = block
+                # (the float64 quotient, rounded once to the model's dtype, as astype does)
+                np.divide(source, self.total, out=flat[i:j], casting="same_kind")
+        return out
+
+    def _per_tensor(self, arrays: Weights) -> list[np.ndarray]:
+        """Flat views of ``arrays`` (the model's tensors, or the whole model as one flat
+        array), one per tensor of the template."""
+        if len(arrays) == 1 and len(self._ends) > 1:
+            return self._split(arrays[0].reshape(-1))
+        return [a.reshape(-1) for a in arrays]
 
     def _split(self, flat: np.ndarray) -> list[np.ndarray]:
         """Views of ``flat``, one per tensor of the template."""

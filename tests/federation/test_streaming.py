@@ -141,6 +141,28 @@ def test_updates_on_several_bases_fold_to_the_sum_of_their_own_deltas() -> None:
         np.testing.assert_allclose(g, expected.astype(np.float32), rtol=1e-6, atol=1e-12)
 
 
+def test_the_mean_by_blocks_is_the_mean_of_the_whole_sum_bit_for_bit() -> None:
+    # Prepare: tensors of several blocks and a ragged tail, bases of two versions (one folded
+    # flat), coefficient sums of 1 and of 2.5
+    from fedserver.strategies.streaming import _STEP
+
+    rng = np.random.default_rng(11)
+    old = [rng.standard_normal(2 * _STEP + 3, dtype=np.float32), np.ones(5, np.float32)]
+    new = [b + rng.standard_normal(b.shape, dtype=np.float32) for b in old]
+    flat_new = [np.concatenate(new)]
+    stream = RunningMean(old)
+    stream.fold("a", [b + np.float32(0.5) for b in old], old, 1.0, 1.0)
+    stream.fold("b", [b * np.float32(1.5) for b in new], new, 2.0, 1.0)
+    stream.fold("c", [np.concatenate(new) * np.float32(0.25)], flat_new, 0.5, 1.0)
+    # Execute: no correction (by blocks) against a zero one (the whole sum's path)
+    by_blocks = stream.mean()
+    whole = stream.mean([(old, old, 0.0)])
+    # Assert
+    for a, b in zip(by_blocks, whole, strict=True):
+        assert a.dtype == b.dtype == np.float32 and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+
+
 def test_tiny_deltas_of_large_weights_keep_their_precision() -> None:
     # Prepare: weights of ~1e3 moved by ~1e-4 (a few float32 ulps), sample weights
     rng = np.random.default_rng(5)
