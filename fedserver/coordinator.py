@@ -931,6 +931,8 @@ class Coordinator:
             applied=tuple(sorted(p.record.update_id for p in batch)),
             missed=tuple(missed),
             arrays=dict(arrays),
+            state=self.strategy.state_dict(),
+            state_before=before,
         )
         try:
             await _persist(self.upstream.seal, agg)
@@ -993,7 +995,11 @@ class Coordinator:
             ]
             config = replace(self.config, rounds=rounds) if rounds != self.config.rounds else None
             closed = sealed.round if sealed is not None else 0
-            state = self.strategy.state_dict()
+            # a sealed round's strategy state goes with the version if the upstream counted
+            # its aggregate, else the state before it (kept with the aggregate: the state in
+            # memory may be either, after a restart)
+            kept = None if sealed is None else sealed.state if counted else sealed.state_before
+            state = self.strategy.state_dict() if kept is None else dict(kept)
             norms = [round(n, 9) for n in self._norms]
             meta = {_NORM_HISTORY_KEY: json.dumps(norms)}
             # a sampling site draws the cohort of the round this version opens, stored with it
@@ -1027,6 +1033,8 @@ class Coordinator:
                     self.upstream.unseal()
 
             await _persist(persist)
+            if kept is not None:
+                self.strategy.load_state_dict(state)
             if config is not None:
                 self.config = config
             self._remove_pending(set(applied) | set(dropped))

@@ -93,21 +93,39 @@ class SiteAggregate:
     missed: tuple[str, ...]
     """Robots that were registered but did not report in this round."""
     arrays: Arrays
+    state: Arrays | None = None
+    """The site strategy's state after the round (a server optimiser's moments): committed
+    with the upstream's next version if the upstream counted the aggregate. None: not known
+    (an aggregate sealed by a version of the server that did not keep it)."""
+    state_before: Arrays | None = None
+    """Its state before the round: what the site goes back to if the upstream did not count
+    the aggregate (the round's updates are then dropped)."""
 
 
 class SiteFiles:
     """``STATE/upstream/``: the sealed aggregate (``sealed.fedrlt`` + ``sealed.json``, the
-    JSON written last and removed first, so it names only a complete tensor file) and what
-    the upstream announced (``run.json``)."""
+    JSON written last and removed first, so it names only complete tensor files; with a
+    stateful strategy, also its state after and before the round, ``sealed.state.fedrlt`` and
+    ``sealed.state-before.fedrlt``) and what the upstream announced (``run.json``)."""
 
     def __init__(self, state_dir: Path) -> None:
         self.root = Path(state_dir) / "upstream"
         self._tensors = self.root / "sealed.fedrlt"
+        self._state = {
+            "state": self.root / "sealed.state.fedrlt",
+            "state_before": self.root / "sealed.state-before.fedrlt",
+        }
         self._record = self.root / "sealed.json"
         self._run = self.root / "run.json"
 
     def save(self, agg: SiteAggregate) -> None:
         write_tensors_atomic(self._tensors, agg.arrays, sync=True)
+        states = {"state": agg.state or {}, "state_before": agg.state_before or {}}
+        for name, arrays in states.items():
+            if arrays:
+                write_tensors_atomic(self._state[name], arrays, sync=True)
+            else:
+                self._state[name].unlink(missing_ok=True)
         record = {
             "update_id": agg.update_id,
             "base_version": agg.base_version,
@@ -115,6 +133,7 @@ class SiteFiles:
             "num_samples": agg.num_samples,
             "applied": list(agg.applied),
             "missed": list(agg.missed),
+            "states": sorted(name for name, arrays in states.items() if arrays),
         }
         write_atomic(self._record, lambda f: f.write(json.dumps(record).encode()), sync=True)
 
@@ -125,6 +144,12 @@ class SiteFiles:
             return None
         try:
             record = json.loads(self._record.read_text())
+            # (a record without "states" was sealed before they were kept: not known)
+            kept = record.get("states")
+            states: dict[str, Arrays | None] = {"state": None, "state_before": None}
+            if kept is not None:
+                states = {name: {} for name in states}
+                states.update({str(n): read_tensors(self._state[str(n)]) for n in kept})
             return SiteAggregate(
                 update_id=str(record["update_id"]),
                 base_version=int(record["base_version"]),
@@ -133,6 +158,8 @@ class SiteFiles:
                 applied=tuple(str(u) for u in record["applied"]),
                 missed=tuple(str(c) for c in record["missed"]),
                 arrays=read_tensors(self._tensors),
+                state=states["state"],
+                state_before=states["state_before"],
             )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             log_event(log, "site_aggregate_lost", level=logging.ERROR, error=str(exc))
@@ -142,6 +169,8 @@ class SiteFiles:
     def clear(self) -> None:
         self._record.unlink(missing_ok=True)
         self._tensors.unlink(missing_ok=True)
+        for path in self._state.values():
+            path.unlink(missing_ok=True)
 
     def save_rounds(self, rounds: int) -> None:
         write_atomic(self._run, lambda f: f.write(json.dumps({"rounds": rounds}).encode()))

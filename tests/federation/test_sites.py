@@ -9,6 +9,7 @@ robots. Sample-weighted FedAvg at both levels must give the flat server's model.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import socket
 from collections.abc import AsyncIterator
@@ -622,3 +623,101 @@ async def test_a_sampling_site_pushes_the_aggregate_of_its_cohort_each_round(
             step = sum(SAMPLES[c] * delta(c, r)[name].astype(np.float64) for c in cohort)
             want: np.ndarray = np.asarray(models[r - 1][name], np.float64) + step / total
             np.testing.assert_allclose(np.asarray(models[r][name]), want, rtol=1e-5, atol=1e-6)
+
+
+async def test_a_site_restarted_with_its_round_sealed_keeps_its_strategys_state(
+    tmp_path: Path,
+) -> None:
+    """A site with server momentum (FedAvgM) seals round 1 while the upstream is down, and
+    restarts: the version it commits once the upstream is back carries its round's momentum
+    (m = 0.9 * 0 + g, the site's weighted mean delta), not the state from before the round."""
+    # Prepare: the global server (restarted on the same port), site A in-process
+    initial = make_model(0)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=2, min_clients=1, **WEIGHTED
+    )
+    top = LiveServer(global_cfg)
+    await top.start()
+    await top.publish_initial(initial)
+    port = top.server.port if top.server is not None else 0
+    global_cfg = replace(global_cfg, listen=f"127.0.0.1:{port}")
+    momentum = {"strategy": "fedavgm", "strategy_params": {"weighted": True}}
+    config = site_config(tmp_path / "site-a", top, "site-a", **momentum)
+    site = LiveServer(config)
+    await site.start()
+    sealed = tmp_path / "site-a" / "upstream" / "sealed.json"
+    try:
+        async with site.client("a1") as probe:
+            await probe.join()
+            await probe.wait_for_model(-1, timeout=30)
+        await top.stop()
+        # Execute: round 1 sealed with the upstream down, then the site restarts
+        for r in SITES["site-a"]:
+            async with site.client(r) as c:
+                await c.join()
+                await robot_round(c, -1, 1)
+        await _until(sealed.exists, "site A to seal round 1")
+        await site.stop()
+        site = LiveServer(config)
+        await site.start()
+        top = LiveServer(global_cfg)
+        await top.start()
+        await _until(lambda: site.store.latest_version() == 1, "site A to adopt version 1")
+        state = site.store.load_strategy_state(1)
+        in_memory = site.coordinator.strategy.state_dict()
+    finally:
+        await site.stop()
+        await top.stop()
+    # Assert
+    robots = SITES["site-a"]
+    total = sum(SAMPLES[r] for r in robots)
+    for i, name in enumerate(initial):
+        g = np.zeros(initial[name].shape)
+        for r in robots:
+            g += SAMPLES[r] * delta(r, 1)[name].astype(np.float64) / total
+        np.testing.assert_allclose(np.asarray(state[f"opt.m.{i}"], np.float64), g, rtol=1e-5)
+        np.testing.assert_array_equal(in_memory[f"opt.m.{i}"], state[f"opt.m.{i}"])
+    assert not sealed.exists()
+    assert not list(sealed.parent.glob("sealed.*"))
+
+
+def test_a_sealed_aggregate_keeps_the_strategy_state_after_and_before_its_round(
+    tmp_path: Path,
+) -> None:
+    from fedserver.upstream import SiteAggregate, SiteFiles
+
+    files = SiteFiles(tmp_path)
+    files.root.mkdir(parents=True)
+    model = make_model(1)
+    after = {"opt.m.0": np.full(3, 0.5, np.float32)}
+    before = {"opt.m.0": np.zeros(3, np.float32)}
+    agg = SiteAggregate(
+        update_id="site-1",
+        base_version=4,
+        round=5,
+        num_samples=60,
+        applied=("u1",),
+        missed=(),
+        arrays=model,
+        state=after,
+        state_before=before,
+    )
+    # a stateful strategy: both states read back
+    files.save(agg)
+    got = files.load()
+    assert got is not None and got.state is not None and got.state_before is not None
+    np.testing.assert_array_equal(got.state["opt.m.0"], after["opt.m.0"])
+    np.testing.assert_array_equal(got.state_before["opt.m.0"], before["opt.m.0"])
+    # a stateless one: no state files, and empty (known) states
+    files.save(replace(agg, state={}, state_before={}))
+    got = files.load()
+    assert got is not None and got.state == {} and got.state_before == {}
+    assert sorted(p.name for p in files.root.iterdir()) == ["sealed.fedrlt", "sealed.json"]
+    # a record sealed before the states were kept: not known (the site keeps what it has)
+    record = files.root / "sealed.json"
+    old = {k: v for k, v in json.loads(record.read_text()).items() if k != "states"}
+    record.write_text(json.dumps(old))
+    got = files.load()
+    assert got is not None and got.state is None and got.state_before is None
+    files.clear()
+    assert list(files.root.iterdir()) == []
