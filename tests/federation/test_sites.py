@@ -295,6 +295,21 @@ async def _until(check: Any, what: str, timeout: float = 30.0) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+async def restartable_global(
+    state: Path, initial: Model, min_clients: int
+) -> tuple[LiveServer, ServerConfig]:
+    """A started global server (2 rounds, weighted FedAvg) with ``initial`` published, and its
+    config pinned to the port it took, so that a server started from it again answers there."""
+    config = ServerConfig(
+        state_dir=state, listen="127.0.0.1:0", rounds=2, min_clients=min_clients, **WEIGHTED
+    )
+    top = LiveServer(config)
+    await top.start()
+    await top.publish_initial(initial)
+    port = top.server.port if top.server is not None else 0
+    return top, replace(config, listen=f"127.0.0.1:{port}")
+
+
 async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
     tmp_path: Path, server_process: Any
 ) -> None:
@@ -305,14 +320,7 @@ async def test_a_site_server_killed_before_and_after_its_push_loses_nothing(
     # site A a `fedserver --config site-a.toml` subprocess
     initial = make_model(0)
     flat = await flat_run(tmp_path / "flat", initial, rounds=2)
-    global_cfg = ServerConfig(
-        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=2, min_clients=2, **WEIGHTED
-    )
-    top = LiveServer(global_cfg)
-    await top.start()
-    await top.publish_initial(initial)
-    port = top.server.port if top.server is not None else 0
-    global_cfg = replace(global_cfg, listen=f"127.0.0.1:{port}")
+    top, global_cfg = await restartable_global(tmp_path / "global", initial, min_clients=2)
     (tmp_path / "site-a.toml").write_text(
         '[server]\nmin_clients = 3\n[strategy]\nname = "fedavg"\nweighted = true\n'
         f'[upstream]\naddress = "{top.target}"\n'
@@ -633,14 +641,7 @@ async def test_a_site_restarted_with_its_round_sealed_keeps_its_strategys_state(
     (m = 0.9 * 0 + g, the site's weighted mean delta), not the state from before the round."""
     # Prepare: the global server (restarted on the same port), site A in-process
     initial = make_model(0)
-    global_cfg = ServerConfig(
-        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=2, min_clients=1, **WEIGHTED
-    )
-    top = LiveServer(global_cfg)
-    await top.start()
-    await top.publish_initial(initial)
-    port = top.server.port if top.server is not None else 0
-    global_cfg = replace(global_cfg, listen=f"127.0.0.1:{port}")
+    top, global_cfg = await restartable_global(tmp_path / "global", initial, min_clients=1)
     momentum = {"strategy": "fedavgm", "strategy_params": {"weighted": True}}
     config = site_config(tmp_path / "site-a", top, "site-a", **momentum)
     site = LiveServer(config)
