@@ -1270,6 +1270,7 @@ class Coordinator:
             self.store.touch_clients(seen)
         for cid in silent:
             self.store.deactivate_client(cid)
+        self.store.checkpoint()  # (the WAL stays bounded between versions too)
 
     # -- client sampling (fedserver.sampling) -------------------------------------------------
     def _availability(self, capabilities: Mapping[str, str]) -> str | None:

@@ -402,6 +402,11 @@ class StateStore:
             self.root / "state.db", isolation_level=None, check_same_thread=False
         )
         self._db.execute("PRAGMA journal_mode=WAL")
+        # No automatic checkpoint: it ran inside whichever insert crossed 1,000 WAL pages,
+        # often an update's on the event loop (a copy and two fsyncs: ~15 ms of stall here,
+        # three times per 1,000 updates). :meth:`checkpoint` runs with each version's commit
+        # and with the coordinator's periodic save, in a worker thread.
+        self._db.execute("PRAGMA wal_autocheckpoint=0")
         self._synchronous("FULL" if sync_updates else "NORMAL")
         self._db.executescript(_SCHEMA)
         self._remove_orphans()
@@ -483,8 +488,15 @@ class StateStore:
             for key, value in (meta or {}).items():
                 self.set_meta(key, value)
         self._unsynced.clear()
+        self.checkpoint()
         if remove_applied:
             self.remove_update_files(applied)
+
+    def checkpoint(self) -> None:
+        """Copy the WAL's committed pages into the database file (what SQLite's automatic
+        checkpoint did, turned off here): keeps the WAL to what was written since the last
+        call. Durability does not depend on it."""
+        self._db.execute("PRAGMA wal_checkpoint(PASSIVE)")
 
     def remove_update_files(self, update_ids: Iterable[str]) -> None:
         """Retire the files of updates already folded into a committed version (touches no
