@@ -296,13 +296,12 @@ async def _until(check: Any, what: str, timeout: float = 30.0) -> None:
 
 
 async def restartable_global(
-    state: Path, initial: Model, min_clients: int
+    state: Path, initial: Model, **options: Any
 ) -> tuple[LiveServer, ServerConfig]:
-    """A started global server (2 rounds, weighted FedAvg) with ``initial`` published, and its
-    config pinned to the port it took, so that a server started from it again answers there."""
-    config = ServerConfig(
-        state_dir=state, listen="127.0.0.1:0", rounds=2, min_clients=min_clients, **WEIGHTED
-    )
+    """A started global server (2 rounds, weighted FedAvg, ``options``) with ``initial``
+    published, and its config pinned to the port it took, so that a server started from it
+    again answers there."""
+    config = ServerConfig(state_dir=state, listen="127.0.0.1:0", rounds=2, **WEIGHTED, **options)
     top = LiveServer(config)
     await top.start()
     await top.publish_initial(initial)
@@ -633,6 +632,21 @@ async def test_a_sampling_site_pushes_the_aggregate_of_its_cohort_each_round(
             np.testing.assert_allclose(np.asarray(models[r][name]), want, rtol=1e-5, atol=1e-6)
 
 
+async def _global_back(
+    global_cfg: ServerConfig, site: LiveServer
+) -> tuple[LiveServer, dict[str, Any], dict[str, Any]]:
+    """Start the global server again; once ``site`` adopted version 1, the strategy state it
+    committed with it and the one it holds."""
+    top = LiveServer(global_cfg)
+    await top.start()
+    try:
+        await _until(lambda: site.store.latest_version() == 1, "the site to adopt version 1")
+    except BaseException:
+        await top.stop()
+        raise
+    return top, dict(site.store.load_strategy_state(1)), site.coordinator.strategy.state_dict()
+
+
 async def test_a_site_restarted_with_its_round_sealed_keeps_its_strategys_state(
     tmp_path: Path,
 ) -> None:
@@ -661,11 +675,7 @@ async def test_a_site_restarted_with_its_round_sealed_keeps_its_strategys_state(
         await site.stop()
         site = LiveServer(config)
         await site.start()
-        top = LiveServer(global_cfg)
-        await top.start()
-        await _until(lambda: site.store.latest_version() == 1, "site A to adopt version 1")
-        state = site.store.load_strategy_state(1)
-        in_memory = site.coordinator.strategy.state_dict()
+        top, state, in_memory = await _global_back(global_cfg, site)
     finally:
         await site.stop()
         await top.stop()
@@ -722,3 +732,49 @@ def test_a_sealed_aggregate_keeps_the_strategy_state_after_and_before_its_round(
     assert got is not None and got.state is None and got.state_before is None
     files.clear()
     assert list(files.root.iterdir()) == []
+
+
+async def test_a_site_whose_aggregate_the_upstream_did_not_count_returns_to_its_state_before(
+    tmp_path: Path,
+) -> None:
+    """Site A (server momentum) is down when the global round closes without it, then seals
+    its round on the old version while the global server is down too: once back, the global
+    server refuses the aggregate as stale, and the version A commits next carries A's strategy
+    state from before that round, not the step its dropped round took."""
+    # Prepare: a global server closing its rounds at a deadline; sites A and B serve version 0
+    initial = make_model(0)
+    top, global_cfg = await restartable_global(tmp_path / "global", initial, round_deadline=0.5)
+    momentum = {"strategy": "fedavgm", "strategy_params": {"weighted": True}}
+    a_cfg = replace(site_config(tmp_path / "site-a", top, "site-a", **momentum), min_clients=1)
+    b_cfg = replace(site_config(tmp_path / "site-b", top, "site-b"), min_clients=1)
+    a, b = LiveServer(a_cfg), LiveServer(b_cfg)
+    await a.start()
+    await b.start()
+    sealed = tmp_path / "site-a" / "upstream" / "sealed.json"
+    try:
+        for site, r in ((a, "a1"), (b, "b1")):
+            async with site.client(r) as c:
+                await c.join()
+                await c.wait_for_model(-1, timeout=30)
+        # Execute: A stops; the global round closes at its deadline with B alone
+        await a.stop()
+        async with b.client("b1") as c:
+            await robot_round(c, -1, 1)
+        await _until(lambda: top.store.latest_version() == 1, "the global round to close")
+        await top.stop()
+        # A comes back while the global server is down, and seals its round on version 0
+        a = LiveServer(a_cfg)
+        await a.start()
+        async with a.client("a1") as c:
+            await c.join()
+            await robot_round(c, -1, 1)
+        await _until(sealed.exists, "site A to seal its round")
+        sealed_state = a.coordinator.strategy.state_dict()
+        top, committed, in_memory = await _global_back(global_cfg, a)
+    finally:
+        await a.stop()
+        await b.stop()
+        await top.stop()
+    # Assert: the sealed round had taken a momentum step; version 1 carries none of it
+    assert sealed_state and any(np.any(v != 0) for v in sealed_state.values())
+    assert committed == {} and in_memory == {}
