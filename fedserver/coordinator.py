@@ -97,6 +97,9 @@ _REMOVE_INLINE = 64
 """Batches up to this many updates have their files removed with the commit; larger ones
 in a worker thread after the lock is released (1,000 unlinks took ~0.4 s on this VM's disk
 under load, which held the next round's uploads)."""
+_CHECKPOINT_UPDATES = 256
+"""Updates saved between two WAL checkpoints within a round (~750 WAL pages: SQLite's own
+automatic checkpoint, turned off, ran every 1,000)."""
 _INLINE_BYTES = 256 << 10
 """Updates up to this size are checked and stored in the event loop, not a worker thread
 (the paper's Q-network is 133 kB: ~0.1 ms of work, less than two thread hops)."""
@@ -213,7 +216,11 @@ class Coordinator:
         self._by_client: dict[str, list[int]] = {}
         """Client id -> base versions of its pending updates (O(1) checks per upload)."""
         self._cleanup: set[asyncio.Task[None]] = set()
-        """Removals of folded updates' files, run after the lock is released."""
+        """Removals of folded updates' files and WAL checkpoints, run after the lock is
+        released."""
+        self._checkpointing: asyncio.Task[None] | None = None
+        self._checkpointed_at = 0
+        """``store.updates_saved`` when the last checkpoint was started."""
         self._streaming = strategy.stream_weights(1, 0) is not None
         """The strategy's rule is a mean: updates are folded into ``_stream`` as they arrive
         and not kept in memory (fedserver.strategies.streaming)."""
@@ -548,6 +555,8 @@ class Coordinator:
                 self._accept, header, arrays, written, inline=small
             )
             self._add_pending(record, weights, norm)
+            if self.store.updates_saved - self._checkpointed_at >= _CHECKPOINT_UPDATES:
+                self._checkpoint_soon()
             if self.metrics:
                 self.metrics.update_accepted(header.meta.total_bytes)
             metrics: dict[str, Any] = {f"m_{k}": v for k, v in header.metrics.items()}
@@ -1204,6 +1213,27 @@ class Coordinator:
     async def _publish(self) -> None:
         async with self._changed:
             self._changed.notify_all()
+        self._checkpoint_soon()
+
+    def _checkpoint_soon(self) -> None:
+        """Checkpoint the state database's WAL in a worker thread, off the lock, one at a time
+        (while one runs, another call does nothing). Called after each publication and
+        periodic save, and every ``_CHECKPOINT_UPDATES`` saved updates: a WAL left to grow for
+        a round made its commit slow (5,000 small updates: ~0.42 s instead of ~0.15 s)."""
+        if self._checkpointing is not None and not self._checkpointing.done():
+            return
+        self._checkpointed_at = self.store.updates_saved
+
+        async def run() -> None:
+            try:
+                await asyncio.to_thread(self.store.checkpoint)
+            except (OSError, sqlite3.Error) as exc:  # (the next one copies what this did not)
+                log_event(log, "wal_checkpoint_failed", level=logging.WARNING, error=str(exc))
+
+        task = asyncio.create_task(run(), name="wal-checkpoint")
+        self._checkpointing = task
+        self._cleanup.add(task)
+        task.add_done_callback(self._cleanup.discard)
 
     async def _deadline_loop(self) -> None:
         """Close overdue rounds, retry failed commits, expire silent clients; wakes at least
@@ -1255,6 +1285,7 @@ class Coordinator:
             self._seen_flushed = now
             try:
                 await _persist(self._save_seen, seen, silent)
+                self._checkpoint_soon()  # (the WAL stays bounded between versions too)
             except StorageError as exc:
                 self._seen_unsaved = {**seen, **self._seen_unsaved}
                 log_event(log, "last_seen_not_saved", level=logging.WARNING, error=str(exc))
@@ -1270,7 +1301,6 @@ class Coordinator:
             self.store.touch_clients(seen)
         for cid in silent:
             self.store.deactivate_client(cid)
-        self.store.checkpoint()  # (the WAL stays bounded between versions too)
 
     # -- client sampling (fedserver.sampling) -------------------------------------------------
     def _availability(self, capabilities: Mapping[str, str]) -> str | None:

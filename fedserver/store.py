@@ -404,9 +404,11 @@ class StateStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         # No automatic checkpoint: it ran inside whichever insert crossed 1,000 WAL pages,
         # often an update's on the event loop (a copy and two fsyncs: ~15 ms of stall here,
-        # three times per 1,000 updates). :meth:`checkpoint` runs with each version's commit
-        # and with the coordinator's periodic save, in a worker thread.
+        # three times per 1,000 updates). The coordinator calls :meth:`checkpoint` in a worker
+        # thread, off its lock, every few hundred updates and after each published version.
         self._db.execute("PRAGMA wal_autocheckpoint=0")
+        self._checkpointer: sqlite3.Connection | None = None
+        self._checkpoint_lock = threading.Lock()
         self._synchronous("FULL" if sync_updates else "NORMAL")
         self._db.executescript(_SCHEMA)
         self._remove_orphans()
@@ -418,6 +420,10 @@ class StateStore:
             for spare in paths:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(spare)
+        with self._checkpoint_lock:
+            if self._checkpointer is not None:
+                self._checkpointer.close()
+                self._checkpointer = None
         self._db.close()
         if self._lock_fd is not None:
             os.close(self._lock_fd)  # releases the flock
@@ -488,15 +494,21 @@ class StateStore:
             for key, value in (meta or {}).items():
                 self.set_meta(key, value)
         self._unsynced.clear()
-        self.checkpoint()
         if remove_applied:
             self.remove_update_files(applied)
 
     def checkpoint(self) -> None:
         """Copy the WAL's committed pages into the database file (what SQLite's automatic
-        checkpoint did, turned off here): keeps the WAL to what was written since the last
-        call. Durability does not depend on it."""
-        self._db.execute("PRAGMA wal_checkpoint(PASSIVE)")
+        checkpoint did, turned off here), which keeps the WAL to what was written since the
+        last call; durability does not depend on it. It uses a connection of its own, so it
+        may run in any thread while the store's other methods run in another: a passive
+        checkpoint waits for no writer, and copies what it can."""
+        with self._checkpoint_lock:
+            if self._checkpointer is None:
+                self._checkpointer = sqlite3.connect(
+                    self.root / "state.db", isolation_level=None, check_same_thread=False
+                )
+            self._checkpointer.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
 
     def remove_update_files(self, update_ids: Iterable[str]) -> None:
         """Retire the files of updates already folded into a committed version (touches no
