@@ -27,7 +27,7 @@ import itertools
 import rclpy.parameter_client
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import ENV, PERIOD, Base, Recorder
+from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder
 
 from bridges import EmergencyStopError, FeedbackLostError
 from bridges.ros2 import Ros2Bridge
@@ -217,9 +217,12 @@ def test_scan_ranges_from_an_offset_laser() -> None:
 
 
 def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
-    tmp_path: Path, recorders: list[Recorder]
+    tmp_path: Path, recorders: list[Recorder], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Prepare: the PyBullet arena behind ROS 2, publishing its own clock, in lockstep
+    # Prepare: the PyBullet arena behind ROS 2, publishing its own clock, in lockstep (DDS
+    # over UDP: the test freezes it, see FROZEN_PEER_TRANSPORT)
+    for key, value in FROZEN_PEER_TRANSPORT.items():
+        monkeypatch.setenv(key, value)
     base = Base(
         tmp_path, "--world", "pybullet", "--clock", "--clock-topic", "clock_sim",
         "--cmd-vel-type", "twist_stamped",
