@@ -54,7 +54,22 @@ CREATE TABLE IF NOT EXISTS tokens (
     identity TEXT NOT NULL,
     created REAL NOT NULL
 );
-"""
+CREATE TABLE IF NOT EXISTS credential_changes (
+    id INTEGER PRIMARY KEY CHECK (id = 0),
+    n INTEGER NOT NULL
+);
+INSERT OR IGNORE INTO credential_changes VALUES (0, 0);
+""" + "".join(
+    f"CREATE TRIGGER IF NOT EXISTS {table}_{op.lower()} AFTER {op} ON {table} "
+    "BEGIN UPDATE credential_changes SET n = n + 1 WHERE id = 0; END;\n"
+    for table in ("identities", "tokens")
+    for op in ("INSERT", "UPDATE", "DELETE")
+)
+"""The credential tables, and a counter that triggers bump on every change to them, whichever
+program makes it. The state store commits to the same database file many times a second, so
+``PRAGMA data_version`` alone cannot tell a running server that the credentials changed:
+without the counter it re-read every token twice a second (4 ms for 1,000 robots, 43 ms for
+10,000, on the event loop)."""
 
 
 def check_identity(value: str) -> None:
@@ -105,6 +120,7 @@ class _Snapshot:
     tokens: dict[str, tuple[str, float]]  # token hash -> (identity, created)
     roles: dict[str, str]
     revoked: dict[str, float]
+    generation: int = -1
 
 
 class CredentialDB:
@@ -170,23 +186,33 @@ class CredentialDB:
         return [IdentityRecord(r[0], r[1], r[2], r[3], bool(r[4]), r[5]) for r in rows]
 
     def data_version(self) -> int:
-        """Changes whenever another connection committed to the database."""
+        """Changes whenever another connection committed to the database (any table)."""
         return int(self._db.execute("PRAGMA data_version").fetchone()[0])
 
+    def generation(self) -> int:
+        """Changes whenever the credential tables changed (see ``_SCHEMA``)."""
+        return int(self._db.execute("SELECT n FROM credential_changes").fetchone()[0])
+
     def snapshot(self) -> _Snapshot:
-        tokens = {
-            str(h): (str(i), float(c))
-            for h, i, c in self._db.execute("SELECT token_hash, identity, created FROM tokens")
-        }
-        roles: dict[str, str] = {}
-        revoked: dict[str, float] = {}
-        for identity, role, when in self._db.execute(
-            "SELECT identity, role, revoked FROM identities"
-        ):
-            roles[str(identity)] = str(role)
-            if when is not None:
-                revoked[str(identity)] = float(when)
-        return _Snapshot(tokens, roles, revoked)
+        """Every token and identity, read in one transaction with the generation they are."""
+        self._db.execute("BEGIN")
+        try:
+            generation = self.generation()
+            tokens = {
+                str(h): (str(i), float(c))
+                for h, i, c in self._db.execute("SELECT token_hash, identity, created FROM tokens")
+            }
+            roles: dict[str, str] = {}
+            revoked: dict[str, float] = {}
+            for identity, role, when in self._db.execute(
+                "SELECT identity, role, revoked FROM identities"
+            ):
+                roles[str(identity)] = str(role)
+                if when is not None:
+                    revoked[str(identity)] = float(when)
+        finally:
+            self._db.execute("COMMIT")
+        return _Snapshot(tokens, roles, revoked, generation)
 
 
 class Authenticator:
@@ -218,13 +244,15 @@ class Authenticator:
             self._db.close()
 
     def refresh(self) -> None:
-        """Re-read the credentials if the database changed (a cheap check otherwise)."""
+        """Re-read the credentials if they changed (two one-row queries otherwise)."""
         if self._db is None:
             return
         version = self._db.data_version()
         if version == self._version:
             return
         self._version = version
+        if self._db.generation() == self._snap.generation:
+            return  # another table changed (the state store's commits)
         old = self._snap.revoked
         self._snap = self._db.snapshot()
         self._revoked |= {i for i, t in self._snap.revoked.items() if old.get(i) != t}

@@ -1504,9 +1504,9 @@ class Coordinator:
 
 
 _BLOCK = 1 << 16
+"""Elements per block of the norm computation (small temporaries that stay in cache)."""
 _FLAT_TENSOR_BYTES = 64 << 10
 """Models whose tensors average up to this size are folded and measured as one flat array."""
-"""Elements per block of the norm computation (small temporaries that stay in cache)."""
 
 
 _FLOAT32_MAX = float(np.finfo(np.float32).max)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sqlite3
 import stat
 import subprocess
 import sys
@@ -12,7 +13,7 @@ from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from fedserver.admin import main
-from fedserver.auth import Authenticator, CredentialDB
+from fedserver.auth import Authenticator, CredentialDB, _Snapshot, hash_token
 from fedserver.certs import parse_peer_certificate
 from fedserver.errors import PermissionDeniedError, UnauthenticatedError
 
@@ -83,3 +84,74 @@ def test_bad_ids_are_refused_by_the_command(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert result.returncode == 2 and "identity '../x' is invalid" in result.stderr
+
+
+class _CountingDB(CredentialDB):
+    """A CredentialDB that counts full re-reads."""
+
+    snapshots = 0
+
+    def snapshot(self) -> _Snapshot:
+        self.snapshots += 1
+        return super().snapshot()
+
+
+def test_state_commits_do_not_make_the_server_reread_the_credentials(tmp_path: Path) -> None:
+    # Setup: a server's authenticator on a state dir with robots; the state store's connection
+    state = tmp_path / "state"
+    admin = CredentialDB(state)
+    tokens = {f"r{i}": admin.add(f"r{i}") for i in range(3)}
+    db = _CountingDB(state)
+    auth = Authenticator("token", db)
+    store = sqlite3.connect(state / "state.db", isolation_level=None)
+    store.execute("CREATE TABLE updates (n INTEGER)")
+    first = db.snapshots
+    # Execute: the store commits, again and again, between refreshes
+    for n in range(5):
+        store.execute("INSERT INTO updates VALUES (?)", (n,))
+        auth.refresh()
+    # Verify: no re-read, and the credentials still work
+    assert db.snapshots == first
+    assert auth.identify(tokens["r1"], None).id == "r1"
+    # Execute: every kind of change to the credential tables, by other connections
+    admin.revoke("r0")  # an UPDATE of identities
+    auth.refresh()
+    with pytest.raises(PermissionDeniedError, match="revoked"):
+        auth.identify(tokens["r0"], None)
+    store.execute("DELETE FROM tokens WHERE identity = 'r1'")  # a DELETE of tokens
+    auth.refresh()
+    with pytest.raises(UnauthenticatedError):
+        auth.identify(tokens["r1"], None)
+    new = admin.add("r9")  # INSERTs
+    auth.refresh()
+    # Verify: each change was seen, each with one re-read
+    assert auth.identify(new, None).id == "r9"
+    assert db.snapshots == first + 3
+    for c in (store, admin, auth):
+        c.close()
+
+
+def test_a_state_dir_from_before_the_change_counter_is_upgraded(tmp_path: Path) -> None:
+    # Setup: credential tables as earlier versions made them, with no counter nor triggers
+    state = tmp_path / "state"
+    state.mkdir()
+    old = sqlite3.connect(state / "state.db", isolation_level=None)
+    old.executescript(
+        "CREATE TABLE identities (identity TEXT PRIMARY KEY, role TEXT NOT NULL, "
+        "created REAL NOT NULL, revoked REAL);"
+        "CREATE TABLE tokens (token_hash TEXT PRIMARY KEY, identity TEXT NOT NULL, "
+        "created REAL NOT NULL);"
+    )
+    token = "fedrl_old-token"
+    old.execute("INSERT INTO identities VALUES ('r1', 'robot', 1.0, NULL)")
+    old.execute("INSERT INTO tokens VALUES (?, 'r1', 1.0)", (hash_token(token),))
+    # Execute: a server opens it; a revocation comes through a plain UPDATE afterwards
+    auth = Authenticator("token", CredentialDB(state))
+    assert auth.identify(token, None).id == "r1"
+    old.execute("UPDATE identities SET revoked = 2.0 WHERE identity = 'r1'")
+    auth.refresh()
+    # Verify: the upgraded database told the server
+    with pytest.raises(PermissionDeniedError, match="revoked"):
+        auth.identify(token, None)
+    old.close()
+    auth.close()
