@@ -63,7 +63,9 @@ class Limits:
     threads; a robot that trips a limit is told ``RESOURCE_EXHAUSTED`` and retries later."""
 
     max_concurrent_rpcs: int = 4096
-    """RPCs in flight on the whole server; gRPC refuses the next with RESOURCE_EXHAUSTED."""
+    """RPCs in flight on the whole server; gRPC refuses the next with RESOURCE_EXHAUSTED.
+    Every robot waiting for the next version holds one: raise it for a fleet of more than
+    ~3,000 robots on one server."""
     max_streams_per_connection: int = 100
     """HTTP/2 streams one connection may open at once (a robot uses at most 3; 100 is
     HTTP/2's recommended minimum and grpc-go's default since the Rapid Reset attacks)."""
@@ -74,7 +76,9 @@ class Limits:
     been noticed dead yet)."""
     upload_memory_mb: float = 1024.0
     """Receive buffers of all uploads in flight together; an upload beyond it waits its turn
-    (first come, first served), at most ``upload_queue_wait``."""
+    (first come, first served), at most ``upload_queue_wait``. (gRPC's own receive buffers
+    come on top and are not bounded by it: 1,000 robots uploading 4 MB at once peaked at
+    ~6 GiB, BENCHMARKS.md.)"""
     upload_queue_wait: float = 10.0
     """Longest an upload waits for room in ``upload_memory_mb``; then it is refused
     (``RESOURCE_EXHAUSTED``) and the robot retries later."""

@@ -1,0 +1,110 @@
+"""How fast this machine is right now: a fixed CPU-bound loop, and what touching memory costs.
+
+The VMs we measure on change speed by up to 2.5x within minutes (the same Python loop took
+0.68 s to 1.76 s on 2026-12-17 between 10:50 and 10:55, with no steal time reported), so a
+benchmark's figures compare only with others taken at a similar loop time: this prints it
+first, with its range.
+
+Every transfer and aggregation figure in BENCHMARKS.md moves through memory a process has
+just been given by the kernel (gRPC's receive buffers, a new update file's page cache, a
+model's arrays). On a VM whose balloon driver reports freed pages to the host (virtio
+free page reporting), a page freed long enough ago is taken back by the host, and the next
+touch of it is a fault on the host too: much slower than reusing a page freed a moment ago.
+This prints both, for 4 KiB pages and for transparent huge pages, and the settings behind
+them. (On the VM of 2026-12-17 a 4 KiB fault cost ~4 us either way; huge pages cost a sixth
+of that when reused at once, and more than 4 KiB pages when the host had taken them back.)
+
+    python bench/bench_machine.py [--mb 40] [--repeats 5] [--idle 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import mmap
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+_PAGE = mmap.PAGESIZE
+
+
+def touch(nbytes: int, huge: bool) -> float:
+    """Seconds to map ``nbytes`` of anonymous memory and write one byte per page of it."""
+    t0 = time.perf_counter()
+    m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)  # (not shmem)
+    if huge and hasattr(mmap, "MADV_HUGEPAGE"):
+        m.madvise(mmap.MADV_HUGEPAGE)
+    # one write per page through a numpy view of the mapping: the faults, not a Python loop
+    view = np.frombuffer(m, dtype=np.uint8)
+    view[::_PAGE] = 1
+    elapsed = time.perf_counter() - t0
+    del view
+    m.close()
+    return elapsed
+
+
+def python_loop(n: int = 10_000_000) -> float:
+    """Seconds for ``n`` iterations of a Python loop adding integers (one core)."""
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i
+    return time.perf_counter() - t0
+
+
+def _setting(path: str) -> str:
+    try:
+        return Path(path).read_text().strip()
+    except OSError:
+        return "-"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mb", type=int, default=40, help="memory touched per measurement")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--idle",
+        type=float,
+        default=3.0,
+        help="seconds the memory stays freed before a 'fresh' run",
+    )
+    args = parser.parse_args()
+    nbytes = args.mb << 20
+    print(
+        f"machine: {platform.machine()} {os.cpu_count()} cores, kernel {platform.release()}; "
+        f"{time.strftime('%Y-%m-%d %H:%M')}"
+    )
+    loops = [python_loop() for _ in range(args.repeats)]
+    print(
+        f"  CPU: a 10M-iteration Python loop takes {statistics.median(loops):.2f} s "
+        f"({min(loops):.2f}-{max(loops):.2f})"
+    )
+    print(f"  transparent huge pages: {_setting('/sys/kernel/mm/transparent_hugepage/enabled')}")
+    reporting = "/sys/module/page_reporting/parameters"
+    if Path(reporting).is_dir():
+        order = int(_setting(f"{reporting}/page_reporting_order"))
+        print(f"  free page reporting: on (freed blocks of {(_PAGE << order) >> 20} MiB and up)")
+    else:
+        print("  free page reporting: not in this kernel")
+    print(f"\nTouching {args.mb} MiB, {args.repeats} times each, median (range) in ms per 100 MiB")
+    for huge in (False, True):
+        fresh, reused = [], []
+        for _ in range(args.repeats):
+            time.sleep(args.idle)  # the freed pages may go back to the host meanwhile
+            fresh.append(touch(nbytes, huge))
+            reused.append(touch(nbytes, huge))  # the pages the last run freed, at once
+        for label, runs in (("after an idle pause", fresh), ("right after a free", reused)):
+            per = [r * 1e3 * 100 / args.mb for r in runs]
+            print(
+                f"  {'huge pages' if huge else '4 KiB pages'}, {label:20s} "
+                f"{statistics.median(per):7.1f} ({min(per):.1f}-{max(per):.1f})"
+            )
+
+
+if __name__ == "__main__":
+    main()
