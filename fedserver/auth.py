@@ -120,7 +120,7 @@ class _Snapshot:
     tokens: dict[str, tuple[str, float]]  # token hash -> (identity, created)
     roles: dict[str, str]
     revoked: dict[str, float]
-    generation: int = -1
+    generation: int | None = None
 
 
 class CredentialDB:
@@ -189,9 +189,14 @@ class CredentialDB:
         """Changes whenever another connection committed to the database (any table)."""
         return int(self._db.execute("PRAGMA data_version").fetchone()[0])
 
-    def generation(self) -> int:
-        """Changes whenever the credential tables changed (see ``_SCHEMA``)."""
-        return int(self._db.execute("SELECT n FROM credential_changes").fetchone()[0])
+    def generation(self) -> int | None:
+        """Changes whenever the credential tables changed (see ``_SCHEMA``); None if the
+        counter is gone (a hand-edited database): then only a full re-read can tell."""
+        try:
+            row = self._db.execute("SELECT n FROM credential_changes WHERE id = 0").fetchone()
+        except sqlite3.OperationalError:
+            return None
+        return None if row is None else int(row[0])
 
     def snapshot(self) -> _Snapshot:
         """Every token and identity, read in one transaction with the generation they are."""
@@ -251,7 +256,8 @@ class Authenticator:
         if version == self._version:
             return
         self._version = version
-        if self._db.generation() == self._snap.generation:
+        generation = self._db.generation()
+        if generation is not None and generation == self._snap.generation:
             return  # another table changed (the state store's commits)
         old = self._snap.revoked
         self._snap = self._db.snapshot()

@@ -155,3 +155,20 @@ def test_a_state_dir_from_before_the_change_counter_is_upgraded(tmp_path: Path) 
         auth.identify(token, None)
     old.close()
     auth.close()
+
+
+def test_a_lost_change_counter_falls_back_to_rereading(tmp_path: Path) -> None:
+    # Setup: a server's authenticator; someone deletes the counter's row by hand
+    state = tmp_path / "state"
+    admin = CredentialDB(state)
+    token = admin.add("r1")
+    auth = Authenticator("token", CredentialDB(state))
+    admin._db.execute("DELETE FROM credential_changes")
+    # Execute: a revocation
+    admin.revoke("r1")
+    auth.refresh()
+    # Verify: still seen (every refresh re-reads while the counter is missing)
+    with pytest.raises(PermissionDeniedError, match="revoked"):
+        auth.identify(token, None)
+    admin.close()
+    auth.close()
