@@ -62,6 +62,14 @@ _NOT_PARAMETERS = ("namespace", "node_name", "ros_args", "use_sim_time")
 ``use_sim_time`` is rclpy's own parameter."""
 _LEVELS = {"ok": DiagnosticStatus.OK, "closed": DiagnosticStatus.STALE}
 _WARN = ("estop", "recovering", "feedback_lost")
+_TWIST_TYPES = {
+    "twist": "geometry_msgs/msg/Twist",
+    "twist_stamped": "geometry_msgs/msg/TwistStamped",
+}
+"""``cmd_vel_type`` values and the ROS type names they publish."""
+_UNHEARD_GRACE = 3.0
+"""Seconds a bridge drives with no subscriber matched on ``cmd_vel`` before it warns (DDS
+discovery of a base can take a second or two, longer on a loaded host)."""
 
 
 def yaw_of(q: Any) -> float:
@@ -141,6 +149,9 @@ class Ros2Bridge(RealtimeBridge):
         self._lockstep = config.use_sim_time
         stamped = config.cmd_vel_type == "twist_stamped"
         self._twist_type = TwistStamped if stamped else Twist
+        self._opened = time.monotonic()
+        self._unheard_checked = -math.inf
+        self._unheard_warned: str | None = None
         self._pub = node.create_publisher(
             self._twist_type,
             config.cmd_vel_topic,
@@ -221,6 +232,50 @@ class Ros2Bridge(RealtimeBridge):
         """The full name a topic option resolves to (namespace and remaps applied)."""
         return str(self._node.resolve_topic_name(name))
 
+    @property
+    def command_subscribers(self) -> int:
+        """Subscriptions matched to the bridge's ``cmd_vel`` publisher now (type and QoS
+        compatible, discovered): 0 means the base hears none of the commands."""
+        return int(self._pub.get_subscription_count())
+
+    def _check_heard(self) -> None:
+        """Warn when the bridge drives and nothing subscribes to its commands: the base stands
+        still while steps report no error. A subscriber of another type on the topic (a Jazzy
+        base taking ``TwistStamped``) is named, with the option that fixes it. Checked at most
+        once a second, from :data:`_UNHEARD_GRACE` after the start; a warning is repeated only
+        when what it says changes (the base's subscription was discovered since)."""
+        now = time.monotonic()
+        if now - self._opened < _UNHEARD_GRACE or now - self._unheard_checked < 1.0:
+            return
+        self._unheard_checked = now
+        if self.command_subscribers > 0:
+            self._unheard_warned = None
+            return
+        topic = self.topic(self.config.cmd_vel_topic)
+        ours = _TWIST_TYPES[self.config.cmd_vel_type]
+        others = sorted(
+            {
+                info.topic_type
+                for info in self._node.get_subscriptions_info_by_topic(topic)
+                if info.topic_type != ours
+            }
+        )
+        if others:
+            want = [t for t, v in _TWIST_TYPES.items() if v in others]
+            fix = f"set cmd_vel_type = {want[0]!r}" if want else "the base needs another bridge"
+            message = (
+                f"nothing subscribes to {topic!r} as {ours}, so the base gets no commands; "
+                f"it subscribes as {', '.join(others)}: {fix}"
+            )
+        else:
+            message = (
+                f"nothing subscribes to {topic!r}, so no base gets the commands (is the base "
+                "running, on this ROS domain? is cmd_vel_topic its topic?)"
+            )
+        if message != self._unheard_warned:
+            self._unheard_warned = message
+            log.warning("bridge ros2: %s", message)
+
     def _spin(self) -> None:
         try:
             self._executor.spin()
@@ -297,6 +352,8 @@ class Ros2Bridge(RealtimeBridge):
         twist.linear.x = float(linear)
         twist.angular.z = float(angular)
         self._pub.publish(msg)
+        if linear or angular:
+            self._check_heard()
 
     def _source(self) -> tuple[str, str]:
         return (

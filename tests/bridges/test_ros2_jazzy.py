@@ -52,29 +52,56 @@ def _moved(base: Base, recorder: Recorder, bridge: Ros2Bridge, steps: int = 8) -
 
 
 def test_twist_stamped_commands_drive_a_stamped_base(
-    tmp_path: Path, recorders: list[Recorder]
+    tmp_path: Path, recorders: list[Recorder], caplog: pytest.LogCaptureFixture
 ) -> None:
     # Prepare: a base that takes TwistStamped only (as diff_drive_controller on Jazzy)
     base = Base(tmp_path, "--cmd-vel-type", "twist_stamped")
+    caplog.set_level(logging.WARNING, logger="bridges")
+    fix = "set cmd_vel_type = 'twist_stamped'"
     try:
-        watch = Recorder(base.namespace)  # odometry only
+        watch = Recorder(base.namespace, stamped=True)  # hears no Twist
         recorders.append(watch)
-        # Execute: a Twist bridge first (it cannot connect), then a TwistStamped one
+        # Execute: a Twist bridge first (it cannot connect: it says so), then a TwistStamped one
         with base.bridge() as plain:
-            unstamped = _moved(base, watch, plain)
-        rec = Recorder(base.namespace, stamped=True)
-        recorders.append(rec)
+            start, deadline = time.monotonic(), time.monotonic() + 20
+            while fix not in caplog.text and time.monotonic() < deadline:
+                plain.step(0.5, 0.0)
+            odom = watch.odometry_since(start)
+            heard_plain = plain.command_subscribers
         with base.bridge(cmd_vel_type="twist_stamped", frame_id="base_footprint") as stamped:
+            # the base and the recorder both match the new publisher (discovery takes a while)
+            deadline = time.monotonic() + 30
+            while stamped.command_subscribers < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
             moved = _moved(base, watch, stamped)
-            rec.wait_for(lambda r: len(r.stamped) > 0)
+            watch.wait_for(lambda r: len(r.stamped) > 0)
     finally:
         base.stop()
     # Assert
-    assert unstamped == pytest.approx(0.0, abs=1e-9)
+    assert fix in caplog.text and "geometry_msgs/msg/TwistStamped" in caplog.text
+    assert heard_plain == 0
+    assert len(odom) > 10 and odom[-1][1] - odom[0][1] == pytest.approx(0.0, abs=1e-9)
     assert moved == pytest.approx(8 * 0.5 * PERIOD, rel=0.3)
-    msg = rec.stamped[-1]
+    msg = watch.stamped[-1]
     assert msg.header.frame_id == "base_footprint"
     assert msg.header.stamp.sec > 0
+
+
+def test_a_bridge_nobody_hears_says_so(base: Base, caplog: pytest.LogCaptureFixture) -> None:
+    # Prepare: a bridge whose cmd_vel is not the base's topic
+    caplog.set_level(logging.WARNING, logger="bridges")
+    with base.bridge(cmd_vel_topic="wrong_cmd_vel") as bridge:
+        # Execute: it drives; before the grace period it stays quiet
+        bridge.step(0.5, 0.0)
+        early = caplog.text
+        deadline = time.monotonic() + 20
+        while "nothing subscribes" not in caplog.text and time.monotonic() < deadline:
+            bridge.step(0.5, 0.0)
+    # Assert
+    assert "nothing subscribes" not in early
+    assert f"nothing subscribes to '{base.namespace}/wrong_cmd_vel'" in caplog.text
+    assert "is cmd_vel_topic its topic?" in caplog.text
+    assert caplog.text.count("nothing subscribes") == 1
 
 
 def test_an_incompatible_publisher_is_named_in_the_log(
