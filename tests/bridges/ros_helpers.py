@@ -55,21 +55,36 @@ class Base:
                 env={**ENV, **transport}, stdout=fh, stderr=subprocess.STDOUT,
             )  # fmt: skip
 
-    def bridge(self, **options: Any) -> Ros2Bridge:
-        """A bridge to this base, once the base's odometry flows (bounded: 30 s)."""
+    def bridge(self, *, heard: bool = True, **options: Any) -> Ros2Bridge:
+        """A bridge to this base, once the base's odometry flows and (with ``heard``) the base's
+        ``cmd_vel`` subscription is matched to the bridge's publisher (bounded: 30 s).
+        Odometry flowing says nothing about the other direction: DDS matches each pair of
+        endpoints on its own, and on a loaded host the base can miss a test's first commands."""
         options = {"namespace": self.namespace, "period": PERIOD, **options}
         deadline = time.monotonic() + 30
         bridge = Ros2Bridge(**options)
         while True:
             try:
                 bridge.state()
-                return bridge
+                if not heard or self._hears(bridge):
+                    return bridge
+                time.sleep(0.02)
             except BridgeTimeoutError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    bridge.close()
-                    raise AssertionError(
-                        f"sim_base never answered: {self.log.read_text()}"
-                    ) from None
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                bridge.close()
+                raise AssertionError(f"sim_base never answered: {self.log.read_text()}")
+
+    def _hears(self, bridge: Ros2Bridge) -> bool:
+        """Whether the base's cmd_vel subscription is in the bridge's graph, and every
+        subscription the graph lists is matched to the bridge's publisher."""
+        topic = bridge.topic(bridge.config.cmd_vel_topic)
+        infos = bridge._node.get_subscriptions_info_by_topic(topic)
+        stamped = bridge.config.cmd_vel_type == "twist_stamped"
+        ours = "geometry_msgs/msg/" + ("TwistStamped" if stamped else "Twist")
+        compatible = [i for i in infos if i.topic_type == ours]
+        base = any(i.node_name == "sim_base" for i in compatible)
+        return base and bridge.command_subscribers >= len(compatible)
 
     def stop(self) -> None:
         self.proc.terminate()

@@ -62,17 +62,13 @@ def test_twist_stamped_commands_drive_a_stamped_base(
         watch = Recorder(base.namespace, stamped=True)  # hears no Twist
         recorders.append(watch)
         # Execute: a Twist bridge first (it cannot connect: it says so), then a TwistStamped one
-        with base.bridge() as plain:
+        with base.bridge(heard=False) as plain:
             start, deadline = time.monotonic(), time.monotonic() + 20
             while fix not in caplog.text and time.monotonic() < deadline:
                 plain.step(0.5, 0.0)
             odom = watch.odometry_since(start)
             heard_plain = plain.command_subscribers
         with base.bridge(cmd_vel_type="twist_stamped", frame_id="base_footprint") as stamped:
-            # the base and the recorder both match the new publisher (discovery takes a while)
-            deadline = time.monotonic() + 30
-            while stamped.command_subscribers < 2 and time.monotonic() < deadline:
-                time.sleep(0.05)
             moved = _moved(base, watch, stamped)
             watch.wait_for(lambda r: len(r.stamped) > 0)
     finally:
@@ -90,7 +86,7 @@ def test_twist_stamped_commands_drive_a_stamped_base(
 def test_a_bridge_nobody_hears_says_so(base: Base, caplog: pytest.LogCaptureFixture) -> None:
     # Prepare: a bridge whose cmd_vel is not the base's topic
     caplog.set_level(logging.WARNING, logger="bridges")
-    with base.bridge(cmd_vel_topic="wrong_cmd_vel") as bridge:
+    with base.bridge(heard=False, cmd_vel_topic="wrong_cmd_vel") as bridge:
         # Execute: it drives; before the grace period it stays quiet
         bridge.step(0.5, 0.0)
         early = caplog.text
@@ -165,7 +161,7 @@ def test_ros_arguments_remap_and_set_parameters_like_any_node(
     recorders.append(rec)
     args = ("-r", f"__ns:={base.namespace}", "-r", f"cmd_vel:={elsewhere}/cmd_vel",
             "-p", "max_linear:=0.8", "-p", "command_rate:=25")  # fmt: skip
-    with base.bridge(namespace="/nowhere", ros_args=args) as bridge:
+    with base.bridge(heard=False, namespace="/nowhere", ros_args=args) as bridge:
         # Execute: drive, and ask the bridge's node for its parameters as `ros2 param` would
         bridge.step(5.0, 0.0)
         rec.wait_for(lambda r: any(c.linear > 0 for c in r.commands))
@@ -220,7 +216,7 @@ def test_laser_mounting_is_applied_to_the_ranges(tmp_path: Path) -> None:
     # square: the true distance from the centre to every wall is 2 m
     base = Base(tmp_path, "--scan-mount", "0.3,0,1.5707963")
     try:
-        common = {"rays": 4, "scan_topic": "scan", "ray_length": 3.0}
+        common: dict[str, Any] = {"rays": 4, "scan_topic": "scan", "ray_length": 3.0}
         with base.bridge(**common) as unaware:
             wrong = unaware.step(0.0, 0.0).ranges
         with base.bridge(**common, scan_x=0.3, scan_yaw=math.pi / 2) as aware:
@@ -258,7 +254,11 @@ def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
         rec = Recorder(base.namespace, stamped=True)
         recorders.append(rec)
         clock = f"{base.namespace}/clock_sim"
-        options = {"use_sim_time": True, "clock_topic": clock, "cmd_vel_type": "twist_stamped"}
+        options: dict[str, Any] = {
+            "use_sim_time": True,
+            "clock_topic": clock,
+            "cmd_vel_type": "twist_stamped",
+        }
         with base.bridge(period=0.2, **options) as bridge:
             # Execute: 25 control periods of 0.2 simulated seconds
             states, wall = [], time.monotonic()
@@ -333,7 +333,7 @@ def test_a_strict_lockstep_world_waits_for_its_driver(tmp_path: Path) -> None:
         "--cmd-vel-type", "twist_stamped",
     )  # fmt: skip
     try:
-        options = {
+        options: dict[str, Any] = {
             "use_sim_time": True,
             "clock_topic": f"{base.namespace}/clock_strict",
             "cmd_vel_type": "twist_stamped",
