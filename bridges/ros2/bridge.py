@@ -68,8 +68,8 @@ _TWIST_TYPES = {
 }
 """``cmd_vel_type`` values and the ROS type names they publish."""
 _UNHEARD_GRACE = 3.0
-"""Seconds a bridge drives with no subscriber matched on ``cmd_vel`` before it warns (DDS
-discovery of a base can take a second or two, longer on a loaded host)."""
+"""Seconds from a bridge's first motion command before it warns that nothing subscribes to
+``cmd_vel`` (DDS discovery of a base can take a second or two, longer on a loaded host)."""
 
 
 def yaw_of(q: Any) -> float:
@@ -149,7 +149,7 @@ class Ros2Bridge(RealtimeBridge):
         self._lockstep = config.use_sim_time
         stamped = config.cmd_vel_type == "twist_stamped"
         self._twist_type = TwistStamped if stamped else Twist
-        self._opened = time.monotonic()
+        self._first_drive: float | None = None
         self._unheard_checked = -math.inf
         self._unheard_warned: str | None = None
         self._pub = node.create_publisher(
@@ -242,10 +242,13 @@ class Ros2Bridge(RealtimeBridge):
         """Warn when the bridge drives and nothing subscribes to its commands: the base stands
         still while steps report no error. A subscriber of another type on the topic (a Jazzy
         base taking ``TwistStamped``) is named, with the option that fixes it. Checked at most
-        once a second, from :data:`_UNHEARD_GRACE` after the start; a warning is repeated only
-        when what it says changes (the base's subscription was discovered since)."""
+        once a second, from :data:`_UNHEARD_GRACE` after the first motion command; a warning
+        is repeated only when what it says changes (the base's subscription was discovered
+        since)."""
         now = time.monotonic()
-        if now - self._opened < _UNHEARD_GRACE or now - self._unheard_checked < 1.0:
+        if self._first_drive is None:
+            self._first_drive = now
+        if now - self._first_drive < _UNHEARD_GRACE or now - self._unheard_checked < 1.0:
             return
         self._unheard_checked = now
         if self.command_subscribers > 0:

@@ -61,6 +61,7 @@ def test_twist_stamped_commands_drive_a_stamped_base(
     try:
         watch = Recorder(base.namespace, stamped=True)  # hears no Twist
         recorders.append(watch)
+        watch.wait_for(lambda r: len(r.odometry) > 0, timeout=30)  # discovery can lag
         # Execute: a Twist bridge first (it cannot connect: it says so), then a TwistStamped one
         with base.bridge(heard=False) as plain:
             start, deadline = time.monotonic(), time.monotonic() + 20
