@@ -1,9 +1,15 @@
-"""How fast this machine is right now: a fixed CPU-bound loop, and what touching memory costs.
+"""How fast this machine is right now: a fixed CPU-bound loop, the cost of a system call and of
+a loopback TCP round trip, and what touching memory costs.
 
 The VMs we measure on change speed by up to 2.5x within minutes (the same Python loop took
 0.68 s to 1.76 s on 2026-12-17 between 10:50 and 10:55, with no steal time reported), so a
 benchmark's figures compare only with others taken at a similar loop time: this prints it
-first, with its range.
+first, with its range. The loop alone does not say it all: much of the server's work is in
+the kernel (epoll, sends and receives on loopback), whose costs move on their own. On
+2026-12-17 at 12:50 the loop ran at its fastest seen (0.64 s) while 1,000-robot rounds took
+1.7x the server CPU the same code took at 05:15 that morning; a system call cost ~550 ns and a
+loopback round trip ~25 us, and after a few minutes of full load ~850 ns and ~40 us with the
+loop only 10% slower. Both are printed after the loop.
 
 Every transfer and aggregation figure in BENCHMARKS.md moves through memory a process has
 just been given by the kernel (gRPC's receive buffers, a new update file's page cache, a
@@ -23,6 +29,7 @@ import argparse
 import mmap
 import os
 import platform
+import socket
 import statistics
 import time
 from pathlib import Path
@@ -56,6 +63,46 @@ def python_loop(n: int = 10_000_000) -> float:
     return time.perf_counter() - t0
 
 
+def syscall(n: int = 200_000) -> float:
+    """Nanoseconds per ``getppid()`` from Python: a system call that does no work (~40 ns of
+    it is the Python call)."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        os.getppid()
+    return (time.perf_counter() - t0) / n * 1e9
+
+
+def loopback_round_trip(n: int = 20_000) -> float:
+    """Microseconds per 1-byte round trip over TCP on 127.0.0.1 to a forked echo process
+    (Nagle off): what a small gRPC call pays the kernel at least twice."""
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(1)
+    port = listener.getsockname()[1]
+    pid = os.fork()
+    if pid == 0:  # the echo: until the parent closes
+        try:
+            peer = socket.create_connection(("127.0.0.1", port))
+            peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            while byte := peer.recv(1):
+                peer.sendall(byte)
+        finally:
+            os._exit(0)
+    try:
+        conn, _ = listener.accept()
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            conn.sendall(b"x")
+            conn.recv(1)
+        elapsed = time.perf_counter() - t0
+        conn.close()
+    finally:
+        listener.close()
+        os.waitpid(pid, 0)
+    return elapsed / n * 1e6
+
+
 def _setting(path: str) -> str:
     try:
         return Path(path).read_text().strip()
@@ -83,6 +130,16 @@ def main() -> None:
     print(
         f"  CPU: a 10M-iteration Python loop takes {statistics.median(loops):.2f} s "
         f"({min(loops):.2f}-{max(loops):.2f})"
+    )
+    calls = [syscall() for _ in range(args.repeats)]
+    print(
+        f"  kernel: a system call (getppid) takes {statistics.median(calls):.0f} ns "
+        f"({min(calls):.0f}-{max(calls):.0f})"
+    )
+    trips = [loopback_round_trip() for _ in range(args.repeats)]
+    print(
+        f"  loopback TCP: a 1-byte round trip takes {statistics.median(trips):.1f} us "
+        f"({min(trips):.1f}-{max(trips):.1f})"
     )
     print(f"  transparent huge pages: {_setting('/sys/kernel/mm/transparent_hugepage/enabled')}")
     reporting = "/sys/module/page_reporting/parameters"
