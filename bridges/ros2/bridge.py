@@ -150,6 +150,7 @@ class Ros2Bridge(RealtimeBridge):
         stamped = config.cmd_vel_type == "twist_stamped"
         self._twist_type = TwistStamped if stamped else Twist
         self._first_drive: float | None = None
+        self._listener_awaited = False
         self._unheard_checked = -math.inf
         self._unheard_warned: str | None = None
         self._pub = node.create_publisher(
@@ -342,6 +343,22 @@ class Ros2Bridge(RealtimeBridge):
         return f"no scan on {self.topic(self.config.scan_topic)!r} for {self.config.odom_timeout} s"
 
     # -- RealtimeBridge hooks --------------------------------------------------------------------
+
+    def _read_state(self) -> RobotState:
+        """The first read that finds odometry also waits, up to :data:`_UNHEARD_GRACE`, until
+        a subscriber on ``cmd_vel`` is matched, and reads again: DDS matches each pair of
+        endpoints on its own, so odometry may flow a second before the base hears the
+        bridge, and an episode's first commands would go nowhere. Without a subscriber by
+        then the bridge goes on, and warns once it drives (:meth:`_check_heard`)."""
+        state = super()._read_state()
+        if not self._listener_awaited:
+            self._listener_awaited = False
+            if self.command_subscribers == 0:
+                deadline = time.monotonic() + _UNHEARD_GRACE
+                while self.command_subscribers == 0 and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                state = super()._read_state()
+        return state
 
     def _send(self, linear: float, angular: float) -> None:
         if not self._context.ok():

@@ -11,6 +11,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,6 +26,7 @@ pytest.importorskip("rclpy")
 import itertools
 
 import rclpy.parameter_client
+from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder
@@ -82,6 +84,45 @@ def test_twist_stamped_commands_drive_a_stamped_base(
     msg = watch.stamped[-1]
     assert msg.header.frame_id == "base_footprint"
     assert msg.header.stamp.sec > 0
+
+
+def test_the_first_state_waits_until_the_base_hears_the_bridge(
+    recorders: list[Recorder],
+) -> None:
+    # Prepare: a stand-in whose odometry flows at once but whose cmd_vel subscription comes
+    # 1.5 s after the bridge starts (its TwistStamped one does not match a Twist bridge)
+    rec = Recorder(f"/fedrl_listen_{os.getpid()}", stamped=True)
+    recorders.append(rec)
+    odom = rec.node.create_publisher(Odometry, "odom", 10)
+    rec.node.create_timer(0.02, lambda: odom.publish(Odometry()))
+    got: list[tuple[float, int]] = []
+    context = rclpy.context.Context()  # (one DDS participant takes a topic in one type only)
+    rclpy.init(context=context)
+    try:
+        listener = rclpy.create_node(
+            "listener", namespace=rec.node.get_namespace(), context=context
+        )
+        # Execute: state() in a thread; the subscription comes on a participant the bridge has
+        # had time to discover (a new endpoint is matched in milliseconds, a new participant
+        # can take seconds); not spun, DDS matches it all the same
+        with Ros2Bridge(namespace=rec.node.get_namespace(), period=PERIOD) as bridge:
+
+            def read() -> None:
+                bridge.state()
+                got.append((time.monotonic(), bridge.command_subscribers))
+
+            reader = threading.Thread(target=read)
+            reader.start()
+            time.sleep(1.5)
+            listener.create_subscription(Twist, "cmd_vel", lambda _msg: None, 10)
+            subscribed = time.monotonic()
+            reader.join(timeout=30)
+    finally:
+        context.try_shutdown()
+    returned, heard = got[0]
+    # Assert: state() came back once the subscriber was there, not with the first odometry
+    assert heard >= 1
+    assert returned > subscribed
 
 
 def test_a_bridge_nobody_hears_says_so(base: Base, caplog: pytest.LogCaptureFixture) -> None:
