@@ -415,14 +415,19 @@ class Ros2Bridge(RealtimeBridge):
         level = _LEVELS.get(status.state)
         if level is None:
             level = DiagnosticStatus.WARN if status.state in _WARN else DiagnosticStatus.ERROR
-        values = {"state": status.state, **self.annotations}
+        heard = self.command_subscribers
+        values = {"state": status.state, "command_subscribers": heard, **self.annotations}
+        message = status.detail or status.state
+        unheard = self._unheard_warned if heard == 0 else None  # (set while driving unheard)
+        if unheard is not None and level == DiagnosticStatus.OK:
+            level, message = DiagnosticStatus.WARN, unheard
         msg = DiagnosticArray()
         msg.header.stamp = self._stamp()
         msg.status = [
             DiagnosticStatus(
                 level=level,
                 name=f"fedrl: {self._node.get_fully_qualified_name()}",
-                message=status.detail or status.state,
+                message=message,
                 hardware_id=self.node_namespace,
                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
             )

@@ -125,21 +125,31 @@ def test_the_first_state_waits_until_the_base_hears_the_bridge(
     assert returned > subscribed
 
 
-def test_a_bridge_nobody_hears_says_so(base: Base, caplog: pytest.LogCaptureFixture) -> None:
-    # Prepare: a bridge whose cmd_vel is not the base's topic
+def test_a_bridge_nobody_hears_says_so(
+    base: Base, recorders: list[Recorder], caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a bridge whose cmd_vel is not the base's topic; an operator's view of its status
     caplog.set_level(logging.WARNING, logger="bridges")
-    with base.bridge(heard=False, cmd_vel_topic="wrong_cmd_vel") as bridge:
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    options = {"cmd_vel_topic": "wrong_cmd_vel", "status_topic": "status", "status_period": 0.2}
+    with base.bridge(heard=False, **options) as bridge:
+        rec.wait_for(lambda r: len(r.statuses) > 0, timeout=30)
         # Execute: it drives; before the grace period it stays quiet
         bridge.step(0.5, 0.0)
         early = caplog.text
         deadline = time.monotonic() + 20
         while "nothing subscribes" not in caplog.text and time.monotonic() < deadline:
             bridge.step(0.5, 0.0)
-    # Assert
+        rec.wait_for(lambda r: "nothing subscribes" in r.statuses[-1].message)
+        seen = rec.statuses[-1]
+    # Assert: one warning in the log, and the operator's status says it at WARN level
     assert "nothing subscribes" not in early
     assert f"nothing subscribes to '{base.namespace}/wrong_cmd_vel'" in caplog.text
     assert "is cmd_vel_topic its topic?" in caplog.text
     assert caplog.text.count("nothing subscribes") == 1
+    assert seen.level == b"\x01"
+    assert _value(seen, "state") == "ok" and _value(seen, "command_subscribers") == "0"
 
 
 def test_an_incompatible_publisher_is_named_in_the_log(
