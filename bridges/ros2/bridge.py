@@ -352,7 +352,7 @@ class Ros2Bridge(RealtimeBridge):
         then the bridge goes on, and warns once it drives (:meth:`_check_heard`)."""
         state = super()._read_state()
         if not self._listener_awaited:
-            self._listener_awaited = False
+            self._listener_awaited = True
             if self.command_subscribers == 0:
                 deadline = time.monotonic() + _UNHEARD_GRACE
                 while self.command_subscribers == 0 and time.monotonic() < deadline:
@@ -373,7 +373,10 @@ class Ros2Bridge(RealtimeBridge):
         twist.angular.z = float(angular)
         self._pub.publish(msg)
         if linear or angular:
-            self._check_heard()
+            try:
+                self._check_heard()
+            except Exception as exc:  # a diagnostic must never fault the command stream
+                log.debug("bridge ros2: cannot check who hears cmd_vel: %s", exc)
 
     def _source(self) -> tuple[str, str]:
         return (

@@ -143,6 +143,10 @@ def test_a_bridge_nobody_hears_says_so(
             bridge.step(0.5, 0.0)
         rec.wait_for(lambda r: "nothing subscribes" in r.statuses[-1].message)
         seen = rec.statuses[-1]
+        # ... and only the first read waited for a subscriber (recover reads the state twice)
+        start = time.monotonic()
+        bridge.recover()
+        recovered = time.monotonic() - start
     # Assert: one warning in the log, and the operator's status says it at WARN level
     assert "nothing subscribes" not in early
     assert f"nothing subscribes to '{base.namespace}/wrong_cmd_vel'" in caplog.text
@@ -150,6 +154,7 @@ def test_a_bridge_nobody_hears_says_so(
     assert caplog.text.count("nothing subscribes") == 1
     assert seen.level == b"\x01"
     assert _value(seen, "state") == "ok" and _value(seen, "command_subscribers") == "0"
+    assert recovered < 2.0
 
 
 def test_an_incompatible_publisher_is_named_in_the_log(
