@@ -67,6 +67,9 @@ _TWIST_TYPES = {
     "twist_stamped": "geometry_msgs/msg/TwistStamped",
 }
 """``cmd_vel_type`` values and the ROS type names they publish."""
+_LOG_FIRST = 3
+_LOG_EVERY = 500
+"""Dropped odometry is logged for the first few messages, then every this many."""
 _UNHEARD_GRACE = 3.0
 """Seconds from a bridge's first motion command before it warns that nothing subscribes to
 ``cmd_vel`` (DDS discovery of a base can take a second or two, longer on a loaded host)."""
@@ -161,7 +164,11 @@ class Ros2Bridge(RealtimeBridge):
                 incompatible_qos=self._incompatible("cmd_vel_qos", config.cmd_vel_topic)
             ),
         )
-        self._subscribe(Odometry, "odom", self._odometry_arrived)
+        self.odometry_repeats = 0
+        """Odometry messages dropped for repeating the stamp of the one before (not fresh)."""
+        self._odom_stamp: tuple[int, int] | None = None
+        self._repeating = 0  # repeats since the last message with a new stamp
+        self._subscribe(Odometry, "odom", self._on_odometry)
         if config.scan_topic:
             self._subscribe(LaserScan, "scan", self._on_scan)
         if config.contact_topic:
@@ -201,6 +208,41 @@ class Ros2Bridge(RealtimeBridge):
                 incompatible_qos=self._incompatible(key, topic)
             ),
         )
+
+    def _on_odometry(self, msg: Any) -> None:
+        """Odometry, unless it repeats the stamp of the message before: that is old data sent
+        again (a driver that lost its hardware and republishes its last message, a relay
+        replaying a cache), and counting it as fresh would let the base drive blind. It is
+        dropped, as the CAN bridge drops a frame whose counter repeats, so the feedback goes
+        stale and the base stops after ``odom_timeout``. A zero stamp (a driver that stamps
+        nothing) says nothing and is taken as it comes; a stamp that moves back (a restarted
+        driver or simulator) is a new one. On simulated time, a repeat is old only once the
+        clock has moved past its stamp: a simulator in strict lockstep re-publishes its state,
+        stamped with its paused clock, while it waits for the next step."""
+        stamp = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
+        if stamp == self._odom_stamp and stamp != (0, 0) and self._moved_past(stamp):
+            self.odometry_repeats += 1
+            self._repeating += 1
+            n = self.odometry_repeats
+            if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
+                log.warning(
+                    "bridge ros2: odometry on %r repeats the stamp %d.%09d of the message "
+                    "before: dropped as old data (%d so far)",
+                    self.topic(self.config.odom_topic),
+                    *stamp,
+                    n,
+                )
+            return
+        self._odom_stamp = stamp
+        self._repeating = 0
+        self._odometry_arrived(msg)
+
+    def _moved_past(self, stamp: tuple[int, int]) -> bool:
+        """Whether the bridge's clock is past ``stamp``: on the wall clock always (it moved
+        since that stamp's first message, and the base's clock may be set apart from ours)."""
+        if not self.config.use_sim_time:
+            return True
+        return float(stamp[0]) + 1e-9 * float(stamp[1]) < self._sim_now
 
     def _incompatible(self, key: str, topic: str) -> Any:
         def warn(event: Any) -> None:
@@ -379,10 +421,14 @@ class Ros2Bridge(RealtimeBridge):
                 log.debug("bridge ros2: cannot check who hears cmd_vel: %s", exc)
 
     def _source(self) -> tuple[str, str]:
-        return (
-            f"on {self.topic(self.config.odom_topic)!r}",
-            "is the robot running, on this ROS domain?",
-        )
+        where = f"on {self.topic(self.config.odom_topic)!r}"
+        if self._repeating:
+            return (
+                where,
+                f"the {self._repeating} message(s) since then repeat its stamp: the base's "
+                "driver is sending old data again; is its hardware connected?",
+            )
+        return where, "is the robot running, on this ROS domain?"
 
     def _to_state(self, sample: Any, collided: bool) -> RobotState:
         twist = sample.twist.twist
@@ -419,7 +465,12 @@ class Ros2Bridge(RealtimeBridge):
         if level is None:
             level = DiagnosticStatus.WARN if status.state in _WARN else DiagnosticStatus.ERROR
         heard = self.command_subscribers
-        values = {"state": status.state, "command_subscribers": heard, **self.annotations}
+        values = {
+            "state": status.state,
+            "command_subscribers": heard,
+            "odometry_repeats": self.odometry_repeats,
+            **self.annotations,
+        }
         message = status.detail or status.state
         unheard = self._unheard_warned if heard == 0 else None  # (set while driving unheard)
         if unheard is not None and level == DiagnosticStatus.OK:

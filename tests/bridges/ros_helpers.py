@@ -28,6 +28,7 @@ from std_msgs.msg import Bool
 
 from bridges import BridgeTimeoutError
 from bridges.ros2 import Ros2Bridge
+from bridges.ros2.bridge import _TWIST_TYPES
 
 ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "PYTHONUNBUFFERED": "1"}
 FROZEN_PEER_TRANSPORT = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
@@ -80,8 +81,7 @@ class Base:
         subscription the graph lists is matched to the bridge's publisher."""
         topic = bridge.topic(bridge.config.cmd_vel_topic)
         infos = bridge._node.get_subscriptions_info_by_topic(topic)
-        stamped = bridge.config.cmd_vel_type == "twist_stamped"
-        ours = "geometry_msgs/msg/" + ("TwistStamped" if stamped else "Twist")
+        ours = _TWIST_TYPES[bridge.config.cmd_vel_type]
         compatible = [i for i in infos if i.topic_type == ours]
         base = any(i.node_name == "sim_base" for i in compatible)
         return base and bridge.command_subscribers >= len(compatible)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 import math
 import os
 import signal
@@ -26,9 +27,10 @@ import pytest
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 pytest.importorskip("rclpy")
 
+from nav_msgs.msg import Odometry
 from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
 
-from bridges import BridgeStatus, RecoveryError
+from bridges import BridgeStatus, FeedbackLostError, RecoveryError
 from bridges.ros2 import Ros2Bridge
 from fedclient.learner.ddqn import DQNAgent, DQNConfig
 from fedclient.task import NavigationEnv, TimeLimit
@@ -184,6 +186,89 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
     assert zero_at - last_odometry <= 0.3 + 0.05 + 0.1  # odom_timeout + check interval + slack
     while_frozen = rec.commands_between(zero_at, thawed)
     assert len(while_frozen) >= 10 and all(_zero(c) for c in while_frozen)
+
+
+def test_odometry_that_repeats_its_stamp_stops_the_base(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # Prepare: a driver of the test's own that publishes odometry at 50 Hz, stamped now, or
+    # (``mode``) its last message again and again (a driver that lost its hardware), or
+    # unstamped (a driver that stamps nothing)
+    caplog.set_level(logging.WARNING, logger="bridges")
+    rec = Recorder(f"/fedrl_repeat_{os.getpid()}")
+    mode = ["fresh"]
+    last = Odometry()
+
+    def publish() -> None:
+        if mode[0] == "fresh":
+            last.header.stamp.sec, last.header.stamp.nanosec = divmod(time.time_ns(), 10**9)
+        elif mode[0] == "unstamped":
+            last.header.stamp.sec = last.header.stamp.nanosec = 0
+        odom.publish(last)
+
+    odom = rec.node.create_publisher(Odometry, "odom", 10)
+    rec.node.create_timer(0.02, publish)
+    try:
+        with Ros2Bridge(namespace=rec.node.get_namespace(), period=PERIOD, odom_timeout=0.3) as b:
+            b.state()
+            rec.hears(b)
+            b.step(0.3, 0.0)
+            # Execute: the driver starts repeating its last message while the base is driven
+            mode[0] = "repeat"
+            repeating = time.monotonic()
+            errors = []
+            for _ in range(4):
+                try:
+                    b.step(0.3, 0.0)
+                except FeedbackLostError as exc:
+                    errors.append(str(exc))
+                    break
+            zero_at = first_zero_after(rec, repeating)
+            time.sleep(0.5)
+            while_repeating = rec.commands_between(zero_at)
+            dropped = b.odometry_repeats
+            # ... then it stamps nothing at all: taken as it comes, the base drives again
+            mode[0] = "unstamped"
+            time.sleep(0.1)
+            unstamped_from = time.monotonic()
+            unstamped = [b.step(0.3, 0.0) for _ in range(int(0.6 / PERIOD) + 1)]
+    finally:
+        rec.close()
+    # Assert: the step failed naming the repeats, and the base got zero within odom_timeout
+    # (+ the stream's check interval + slack); the repeats were dropped, not taken as fresh
+    assert errors, "the base drove on over odometry that repeated its stamp"
+    assert "repeat its stamp" in errors[0] and "sending old data again" in errors[0]
+    assert zero_at - repeating <= 0.3 + 0.05 + 0.15
+    assert len(while_repeating) >= 10 and all(_zero(c) for c in while_repeating)
+    assert dropped >= 0.5 / 0.02 * 0.8
+    assert "repeats the stamp" in caplog.text
+    assert len(unstamped) > 0.6 / PERIOD
+    assert any(c.linear == 0.3 for c in rec.commands_between(unstamped_from))
+
+
+def test_a_lockstep_simulator_waiting_on_its_paused_clock_is_not_old_data(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a simulator in strict lockstep: while nobody drives it re-publishes its state
+    # with the same stamp, on a clock that stands still
+    caplog.set_level(logging.WARNING, logger="bridges")
+    base = Base(tmp_path, "--clock", "--clock-topic", "clock_sim", "--strict")
+    try:
+        options: dict[str, Any] = {
+            "use_sim_time": True,
+            "clock_topic": f"{base.namespace}/clock_sim",
+        }
+        with base.bridge(**options) as bridge:
+            first = bridge.step(0.3, 0.0)
+            # Execute: the robot "trains" for a second of wall time, then drives again
+            time.sleep(1.0)
+            second = bridge.step(0.3, 0.0)
+            repeats = bridge.odometry_repeats
+    finally:
+        base.stop()
+    # Assert: the waiting world's messages passed, and the step after the pause ran on
+    assert repeats == 0 and "repeats the stamp" not in caplog.text
+    assert second.stamp > first.stamp
 
 
 def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
