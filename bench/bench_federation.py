@@ -33,7 +33,14 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 
 import numpy as np
-from benchlib import OPERATOR, ServerProcess, flat_model, provision_tokens, token_credentials
+from benchlib import (
+    OPERATOR,
+    ServerProcess,
+    flat_model,
+    machine_speed,
+    provision_tokens,
+    token_credentials,
+)
 
 from fedclient.client import FederationClient
 from fedrl.memory import tune_malloc
@@ -253,6 +260,7 @@ def main() -> None:
         f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
         f", numpy {np.__version__}; {time.strftime('%Y-%m-%d')}"
     )
+    print(machine_speed())
     if "fedavg" in run:
         bench_fedavg(k=10 if q else 100, n=100_000 if q else 1_000_000, repeats=3 if q else 10)
     params = 1_000_000 if q else 10_000_000
@@ -271,6 +279,7 @@ def main() -> None:
         asyncio.run(
             bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
         )
+    print(machine_speed())
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import statistics
 import subprocess
 import sys
 import threading
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_machine import loopback_round_trip, python_loop, syscall
 
 from fedclient.client import ClientCredentials
 from fedserver.auth import CredentialDB
@@ -21,6 +23,20 @@ from fedserver.auth import CredentialDB
 OPERATOR = "operator"
 PAPER_LAYERS = (7, 128, 128, 64, 64, 32, 32, 3)
 """The paper's Q-network: 7 inputs, six hidden layers, 3 actions (33,187 parameters)."""
+
+
+def machine_speed() -> str:
+    """One line on how fast the machine is now (about 0.6 s to take): the CPU loop, a system
+    call and a loopback round trip of ``bench_machine.py``, shorter. The VM's speed drifts by up
+    to 2x within an hour, so a benchmark prints this before and after its figures: two figures
+    compare only when these lines do (see BENCHMARKS.md)."""
+    loop = min(python_loop(2_000_000) for _ in range(3)) * 5  # (as the 10M loop would take)
+    call = statistics.median(syscall(50_000) for _ in range(3))
+    trip = statistics.median(loopback_round_trip(2_000) for _ in range(3))
+    return (
+        f"machine speed at {time.strftime('%H:%M')}: 10M-iteration loop {loop:.2f} s, "
+        f"system call {call:.0f} ns, loopback round trip {trip:.1f} us"
+    )
 
 
 def mlp_model(layers: tuple[int, ...] = PAPER_LAYERS, seed: int = 0) -> dict[str, np.ndarray]:

@@ -43,6 +43,7 @@ from benchlib import (
     OPERATOR,
     ServerProcess,
     flat_model,
+    machine_speed,
     mlp_model,
     provision_tokens,
     token_credentials,
@@ -188,6 +189,7 @@ def _mode(args: argparse.Namespace) -> str:
 
 def run_fleet(args: argparse.Namespace) -> int:
     ids = [f"robot-{i:04d}" for i in range(args.robots)]
+    speed_before = machine_speed()
     with tempfile.TemporaryDirectory(dir=args.state_root) as tmp:
         workdir = Path(tmp)
         state = workdir / "state"
@@ -236,6 +238,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"{'fsync per update' if args.sync_updates else 'group commit'}, "
         f"{_MODES[_mode(args)]}"
     )
+    print(f"  before: {speed_before}\n  after:  {machine_speed()}")
     print(f"  wall time            {wall:8.1f} s")
     if rounds:
         p50, p99 = np.percentile(rounds, 50), np.percentile(rounds, 99)
