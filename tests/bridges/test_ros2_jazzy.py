@@ -342,7 +342,9 @@ def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
     assert statistics.median(gaps) == pytest.approx(0.2, abs=1e-6), gaps
     assert all(g == pytest.approx(0.2, abs=0.1) for g in gaps), gaps
     simulated = states[-1].stamp - states[0].stamp
-    assert simulated > 2 * wall, (simulated, wall)
+    # (a bridge that paced its steps by the wall clock would make this at most 1x; idle, the
+    # lockstep world runs ~3.7x the wall here; the margin is for a loaded host)
+    assert simulated > 1.25 * wall, (simulated, wall)
     # a stopped clock is lost feedback: a clear error once the clock has been silent for a
     # second (1.00 s here when idle), and zero (the last command; with the clock stopped, no
     # simulated time passes to re-send it). The bound is loose: the zero and the diagnostics
