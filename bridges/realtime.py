@@ -198,6 +198,9 @@ class RealtimeBridge(RobotBridge):
         """When the period of the latest step ends."""
         self._lockstep = False
         """Set by a subclass whose clock is a simulator's that advances with its commands."""
+        self._clock_epoch = 0
+        """Counts the clock's jumps back (:meth:`_clock_went_back`)."""
+        self._clock_jump = ""
         self._on_wire = _ZERO
         self._next_send = -math.inf
         self._stopping = False
@@ -292,6 +295,21 @@ class RealtimeBridge(RobotBridge):
         it. Wall-clock monotonic time here; a subclass may follow a simulator's clock instead
         (then it must notify ``self._cond`` whenever that clock advances)."""
         return time.monotonic()
+
+    def _clock_went_back(self, problem: str) -> None:
+        """The bridge's clock jumped back (a simulator reset; lock held; the subclass calls
+        it from the clock's thread). Every time the bridge keeps (the lease of the command in
+        force, the next send, the running step's period, the odometry's arrival) is on the
+        old clock and would hold for as long as the jump: the command drops to zero now and
+        is sent at once, the odometry counts as not received, and a running step ends with
+        :class:`~bridges.FeedbackLostError` saying ``problem``. The next step starts afresh
+        on the new clock."""
+        self._clock_epoch += 1
+        self._clock_jump = problem
+        self._wanted, self._lease = _ZERO, -math.inf
+        self._next_send = self._step_end = self._received = -math.inf
+        self._cond.notify_all()
+        log.warning("bridge %s: %s: the base was stopped", self.name, problem)
 
     def _wait(self, timeout: float) -> None:
         """Wait on ``self._cond`` (lock held) for at most ``timeout`` seconds of :meth:`_now`,
@@ -422,23 +440,30 @@ class RealtimeBridge(RobotBridge):
             self._check_drivable()
             self._contact_since_step = self._touching
             presses = self._estop_presses
+            epoch = self._clock_epoch
             sent = self._now()
             self._wanted, self._lease = (linear, angular), math.inf
             self._transmit(self._effective(sent), sent)
             self._cond.notify_all()
             try:
-                # hold the period; an emergency stop or a send failure ends it at once
+                # hold the period; an emergency stop, a send failure or the clock going back
+                # ends it at once
                 end = self._step_end = sent + self.period
                 while (remaining := end - self._now()) > _EPSILON:
                     if self._estop_presses != presses or self._fault is not None:
                         break
-                    if self._clock_problem() is not None:
+                    if self._clock_problem() is not None or self._clock_epoch != epoch:
                         break
                     self._wait(remaining)
                 state = self._fresh_locked(after=sent, timeout=self._rt.odom_timeout)
             finally:
-                self._lease = self._now() + self.period  # then zero, unless a step follows
+                if self._clock_epoch == epoch:
+                    self._lease = self._now() + self.period  # then zero, unless a step follows
                 self._cond.notify_all()
+            if self._clock_epoch != epoch:
+                message = f"bridge {self.name!r}: {self._clock_jump}: the base was stopped"
+                self._set_status_locked("feedback_lost", message)
+                raise FeedbackLostError(message)
             if self._fault is not None:
                 raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
             if self._estop_presses != presses:
@@ -495,20 +520,29 @@ class RealtimeBridge(RobotBridge):
         if state is None:
             with self._cond:
                 problem = self._stale_feedback(self._now())
-            raise BridgeTimeoutError(f"bridge {self.name!r}: {problem}")
+                if first and self._sample is None:
+                    source, hint = self._source()
+                    problem = (
+                        f"no odometry {source} within startup_timeout="
+                        f"{self._rt.startup_timeout} s ({hint})"
+                    )
+            raise BridgeTimeoutError(
+                f"bridge {self.name!r}: {problem or 'no fresh odometry in time'}"
+            )
         return state
 
     def _fresh_locked(self, *, after: float, timeout: float) -> RobotState | None:
         """The newest odometry received after ``after``, with every feedback fresh, waiting up
         to ``timeout`` for it (lock held)."""
         deadline = self._now() + timeout
+        epoch = self._clock_epoch
         while (
             self._sample is None
             or self._received <= after
             or self._stale_feedback(self._now()) is not None
         ):
             remaining = deadline - self._now()
-            if remaining <= 0 or self._clock_problem() is not None:
+            if remaining <= 0 or self._clock_problem() is not None or self._clock_epoch != epoch:
                 return None
             self._wait(remaining)
         state = self._to_state(self._sample, self._contact_since_step)
@@ -554,8 +588,13 @@ class RealtimeBridge(RobotBridge):
         finally:
             self._recovering = False
             self.halt()
-        self._set_status("ok")
         with self._cond:
+            # a fault latched meanwhile (it needs a person) or an e-stop engaged since the
+            # last release check keeps its status: an operator must not read "ok" over it
+            if self._fault is not None:
+                raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
+            if not self._estop:
+                self._set_status_locked("ok")
             self._contact_since_step = self._touching
         return self._read_state()
 
@@ -627,15 +666,19 @@ class RealtimeBridge(RobotBridge):
 
     def _drive_distance(self, state: RobotState, speed: float, distance: float) -> RobotState:
         """Drive straight at ``speed`` until ``distance`` is covered (by odometry). Stops early
-        when the bumper hits something new or the base stalls (less than a tenth of the
+        when a range reading in the way comes closer than the clearance (:meth:`_in_the_way`),
+        when the bumper hits something new or when the base stalls (less than a tenth of the
         commanded motion over the last three periods); bounded to three times the nominal
-        steps."""
+        steps. The geofence is not checked while recovering (the drive back into it starts
+        outside), so the ranges are what keeps a long drive home off obstacles."""
         x0, y0 = state.x, state.y
         with self._cond:
             was_touching = self._touching
         track = [(state.x, state.y)]
         for _ in range(3 * self._motion_steps(distance, speed)):
             if math.hypot(state.x - x0, state.y - y0) >= distance:
+                break
+            if self._in_the_way(state, speed) is not None:
                 break
             state = self.step(speed, 0.0)
             track.append((state.x, state.y))
@@ -649,6 +692,22 @@ class RealtimeBridge(RobotBridge):
                     break
         self.halt()
         return state
+
+    def _in_the_way(self, state: RobotState, speed: float) -> float | None:
+        """The nearest range reading within 45 degrees of the way the base drives at ``speed``
+        (ahead, or behind when reversing) that is closer than ``robot_radius`` plus
+        ``recovery_clearance``; ``None``: none is, or no ranges. What it backs away from lies
+        the other way and does not count."""
+        if not state.ranges:
+            return None
+        clear = self.robot_radius + self._rt.recovery_clearance
+        heading = 0.0 if speed > 0 else math.pi
+        near = [
+            r
+            for r, a in zip(state.ranges, self.range_angles, strict=False)
+            if r < clear and abs(wrap_angle(a - heading)) <= math.pi / 4
+        ]
+        return min(near, default=None)
 
     def _turn_by(self, state: RobotState, angle: float) -> RobotState:
         """Turn in place by ``angle`` radians (by odometry), bounded like a drive."""

@@ -42,6 +42,7 @@ try:
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.clock import Clock
     from rclpy.clock_type import ClockType
+    from rclpy.duration import Duration
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
@@ -67,12 +68,20 @@ _TWIST_TYPES = {
     "twist_stamped": "geometry_msgs/msg/TwistStamped",
 }
 """``cmd_vel_type`` values and the ROS type names they publish."""
+_LAST_ZERO_WAIT = 0.5
+"""Seconds a closing bridge waits for the base to acknowledge its last (zero) command."""
+_STAMP_RESTART = 5.0
+"""Seconds an odometry stamp may go back and still be old data; further back is a restart."""
 _LOG_FIRST = 3
 _LOG_EVERY = 500
 """Dropped odometry is logged for the first few messages, then every this many."""
 _UNHEARD_GRACE = 3.0
 """Seconds from a bridge's first motion command before it warns that nothing subscribes to
 ``cmd_vel`` (DDS discovery of a base can take a second or two, longer on a loaded host)."""
+
+
+def _seconds(stamp: tuple[int, int]) -> float:
+    return float(stamp[0]) + 1e-9 * float(stamp[1])
 
 
 def yaw_of(q: Any) -> float:
@@ -165,7 +174,7 @@ class Ros2Bridge(RealtimeBridge):
             ),
         )
         self.odometry_repeats = 0
-        """Odometry messages dropped for repeating the stamp of the one before (not fresh)."""
+        """Odometry messages dropped as old data (a stamp no newer than the newest taken)."""
         self._odom_stamp: tuple[int, int] | None = None
         self._repeating = 0  # repeats since the last message with a new stamp
         self._subscribe(Odometry, "odom", self._on_odometry)
@@ -210,30 +219,45 @@ class Ros2Bridge(RealtimeBridge):
         )
 
     def _on_odometry(self, msg: Any) -> None:
-        """Odometry, unless it repeats the stamp of the message before: that is old data sent
+        """Odometry, unless its stamp is no newer than the newest taken: that is old data sent
         again (a driver that lost its hardware and republishes its last message, a relay
-        replaying a cache), and counting it as fresh would let the base drive blind. It is
-        dropped, as the CAN bridge drops a frame whose counter repeats, so the feedback goes
-        stale and the base stops after ``odom_timeout``. A zero stamp (a driver that stamps
-        nothing) says nothing and is taken as it comes; a stamp that moves back (a restarted
-        driver or simulator) is a new one. On simulated time, a repeat is old only once the
-        clock has moved past its stamp: a simulator in strict lockstep re-publishes its state,
-        stamped with its paused clock, while it waits for the next step."""
+        replaying a cache, a bag played in a loop), and counting it as fresh would let the
+        base drive blind. It is dropped, as the CAN bridge drops a frame whose counter does not
+        move on, so the feedback goes stale and the base stops after ``odom_timeout``.
+
+        A zero stamp (a driver that stamps nothing) says nothing and is taken as it comes. A
+        stamp more than :data:`_STAMP_RESTART` seconds back is a new start (a restarted driver,
+        a base's clock set back), taken with a warning: refusing it would hold the base still
+        until its clock caught up. On simulated time a repeat is old only once the clock has
+        moved past its stamp: a simulator in strict lockstep re-publishes its state, stamped
+        with its paused clock, while it waits for the next step."""
         stamp = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
-        if stamp == self._odom_stamp and stamp != (0, 0) and self._moved_past(stamp):
-            self.odometry_repeats += 1
-            self._repeating += 1
-            n = self.odometry_repeats
-            if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
+        newest = self._odom_stamp
+        if newest is not None and stamp != (0, 0) and stamp <= newest:
+            back = _seconds(newest) - _seconds(stamp)
+            if back > _STAMP_RESTART:
                 log.warning(
-                    "bridge ros2: odometry on %r repeats the stamp %d.%09d of the message "
-                    "before: dropped as old data (%d so far)",
+                    "bridge ros2: odometry stamps on %r went back %.1f s: taken as a restart "
+                    "of the base's driver or clock",
                     self.topic(self.config.odom_topic),
-                    *stamp,
-                    n,
+                    back,
                 )
-            return
-        self._odom_stamp = stamp
+            elif stamp < newest or self._moved_past(stamp):
+                self.odometry_repeats += 1
+                self._repeating += 1
+                n = self.odometry_repeats
+                if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
+                    log.warning(
+                        "bridge ros2: odometry on %r is no newer than the message before "
+                        "(stamp %d.%09d, newest %d.%09d): dropped as old data (%d so far)",
+                        self.topic(self.config.odom_topic),
+                        *stamp,
+                        *newest,
+                        n,
+                    )
+                return
+        if stamp != (0, 0):
+            self._odom_stamp = stamp
         self._repeating = 0
         self._odometry_arrived(msg)
 
@@ -242,7 +266,7 @@ class Ros2Bridge(RealtimeBridge):
         since that stamp's first message, and the base's clock may be set apart from ours)."""
         if not self.config.use_sim_time:
             return True
-        return float(stamp[0]) + 1e-9 * float(stamp[1]) < self._sim_now
+        return _seconds(stamp) < self._sim_now
 
     def _incompatible(self, key: str, topic: str) -> Any:
         def warn(event: Any) -> None:
@@ -335,16 +359,37 @@ class Ros2Bridge(RealtimeBridge):
             self._cond.notify_all()
 
     def _on_pose(self, msg: Any) -> None:
-        """A localisation fix: the correction that puts the latest odometry pose there."""
+        """A localisation fix: the correction that puts the latest odometry pose there.
+
+        Poses are in the map frame from the first fix on. The geofence's centre, taken where
+        the bridge first saw the base, moves into the map frame with them if it was taken
+        in odometry's (a fix that came after it): else the base would seem to jump by the
+        offset between the frames, out of its geofence or inside it wherever it is. Later
+        fixes leave it: a place on the map stays put while odometry drifts."""
         p = msg.pose.pose
         fix = Pose2D(float(p.position.x), float(p.position.y), yaw_of(p.orientation))
         with self._cond:
-            if self._sample is not None:
-                self._map_from_odom = fix.compose(_odom_pose(self._sample).inverse())
+            if self._sample is None:
+                return
+            first = self._map_from_odom is None
+            self._map_from_odom = fix.compose(_odom_pose(self._sample).inverse())
+            if first and self._home is not None:
+                home = self._map_from_odom.compose(Pose2D(*self._home, 0.0))
+                self._home = (home.x, home.y)
 
     def _on_clock(self, msg: Any) -> None:
         with self._cond:
-            self._sim_now = float(msg.clock.sec) + 1e-9 * float(msg.clock.nanosec)
+            now = float(msg.clock.sec) + 1e-9 * float(msg.clock.nanosec)
+            if self._clock_seen and now < self._sim_now:  # a simulator reset
+                problem = (
+                    f"the clock on {self.topic(self.config.clock_topic)!r} went back from "
+                    f"{self._sim_now:.3f} s to {now:.3f} s (a simulator reset?)"
+                )
+                self._sim_now = now
+                self._scan_received = -math.inf
+                self._odom_stamp = None  # (its stamps start again too)
+                self._clock_went_back(problem)
+            self._sim_now = now
             self._clock_wall = time.monotonic()
             self._clock_seen = True
             self._cond.notify_all()
@@ -425,7 +470,7 @@ class Ros2Bridge(RealtimeBridge):
         if self._repeating:
             return (
                 where,
-                f"the {self._repeating} message(s) since then repeat its stamp: the base's "
+                f"the {self._repeating} message(s) since then are no newer: the base's "
                 "driver is sending old data again; is its hardware connected?",
             )
         return where, "is the robot running, on this ROS domain?"
@@ -493,6 +538,18 @@ class Ros2Bridge(RealtimeBridge):
 
     def _shutdown(self) -> None:
         self._publish_status()  # a last, STALE one: operators see the bridge went away
+        # the last zero command was published just now: a reliable writer destroyed before
+        # its readers acknowledged it may take it along, so let them have it (bounded)
+        try:
+            if not self._pub.wait_for_all_acked(Duration(seconds=_LAST_ZERO_WAIT)):
+                log.warning(
+                    "bridge ros2: the base did not acknowledge the last zero command on %r "
+                    "within %g s; its own command timeout must stop it",
+                    self.topic(self.config.cmd_vel_topic),
+                    _LAST_ZERO_WAIT,
+                )
+        except Exception as exc:  # closing must go on
+            log.debug("bridge ros2: waiting for the last command's acknowledgement: %s", exc)
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._context.try_shutdown()

@@ -26,12 +26,13 @@ pytest.importorskip("rclpy")
 import itertools
 
 import rclpy.parameter_client
-from geometry_msgs.msg import Twist
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder
+from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
+from rosgraph_msgs.msg import Clock as ClockMsg
 
-from bridges import EmergencyStopError, FeedbackLostError
+from bridges import EmergencyStopError, FeedbackLostError, GeofenceError
 from bridges.ros2 import Ros2Bridge
 from bridges.ros2.scan import scan_ranges
 
@@ -451,3 +452,97 @@ def test_a_localisation_fix_keeps_poses_right_while_odometry_drifts(
     # Assert: without the fix the pose drifts off; with it, it stays within centimetres
     assert drifted > 0.1
     assert corrected < 0.03
+
+
+def test_the_geofence_follows_the_poses_into_the_map_frame(
+    base: Base, recorders: list[Recorder]
+) -> None:
+    # Prepare: a bridge with a 0.5 m geofence that first sees the base before any
+    # localisation fix, so it takes the fence's centre in odometry's frame
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    fixes = rec.node.create_publisher(PoseWithCovarianceStamped, "amcl_pose", 10)
+    with base.bridge(pose_topic="amcl_pose", max_distance=0.5) as bridge:
+        start = bridge.state()
+        # Execute: localisation's first fix puts the base 3 m, 2 m off in the map frame
+        # (published until the bridge takes it, then no more: later fixes would pull the
+        # driven base back there)
+        fix = PoseWithCovarianceStamped()
+        fix.pose.pose.position.x, fix.pose.pose.position.y = start.x + 3.0, start.y + 2.0
+        fix.pose.pose.orientation.z = math.sin(start.yaw / 2)
+        fix.pose.pose.orientation.w = math.cos(start.yaw / 2)
+        deadline = time.monotonic() + 20
+        moved = start
+        while moved.x < start.x + 2.9:
+            assert time.monotonic() < deadline, "the bridge never took the fix"
+            fixes.publish(fix)
+            moved = bridge.step(0.0, 0.0)  # (standing still: a fresh state)
+        # ... the base drives on: first within its fence, then out of it
+        inside = [bridge.step(0.3, 0.0) for _ in range(3)]
+        with pytest.raises(GeofenceError) as out:
+            for _ in range(30):
+                bridge.step(0.3, 0.0)
+    # Assert: the fence moved with the poses (no 3.6 m jump out of it), and still holds
+    assert (moved.x - start.x, moved.y - start.y) == pytest.approx((3.0, 2.0), abs=0.05)
+    assert len(inside) == 3
+    away = float(str(out.value).split(" m from where it started")[0].rsplit(" ", 1)[-1])
+    assert 0.5 < away < 0.6
+
+
+def test_a_simulator_reset_that_sets_the_clock_back_stops_the_base(
+    recorders: list[Recorder],
+) -> None:
+    # Prepare: a simulator of the test's own: every 10 ms of wall time it moves its clock
+    # 10 ms on and publishes odometry stamped with it, then the clock; ``at`` is its time
+    rec = Recorder(f"/fedrl_reset_{os.getpid()}")
+    recorders.append(rec)
+    at = [100.0]
+    odom = rec.node.create_publisher(Odometry, "odom", 10)
+    clock = rec.node.create_publisher(ClockMsg, "clock_reset", 10)
+
+    def tick() -> None:
+        at[0] += 0.01
+        sec, nanosec = divmod(round(at[0] * 1e9), 10**9)
+        msg, now = Odometry(), ClockMsg()
+        msg.header.stamp.sec = now.clock.sec = sec
+        msg.header.stamp.nanosec = now.clock.nanosec = nanosec
+        odom.publish(msg)
+        clock.publish(now)
+
+    rec.node.create_timer(0.01, tick)
+    options: dict[str, Any] = {
+        "use_sim_time": True,
+        "clock_topic": f"{rec.node.get_namespace()}/clock_reset",
+    }
+    with Ros2Bridge(namespace=rec.node.get_namespace(), period=PERIOD, **options) as bridge:
+        bridge.state()
+        rec.hears(bridge)
+        bridge.step(0.5, 0.0)
+        # Execute: the simulator resets to time 0 while a step drives
+        errors: list[BaseException] = []
+
+        def drive() -> None:
+            try:
+                bridge.step(0.5, 0.0)
+            except Exception as exc:
+                errors.append(exc)
+
+        stepping = threading.Thread(target=drive)
+        stepping.start()
+        time.sleep(0.03)
+        at[0] = 0.0
+        reset = time.monotonic()
+        stepping.join(timeout=10)
+        returned = time.monotonic() - reset
+        zero_at = first_zero_after(rec, reset)
+        # ... and the robot goes on: the next step runs on the new clock
+        after = bridge.step(0.3, 0.0)
+        resumed = time.monotonic()
+        time.sleep(0.05)
+    # Assert: the step ended at once with the reason, the base got zero within a few ticks,
+    # and the next step ran (on the new clock's time)
+    assert returned < 1.0 and len(errors) == 1
+    assert isinstance(errors[0], FeedbackLostError) and "went back from 100." in str(errors[0])
+    assert zero_at - reset < 0.3
+    assert after.stamp < 5.0
+    assert any(c.linear == 0.3 for c in rec.commands_between(resumed - 0.2))

@@ -8,6 +8,7 @@ the bridge. A recorder node in the test's process sees the commands as they cros
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import logging
 import math
@@ -29,8 +30,9 @@ pytest.importorskip("rclpy")
 
 from nav_msgs.msg import Odometry
 from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
+from std_msgs.msg import Bool
 
-from bridges import BridgeStatus, FeedbackLostError, RecoveryError
+from bridges import BridgeStatus, FeedbackLostError, GeofenceError, RecoveryError
 from bridges.ros2 import Ros2Bridge
 from fedclient.learner.ddqn import DQNAgent, DQNConfig
 from fedclient.task import NavigationEnv, TimeLimit
@@ -188,23 +190,31 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
     assert len(while_frozen) >= 10 and all(_zero(c) for c in while_frozen)
 
 
-def test_odometry_that_repeats_its_stamp_stops_the_base(
-    caplog: pytest.LogCaptureFixture,
+@pytest.mark.parametrize("replay", ["repeat", "loop"])
+def test_odometry_that_is_old_data_sent_again_stops_the_base(
+    replay: str, caplog: pytest.LogCaptureFixture
 ) -> None:
-    # Prepare: a driver of the test's own that publishes odometry at 50 Hz, stamped now, or
-    # (``mode``) its last message again and again (a driver that lost its hardware), or
-    # unstamped (a driver that stamps nothing)
+    # Prepare: a driver of the test's own that publishes odometry at 50 Hz, stamped now; or
+    # (``mode``) sending old messages again: its last one (a driver that lost its hardware),
+    # or its last five in a loop (a relay replaying a cache); or unstamped (a driver that
+    # stamps nothing)
     caplog.set_level(logging.WARNING, logger="bridges")
-    rec = Recorder(f"/fedrl_repeat_{os.getpid()}")
+    rec = Recorder(f"/fedrl_replay_{os.getpid()}")
     mode = ["fresh"]
-    last = Odometry()
+    sent: list[Odometry] = []
+    replays = itertools.count()
 
     def publish() -> None:
-        if mode[0] == "fresh":
-            last.header.stamp.sec, last.header.stamp.nanosec = divmod(time.time_ns(), 10**9)
-        elif mode[0] == "unstamped":
-            last.header.stamp.sec = last.header.stamp.nanosec = 0
-        odom.publish(last)
+        if mode[0] == "fresh" or mode[0] == "unstamped":
+            msg = Odometry()
+            if mode[0] == "fresh":
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 10**9)
+            sent.append(msg)
+        elif mode[0] == "repeat":
+            msg = sent[-1]
+        else:
+            msg = sent[-5 + next(replays) % 5]
+        odom.publish(msg)
 
     odom = rec.node.create_publisher(Odometry, "odom", 10)
     rec.node.create_timer(0.02, publish)
@@ -213,9 +223,9 @@ def test_odometry_that_repeats_its_stamp_stops_the_base(
             b.state()
             rec.hears(b)
             b.step(0.3, 0.0)
-            # Execute: the driver starts repeating its last message while the base is driven
-            mode[0] = "repeat"
-            repeating = time.monotonic()
+            # Execute: the driver starts sending old messages while the base is driven
+            mode[0] = replay
+            replaying = time.monotonic()
             errors = []
             for _ in range(4):
                 try:
@@ -223,9 +233,9 @@ def test_odometry_that_repeats_its_stamp_stops_the_base(
                 except FeedbackLostError as exc:
                     errors.append(str(exc))
                     break
-            zero_at = first_zero_after(rec, repeating)
+            zero_at = first_zero_after(rec, replaying)
             time.sleep(0.5)
-            while_repeating = rec.commands_between(zero_at)
+            while_replaying = rec.commands_between(zero_at)
             dropped = b.odometry_repeats
             # ... then it stamps nothing at all: taken as it comes, the base drives again
             mode[0] = "unstamped"
@@ -234,14 +244,14 @@ def test_odometry_that_repeats_its_stamp_stops_the_base(
             unstamped = [b.step(0.3, 0.0) for _ in range(int(0.6 / PERIOD) + 1)]
     finally:
         rec.close()
-    # Assert: the step failed naming the repeats, and the base got zero within odom_timeout
-    # (+ the stream's check interval + slack); the repeats were dropped, not taken as fresh
-    assert errors, "the base drove on over odometry that repeated its stamp"
-    assert "repeat its stamp" in errors[0] and "sending old data again" in errors[0]
-    assert zero_at - repeating <= 0.3 + 0.05 + 0.15
-    assert len(while_repeating) >= 10 and all(_zero(c) for c in while_repeating)
+    # Assert: the step failed saying why, and the base got zero within odom_timeout (+ the
+    # stream's check interval + slack); the old messages were dropped, not taken as fresh
+    assert errors, "the base drove on over old odometry sent again"
+    assert "are no newer" in errors[0] and "sending old data again" in errors[0]
+    assert zero_at - replaying <= 0.3 + 0.05 + 0.15
+    assert len(while_replaying) >= 10 and all(_zero(c) for c in while_replaying)
     assert dropped >= 0.5 / 0.02 * 0.8
-    assert "repeats the stamp" in caplog.text
+    assert "no newer than the message before" in caplog.text
     assert len(unstamped) > 0.6 / PERIOD
     assert any(c.linear == 0.3 for c in rec.commands_between(unstamped_from))
 
@@ -267,7 +277,7 @@ def test_a_lockstep_simulator_waiting_on_its_paused_clock_is_not_old_data(
     finally:
         base.stop()
     # Assert: the waiting world's messages passed, and the step after the pause ran on
-    assert repeats == 0 and "repeats the stamp" not in caplog.text
+    assert repeats == 0 and "no newer than" not in caplog.text
     assert second.stamp > first.stamp
 
 
@@ -342,6 +352,49 @@ def test_geofence_stops_the_base_and_recovery_brings_it_back(
     assert 0.4 - 1e-6 < results[-1][0][0] <= 0.4 + 0.5 * PERIOD + 0.05
     assert zero_at - left <= HALT_LATENCY
     assert math.hypot(back.x, back.y) < 0.4
+
+
+def test_the_drive_back_into_the_geofence_stops_short_of_an_obstacle(
+    tmp_path: Path, recorder_for: Any
+) -> None:
+    # Prepare: the 'default' layout's box at x 0.7..1.1, y 0.6..1.0; the base (radius 0.2 m)
+    # starts at (-0.6, 0.3) facing +x, where the geofence is centred, 2.106 m wide
+    base = Base(
+        tmp_path, "--layout", "default", "--start=-0.6,0.3,0", "--cmd-timeout", "0"
+    )  # fmt: skip
+    try:
+        rec = recorder_for(base)
+        touched: list[bool] = []
+        rec.node.create_subscription(Bool, "contact", lambda m: touched.append(m.data), 50)
+        options: dict[str, Any] = {
+            "scan_topic": "scan", "rays": 36, "ray_length": 2.0, "max_distance": 2.106,
+            "recovery_attempts": 1, "operator_wait": 0.5,
+        }  # fmt: skip
+        with base.bridge(**options) as bridge:
+            # below the box to x = 1.45, a quarter turn left, then up its right side until the
+            # geofence stops the base at about (1.45, 0.78): the box now lies between the base
+            # and the fence's centre, and the straight way back runs into it
+            state = bridge.state()
+            while state.x < 1.45:
+                state = bridge.step(min(0.5, (1.45 - state.x) / PERIOD + 0.01), 0.0)
+            while state.yaw < math.pi / 2 - 0.01:
+                state = bridge.step(0.0, min(1.0, (math.pi / 2 - state.yaw) / PERIOD))
+            with pytest.raises(GeofenceError):
+                for _ in range(40):
+                    state = bridge.step(0.2, 0.0)
+            out = bridge.state()
+            # Execute: recovery faces the fence's centre and drives back in
+            with contextlib.suppress(RecoveryError):
+                bridge.recover()
+            end = bridge.state()
+    finally:
+        base.stop()
+    # Assert: it turned and drove towards the centre, and stopped before the box instead of
+    # on its bumper
+    assert out.x == pytest.approx(1.45, abs=0.03) and out.y == pytest.approx(0.78, abs=0.05)
+    assert end.x < out.x - 0.02
+    assert not any(touched), f"the base ran into the box (stopped at {end.x:.2f}, {end.y:.2f})"
+    assert end.x > 1.1 + 0.2
 
 
 def test_a_base_that_cannot_get_clear_asks_for_an_operator(
