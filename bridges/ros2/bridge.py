@@ -184,6 +184,8 @@ class Ros2Bridge(RealtimeBridge):
             self._subscribe(Bool, "contact", lambda m: self._note_contact(bool(m.data)))
         if config.estop_topic:
             self._subscribe(Bool, "estop", lambda m: self._note_estop(bool(m.data)))
+            if not config.qos("estop_qos").transient_local:
+                self._latched_estop(config.estop_topic)
         self._map_from_odom: Pose2D | None = None
         """The map -> odom correction from the latest localisation message (``pose_topic``)."""
         if config.pose_topic:
@@ -267,6 +269,25 @@ class Ros2Bridge(RealtimeBridge):
         if not self.config.use_sim_time:
             return True
         return _seconds(stamp) < self._sim_now
+
+    def _latched_estop(self, topic: str) -> None:
+        """A second e-stop subscription, reliable and transient local, for an e-stop node that
+        publishes latched, on change only: a volatile subscription (the default, which matches
+        every publisher) never gets the value such a node sent before the bridge started, so
+        an e-stop pressed then would go unseen and the base would drive. This one matches only
+        latched publishers and gets their last value when it does; with any other it is
+        incompatible and silent (the first subscription hears those)."""
+        self._node.create_subscription(
+            Bool,
+            topic,
+            lambda m: self._note_estop(bool(m.data)),
+            QoSProfile(
+                depth=1,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+            ),
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _event: None),
+        )
 
     def _incompatible(self, key: str, topic: str) -> Any:
         def warn(event: Any) -> None:

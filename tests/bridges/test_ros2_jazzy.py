@@ -31,6 +31,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
 from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Bool
 
 from bridges import EmergencyStopError, FeedbackLostError, GeofenceError
 from bridges.ros2 import Ros2Bridge
@@ -177,16 +178,24 @@ def test_an_incompatible_publisher_is_named_in_the_log(
     assert "odom_best_effort" in caplog.text and "set odom_qos to match it" in caplog.text
 
 
+@pytest.mark.parametrize("qos", ["reliable,transient_local,1", None])
 def test_a_latched_estop_holds_the_base_from_the_start(
-    base: Base, recorders: list[Recorder]
+    base: Base, recorders: list[Recorder], qos: str | None, caplog: pytest.LogCaptureFixture
 ) -> None:
     # Prepare: the e-stop was pressed (latched, transient local) before the bridge started
+    caplog.set_level(logging.WARNING)
     rec = Recorder(base.namespace)
     recorders.append(rec)
     rec.estop(True)
     time.sleep(0.5)
-    # Execute: a bridge whose e-stop subscription asks for the latched value
-    with base.bridge(estop_topic="estop", estop_qos="reliable,transient_local,1") as bridge:
+    # and a second e-stop node that is not latched (volatile, best effort)
+    rec.node.create_publisher(
+        Bool, "estop", QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    )
+    # Execute: a bridge whose e-stop subscription asks for the latched value, or has the
+    # default QoS (best effort, volatile: it matches every publisher)
+    options = {"estop_qos": qos} if qos else {}
+    with base.bridge(estop_topic="estop", **options) as bridge:
         deadline = time.monotonic() + 10
         while bridge.status.state != "estop" and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -197,6 +206,9 @@ def test_a_latched_estop_holds_the_base_from_the_start(
         rec.estop(False)
         rec.wait_for(lambda _: bridge.status.state == "ok")
         bridge.step(0.5, 0.0)
+    # ... and the non-latched node drew a warning only from a subscription set to miss it
+    # (the default's second, latched subscription is silent about it)
+    assert ("incompatible" in caplog.text) == (qos is not None)
 
 
 def test_bad_qos_and_ros_arguments_are_clear_errors() -> None:
