@@ -277,10 +277,14 @@ class Ros2Bridge(RealtimeBridge):
         an e-stop pressed then would go unseen and the base would drive. This one matches only
         latched publishers and gets their last value when it does; with any other it is
         incompatible and silent (the first subscription hears those)."""
+
+        def heard(msg: Any) -> None:
+            self._note_estop(bool(msg.data))
+
         self._node.create_subscription(
             Bool,
             topic,
-            lambda m: self._note_estop(bool(m.data)),
+            heard,
             QoSProfile(
                 depth=1,
                 reliability=ReliabilityPolicy.RELIABLE,

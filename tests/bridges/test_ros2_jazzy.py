@@ -194,7 +194,7 @@ def test_a_latched_estop_holds_the_base_from_the_start(
     )
     # Execute: a bridge whose e-stop subscription asks for the latched value, or has the
     # default QoS (best effort, volatile: it matches every publisher)
-    options = {"estop_qos": qos} if qos else {}
+    options: dict[str, Any] = {"estop_qos": qos} if qos else {}
     with base.bridge(estop_topic="estop", **options) as bridge:
         deadline = time.monotonic() + 10
         while bridge.status.state != "estop" and time.monotonic() < deadline:
