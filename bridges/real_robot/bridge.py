@@ -19,7 +19,9 @@ touches). On top of them, the bus itself is watched:
   second, a receive error and a failed send (a full transmit queue, a closed interface) are a
   fault: the base is commanded to stand still and every step raises
   :class:`~bridges.BridgeError` naming it;
-* ``close`` sends a zero command, runs the profile's disable sequence and shuts the bus.
+* ``close`` sends a zero command, runs the profile's disable sequence and shuts the bus; a
+  profile start that fails (a drive that does not enable) runs the disable sequence too, so
+  what it got done (another drive already enabled) is undone.
 """
 
 from __future__ import annotations
@@ -191,6 +193,8 @@ class CanBridge(RealtimeBridge):
         try:
             self.profile.start()
         except BaseException:
+            # whatever the start got done (a drive already enabled) is undone, best effort
+            self._disable()
             self._notifier.stop(timeout=1.0)
             self._bus.shutdown()
             raise
@@ -327,9 +331,15 @@ class CanBridge(RealtimeBridge):
         self._quit.set()
         if self._supervisor is not None:
             self._supervisor.join(timeout=2.0)
+        self._disable()
+        self._notifier.stop(timeout=1.0)
+        self._bus.shutdown()
+
+    def _disable(self) -> None:
+        """The profile's disable sequence, with the receive thread still running (a profile may
+        wait for what the base reports); it must not raise, and a bug in it does not stop the
+        bus from closing."""
         try:
             self.profile.stop()
         except Exception:
             log.exception("can: profile %s: disable sequence failed", self.profile.name)
-        self._notifier.stop(timeout=1.0)
-        self._bus.shutdown()

@@ -6,12 +6,19 @@ of operation 0x6060 = 3 (profile velocity), the producer heartbeat 0x1017
 (``heartbeat_period``), RPDO1 = controlword 0x6040 + target velocity 0x60FF (event-driven, with
 ``drive_timeout`` as its deadline in 0x1400:05 where the drive supports it), TPDO1 =
 statusword 0x6041 + position actual 0x6064 and TPDO2 = velocity actual 0x606C, both on SYNC;
-NMT start; SYNC at ``sync_rate``; then the controlword state machine to OPERATION ENABLED
-(fault reset, shutdown, switch on, enable operation; ``enable_timeout``). All values are
-little-endian, as CANopen sends them.
+the quick stop option code 0x605A (``quick_stop_option_code``, 2 unless ``"keep"``: a drive
+that quick-stops, on a command or its own quick-stop input, brakes and ends in SWITCH ON
+DISABLED, which enable operation does not leave; a drive that refuses it is used with a
+warning); NMT start; SYNC at ``sync_rate``; then the controlword state machine to OPERATION
+ENABLED (fault reset, shutdown, switch on, enable operation; ``enable_timeout``). All values
+are little-endian, as CANopen sends them. A start that fails runs the disable sequence below.
 
-Running: RPDO1 with controlword 0x000F and each wheel's target velocity at ``command_rate``.
-Odometry integrates both drives' position actual values (wrap-around handled) with
+Running: RPDO1 at ``command_rate``: to a drive whose last statusword says OPERATION ENABLED,
+controlword 0x000F (enable operation) and its wheel's target velocity; to any other, quick stop
+0x0002 and velocity 0: the bridge never re-enables a drive that left OPERATION ENABLED (that
+is a fault, below; enabling again takes a new bridge). A command sent before the drive's next
+TPDO1 reports such a change still carries 0x000F: the option code 2 above makes the drive
+ignore it. Odometry integrates both drives' position actual values (wrap-around handled) with
 ``track_width``; the twist comes from their velocity actual values. Units: positions are
 encoder counts (``encoder_resolution`` per motor revolution), velocities are
 ``velocity_resolution`` units per motor revolution per second (counts/s by default), the motor
@@ -20,8 +27,14 @@ turns ``gear_ratio`` times per wheel revolution, and ``left_direction`` / ``righ
 
 Faults (the base is stopped, every step raises :class:`~bridges.BridgeError`): a drive in
 FAULT (with its last EMCY code) or leaving OPERATION ENABLED, a drive leaving NMT operational
-(a reboot), and a heartbeat older than ``heartbeat_timeout``. Close: zero velocity, shutdown
-(0x06: READY TO SWITCH ON, the power stage off), SYNC stopped, NMT pre-operational.
+(a reboot), and a heartbeat older than ``heartbeat_timeout``.
+
+Close (every step is tried, a failed one is logged): velocity 0 (with enable operation to a
+drive in OPERATION ENABLED, quick stop to any other); wait up to ``stop_timeout`` for the
+enabled drives' velocity actual, received after that, to be below 0.01 m/s; then shutdown
+(0x06: READY TO SWITCH ON, the power stage off) to each drive at a standstill, and quick stop
+to one whose wheel still turns (or that sent no velocity actual), so that it brakes on its
+quick-stop ramp instead of coasting; SYNC stopped; NMT pre-operational.
 """
 
 from __future__ import annotations
@@ -32,8 +45,9 @@ import math
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import can
 import canopen
@@ -51,6 +65,8 @@ log = logging.getLogger("bridges")
 
 NMT_OPERATIONAL = 5
 NMT_NAMES = {0: "boot-up", 4: "stopped", 5: "operational", 127: "pre-operational"}
+STANDSTILL = 0.01
+"""m/s: a wheel slower than this stands still (its power stage may go off)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,6 +105,18 @@ class Cia402Options(ProfileOptions):
     itself when commands stop coming (the base's own command timeout); 0 leaves it as it is."""
     enable_timeout: float = 2.0
     """Seconds to wait for both drives to reach OPERATION ENABLED at start."""
+    stop_timeout: float = 1.0
+    """Seconds ``close`` waits for both wheels to stand still (velocity actual) before it
+    switches the drives' power stages off; a drive whose wheel still turns then gets a quick
+    stop instead (it brakes on its own quick-stop ramp)."""
+    quick_stop_option_code: int | Literal["keep"] = ds402.QS_DEFAULT
+    """Written to the drives' 0x605A at start: how a drive quick-stops, by the bridge's
+    command or by its own quick-stop input. 2 (CiA 402's default): brake on the quick-stop
+    ramp, then SWITCH ON DISABLED, from which nothing the bridge sends re-enables it. 0-4 all
+    end in SWITCH ON DISABLED (0 lets the motor coast); 5-8 stay in QUICK STOP ACTIVE, where an
+    enable operation sent before the bridge saw the stop re-enables the drive; negative codes
+    are the manufacturer's. ``"keep"`` leaves the drive's own setting. A drive that refuses the
+    code is used with a warning."""
     sdo_timeout: float = 0.5
     """Seconds to wait for a drive's answer to one SDO request."""
 
@@ -103,8 +131,22 @@ class Cia402Options(ProfileOptions):
             )
         for key in ("wheel_radius", "track_width", "gear_ratio", "sync_rate"):
             require_positive(key, getattr(self, key))
-        for key in ("heartbeat_period", "heartbeat_timeout", "enable_timeout", "sdo_timeout"):
+        for key in (
+            "heartbeat_period",
+            "heartbeat_timeout",
+            "enable_timeout",
+            "stop_timeout",
+            "sdo_timeout",
+        ):
             require_positive(key, getattr(self, key))
+        code = self.quick_stop_option_code
+        require(
+            code == "keep" or -32768 <= code <= 8,
+            "quick_stop_option_code",
+            "must be a CiA 402 quick stop option code (0-8, or a manufacturer's -32768..-1) "
+            "or 'keep'",
+            code,
+        )
         require(
             self.heartbeat_timeout > self.heartbeat_period,
             "heartbeat_timeout",
@@ -166,6 +208,8 @@ class _Drive:
     velocity: int = 0
     reports: int = 0
     """TPDO1 frames received (statusword + position)."""
+    velocity_reports: int = 0
+    """TPDO2 frames received (velocity actual)."""
     velocity_at: float = -math.inf
     heartbeat_at: float = -math.inf
     nmt: int | None = None
@@ -248,17 +292,12 @@ class Cia402Profile(Profile):
         for drive in self.drives:
             drive.node.nmt.state = "OPERATIONAL"
         self.network.sync.start(1.0 / self.opts.sync_rate)
-        try:
-            self._enable()
-        except BaseException:
-            self.network.sync.stop()  # type: ignore[no-untyped-call]
-            raise
+        self._enable()
         # Heartbeats sent before a drive took the NMT start have all arrived by now (its TPDOs,
         # sent once started, came after them): judge its NMT state from the next ones, due
-        # within the timeout.
+        # within the timeout (supervise counts a heartbeat's age from the start at the most).
         self._started = time.monotonic()
         for drive in self.drives:
-            drive.heartbeat_at = max(drive.heartbeat_at, self._started)
             drive.nmt, drive.operational_seen = None, False
         self._running = True
 
@@ -290,6 +329,17 @@ class Cia402Profile(Profile):
                     drive.label,
                     exc,
                 )
+        if o.quick_stop_option_code != "keep":
+            try:
+                node.sdo[ds402.QUICK_STOP_OPTION_CODE].raw = o.quick_stop_option_code
+            except SdoAbortedError as exc:
+                log.warning(
+                    "can: %s refused quick stop option code %d (0x605A) (%s): its own "
+                    "quick-stop reaction stays; check that it ends in SWITCH ON DISABLED",
+                    drive.label,
+                    o.quick_stop_option_code,
+                    exc,
+                )
 
     def _enable(self) -> None:
         deadline = time.monotonic() + self.opts.enable_timeout
@@ -318,17 +368,77 @@ class Cia402Profile(Profile):
                 self._changed.wait(2.0 / self.opts.sync_rate)
 
     def stop(self) -> None:
+        """The disable sequence (the module docstring's "Close"); after a failed start too.
+        Every step is tried whatever the ones before did: a failure is logged, not raised."""
         self._running = False
-        for controlword in (ds402.CW_ENABLE_OPERATION, ds402.CW_SHUTDOWN):
-            for drive in self.drives:
-                self._send_rpdo(drive, controlword, 0)
-        self.network.sync.stop()  # type: ignore[no-untyped-call]
+        enabled = [d.state == ds402.OPERATION_ENABLED for d in self.drives]
+        for drive, on in zip(self.drives, enabled, strict=True):
+            controlword = ds402.CW_ENABLE_OPERATION if on else ds402.CW_QUICK_STOP
+            self._attempt(f"zero velocity to {drive.label}", self._send_rpdo, drive, controlword)
+        powered = [d for d, on in zip(self.drives, enabled, strict=True) if on]
+        turning = self._await_standstill(powered)
+        for drive, on in zip(self.drives, enabled, strict=True):
+            if not on:
+                continue
+            if drive.side in turning:
+                log.warning(
+                    "can: %s %s after stop_timeout=%s s: quick stop (0x02) instead of shutdown, "
+                    "so that the base brakes instead of coasting",
+                    drive.label,
+                    turning[drive.side],
+                    self.opts.stop_timeout,
+                )
+            controlword = (
+                ds402.CW_SHUTDOWN
+                if drive.side not in turning and drive.state == ds402.OPERATION_ENABLED
+                else ds402.CW_QUICK_STOP
+            )
+            what = "shutdown" if controlword == ds402.CW_SHUTDOWN else "quick stop"
+            self._attempt(f"{what} to {drive.label}", self._send_rpdo, drive, controlword)
+        self._attempt("stopping SYNC", self.network.sync.stop)
         for drive in self.drives:
-            drive.node.nmt.state = "PRE-OPERATIONAL"
+            self._attempt(
+                f"NMT pre-operational to {drive.label}",
+                setattr,
+                drive.node.nmt,
+                "state",
+                "PRE-OPERATIONAL",
+            )
+
+    def _await_standstill(self, drives: list[_Drive]) -> dict[str, str]:
+        """Wait up to ``stop_timeout`` for a velocity actual of each of ``drives``, received
+        from now on, below :data:`STANDSTILL`. Returns, by side, why each drive that did not
+        get there is not known to stand still (empty: all stand still)."""
+        limit = STANDSTILL * self.opts.velocity_units_per_metre
+        marks = {d.side: d.velocity_reports for d in drives}
+        deadline = time.monotonic() + self.opts.stop_timeout
+
+        def turning() -> dict[str, str]:
+            wrong = {}
+            for d in drives:
+                if d.velocity_reports <= marks[d.side]:
+                    wrong[d.side] = "sent no velocity actual (TPDO2) since the zero command"
+                elif abs(d.velocity) > limit:
+                    speed = abs(d.velocity) / self.opts.velocity_units_per_metre
+                    wrong[d.side] = f"still turns its wheel at {speed:.3f} m/s"
+            return wrong
+
+        with self._changed:
+            while (wrong := turning()) and (remaining := deadline - time.monotonic()) > 0:
+                self._changed.wait(remaining)
+        return wrong
+
+    @staticmethod
+    def _attempt(what: str, action: Callable[..., object], *args: Any) -> None:
+        """``action(*args)``, one step of the disable sequence: a failure is logged."""
+        try:
+            action(*args)
+        except Exception as exc:
+            log.warning("can: disable sequence: %s failed (%s); going on", what, exc)
 
     # -- commands --------------------------------------------------------------------------------
 
-    def _send_rpdo(self, drive: _Drive, controlword: int, velocity: int) -> None:
+    def _send_rpdo(self, drive: _Drive, controlword: int, velocity: int = 0) -> None:
         drive.controlword = controlword
         self.link.send(self._rpdo(drive, controlword, velocity))
 
@@ -340,13 +450,18 @@ class Cia402Profile(Profile):
         )
 
     def command(self, linear: float, angular: float) -> list[can.Message]:
+        """Enable operation with the wheel's target velocity to a drive last reported in
+        OPERATION ENABLED; quick stop with velocity 0 to any other (never re-enable one)."""
         speeds = wheel_speeds(linear, angular, self.opts.track_width)
         scale = self.opts.velocity_units_per_metre
         frames = []
         for drive, speed in zip(self.drives, speeds, strict=True):
-            target = round(speed * scale * drive.direction)
-            drive.controlword = ds402.CW_ENABLE_OPERATION
-            frames.append(self._rpdo(drive, ds402.CW_ENABLE_OPERATION, target))
+            controlword, target = ds402.CW_QUICK_STOP, 0
+            if drive.state == ds402.OPERATION_ENABLED:
+                controlword = ds402.CW_ENABLE_OPERATION
+                target = round(speed * scale * drive.direction)
+            drive.controlword = controlword
+            frames.append(self._rpdo(drive, controlword, target))
         return frames
 
     # -- what the drives report (receive thread) -------------------------------------------------
@@ -369,8 +484,11 @@ class Cia402Profile(Profile):
     def _on_velocity(self, drive: _Drive, pdo: PdoMap) -> None:
         if len(pdo.data) != 4:
             raise MalformedFrame(f"TPDO2 of {drive.label}: {len(pdo.data)} bytes, expected 4")
-        (drive.velocity,) = struct.unpack("<i", bytes(pdo.data))
-        drive.velocity_at = time.monotonic()
+        (velocity,) = struct.unpack("<i", bytes(pdo.data))
+        with self._changed:
+            drive.velocity, drive.velocity_at = velocity, time.monotonic()
+            drive.velocity_reports += 1
+            self._changed.notify_all()
 
     def _check_state(self, drive: _Drive) -> None:
         state = drive.state
@@ -415,12 +533,11 @@ class Cia402Profile(Profile):
         if not self._running:
             return
         for drive in self.drives:
-            age = now - drive.heartbeat_at
-            if age > self.opts.heartbeat_timeout:
+            if now - max(drive.heartbeat_at, self._started) > self.opts.heartbeat_timeout:
                 seen = (
                     "no heartbeat"
                     if drive.heartbeat_at == -math.inf
-                    else f"no heartbeat for {age:.2f} s"
+                    else f"no heartbeat for {now - drive.heartbeat_at:.2f} s"
                 )
                 self.link.fault(
                     f"{drive.label}: {seen} (heartbeat_timeout {self.opts.heartbeat_timeout} s): "
@@ -436,8 +553,18 @@ class Cia402Profile(Profile):
 
     def stale(self, now: float) -> str | None:
         for drive in self.drives:
-            if now - drive.velocity_at > self.odom_timeout:
-                return f"no velocity actual (TPDO2) from {drive.label} for {self.odom_timeout} s"
+            age = now - drive.velocity_at
+            if age <= self.odom_timeout:
+                continue
+            if drive.velocity_at == -math.inf:
+                return (
+                    f"no velocity actual (TPDO2, 0x{0x280 + drive.node.id:X}) from {drive.label} "
+                    "yet: does it send TPDO2 on SYNC?"
+                )
+            return (
+                f"no velocity actual (TPDO2) from {drive.label} for {age:.2f} s "
+                f"(odom_timeout {self.odom_timeout} s)"
+            )
         return None
 
 

@@ -16,9 +16,13 @@ message        signals                                        direction
 =============  =============================================  ====================
 
 A Motion frame completes the odometry sample its Pose began. A frame that does not decode
-(wrong length, a multiplexer value the DBC does not know), a Motion whose ``counter`` repeats
-the last one (a stale or duplicated frame) or one without its Pose is rejected; a ``counter``
-that skips values (frames lost on the way) is counted and logged and the sample is used.
+(wrong length, a multiplexer value the DBC does not know) or a Motion without its Pose is
+rejected. The Motion ``counter`` (an N-bit unsigned signal, wrapping from 2**N - 1 to 0) must
+be ahead of the last accepted one by 1 to 2**(N-1), modulo 2**N: one that repeats it (a stale or
+duplicated frame) or is behind it (out of order, replayed) is rejected; one ahead by more than
+1 (frames lost on the way) is counted and logged and the sample is used. A base that restarts
+its counter is rejected until its counter is ahead again (at most 2**(N-1) frames: odometry
+stops meanwhile and ``odom_timeout`` stops the base).
 """
 
 from __future__ import annotations
@@ -111,6 +115,8 @@ class DbcProfile(Profile):
         self._pending: dict[str, float] | None = None
         self._counter = 0
         self._motion_counter: int | None = None
+        """The counter of the last Motion frame accepted."""
+        self._counter_modulo = 2 ** self._motion.get_signal_by_name("counter").length
         self.counter_gaps = 0
         """Motion frames whose counter skipped values (frames lost between base and bridge)."""
 
@@ -154,14 +160,21 @@ class DbcProfile(Profile):
             )
 
     def _check_counter(self, counter: int) -> None:
-        last, self._motion_counter = self._motion_counter, counter
-        if last is None:
-            return
-        if counter == last:
-            raise MalformedFrame(
-                f"{self._motion.name} counter {counter} repeats the last one (a stale frame)"
-            )
-        skipped = (counter - last - 1) % 256
+        last, modulo = self._motion_counter, self._counter_modulo
+        if last is not None:
+            ahead = (counter - last) % modulo
+            if ahead == 0:
+                raise MalformedFrame(
+                    f"{self._motion.name} counter {counter} repeats the last accepted one "
+                    "(a stale or duplicated frame)"
+                )
+            if ahead > modulo // 2:
+                raise MalformedFrame(
+                    f"{self._motion.name} counter {counter} is behind the last accepted one, "
+                    f"{last} (a frame out of order or replayed)"
+                )
+        self._motion_counter = counter
+        skipped = 0 if last is None else (counter - last - 1) % modulo
         if skipped:
             self.counter_gaps += 1
             log.warning(

@@ -14,6 +14,10 @@ index    object                     type   use
 0x606C   velocity actual value      i32    velocity units (counts/s by default) (TPDO2)
 0x60FF   target velocity            i32    velocity units (RPDO1)
 0x603F   error code                 u16    the drive's last fault
+0x605A   quick stop option code     i16    reaction to quick stop (written at start, below)
+0x6083   profile acceleration       u32    velocity units/s (the stand-in's ramp up)
+0x6084   profile deceleration       u32    velocity units/s (the stand-in's ramp down)
+0x6085   quick stop deceleration    u32    velocity units/s (the stand-in's quick-stop ramp)
 0x1017   producer heartbeat time    u16    ms (written at start)
 =======  =========================  =====  ===================================================
 
@@ -36,6 +40,13 @@ and the controlword commands drive it: shutdown ``0x06`` (to READY TO SWITCH ON)
 ``0x07`` (SWITCHED ON), enable operation ``0x0F`` (OPERATION ENABLED), disable voltage
 ``0x00`` (SWITCH ON DISABLED), quick stop ``0x02``, fault reset: bit 7 rising (FAULT to
 SWITCH ON DISABLED).
+
+The quick stop option code (0x605A) says what QUICK STOP ACTIVE does: 0 disables the drive
+function at once (the motor coasts); 1-4 brake (1 on the slow-down ramp 0x6084, 2 on the
+quick-stop ramp 0x6085, 3 at the current limit, 4 at the voltage limit) and then go to SWITCH
+ON DISABLED by themselves, where enable operation does nothing; 5-8 brake the same ways and
+stay in QUICK STOP ACTIVE, from which enable operation ``0x0F`` returns to OPERATION ENABLED
+(transition 16). CiA 402's default is 2; negative codes are the manufacturer's.
 """
 
 from __future__ import annotations
@@ -50,6 +61,10 @@ POSITION_ACTUAL = 0x6064
 VELOCITY_ACTUAL = 0x606C
 TARGET_VELOCITY = 0x60FF
 ERROR_CODE = 0x603F
+QUICK_STOP_OPTION_CODE = 0x605A
+PROFILE_ACCELERATION = 0x6083
+PROFILE_DECELERATION = 0x6084
+QUICK_STOP_DECELERATION = 0x6085
 HEARTBEAT_TIME = 0x1017
 PROFILE_VELOCITY = 3
 
@@ -59,6 +74,11 @@ CW_SHUTDOWN = 0x06
 CW_SWITCH_ON = 0x07
 CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80
+
+QS_STAY = (5, 6, 7, 8)
+"""Quick stop option codes that stay in QUICK STOP ACTIVE (0x0F re-enables the drive)."""
+QS_DEFAULT = 2
+"""CiA 402's default quick stop option code: the quick-stop ramp, then SWITCH ON DISABLED."""
 
 NOT_READY = "NOT READY TO SWITCH ON"
 SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
@@ -120,10 +140,15 @@ def enable_step(state: str, last_controlword: int) -> int | None:
     }.get(state)
 
 
-def apply_controlword(state: str, controlword: int, previous: int) -> str:
+def apply_controlword(
+    state: str, controlword: int, previous: int, *, quick_stop_option_code: int = QS_DEFAULT
+) -> str:
     """The state a drive in ``state`` goes to on ``controlword`` (CiA 402 device control
     commands and transitions 2-12, 15, 16; ``previous``: the controlword before, for the
-    fault-reset edge)."""
+    fault-reset edge). Transition 16 (QUICK STOP ACTIVE to OPERATION ENABLED on enable
+    operation) exists only for the ``quick_stop_option_code`` values in :data:`QS_STAY`; the
+    automatic transition 12 (QUICK STOP ACTIVE to SWITCH ON DISABLED once stopped) is the
+    drive's, not a command's."""
     if state in (FAULT, FAULT_REACTION):
         rising = controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET
         return SWITCH_ON_DISABLED if state == FAULT and rising else state
@@ -140,7 +165,9 @@ def apply_controlword(state: str, controlword: int, previous: int) -> str:
     if controlword & 0x08 == 0:  # switch on / disable operation: 3, 5
         return SWITCHED_ON if state in (READY, SWITCHED_ON, OPERATION_ENABLED) else state
     # switch on + enable operation: 3+4, 4, 16
-    if state in (READY, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+    if state in (READY, SWITCHED_ON, OPERATION_ENABLED):
+        return OPERATION_ENABLED
+    if state == QUICK_STOP_ACTIVE and quick_stop_option_code in QS_STAY:
         return OPERATION_ENABLED
     return state
 
@@ -190,6 +217,10 @@ def object_dictionary(node_id: int) -> od.ObjectDictionary:
         ("Error register", 0x1001, od.UNSIGNED8, "ro", 0),
         ("Producer heartbeat time", HEARTBEAT_TIME, od.UNSIGNED16, "rw", 0),
         ("Error code", ERROR_CODE, od.UNSIGNED16, "ro", 0),
+        ("Quick stop option code", QUICK_STOP_OPTION_CODE, od.INTEGER16, "rw", QS_DEFAULT),
+        ("Profile acceleration", PROFILE_ACCELERATION, od.UNSIGNED32, "rw", 0),
+        ("Profile deceleration", PROFILE_DECELERATION, od.UNSIGNED32, "rw", 0),
+        ("Quick stop deceleration", QUICK_STOP_DECELERATION, od.UNSIGNED32, "rw", 0),
         ("Controlword", CONTROLWORD, od.UNSIGNED16, "rw", 0),
         ("Statusword", STATUSWORD, od.UNSIGNED16, "ro", 0),
         ("Modes of operation", MODES_OF_OPERATION, od.INTEGER8, "rw", 0),

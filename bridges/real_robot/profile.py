@@ -5,7 +5,8 @@ A profile knows a base's frames and sequences and nothing of safety: the bridge
 the timeouts and the stops, and calls the profile for
 
 * :meth:`Profile.start` once the bus is open (an enable sequence, a mode to select) and
-  :meth:`Profile.stop` after the last zero command (a disable sequence);
+  :meth:`Profile.stop` after the last zero command (a disable sequence), or after a start that
+  raised;
 * :meth:`Profile.command`: the frames that put one velocity command on the wire, sent by the
   bridge at ``command_rate`` (at least :attr:`Profile.min_rate`, :attr:`Profile.default_rate`
   unless configured);
@@ -109,7 +110,8 @@ class Profile(ABC):
 
     def stop(self) -> None:  # noqa: B027 - optional hook
         """Leave the base idle (called once, after the last zero command, before the bus
-        closes); must not raise."""
+        closes, while frames are still received; also when :meth:`start` raised, after
+        whatever part of it was done); must not raise."""
 
     @property
     @abstractmethod

@@ -64,6 +64,17 @@ def _cia402_base(bus: Any, **physics: Any) -> Any:
     return SimCia402Base(bus, **physics)
 
 
+def until(condition: Callable[[], bool], timeout: float = 3.0) -> bool:
+    """Poll ``condition`` every 5 ms until it holds (True) or ``timeout`` seconds pass (False):
+    for what another thread (the stand-in's, the bridge's) does in its own time."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 @dataclass(frozen=True)
 class Kind:
     """One profile: its bridge options, its stand-in, how its commands decode."""

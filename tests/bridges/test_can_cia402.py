@@ -6,12 +6,16 @@ separate process over udp_multicast inside a private network namespace."""
 from __future__ import annotations
 
 import json
+import logging
+import re
 import shutil
+import struct
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -19,12 +23,14 @@ pytest.importorskip("can")
 pytest.importorskip("canopen")
 
 import can
-from can_rig import CIA402, PERIOD, rig_on
+from can_rig import CIA402, CIA402_SCALE, PERIOD, Rig, rig_on, until
 from conformance import BridgeConformance
 
 from bridges import BridgeError, BridgeTimeoutError
+from bridges.options import build_options
 from bridges.real_robot import CanBridge, ds402
-from bridges.real_robot.cia402 import encode_rpdo1
+from bridges.real_robot.cia402 import Cia402Options, Cia402Profile, encode_rpdo1
+from bridges.real_robot.profile import Link
 
 # -- the standard, by hand ---------------------------------------------------------------------
 
@@ -69,6 +75,16 @@ def test_controlword_walks_the_state_machine() -> None:
     assert ds402.enable_step(ds402.OPERATION_ENABLED, 0x0F) is None
 
 
+@pytest.mark.parametrize("code", range(9))
+def test_enable_operation_leaves_quick_stop_active_only_for_codes_5_to_8(code: int) -> None:
+    # transition 16 "if the quick stop option code is 5, 6, 7 or 8"; 0-4 go on to SWITCH ON
+    # DISABLED by themselves, so enable operation finds nothing to act on
+    after = ds402.apply_controlword(
+        ds402.QUICK_STOP_ACTIVE, 0x0F, 0x02, quick_stop_option_code=code
+    )
+    assert after == (ds402.OPERATION_ENABLED if code >= 5 else ds402.QUICK_STOP_ACTIVE)
+
+
 def test_rpdo1_bytes() -> None:
     # controlword 0x000F little-endian = 0F 00; 32595 = 0x00007F53 -> 53 7F 00 00;
     # -32595 = 0x100000000 - 32595 = 0xFFFF80AD -> AD 80 FF FF
@@ -95,6 +111,9 @@ def test_the_bridge_configures_enables_and_drives_with_those_bytes() -> None:
     # index little-endian, sub-index, data little-endian padded to 4 bytes
     assert _sdo_download(frames, 1, 0x6060) == bytes.fromhex("2F 6060 00 03000000")
     assert _sdo_download(frames, 2, 0x1017) == bytes.fromhex("2B 1710 00 64000000")  # 100 ms
+    # quick stop option code 2 (i16, 2 bytes -> 0x2B) to 0x605A of both drives
+    for node in (1, 2):
+        assert _sdo_download(frames, node, 0x605A) == bytes.fromhex("2B 5A60 00 02000000")
     # SYNC: COB-ID 0x080, no data
     assert any(m.arbitration_id == 0x80 and len(m.data) == 0 for m in frames)
     # 0.5 m/s straight: each wheel 0.5 / (2 pi 0.1 m) rev/s x 10 (gear) x 4096 counts
@@ -189,6 +208,260 @@ def test_options_are_checked_with_the_key_named() -> None:
         CanBridge(interface="virtual", channel="x", profile="agilex", command_rate=5.0)
     with pytest.raises(ValueError, match="profile must be one of 'dbc', 'agilex', 'cia402'"):
         CanBridge(interface="virtual", channel="x", profile="kobuki")
+    for bad in (9, 32767):
+        with pytest.raises(ValueError, match="quick_stop_option_code must be a CiA 402 quick"):
+            CanBridge(interface="virtual", channel="x", profile="cia402",
+                      quick_stop_option_code=bad, **CIA402)  # fmt: skip
+    with pytest.raises(ValueError, match="quick_stop_option_code must be an integer or one of"):
+        CanBridge(interface="virtual", channel="x", profile="cia402",
+                  quick_stop_option_code="drive", **CIA402)  # fmt: skip
+    with pytest.raises(ValueError, match="stop_timeout must be a finite number > 0"):
+        CanBridge(interface="virtual", channel="x", profile="cia402", stop_timeout=0, **CIA402)
+
+
+# -- quick stop, close and failed starts ----------------------------------------------------------
+
+STOP_RAMP = round(0.4 * CIA402_SCALE / 0.3)
+"""Counts/s per second: a wheel at 0.4 m/s stands still after 0.3 s."""
+STANDSTILL = 0.01 * CIA402_SCALE
+"""Counts/s of a wheel at 0.01 m/s (below it, the bridge takes a wheel for standing)."""
+
+
+def _rpdo1(rig: Rig, node: int, since: float) -> list[tuple[int, int]]:
+    """(controlword, target velocity) of every RPDO1 to ``node`` recorded since ``since``."""
+    return [
+        struct.unpack("<Hi", bytes(m.data))
+        for m in rig.frames_since(since, (0x200 + node,))
+        if len(m.data) == 6
+    ]
+
+
+def _all_pre_operational(rig: Rig) -> Callable[[], bool]:
+    return lambda: all(d.node.nmt.state == "PRE-OPERATIONAL" for d in rig.base.drives)
+
+
+def test_a_drive_that_quick_stopped_by_itself_is_never_re_enabled() -> None:
+    # Prepare: the left drive keeps its own quick stop option code 6 (brake on the quick-stop
+    # ramp and stay in QUICK STOP ACTIVE, which enable operation leaves: transition 16)
+    with rig_on("cia402") as rig:
+        left = rig.base.drives[0]
+        left.quick_stop_option = 6
+        with rig.bridge(quick_stop_option_code="keep") as bridge:
+            for _ in range(3):
+                bridge.step(0.3, 0.0)
+            # Execute: the emergency stop wired to its quick-stop input is pressed...
+            left.quick_stop_input = True
+            with pytest.raises(
+                BridgeError,
+                match=r"drive left \(node 1\) left OPERATION ENABLED \(now QUICK STOP ACTIVE\)",
+            ):
+                for _ in range(10):
+                    bridge.step(0.3, 0.0)
+            seen = time.monotonic()
+            quick_stops = until(lambda: (ds402.CW_QUICK_STOP, 0) in _rpdo1(rig, 1, seen))
+            # ...and released: from now on the drive acts on each controlword as it comes
+            left.quick_stop_input = False
+            released, rpdos = time.monotonic(), left.rpdos
+            more = until(lambda: left.rpdos >= rpdos + 3)
+            after = (left.state, left.speed, _rpdo1(rig, 1, released))
+        kept = left.quick_stop_option
+    # Assert: the bridge quick-stopped it from the report on, and it stayed stopped
+    assert quick_stops and more and kept == 6
+    assert after[:2] == (ds402.QUICK_STOP_ACTIVE, 0.0)
+    assert after[2] and all(frame == (ds402.CW_QUICK_STOP, 0) for frame in after[2]), after[2]
+
+
+def test_a_quick_stop_is_final_whether_or_not_the_bridge_saw_it_in_time() -> None:
+    # Prepare: the left drive comes set to quick stop option code 6; the bridge writes its 2
+    with rig_on("cia402") as rig:
+        left = rig.base.drives[0]
+        left.quick_stop_option = 6
+        with rig.bridge() as bridge:
+            for _ in range(3):
+                bridge.step(0.3, 0.0)
+            written = left.quick_stop_option
+            # Execute: a short press of its emergency stop, released as soon as the drive
+            # reacts: enable operation frames the bridge sent before it knew reach the drive
+            # after the release
+            left.quick_stop_input = True
+            reacted = until(lambda: left.state != ds402.OPERATION_ENABLED)
+            left.quick_stop_input = False
+            rpdos = left.rpdos
+            more = until(lambda: left.rpdos >= rpdos + 3)
+            after = (left.state, left.speed)
+            with pytest.raises(BridgeError, match=r"drive left \(node 1\) left OPERATION ENABLED"):
+                for _ in range(10):
+                    bridge.step(0.3, 0.0)
+    # Assert: braked and switched off; nothing the bridge sent enabled it again
+    assert written == 2 and reacted and more
+    assert after == (ds402.SWITCH_ON_DISABLED, 0.0)
+
+
+def test_a_drive_that_refuses_the_quick_stop_option_code_is_driven_with_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.WARNING, logger="bridges")
+    with rig_on("cia402") as rig:
+        right = rig.base.drives[1]
+        right.quick_stop_option, right.quick_stop_options = 6, (5, 6)  # codes that stay only
+        with rig.bridge() as bridge:
+            first = bridge.step(0.3, 0.0)
+            last = [bridge.step(0.3, 0.0) for _ in range(3)][-1]
+    assert "drive right (node 2) refused quick stop option code 2 (0x605A)" in caplog.text
+    assert last.x - first.x > 0.05
+    assert [d.quick_stop_option for d in rig.base.drives] == [2, 6]
+
+
+def test_close_switches_the_power_off_only_once_the_wheels_stand_still() -> None:
+    # Prepare: drives that ramp down: 0.3 s from 0.4 m/s to a standstill
+    with rig_on("cia402", deceleration=STOP_RAMP) as rig:
+        with rig.bridge() as bridge:
+            for _ in range(5):
+                bridge.step(0.4, 0.0)
+            turning = [abs(d.speed) for d in rig.base.drives]
+            closing = time.monotonic()
+        # Execute: close (above)
+        took = time.monotonic() - closing
+        done = until(_all_pre_operational(rig))
+        states = [d.state for d in rig.base.drives]
+        released = [d.released for d in rig.base.drives]
+        sent = [cw for node in (1, 2) for cw, _ in _rpdo1(rig, node, closing)]
+    # Assert: both power stages went off once, each with its wheel at a standstill
+    assert turning == pytest.approx([0.4 * CIA402_SCALE] * 2, rel=0.01)
+    assert done and states == [ds402.READY] * 2
+    assert all(len(r) == 1 and abs(r[0]) < STANDSTILL for r in released), released
+    assert ds402.CW_QUICK_STOP not in sent and ds402.CW_SHUTDOWN in sent
+    assert took >= 0.25  # it waited for the ramp
+
+
+def test_wheels_still_turning_at_stop_timeout_get_a_quick_stop_not_a_shutdown(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.WARNING, logger="bridges")
+    # Prepare: a 5 s profile ramp, a 0.3 s quick-stop ramp
+    slow = round(0.4 * CIA402_SCALE / 5.0)
+    with rig_on("cia402", deceleration=slow, quick_stop_deceleration=STOP_RAMP) as rig:
+        with rig.bridge(stop_timeout=0.3) as bridge:
+            for _ in range(5):
+                bridge.step(0.4, 0.0)
+            closing = time.monotonic()
+        took = time.monotonic() - closing
+        # the drives brake under power, then switch off by themselves (option code 2)
+        braked = until(lambda: all(d.state == ds402.SWITCH_ON_DISABLED for d in rig.base.drives))
+        released = [d.released for d in rig.base.drives]
+        sent = {node: [cw for cw, _ in _rpdo1(rig, node, closing)] for node in (1, 2)}
+    assert took < 2.0  # not the 5 s ramp
+    for label in ("left (node 1)", "right (node 2)"):
+        assert re.search(
+            rf"drive {re.escape(label)} still turns its wheel at 0\.\d+ m/s after "
+            r"stop_timeout=0\.3 s: quick stop \(0x02\) instead of shutdown",
+            caplog.text,
+        ), caplog.text
+    for node in (1, 2):
+        assert sent[node][-1] == ds402.CW_QUICK_STOP and ds402.CW_SHUTDOWN not in sent[node]
+    assert braked
+    assert all(len(r) == 1 and abs(r[0]) < STANDSTILL for r in released), released
+
+
+class _RefusingBus:
+    """The bridge's bus, but frames that ``refuse`` picks fail as on a full transmit queue."""
+
+    def __init__(self, bus: Any, refuse: Callable[[can.Message], bool]) -> None:
+        self._bus, self._refuse = bus, refuse
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._refuse(msg):
+            raise can.CanOperationError("Transmit buffer full")
+        self._bus.send(msg, timeout=timeout)
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()
+
+
+def test_a_failed_send_does_not_end_the_disable_sequence(
+    caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    caplog.set_level(logging.WARNING, logger="bridges")
+
+    def refuse(msg: can.Message) -> bool:  # the left drive's shutdown, the right one's NMT
+        data = bytes(msg.data)
+        return (msg.arbitration_id, data[:2]) in ((0x201, b"\x06\x00"), (0x000, b"\x80\x02"))
+
+    with rig_on("cia402") as rig:
+        left, right = rig.base.drives
+        with rig.bridge() as bridge:
+            bridge.step(0.3, 0.0)
+            monkeypatch.setattr(bridge, "_bus", _RefusingBus(bridge._bus, refuse))
+        # Execute: close (above)
+        done = until(
+            lambda: left.node.nmt.state == "PRE-OPERATIONAL" and right.state == ds402.READY
+        )
+        after = [(d.state, d.node.nmt.state) for d in rig.base.drives]
+    # Assert: every other step was taken; the two refused ones are logged
+    assert done
+    assert after == [(ds402.OPERATION_ENABLED, "PRE-OPERATIONAL"), (ds402.READY, "OPERATIONAL")]
+    assert "shutdown to drive left (node 1) failed" in caplog.text
+    assert "NMT pre-operational to drive right (node 2) failed" in caplog.text
+
+
+def test_a_failed_start_disables_the_drive_it_had_enabled() -> None:
+    with rig_on("cia402") as rig:
+        left, right = rig.base.drives
+        right.state = ds402.NOT_READY  # it never gets ready (its safe torque off input open)
+        with pytest.raises(
+            BridgeError,
+            match=r"did not reach OPERATION ENABLED .*drive right \(node 2\): NOT READY TO SWITCH",
+        ):
+            rig.bridge(enable_timeout=0.5)
+        enabled = struct.pack("<H", ds402.statusword_of(ds402.OPERATION_ENABLED))
+        reached = any(m.data[:2] == enabled for m in rig.frames_since(0.0, (0x181,)))
+        done = until(_all_pre_operational(rig))
+        after = left.state
+    assert reached  # the left drive was energised during the start
+    assert done and after == ds402.READY
+
+
+def test_a_drive_that_never_sent_a_heartbeat_is_named_so() -> None:
+    with rig_on("cia402") as rig:
+        rig.base.drives[0].heartbeats = False
+        with (
+            rig.bridge(heartbeat_timeout=0.3) as bridge,
+            pytest.raises(
+                BridgeError,
+                match=r"drive left \(node 1\): no heartbeat \(heartbeat_timeout 0\.3 s\)",
+            ),
+        ):
+            for _ in range(20):
+                bridge.step(0.0, 0.0)
+
+
+def test_missing_velocity_actual_says_for_how_long() -> None:
+    with rig_on("cia402") as rig, rig.bridge(odom_timeout=0.3) as bridge:
+        bridge.step(0.0, 0.0)
+        later = bridge.profile.stale(time.monotonic() + 5.0)
+    found = re.fullmatch(
+        r"no velocity actual \(TPDO2\) from drive left \(node 1\) for (\d+\.\d\d) s "
+        r"\(odom_timeout 0\.3 s\)",
+        later or "",
+    )
+    assert found, later
+    assert 5.0 <= float(found[1]) < 5.5
+
+
+def test_velocity_actual_that_never_came_is_named_so() -> None:
+    link = Link(
+        send=lambda msg: None,
+        odometry=lambda sample: None,
+        contact=lambda pressed: None,
+        estop=lambda engaged: None,
+        fault=lambda problem: None,
+    )
+    options = build_options(Cia402Options, CIA402, owner="test")
+    profile = Cia402Profile(options, link, odom_timeout=0.3)
+    assert profile.stale(time.monotonic()) == (
+        "no velocity actual (TPDO2, 0x281) from drive left (node 1) yet: does it send TPDO2 "
+        "on SYNC?"
+    )
 
 
 _NETNS_SCRIPT = r"""

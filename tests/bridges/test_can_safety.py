@@ -5,6 +5,7 @@ counters. The stand-in's own command timeout is off, so whatever stops it is the
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -17,11 +18,11 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import can
-from can_rig import PERIOD, Rig, rig_on
+from can_rig import PERIOD, Rig, rig_on, until
 
 from bridges import BridgeError, BridgeStatus
 from bridges.real_robot import default_dbc
-from bridges.real_robot.dbc import load_frames
+from bridges.real_robot.dbc import DbcProfile, load_frames
 from fedclient.task import NavigationEnv, TimeLimit
 
 
@@ -171,3 +172,70 @@ def test_a_motion_counter_that_repeats_is_rejected_one_that_skips_is_counted(rig
         watcher.shutdown()
     assert (first.x, first.y) == (9.0, 9.0)
     assert rejected == 1 and gaps == 1
+
+
+class _Odometry:
+    """Pose + Motion pairs sent on the rig's bus as a base would (the stand-in stopped)."""
+
+    def __init__(self, rig: Rig) -> None:
+        rig.base.stop()  # only the frames of the test from now on
+        self.bus = can.Bus(interface="virtual", channel=rig.channel)
+        self.pose, self.motion = load_frames(default_dbc(), "Command", "Pose", "Motion")[1:]
+        self.marks = 0
+
+    def pair(self, counter: int, x: float) -> None:
+        for frame, values in (
+            (self.pose, {"x": x, "y": 0.0}),
+            (self.motion, {"yaw": 0.0, "linear": 0.0, "angular": 0.0, "contact": 0,
+                           "counter": counter}),
+        ):  # fmt: skip
+            self.bus.send(can.Message(arbitration_id=frame.frame_id, is_extended_id=False,
+                                      data=frame.encode(values)))  # fmt: skip
+
+    def counts(self, bridge: Any) -> tuple[int, int]:
+        """(frames rejected, Motion counter gaps) once the bridge handled every frame sent so
+        far: its receive thread takes frames in order, so once it counted an error frame (a
+        controller warning) sent after them, it handled them all."""
+        self.marks += 1
+        self.bus.send(can.Message(arbitration_id=0x04, is_error_frame=True, data=bytes(8)))
+        assert until(lambda: bridge.error_frames == self.marks)
+        profile = bridge.profile
+        assert isinstance(profile, DbcProfile)
+        return bridge.frames_rejected, profile.counter_gaps
+
+
+def test_a_motion_counter_that_goes_back_is_rejected(
+    rig: Rig, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="bridges")
+    odometry = _Odometry(rig)
+    try:
+        with rig.bridge() as bridge:
+            odometry.pair(10, 1.0)
+            odometry.pair(11, 1.1)
+            odometry.pair(10, 1.2)  # back: an old frame, out of order
+            odometry.pair(11, 1.3)  # then 10, 11 again: a replay
+            odometry.pair(12, 1.4)  # the next one
+            counts = odometry.counts(bridge)
+    finally:
+        odometry.bus.shutdown()
+    assert counts == (2, 0)
+    assert "Motion counter 10 is behind the last accepted one, 11" in caplog.text
+    assert "Motion counter 11 repeats the last accepted one" in caplog.text
+
+
+def test_motion_counters_wrap_and_half_a_cycle_ahead_is_the_limit(rig: Rig) -> None:
+    odometry = _Odometry(rig)
+    try:
+        with rig.bridge() as bridge:
+            for counter in (254, 255, 0, 1):  # through the wrap
+                odometry.pair(counter, 1.0)
+            through_wrap = odometry.counts(bridge)
+            odometry.pair(129, 1.0)  # 128 = 2**(8-1) ahead of 1: taken, 127 frames lost
+            odometry.pair(2, 1.0)  # 129 ahead of 129, that is 127 behind: rejected
+            odometry.pair(130, 1.0)
+            counts = odometry.counts(bridge)
+    finally:
+        odometry.bus.shutdown()
+    assert through_wrap == (0, 0)
+    assert counts == (1, 1)
