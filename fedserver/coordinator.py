@@ -314,6 +314,9 @@ class Coordinator:
         self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
         for record in self.store.pending_updates():
             self._load_pending(record)
+        if self._version >= 0:  # (what a failed prune left; the pending updates' bases stay)
+            bases = [p.record.base_version for p in self._pending]
+            self._prune(min([self._version - self._keep + 1, *bases]))
         if self._sampler is not None:
             for c in clients:
                 self._note_availability(c.client_id, c.capabilities)
@@ -808,9 +811,18 @@ class Coordinator:
 
         def persist() -> None:
             self.store.save_update(record, arrays)
-            self.store.commit_version(
-                0, arrays, round_number=0, applied=[record.update_id], meta=meta
-            )
+            try:
+                self.store.commit_version(
+                    0, arrays, round_number=0, applied=[record.update_id], meta=meta
+                )
+            except (OSError, sqlite3.Error) as exc:
+                if self._committed_anyway(0, exc):
+                    return
+                # (else the retry of this upload would be answered as a duplicate, with no
+                # version 0 to show for it)
+                with contextlib.suppress(OSError, sqlite3.Error):
+                    self.store.forget_update(record.update_id)
+                raise
 
         await _persist(persist)
         self._install(0, arrays)
@@ -1026,7 +1038,7 @@ class Coordinator:
                 if dropped:
                     self.store.discard_updates(dropped)
                 latest = self.store.latest_version()
-                if latest is None or latest < version:  # (else a retry after a failed prune)
+                if latest is None or latest < version:  # (else a retry: a step after it failed)
                     self.store.commit_version(
                         version,
                         named,
@@ -1034,10 +1046,9 @@ class Coordinator:
                         applied=applied,
                         strategy_state=state,
                         meta=meta,
+                        missed=[(c, closed) for c in sealed.missed] if sealed else (),
                     )
-                if sealed is not None and sealed.missed:
-                    self.store.record_missed(closed, sealed.missed)
-                self.store.prune_models(version - self._keep + 1)
+                self._prune(version - self._keep + 1)
                 if sealed is not None and self.upstream is not None:
                     self.upstream.unseal()
 
@@ -1121,22 +1132,62 @@ class Coordinator:
         cohort: Cohort | None,
     ) -> None:
         """Worker-thread part of an aggregation: the new version, durably (with the sampled
-        cohort of the round it opens, if any)."""
+        cohort of the round it opens, if any, and the round's missed rows). Raises only if
+        the version did not commit: once it has, the caller must move to it (a retry could
+        not commit it again), so what fails after the COMMIT is logged, not raised."""
         meta = {_NORM_HISTORY_KEY: json.dumps([round(n, 9) for n in norms])}
         if cohort is not None and self._sampler is not None:
             meta[_COHORT_KEY] = self._sampler.encode(cohort)
-        self.store.commit_version(
-            version,
-            arrays,
-            round_number=self.round,
-            applied=sorted(applied),
-            strategy_state=state,
-            meta=meta,
-            remove_applied=len(applied) <= _REMOVE_INLINE,  # else after the lock is released
+        try:
+            self.store.commit_version(
+                version,
+                arrays,
+                round_number=self.round,
+                applied=sorted(applied),
+                strategy_state=state,
+                meta=meta,
+                missed=[(c, self.round) for c in missed],
+                remove_applied=len(applied) <= _REMOVE_INLINE,  # else after the lock is released
+            )
+        except (OSError, sqlite3.Error) as exc:
+            if not self._committed_anyway(version, exc):
+                raise
+        self._prune(version - self._keep + 1)
+
+    def _committed_anyway(self, version: int, exc: Exception) -> bool:
+        """After ``version``'s commit raised ``exc``: whether its transaction committed all
+        the same (a step after the COMMIT failed), which is then logged."""
+        try:
+            latest = self.store.latest_version()
+        except sqlite3.Error:
+            return False
+        if latest is None or latest < version:
+            return False
+        log_event(
+            log,
+            "post_commit_error",
+            level=logging.ERROR,
+            version=version,
+            error=f"{type(exc).__name__}: {exc}",
+            note="the version is committed and is published; only what followed failed",
         )
-        if missed:
-            self.store.record_missed(self.round, missed)
-        self.store.prune_models(version - self._keep + 1)
+        return True
+
+    def _prune(self, keep_from: int) -> None:
+        """Delete the model files of versions older than ``keep_from`` (worker thread). A
+        failure is logged, not raised: the version that asked is committed already, and the
+        next version's prune (or the next start's) deletes what this one left."""
+        try:
+            self.store.prune_models(keep_from)
+        except OSError as exc:
+            log_event(
+                log,
+                "models_not_pruned",
+                level=logging.WARNING,
+                keep_from=keep_from,
+                error=f"{type(exc).__name__}: {exc}",
+                note="old model files stay until the next version or the next start",
+            )
 
     def _aggregate(self, batch: list[_Pending]) -> _Outcome:
         """Run the strategy on the norm-bounded batch (worker thread); never raises for a

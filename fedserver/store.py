@@ -43,6 +43,7 @@ import fcntl
 import functools
 import itertools
 import json
+import logging
 import mmap
 import os
 import sqlite3
@@ -61,6 +62,9 @@ import xxhash
 
 from fedrl.codec import PayloadError, PayloadMeta, TensorMeta, decode, prepare, validate_meta
 from fedrl.files import fsync_dir
+from fedserver.logfmt import log_event
+
+log = logging.getLogger("fedserver")
 
 Arrays = dict[str, npt.NDArray[np.generic]]
 
@@ -391,6 +395,9 @@ class StateStore:
         the next round's updates (see :meth:`remove_update_files`)."""
         self._spare_lock = threading.Lock()
         self._spare_ids = itertools.count()
+        self._stray: list[str] = []
+        """Files of folded or discarded updates that could not be removed (an I/O error):
+        tried again by the next :meth:`remove_update_files`, and removed at the next start."""
         self._written: dict[str, tuple[int, weakref.ref[mmap.mmap] | None]] = {}
         """Update files saved by this store: their size and the mapping of their arrays."""
         for d in (self.root, self.models, self.updates):
@@ -468,12 +475,19 @@ class StateStore:
         applied: Iterable[str] = (),
         strategy_state: Mapping[str, npt.NDArray[np.generic]] | None = None,
         meta: Mapping[str, str] | None = None,
+        missed: Iterable[tuple[str, int]] = (),
         remove_applied: bool = True,
     ) -> None:
         """Persist a new global version and mark the updates folded into it, atomically
-        (``meta`` entries are written in the same transaction). Their files are removed
-        then, or with ``remove_applied=False`` left to :meth:`remove_update_files` (a crash
-        before that leaves them to the next start's cleanup)."""
+        (``meta`` entries and the ``missed`` rows, (client id, round) of the clients whose
+        update missed the round, are written in the same transaction). Their files are
+        removed then, or with ``remove_applied=False`` left to :meth:`remove_update_files` (a
+        crash before that leaves them to the next start's cleanup).
+
+        Once the transaction has committed nothing here raises for the removal of files (it
+        logs what it left); an exception raised after the COMMIT (the ``synchronous`` reset)
+        still propagates, and the caller finds the version committed by
+        :meth:`latest_version`."""
         latest = self.latest_version()
         if latest is not None and version <= latest:
             raise ValueError(f"version {version} would not advance past {latest}")
@@ -482,20 +496,25 @@ class StateStore:
             write_tensors_atomic(self._state_path(version), strategy_state)
         applied = list(applied)
         self._sync_update_files(self._unsynced - set(applied))
-        with self._transaction(durable=True):
-            self._db.execute(
-                "INSERT INTO versions VALUES (?, ?, ?, ?, ?)",
-                (version, round_number, time.time(), len(applied), int(bool(strategy_state))),
-            )
-            self._db.executemany(
-                "UPDATE updates SET applied_version = ? WHERE update_id = ?",
-                [(version, u) for u in applied],
-            )
-            for key, value in (meta or {}).items():
-                self.set_meta(key, value)
-        self._unsynced.clear()
-        if remove_applied:
-            self.remove_update_files(applied)
+        transaction = self._transaction(durable=True)
+        try:
+            with transaction:
+                self._db.execute(
+                    "INSERT INTO versions VALUES (?, ?, ?, ?, ?)",
+                    (version, round_number, time.time(), len(applied), int(bool(strategy_state))),
+                )
+                self._db.executemany(
+                    "UPDATE updates SET applied_version = ? WHERE update_id = ?",
+                    [(version, u) for u in applied],
+                )
+                self._db.executemany("INSERT OR IGNORE INTO missed VALUES (?, ?)", missed)
+                for key, value in (meta or {}).items():
+                    self.set_meta(key, value)
+        finally:
+            if transaction.committed:  # (also if what followed the COMMIT raised)
+                self._unsynced.clear()
+                if remove_applied:
+                    self.remove_update_files(applied)
 
     def checkpoint(self) -> None:
         """Copy the WAL's committed pages into the database file (what SQLite's automatic
@@ -520,27 +539,59 @@ class StateStore:
         allocated, which makes a 4 MB update's file ~3x cheaper to write and a 133 kB one's
         ~2x. The spares this call finds unused since the previous one are deleted, so the
         spares never hold more than one version's updates. A restart deletes them (they are
-        temporary files)."""
+        temporary files).
+
+        Never raises for a file: one it cannot rename or delete (an I/O error) is logged
+        (``update_files_not_removed``), tried again by the next call and deleted at the next
+        start (no pending update's row refers to it)."""
+        with self._spare_lock:
+            stray, self._stray = self._stray, []
+        failed: list[tuple[str, OSError]] = []
+        for path in stray:
+            _unlink(path, failed)
         recycled: dict[int, list[str]] = {}
         for update_id in update_ids:
             path = self._update_file(update_id)
             size, mapping = self._written.pop(update_id, (-1, None))
             if size < 0 or (mapping is not None and mapping() is not None):
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(path)  # (not ours, or still mapped: overwriting it would show)
+                _unlink(path, failed)  # (not ours, or still mapped: overwriting it would show)
                 continue
             spare = f"{self._updates_dir}/.spare.{next(self._spare_ids)}.tmp"
             try:
                 os.replace(path, spare)
             except FileNotFoundError:
                 continue
+            except OSError as exc:
+                failed.append((path, exc))
+                continue
             recycled.setdefault(size, []).append(spare)
         with self._spare_lock:
             unused, self._spares = self._spares, recycled
         for paths in unused.values():
             for spare in paths:
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(spare)
+                _unlink(spare, failed)
+        self._keep_stray(failed)
+
+    def _keep_stray(self, failed: list[tuple[str, OSError]], *, retry: bool = True) -> None:
+        """Log the files that could not be removed; ``retry``: remember them for the next
+        :meth:`remove_update_files` (only files of updates never saved again: folded or
+        discarded ones, whose rows stay)."""
+        if not failed:
+            return
+        if retry:
+            with self._spare_lock:
+                self._stray.extend(path for path, _ in failed)
+        path, exc = failed[0]
+        log_event(
+            log,
+            "update_files_not_removed",
+            level=logging.WARNING,
+            files=len(failed),
+            first=os.path.basename(path),
+            error=f"{type(exc).__name__}: {exc}",
+            note="left in updates/, removed at the next start"
+            + (" or with the next version" if retry else ""),
+        )
 
     def _sync_update_files(self, update_ids: Iterable[str]) -> None:
         """fsync the files of accepted updates that were written without (group commit)."""
@@ -575,11 +626,20 @@ class StateStore:
         return target
 
     def prune_models(self, keep_from: int) -> None:
-        """Delete tensor files of versions older than ``keep_from`` (rows stay, for history)."""
+        """Delete tensor files of versions older than ``keep_from`` (rows stay, for history).
+
+        A file that cannot be deleted does not stop the others; the first such error is
+        raised at the end (the files stay for the next call, which looks for every old one)."""
+        error: OSError | None = None
         for path in self.models.glob("v*.fedrlt"):
             stem = path.name.split(".")[0]
             if stem[1:].isdigit() and int(stem[1:]) < keep_from:
-                path.unlink(missing_ok=True)
+                try:
+                    path.unlink(missing_ok=True)
+                except OSError as exc:
+                    error = error or exc
+        if error is not None:
+            raise error
 
     # -- clients ------------------------------------------------------------------------------
     def upsert_client(self, client_id: str, capabilities: Mapping[str, str]) -> bool:
@@ -673,18 +733,32 @@ class StateStore:
             self._written[record.update_id] = (written.expected, written.mapping)
         if not self.sync_updates:
             self._unsynced.add(record.update_id)
-        self._db.execute(
-            "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
-            (
-                record.update_id,
-                record.client_id,
-                record.round,
-                record.base_version,
-                record.num_samples,
-                json.dumps(record.metrics, sort_keys=True),
-                record.received,
-            ),
-        )
+        try:
+            self._db.execute(
+                "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
+                (
+                    record.update_id,
+                    record.client_id,
+                    record.round,
+                    record.base_version,
+                    record.num_samples,
+                    json.dumps(record.metrics, sort_keys=True),
+                    record.received,
+                ),
+            )
+        except Exception:
+            # the file is in place but no row refers to it (a full disk): remove it, unless a
+            # row of that update exists already (the file is that update's then)
+            try:
+                exists = self.find_update(record.update_id) is not None
+            except sqlite3.Error:
+                exists = False
+            if not exists:
+                self._unsynced.discard(record.update_id)
+                self._written.pop(record.update_id, None)
+                # (not retried if it stays: the update, sent again, may be saved under it)
+                self._keep_stray(_unlink(path, []), retry=False)
+            raise
 
     def find_update(self, update_id: str) -> UpdateRecord | None:
         row = self._db.execute("SELECT * FROM updates WHERE update_id = ?", (update_id,)).fetchone()
@@ -700,14 +774,25 @@ class StateStore:
         return read_tensors(self._update_path(record.update_id), update_id=record.update_id)
 
     def discard_updates(self, update_ids: Iterable[str]) -> None:
-        """Drop pending updates that can no longer be used (marked applied to version -1)."""
+        """Drop pending updates that can no longer be used (marked applied to version -1).
+
+        The marks are durable when this returns, under group commit too (a revoked robot's
+        update must not come back as pending after a power cut: its file may well have
+        reached the disk). Their files are removed after; one that cannot be is logged and
+        left to :meth:`remove_update_files` and the next start."""
         ids = list(update_ids)
-        self._db.executemany(
-            "UPDATE updates SET applied_version = -1 WHERE update_id = ?", [(u,) for u in ids]
-        )
+        if not ids:
+            return
+        with self._transaction(durable=True):
+            self._db.executemany(
+                "UPDATE updates SET applied_version = -1 WHERE update_id = ?", [(u,) for u in ids]
+            )
+        failed: list[tuple[str, OSError]] = []
         for update_id in ids:
             self._written.pop(update_id, None)
-            self._update_path(update_id).unlink(missing_ok=True)
+            self._unsynced.discard(update_id)
+            _unlink(self._update_file(update_id), failed)
+        self._keep_stray(failed)
 
     def forget_update(self, update_id: str) -> None:
         """Delete an update's row and file, as if it had never arrived (a lost file: the same
@@ -767,6 +852,17 @@ class StateStore:
                 path.unlink(missing_ok=True)
 
 
+def _unlink(path: str, failed: list[tuple[str, OSError]]) -> list[tuple[str, OSError]]:
+    """Delete ``path`` (gone already is fine); a refusal is appended to ``failed``."""
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        failed.append((path, exc))
+    return failed
+
+
 def _lock_directory(root: Path) -> int:
     """Take the state directory's lock (held until the descriptor is closed) or fail clearly.
 
@@ -796,6 +892,8 @@ class _Transaction:
         self._db = db
         self._synchronous = synchronous
         """Set: the transaction runs with ``synchronous=FULL``, then back to ``NORMAL``."""
+        self.committed = False
+        """The COMMIT succeeded (an error raised by what follows it does not undo that)."""
 
     def __enter__(self) -> None:
         if self._synchronous is not None:
@@ -805,6 +903,7 @@ class _Transaction:
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
         try:
             self._db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+            self.committed = exc_type is None
         finally:
             if self._synchronous is not None:
                 self._synchronous("NORMAL")

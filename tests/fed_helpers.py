@@ -3,6 +3,7 @@ server, LiveServer, is in tests/live_server.py, shared with the client tests).""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,24 @@ from live_server import FAST_RETRY, OPERATOR, LiveServer
 from fedclient.client import ClientCredentials, FederationClient, RetryPolicy
 from fedserver import process
 from fedserver.auth import CredentialDB
+from fedserver.store import UpdateRecord
 
-__all__ = ["FAST_RETRY", "LiveServer", "Model", "ServerProcess", "make_model"]
+__all__ = ["FAST_RETRY", "LiveServer", "Model", "ServerProcess", "make_model", "update_record"]
 
 Model = dict[str, np.ndarray]
+
+
+def update_record(update_id: str, client_id: str = "r") -> UpdateRecord:
+    """The row of a trained update of round 1 on version 0, one sample, received now."""
+    return UpdateRecord(
+        update_id=update_id,
+        client_id=client_id,
+        round=1,
+        base_version=0,
+        num_samples=1,
+        metrics={},
+        received=time.time(),
+    )
 
 
 def make_model(seed: int = 0, scale: float = 1.0) -> Model:

@@ -1,5 +1,6 @@
 """Fixtures: a real fedserver subprocess on 127.0.0.1 (the in-process ``server_factory`` is in
-tests/conftest.py), a fleet CA, and servers requiring robot certificates (mTLS)."""
+tests/conftest.py), a fleet CA, servers requiring robot certificates (mTLS), and a state
+store of its own."""
 
 from __future__ import annotations
 
@@ -11,6 +12,16 @@ import pytest
 from fed_helpers import ServerProcess
 
 from fedserver.certs import init_ca
+from fedserver.store import StateStore
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[StateStore]:
+    opened = StateStore(tmp_path / "state")
+    try:
+        yield opened
+    finally:
+        opened.close()
 
 
 @pytest.fixture

@@ -5,26 +5,16 @@ from __future__ import annotations
 
 import gc
 import os
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fed_helpers import update_record
 
 from fedrl.codec import prepare
 from fedserver.store import CorruptFileError, StateStore, UpdateRecord, read_tensors
 
 Model = dict[str, np.ndarray]
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[StateStore]:
-    opened = StateStore(tmp_path / "state")
-    try:
-        yield opened
-    finally:
-        opened.close()
 
 
 def _model(seed: int, size: int = 3000) -> Model:
@@ -45,15 +35,7 @@ def _save(store: StateStore, update_id: str, model: Model, *, map_arrays: bool =
         for view in views:
             writer.write(view)
         arrays = writer.arrays() if map_arrays else model
-        record = UpdateRecord(
-            update_id=update_id,
-            client_id="r",
-            round=1,
-            base_version=0,
-            num_samples=1,
-            metrics={},
-            received=time.time(),
-        )
+        record = update_record(update_id)
         store.save_update(record, arrays, writer)
     finally:
         writer.abort()  # (a no-op once committed)
