@@ -271,8 +271,9 @@ class RealtimeBridge(RobotBridge):
             self._cond.notify_all()
         log.error("bridge %s: %s: the base is held still", self.name, problem)
 
-    def _note_estop(self, engaged: bool) -> None:
-        """The emergency-stop input changed (subclasses call this from their receive thread)."""
+    def _note_estop(self, engaged: bool, why: str = "emergency stop engaged") -> None:
+        """The emergency-stop input changed (subclasses call this from their receive thread);
+        ``why`` says what engaged it."""
         with self._cond:
             if engaged == self._estop:
                 return
@@ -282,8 +283,8 @@ class RealtimeBridge(RobotBridge):
                 self._wanted, self._lease = _ZERO, -math.inf
             self._cond.notify_all()
         if engaged:
-            log.warning("bridge %s: emergency stop engaged: the base is held still", self.name)
-            self._set_status("estop", "emergency stop engaged")
+            log.warning("bridge %s: %s: the base is held still", self.name, why)
+            self._set_status("estop", why)
         else:
             log.warning("bridge %s: emergency stop released", self.name)
             self._set_status("ok")

@@ -182,10 +182,16 @@ class Ros2Bridge(RealtimeBridge):
             self._subscribe(LaserScan, "scan", self._on_scan)
         if config.contact_topic:
             self._subscribe(Bool, "contact", lambda m: self._note_contact(bool(m.data)))
+        self._estop_heard = time.monotonic()  # (silence counts from the bridge's start)
+        self._estop_silent = False  # held engaged by estop_timeout
         if config.estop_topic:
-            self._subscribe(Bool, "estop", lambda m: self._note_estop(bool(m.data)))
+            self._subscribe(Bool, "estop", self._on_estop)
             if not config.qos("estop_qos").transient_local:
                 self._latched_estop(config.estop_topic)
+            if config.estop_timeout:
+                steady = Clock(clock_type=ClockType.STEADY_TIME)
+                check = min(0.05, config.estop_timeout / 4)
+                node.create_timer(check, self._check_estop_heard, clock=steady)
         self._map_from_odom: Pose2D | None = None
         """The map -> odom correction from the latest localisation message (``pose_topic``)."""
         if config.pose_topic:
@@ -270,6 +276,25 @@ class Ros2Bridge(RealtimeBridge):
             return True
         return _seconds(stamp) < self._sim_now
 
+    def _on_estop(self, msg: Any) -> None:
+        self._estop_heard = time.monotonic()
+        self._estop_silent = False
+        self._note_estop(bool(msg.data))
+
+    def _check_estop_heard(self) -> None:
+        """With ``estop_timeout``: an e-stop silent for longer counts as engaged (wall clock:
+        the e-stop's radio and node run on it, simulated or not), until a message says false."""
+        silent = time.monotonic() - self._estop_heard
+        if silent <= self.config.estop_timeout or self._estop_silent:
+            return
+        self._estop_silent = True
+        self._note_estop(
+            True,
+            f"no message on {self.topic(self.config.estop_topic)!r} for {silent:.2f} s "
+            f"(estop_timeout={self.config.estop_timeout:g} s): the e-stop counts as engaged "
+            "until it says false",
+        )
+
     def _latched_estop(self, topic: str) -> None:
         """A second e-stop subscription, reliable and transient local, for an e-stop node that
         publishes latched, on change only: a volatile subscription (the default, which matches
@@ -278,13 +303,10 @@ class Ros2Bridge(RealtimeBridge):
         latched publishers and gets their last value when it does; with any other it is
         incompatible and silent (the first subscription hears those)."""
 
-        def heard(msg: Any) -> None:
-            self._note_estop(bool(msg.data))
-
         self._node.create_subscription(
             Bool,
             topic,
-            heard,
+            self._on_estop,
             QoSProfile(
                 depth=1,
                 reliability=ReliabilityPolicy.RELIABLE,

@@ -124,6 +124,11 @@ class Ros2Config(RealtimeConfig):
     """``std_msgs/Bool``, true while the emergency stop is engaged: the base gets zero, the
     running episode is interrupted and the next one waits until it is false again; empty:
     no emergency-stop input (the base's own e-stop still works, unseen by the bridge)."""
+    estop_timeout: float = 0.0
+    """Seconds without a message on ``estop_topic`` after which the e-stop counts as engaged
+    until a message says false again: for an e-stop that sends its state periodically (a
+    wireless one), whose silence means its radio, node or publisher is gone. 0: off (an
+    e-stop that publishes on change only)."""
     status_topic: str = "/diagnostics"
     """``diagnostic_msgs/DiagnosticArray`` for operators: the bridge's state and the robot's
     federation state (run, round, model version, episode, recent success); empty: none."""
@@ -166,6 +171,18 @@ class Ros2Config(RealtimeConfig):
         require_positive("ray_length", self.ray_length)
         require_positive("status_period", self.status_period)
         require(self.rays >= 0, "rays", "must be >= 0", self.rays)
+        require(
+            math.isfinite(self.estop_timeout) and self.estop_timeout >= 0,
+            "estop_timeout",
+            "must be a number of seconds >= 0 (0: off)",
+            self.estop_timeout,
+        )
+        require(
+            self.estop_timeout == 0 or bool(self.estop_topic),
+            "estop_timeout",
+            "needs estop_topic (the e-stop whose messages it expects)",
+            self.estop_timeout,
+        )
         require(0 < self.ray_fov <= 2 * math.pi, "ray_fov", "must be in (0, 2 pi]", self.ray_fov)
         require(
             self.rays == 0 or bool(self.scan_topic),

@@ -216,6 +216,10 @@ def test_bad_qos_and_ros_arguments_are_clear_errors() -> None:
         Ros2Bridge(odom_qos="reliable,sometimes")
     with pytest.raises(ValueError, match="cmd_vel_type must be one of 'twist', 'twist_stamped'"):
         Ros2Bridge(cmd_vel_type="twist_mux")
+    with pytest.raises(ValueError, match="estop_timeout needs estop_topic"):
+        Ros2Bridge(estop_timeout=0.5)
+    with pytest.raises(ValueError, match="estop_timeout must be a number of seconds >= 0"):
+        Ros2Bridge(estop_topic="estop", estop_timeout=-1.0)
     with pytest.raises(ValueError, match="bad ROS arguments"):
         Ros2Bridge(ros_args=("-r", "not a remap"))
     with pytest.raises(ValueError, match=r"node parameters.*max_linear"):

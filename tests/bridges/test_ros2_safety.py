@@ -32,7 +32,13 @@ from nav_msgs.msg import Odometry
 from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
 from std_msgs.msg import Bool
 
-from bridges import BridgeStatus, FeedbackLostError, GeofenceError, RecoveryError
+from bridges import (
+    BridgeStatus,
+    EmergencyStopError,
+    FeedbackLostError,
+    GeofenceError,
+    RecoveryError,
+)
 from bridges.ros2 import Ros2Bridge
 from fedclient.learner.ddqn import DQNAgent, DQNConfig
 from fedclient.task import NavigationEnv, TimeLimit
@@ -322,6 +328,51 @@ def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
     assert held_commands and all(_zero(c) for c in held_commands)
     assert held and started.is_set()
     assert "estop" in [s.state for s in statuses] and statuses[-1].state == "ok"
+
+
+def test_a_wireless_estop_that_falls_silent_holds_the_base(
+    tmp_path: Path, recorder_for: Any
+) -> None:
+    # Prepare: a wireless e-stop that says "released" at 20 Hz (``sending``), and a bridge
+    # that counts 0.3 s of silence from it as engaged
+    base = Base(tmp_path, "--cmd-timeout", "0")
+    try:
+        rec = recorder_for(base)
+        sending = [True]
+        estop = rec.node.create_publisher(Bool, "estop_radio", 10)
+        rec.node.create_timer(0.05, lambda: sending[0] and estop.publish(Bool(data=False)))
+        with base.bridge(estop_topic="estop_radio", estop_timeout=0.3) as bridge:
+            rec.hears(bridge)
+            bridge.step(0.3, 0.0)
+            # Execute: its radio link drops while the base drives
+            sending[0] = False
+            dropped = time.monotonic()
+            errors = []
+            for _ in range(10):
+                try:
+                    bridge.step(0.3, 0.0)
+                except EmergencyStopError as exc:
+                    errors.append(str(exc))
+                    break
+            zero_at = first_zero_after(rec, dropped)
+            held = bridge.status
+            time.sleep(0.3)
+            while_silent = rec.commands_between(zero_at)
+            # ... and comes back: released by its next message
+            sending[0] = True
+            deadline = time.monotonic() + 5
+            while bridge.status.state != "ok" and time.monotonic() < deadline:
+                time.sleep(0.02)
+            after = bridge.step(0.3, 0.0)
+    finally:
+        base.stop()
+    # Assert: held as engaged after estop_timeout (+ the check's period + slack), zero on
+    # the wire meanwhile, the reason on the operator status; driving again once it speaks
+    assert errors, "the base drove on while the e-stop was silent"
+    assert 0.3 <= zero_at - dropped <= 0.3 + 0.05 + 0.15
+    assert held.state == "estop" and "estop_timeout=0.3 s" in held.detail
+    assert while_silent and all(_zero(c) for c in while_silent)
+    assert after is not None and bridge.status.state != "estop"
 
 
 def test_geofence_stops_the_base_and_recovery_brings_it_back(
