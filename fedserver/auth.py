@@ -242,7 +242,7 @@ class Authenticator:
         self._certs: OrderedDict[bytes, PeerCertificate] = OrderedDict()
         self._revoked: set[str] = set()
         self.refresh()
-        self._revoked.clear()  # revoked before this server started: nothing to undo
+        self._revoked.clear()  # revoked before this server started: see revocations()
 
     def close(self) -> None:
         if self._db is not None:
@@ -267,6 +267,15 @@ class Authenticator:
         """Identities revoked since the last call (the server deregisters them)."""
         revoked, self._revoked = self._revoked, set()
         return revoked
+
+    def give_back_revoked(self, identities: set[str]) -> None:
+        """Identities :meth:`take_revoked` returned whose deregistration failed (a disk
+        error): the next call returns them again."""
+        self._revoked |= identities
+
+    def revocations(self) -> dict[str, float]:
+        """Every revoked identity, with when it was revoked (seconds since the epoch)."""
+        return dict(self._snap.revoked)
 
     def identify(self, token: str | None, peer_cert: bytes | None) -> Identity:
         """The caller's identity; raises ``UnauthenticatedError`` / ``PermissionDeniedError``.

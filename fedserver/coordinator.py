@@ -437,14 +437,35 @@ class Coordinator:
             self._seen[client_id] = time.monotonic()
             self._seen_unsaved[client_id] = time.time()
 
-    async def revoke(self, client_ids: set[str]) -> None:
+    async def revoke(
+        self, client_ids: set[str], *, before: Mapping[str, float] | None = None
+    ) -> bool:
         """The credentials of ``client_ids`` were revoked: deregister them and drop their
-        updates not yet aggregated (they are no longer trusted)."""
+        updates not yet aggregated (they are no longer trusted). Returns False if the state
+        could not be written (the caller tries again later).
+
+        ``before`` (client id -> revocation time, seconds since the epoch): only what dates
+        from before each one's revocation, for a server that starts after revocations it did
+        not see happen (made while it was down, or just before it stopped). An update received
+        later came with a new credential; a client heard from later (``last_seen``, saved
+        every 30 s) stays registered."""
         async with self._lock:
-            dropped = [p for p in self._pending if p.record.client_id in client_ids]
-            active = client_ids & self._active
+            if before is None:
+                dropped = [p for p in self._pending if p.record.client_id in client_ids]
+                active = client_ids & self._active
+            else:
+                seen = {c.client_id: c.last_seen for c in self.store.clients()}
+                dropped = [
+                    p
+                    for p in self._pending
+                    if p.record.client_id in client_ids
+                    and p.record.received < before[p.record.client_id]
+                ]
+                active = {
+                    c for c in client_ids & self._active if seen.get(c, -math.inf) < before[c]
+                }
             if not dropped and not active:
-                return
+                return True
 
             def persist() -> None:
                 for cid in active:
@@ -455,7 +476,7 @@ class Coordinator:
                 await _persist(persist)
             except StorageError as exc:
                 log_event(log, "revoke_failed", level=logging.ERROR, error=str(exc))
-                return
+                return False
             for cid in active:
                 self._drop_client(cid)
             self._remove_pending({p.record.update_id for p in dropped})
@@ -465,8 +486,10 @@ class Coordinator:
                 level=logging.WARNING,
                 clients=",".join(sorted(client_ids)),
                 dropped_updates=len(dropped),
+                deregistered=len(active),
             )
             await self._maybe_aggregate()
+            return True
 
     async def wait_for_version(self, after_version: int, timeout: float) -> ModelSnapshot | None:
         """The current snapshot once its version exceeds ``after_version`` (None on timeout)."""
@@ -507,6 +530,12 @@ class Coordinator:
             )
         previous = self.store.find_update(header.update_id) if lookup else None
         if previous is not None:
+            if previous.client_id != header.client_id:  # (an id is its robot's: never answer
+                # for another, nor let one robot's id shadow another's update)
+                raise InvalidUpdateError(
+                    f"update id {header.update_id!r} belongs to another client's update: "
+                    "send this update under a fresh id"
+                )
             return self._duplicate_result(previous)
         if self.upstream is not None:
             self._check_site(header)

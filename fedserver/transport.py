@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Literal, TypeVar, cast
 
@@ -736,8 +737,14 @@ async def _watch_credentials(auth: Authenticator, coordinator: Coordinator) -> N
         try:
             auth.refresh()  # a cheap query unless the credentials changed
             revoked = auth.take_revoked()
-            if revoked:
-                await coordinator.revoke(revoked)
+            if not revoked:
+                continue
+            # (only what predates each revocation: a robot re-admitted since, with a new
+            # credential, keeps what it sent with that one)
+            when = auth.revocations()
+            before = {i: when.get(i, math.inf) for i in revoked}
+            if not await coordinator.revoke(revoked, before=before):
+                auth.give_back_revoked(revoked)  # (logged: tried again at the next refresh)
         except asyncio.CancelledError:
             raise
         except Exception:
@@ -776,6 +783,11 @@ async def serve(
     if port == 0:
         raise OSError(f"cannot listen on {listen} (address in use or not available)")
     _warn_insecure(config)
+    # revocations this server did not see happen (made while it was down, or in the half
+    # second before it stopped): what their robots sent before them is not trusted either
+    revocations = auth.revocations()
+    if revocations and not await coordinator.revoke(set(revocations), before=revocations):
+        raise OSError("cannot apply the credential revocations to the state (see revoke_failed)")
     await server.start()
     watcher = asyncio.create_task(_watch_credentials(auth, coordinator), name="credentials")
     for name in ("", SERVICE_NAME):
