@@ -26,6 +26,30 @@ def log_event(
     logger.log(level, event, extra={"fedrl_fields": fields})
 
 
+class LogBudget:
+    """A token bucket for log lines that clients can cause: at most ``burst`` lines at once and
+    ``rate`` per second after, so no client floods the log (and its disk) by calling in a loop.
+    Not thread-safe: one per event loop."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = rate, float(burst)
+        self._tokens = float(burst)
+        self._at = time.monotonic()
+        self._suppressed = 0
+
+    def take(self) -> int | None:
+        """``None``: drop this line; else log it, with this many dropped since the last one."""
+        now = time.monotonic()
+        self._tokens = min(self.burst, self._tokens + (now - self._at) * self.rate)
+        self._at = now
+        if self._tokens < 1.0:
+            self._suppressed += 1
+            return None
+        self._tokens -= 1.0
+        dropped, self._suppressed = self._suppressed, 0
+        return dropped
+
+
 def _text_value(value: Any) -> str:
     text = f"{value:.6g}" if isinstance(value, float) else str(value)
     return text if _PLAIN.match(text) else json.dumps(text)

@@ -46,7 +46,7 @@ from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize,
 from fedserver.config import ServerConfig
 from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
 from fedserver.limits import CallLimiter, JoinLimiter, TransferQueue
-from fedserver.logfmt import log_event
+from fedserver.logfmt import LogBudget, log_event
 from fedserver.metrics import Metrics
 from fedserver.store import TensorFileWriter
 
@@ -57,6 +57,10 @@ _HEADER_ROOM = 1 << 20
 """Largest message = one data chunk plus this (an update header describing many tensors)."""
 _REFRESH_SECONDS = 0.5
 """How often the credentials are re-read from the database (revocation without restart)."""
+_REJECTIONS_LOGGED_PER_SECOND = 20.0
+_REJECTIONS_BURST = 200
+"""``request_rejected`` lines: a burst of 200, then 20 a second; the next line logged says how
+many were not (``not_logged_before``); the metrics count every one."""
 _MAP_MIN_BYTES = 1 << 20
 """Uploads from this size on are mapped from their file instead of copied into a buffer
 (below it, mapping a file costs more system calls than the copy it saves)."""
@@ -99,6 +103,7 @@ class FederationServicer(pb_grpc.FederationServicer):
         )
         self._encoding: tuple[ModelSnapshot, list[bytes]] | None = None
         self.download_memory = TransferQueue(int(lim.download_memory_mb * (1 << 20)))
+        self._rejections_logged = LogBudget(_REJECTIONS_LOGGED_PER_SECOND, _REJECTIONS_BURST)
 
     # -- plumbing -----------------------------------------------------------------------------
     async def _guard(self, context: grpc.aio.ServicerContext[Any, Any], call: Awaitable[R]) -> R:
@@ -117,14 +122,18 @@ class FederationServicer(pb_grpc.FederationServicer):
         code = exc.refusal.code
         if self.metrics:
             self.metrics.rejected_request(code.name)
-        log_event(
-            log,
-            "request_rejected",
-            level=logging.WARNING,
-            code=code.name,
-            error=type(exc).__name__,
-            message=str(exc),
-        )
+        dropped = self._rejections_logged.take()  # (anyone can cause these: a bounded rate)
+        if dropped is not None:
+            extra = {"not_logged_before": dropped} if dropped else {}
+            log_event(
+                log,
+                "request_rejected",
+                level=logging.WARNING,
+                code=code.name,
+                error=type(exc).__name__,
+                message=str(exc),
+                **extra,
+            )
         await context.abort(
             code, str(exc), trailing_metadata=((ERROR_METADATA_KEY, exc.refusal.wire_name),)
         )

@@ -1,6 +1,7 @@
 """Revoked credentials and what their robots sent: revocations the server did not see happen
 (made while it was down) are applied when it starts, a revocation that could not be written is
-tried again, and an update id is its robot's alone. Real gRPC on 127.0.0.1."""
+tried again, and an update id is its robot's alone; refused calls do not flood the log. Real
+gRPC on 127.0.0.1."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import asyncio
 import logging
 from typing import Any
 
+import grpc
 import pytest
 from fed_helpers import make_model
 
@@ -122,3 +124,29 @@ async def test_an_update_id_belongs_to_the_robot_that_sent_it(server_factory: An
     assert refused.value is not None
     for name, array in model.items():
         assert v1.weights[name] == pytest.approx(array + 2.0, abs=1e-5)
+
+
+async def test_a_flood_of_refused_calls_does_not_flood_the_log(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a caller with a guessed token
+    from sec_helpers import call
+
+    from fedrl.v1 import federation_pb2 as pb
+
+    caplog.set_level(logging.WARNING, logger="fedserver")
+    forged = (("authorization", "Bearer fedrl_guessed"),)
+    async with server_factory(rounds=1) as srv, srv.channel() as channel:
+        # Execute: 400 refused calls as fast as it can, then a pause, then one more
+        for _ in range(400):
+            await call(channel, "GetStatus", pb.StatusRequest(client_id="x"), forged)
+        logged_in_flood = len([r for r in caplog.records if r.getMessage() == "request_rejected"])
+        await asyncio.sleep(0.2)
+        code = await call(channel, "GetStatus", pb.StatusRequest(client_id="x"), forged)
+    lines = [r for r in caplog.records if r.getMessage() == "request_rejected"]
+    # Assert: the burst and the steady rate's few, not 400; the lines logged say how many
+    # were not, so that every refusal is accounted for
+    assert 200 <= logged_in_flood < 400
+    not_logged = sum(getattr(r, "fedrl_fields", {}).get("not_logged_before", 0) for r in lines)
+    assert not_logged > 0 and len(lines) + not_logged == 401
+    assert code == grpc.StatusCode.UNAUTHENTICATED  # (every call was refused all the same)
