@@ -42,7 +42,6 @@ try:
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.clock import Clock
     from rclpy.clock_type import ClockType
-    from rclpy.duration import Duration
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
@@ -68,8 +67,6 @@ _TWIST_TYPES = {
     "twist_stamped": "geometry_msgs/msg/TwistStamped",
 }
 """``cmd_vel_type`` values and the ROS type names they publish."""
-_LAST_ZERO_WAIT = 0.5
-"""Seconds a closing bridge waits for the base to acknowledge its last (zero) command."""
 _STAMP_RESTART = 5.0
 """Seconds an odometry stamp may go back and still be old data; further back is a restart."""
 _LOG_FIRST = 3
@@ -585,18 +582,6 @@ class Ros2Bridge(RealtimeBridge):
 
     def _shutdown(self) -> None:
         self._publish_status()  # a last, STALE one: operators see the bridge went away
-        # the last zero command was published just now: a reliable writer destroyed before
-        # its readers acknowledged it may take it along, so let them have it (bounded)
-        try:
-            if not self._pub.wait_for_all_acked(Duration(seconds=_LAST_ZERO_WAIT)):
-                log.warning(
-                    "bridge ros2: the base did not acknowledge the last zero command on %r "
-                    "within %g s; its own command timeout must stop it",
-                    self.topic(self.config.cmd_vel_topic),
-                    _LAST_ZERO_WAIT,
-                )
-        except Exception as exc:  # closing must go on
-            log.debug("bridge ros2: waiting for the last command's acknowledgement: %s", exc)
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._context.try_shutdown()
