@@ -7,16 +7,26 @@ knows nothing of torch.
 
 A checkpoint is written after each round's training and before the push, with the update's id,
 so a robot that restarts re-sends the same update (the server counts it once) instead of
-training the round again. The update itself is ``pending_update.npz``, written durably before
-the checkpoint that names it (``fedclient.run_state``: the loop's state and the learner's).
+training the round again. The update itself is ``pending_update-<id>.npz``, written durably
+before the checkpoint that names it (``fedclient.run_state``: the loop's state and the
+learner's); an update's file is removed only once the committed checkpoint no longer names it.
+A round whose training is interrupted (SIGTERM, Ctrl-C) is not recorded: the checkpoint stays
+as it was before the round, so a restart trains on that version again and uploads.
 
-An acknowledged update is kept (in memory, and still in ``pending_update.npz``) until the robot
-sees a version published after its acknowledgement: a server that group-commits updates (its
-default) makes an update durable only with the next version, so one that restarted after a
-power cut may have lost it. While it waits for that version the robot long-polls for at most
-``[server].status_poll`` seconds at a time and then asks the server's status; if the server no
-longer holds the update and has published nothing since, the robot sends it again (same id, so
-it is never counted twice).
+An acknowledged update is kept (in memory, and in the checkpoint) until it needs no more
+sending: until the robot sees a version published after its acknowledgement (a server that
+group-commits updates, its default, makes an update durable only with the next version, so one
+that restarted after a power cut may have lost it), or the acknowledgement shows the update's
+synchronous round closed already (the upload that completes a round is answered with the
+version it went into). Then the checkpoint stops naming it and its file goes, in that order.
+While it waits for that version the robot long-polls for at most ``[server].status_poll``
+seconds at a time and then asks the server's status; if the server no longer holds the update
+and has published nothing since, the robot sends it again (same id, so it is never counted
+twice); an answer that the server has it already ends the watch.
+
+Once the run is complete and its final model saved (``model.npz``), the checkpoint records it
+(``final_version``): ``fedclient run`` again on the same output directory (a restart during
+the final evaluation) evaluates that model again without contacting the server.
 
 While a robot trains, it asks the server's status every ``[server].status_poll`` seconds. If
 the run completes meanwhile (asynchronous strategies finish on the fast robots' updates; a
@@ -76,7 +86,15 @@ from fedclient.learner.base import (
 from fedclient.model_check import ModelCheck
 from fedclient.model_io import as_weights, load_model, save_model, save_model_card
 from fedclient.progress import Progress
-from fedclient.run_state import PendingUpdate, RunState, has_checkpoint, restore_run, save_run
+from fedclient.run_state import (
+    PendingUpdate,
+    RunState,
+    has_checkpoint,
+    restore_run,
+    save_run,
+    save_state,
+    update_file,
+)
 from fedclient.tracking import TrainingLog
 
 log = logging.getLogger("fedclient")
@@ -94,15 +112,31 @@ class RoundAbandoned(Exception):
         self.records = list(records)
 
 
+class RoundInterrupted(Exception):
+    """The robot is stopping (SIGTERM, Ctrl-C) in the middle of a round's training; ``records``
+    are the episodes done. Unlike :class:`RoundAbandoned`, the round still awaits its update."""
+
+    def __init__(self, records: Sequence[EpisodeRecord]) -> None:
+        super().__init__(f"interrupted after {len(records)} episodes of this round")
+        self.records = list(records)
+
+
 def _watched(
-    progress: Progress, log: TrainingLog, round_: int, stop: threading.Event | None
+    progress: Progress,
+    log: TrainingLog,
+    round_: int,
+    stop: threading.Event | None,
+    interrupt: threading.Event | None = None,
 ) -> EpisodeCallback:
-    """Episode callback: report progress and metrics; with ``stop``, raise
-    :class:`RoundAbandoned` after the first episode that ends once ``stop`` is set."""
+    """Episode callback: report progress and metrics; after the first episode that ends once
+    ``interrupt`` is set raise :class:`RoundInterrupted`, once ``stop`` is set (the run
+    completed) :class:`RoundAbandoned`."""
 
     def on_episode(record: EpisodeRecord, records: Sequence[EpisodeRecord]) -> None:
         progress.on_episode(record, records)
         log.on_episode(record, round_)
+        if interrupt is not None and interrupt.is_set():
+            raise RoundInterrupted(records)
         if stop is not None and stop.is_set():
             raise RoundAbandoned(records)
 
@@ -133,6 +167,12 @@ class FederatedRun:
                     "resume; move it away to start this robot afresh"
                 )
             self.state = RunState()
+        self._saved: RunState | None = self.state if resuming else None
+        """The run state of the committed checkpoint (None: none yet)."""
+        self._remove_spare_updates()
+        self.final_version: int | None = self.state.final_version
+        """The run's final global version: set when :meth:`run` returns its model (or the
+        checkpoint recorded it), None before."""
         self.log = TrainingLog(out, cfg.tensorboard_dir, fresh=not resuming)
         self._sent: tuple[PendingUpdate, int] | None = None
         """The last acknowledged update and the global version at its acknowledgement, until
@@ -160,6 +200,46 @@ class FederatedRun:
 
     def _checkpoint(self) -> None:
         save_run(self.ckpt, self.learner, self.state)
+        self._saved = self.state
+        self._remove_spare_updates()
+
+    def _remove_spare_updates(self) -> None:
+        """Delete the update files the committed checkpoint does not name (a crash between a
+        commit and this leaves some behind; the next commit or start removes them)."""
+        named = self._saved.pending.file if self._saved and self._saved.pending else None
+        for path in self.out.glob("pending_update*.npz"):
+            if path.name != named:
+                path.unlink(missing_ok=True)
+
+    def _settled(self, pending: PendingUpdate) -> None:
+        """``pending`` needs no more sending (a version contains it, or it can never count):
+        the checkpoint stops naming it (nothing else of the committed state changes), then its
+        file goes."""
+        saved = self._saved
+        if saved is not None and saved.pending is not None and saved.pending.id == pending.id:
+            saved = replace(saved, pending=None)
+            save_state(self.ckpt, saved)
+            self._saved = saved
+            self._remove_spare_updates()
+
+    def record_completion(self) -> None:
+        """Checkpoint that the run is complete, its final model saved (call after writing
+        ``model.npz``): a later ``fedclient run`` evaluates it without contacting the server.
+        No update is pending any more; their files go after the commit."""
+        self.state = replace(self.state, pending=None, final_version=self.final_version)
+        self._checkpoint()
+
+    def final_model(self) -> Weights:
+        """The final model of a run the checkpoint records as complete (``model.npz``)."""
+        path = self.out / "model.npz"
+        try:
+            return load_model(path)
+        except ValueError as exc:
+            raise ValueError(
+                f"{exc}. The checkpoint {self.ckpt} says the run is complete (final version "
+                f"{self.state.final_version}) with its model in that file: put it back, or "
+                f"move {self.ckpt} away to download the final model again"
+            ) from exc
 
     def _capabilities(self) -> dict[str, str]:
         """What the robot reports at join: its bridge and learner, and the entries of the
@@ -198,17 +278,27 @@ class FederatedRun:
         if bridge is not None:
             bridge.annotate(federation=federation, round=self.state.round, **values)
 
-    async def _push_pending(self, client: FederationClient, *, then_pull: bool = False) -> bool:
+    async def _push_pending(
+        self, client: FederationClient, *, then_pull: bool = False, resent: bool = False
+    ) -> bool:
         """Send the update recorded in the checkpoint; False once the run is complete.
 
         ``then_pull`` (synchronous runs): the same call long-polls for the version after
         the update's base (one call per round instead of two); a version that comes back is
         kept for :meth:`_wait_for_model`, as is the :class:`LeftOut` that comes instead of
-        its weights when its round leaves this robot out."""
+        its weights when its round leaves this robot out. ``resent``: the server's status said
+        it no longer holds the (acknowledged) update."""
         pending = self.state.pending
         if pending is None:
             return True
-        weights = load_model(self.out / "pending_update.npz")
+        try:
+            weights = load_model(self.out / pending.file)
+        except ValueError as exc:
+            raise ValueError(
+                f"{exc}. The checkpoint {self.ckpt} names it as update {pending.id} (trained on "
+                f"version {pending.base}), still to send: put the file back, or move "
+                f"{self.ckpt} away to start this robot afresh"
+            ) from exc
         try:
             if then_pull:  # (the call lasts until the round closes, or status_poll)
                 self._tell_operators("waiting for the server", model_version=pending.base)
@@ -236,9 +326,17 @@ class FederatedRun:
                 pending.base,
                 result.message,
             )
-            self._sent = (pending, result.global_version)
+            if 0 < result.round <= result.global_version or (resent and result.duplicate):
+                # its synchronous round has closed (this upload closed it: the answer is the
+                # version it went into), or the server, said to no longer hold it, has it
+                # after all (it went into a version): nothing more to watch, nor send again
+                self._sent = None
+                self._settled(pending)
+            else:
+                self._sent = (pending, result.global_version)
         except StaleUpdateError as exc:
             log.warning("update on version %d missed its round: %s", pending.base, exc)
+            self._settled(pending)  # (it never counts: a restart need not send it again)
         except (DuplicateUpdateError, OutOfOrderError) as exc:
             # another update of this robot already counts for the round, or the server moved
             # on: drop this one (checkpointed, so a restart does not send it again), carry on
@@ -259,8 +357,7 @@ class FederatedRun:
 
     def _drop_pending(self) -> None:
         self.state = replace(self.state, pending=None)
-        self._checkpoint()
-        (self.out / "pending_update.npz").unlink(missing_ok=True)
+        self._checkpoint()  # (then the update's file goes)
 
     def _usable(self, model: GlobalModel) -> Weights | None:
         """The model's weights if they pass the check; None (logged) if refused."""
@@ -338,18 +435,18 @@ class FederatedRun:
         found, self._following = self._following, None
         if found is not None and found.version > after:
             if self._sent is not None and found.version > self._sent[1]:
-                self._sent = None
+                self._committed()
             return found
         while self._sent is not None:
             pending, acked = self._sent
             found = await self._pull(client, after, self.cfg.server.status_poll, sampled)
             if found is not None:
                 if found.version > acked:
-                    self._sent = None
+                    self._committed()
                 return found
             status = await client.status()
             if status.global_version > acked or status.state == "complete":
-                self._sent = None  # committed with a version (or the run is over)
+                self._committed()  # committed with a version (or the run is over)
             elif not status.reported_this_round:
                 log.warning(
                     "the server no longer holds update %s on version %d (restarted after a "
@@ -359,10 +456,19 @@ class FederatedRun:
                 )
                 self._sent = None
                 self.state = replace(self.state, pending=pending)
-                await self._push_pending(client)  # sets _sent again once acknowledged
+                # (sets _sent again once acknowledged, unless the server had it after all)
+                await self._push_pending(client, resent=True)
         while (found := await self._pull(client, after, _SELECTION_POLL, sampled)) is None:
             pass
         return found
+
+    def _committed(self) -> None:
+        """The watched update is in a published version: stop watching it, and the
+        checkpoint stops naming it."""
+        if self._sent is not None:
+            pending, _ = self._sent
+            self._sent = None
+            self._settled(pending)
 
     @staticmethod
     async def _pull(
@@ -427,6 +533,7 @@ class FederatedRun:
     ) -> Weights:
         """Leave the completed run; its final model is ``weights`` (version ``version``), or
         the robot's own if that fails the check (said in the log)."""
+        self.final_version = version
         await client.leave("run complete")
         self._tell_operators("run complete", model_version=version)
         problem = self.check.problem(weights)
@@ -442,13 +549,16 @@ class FederatedRun:
     async def _train_watched(
         self, client: FederationClient, version: int, weights: Weights, mu: float
     ) -> None:
-        """Train a round in a thread while polling the server; abandon it if the run ends."""
-        stop = threading.Event()
+        """Train a round in a thread while polling the server; abandon it if the run ends, and
+        end it unrecorded at the next episode if this coroutine is interrupted."""
+        stop, interrupt = threading.Event(), threading.Event()
         watcher = asyncio.create_task(self._watch_completion(client, stop))
         try:
-            await asyncio.to_thread(self._train_round, version, weights, mu, stop)
-        except asyncio.CancelledError:
-            stop.set()  # the worker thread cannot be cancelled: end it at the next episode
+            await asyncio.to_thread(self._train_round, version, weights, mu, stop, interrupt)
+        except BaseException:  # (cancelled by Ctrl-C or at shutdown; SIGTERM's exception)
+            # the worker thread cannot be cancelled: it ends at the next episode, recording
+            # nothing (the round is not done: a restart trains it again)
+            interrupt.set()
             raise
         finally:
             watcher.cancel()
@@ -474,12 +584,19 @@ class FederatedRun:
                 return
 
     def _train_round(
-        self, version: int, weights: Weights, mu: float, stop: threading.Event | None = None
+        self,
+        version: int,
+        weights: Weights,
+        mu: float,
+        stop: threading.Event | None = None,
+        interrupt: threading.Event | None = None,
     ) -> None:
         """Train E episodes from the global model and record the update (checkpointed).
 
         If ``stop`` is set meanwhile (the run completed), the round ends early with no update:
-        its episodes are logged and the checkpoint keeps no pending push."""
+        its episodes are logged and the checkpoint keeps no pending push. If ``interrupt`` is
+        set (the robot is stopping), it ends early too, its episodes logged, and nothing of it
+        is recorded: the checkpoint still says what it said before the round."""
         cfg, learner = self.cfg, self.learner
         learner.set_weights(weights)
         if isinstance(learner, ProximalLearner):
@@ -501,8 +618,19 @@ class FederatedRun:
                 self.train_env,
                 episodes=cfg.train.episodes_per_round,
                 seed=cfg.robot.seed if round_ == 1 else None,
-                on_episode=_watched(progress, self.log, round_, stop),
+                on_episode=_watched(progress, self.log, round_, stop, interrupt),
             )
+        except RoundInterrupted as interrupted:
+            self.log.append(interrupted.records, round_)
+            self.state = replace(self.state, round=round_ - 1)
+            log.info(
+                "round %d interrupted after %d episodes; not recorded: a restart trains on "
+                "version %d again",
+                round_,
+                len(interrupted.records),
+                version,
+            )
+            return
         except RoundAbandoned as abandoned:
             self.log.append(abandoned.records, round_)
             self.state = replace(self.state, held_version=version, pending=None)
@@ -512,11 +640,12 @@ class FederatedRun:
             progress.close()
         self.log.append(records, round_)
         stats = summarize(records)
-        save_model(
-            self.out / "pending_update.npz", self.hooks.update(learner.get_weights(), weights)
-        )
+        update_id = uuid.uuid4().hex
+        file = update_file(update_id)  # (a new file: the checkpoint's update stays whole)
+        save_model(self.out / file, self.hooks.update(learner.get_weights(), weights))
         pending = PendingUpdate(
-            id=uuid.uuid4().hex,
+            id=update_id,
+            file=file,
             base=version,
             samples=int(sum(r.steps for r in records)),
             metrics={
@@ -546,11 +675,22 @@ def run_federated(
     loop: FederatedRun | None = None
     try:
         loop = FederatedRun(cfg, out, env, hooks)
-        final = asyncio.run(loop.run())
-        loop.learner.set_weights(final)
-        save_model(out / "model.npz", final)
-        save_model_card(out / "model.json", cfg, env)
-        (out / "pending_update.npz").unlink(missing_ok=True)
+        if loop.state.final_version is None:
+            final = asyncio.run(loop.run())
+            loop.learner.set_weights(final)
+            save_model(out / "model.npz", final)
+            save_model_card(out / "model.json", cfg, env)
+            loop.record_completion()
+        else:
+            log.info(
+                "the run is already complete (final version %d, %s); evaluating its final "
+                "model again without contacting the server (to join a new run, move %s away)",
+                loop.state.final_version,
+                out / "model.npz",
+                loop.ckpt,
+            )
+            final = loop.final_model()
+            loop.learner.set_weights(final)
         return run_evaluation(
             cfg, loop.learner, out, eval_episodes, env=env, log=loop.log, hooks=loop.hooks
         )

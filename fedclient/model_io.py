@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zipfile
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,12 +32,20 @@ def save_model(path: Path, weights: Mapping[str, npt.NDArray[Any]]) -> None:
 
 
 def load_model(path: Path) -> Weights:
-    """The named float32 arrays of a ``.npz``; ``ValueError`` naming the file if unreadable."""
+    """The named float32 arrays of a ``.npz``; ``ValueError`` naming the file if it is missing,
+    cut short, damaged or not an ``.npz`` of arrays."""
     try:
-        with np.load(path, allow_pickle=False) as data:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # (a lone .npy array)
+            raise ValueError("a single array, not an .npz of named arrays")
+        with loaded as data:
             return {name: np.asarray(data[name], dtype=np.float32) for name in data.files}
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot read model: {exc}") from exc
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ValueError(
+            f"{path}: cannot read model ({reason}): the file is missing, cut short or not a "
+            "model .npz; write it again, or give another"
+        ) from exc
 
 
 def as_weights(arrays: Mapping[str, npt.NDArray[Any]]) -> Weights:

@@ -26,7 +26,7 @@ TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}
 BRIDGE_TYPES = ("sim", "ros2")
 STANDIN_OPTIONS = ("latency", "accel", "angular_accel", "odom_noise", "odom_drift", "robot",
-                   "cmd_timeout", "pose_rate", "pose_noise")  # fmt: skip
+                   "cmd_timeout", "pose_rate", "pose_noise", "operator")  # fmt: skip
 """The stand-in robots' options fedsim passes on (``python -m bridges.ros2.sim_base --KEY``)."""
 
 
@@ -269,6 +269,10 @@ def standin_args(spec: FleetSpec, layout: str, seed: int, namespace: str) -> lis
         "--rays", str(world["rays"]), "--scan-range", repr(world["ray_length"]),
         "--clock", "--clock-topic", f"{namespace}/clock", "--strict",
         "--cmd-vel-type", "twist_stamped",
+        # a site operator who carries a stuck base free 2 s after its driver asks: nobody
+        # else would come, and the robot would wait operator_wait (600 s) (--standin
+        # operator=0 takes them away)
+        "--operator", "2",
     ]  # fmt: skip
     for key, value in spec.standin.items():
         args += [f"--{key.replace('_', '-')}", str(value)]

@@ -178,9 +178,8 @@ def test_the_pending_update_is_durable_before_the_checkpoint_names_it(
     assert pending and manifest, synced
     assert max(pending) < min(manifest)  # file (and its directory) first, then the checkpoint
     assert run.state.pending is not None
-    assert (
-        load_model(tmp_path / "a" / "pending_update.npz").keys() == run.learner.get_weights().keys()
-    )
+    saved = load_model(tmp_path / "a" / run.state.pending.file)
+    assert saved.keys() == run.learner.get_weights().keys()
 
 
 def test_a_refused_credential_is_a_clear_error_not_a_traceback(tmp_path: Path) -> None:

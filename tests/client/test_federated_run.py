@@ -143,9 +143,9 @@ async def test_robot_crashing_after_push_resumes_without_double_submitting(
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
                 await task
-            pushed = load_model(tmp_path / "a" / "pending_update.npz")
             resumed = FederatedRun(cfg, tmp_path / "a", env)
             assert resumed.state.pending is not None and resumed.state.held_version == 0
+            pushed = load_model(tmp_path / "a" / resumed.state.pending.file)
             resumed_task = asyncio.create_task(resumed.run())
             await asyncio.sleep(0.5)
             g0 = await b.wait_for_model(-1, timeout=10)
@@ -257,7 +257,7 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
     trained = (tmp_path / "slow" / "train.jsonl").read_text().count("\n")
     assert 1 <= trained < 200
     assert run.state.pending is None
-    assert not (tmp_path / "slow" / "pending_update.npz").exists()
+    assert not list((tmp_path / "slow").glob("pending_update*.npz"))
     for name, array in final_v1.items():
         np.testing.assert_array_equal(final[name], array)
 

@@ -196,6 +196,9 @@ async def test_robot_resends_an_update_the_server_lost_in_a_power_cut(
             if srv.coordinator.status().pending_updates == 1:
                 break
             await asyncio.sleep(0.1)
+        # what a sent (its file goes once a version holds it)
+        (sent,) = (tmp_path / "a").glob("pending_update-*.npz")
+        pushed = load_model(sent)
         b = srv.client("b")
         g0 = await b.wait_for_model(-1, timeout=10)
         b_weights = {k: _f64(v).astype(np.float32) + 1 for k, v in g0.weights.items()}
@@ -207,7 +210,6 @@ async def test_robot_resends_an_update_the_server_lost_in_a_power_cut(
         task.cancel()
         env.close()
         await srv.stop()
-    pushed = load_model(tmp_path / "a" / "pending_update.npz")
     # Assert: the cut took a's update, a sent it again by itself, version 1 is the mean of it
     # and b's
     assert lost and lost_status.pending_updates == 0

@@ -54,6 +54,10 @@ def test_ros2_fleet_files_match_the_task() -> None:
     args = standin_args(spec, "maze", 7, "/fleet_a")
     assert args[args.index("--rays") + 1] == "8" and args[args.index("--latency") + 1] == "0.08"
     assert "--strict" in args
+    assert args[args.index("--operator") + 1] == "2"  # (a stuck base is carried free)
+    spec_alone = FleetSpec(name="x", bridge_type="ros2", standin={"operator": 0})
+    alone = standin_args(spec_alone, "maze", 7, "/fleet_a")
+    assert alone[len(alone) - 1 - alone[::-1].index("--operator") + 1] == "0"  # (the last wins)
     with pytest.raises(ValueError, match="--standin: unknown option"):
         FleetSpec(name="x", bridge_type="ros2", standin={"lag": 1})
     with pytest.raises(ValueError, match="--standin needs --bridge ros2"):

@@ -112,8 +112,8 @@ def test_the_loop_sends_what_the_update_hook_makes_of_its_training(tmp_path: Pat
         env.close()
     # Assert: the checkpointed update is base - (trained - base), not the trained model
     trained = run.learner.get_weights()
-    sent = load_model(tmp_path / "byz" / "pending_update.npz")
     assert run.state.pending is not None
+    sent = load_model(tmp_path / "byz" / run.state.pending.file)
     assert any(not np.array_equal(trained[k], base[k]) for k in base)
     for name in base:
         np.testing.assert_allclose(sent[name], 2 * base[name] - trained[name], atol=1e-6)
