@@ -802,11 +802,6 @@ class StateStore:
         self._update_path(update_id).unlink(missing_ok=True)
 
     # -- missed rounds ------------------------------------------------------------------------
-    def record_missed(self, round_number: int, client_ids: Iterable[str]) -> None:
-        self._db.executemany(
-            "INSERT OR IGNORE INTO missed VALUES (?, ?)", [(c, round_number) for c in client_ids]
-        )
-
     def missed_rounds(self, client_id: str) -> list[int]:
         rows = self._db.execute(
             "SELECT round FROM missed WHERE client_id = ? ORDER BY round", (client_id,)
