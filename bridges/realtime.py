@@ -521,7 +521,7 @@ class RealtimeBridge(RobotBridge):
         if state is None:
             with self._cond:
                 problem = self._stale_feedback(self._now())
-                if first and self._sample is None:
+                if first and self._sample is None and self._clock_problem() is None:
                     source, hint = self._source()
                     problem = (
                         f"no odometry {source} within startup_timeout="

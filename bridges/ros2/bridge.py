@@ -235,7 +235,11 @@ class Ros2Bridge(RealtimeBridge):
         a base's clock set back), taken with a warning: refusing it would hold the base still
         until its clock caught up. On simulated time a repeat is old only once the clock has
         moved past its stamp: a simulator in strict lockstep re-publishes its state, stamped
-        with its paused clock, while it waits for the next step."""
+        with its paused clock, while it waits for the next step. Odometry that comes before
+        the first clock message is not taken: its arrival would be dated at simulated time
+        0, and the first clock message would make it look the clock's whole time old."""
+        if self.config.use_sim_time and not self._clock_seen:
+            return  # (its arrival cannot be put on the simulator's clock before it is known)
         stamp = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
         newest = self._odom_stamp
         if newest is not None and stamp != (0, 0) and stamp <= newest:
@@ -480,7 +484,16 @@ class Ros2Bridge(RealtimeBridge):
         a subscriber on ``cmd_vel`` is matched, and reads again: DDS matches each pair of
         endpoints on its own, so odometry may flow a second before the base hears the
         bridge, and an episode's first commands would go nowhere. Without a subscriber by
-        then the bridge goes on, and warns once it drives (:meth:`_check_heard`)."""
+        then the bridge goes on, and warns once it drives (:meth:`_check_heard`).
+
+        On simulated time the first read waits, up to ``startup_timeout`` of wall time, for
+        the simulator's first clock message: until then the bridge's clock reads 0, and a
+        wait measured on it would end as soon as the clock jumps to the simulator's time."""
+        if self.config.use_sim_time:
+            deadline = time.monotonic() + self.config.startup_timeout
+            with self._cond:
+                while not self._clock_seen and time.monotonic() < deadline:
+                    self._cond.wait(0.05)
         state = super()._read_state()
         if not self._listener_awaited:
             self._listener_awaited = True

@@ -509,15 +509,16 @@ def test_a_simulator_reset_that_sets_the_clock_back_stops_the_base(
     recorders: list[Recorder],
 ) -> None:
     # Prepare: a simulator of the test's own: every 10 ms of wall time it moves its clock
-    # 10 ms on and publishes odometry stamped with it, then the clock; ``at`` is its time
+    # 10 ms on (or, once asked by ``resets``, back to 0) and publishes odometry stamped with
+    # it, then the clock; ``at`` is its time
     rec = Recorder(f"/fedrl_reset_{os.getpid()}")
     recorders.append(rec)
-    at = [100.0]
+    at, resets = [100.0], list[bool]()
     odom = rec.node.create_publisher(Odometry, "odom", 10)
     clock = rec.node.create_publisher(ClockMsg, "clock_reset", 10)
 
-    def tick() -> None:
-        at[0] += 0.01
+    def tick() -> None:  # (the reset is made here: the timer's thread alone moves the clock)
+        at[0] = 0.0 if resets and resets.pop() else at[0] + 0.01
         sec, nanosec = divmod(round(at[0] * 1e9), 10**9)
         msg, now = Odometry(), ClockMsg()
         msg.header.stamp.sec = now.clock.sec = sec
@@ -530,7 +531,8 @@ def test_a_simulator_reset_that_sets_the_clock_back_stops_the_base(
         "use_sim_time": True,
         "clock_topic": f"{rec.node.get_namespace()}/clock_reset",
     }
-    with Ros2Bridge(namespace=rec.node.get_namespace(), period=PERIOD, **options) as bridge:
+    # (a 1 s period: the reset surely comes while the step drives, however loaded the host)
+    with Ros2Bridge(namespace=rec.node.get_namespace(), period=1.0, **options) as bridge:
         bridge.state()
         rec.hears(bridge)
         bridge.step(0.5, 0.0)
@@ -539,26 +541,26 @@ def test_a_simulator_reset_that_sets_the_clock_back_stops_the_base(
 
         def drive() -> None:
             try:
-                bridge.step(0.5, 0.0)
+                bridge.step(0.4, 0.0)
             except Exception as exc:
                 errors.append(exc)
 
         stepping = threading.Thread(target=drive)
+        driving = time.monotonic()
         stepping.start()
-        time.sleep(0.03)
-        at[0] = 0.0
+        rec.wait_for(lambda r: any(c.linear == 0.4 for c in r.commands_between(driving)))
+        resets.append(True)
         reset = time.monotonic()
         stepping.join(timeout=10)
         returned = time.monotonic() - reset
         zero_at = first_zero_after(rec, reset)
         # ... and the robot goes on: the next step runs on the new clock
+        resuming = time.monotonic()
         after = bridge.step(0.3, 0.0)
-        resumed = time.monotonic()
-        time.sleep(0.05)
     # Assert: the step ended at once with the reason, the base got zero within a few ticks,
     # and the next step ran (on the new clock's time)
-    assert returned < 1.0 and len(errors) == 1
-    assert isinstance(errors[0], FeedbackLostError) and "went back from 100." in str(errors[0])
+    assert returned < 0.9 and len(errors) == 1
+    assert isinstance(errors[0], FeedbackLostError) and "went back from 10" in str(errors[0])
     assert zero_at - reset < 0.3
     assert after.stamp < 5.0
-    assert any(c.linear == 0.3 for c in rec.commands_between(resumed - 0.2))
+    assert any(c.linear == 0.3 for c in rec.commands_between(resuming))
