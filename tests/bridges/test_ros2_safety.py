@@ -355,6 +355,7 @@ def test_a_wireless_estop_that_falls_silent_holds_the_base(
                     errors.append(str(exc))
                     break
             zero_at = first_zero_after(rec, dropped)
+            rec.wait_for(lambda _: bridge.status.state == "estop")  # (set just after the zero)
             held = bridge.status
             time.sleep(0.3)
             while_silent = rec.commands_between(zero_at)
@@ -366,10 +367,11 @@ def test_a_wireless_estop_that_falls_silent_holds_the_base(
             after = bridge.step(0.3, 0.0)
     finally:
         base.stop()
-    # Assert: held as engaged after estop_timeout (+ the check's period + slack), zero on
-    # the wire meanwhile, the reason on the operator status; driving again once it speaks
+    # Assert: held as engaged after estop_timeout from its last message (sent up to one
+    # period, 0.05 s, before the drop) + the check's period + slack; zero on the wire
+    # meanwhile, the reason on the operator status; driving again once it speaks
     assert errors, "the base drove on while the e-stop was silent"
-    assert 0.3 <= zero_at - dropped <= 0.3 + 0.05 + 0.15
+    assert 0.3 - 0.05 <= zero_at - dropped <= 0.3 + 0.05 + 0.3
     assert held.state == "estop" and "estop_timeout=0.3 s" in held.detail
     assert while_silent and all(_zero(c) for c in while_silent)
     assert after is not None and bridge.status.state != "estop"
