@@ -247,8 +247,17 @@ class Coordinator:
         staleness = strategy.max_staleness if strategy.max_staleness is not None else 62
         self._keep = max(config.keep_versions, staleness + 2)
         check_sampling_strategy(config, strategy)
+        aggregator = getattr(strategy, "aggregator", None)
+        self._rule_minimum = int(aggregator.min_updates()) if aggregator is not None else 1
+        """The fewest updates the strategy's rule aggregates (Krum: 2f + 3); a synchronous
+        round does not close with fewer, whatever ``min_clients`` says."""
         self._sampler = (
-            Sampler(sample=config.sample, seed=config.sample_seed, min_battery=config.min_battery)
+            Sampler(
+                sample=config.sample,
+                seed=config.sample_seed,
+                min_battery=config.min_battery,
+                minimum=self._needed,
+            )
             if config.sample is not None
             else None
         )
@@ -256,6 +265,8 @@ class Coordinator:
         """The open round's sampled clients (fedserver.sampling); None: everyone takes part."""
         self._unavailable: dict[str, str] = {}
         """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
+        self._grown_at: float | None = None
+        """When the open round's cohort was last grown past its deadline (None: not yet)."""
         self.upstream: Upstream | None = None
         """Set by ``Upstream.attach``: this server is a site; its rounds close into a sealed
         aggregate for the upstream, and its versions come from :meth:`adopt`."""
@@ -270,6 +281,12 @@ class Coordinator:
         return self._version
 
     @property
+    def _needed(self) -> int:
+        """The fewest updates a synchronous round closes with: ``min_clients``, or the
+        strategy's rule minimum if that is larger."""
+        return max(self.config.min_clients, self._rule_minimum)
+
+    @property
     def run_complete(self) -> bool:
         return self._version >= self.config.rounds
 
@@ -282,6 +299,16 @@ class Coordinator:
 
     async def start(self) -> None:
         """Load the durable state (or the initial model) and start the deadline timer."""
+        if self.synchronous and self._rule_minimum > self.config.min_clients:
+            log_event(
+                log,
+                "round_minimum",
+                level=logging.WARNING,
+                strategy=self.config.strategy,
+                min_clients=self.config.min_clients,
+                rule_needs=self._rule_minimum,
+                note=f"a round closes with at least {self._rule_minimum} updates",
+            )
         async with self._lock:
             await asyncio.to_thread(self._load_state)
             await self._maybe_aggregate()
@@ -414,7 +441,9 @@ class Coordinator:
             self._gauge_clients()
             if self._sampler is not None:
                 self._set_unavailable(client_id, unavailable)
-                await self._refill_cohort()
+                # (refills the cohort; a member that docked may leave one that has all
+                # reported: the round then closes now, not at its deadline)
+                await self._maybe_aggregate()
         caps: dict[str, Any] = {f"cap_{k}": v for k, v in capabilities.items()}
         log_event(
             log, "client_joined", client=client_id, rejoined=rejoined, version=self._version, **caps
@@ -859,6 +888,7 @@ class Coordinator:
         if cohort is not None:
             self._log_cohort("cohort_selected", cohort)
         self._round_opened = time.monotonic()
+        self._grown_at = None
         log_event(
             log,
             "initial_model",
@@ -891,7 +921,7 @@ class Coordinator:
         if not self.synchronous:
             return len(self._pending) >= self.strategy.buffer_size
         reported = self._by_client.keys()
-        if len(reported) < self.config.min_clients:
+        if len(reported) < self._needed:
             return False
         overdue = time.monotonic() >= self._round_opened + self.config.round_deadline
         if self._cohort is not None:  # a sampled round waits for its (active) members only
@@ -1096,6 +1126,7 @@ class Coordinator:
             self._failed_batch = None
             self._round_opened = time.monotonic()
             self._deadline_warned = False
+            self._grown_at = None
             if self.metrics:
                 self.metrics.version_published(version, 0.0)
             log_event(
@@ -1131,6 +1162,7 @@ class Coordinator:
         self._cohort = cohort
         self._round_opened = time.monotonic()
         self._deadline_warned = False
+        self._grown_at = None
         if self.metrics:
             self.metrics.version_published(self._version, elapsed)
         log_event(
@@ -1339,7 +1371,7 @@ class Coordinator:
             return
         async with self._lock:
             reported = self._by_client.keys()
-            if len(reported) < self.config.min_clients and not self._deadline_warned:
+            if len(reported) < self._needed and not self._deadline_warned:
                 self._deadline_warned = True
                 log_event(
                     log,
@@ -1348,8 +1380,14 @@ class Coordinator:
                     round=self.round,
                     reported=len(reported),
                     min_clients=self.config.min_clients,
-                    note="waiting for min_clients updates",
+                    **(
+                        {"rule_needs": self._rule_minimum}
+                        if self._rule_minimum > self.config.min_clients
+                        else {}
+                    ),
+                    note=f"waiting for {self._needed} updates",
                 )
+            await self._grow_cohort()
             await self._maybe_aggregate()
 
     async def _expire_clients(self) -> None:
@@ -1450,15 +1488,51 @@ class Coordinator:
         if self._sampler is None or self._cohort is None:
             return
         cohort = self._sampler.refill(self._cohort, self._available(), self._by_client.keys())
-        if cohort is None:
-            return
+        if cohort is not None and await self._save_cohort(cohort):
+            self._cohort = cohort
+            self._log_cohort("cohort_changed", cohort)
+
+    async def _save_cohort(self, cohort: Cohort) -> bool:
+        """Store the open round's changed cohort; False (logged) if the disk refused it."""
+        assert self._sampler is not None
         try:
             await _persist(self.store.set_meta, _COHORT_KEY, self._sampler.encode(cohort))
         except StorageError as exc:
             log_event(log, "cohort_not_saved", level=logging.WARNING, error=str(exc))
+            return False
+        return True
+
+    async def _grow_cohort(self) -> None:
+        """Past the deadline, with fewer updates than the round needs: add as many robots as
+        are missing to the cohort (the next available ones in key order), once per
+        ``round_deadline``. Members that are alive but do not report (a robot that refused
+        the model sits the round out) would otherwise hold a sampled round for good, since
+        only members may report. Under the lock."""
+        if self._sampler is None or self._cohort is None or self.run_complete:
             return
+        missing = self._needed - len(self._by_client)
+        now = time.monotonic()
+        if missing <= 0 or (
+            self._grown_at is not None and now < self._grown_at + self.config.round_deadline
+        ):
+            return
+        cohort = self._sampler.grow(self._cohort, self._available(), missing)
+        if cohort is None or not await self._save_cohort(cohort):
+            return
+        added = sorted(cohort.members - self._cohort.members)
         self._cohort = cohort
-        self._log_cohort("cohort_changed", cohort)
+        self._grown_at = now
+        log_event(
+            log,
+            "cohort_grown",
+            level=logging.WARNING,
+            round=cohort.round,
+            reported=len(self._by_client),
+            needed=self._needed,
+            added=",".join(added[:_LOGGED_MEMBERS]),
+            selected=len(cohort.members),
+            note="the deadline passed with too few updates: more robots take part",
+        )
 
     def _log_cohort(self, event: str, cohort: Cohort) -> None:
         members = sorted(cohort.members)

@@ -17,6 +17,10 @@ A missing key means "available". A value that is none of these is refused at Joi
 operator is told which key and why). Unavailable robots are never sampled; when fewer robots
 are available than the round wants, the round takes all of them (logged).
 
+A cohort is never smaller than the round needs to close (``minimum``: the server's
+``min_clients``, or more when the strategy's rule needs more updates, Krum's 2f + 3): a
+fraction that would give fewer takes that many, while that many are available.
+
 Selection is uniform without replacement, and a pure function of ``(seed, round, robot id)``:
 every candidate gets the key ``BLAKE2b(seed, round, id)`` and the cohort is the candidates with
 the smallest keys. A key does not depend on who else is a candidate, so a restart that sees the
@@ -29,8 +33,12 @@ A round's cohort changes only while it is open, in two ways: a member that has n
 and leaves, expires or becomes unavailable is removed (its place goes to the next available
 robot in key order), and places the round wants but could not fill (too few robots available
 when it opened or, with a fraction, more robots available since) are filled as robots join or
-become available. A member that reported keeps its place; nobody is removed to shrink a
-cohort. This module is pure (no I/O); ``fedserver.coordinator`` persists and logs.
+become available, in the order they do (so a round that opens before its robots connect is
+filled first come, first served). A member that reported keeps its place; nobody is removed
+to shrink a cohort. The coordinator also *grows* a round's cohort (:meth:`Sampler.grow`) when
+its deadline passes with fewer updates than it needs: members that are alive but never report
+(a robot that refused the model, or is stuck) then cannot hold the round for good. This
+module is pure (no I/O); ``fedserver.coordinator`` persists and logs.
 """
 
 from __future__ import annotations
@@ -154,11 +162,13 @@ class Cohort:
 @dataclass(frozen=True, kw_only=True)
 class Sampler:
     """Draws and refills cohorts for one server's ``sample``, ``sample_seed`` and
-    ``min_battery`` (``ServerConfig``)."""
+    ``min_battery`` (``ServerConfig``); ``minimum`` is the fewest robots a round can close
+    with (a cohort takes at least that many while they are available)."""
 
     sample: SampleSpec
     seed: int = 0
     min_battery: float = 0.0
+    minimum: int = 1
 
     def open(
         self, round_number: int, available: Collection[str], reported: Collection[str] = ()
@@ -177,8 +187,23 @@ class Sampler:
         return None if new == cohort else new
 
     def short(self, cohort: Cohort) -> bool:
-        """Whether ``cohort`` has fewer robots than ``sample`` asks for (too few available)."""
-        return isinstance(self.sample, int) and len(cohort.members) < self.sample
+        """Whether ``cohort`` has fewer robots than ``sample`` asks for, or than a round needs
+        to close (too few available)."""
+        size = len(cohort.members)
+        return size < self.minimum or (isinstance(self.sample, int) and size < self.sample)
+
+    def wanted(self, available: int) -> int:
+        """The cohort size for ``available`` robots: what ``sample`` asks for, at least
+        ``minimum``, at most ``available``."""
+        return max(cohort_size(self.sample, available), min(self.minimum, available))
+
+    def grow(self, cohort: Cohort, available: Collection[str], count: int) -> Cohort | None:
+        """``cohort`` with up to ``count`` more robots, the next available non-members in key
+        order (None: nobody to add)."""
+        extra = select(
+            set(available) - cohort.members, count, seed=self.seed, round_number=cohort.round
+        )
+        return Cohort(cohort.round, cohort.members | set(extra)) if extra else None
 
     def _fill(
         self, cohort: Cohort, available: Collection[str], reported: Collection[str]
@@ -186,7 +211,7 @@ class Sampler:
         reported_set: Set[str] = set(reported)
         available_set: Set[str] = set(available)
         keep = {m for m in cohort.members if m in reported_set or m in available_set}
-        wanted = cohort_size(self.sample, len(available_set | keep))
+        wanted = self.wanted(len(available_set | keep))
         members = set(keep)
         if len(keep) < wanted:
             members.update(

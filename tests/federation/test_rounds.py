@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 from typing import Any
 
 import grpc
@@ -147,3 +148,36 @@ async def test_long_poll_answers_not_modified_when_nothing_new(server_factory: A
         model = await client.pull(-1)
         assert model is not None and model.version == 0
         await client.close()
+
+
+async def test_a_round_waits_for_as_many_updates_as_its_robust_rule_needs(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: Krum with f = 1 aggregates 5 updates or more; min_clients says 1
+    model = make_model(2)
+    with caplog.at_level(logging.INFO, logger="fedserver"):
+        async with server_factory(
+            rounds=1, min_clients=1, strategy="krum", round_deadline=0.5
+        ) as srv:
+            await srv.publish_initial(model)
+            robots = [srv.client(f"k{i}") for i in range(5)]
+            for r in robots[:3]:
+                await r.join()
+            # Execute: the three robots there report; the deadline passes
+            for i, r in enumerate(robots[:3]):
+                await r.push(_shifted(model, 0.1 * (i + 1)), base_version=0, num_samples=1)
+            await asyncio.sleep(1.5)
+            waiting = srv.coordinator.status()
+            for i, r in enumerate(robots[3:], start=3):
+                await r.join()
+                await r.push(_shifted(model, 0.1 * (i + 1)), base_version=0, num_samples=1)
+            final = await robots[0].wait_for_model(0, timeout=10)
+            for r in robots:
+                await r.close()
+    # Assert: the round waited (no failed aggregation of 3, said so), then closed with 5
+    events = {r.getMessage(): r.__dict__.get("fedrl_fields", {}) for r in caplog.records}
+    assert waiting.global_version == 0 and waiting.pending_updates == 3
+    assert "aggregation_failed" not in events
+    assert events["round_minimum"]["rule_needs"] == 5
+    assert events["deadline_passed"]["rule_needs"] == 5
+    assert final.version == 1

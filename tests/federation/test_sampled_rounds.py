@@ -4,6 +4,7 @@ waiting (not dropped), availability from join capabilities, and restarts."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import sqlite3
 from collections import defaultdict
 from pathlib import Path
@@ -273,3 +274,105 @@ async def test_a_robot_left_out_is_told_of_the_version_without_its_weights(
     final = answers[2]
     assert all(isinstance(a, GlobalModel) and a.run_complete and a.version == 2
                for a in final.values())  # fmt: skip
+
+
+# -- liveness: a sampled round always has robots enough to close ------------------------------
+async def test_a_fraction_takes_at_least_min_clients_robots(server_factory: Any) -> None:
+    # Prepare: 0.3 of 3 robots is 1, but a round needs min_clients = 2 updates to close
+    names = ["a", "b", "c"]
+    async with server_factory(rounds=1, min_clients=2, sample=0.3, round_deadline=600) as srv:
+        clients = {n: srv.client(n) for n in names}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(1))
+        chosen = select(names, 2, seed=0, round_number=1)
+        left_out = await clients[next(n for n in names if n not in chosen)].status()
+        # Execute: the two robots the draw ranks first report
+        for i, n in enumerate(chosen):
+            await clients[n].push(_shifted(make_model(1), float(i)), base_version=0, num_samples=1)
+        final = await clients[chosen[0]].wait_for_model(0, timeout=10)
+        for c in clients.values():
+            await c.close()
+    # Assert: the cohort was the floor (2, in draw order) and the round closed with them
+    assert left_out.cohort_size == 2 and left_out.not_selected
+    assert final.version == 1
+
+
+async def test_a_fraction_takes_as_many_robots_as_the_rule_needs(server_factory: Any) -> None:
+    # Prepare: Krum with f = 1 aggregates 5 updates or more; 0.5 of 6 robots would be 3
+    names = [f"r{i}" for i in range(6)]
+    async with server_factory(
+        rounds=1,
+        min_clients=1,
+        sample=0.5,
+        round_deadline=600,
+        strategy="krum",
+        strategy_params={"f": 1},
+    ) as srv:
+        clients = {n: srv.client(n) for n in names}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(1))
+        cohort = select(names, 5, seed=0, round_number=1)
+        size = (await clients[cohort[0]].status()).cohort_size
+        # Execute
+        for i, n in enumerate(cohort):
+            await clients[n].push(_shifted(make_model(1), 0.1 * i), base_version=0, num_samples=1)
+        final = await clients[cohort[0]].wait_for_model(0, timeout=10)
+        for c in clients.values():
+            await c.close()
+    # Assert: five robots were sampled, and Krum could choose among their updates
+    assert size == 5
+    assert final.version == 1
+
+
+async def test_a_member_that_never_reports_cannot_hold_the_round_past_its_deadline(
+    server_factory: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: 2 of 4 robots per round, both needed; one member stays connected (it polls
+    # its status, as a robot that refused the model does) but never uploads
+    names = ["a", "b", "c", "d"]
+    async with server_factory(rounds=1, min_clients=2, sample=2, round_deadline=1.0) as srv:
+        clients = {n: srv.client(n) for n in names}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(1))
+        first, silent = select(names, 2, seed=0, round_number=1)
+        spare = select(set(names) - {first, silent}, 1, seed=0, round_number=1)[0]
+        await clients[first].push(_shifted(make_model(1), 1.0), base_version=0, num_samples=1)
+        before = await clients[spare].status()
+        # Execute: wait (bounded) for the spare to be selected once the deadline passed
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        with caplog.at_level(logging.WARNING, logger="fedserver"):
+            while (await clients[spare].status()).not_selected and loop.time() - start < 10:
+                await clients[silent].status()
+                await asyncio.sleep(0.2)
+            waited = loop.time() - start
+            await clients[spare].push(_shifted(make_model(1), 2.0), base_version=0, num_samples=1)
+            final = await clients[first].wait_for_model(0, timeout=10)
+        for c in clients.values():
+            await c.close()
+    # Assert: the spare (next in key order) was added after the deadline, and its update
+    # closed the round; the silent member kept its place but did not hold the round
+    grown = [r for r in caplog.records if r.getMessage() == "cohort_grown"]
+    assert before.not_selected and waited < 5
+    assert final.version == 1
+    assert len(grown) == 1 and grown[0].__dict__["fedrl_fields"]["added"] == spare
+
+
+async def test_a_member_docking_closes_a_round_the_others_completed(server_factory: Any) -> None:
+    # Prepare: 2 of robots a, b per round; a reports, then b docks before reporting
+    async with server_factory(rounds=1, min_clients=1, sample=2, round_deadline=600) as srv:
+        clients = {n: srv.client(n) for n in ("a", "b")}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(1))
+        await clients["a"].push(_shifted(make_model(1), 1.0), base_version=0, num_samples=1)
+        # Execute
+        await clients["b"].report({"docked": "true"})
+        final = await clients["a"].wait_for_model(0, timeout=10)
+        for c in clients.values():
+            await c.close()
+    # Assert: the round closed with a's update when b docked, not at its 600 s deadline
+    assert final.version == 1
