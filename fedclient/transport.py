@@ -15,6 +15,7 @@ a half-open connection, so a call on a dead link fails instead of waiting for it
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -25,6 +26,8 @@ import numpy.typing as npt
 
 from fedclient.credentials import ClientCredentials
 from fedrl.codec import (
+    MAX_CHUNK_BYTES,
+    MIN_CHUNK_BYTES,
     Assembler,
     BufferPool,
     PayloadError,
@@ -159,9 +162,20 @@ _RETRYABLE = {
 }
 
 
+_UNPRINTABLE = re.compile(r"[^\x20-\x7e]")
+_DETAILS_CHARS = 2000
+
+
+def _printable(text: str) -> str:
+    """A server's message as the robot may log it: control and non-ASCII characters escaped
+    (a hostile server cannot add lines to the robot's log), and at most 2,000 characters."""
+    text = text[:_DETAILS_CHARS] + ("..." if len(text) > _DETAILS_CHARS else "")
+    return _UNPRINTABLE.sub(lambda m: m.group().encode("unicode_escape").decode(), text)
+
+
 def _translate(exc: grpc.aio.AioRpcError) -> FederationClientError:
     code = exc.code()
-    details = exc.details() or ""
+    details = _printable(exc.details() or "")
     trailing = exc.trailing_metadata() or ()
     name = next((str(v) for k, v in trailing if k == ERROR_METADATA_KEY), "")
     refusal = Refusal.from_wire(name)
@@ -345,7 +359,10 @@ class Transport:
             round_deadline=c.round_deadline_seconds,
             strategy_config=dict(c.strategy_config),
             max_upload_bytes=c.max_upload_bytes,
-            chunk_bytes=c.chunk_bytes or self.chunk_bytes,
+            # (a server's odd chunk size is not followed below or above what any server asks)
+            chunk_bytes=min(
+                max(c.chunk_bytes or self.chunk_bytes, MIN_CHUNK_BYTES), MAX_CHUNK_BYTES
+            ),
             global_version=r.global_version,
             rejoined=r.rejoined,
         )

@@ -110,6 +110,18 @@ def _described(layout: tuple[tuple[str, str, tuple[int, ...]], ...]) -> tuple[Te
     return tuple(TensorMeta(n, dtype, tuple(int(d) for d in shape)) for n, dtype, shape in layout)
 
 
+MIN_CHUNK_BYTES = 64 << 10
+MAX_CHUNK_BYTES = 8 << 20
+"""The data chunk sizes a server may ask for (``chunk_bytes``) and a robot uses: smaller chunks
+only add per-message cost, and they would let one ``ExchangeSmall`` message hold thousands."""
+MAX_TENSORS = 16384
+"""Most tensors a payload may describe. A header is parsed into one Python object per tensor
+before anything else can be checked, so a 2 MiB header of empty tensors would otherwise cost
+seconds of the receiver's event loop and hundreds of MiB (real models have hundreds)."""
+MAX_NAME_CHARS = 512
+"""Longest tensor name accepted (PyTorch's are well under 100)."""
+
+
 def iter_chunk_parts(
     views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES
 ) -> Iterator[list[memoryview]]:
@@ -169,23 +181,34 @@ def _tensors_bytes(tensors: tuple[TensorMeta, ...]) -> int:
     seen: set[str] = set()
     expected = 0
     for t in tensors:
+        name = shown(t.name)
         if not t.name or t.name in seen:
-            raise PayloadError(f"tensor names must be unique and non-empty, got {t.name!r}")
+            raise PayloadError(f"tensor names must be unique and non-empty, got {name}")
+        if len(t.name) > MAX_NAME_CHARS:
+            raise PayloadError(f"tensor name {name} is longer than {MAX_NAME_CHARS} characters")
         seen.add(t.name)
         try:
             dtype = np.dtype(t.dtype)
         except TypeError as exc:
-            raise PayloadError(f"tensor {t.name!r}: unknown dtype {t.dtype!r}") from exc
+            raise PayloadError(f"tensor {name}: unknown dtype {shown(t.dtype)}") from exc
         if dtype.kind not in _ALLOWED_KINDS or dtype.byteorder == ">":
-            raise PayloadError(f"tensor {t.name!r}: dtype {t.dtype!r} is not little-endian numeric")
+            raise PayloadError(
+                f"tensor {name}: dtype {shown(t.dtype)} is not little-endian numeric"
+            )
         if len(t.shape) > _MAX_NDIM or any(d < 0 for d in t.shape):
-            raise PayloadError(f"tensor {t.name!r}: invalid shape {list(t.shape)}")
+            raise PayloadError(f"tensor {name}: invalid shape {list(t.shape[:_MAX_NDIM])}")
         # numpy refuses shapes whose non-zero dimensions multiply past its address space
         # (even when another dimension is 0): refuse them here, as bad input
         if math.prod(max(d, 1) for d in t.shape) * dtype.itemsize >= _MAX_TENSOR_BYTES:
-            raise PayloadError(f"tensor {t.name!r}: shape {list(t.shape)} is impossibly large")
+            raise PayloadError(f"tensor {name}: shape {list(t.shape)} is impossibly large")
         expected += t.nbytes
     return expected
+
+
+def shown(text: str, limit: int = 64) -> str:
+    """``repr(text)`` cut to ``limit`` characters: for names a peer chose, quoted in errors and
+    logs (a 2 MB tensor name must not become a 2 MB error message)."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"...({len(text)} chars)"
 
 
 _cached_tensors_bytes = functools.lru_cache(maxsize=16)(_tensors_bytes)

@@ -12,7 +12,13 @@ from typing import Any, TypeVar, cast
 
 from google.protobuf.message import Message
 
-from fedrl.codec import PayloadMeta, TensorMeta
+from fedrl.codec import (
+    MAX_TENSORS,
+    MIN_CHUNK_BYTES,
+    PayloadError,
+    PayloadMeta,
+    TensorMeta,
+)
 from fedrl.v1 import federation_pb2 as pb
 
 ERROR_METADATA_KEY = "fedrl-error"
@@ -59,6 +65,13 @@ def meta_to_pb(meta: PayloadMeta) -> pb.Payload:
 
 
 def meta_from_pb(payload: pb.Payload) -> PayloadMeta:
+    """The description in ``payload``; ``PayloadError`` past :data:`MAX_TENSORS` tensors (the
+    rest is checked by ``fedrl.codec.validate_meta``)."""
+    if len(payload.tensors) > MAX_TENSORS:
+        raise PayloadError(
+            f"the payload describes {len(payload.tensors)} tensors; at most {MAX_TENSORS} "
+            "are accepted"
+        )
     probe = pb.Payload()
     probe.CopyFrom(payload)
     probe.checksum = b""  # the key: everything but what differs between two transfers
@@ -110,6 +123,10 @@ SMALL_EXCHANGE_BYTES = 1 << 20
 updates up to this size through it, and the server puts a version up to this size in the
 answer (a larger one is left to a download). Both sides' message limits leave room for it
 and a header."""
+MAX_SMALL_CHUNKS = 3 + -(-SMALL_EXCHANGE_BYTES // MIN_CHUNK_BYTES)
+"""Most chunks an ``ExchangeSmall`` message may hold: a header (the answer: the upload's
+acknowledgement and the model's header) and the data of a small model in chunks of at least
+``MIN_CHUNK_BYTES``. :func:`chunk_list_parser` refuses more before building any of them."""
 CHUNKS_FIELD_NUMBER = 1
 """``chunks`` is field 1 of both ``UpdateChunks`` and ``ModelChunks`` (a test holds the proto
 to it)."""
@@ -164,11 +181,16 @@ def _parse_chunk(message: type[M], view: memoryview, raw: bytes | None = None) -
 
 
 def chunk_list_parser(
-    container: type[Message], message: type[M]
+    container: type[Message], message: type[M], max_chunks: int = MAX_SMALL_CHUNKS
 ) -> Callable[[bytes], list[M | memoryview]]:
     """Deserializer for ``ExchangeSmall``'s ``UpdateChunks`` / ``ModelChunks``: the chunks, each
     as :func:`chunk_parser` gives it (a data chunk as a view of the received bytes). A message
-    with anything but its chunks in it is parsed by protobuf instead."""
+    with anything but its chunks in it is parsed by protobuf instead.
+
+    A message of more than ``max_chunks`` chunks raises ``ValueError`` before they are built:
+    gRPC runs a request's deserializer before any handler, so before the caller is
+    authenticated, and 2 MiB of empty chunks made a million Python objects (seconds of the
+    event loop, ~900 MiB)."""
 
     def parse(raw: bytes) -> list[M | memoryview]:
         view = memoryview(raw)
@@ -177,12 +199,21 @@ def chunk_list_parser(
         while at < end:
             size, start = (-1, -1) if view[at] != _CHUNKS_TAG[0] else _read_varint(view, at + 1)
             if start < 0 or start + size > end:
-                return list(cast(Any, container.FromString(raw)).chunks)
+                parsed = cast(Any, container.FromString(raw)).chunks
+                if len(parsed) > max_chunks:
+                    raise _too_many(len(parsed), max_chunks)
+                return list(parsed)
+            if len(chunks) == max_chunks:
+                raise _too_many(len(chunks) + 1, max_chunks)
             chunks.append(_parse_chunk(message, view[start : start + size]))
             at = start + size
         return chunks
 
     return parse
+
+
+def _too_many(count: int, limit: int) -> ValueError:
+    return ValueError(f"a message of {count} chunks or more; at most {limit} are accepted")
 
 
 def serialize_chunk(message: Message | bytes) -> bytes:

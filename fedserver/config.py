@@ -44,6 +44,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from fedrl.codec import MAX_CHUNK_BYTES, MIN_CHUNK_BYTES
 from fedrl.ids import ID_RULE, is_valid_id
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import check_field_types, require, require_choice, require_positive
@@ -234,7 +235,8 @@ class ServerConfig:
     max_upload_bytes: int = 1024 * _MB
     """Largest update payload accepted."""
     chunk_bytes: int = _MB
-    """Size of the data chunks the server streams (clients are told to use the same)."""
+    """Size of the data chunks the server streams (clients are told to use the same);
+    64 KiB .. 8 MiB."""
     clip_norm: float | None = None
     """If set, every update's delta is scaled down to at most this global L2 norm."""
     norm_bound: float = 3.0
@@ -312,6 +314,12 @@ class ServerConfig:
         for name in ("round_deadline", "max_wait"):
             value = getattr(self, name)
             require(value > 0, name, "must be a positive number of seconds", value)
+        require(
+            MIN_CHUNK_BYTES <= self.chunk_bytes <= MAX_CHUNK_BYTES,
+            "chunk_bytes",
+            f"must be {MIN_CHUNK_BYTES} (64 KiB) .. {MAX_CHUNK_BYTES} (8 MiB)",
+            self.chunk_bytes,
+        )
         if self.clip_norm is not None:
             require(self.clip_norm > 0, "clip_norm", "must be positive", self.clip_norm)
         if self.metrics_port is not None:

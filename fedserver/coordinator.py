@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar, cast
 import numpy as np
 import numpy.typing as npt
 
-from fedrl.codec import PayloadMeta, TensorMeta, prepare
+from fedrl.codec import PayloadMeta, TensorMeta, prepare, shown
 from fedrl.ids import ID_RULE, is_valid_id
 from fedserver.config import ServerConfig, check_sampling_strategy
 from fedserver.errors import (
@@ -82,7 +82,7 @@ log = logging.getLogger("fedserver")
 T = TypeVar("T")
 
 _BASES_IN_MEMORY = 4
-_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_KEY_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")  # (fullmatch: "$" also matches before "\n")
 _MAX_FIELDS = 64
 _MAX_REASON = 256
 _SEEN_FLUSH = 30.0
@@ -1712,7 +1712,7 @@ def _check_fields(what: str, fields: Mapping[str, object], max_bytes: int) -> No
         raise InvalidRequestError(f"{what}: {len(fields)} entries (at most {_MAX_FIELDS})")
     size = 0
     for key, value in fields.items():
-        if not _KEY_RE.match(key):
+        if not _KEY_RE.fullmatch(key):
             raise InvalidRequestError(
                 f"{what}: key {key[:80]!r} is invalid (1-64 letters, digits and _.-)"
             )
@@ -1740,16 +1740,29 @@ async def _persist(fn: Callable[..., T], *args: Any, inline: bool = False) -> T:
 def _signature_mismatch(
     expected: tuple[tuple[str, str, tuple[int, ...]], ...], meta: PayloadMeta
 ) -> str:
+    """What differs, in a message of bounded size (the names are the caller's: at most five
+    are quoted, each cut to 64 characters)."""
     want = {name: (dtype, shape) for name, dtype, shape in expected}
     got = {t.name: (t.dtype, t.shape) for t in meta.tensors}
     missing = sorted(set(want) - set(got))
     extra = sorted(set(got) - set(want))
     if missing or extra:
-        return f"tensor names differ from the global model: missing {missing}, unexpected {extra}"
+        return (
+            f"tensor names differ from the global model: missing {_names(missing)}, "
+            f"unexpected {_names(extra)}"
+        )
     for name, (dtype, shape) in want.items():
         if got[name] != (dtype, shape):
             return (
                 f"tensor {name!r}: expected dtype {dtype} shape {list(shape)}, "
-                f"got dtype {got[name][0]} shape {list(got[name][1])}"
+                f"got dtype {got[name][0][:32]} shape {list(got[name][1])[:32]}"
             )
-    return "tensor order differs from the global model's order " + str([n for n, _, _ in expected])
+    return "tensor order differs from the global model's order " + _names(
+        [n for n, _, _ in expected]
+    )
+
+
+def _names(names: list[str], limit: int = 5) -> str:
+    listed = ", ".join(shown(n) for n in names[:limit])
+    more = f", ... ({len(names) - limit} more)" if len(names) > limit else ""
+    return f"[{listed}{more}]"

@@ -15,7 +15,7 @@ import sys
 import time
 from typing import Any
 
-_PLAIN = re.compile(r"^[!#-<>-~]+$")  # printable ASCII without space, '"' and '='
+_PLAIN = re.compile(r"[!#-<>-~]+")  # printable ASCII without space, '"' and '=' (fullmatch)
 _KEY_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 
 
@@ -52,7 +52,7 @@ class LogBudget:
 
 def _text_value(value: Any) -> str:
     text = f"{value:.6g}" if isinstance(value, float) else str(value)
-    return text if _PLAIN.match(text) else json.dumps(text)
+    return text if _PLAIN.fullmatch(text) else json.dumps(text)
 
 
 def _text_key(key: str) -> str:

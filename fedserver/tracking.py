@@ -54,12 +54,19 @@ def round_figures(norms: Sequence[float], staleness: Sequence[float]) -> dict[st
     }
 
 
+MAX_CLIENT_METRICS = 64
+"""Distinct robot metric names a run writes to TensorBoard; later new names are not written."""
+
+
 class RoundScalars(logging.Handler):
     """A logging handler writing the per-round scalars (see the module docstring)."""
 
     def __init__(self, logdir: Path) -> None:
         super().__init__(level=logging.INFO)
         self.writer = ScalarWriter(logdir)
+        self._client_keys: set[str] = set()
+        """The robots' metric names written so far: at most ``MAX_CLIENT_METRICS`` in a run
+        (robots choose them; each new one is a new TensorBoard series)."""
         self._reset()
 
     def _reset(self) -> None:
@@ -78,7 +85,12 @@ class RoundScalars(logging.Handler):
             elif event == "update_accepted":
                 for key, value in fields.items():
                     if key.startswith("m_") and isinstance(value, int | float):
-                        self.client_metrics[key[2:]].append(float(value))
+                        name = key[2:]
+                        if name not in self._client_keys:
+                            if len(self._client_keys) >= MAX_CLIENT_METRICS:
+                                continue
+                            self._client_keys.add(name)
+                        self.client_metrics[name].append(float(value))
             elif event == "aggregation_failed":
                 self.failed_aggregations += 1
             elif event in ("aggregated", "site_round_closed"):  # (a site: fedserver.upstream)

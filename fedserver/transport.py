@@ -21,13 +21,14 @@ import contextlib
 import logging
 import math
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
 from typing import Any, Literal, TypeVar, cast
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
-from fedrl.codec import Assembler, PayloadError, iter_chunk_parts
+from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, validate_meta
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
@@ -131,7 +132,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 level=logging.WARNING,
                 code=code.name,
                 error=type(exc).__name__,
-                message=str(exc),
+                message=_bounded(str(exc)),
                 **extra,
             )
         await context.abort(
@@ -409,6 +410,10 @@ class FederationServicer(pb_grpc.FederationServicer):
             if early is not None:  # a retry of an accepted update: do not read it again
                 answer = _upload_response(early.round, early.global_version, True, early.message)
                 return answer, following, (client_id, key)
+            try:  # (before memory is reserved for the size it claims)
+                validate_meta(header.meta, max_bytes=self.coord.config.max_upload_bytes)
+            except PayloadError as exc:
+                raise errors.InvalidUpdateError(str(exc)) from exc
             async with self.upload_memory.hold_within(
                 header.meta.total_bytes, self.limits.upload_queue_wait, "the server's upload memory"
             ):
@@ -473,7 +478,10 @@ class FederationServicer(pb_grpc.FederationServicer):
         idle = self.limits.stream_idle_timeout
         try:
             async with asyncio.timeout(idle):
-                return await anext(request_iterator, None)
+                message = await anext(request_iterator, None)
+            if isinstance(message, _Malformed):
+                raise errors.InvalidUpdateError(f"a malformed message: {message.reason}")
+            return message
         except TimeoutError:
             raise errors.TransferTimeoutError(
                 f"the upload sent nothing for {idle:g} s (stream_idle_timeout); it was cut, "
@@ -548,6 +556,10 @@ def _update_header(h: pb.UpdateHeader, client_id: str) -> UpdateHeader:
     kind = _UPDATE_KIND.get(h.kind)
     if kind is None:
         raise errors.InvalidUpdateError("UpdateHeader.kind must be TRAINED or INITIAL")
+    try:
+        meta = meta_from_pb(h.payload)
+    except PayloadError as exc:
+        raise errors.InvalidUpdateError(str(exc)) from exc
     return UpdateHeader(
         client_id=client_id,
         update_id=h.update_id,
@@ -555,7 +567,7 @@ def _update_header(h: pb.UpdateHeader, client_id: str) -> UpdateHeader:
         base_version=h.base_version,
         num_samples=h.num_samples,
         metrics=dict(h.metrics),
-        meta=meta_from_pb(h.payload),
+        meta=meta,
     )
 
 
@@ -610,6 +622,62 @@ class RunningServer:
             self._auth.close()
 
 
+class _CheckOnlyHealth(health_aio.HealthServicer):  # type: ignore[misc]
+    """The gRPC health service with ``Check`` only. Health needs no credential (probes and load
+    balancers call it), so its ``Watch`` would be a stream anyone may hold open for as long as
+    they like, taking a call slot with no idle cut."""
+
+    async def Watch(self, request: Any, context: Any) -> None:
+        await context.abort(
+            grpc.StatusCode.UNIMPLEMENTED, "Watch is not served here: poll Check instead"
+        )
+
+
+_LOGGED_MESSAGE_CHARS = 1000
+
+
+def _bounded(message: str) -> str:
+    """A refusal's message as logged: cut to 1,000 characters (the log budget counts lines)."""
+    if len(message) <= _LOGGED_MESSAGE_CHARS:
+        return message
+    return message[:_LOGGED_MESSAGE_CHARS] + f"...({len(message)} chars)"
+
+
+@dataclass(frozen=True)
+class _Malformed:
+    """What a request deserializer gives for bytes it cannot parse. gRPC runs deserializers
+    before any handler, so before the caller is authenticated, and logs a traceback for each
+    one that raises: anyone could fill the log. The handler refuses it instead, through the
+    refusal path's bounded log (a stream's messages: ``_next_message``)."""
+
+    reason: str
+
+
+def _lenient(parse: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    def run(raw: bytes) -> Any:
+        try:
+            return parse(raw)
+        except Exception as exc:  # (DecodeError, too many chunks, ...)
+            return _Malformed(f"{type(exc).__name__}: {_bounded(str(exc))}")
+
+    return run
+
+
+def _refusing_malformed(
+    servicer: FederationServicer, behaviour: Callable[[Any, Any], Awaitable[Any]]
+) -> Callable[[Any, Any], Awaitable[Any]]:
+    """``behaviour`` (a unary-request method), refusing a request that did not parse."""
+
+    async def handle(request: Any, context: grpc.aio.ServicerContext[Any, Any]) -> Any:
+        if isinstance(request, _Malformed):
+            await servicer._abort(
+                context, errors.InvalidRequestError(f"a malformed request: {request.reason}")
+            )
+        return await behaviour(request, context)
+
+    return handle
+
+
 _HANDLER_FACTORIES: dict[tuple[bool, bool], Callable[..., grpc.RpcMethodHandler]] = {
     (False, False): grpc.unary_unary_rpc_method_handler,
     (False, True): grpc.unary_stream_rpc_method_handler,
@@ -634,9 +702,10 @@ def add_federation_servicer(servicer: FederationServicer, server: grpc.aio.Serve
         request = getattr(pb, method.input_type.name)
         response = getattr(pb, method.output_type.name)
         factory = _HANDLER_FACTORIES[(method.client_streaming, method.server_streaming)]
+        behaviour = getattr(servicer, method.name)
         handlers[method.name] = factory(
-            getattr(servicer, method.name),
-            request_deserializer=(
+            behaviour if method.client_streaming else _refusing_malformed(servicer, behaviour),
+            request_deserializer=_lenient(
                 chunk_parser(pb.UpdateChunk)
                 if method.name in ("UploadUpdate", "Exchange")
                 else chunk_list_parser(pb.UpdateChunks, pb.UpdateChunk)
@@ -779,7 +848,7 @@ async def serve(
     )
     servicer = FederationServicer(coordinator, auth, metrics)
     add_federation_servicer(servicer, server)
-    health = health_aio.HealthServicer()
+    health = _CheckOnlyHealth()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
     credentials = _server_credentials(config)
     try:

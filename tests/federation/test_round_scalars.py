@@ -103,3 +103,24 @@ def test_failed_aggregations_and_refusals_are_counted_until_the_next_round(
     assert got["round/rejected_updates"] == [(1, 1.0), (2, 0.0)]  # a bad token is no update
     assert got["round/rejected_requests"] == [(1, 2.0), (2, 0.0)]
     assert got["round/missed_clients"] == [(1, 1.0), (2, 0.0)]
+
+
+def test_a_run_writes_at_most_64_robot_metric_names(tmp_path: Path) -> None:
+    # Prepare: robots name their metrics; a robot sending new names every round would add
+    # a TensorBoard series for each
+    logger = logging.getLogger(f"fedserver.test.{tmp_path.name}")
+    logger.setLevel(logging.INFO)
+    handler = attach(tmp_path / "tb", logger)
+    try:
+        # Execute: 3 rounds of 40 new names each
+        for version in (1, 2, 3):
+            names = {f"m_r{version}_{i}": 1.0 for i in range(40)}
+            log_event(logger, "update_accepted", client="a", **names)
+            log_event(logger, "aggregated", version=version, updates=1, missed="-", seconds=0.1)
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+    # Assert: the first 64 names are written (in every round they come), no more
+    tags = [t for t in scalars(tmp_path / "tb") if t.startswith("clients/")]
+    assert len(tags) == 64
+    assert {f"clients/r1_{i}" for i in range(40)} <= set(tags)
