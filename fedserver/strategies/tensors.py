@@ -214,9 +214,10 @@ def sort_columns(stack: Array) -> Array:
     """The columns of an (n x b) stack, each sorted, as the rows of a (b x n) array.
 
     Transposing first lets numpy's SIMD sort run on contiguous rows: about twice as fast as
-    sorting along axis 0.
+    sorting along axis 0. The result is always a copy: ``stack`` is left as it was (an n x 1
+    stack's ``.T`` is already contiguous, so ``ascontiguousarray`` would sort the caller's rows).
     """
-    rows = np.ascontiguousarray(stack.T)
+    rows = np.array(stack.T, order="C")
     rows.sort(axis=1)
     return rows
 
