@@ -90,6 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--state-dir", type=Path, help="durable state directory (default ./state)")
     p.add_argument("--initial-model", type=Path, help=".npz of the initial global model")
+    p.add_argument(
+        "--reset-strategy-state",
+        action="store_true",
+        default=None,
+        help="if the state dir's server-optimiser state is another strategy's, keep its "
+        "newest weights and start this strategy's state from zero (default: refuse to start)",
+    )
     p.add_argument("--max-upload-mb", type=float, help="largest accepted update (default 1024)")
     p.add_argument("--clip-norm", type=float, help="L2 bound applied to every update's delta")
     p.add_argument(
@@ -187,6 +194,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         "min_battery": args.min_battery,
         "state_dir": args.state_dir,
         "initial_model": args.initial_model,
+        "reset_strategy_state": args.reset_strategy_state,
         "max_upload_bytes": None if args.max_upload_mb is None else int(args.max_upload_mb * 2**20),
         "clip_norm": args.clip_norm,
         "norm_bound": args.norm_bound,

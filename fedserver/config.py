@@ -16,6 +16,7 @@ TOML layout (every key optional; flags given on the command line win)::
     norm_bound = 3.0            # adaptive bound: a multiple of the median update norm (0: off)
     max_num_samples = 1000000   # largest num_samples an update may claim
     sync_updates = false        # true: fsync each update before acknowledging it
+    reset_strategy_state = false  # true: a changed server optimiser starts from zero
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
     tls_cert = "certs/server.pem"   # TLS (required off loopback unless insecure = true)
@@ -268,6 +269,13 @@ class ServerConfig:
     each update was most of a large upload's time on this project's disk (BENCHMARKS.md)."""
     keep_versions: int = 8
     """Model files kept on disk (older ones are pruned; their metadata stays)."""
+    reset_strategy_state: bool = False
+    """At start, when the newest version's strategy state was written by a strategy whose
+    state means something else (another server optimiser, e.g. fedadam then fedavg, or adam
+    then yogi): ``false`` (the default) refuses to start, naming both; ``true`` keeps that
+    version's weights and starts the configured strategy's state from zero. Until the next
+    version is published the old state stays the newest on disk, so a restart in between
+    needs it again."""
     metrics_port: int | None = None
     """Serve Prometheus metrics on 127.0.0.1:PORT when set."""
     log_format: str = "text"

@@ -64,7 +64,14 @@ from fedserver.errors import (
 from fedserver.logfmt import log_event
 from fedserver.metrics import Metrics
 from fedserver.sampling import Cohort, Sampler, unavailable_reason
-from fedserver.store import Arrays, StateStore, TensorFileWriter, UpdateRecord, read_npz
+from fedserver.store import (
+    Arrays,
+    SavedState,
+    StateStore,
+    TensorFileWriter,
+    UpdateRecord,
+    read_npz,
+)
 from fedserver.strategies import (
     AggregationError,
     ClientUpdate,
@@ -183,6 +190,11 @@ class _Outcome:
     """The batch's delta norms after the bound (remembered for later bounds)."""
 
 
+class StrategyStateMismatchError(RuntimeError):
+    """The state directory's strategy state belongs to another strategy (the message names
+    the version, both strategies and how to proceed); nothing was changed."""
+
+
 class Coordinator:
     """Owns the global model, the registry of clients and the open round."""
 
@@ -198,6 +210,12 @@ class Coordinator:
         self.strategy = strategy
         self.store = store
         self.metrics = metrics
+        self._written_by: dict[str, Any] = {
+            "strategy": config.strategy,
+            "params": {k: str(v) for k, v in sorted(config.strategy_params.items())},
+            "state": strategy.state_identity(),
+        }
+        """Stored with every version's strategy state: who wrote it (checked at start)."""
         self._lock = asyncio.Lock()
         self._changed = asyncio.Condition()
         self._version = -1
@@ -337,7 +355,9 @@ class Coordinator:
 
         A damaged newest version (checksum, truncation) is moved to ``corrupt/`` and the
         previous kept version is published again as a *new* version: versions only move
-        forward, so robots holding the damaged one are handed the recovered one."""
+        forward, so robots holding the damaged one are handed the recovered one. State that
+        reads back intact but is another strategy's is not damage: see
+        :meth:`_restore_strategy`."""
         latest = self.store.latest_version()
         if latest is None:
             return
@@ -345,8 +365,7 @@ class Coordinator:
         for version in self.store.kept_versions():
             try:
                 arrays = self.store.load_model(version)
-                state = self.store.load_strategy_state(version)
-                self.strategy.load_state_dict(cast("dict[str, npt.NDArray[np.floating]]", state))
+                saved = self.store.read_strategy_state(version)
             except (OSError, ValueError) as exc:
                 log_event(
                     log, "model_corrupt", level=logging.ERROR, version=version, error=str(exc)
@@ -354,6 +373,7 @@ class Coordinator:
                 self.store.quarantine(version)
                 damaged.append(version)
                 continue
+            state = self._restore_strategy(version, saved)
             if version != latest:
                 self._recover(latest, version, arrays, state)
                 return
@@ -371,10 +391,52 @@ class Coordinator:
             "from it"
         )
 
+    def _restore_strategy(self, version: int, saved: SavedState) -> Arrays:
+        """Load ``saved`` into the strategy and return it; or, if it was written by a strategy
+        whose state means something else, raise ``StrategyStateMismatchError`` (nothing
+        moved), or with ``reset_strategy_state`` start from empty state and return that."""
+        reason = ""
+        if not _mismatch(saved, self.strategy.state_identity()):
+            try:
+                self.strategy.load_state_dict(
+                    cast("dict[str, npt.NDArray[np.floating]]", saved.arrays)
+                )
+                return saved.arrays
+            except ValueError as exc:  # (keys it does not keep: also state from before records)
+                reason = f": {exc}"
+        written = _writer(saved.written_by)
+        configured = _writer(self._written_by)
+        if not self.config.reset_strategy_state:
+            raise StrategyStateMismatchError(
+                f"{self.store.root}: version {version}'s strategy state was written by "
+                f"{written}, which this server, configured with {configured}, cannot use"
+                f"{reason}. Nothing was changed. Restart with the strategy that wrote it, or "
+                "pass --reset-strategy-state (reset_strategy_state = true in [server]) to keep "
+                f"version {version}'s weights and start the state of strategy "
+                f"{self.config.strategy!r} from zero"
+            )
+        log_event(
+            log,
+            "strategy_state_reset",
+            level=logging.WARNING,
+            version=version,
+            written_by=written,
+            configured=configured,
+            reason=reason.removeprefix(": ") or "another state",
+        )
+        self.strategy.load_state_dict({})
+        return {}
+
     def _recover(self, latest: int, source: int, arrays: Arrays, state: Arrays) -> None:
         version = latest + 1
         round_number = min(version + 1, self.config.rounds) if self.synchronous else 0
-        self.store.commit_version(version, arrays, round_number=round_number, strategy_state=state)
+        self.store.commit_version(
+            version,
+            arrays,
+            round_number=round_number,
+            strategy_state=state,
+            strategy_record=self._written_by,
+        )
         log_event(
             log,
             "model_recovered",
@@ -1074,6 +1136,7 @@ class Coordinator:
                         round_number=min(version, rounds),
                         applied=applied,
                         strategy_state=state,
+                        strategy_record=self._written_by,
                         meta=meta,
                         missed=[(c, closed) for c in sealed.missed] if sealed else (),
                     )
@@ -1174,6 +1237,7 @@ class Coordinator:
                 round_number=self.round,
                 applied=sorted(applied),
                 strategy_state=state,
+                strategy_record=self._written_by,
                 meta=meta,
                 missed=[(c, self.round) for c in missed],
                 remove_applied=len(applied) <= _REMOVE_INLINE,  # else after the lock is released
@@ -1581,6 +1645,30 @@ class Coordinator:
     def _gauge_clients(self) -> None:
         if self.metrics:
             self.metrics.set_clients(len(self._active))
+
+
+def _identity(state: object) -> str:
+    """A strategy's ``state_identity`` as text: ``server_opt=adam``."""
+    if not isinstance(state, Mapping):
+        return repr(state)
+    return ", ".join(f"{k}={v}" for k, v in sorted(state.items())) or "(none)"
+
+
+def _mismatch(saved: SavedState, identity: Mapping[str, str]) -> bool:
+    """Whether ``saved``'s record says it is another strategy's state than ``identity``'s
+    (False if it holds no state, or no record)."""
+    if not saved.arrays or saved.written_by is None:
+        return False
+    return bool(saved.written_by.get("state") != identity)
+
+
+def _writer(record: Mapping[str, Any] | None) -> str:
+    """Who wrote a version's strategy state (``Coordinator._written_by``), as text."""
+    if record is None:
+        return "a strategy this server did not record (the state predates the record)"
+    params = record.get("params") or {}
+    shown = f" -S {' -S '.join(f'{k}={v}' for k, v in params.items())}" if params else ""
+    return f"strategy {record.get('strategy')!r}{shown} (state: {_identity(record.get('state'))})"
 
 
 _BLOCK = 1 << 16

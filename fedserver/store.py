@@ -6,7 +6,8 @@ Layout of a state directory::
     state.db                 SQLite (WAL, synchronous=FULL): versions, clients, updates, missed,
                              meta, and the credentials (fedserver.auth)
     models/v00000012.fedrlt     global model version 12 (raw tensor file, see below)
-    models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12
+    models/v00000012.opt.fedrlt the strategy's optimiser state after producing version 12, and
+                             which strategy wrote it (``SavedState``)
     updates/<update_id>.fedrlt  an accepted update not yet folded into a version (its header
                              names the update)
     updates/.spare.N.tmp     a folded update's file, kept for one version to be overwritten
@@ -115,6 +116,21 @@ class UpdateRecord:
     metrics: dict[str, float]
     received: float
     applied_version: int | None = None
+
+
+_WRITTEN_BY = "strategy.written_by"
+"""Key of the JSON record (as uint8) of who wrote a state file; the strategies' own keys are
+``opt.*`` and ``agg.*`` (``fedserver.strategies.synchronous``)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SavedState:
+    """A version's strategy state as read back: its arrays and who wrote them."""
+
+    arrays: Arrays
+    written_by: dict[str, Any] | None
+    """The ``strategy_record`` passed to :meth:`StateStore.commit_version`; None for a version
+    without state, or one written before the record was kept."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -459,12 +475,28 @@ class StateStore:
         return read_tensors(self.model_path(version))
 
     def load_strategy_state(self, version: int) -> Arrays:
+        return self.read_strategy_state(version).arrays
+
+    def read_strategy_state(self, version: int) -> SavedState:
+        """Version ``version``'s strategy state. Raises ``OSError`` or ``CorruptFileError``
+        (a ``ValueError``) for a missing or damaged file; nothing else."""
         row = self._db.execute(
             "SELECT has_state FROM versions WHERE version = ?", (version,)
         ).fetchone()
         if row is None or not row[0]:
-            return {}
-        return read_tensors(self._state_path(version))
+            return SavedState(arrays={}, written_by=None)
+        path = self._state_path(version)
+        arrays = read_tensors(path)
+        record = arrays.pop(_WRITTEN_BY, None)
+        if record is None:
+            return SavedState(arrays=arrays, written_by=None)
+        try:
+            written_by = json.loads(record.tobytes())
+            if not isinstance(written_by, dict):
+                raise TypeError(type(written_by).__name__)
+        except (ValueError, TypeError) as exc:  # (passed its checksum: written so by a bug)
+            raise CorruptFileError(f"{path}: malformed {_WRITTEN_BY} ({exc})") from None
+        return SavedState(arrays=arrays, written_by=written_by)
 
     def commit_version(
         self,
@@ -474,15 +506,18 @@ class StateStore:
         round_number: int,
         applied: Iterable[str] = (),
         strategy_state: Mapping[str, npt.NDArray[np.generic]] | None = None,
+        strategy_record: Mapping[str, Any] | None = None,
         meta: Mapping[str, str] | None = None,
         missed: Iterable[tuple[str, int]] = (),
         remove_applied: bool = True,
     ) -> None:
         """Persist a new global version and mark the updates folded into it, atomically
         (``meta`` entries and the ``missed`` rows, (client id, round) of the clients whose
-        update missed the round, are written in the same transaction). Their files are
-        removed then, or with ``remove_applied=False`` left to :meth:`remove_update_files` (a
-        crash before that leaves them to the next start's cleanup).
+        update missed the round, are written in the same transaction; a ``strategy_state`` is
+        stored with ``strategy_record``, JSON saying which strategy wrote it, read back by
+        :meth:`read_strategy_state`). Their files are removed then, or with
+        ``remove_applied=False`` left to :meth:`remove_update_files` (a crash before that
+        leaves them to the next start's cleanup).
 
         Once the transaction has committed nothing here raises for the removal of files (it
         logs what it left); an exception raised after the COMMIT (the ``synchronous`` reset)
@@ -493,7 +528,8 @@ class StateStore:
             raise ValueError(f"version {version} would not advance past {latest}")
         write_tensors_atomic(self.model_path(version), arrays)
         if strategy_state:
-            write_tensors_atomic(self._state_path(version), strategy_state)
+            record = {} if strategy_record is None else {_WRITTEN_BY: _json_array(strategy_record)}
+            write_tensors_atomic(self._state_path(version), {**strategy_state, **record})
         applied = list(applied)
         self._sync_update_files(self._unsynced - set(applied))
         transaction = self._transaction(durable=True)
@@ -845,6 +881,10 @@ class StateStore:
         for path in self.updates.glob("*.fedrlt"):
             if path.stem not in pending:
                 path.unlink(missing_ok=True)
+
+
+def _json_array(value: Mapping[str, Any]) -> npt.NDArray[np.uint8]:
+    return np.frombuffer(json.dumps(value, sort_keys=True).encode(), dtype=np.uint8)
 
 
 def _unlink(path: str, failed: list[tuple[str, OSError]]) -> list[tuple[str, OSError]]:

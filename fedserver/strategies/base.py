@@ -86,8 +86,15 @@ class Strategy(ABC):
         """Server-side optimiser state to persist with each global version (default: none)."""
         return {}
 
+    def state_identity(self) -> dict[str, str]:
+        """What gives ``state_dict``'s arrays their meaning. The server stores it with the
+        state and, after a restart, refuses state stored under another identity: keys alone
+        do not tell Adam's second moment from Yogi's. Default: the strategy's name."""
+        return {"strategy": self.name}
+
     def load_state_dict(self, state: dict[str, Array]) -> None:
-        """Restore what ``state_dict`` returned, after a server restart."""
+        """Restore what ``state_dict`` returned, after a server restart (``ValueError`` for
+        state this strategy does not keep)."""
         if state:
             raise ValueError(f"strategy {self.name!r} has no state, got keys {sorted(state)}")
 

@@ -118,6 +118,13 @@ class PseudoGradientStrategy(Strategy):
             state[f"{PREVIOUS_PREFIX}{i}"] = tensor.copy()
         return state
 
+    def state_identity(self) -> dict[str, str]:
+        """The server optimiser, and the aggregator if it keeps the previous aggregate: the
+        rest of the configuration (the rule, learning rates, decays) may change between
+        restarts without making the state wrong."""
+        history = {"history": self.aggregator.name} if self.aggregator.uses_history else {}
+        return {"server_opt": self.optimiser.name, **history}
+
     def load_state_dict(self, state: dict[str, Array]) -> None:
         unknown = [k for k in state if not k.startswith((OPT_PREFIX, PREVIOUS_PREFIX))]
         if unknown:
