@@ -31,7 +31,8 @@ updates a rule tolerates:
   ``argmin_v sum_i a_i max(eps, ||v - x_i||)`` by Weiszfeld iterations
   ``v <- sum_i b_i x_i / sum_i b_i``, ``b_i = a_i / max(eps, ||v - x_i||)`` (Pillutla et al. 2022).
   Breakdown point 1/2: with h honest and ``n - h < h`` faulty deltas, ``||v - z|| <= 2 h r /
-  (2h - n)`` for ``r`` the honest deltas' largest distance from any point ``z``.
+  (2h - n)`` for ``r`` the honest deltas' largest distance from any point ``z``. With weights
+  it is half of the total *weight*, so the strategies use it unweighted (``GeometricMedian``).
 * ``centered_clip(deltas, tau, center=None, iters=3)``: ``v <- v + (1/n) sum_i clip_tau(x_i - v)``
   with ``clip_tau(z) = z min(1, tau/||z||)``, from ``v = center`` (Karimireddy et al. 2021); the
   strategies use the previous aggregate as center. ``||v - center|| <= iters * tau`` always.

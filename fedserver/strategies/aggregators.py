@@ -61,7 +61,9 @@ class Aggregator(ABC):
 def _weighted() -> Any:
     """The ``weighted`` parameter of Mean and GeometricMedian (declared once for both)."""
     return param(
-        False, help="weight each update by its num_samples (false: uniform, as in the paper)"
+        False,
+        help="weight each update by its num_samples (false: uniform, as in the paper); "
+        "geomed refuses true (not robust: SECURITY.md)",
     )
 
 
@@ -157,11 +159,17 @@ class Bulyan(Aggregator):
 
 @dataclass(frozen=True, kw_only=True)
 class GeometricMedian(Aggregator):
-    """Smoothed geometric median by Weiszfeld iterations (RFA); tolerates f < n/2."""
+    """Smoothed geometric median by Weiszfeld iterations (RFA); tolerates f < n/2.
+
+    Uniform only: weighted by ``num_samples`` it would tolerate faulty updates up to half of
+    the total *weight*, and a sample count is whatever a robot claims (up to the server's
+    ``max_num_samples``), so one robot claiming the cap could be the aggregate. Bounding each
+    share instead would make robustness depend on a clip threshold the honest robots' counts
+    must not exceed; refusing keeps the rule's guarantee the one it documents."""
 
     name: ClassVar[str] = "geomed"
     weighted: bool = _weighted()
-    """Weight each delta by its ``num_samples`` in the objective."""
+    """Refused if true (see the class docstring); kept so the refusal can say why."""
     eps: float = param(
         1e-6, name="geomed_eps", low=0.0, low_open=True, help="Weiszfeld smoothing nu"
     )
@@ -174,11 +182,19 @@ class GeometricMedian(Aggregator):
     def __post_init__(self) -> None:
         check_params(self)
         require(math.isfinite(self.tol) and self.tol >= 0, "tol", "must be >= 0", self.tol)
+        require(
+            not self.weighted,
+            "weighted",
+            "must be false for geomed: weighted by the num_samples robots claim, one robot "
+            "claiming max_num_samples can outweigh all others and be the aggregate (the "
+            "median tolerates faulty updates up to half of the weight, not of the robots); "
+            "use geomed unweighted, or mean with weighted=true among trusted robots only",
+            self.weighted,
+        )
 
     def _aggregate(self, batch: Batch) -> Weights:
-        weights = [float(s) for s in batch.num_samples] if self.weighted else None
         return agg.geometric_median(
-            batch.deltas, weights, eps=self.eps, max_iter=self.max_iter, tol=self.tol
+            batch.deltas, eps=self.eps, max_iter=self.max_iter, tol=self.tol
         )
 
 

@@ -289,7 +289,7 @@ _SPECS: tuple[StrategySpec, ...] = (
     _fedavg("krum", "synchronous Krum (Blanchard et al. 2017)", aggregator="krum"),
     _fedavg("multikrum", "synchronous Multi-Krum", aggregator="multikrum"),
     _fedavg("bulyan", "synchronous Bulyan (El Mhamdi et al. 2018)", aggregator="bulyan"),
-    _fedavg("geomed", "synchronous geometric median, RFA (Pillutla et al. 2022)",
+    _fedavg("geomed", "synchronous geometric median, RFA (Pillutla et al. 2022); unweighted",
             aggregator="geomed"),
     _fedavg("centered_clip", "synchronous centered clipping (Karimireddy et al. 2021)",
             aggregator="centered_clip"),

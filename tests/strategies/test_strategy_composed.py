@@ -13,6 +13,7 @@ from fedserver.strategies import (
     ClientUpdate,
     FedAvg,
     FedAvgConfig,
+    GeometricMedian,
     Krum,
     Mean,
     Median,
@@ -164,3 +165,22 @@ def test_centered_clip_strategy_centres_on_previous_aggregate() -> None:
 
     np.testing.assert_allclose(first[0], [1.0])
     np.testing.assert_allclose(second[0], [2.0])
+
+
+def test_geomed_ignores_a_claimed_sample_count() -> None:
+    # Prepare: 9 honest robots at 40k samples, one sign-flipping robot at 3x length claiming
+    # the cap of 10^6 (73 % of the weight, had the rule been weighted)
+    rng = np.random.default_rng(0)
+    direction = rng.standard_normal(50)
+    direction /= np.linalg.norm(direction)
+    honest = [direction + rng.standard_normal(50) * 0.05 for _ in range(9)]
+    updates = [update(list(h), 40_000, cid=f"h{i}") for i, h in enumerate(honest)]
+    updates.append(update(list(-3.0 * direction), 1_000_000, cid="attacker"))
+    strategy = FedAvg(FedAvgConfig(aggregator=GeometricMedian()))
+
+    # Execute
+    new = strategy.aggregate([np.zeros(50, dtype=np.float32)], updates)
+
+    # Assert: the aggregate stays with the honest robots
+    cosine = float(new[0] @ direction / np.linalg.norm(new[0]))
+    assert cosine > 0.99

@@ -97,14 +97,26 @@ def test_optimiser_aliases(name: str, params: dict[str, object], optimiser: obje
         ("multikrum", {}, Krum(f=1, m=None)),
         ("multikrum", {"m": "none"}, Krum(f=1, m=None)),
         ("bulyan", {"f": 0}, Bulyan(f=0)),
-        ("geomed", {"weighted": "yes", "geomed_iters": "7"},
-         GeometricMedian(weighted=True, max_iter=7)),
+        ("geomed", {"geomed_iters": "7"}, GeometricMedian(max_iter=7)),
         ("centered_clip", {"clip_tau": "0.5"}, CenteredClip(tau=0.5)),
         ("fedavg", {"aggregator": "centered_clip", "clip_iters": 1}, CenteredClip(iters=1)),
     ],
 )  # fmt: skip
 def test_aggregator_aliases(name: str, params: dict[str, object], aggregator: object) -> None:
     assert composed(name, params).aggregator == aggregator
+
+
+@pytest.mark.parametrize(
+    ("name", "params"),
+    [
+        ("geomed", {"weighted": "true"}),
+        ("fedavg", {"aggregator": "geomed", "weighted": True}),
+        ("fedbuff", {"aggregator": "geomed", "weighted": "yes", "buffer_size": "3"}),
+    ],
+)
+def test_weighted_geomed_is_refused_saying_why(name: str, params: dict[str, object]) -> None:
+    with pytest.raises(ValueError, match=r"weighted must be false for geomed.*half of the weight"):
+        make_strategy(name, params)
 
 
 def test_fedprox_announces_mu() -> None:
