@@ -10,9 +10,11 @@ The rules, with ``x_i`` delta i, ``n`` the batch size and ``f`` the number of fa
 updates a rule tolerates:
 
 * ``fedavg(deltas, weights=None)``: ``g = sum_i p_i x_i`` with ``p_i = 1/n`` (McMahan et al. 2017,
-  the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked in-place
-  accumulation keeps it at memory bandwidth: for 100 x 1M float32, about 0.9x (uniform) and
-  1.4x (weighted) the time of a bare ``acc += x_i`` loop (``bench/bench_strategies.py``).
+  the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked
+  accumulation in float64 (a cache-sized block at a time) gives the correctly rounded mean in
+  the deltas' dtype; the float32-to-float64 conversion makes it, for 100 x 1M float32, about
+  2x (uniform) and 2.8x (weighted) the time of a bare float32 ``acc += x_i`` loop
+  (``bench/bench_strategies.py``). The server streams the plain mean instead (float64 too).
 * ``coordinate_median(deltas)``: per coordinate, the median; the mean of the two middle values for
   even n. Any ``f < n/2`` faulty values leave every coordinate within the honest values' range
   (Yin et al. 2018).

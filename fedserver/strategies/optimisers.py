@@ -81,9 +81,13 @@ class ServerOptimiser(ABC):
     def _slot(
         self, state: Mapping[str, Array], slot: str, grads: Weights, fill: float
     ) -> list[Array]:
-        """The ``slot`` arrays for every tensor, initialised to ``fill`` when state is empty."""
+        """The ``slot`` arrays for every tensor, initialised to ``fill`` when state is empty: at
+        least float32, so a float16 model's second moment does not round ``g**2`` away."""
         if not state:
-            return [np.full(g.shape, fill, dtype=result_dtype(g)) for g in grads]
+            return [
+                np.full(g.shape, fill, dtype=np.promote_types(result_dtype(g), np.float32))
+                for g in grads
+            ]
         arrays = [state[f"{slot}.{i}"] for i in range(len(grads))]
         for i, (a, g) in enumerate(zip(arrays, grads, strict=True)):
             if a.shape != g.shape:
@@ -167,7 +171,10 @@ class _Adaptive(ServerOptimiser):
         m = [
             self.beta1 * a + (1.0 - self.beta1) * g for a, g in zip(old_m, pseudo_grad, strict=True)
         ]
-        v = [self._second_moment(a, np.square(g)) for a, g in zip(old_v, pseudo_grad, strict=True)]
+        v = [
+            self._second_moment(a, np.square(g, dtype=a.dtype))
+            for a, g in zip(old_v, pseudo_grad, strict=True)
+        ]
         steps: list[Array] = [
             self.lr * a / (np.sqrt(b) + self.tau) for a, b in zip(m, v, strict=True)
         ]

@@ -6,8 +6,10 @@ buffered asynchronous aggregation (``FedBuff``, in ``asynchronous``):
     g     = aggregator([s(staleness_i) * delta_i for each update i], num_samples)
     w_new = optimiser.step(w, g)
 
-It owns the optimiser state and, for history-using aggregators (centered clipping), the previous
-aggregate, and exposes both through ``state_dict``. State changes only when ``aggregate``
+The batch is put in (client id, staleness) order first, and the rules sum in float64, so the
+order updates arrived in changes no bit of the result. It owns the optimiser state and, for
+history-using aggregators (centered clipping), the previous aggregate, and exposes both
+through ``state_dict``. State changes only when ``aggregate``
 succeeds, so a failed batch leaves the strategy exactly as it was.
 """
 
@@ -93,8 +95,11 @@ class PseudoGradientStrategy(Strategy):
                     f"update from {update.client_id!r} is {update.staleness} versions stale; "
                     f"{self.name} accepts at most {self.max_staleness}"
                 )
-        deltas = [_scaled(u.delta, self.staleness(u.staleness)) for u in updates]
-        pseudo_grad = self.aggregator(deltas, [u.num_samples for u in updates], self._previous)
+        # (a client has at most one update per base version in a batch: a total order, so
+        # arrival order changes no bit of the result)
+        ordered = sorted(updates, key=lambda u: (u.client_id, u.staleness))
+        deltas = [_scaled(u.delta, self.staleness(u.staleness)) for u in ordered]
+        pseudo_grad = self.aggregator(deltas, [u.num_samples for u in ordered], self._previous)
         return self.apply(global_weights, pseudo_grad)
 
     def stream_weights(self, num_samples: int, staleness: int) -> tuple[float, float] | None:

@@ -102,50 +102,53 @@ def _block_len(itemsize: int, rows: int = 1, budget: int = BLOCK_BYTES) -> int:
 
 
 def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> Weights:
-    """``sum_i coeffs[i] * points[i]`` per tensor, in the points' dtype.
+    """``sum_i coeffs[i] * points[i]`` per tensor, accumulated in float64, in the points' dtype.
 
-    Blocked so the accumulator and the scaled temporary stay in cache: each update's block is read
-    once, which keeps this within a small factor of a plain in-place sum.
+    Blocked so the float64 accumulator and the scaled temporary stay in cache: each update's
+    block is read once, which keeps this within a small factor of a plain in-place sum, and
+    the float64 sum makes the rounded result (almost always) the same whatever the order.
     """
     check_batch(points)
     if len(coeffs) != len(points):
         raise ValueError(f"{len(coeffs)} coefficients for {len(points)} updates")
-    scalars = [float(c) for c in coeffs]  # Python floats: no float64 upcast of float32 arrays
+    scalars = [float(c) for c in coeffs]  # (dtype=float64 below: a Python float alone is weak)
     out: Weights = []
     for t, template in enumerate(points[0]):
-        dtype = result_dtype(template)
         flats = [_flat(p[t]) for p in points]
-        acc = np.empty(template.size, dtype=dtype)
-        step = _block_len(dtype.itemsize)
-        tmp = np.empty(min(step, acc.size), dtype=dtype)
-        for start in range(0, acc.size, step):
-            block = acc[start : start + step]
+        result = np.empty(template.size, dtype=result_dtype(template))
+        step = _block_len(8)
+        acc = np.empty(min(step, result.size))
+        tmp = np.empty_like(acc)
+        for start in range(0, result.size, step):
+            block = acc[: min(step, result.size - start)]
             scratch = tmp[: block.size]
-            np.multiply(flats[0][start : start + step], scalars[0], out=block)
+            np.multiply(flats[0][start : start + step], scalars[0], out=block, dtype=np.float64)
             for flat, c in zip(flats[1:], scalars[1:], strict=True):
-                np.multiply(flat[start : start + step], c, out=scratch)
+                np.multiply(flat[start : start + step], c, out=scratch, dtype=np.float64)
                 np.add(block, scratch, out=block)
-        out.append(acc.reshape(template.shape))
+            result[start : start + block.size] = block
+        out.append(result.reshape(template.shape))
     return out
 
 
 def mean(points: Sequence[Weights]) -> Weights:
-    """Uniform mean per tensor, by blocked in-place summation then one scaling pass."""
+    """Uniform mean per tensor: a blocked in-place sum in float64, scaled block by block."""
     check_batch(points)
     scale = 1.0 / len(points)
     out: Weights = []
     for t, template in enumerate(points[0]):
-        dtype = result_dtype(template)
         flats = [_flat(p[t]) for p in points]
-        acc = np.empty(template.size, dtype=dtype)
-        step = _block_len(dtype.itemsize)
-        for start in range(0, acc.size, step):
-            block = acc[start : start + step]
-            np.copyto(block, flats[0][start : start + step], casting="same_kind")
+        result = np.empty(template.size, dtype=result_dtype(template))
+        step = _block_len(8)
+        acc = np.empty(min(step, result.size))
+        for start in range(0, result.size, step):
+            block = acc[: min(step, result.size - start)]
+            np.copyto(block, flats[0][start : start + step])
             for flat in flats[1:]:
                 np.add(block, flat[start : start + step], out=block)
-        np.multiply(acc, scale, out=acc)
-        out.append(acc.reshape(template.shape))
+            np.multiply(block, scale, out=block)
+            result[start : start + block.size] = block
+        out.append(result.reshape(template.shape))
     return out
 
 
