@@ -88,7 +88,14 @@ class Limits:
     turn (one always goes through)."""
     pending_memory_mb: float = 2048.0
     """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
-    (they always are on disk) and are read back when the round closes."""
+    (they always are on disk) and are read back when the round closes.
+
+    This bounds what is held *between* arrivals, not the peak when a round closes. The plain
+    mean streams and needs about one model more. A batch rule (median, trimmed mean, Krum,
+    Bulyan, geomed, centered clipping, FedAsync) reads every update of the batch back and
+    builds its delta: about 2 x n x model bytes at close (n updates; a norm-bounded or stale
+    FedBuff update adds a copy), e.g. 8 GB for 1,000 robots x 4 MB with ``median``. Size the
+    host for that, or keep robust rounds to fewer robots (``min_clients``, ``--sample``)."""
     stream_idle_timeout: float = 30.0
     """An upload that sends nothing for this long is cut (slow-loris), its file deleted."""
     upload_timeout: float = 900.0
