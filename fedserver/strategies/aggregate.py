@@ -11,10 +11,10 @@ updates a rule tolerates:
 
 * ``fedavg(deltas, weights=None)``: ``g = sum_i p_i x_i`` with ``p_i = 1/n`` (McMahan et al. 2017,
   the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked
-  accumulation in float64 (a cache-sized block at a time) gives the correctly rounded mean in
-  the deltas' dtype; the float32-to-float64 conversion makes it, for 100 x 1M float32, about
-  2x (uniform) and 2.8x (weighted) the time of a bare float32 ``acc += x_i`` loop
-  (``bench/bench_strategies.py``). The server streams the plain mean instead (float64 too).
+  accumulation (a cache-sized block at a time) in the deltas' dtype, float32 at least (a
+  float16 model's mean is rounded once), keeps it, for 100 x 1M float32, within 2x of a bare
+  ``acc += x_i`` loop (``bench/bench_strategies.py``). The server streams the plain mean
+  instead (in float64).
 * ``coordinate_median(deltas)``: per coordinate, the median; the mean of the two middle values for
   even n. Any ``f < n/2`` faulty values leave every coordinate within the honest values' range
   (Yin et al. 2018).

@@ -6,8 +6,8 @@ buffered asynchronous aggregation (``FedBuff``, in ``asynchronous``):
     g     = aggregator([s(staleness_i) * delta_i for each update i], num_samples)
     w_new = optimiser.step(w, g)
 
-The batch is put in (client id, staleness) order first, and the rules sum in float64, so the
-order updates arrived in changes no bit of the result. It owns the optimiser state and, for
+The batch is put in (client id, staleness) order first, so the order updates arrived in
+changes no bit of the result. It owns the optimiser state and, for
 history-using aggregators (centered clipping), the previous aggregate, and exposes both
 through ``state_dict``. State changes only when ``aggregate``
 succeeds, so a failed batch leaves the strategy exactly as it was.

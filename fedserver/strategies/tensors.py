@@ -101,53 +101,73 @@ def _block_len(itemsize: int, rows: int = 1, budget: int = BLOCK_BYTES) -> int:
     return max(1024, budget // (itemsize * rows))
 
 
-def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> Weights:
-    """``sum_i coeffs[i] * points[i]`` per tensor, accumulated in float64, in the points' dtype.
+def _accumulator(template: Array) -> tuple[np.dtype[np.floating], np.dtype[np.floating]]:
+    """(result dtype, accumulator dtype): sums run in float32 at least, so a float16 model's
+    aggregate is rounded once, not at every addition; float32 sums stay float32 (a float64
+    accumulator doubles the cost of FedAvg's batch mean, and arrival order no longer changes
+    the bits: the strategies order their batch)."""
+    dtype = result_dtype(template)
+    return dtype, np.promote_types(dtype, np.float32)
 
-    Blocked so the float64 accumulator and the scaled temporary stay in cache: each update's
-    block is read once, which keeps this within a small factor of a plain in-place sum, and
-    the float64 sum makes the rounded result (almost always) the same whatever the order.
+
+def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> Weights:
+    """``sum_i coeffs[i] * points[i]`` per tensor, in the points' dtype (summed in float32 at
+    least), in the order given.
+
+    Blocked so the accumulator and the scaled temporary stay in cache: each update's block is
+    read once, which keeps this within a small factor of a plain in-place sum.
     """
     check_batch(points)
     if len(coeffs) != len(points):
         raise ValueError(f"{len(coeffs)} coefficients for {len(points)} updates")
-    scalars = [float(c) for c in coeffs]  # (dtype=float64 below: a Python float alone is weak)
+    scalars = [float(c) for c in coeffs]  # Python floats: no float64 upcast of float32 arrays
     out: Weights = []
     for t, template in enumerate(points[0]):
+        dtype, acc_dtype = _accumulator(template)
         flats = [_flat(p[t]) for p in points]
-        result = np.empty(template.size, dtype=result_dtype(template))
-        step = _block_len(8)
-        acc = np.empty(min(step, result.size))
-        tmp = np.empty_like(acc)
+        result = np.empty(template.size, dtype=dtype)
+        direct = acc_dtype == dtype
+        step = _block_len(acc_dtype.itemsize)
+        acc = result if direct else np.empty(min(step, result.size), dtype=acc_dtype)
+        tmp = np.empty(min(step, result.size), dtype=acc_dtype)
         for start in range(0, result.size, step):
-            block = acc[: min(step, result.size - start)]
-            scratch = tmp[: block.size]
-            np.multiply(flats[0][start : start + step], scalars[0], out=block, dtype=np.float64)
+            size = min(step, result.size - start)
+            block = acc[start : start + size] if direct else acc[:size]
+            scratch = tmp[:size]
+            np.multiply(flats[0][start : start + step], scalars[0], out=block, dtype=acc_dtype)
             for flat, c in zip(flats[1:], scalars[1:], strict=True):
-                np.multiply(flat[start : start + step], c, out=scratch, dtype=np.float64)
+                np.multiply(flat[start : start + step], c, out=scratch, dtype=acc_dtype)
                 np.add(block, scratch, out=block)
-            result[start : start + block.size] = block
+            if not direct:
+                result[start : start + size] = block
         out.append(result.reshape(template.shape))
     return out
 
 
 def mean(points: Sequence[Weights]) -> Weights:
-    """Uniform mean per tensor: a blocked in-place sum in float64, scaled block by block."""
+    """Uniform mean per tensor, by blocked in-place summation (in float32 at least) and
+    scaling, in the order given."""
     check_batch(points)
     scale = 1.0 / len(points)
     out: Weights = []
     for t, template in enumerate(points[0]):
+        dtype, acc_dtype = _accumulator(template)
         flats = [_flat(p[t]) for p in points]
-        result = np.empty(template.size, dtype=result_dtype(template))
-        step = _block_len(8)
-        acc = np.empty(min(step, result.size))
+        result = np.empty(template.size, dtype=dtype)
+        direct = acc_dtype == dtype
+        step = _block_len(acc_dtype.itemsize)
+        acc = result if direct else np.empty(min(step, result.size), dtype=acc_dtype)
         for start in range(0, result.size, step):
-            block = acc[: min(step, result.size - start)]
-            np.copyto(block, flats[0][start : start + step])
+            size = min(step, result.size - start)
+            block = acc[start : start + size] if direct else acc[:size]
+            np.copyto(block, flats[0][start : start + step], casting="same_kind")
             for flat in flats[1:]:
                 np.add(block, flat[start : start + step], out=block)
-            np.multiply(block, scale, out=block)
-            result[start : start + block.size] = block
+            if not direct:
+                np.multiply(block, scale, out=block)
+                result[start : start + size] = block
+        if direct:
+            np.multiply(result, scale, out=result)
         out.append(result.reshape(template.shape))
     return out
 
