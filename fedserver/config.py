@@ -16,6 +16,7 @@ TOML layout (every key optional; flags given on the command line win)::
     norm_bound = 3.0            # adaptive bound: a multiple of the median update norm (0: off)
     max_num_samples = 1000000   # largest num_samples an update may claim
     sync_updates = false        # true: fsync each update before acknowledging it
+    reset_strategy_state = false  # true: a changed server optimiser starts from zero
     metrics_port = 9100         # optional Prometheus endpoint (127.0.0.1)
     log_format = "text"         # or "json"
     tls_cert = "certs/server.pem"   # TLS (required off loopback unless insecure = true)
@@ -88,7 +89,14 @@ class Limits:
     turn (one always goes through)."""
     pending_memory_mb: float = 2048.0
     """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
-    (they always are on disk) and are read back when the round closes."""
+    (they always are on disk) and are read back when the round closes.
+
+    This bounds what is held *between* arrivals, not the peak when a round closes. The plain
+    mean streams and needs about one model more. A batch rule (median, trimmed mean, Krum,
+    Bulyan, geomed, centered clipping, FedAsync) reads every update of the batch back and
+    builds its delta: about 2 x n x model bytes at close (n updates; a norm-bounded or stale
+    FedBuff update adds a copy), e.g. 8 GB for 1,000 robots x 4 MB with ``median``. Size the
+    host for that, or keep robust rounds to fewer robots (``min_clients``, ``--sample``)."""
     stream_idle_timeout: float = 30.0
     """An upload that sends nothing for this long is cut (slow-loris), its file deleted."""
     upload_timeout: float = 900.0
@@ -270,6 +278,13 @@ class ServerConfig:
     each update was most of a large upload's time on this project's disk (BENCHMARKS.md)."""
     keep_versions: int = 8
     """Model files kept on disk (older ones are pruned; their metadata stays)."""
+    reset_strategy_state: bool = False
+    """At start, when the newest version's strategy state was written by a strategy whose
+    state means something else (another server optimiser, e.g. fedadam then fedavg, or adam
+    then yogi): ``false`` (the default) refuses to start, naming both; ``true`` keeps that
+    version's weights and starts the configured strategy's state from zero. Until the next
+    version is published the old state stays the newest on disk, so a restart in between
+    needs it again."""
     metrics_port: int | None = None
     """Serve Prometheus metrics on 127.0.0.1:PORT when set."""
     log_format: str = "text"

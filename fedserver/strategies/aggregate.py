@@ -10,9 +10,11 @@ The rules, with ``x_i`` delta i, ``n`` the batch size and ``f`` the number of fa
 updates a rule tolerates:
 
 * ``fedavg(deltas, weights=None)``: ``g = sum_i p_i x_i`` with ``p_i = 1/n`` (McMahan et al. 2017,
-  the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked in-place
-  accumulation keeps it at memory bandwidth: for 100 x 1M float32, about 0.9x (uniform) and
-  1.4x (weighted) the time of a bare ``acc += x_i`` loop (``bench/bench_strategies.py``).
+  the seed paper's rule) or ``p_i = w_i / sum w`` (e.g. ``w_i = num_samples``). Blocked
+  accumulation (a cache-sized block at a time) in the deltas' dtype, float32 at least (a
+  float16 model's mean is rounded once), keeps it, for 100 x 1M float32, within 2x of a bare
+  ``acc += x_i`` loop (``bench/bench_strategies.py``). The server streams the plain mean
+  instead (in float64).
 * ``coordinate_median(deltas)``: per coordinate, the median; the mean of the two middle values for
   even n. Any ``f < n/2`` faulty values leave every coordinate within the honest values' range
   (Yin et al. 2018).
@@ -31,7 +33,8 @@ updates a rule tolerates:
   ``argmin_v sum_i a_i max(eps, ||v - x_i||)`` by Weiszfeld iterations
   ``v <- sum_i b_i x_i / sum_i b_i``, ``b_i = a_i / max(eps, ||v - x_i||)`` (Pillutla et al. 2022).
   Breakdown point 1/2: with h honest and ``n - h < h`` faulty deltas, ``||v - z|| <= 2 h r /
-  (2h - n)`` for ``r`` the honest deltas' largest distance from any point ``z``.
+  (2h - n)`` for ``r`` the honest deltas' largest distance from any point ``z``. With weights
+  it is half of the total *weight*, so the strategies use it unweighted (``GeometricMedian``).
 * ``centered_clip(deltas, tau, center=None, iters=3)``: ``v <- v + (1/n) sum_i clip_tau(x_i - v)``
   with ``clip_tau(z) = z min(1, tau/||z||)``, from ``v = center`` (Karimireddy et al. 2021); the
   strategies use the previous aggregate as center. ``||v - center|| <= iters * tau`` always.

@@ -101,11 +101,21 @@ def _block_len(itemsize: int, rows: int = 1, budget: int = BLOCK_BYTES) -> int:
     return max(1024, budget // (itemsize * rows))
 
 
-def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> Weights:
-    """``sum_i coeffs[i] * points[i]`` per tensor, in the points' dtype.
+def _accumulator(template: Array) -> tuple[np.dtype[np.floating], np.dtype[np.floating]]:
+    """(result dtype, accumulator dtype): sums run in float32 at least, so a float16 model's
+    aggregate is rounded once, not at every addition; float32 sums stay float32 (a float64
+    accumulator doubles the cost of FedAvg's batch mean, and arrival order no longer changes
+    the bits: the strategies order their batch)."""
+    dtype = result_dtype(template)
+    return dtype, np.promote_types(dtype, np.float32)
 
-    Blocked so the accumulator and the scaled temporary stay in cache: each update's block is read
-    once, which keeps this within a small factor of a plain in-place sum.
+
+def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> Weights:
+    """``sum_i coeffs[i] * points[i]`` per tensor, in the points' dtype (summed in float32 at
+    least), in the order given.
+
+    Blocked so the accumulator and the scaled temporary stay in cache: each update's block is
+    read once, which keeps this within a small factor of a plain in-place sum.
     """
     check_batch(points)
     if len(coeffs) != len(points):
@@ -113,39 +123,52 @@ def linear_combination(points: Sequence[Weights], coeffs: Sequence[float]) -> We
     scalars = [float(c) for c in coeffs]  # Python floats: no float64 upcast of float32 arrays
     out: Weights = []
     for t, template in enumerate(points[0]):
-        dtype = result_dtype(template)
+        dtype, acc_dtype = _accumulator(template)
         flats = [_flat(p[t]) for p in points]
-        acc = np.empty(template.size, dtype=dtype)
-        step = _block_len(dtype.itemsize)
-        tmp = np.empty(min(step, acc.size), dtype=dtype)
-        for start in range(0, acc.size, step):
-            block = acc[start : start + step]
-            scratch = tmp[: block.size]
-            np.multiply(flats[0][start : start + step], scalars[0], out=block)
+        result = np.empty(template.size, dtype=dtype)
+        direct = acc_dtype == dtype
+        step = _block_len(acc_dtype.itemsize)
+        acc = result if direct else np.empty(min(step, result.size), dtype=acc_dtype)
+        tmp = np.empty(min(step, result.size), dtype=acc_dtype)
+        for start in range(0, result.size, step):
+            size = min(step, result.size - start)
+            block = acc[start : start + size] if direct else acc[:size]
+            scratch = tmp[:size]
+            np.multiply(flats[0][start : start + step], scalars[0], out=block, dtype=acc_dtype)
             for flat, c in zip(flats[1:], scalars[1:], strict=True):
-                np.multiply(flat[start : start + step], c, out=scratch)
+                np.multiply(flat[start : start + step], c, out=scratch, dtype=acc_dtype)
                 np.add(block, scratch, out=block)
-        out.append(acc.reshape(template.shape))
+            if not direct:
+                result[start : start + size] = block
+        out.append(result.reshape(template.shape))
     return out
 
 
 def mean(points: Sequence[Weights]) -> Weights:
-    """Uniform mean per tensor, by blocked in-place summation then one scaling pass."""
+    """Uniform mean per tensor, by blocked in-place summation (in float32 at least) and
+    scaling, in the order given."""
     check_batch(points)
     scale = 1.0 / len(points)
     out: Weights = []
     for t, template in enumerate(points[0]):
-        dtype = result_dtype(template)
+        dtype, acc_dtype = _accumulator(template)
         flats = [_flat(p[t]) for p in points]
-        acc = np.empty(template.size, dtype=dtype)
-        step = _block_len(dtype.itemsize)
-        for start in range(0, acc.size, step):
-            block = acc[start : start + step]
+        result = np.empty(template.size, dtype=dtype)
+        direct = acc_dtype == dtype
+        step = _block_len(acc_dtype.itemsize)
+        acc = result if direct else np.empty(min(step, result.size), dtype=acc_dtype)
+        for start in range(0, result.size, step):
+            size = min(step, result.size - start)
+            block = acc[start : start + size] if direct else acc[:size]
             np.copyto(block, flats[0][start : start + step], casting="same_kind")
             for flat in flats[1:]:
                 np.add(block, flat[start : start + step], out=block)
-        np.multiply(acc, scale, out=acc)
-        out.append(acc.reshape(template.shape))
+            if not direct:
+                np.multiply(block, scale, out=block)
+                result[start : start + size] = block
+        if direct:
+            np.multiply(result, scale, out=result)
+        out.append(result.reshape(template.shape))
     return out
 
 
@@ -214,9 +237,10 @@ def sort_columns(stack: Array) -> Array:
     """The columns of an (n x b) stack, each sorted, as the rows of a (b x n) array.
 
     Transposing first lets numpy's SIMD sort run on contiguous rows: about twice as fast as
-    sorting along axis 0.
+    sorting along axis 0. The result is always a copy: ``stack`` is left as it was (an n x 1
+    stack's ``.T`` is already contiguous, so ``ascontiguousarray`` would sort the caller's rows).
     """
-    rows = np.ascontiguousarray(stack.T)
+    rows = np.array(stack.T, order="C")
     rows.sort(axis=1)
     return rows
 
