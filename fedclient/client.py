@@ -2,12 +2,16 @@
 
 Every call retries transport failures (server restarting, connection dropped, deadline) with
 bounded exponential backoff and jitter, up to ``RetryPolicy.max_elapsed`` seconds, then raises
-``TransportError``. Uploads carry a client-chosen ``update_id``; a retry re-sends the same id,
-and the server answers a repeat with the original acknowledgement, so an update is never
-counted twice even when the first reply was lost. If the server answers that it does not know
-this client (its registry was reset, or the robot was silent long enough to expire), the
-client joins again once and retries. A busy server (a limit reached) or one whose disk failed
-is retried the same way; a refused credential is not.
+``TransportError``. The channel's own reconnect backoff is held to ``RetryPolicy.max_delay``
+too, so a server that comes back is reached within about that (gRPC's default waits up to
+120 s between connection attempts, failing every call meanwhile).
+
+Uploads carry a client-chosen ``update_id``; a retry re-sends the same id, and the server
+answers a repeat with the original acknowledgement, so an update is never counted twice even
+when the first reply was lost. If the server answers that it does not know this client (its
+registry was reset, or the robot was silent long enough to expire), the client joins again
+once and retries. A busy server (a limit reached) or one whose disk failed is retried the
+same way; a refused credential is not.
 """
 
 from __future__ import annotations
@@ -145,6 +149,7 @@ class FederationClient:
             credentials=credentials,
             keepalive=keepalive,
             small_exchange_bytes=small_exchange_bytes,
+            reconnect_max_delay=self.retry.max_delay,  # (else gRPC's own, up to 120 s)
         )
         self._rng = random.Random()
         self._exchange_supported = True

@@ -46,6 +46,7 @@ from fedrl.wire import (
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
+    reconnect_options,
     serialize_chunk,
 )
 
@@ -243,9 +244,15 @@ _STATE_NAMES = {
 
 
 def open_channel(
-    target: str, credentials: ClientCredentials | None = None, *, keepalive: float = 30.0
+    target: str,
+    credentials: ClientCredentials | None = None,
+    *,
+    keepalive: float = 30.0,
+    reconnect_max_delay: float = 5.0,
 ) -> grpc.aio.Channel:
-    """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings."""
+    """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings; after
+    an outage it tries to connect again at most ``reconnect_max_delay`` seconds apart (the
+    retry policy's ``max_delay``: ``fedrl.wire.reconnect_options``)."""
     options: list[tuple[str, Any]] = [
         # one client, one connection: robots simulated in one process do not share a socket
         ("grpc.use_local_subchannel_pool", 1),
@@ -255,6 +262,7 @@ def open_channel(
         ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
         ("grpc.keepalive_permit_without_calls", 0),
         ("grpc.http2.max_pings_without_data", 0),
+        *reconnect_options(reconnect_max_delay),
     ]
     if credentials is None or not credentials.tls:
         return grpc.aio.insecure_channel(target, options=options)
@@ -279,12 +287,15 @@ class Transport:
         credentials: ClientCredentials | None = None,
         keepalive: float = 30.0,
         small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
+        reconnect_max_delay: float = 5.0,
     ) -> None:
         self.target = target
         self.chunk_bytes = chunk_bytes
         token = credentials.token if credentials is not None else None
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
-        self._channel = open_channel(target, credentials, keepalive=keepalive)
+        self._channel = open_channel(
+            target, credentials, keepalive=keepalive, reconnect_max_delay=reconnect_max_delay
+        )
         self._stub = pb_grpc.FederationStub(self._channel)  # type: ignore[no-untyped-call]
         # The generated stub's UploadUpdate, but data chunks go out pre-encoded
         # (fedrl.wire.encode_data_chunk): two copies of the model fewer per upload.

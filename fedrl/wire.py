@@ -1,7 +1,8 @@
 """Conversions between ``fedrl.codec`` descriptions and their protobuf messages.
 
 Shared by both transports (``fedserver.transport`` and ``fedclient.transport``) so the payload
-description is encoded in exactly one place.
+description is encoded in exactly one place; and the channel options of the two client
+sides (a robot's ``fedclient.transport``, a site's ``fedserver.uplink``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,22 @@ ERROR_METADATA_KEY = "fedrl-error"
 call."""
 MAX_MESSAGE_BYTES = 16 << 20
 """gRPC message size limit of both sides: chunks are ~1 MiB; this leaves room for headers."""
+
+
+def reconnect_options(max_delay: float) -> list[tuple[str, int]]:
+    """Channel options that keep gRPC's own reconnect backoff within ``max_delay`` seconds.
+
+    A channel whose connection attempts fail waits 1 s, then 1.6 times longer after each
+    failure, up to 120 s; until that wait is over every call fails at once (UNAVAILABLE)
+    without trying the network, so a caller retrying every ``max_delay`` seconds would find a
+    server that came back only up to two minutes later. (``grpc.min_reconnect_backoff_ms`` is
+    left alone: despite its name it is the time one connection attempt may take, 20 s, which
+    a slow link's TLS handshake needs.)"""
+    longest = max(1, int(max_delay * 1000))
+    return [
+        ("grpc.initial_reconnect_backoff_ms", min(1000, longest)),
+        ("grpc.max_reconnect_backoff_ms", longest),
+    ]
 
 
 _REMEMBERED = 16

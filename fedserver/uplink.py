@@ -32,6 +32,7 @@ from fedrl.wire import (
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
+    reconnect_options,
     serialize_chunk,
 )
 
@@ -113,9 +114,17 @@ class UplinkCredentials:
 
 class Uplink:
     """An open channel to the upstream server, acting as ``client_id`` (empty: the id the
-    credential names)."""
+    credential names); after an outage it tries to connect again at most ``retry_max_delay``
+    seconds apart (``fedrl.wire.reconnect_options``), as often as its caller retries."""
 
-    def __init__(self, target: str, client_id: str, credentials: UplinkCredentials) -> None:
+    def __init__(
+        self,
+        target: str,
+        client_id: str,
+        credentials: UplinkCredentials,
+        *,
+        retry_max_delay: float,
+    ) -> None:
         self.target = target
         self.client_id = client_id
         self.chunk_bytes = 1 << 20
@@ -129,6 +138,7 @@ class Uplink:
             ("grpc.keepalive_timeout_ms", 10_000),
             ("grpc.keepalive_permit_without_calls", 0),
             ("grpc.http2.max_pings_without_data", 0),
+            *reconnect_options(retry_max_delay),
         ]
         if credentials.tls_ca is None:
             self._channel = grpc.aio.insecure_channel(target, options=options)

@@ -298,7 +298,12 @@ class Upstream:
 
     # -- the loop -----------------------------------------------------------------------------
     async def _loop(self) -> None:
-        uplink = Uplink(self.config.address, self.config.client_id, self._credentials)
+        uplink = Uplink(
+            self.config.address,
+            self.config.client_id,
+            self._credentials,
+            retry_max_delay=self.config.retry_max_delay,
+        )
         try:
             while True:
                 try:
