@@ -50,6 +50,7 @@ from fedclient.transport import (
     TransportError,
     UnknownClientError,
 )
+from fedrl.codec import DEFAULT_MIN_TRANSFER_RATE
 from fedrl.wire import SMALL_EXCHANGE_BYTES
 
 __all__ = [
@@ -130,12 +131,20 @@ class FederationClient:
         max_model_bytes: int = DEFAULT_MAX_MODEL_BYTES,
         keepalive: float = 30.0,
         small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
+        min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE,
     ) -> None:
-        """``small_exchange_bytes``: :meth:`push_and_pull` sends updates of up to this many
+        """``call_timeout``: seconds one call may take (besides its long-poll), and a call
+        that moves a model also the model's bytes at ``min_transfer_rate`` bytes per second
+        (1 MB/s by default: lower it for a slower link, or a transfer cut off at its deadline
+        is retried from its first byte, again and again).
+
+        ``small_exchange_bytes``: :meth:`push_and_pull` sends updates of up to this many
         tensor bytes in one message each way (the server's ExchangeSmall), larger ones
         streamed (Exchange); 0 streams every update."""
         if max_model_bytes < 1:
             raise ValueError(f"max_model_bytes must be positive, got {max_model_bytes}")
+        if not min_transfer_rate > 0:
+            raise ValueError(f"min_transfer_rate must be positive, got {min_transfer_rate}")
         self.target = target
         self.client_id = client_id
         self.capabilities = dict(capabilities or {})
@@ -150,6 +159,7 @@ class FederationClient:
             keepalive=keepalive,
             small_exchange_bytes=small_exchange_bytes,
             reconnect_max_delay=self.retry.max_delay,  # (else gRPC's own, up to 120 s)
+            min_transfer_rate=min_transfer_rate,
         )
         self._rng = random.Random()
         self._exchange_supported = True
@@ -190,7 +200,7 @@ class FederationClient:
                 self.client_id,
                 after_version,
                 wait,
-                timeout=wait + self.call_timeout,
+                timeout=self.call_timeout,
                 max_bytes=self.max_model_bytes,
             ),
         )
@@ -209,7 +219,7 @@ class FederationClient:
                 self.client_id,
                 after_version,
                 wait,
-                timeout=wait + self.call_timeout,
+                timeout=self.call_timeout,
                 max_bytes=self.max_model_bytes,
                 only_if_selected=True,
             ),
@@ -300,7 +310,7 @@ class FederationClient:
                     after_version=base_version,
                     wait=wait,
                     only_if_selected=only_if_selected,
-                    timeout=wait + self.call_timeout,
+                    timeout=self.call_timeout,
                     max_bytes=self.max_model_bytes,
                 ),
             )

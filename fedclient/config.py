@@ -43,6 +43,7 @@ from typing import Any
 from fedclient.credentials import ClientCredentials
 from fedclient.learner.registry import DEFAULT_LEARNER, learner_config
 from fedclient.task import NavigationConfig
+from fedrl.codec import DEFAULT_MIN_TRANSFER_RATE
 from fedrl.ids import ID_RULE, is_valid_id
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import build_options, check_field_types, require, require_positive
@@ -84,7 +85,12 @@ class ServerSection:
     insecure: bool = False
     """Allow a plaintext connection to a non-loopback address (its token travels in clear)."""
     call_timeout: float = 60.0
-    """Seconds one call may take before it is retried."""
+    """Seconds one call may take before it is retried (besides its long-poll; a call that
+    moves the model also its bytes at ``min_transfer_rate``)."""
+    min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE
+    """Bytes per second a model upload or download is given at least: a transfer of ``n``
+    bytes may take ``call_timeout + n / min_transfer_rate`` seconds (1 MB/s by default:
+    lower it for a slower link)."""
     retry_max_elapsed: float = 300.0
     """Seconds of failed retries (server down) before the robot gives up."""
     status_poll: float = 2.0
@@ -104,6 +110,7 @@ class ServerSection:
         split = split_host_port(self.address)
         require(split is not None, "address", "must be HOST:PORT", self.address)
         require_positive("call_timeout", self.call_timeout)
+        require_positive("min_transfer_rate", self.min_transfer_rate)
         require(
             self.retry_max_elapsed >= 0, "retry_max_elapsed", "must be >= 0", self.retry_max_elapsed
         )

@@ -194,6 +194,7 @@ class FederatedRun:
             capabilities=self._capabilities(),
             retry=RetryPolicy(max_elapsed=s.retry_max_elapsed),
             call_timeout=s.call_timeout,
+            min_transfer_rate=s.min_transfer_rate,
             credentials=self.cfg.credentials(),
             max_model_bytes=2 * self.check.expected_bytes + 4096,
         )

@@ -10,10 +10,14 @@ retries like a transport failure.
 The channel is TLS when the credentials carry a CA (mTLS with a client certificate), and every
 call carries the robot's token if it has one. Keepalive pings (every 30 s during a call) find
 a half-open connection, so a call on a dead link fails instead of waiting for its deadline.
+A call that moves a model may take its ``timeout`` (and long-poll) plus the model's bytes at
+``min_transfer_rate`` (``fedrl.codec.transfer_seconds``): a download's deadline grows when its
+header says how large the model is, so it is this module's, not gRPC's.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
@@ -25,12 +29,14 @@ import numpy.typing as npt
 
 from fedclient.credentials import ClientCredentials
 from fedrl.codec import (
+    DEFAULT_MIN_TRANSFER_RATE,
     Assembler,
     BufferPool,
     PayloadError,
     PayloadMeta,
     iter_chunk_parts,
     prepare,
+    transfer_seconds,
 )
 from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
@@ -277,7 +283,8 @@ def open_channel(
 
 
 class Transport:
-    """An open channel to one server."""
+    """An open channel to one server. ``timeout`` of a call: seconds it may take besides its
+    long-poll (``wait``) and moving its model at ``min_transfer_rate`` bytes per second."""
 
     def __init__(
         self,
@@ -288,9 +295,11 @@ class Transport:
         keepalive: float = 30.0,
         small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
         reconnect_max_delay: float = 5.0,
+        min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE,
     ) -> None:
         self.target = target
         self.chunk_bytes = chunk_bytes
+        self.min_transfer_rate = min_transfer_rate
         token = credentials.token if credentials is not None else None
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
         self._channel = open_channel(
@@ -376,9 +385,16 @@ class Transport:
             wait_seconds=wait,
             only_if_selected=only_if_selected,
         )
+        call = self._download(request, metadata=self._metadata)
         try:
-            call = self._download(request, timeout=timeout, metadata=self._metadata)
-            return await _read_model(aiter(call), call.cancel, max_bytes, self._buffers)
+            async with asyncio.timeout(wait + timeout) as deadline:
+                grow = self._grow(deadline, timeout)
+                return await _read_model(aiter(call), call.cancel, max_bytes, self._buffers, grow)
+        except TimeoutError as exc:
+            call.cancel()
+            raise TransportError(
+                grpc.StatusCode.DEADLINE_EXCEEDED, "the download was not done in time"
+            ) from exc
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
 
@@ -398,6 +414,7 @@ class Transport:
         header = _update_header(
             client_id, update_id, meta, base_version, num_samples, metrics, initial
         )
+        timeout += transfer_seconds(meta.total_bytes, self.min_transfer_rate)
         try:
             r = await self._upload(
                 self._update_messages(header, views), timeout=timeout, metadata=self._metadata
@@ -441,37 +458,54 @@ class Transport:
                 only_if_selected=only_if_selected,
             )
         )
+        sending = transfer_seconds(meta.total_bytes, self.min_transfer_rate)
         if meta.total_bytes <= self.small_exchange_bytes:
             head = pb.UpdateChunk(header=header).SerializeToString()
             if len(head) <= _SMALL_HEADER_BYTES:
-                answer = await self._small(head, views, timeout, max_bytes)
+                # (one deadline for both ways: the model coming back is the update's size)
+                answer = await self._small(head, views, wait + timeout + 2 * sending, max_bytes)
                 if answer is not None:
                     return answer
                 log.info("the server at %s has no ExchangeSmall: using Exchange", self.target)
                 self.small_exchange_bytes = 0
-        call = self._exchange(
-            self._update_messages(header, views), timeout=timeout, metadata=self._metadata
-        )
+        call = self._exchange(self._update_messages(header, views), metadata=self._metadata)
         chunks = aiter(call)
+        result: PushResult | None = None
         try:
-            first = await anext(chunks, None)
-        except grpc.aio.AioRpcError as exc:
-            if exc.code() == grpc.StatusCode.UNIMPLEMENTED:
-                return None
-            raise _translate(exc) from exc
-        if not isinstance(first, pb.ModelChunk) or first.WhichOneof("kind") != "uploaded":
+            async with asyncio.timeout(timeout + sending) as deadline:
+                result = await _acknowledged(call, chunks)
+                if result is None:
+                    return None
+                deadline.reschedule(asyncio.get_running_loop().time() + wait + timeout)
+                grow = self._grow(deadline, timeout)
+                try:
+                    return result, await _read_model(
+                        chunks, call.cancel, max_bytes, self._buffers, grow
+                    )
+                except grpc.aio.AioRpcError as exc:
+                    failure = exc.code().name
+                except FederationClientError as exc:
+                    failure = str(exc)
+        except TimeoutError as exc:
             call.cancel()
-            raise TransportError(
-                grpc.StatusCode.DATA_LOSS, "Exchange answered without acknowledging the upload"
-            )
-        result = _push_result(first.uploaded)
-        try:
-            return result, await _read_model(chunks, call.cancel, max_bytes, self._buffers)
-        except grpc.aio.AioRpcError as exc:
-            log.info("exchange: the update stands; its download failed (%s)", exc.code().name)
-        except FederationClientError as exc:
-            log.info("exchange: the update stands; its download failed (%s)", exc)
+            if result is None:
+                raise TransportError(
+                    grpc.StatusCode.DEADLINE_EXCEEDED, "Exchange: the upload was not done in time"
+                ) from exc
+            failure = "not done in time"
+        log.info("exchange: the update stands; its download failed (%s)", failure)
         return result, None
+
+    def _grow(self, deadline: asyncio.Timeout, timeout: float) -> Callable[[int], None]:
+        """What a download does when its header tells the model's size: its deadline becomes
+        ``timeout`` plus the model's transfer time, from now."""
+        loop = asyncio.get_running_loop()
+
+        def grow(nbytes: int) -> None:
+            moving = transfer_seconds(nbytes, self.min_transfer_rate)
+            deadline.reschedule(loop.time() + timeout + moving)
+
+        return grow
 
     async def _small(
         self, head: bytes, views: list[memoryview], timeout: float, max_bytes: int
@@ -558,14 +592,34 @@ def _nothing() -> None:
     """(No call to cancel: ExchangeSmall's answer has arrived whole.)"""
 
 
+async def _acknowledged(
+    call: grpc.aio.StreamStreamCall[Any, Any], chunks: AsyncIterator[pb.ModelChunk | memoryview]
+) -> PushResult | None:
+    """Exchange's first answer: the upload's acknowledgement (None: no Exchange there)."""
+    try:
+        first = await anext(chunks, None)
+    except grpc.aio.AioRpcError as exc:
+        if exc.code() == grpc.StatusCode.UNIMPLEMENTED:
+            return None
+        raise _translate(exc) from exc
+    if not isinstance(first, pb.ModelChunk) or first.WhichOneof("kind") != "uploaded":
+        call.cancel()
+        raise TransportError(
+            grpc.StatusCode.DATA_LOSS, "Exchange answered without acknowledging the upload"
+        )
+    return _push_result(first.uploaded)
+
+
 async def _read_model(
     chunks: AsyncIterator[pb.ModelChunk | memoryview],
     cancel: Callable[[], object],
     max_bytes: int,
     buffers: BufferPool | None = None,
+    grow: Callable[[int], None] | None = None,
 ) -> GlobalModel | NotModified:
     """The answer of a DownloadModel (or of Exchange after its ``uploaded``): a model
-    assembled from its header and data chunks, or NotModified."""
+    assembled from its header and data chunks, or NotModified. ``grow`` is told the model's
+    size once its header has come (the call's deadline grows with it)."""
     try:
         header: pb.ModelHeader | None = None
         assembler: Assembler | None = None
@@ -593,6 +647,8 @@ async def _read_model(
                         f"the server offers a model of {meta.total_bytes} bytes, more than "
                         f"this robot accepts ({max_bytes}); refused",
                     )
+                if grow is not None:
+                    grow(meta.total_bytes)
                 assembler = Assembler(meta, max_bytes=max_bytes, pool=buffers)
             elif kind == "data" and assembler is not None:
                 assembler.feed(chunk.data)

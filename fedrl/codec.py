@@ -26,6 +26,8 @@ import numpy.typing as npt
 import xxhash
 
 DEFAULT_CHUNK_BYTES = 1 << 20
+DEFAULT_MIN_TRANSFER_RATE = 1_000_000.0
+"""Bytes per second a client's model transfer is given at least (``transfer_seconds``)."""
 CHECKSUM_ALGORITHM = "xxh3-128"
 _DIGEST_BYTES = 16
 _ALLOWED_KINDS = frozenset("fiub")  # float, signed, unsigned, bool
@@ -141,6 +143,13 @@ def iter_chunks(views: list[memoryview], chunk_bytes: int = DEFAULT_CHUNK_BYTES)
     """:func:`iter_chunk_parts`, each chunk joined into one ``bytes``."""
     for parts in iter_chunk_parts(views, chunk_bytes):
         yield parts[0].tobytes() if len(parts) == 1 else b"".join(parts)
+
+
+def transfer_seconds(nbytes: int, min_rate: float) -> float:
+    """Seconds moving ``nbytes`` of a payload may take at ``min_rate`` bytes per second: what
+    a client adds to a call's fixed deadline, so that a large model over a slow link is not
+    cut off attempt after attempt (each retry of a transfer starts from its first byte)."""
+    return nbytes / min_rate
 
 
 def validate_meta(meta: PayloadMeta, *, max_bytes: int) -> None:

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from fedrl.codec import DEFAULT_MIN_TRANSFER_RATE
 from fedrl.ids import ID_RULE, is_valid_id
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import check_field_types, require, require_choice, require_positive
@@ -167,7 +168,13 @@ class UpstreamConfig:
     insecure: bool = False
     """Allow a plaintext connection to a non-loopback upstream (its token travels in clear)."""
     call_timeout: float = 30.0
-    """Seconds one call to the upstream may take (a download: on top of its long-poll)."""
+    """Seconds one call to the upstream may take (a download: on top of its long-poll), plus,
+    for a call that moves a model, the model's bytes at ``min_transfer_rate``."""
+    min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE
+    """Bytes per second a model transfer to or from the upstream is given at least: an
+    upload of ``n`` bytes may take ``call_timeout + n / min_transfer_rate`` seconds, and so
+    may a download once its header has said ``n`` (1 MB/s by default: lower it for a slower
+    link; a transfer cut off is retried from its first byte)."""
     poll: float = 20.0
     """Seconds one long-poll for a new upstream version lasts. Between two, the site also
     asks the upstream's status; the calls keep the site from expiring at the upstream (its
@@ -181,7 +188,7 @@ class UpstreamConfig:
         check_field_types(self)
         split = split_host_port(self.address)
         require(split is not None, "upstream.address", "must be HOST:PORT", self.address)
-        for name in ("call_timeout", "poll", "retry_max_delay"):
+        for name in ("call_timeout", "poll", "retry_max_delay", "min_transfer_rate"):
             require_positive(f"upstream.{name}", getattr(self, name))
         if self.client_id:
             require(is_valid_id(self.client_id), "upstream.client_id", f"must be {ID_RULE}", "")

@@ -14,6 +14,7 @@ otherwise ``refusal`` names the upstream's reason (``fedrl.errors.Refusal``).
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -21,7 +22,14 @@ from typing import Any
 import grpc
 import numpy.typing as npt
 
-from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, prepare
+from fedrl.codec import (
+    DEFAULT_MIN_TRANSFER_RATE,
+    Assembler,
+    PayloadError,
+    iter_chunk_parts,
+    prepare,
+    transfer_seconds,
+)
 from fedrl.errors import Refusal
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
@@ -115,7 +123,11 @@ class UplinkCredentials:
 class Uplink:
     """An open channel to the upstream server, acting as ``client_id`` (empty: the id the
     credential names); after an outage it tries to connect again at most ``retry_max_delay``
-    seconds apart (``fedrl.wire.reconnect_options``), as often as its caller retries."""
+    seconds apart (``fedrl.wire.reconnect_options``), as often as its caller retries.
+
+    A call that moves a model may take its ``timeout`` plus the time the model's bytes take
+    at ``min_transfer_rate`` bytes per second (``fedrl.codec.transfer_seconds``): a whole
+    model over a slow link is not cut off at a fixed deadline, attempt after attempt."""
 
     def __init__(
         self,
@@ -124,9 +136,11 @@ class Uplink:
         credentials: UplinkCredentials,
         *,
         retry_max_delay: float,
+        min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE,
     ) -> None:
         self.target = target
         self.client_id = client_id
+        self.min_transfer_rate = min_transfer_rate
         self.chunk_bytes = 1 << 20
         token = credentials.token
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
@@ -190,31 +204,48 @@ class Uplink:
         self, after_version: int, wait: float, timeout: float, max_bytes: int
     ) -> UpstreamModel | int:
         """The upstream's model if a version newer than ``after_version`` appears within
-        ``wait`` seconds (or the run is complete); otherwise its current version."""
+        ``wait`` seconds (or the run is complete); otherwise its current version. The call
+        may take ``wait + timeout`` seconds to the model's header, then ``timeout`` plus the
+        model's transfer time (its size is known only then, so the deadline is this
+        method's, not gRPC's)."""
         request = pb.DownloadRequest(
             client_id=self.client_id, after_version=after_version, wait_seconds=wait
         )
         header: pb.ModelHeader | None = None
         assembler: Assembler | None = None
+        loop = asyncio.get_running_loop()
+        call = self._download(request, metadata=self._metadata)
         try:
-            call = self._download(request, timeout=wait + timeout, metadata=self._metadata)
-            async for chunk in call:
-                if isinstance(chunk, memoryview):
-                    if assembler is None:
-                        raise PayloadError("data arrived before the model's header")
-                    assembler.feed(chunk)
-                    continue
-                kind = chunk.WhichOneof("kind")
-                if kind == "not_modified":
-                    return int(chunk.not_modified.current_version)
-                if kind == "header":
-                    header = chunk.header
-                    assembler = Assembler(meta_from_pb(header.payload), max_bytes=max_bytes)
-                elif assembler is not None:
-                    assembler.feed(chunk.data)
+            async with asyncio.timeout(wait + timeout) as deadline:
+                async for chunk in call:
+                    if isinstance(chunk, memoryview):
+                        if assembler is None:
+                            raise PayloadError("data arrived before the model's header")
+                        assembler.feed(chunk)
+                        continue
+                    kind = chunk.WhichOneof("kind")
+                    if kind == "not_modified":
+                        return int(chunk.not_modified.current_version)
+                    if kind == "header":
+                        header = chunk.header
+                        meta = meta_from_pb(header.payload)
+                        moving = transfer_seconds(meta.total_bytes, self.min_transfer_rate)
+                        deadline.reschedule(loop.time() + timeout + moving)
+                        assembler = Assembler(meta, max_bytes=max_bytes)
+                    elif assembler is not None:
+                        assembler.feed(chunk.data)
             if header is None or assembler is None:
                 raise PayloadError("the download ended without a model")
             weights = assembler.finish()
+        except TimeoutError as exc:
+            call.cancel()
+            raise UplinkError(
+                grpc.StatusCode.DEADLINE_EXCEEDED,
+                "download not complete in time"
+                + ("" if header is None else f" ({header.payload.total_bytes} bytes)"),
+                None,
+                True,
+            ) from exc
         except grpc.aio.AioRpcError as exc:
             raise _translate(exc) from exc
         except PayloadError as exc:  # damaged in transit: try again
@@ -233,8 +264,10 @@ class Uplink:
         metrics: Mapping[str, float],
         timeout: float,
     ) -> bool:
-        """Send one trained update; returns whether the upstream had it already (a resend)."""
+        """Send one trained update; returns whether the upstream had it already (a resend).
+        The call may take ``timeout`` plus the update's transfer time."""
         meta, views = prepare(weights)
+        timeout += transfer_seconds(meta.total_bytes, self.min_transfer_rate)
         header = pb.UpdateHeader(
             client_id=self.client_id,
             update_id=update_id,

@@ -303,6 +303,7 @@ class Upstream:
             self.config.client_id,
             self._credentials,
             retry_max_delay=self.config.retry_max_delay,
+            min_transfer_rate=self.config.min_transfer_rate,
         )
         try:
             while True:

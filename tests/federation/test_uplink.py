@@ -23,7 +23,8 @@ import numpy as np
 from faultproxy import FaultProxy
 from fed_helpers import LiveServer, make_model
 
-from fedclient.client import FederationClient, RetryPolicy
+from fedclient.client import FederationClient, GlobalModel, RetryPolicy
+from fedrl.wire import SMALL_EXCHANGE_BYTES
 from fedserver.config import ServerConfig, UpstreamConfig
 
 WEIGHTED: dict[str, Any] = {"strategy": "fedavg", "strategy_params": {"weighted": True}}
@@ -123,3 +124,91 @@ async def test_a_robot_is_back_within_its_retry_max_delay_after_an_outage(tmp_pa
         await proxy.stop()
     # Assert
     assert took < BACK_WITHIN, f"the robot's call succeeded {took:.1f} s after the outage"
+
+
+SLOW_DELAY = 0.1
+"""Seconds FaultProxy holds each read of at most 64 KiB: about 0.6 MB/s, less with gRPC's
+flow control (a 1 MB model takes ~2 s each way; measured 1.9 s)."""
+SLOW_RATE = 250_000.0
+"""The ``min_transfer_rate`` the slow-link tests give: well below the link's."""
+
+
+async def test_a_site_moves_a_model_over_a_link_slower_than_call_timeout(tmp_path: Path) -> None:
+    # Prepare: a 1 MB model; the site's link to the global server moves it in about 2 s, but
+    # a call may take 0.5 s (plus, for a download, its long-poll of 0.5 s), plus the model's
+    # bytes at 250 kB/s (4 s)
+    initial = {"big": np.random.default_rng(0).standard_normal(250_000).astype(np.float32)}
+    top = LiveServer(ServerConfig(state_dir=tmp_path / "global", listen="127.0.0.1:0",
+                                  rounds=2, min_clients=1, **WEIGHTED))  # fmt: skip
+    await top.start()
+    await top.publish_initial(initial)
+    assert top.server is not None
+    proxy = FaultProxy(top.server.port)
+    await proxy.start()
+    proxy.delay = SLOW_DELAY
+    link = UpstreamConfig(address=f"127.0.0.1:{proxy.port}", token_file=top.token_file("site-a"),
+                          poll=0.5, call_timeout=0.5, retry_max_delay=0.5,
+                          min_transfer_rate=SLOW_RATE)  # fmt: skip
+    site = LiveServer(ServerConfig(state_dir=tmp_path / "a", listen="127.0.0.1:0",
+                                   upstream=link, **WEIGHTED))  # fmt: skip
+    await site.start()
+    try:
+        # Execute: the site downloads v0, its robot trains on it, the site uploads the round
+        async with site.client("a1") as robot:
+            await robot.join()
+            model = await robot.wait_for_model(-1, timeout=30)
+            step = {k: np.asarray(v, np.float32) + 0.5 for k, v in model.weights.items()}
+            await robot.push(step, base_version=0, num_samples=10)
+        await _until(
+            lambda: (top.store.latest_version() or 0) >= 1,
+            "the site's aggregate committed by the global server",
+            30,
+        )
+        v1 = top.store.load_model(1)
+    finally:
+        await site.stop()
+        await top.stop()
+        await proxy.stop()
+    # Assert: the global's v1 is the site's round (one robot: its update)
+    np.testing.assert_allclose(np.asarray(v1["big"], np.float32), initial["big"] + 0.5, rtol=1e-6)
+
+
+async def test_a_robot_moves_a_model_over_a_link_slower_than_call_timeout(tmp_path: Path) -> None:
+    # Prepare: a 600 kB model; the robot's link moves it in about 1.3 s, but a call may take
+    # 0.5 s (plus its long-poll), plus the model's bytes at 250 kB/s (2.4 s)
+    initial = {"big": np.random.default_rng(0).standard_normal(150_000).astype(np.float32)}
+    server = LiveServer(ServerConfig(state_dir=tmp_path / "s", listen="127.0.0.1:0", rounds=4))
+    await server.start()
+    await server.publish_initial(initial)
+    assert server.server is not None
+    proxy = FaultProxy(server.server.port)
+    await proxy.start()
+    proxy.delay = SLOW_DELAY
+
+    def robot(small_exchange_bytes: int) -> FederationClient:
+        retry = RetryPolicy(initial=0.05, max_delay=0.5, max_elapsed=10.0)
+        return FederationClient(f"127.0.0.1:{proxy.port}", "r1", retry=retry, call_timeout=0.5,
+                                min_transfer_rate=SLOW_RATE, credentials=server.credentials("r1"),
+                                small_exchange_bytes=small_exchange_bytes)  # fmt: skip
+
+    try:
+        # Execute: download, upload (UploadUpdate), both in one call (ExchangeSmall), then
+        # both in one streamed call (Exchange); each long-poll (0.2 s) ends at once
+        async with robot(SMALL_EXCHANGE_BYTES) as small:
+            await small.join()
+            model = await small.pull()
+            assert model is not None
+            step = {k: np.asarray(v, np.float32) + 1 for k, v in model.weights.items()}
+            await small.push(step, base_version=0, num_samples=1)
+            step = {k: v + 1 for k, v in step.items()}
+            _, second = await small.push_and_pull(step, base_version=1, num_samples=1, wait=0.2)
+        async with robot(0) as streamed:
+            step = {k: v + 1 for k, v in step.items()}
+            _, third = await streamed.push_and_pull(step, base_version=2, num_samples=1, wait=0.2)
+    finally:
+        await server.stop()
+        await proxy.stop()
+    # Assert: every transfer went through
+    assert isinstance(second, GlobalModel) and second.version == 2
+    assert isinstance(third, GlobalModel) and third.version == 3
+    np.testing.assert_allclose(np.asarray(third.weights["big"], np.float32), initial["big"] + 3)
