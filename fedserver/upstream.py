@@ -225,6 +225,8 @@ class Upstream:
         """Whether the upstream took the sealed aggregate (False: refused, it moved on)."""
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
+        self._adopting: asyncio.Future[bool] | None = None
+        """The :meth:`Coordinator.adopt` under way (shielded: :meth:`close` waits for it)."""
         self._coordinator: Coordinator | None = None
         self._run: UpstreamRun | None = None
         self._held: UpstreamModel | None = None
@@ -290,11 +292,22 @@ class Upstream:
         self._task = asyncio.create_task(self._loop(), name="upstream")
 
     async def close(self) -> None:
+        """Stop the loop; a version being adopted is committed first (a cancelled adopt
+        would leave its commit running in a worker thread, after the store is closed, and
+        the coordinator at the version before)."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
+        adopting, self._adopting = self._adopting, None
+        if adopting is None:
+            return
+        log_event(log, "upstream_closing", note="committing the version being adopted first")
+        try:
+            await adopting
+        except Exception as exc:  # (the next start adopts it again)
+            log_event(log, "upstream_version_not_adopted", level=logging.ERROR, error=str(exc))
 
     # -- the loop -----------------------------------------------------------------------------
     async def _loop(self) -> None:
@@ -508,7 +521,15 @@ class Upstream:
         rounds = run.rounds if run is not None else coord.config.rounds
         sealed = self._sealed
         counted = self._counted and sealed is not None and self._sent == sealed.update_id
-        return await coord.adopt(model.version, model.weights, rounds=rounds, counted=counted)
+        adopting = asyncio.ensure_future(
+            coord.adopt(model.version, model.weights, rounds=rounds, counted=counted)
+        )
+        self._adopting = adopting
+        try:
+            return await asyncio.shield(adopting)
+        finally:
+            if adopting.done():  # (else this task was cancelled: close() waits for it)
+                self._adopting = None
 
     # -- retries ------------------------------------------------------------------------------
     async def _retrying(

@@ -1,6 +1,7 @@
 """The links to a server, a site's (``fedserver.uplink``) and a robot's (``fedclient``), over
 real gRPC on 127.0.0.1 through ``FaultProxy``: how soon they are back after an outage, and
-transfers over a link slower than ``call_timeout`` allows for a whole model.
+transfers over a link slower than ``call_timeout`` allows for a whole model; and a site's
+link closed while it commits an upstream version.
 
 The outage tests count gRPC's own connection attempts at the proxy (each one is a connection
 the proxy accepts and resets, the server behind it being down). gRPC waits 1 s after the
@@ -13,6 +14,7 @@ retry delay (0.5 s here) about a second.
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -212,3 +214,51 @@ async def test_a_robot_moves_a_model_over_a_link_slower_than_call_timeout(tmp_pa
     assert isinstance(second, GlobalModel) and second.version == 2
     assert isinstance(third, GlobalModel) and third.version == 3
     np.testing.assert_allclose(np.asarray(third.weights["big"], np.float32), initial["big"] + 3)
+
+
+async def test_closing_a_site_while_it_commits_a_version_waits_for_the_commit(
+    tmp_path: Path,
+) -> None:
+    # Prepare: a site at v0 whose store holds its next version's commit (in the worker
+    # thread Coordinator.adopt runs it in) until the test lets it go
+    top = LiveServer(ServerConfig(state_dir=tmp_path / "global", listen="127.0.0.1:0",
+                                  rounds=2, min_clients=1, **WEIGHTED))  # fmt: skip
+    await top.start()
+    await top.publish_initial(make_model(0))
+    link = UpstreamConfig(address=top.target, token_file=top.token_file("site-a"), poll=2.0,
+                          retry_max_delay=0.5)  # fmt: skip
+    site = LiveServer(ServerConfig(state_dir=tmp_path / "a", listen="127.0.0.1:0",
+                                   upstream=link, **WEIGHTED))  # fmt: skip
+    assert site.upstream is not None
+    await site.start()
+    committing, release, committed = threading.Event(), threading.Event(), threading.Event()
+    commit = site.store.commit_version
+
+    def held_commit(*args: Any, **kwargs: Any) -> None:
+        committing.set()
+        release.wait(30)
+        commit(*args, **kwargs)
+        committed.set()
+
+    try:
+        await _until(lambda: site.store.latest_version() == 0, "the site adopts v0", 30)
+        site.store.commit_version = held_commit  # type: ignore[method-assign]
+        async with site.client("a1") as robot:  # the round that makes v1
+            await robot.join()
+            model = await robot.wait_for_model(-1, timeout=30)
+            step = {k: np.asarray(v, np.float32) + 0.5 for k, v in model.weights.items()}
+            await robot.push(step, base_version=0, num_samples=10)
+        await _until(committing.is_set, "the site committing v1", 30)
+        # Execute: close the site's link (as `fedserver` does at SIGTERM, before closing the
+        # store); let the commit go on once close() has returned or had half a second
+        closing = asyncio.create_task(site.upstream.close())
+        await asyncio.wait({closing}, timeout=0.5)
+        release.set()
+        await closing
+        seen = (committed.is_set(), site.coordinator.version, site.upstream.sealed)
+    finally:
+        release.set()
+        await site.stop()
+        await top.stop()
+    # Assert: close() returned after the commit, and the site is at v1 with its round done
+    assert seen == (True, 1, None)
