@@ -3,8 +3,8 @@
 Every call retries transport failures (server restarting, connection dropped, deadline) with
 bounded exponential backoff and jitter, up to ``RetryPolicy.max_elapsed`` seconds, then raises
 ``TransportError``. The channel's own reconnect backoff is held to ``RetryPolicy.max_delay``
-too, so a server that comes back is reached within about that (gRPC's default waits up to
-120 s between connection attempts, failing every call meanwhile).
+too, so a server that comes back is reached within one or two of those (gRPC's default waits
+up to 120 s between connection attempts, failing every call meanwhile).
 
 Uploads carry a client-chosen ``update_id``; a retry re-sends the same id, and the server
 answers a repeat with the original acknowledgement, so an update is never counted twice even
