@@ -2,12 +2,16 @@
 
 Every call retries transport failures (server restarting, connection dropped, deadline) with
 bounded exponential backoff and jitter, up to ``RetryPolicy.max_elapsed`` seconds, then raises
-``TransportError``. Uploads carry a client-chosen ``update_id``; a retry re-sends the same id,
-and the server answers a repeat with the original acknowledgement, so an update is never
-counted twice even when the first reply was lost. If the server answers that it does not know
-this client (its registry was reset, or the robot was silent long enough to expire), the
-client joins again once and retries. A busy server (a limit reached) or one whose disk failed
-is retried the same way; a refused credential is not.
+``TransportError``. The channel's own reconnect backoff is held to ``RetryPolicy.max_delay``
+too, so a server that comes back is reached within one or two of those (gRPC's default waits
+up to 120 s between connection attempts, failing every call meanwhile).
+
+Uploads carry a client-chosen ``update_id``; a retry re-sends the same id, and the server
+answers a repeat with the original acknowledgement, so an update is never counted twice even
+when the first reply was lost. If the server answers that it does not know this client (its
+registry was reset, or the robot was silent long enough to expire), the client joins again
+once and retries. A busy server (a limit reached) or one whose disk failed is retried the
+same way; a refused credential is not.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from fedclient.transport import (
     TransportError,
     UnknownClientError,
 )
+from fedrl.codec import DEFAULT_MIN_TRANSFER_RATE
 from fedrl.wire import SMALL_EXCHANGE_BYTES
 
 __all__ = [
@@ -126,12 +131,20 @@ class FederationClient:
         max_model_bytes: int = DEFAULT_MAX_MODEL_BYTES,
         keepalive: float = 30.0,
         small_exchange_bytes: int = SMALL_EXCHANGE_BYTES,
+        min_transfer_rate: float = DEFAULT_MIN_TRANSFER_RATE,
     ) -> None:
-        """``small_exchange_bytes``: :meth:`push_and_pull` sends updates of up to this many
+        """``call_timeout``: seconds one call may take (besides its long-poll), and a call
+        that moves a model also the model's bytes at ``min_transfer_rate`` bytes per second
+        (1 MB/s by default: lower it for a slower link, or a transfer cut off at its deadline
+        is retried from its first byte, again and again).
+
+        ``small_exchange_bytes``: :meth:`push_and_pull` sends updates of up to this many
         tensor bytes in one message each way (the server's ExchangeSmall), larger ones
         streamed (Exchange); 0 streams every update."""
         if max_model_bytes < 1:
             raise ValueError(f"max_model_bytes must be positive, got {max_model_bytes}")
+        if not min_transfer_rate > 0:
+            raise ValueError(f"min_transfer_rate must be positive, got {min_transfer_rate}")
         self.target = target
         self.client_id = client_id
         self.capabilities = dict(capabilities or {})
@@ -145,6 +158,8 @@ class FederationClient:
             credentials=credentials,
             keepalive=keepalive,
             small_exchange_bytes=small_exchange_bytes,
+            reconnect_max_delay=self.retry.max_delay,  # (else gRPC's own, up to 120 s)
+            min_transfer_rate=min_transfer_rate,
         )
         self._rng = random.Random()
         self._exchange_supported = True
@@ -185,7 +200,7 @@ class FederationClient:
                 self.client_id,
                 after_version,
                 wait,
-                timeout=wait + self.call_timeout,
+                timeout=self.call_timeout,
                 max_bytes=self.max_model_bytes,
             ),
         )
@@ -204,7 +219,7 @@ class FederationClient:
                 self.client_id,
                 after_version,
                 wait,
-                timeout=wait + self.call_timeout,
+                timeout=self.call_timeout,
                 max_bytes=self.max_model_bytes,
                 only_if_selected=True,
             ),
@@ -295,7 +310,7 @@ class FederationClient:
                     after_version=base_version,
                     wait=wait,
                     only_if_selected=only_if_selected,
-                    timeout=wait + self.call_timeout,
+                    timeout=self.call_timeout,
                     max_bytes=self.max_model_bytes,
                 ),
             )

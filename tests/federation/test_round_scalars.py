@@ -6,6 +6,7 @@ import asyncio
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -114,7 +115,7 @@ def test_a_run_writes_at_most_64_robot_metric_names(tmp_path: Path) -> None:
     try:
         # Execute: 3 rounds of 40 new names each
         for version in (1, 2, 3):
-            names = {f"m_r{version}_{i}": 1.0 for i in range(40)}
+            names: dict[str, Any] = {f"m_r{version}_{i}": 1.0 for i in range(40)}
             log_event(logger, "update_accepted", client="a", **names)
             log_event(logger, "aggregated", version=version, updates=1, missed="-", seconds=0.1)
     finally:
