@@ -384,10 +384,16 @@ class Coordinator:
         previous kept version is published again as a *new* version: versions only move
         forward, so robots holding the damaged one are handed the recovered one. State that
         reads back intact but is another strategy's is not damage: see
-        :meth:`_restore_strategy`."""
+        :meth:`_restore_strategy`.
+
+        A site's versions are its upstream's, so a site never publishes one of its own: it
+        forgets its damaged versions (their rows too, so that the upstream's can be committed
+        again under their numbers), serves the newest intact one under its own number, or
+        nothing, and takes the upstream's current version when its uplink downloads it."""
         latest = self.store.latest_version()
         if latest is None:
             return
+        site = self.upstream is not None
         damaged: list[int] = []
         for version in self.store.kept_versions():
             try:
@@ -398,13 +404,20 @@ class Coordinator:
                     log, "model_corrupt", level=logging.ERROR, version=version, error=str(exc)
                 )
                 self.store.quarantine(version)
+                if site:
+                    self.store.forget_version(version)
                 damaged.append(version)
                 continue
             state = self._restore_strategy(version, saved)
-            if version != latest:
+            if version != latest and not site:
                 self._recover(latest, version, arrays, state)
                 return
+            if version != latest:
+                self._site_recovered(latest, version)
             self._install(version, arrays)
+            return
+        if site:
+            self._site_recovered(latest, -1)
             return
         if self.config.initial_model is not None:
             arrays = read_npz(self.config.initial_model)
@@ -453,6 +466,18 @@ class Coordinator:
         )
         self.strategy.load_state_dict({})
         return {}
+
+    def _site_recovered(self, damaged: int, serving: int) -> None:
+        log_event(
+            log,
+            "model_recovered",
+            level=logging.WARNING,
+            damaged=damaged,
+            source=serving if serving >= 0 else "-",
+            published_as="-",
+            note="a site serves the newest intact version it has (none: nothing) until it "
+            "downloads its upstream's current one",
+        )
 
     def _recover(self, latest: int, source: int, arrays: Arrays, state: Arrays) -> None:
         version = latest + 1

@@ -651,6 +651,11 @@ class StateStore:
         rows = self._db.execute("SELECT version FROM versions ORDER BY version DESC").fetchall()
         return [int(r[0]) for r in rows if self.model_path(int(r[0])).exists()]
 
+    def forget_version(self, version: int) -> None:
+        """Delete a (quarantined) version's row: a site, whose versions are its upstream's,
+        can then commit the upstream's version under that number again."""
+        self._db.execute("DELETE FROM versions WHERE version = ?", (version,))
+
     def quarantine(self, version: int) -> Path:
         """Move a damaged version's files to ``corrupt/`` (kept for inspection, never read)."""
         target = self.root / "corrupt"
