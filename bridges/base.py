@@ -75,6 +75,14 @@ class GeofenceError(EpisodeInterrupted):
     reason = "geofence"
 
 
+class FeedbackInvalidError(EpisodeInterrupted):
+    """The platform reported a state that is not a state (a NaN or infinite pose, velocity,
+    stamp or range): the base was stopped. A policy fed it would act on garbage: a NaN
+    observation makes a Q-network's argmax pick its first action, "forward", every step."""
+
+    reason = "feedback_invalid"
+
+
 class RecoveryError(BridgeError):
     """The base could not be made ready for an episode (stuck against an obstacle, outside its
     geofence, e-stop held) and nobody cleared it in time: it stands still, waiting for an
@@ -237,6 +245,7 @@ class RobotBridge(ABC):
                 raise BridgeTimeoutError(
                     f"bridge {self.name!r}: no state within step_timeout={self._step_timeout} s"
                 )
+            self._check_state(state)
         except BaseException as exc:  # whatever went wrong, the base is stopped first
             with contextlib.suppress(Exception):
                 self.halt()
@@ -266,8 +275,14 @@ class RobotBridge(ABC):
         the base cannot be made ready and nobody clears it in time (it is left standing)."""
         self._check_open()
         self.halt()
-        self._state = self._recover()
-        return self._state
+        state = self._recover()
+        try:
+            self._check_state(state)
+        except FeedbackInvalidError:
+            self.halt()
+            raise
+        self._state = state
+        return state
 
     @property
     def status(self) -> BridgeStatus:
@@ -289,7 +304,9 @@ class RobotBridge(ABC):
         """The latest state (from the last :meth:`step` or :meth:`reset`), without moving."""
         self._check_open()
         if self._state is None:
-            self._state = self._read_state()
+            state = self._read_state()
+            self._check_state(state)
+            self._state = state
         return self._state
 
     def reset(self, pose: Pose2D | None = None) -> RobotState:
@@ -304,8 +321,10 @@ class RobotBridge(ABC):
                 "teleport): move it there yourself, or reset only the task"
             )
         self._command = (0.0, 0.0)
-        self._state = self._reset(pose)
-        return self._state
+        state = self._reset(pose)
+        self._check_state(state)
+        self._state = state
+        return state
 
     def show_marker(self, x: float, y: float) -> None:
         """Show a goal marker at ``(x, y)`` where the platform can draw one (else nothing).
@@ -339,6 +358,22 @@ class RobotBridge(ABC):
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+    def _check_state(self, state: RobotState) -> None:
+        """Raise :class:`FeedbackInvalidError` for a state with a NaN or infinite number
+        (ranges may be infinite: "no return"; not NaN)."""
+        bad = [
+            name
+            for name in ("x", "y", "yaw", "linear", "angular", "stamp")
+            if not math.isfinite(getattr(state, name))
+        ]
+        if state.ranges is not None and any(math.isnan(r) for r in state.ranges):
+            bad.append("ranges")
+        if bad:
+            raise FeedbackInvalidError(
+                f"bridge {self.name!r} reported a non-finite {', '.join(bad)}: the base was "
+                "stopped (a driver or sensor fault)"
+            )
 
     def _check_open(self) -> None:
         if self._closed:

@@ -34,20 +34,22 @@ def drive(cfg: RobotConfig, policy_path: Path, episodes: int, out: Path) -> dict
     """Run ``episodes`` episodes of the policy at ``policy_path`` on robot ``cfg``; returns the
     summary (as an evaluation's) and writes ``drive.jsonl`` and ``drive_summary.json``."""
     policy = OnnxPolicy(policy_path)
-    env = make_env(cfg)
     progress = Progress(cfg.robot.id, episodes, phase="drive", every=cfg.train.progress_every)
     try:
-        policy.check(env)
-        records = play(
-            env,
-            policy,
-            episodes=episodes,
-            seed=cfg.robot.seed + DRIVE_SEED_OFFSET,
-            on_episode=progress.on_episode,
-        )
+        env = make_env(cfg)
+        try:
+            policy.check(env)
+            records = play(
+                env,
+                policy,
+                episodes=episodes,
+                seed=cfg.robot.seed + DRIVE_SEED_OFFSET,
+                on_episode=progress.on_episode,
+            )
+        finally:  # (the robot first: nothing that fails after may leave it driving)
+            env.close()
     finally:
         progress.close()
-        env.close()
     out.mkdir(parents=True, exist_ok=True)
     (out / "drive.jsonl").unlink(missing_ok=True)
     append_jsonl(out / "drive.jsonl", eval_rows(cfg.robot.id, records))

@@ -49,7 +49,6 @@ def run_evaluation(
     closed here); writes eval.jsonl and eval_summary.json under ``out`` (and the summary to
     ``log``'s TensorBoard); returns the summary."""
     own = env is None
-    env = make_env(cfg) if env is None else env
     progress = Progress(
         cfg.robot.id,
         episodes,
@@ -58,13 +57,19 @@ def run_evaluation(
         observer=hooks.progress if hooks is not None else None,
     )
     try:
-        records = learner.evaluate(
-            env, episodes, seed=cfg.robot.seed + EVAL_SEED_OFFSET, on_episode=progress.on_episode
-        )
+        env = make_env(cfg) if env is None else env
+        try:
+            records = learner.evaluate(
+                env,
+                episodes,
+                seed=cfg.robot.seed + EVAL_SEED_OFFSET,
+                on_episode=progress.on_episode,
+            )
+        finally:  # (the robot first: nothing that fails after may leave it driving)
+            if own:
+                env.close()
     finally:
         progress.close()
-        if own:
-            env.close()
     (out / "eval.jsonl").unlink(missing_ok=True)
     append_jsonl(out / "eval.jsonl", eval_rows(cfg.robot.id, records))
     summary = summarize(records)

@@ -57,7 +57,9 @@ import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
 
 from fedclient.availability import REPORT_INTERVAL, read_capabilities
 from fedclient.client import (
@@ -119,6 +121,33 @@ class RoundInterrupted(Exception):
     def __init__(self, records: Sequence[EpisodeRecord]) -> None:
         super().__init__(f"interrupted after {len(records)} episodes of this round")
         self.records = list(records)
+
+
+class _Interruptible(gym.Wrapper[Any, Any, Any, Any]):
+    """The training env of one round, which refuses its next ``step`` or ``reset`` once
+    ``interrupt`` is set (:class:`RoundInterrupted`). A stopping robot (SIGTERM, Ctrl-C)
+    trains in a thread that cannot be cancelled: it must stop driving at its next step, not
+    at the end of its episode (up to ``max_episode_steps`` control periods of exploring on).
+    The step in progress ends as usual; the bridge's own watchdog zeroes the base one control
+    period later, and closing the env stops it."""
+
+    def __init__(self, env: Env, interrupt: threading.Event) -> None:
+        super().__init__(env)
+        self._interrupt = interrupt
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        self._check()
+        return self.env.step(action)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        self._check()  # (a real base's reset is a recovery, which may drive)
+        return self.env.reset(seed=seed, options=options)
+
+    def _check(self) -> None:
+        if self._interrupt.is_set():
+            raise RoundInterrupted(())
 
 
 def _watched(
@@ -614,19 +643,23 @@ class FederatedRun:
             observer=self.hooks.progress,
         )
         self.log.federation({"round": round_, "model_version": version})
+        train_env = (
+            self.train_env if interrupt is None else _Interruptible(self.train_env, interrupt)
+        )
         try:
             records = learner.train(
-                self.train_env,
+                train_env,
                 episodes=cfg.train.episodes_per_round,
                 seed=cfg.robot.seed if round_ == 1 else None,
                 on_episode=_watched(progress, self.log, round_, stop, interrupt),
             )
         except RoundInterrupted as interrupted:
-            self.log.append(interrupted.records, round_)
+            # (its episodes are not committed to train.jsonl either: the restart trains the
+            # round again, and the log must count the episodes the checkpoint does)
             self.state = replace(self.state, round=round_ - 1)
             log.info(
-                "round %d interrupted after %d episodes; not recorded: a restart trains on "
-                "version %d again",
+                "round %d interrupted after %d whole episodes; not recorded: a restart trains "
+                "on version %d again",
                 round_,
                 len(interrupted.records),
                 version,

@@ -89,8 +89,12 @@ def _episode(
         steps += 1
         total += float(reward)
         terminated, truncated = bool(terminated), bool(truncated)
-        if limit is not None and steps >= limit and not terminated:
-            truncated = True  # the end of the step budget
+        if limit is not None and steps >= limit and not (terminated or truncated):
+            truncated = True  # the end of the step budget: the episode ends here, so the
+            # task is told, as a time limit tells it (it halts the base, records "timeout")
+            end = getattr(env.unwrapped, "truncate", None)
+            if callable(end):
+                info = {**info, **end()}
         if observe is not None:
             observe(Transition(obs, action, float(reward), next_obs, terminated, truncated))
         obs = next_obs

@@ -263,7 +263,7 @@ async def test_straggler_abandons_its_round_when_the_run_completes_without_it(
 
 
 @pytest.mark.asyncio
-async def test_cancelled_robot_stops_training_at_the_next_episode(
+async def test_cancelled_robot_stops_training_at_its_next_step(
     tmp_path: Path, server_factory: Any
 ) -> None:
     # Prepare: the slow robot, in its first round
@@ -284,12 +284,14 @@ async def test_cancelled_robot_stops_training_at_the_next_episode(
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
                 await task
-            for _ in range(100):  # the worker thread logs its episodes as it stops (10 s)
-                if log.exists():
-                    break
-                await asyncio.sleep(0.1)
+            await asyncio.sleep(0.5)  # (the step in progress ends)
+            steps = run.learner.agent.steps  # type: ignore[attr-defined]
+            await asyncio.sleep(1.5)
+            later = run.learner.agent.steps  # type: ignore[attr-defined]
         finally:
             env.close()
-    # Assert: it stopped after a few episodes, not after the round's 200
-    assert log.exists()
-    assert 1 <= log.read_text().count("\n") < 200
+    # Assert: the training thread took no step after the one in progress, and the round is
+    # not recorded, in the checkpoint's state or in train.jsonl
+    assert steps > 0 and later == steps
+    assert run.state.round == 0
+    assert not log.exists() or log.read_text().strip() == ""

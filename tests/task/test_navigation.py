@@ -3,6 +3,7 @@ determinism, spawn validity, configuration, Gymnasium conformance and registrati
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from gymnasium.utils.env_checker import check_env
 
 import fedclient
 from bridges import Pose2D, RobotBridge, RobotState, make_bridge
+from fedclient.learner.episodes import play
 from fedclient.task import (
     MAX_EPISODE_STEPS,
     NAVIGATION_ID,
@@ -474,3 +476,57 @@ def test_the_measured_twist_can_be_observed() -> None:
     assert isinstance(env.observation_space, gym.spaces.Box)
     assert env.observation_space.high[8] == pytest.approx(env.bridge.max_angular)
     env.close()
+
+
+class _FaultyOdometry(KinematicBridge):
+    """A base whose driver starts reporting NaN for ``field`` after ``good`` steps."""
+
+    def __init__(self, field: str, good: int) -> None:
+        super().__init__(period=0.1)
+        self.field, self.good, self.steps = field, good, 0
+        self.commands: list[tuple[float, float]] = []
+        """Every command the base got: the steps' and the halts' zeros."""
+
+    def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState | None:
+        self.commands.append((linear, angular))
+        self.steps += 1
+        state = super()._step(linear, angular, timeout)
+        if state is None or self.steps <= self.good:
+            return state
+        changed: dict[str, Any] = {self.field: math.nan}
+        return dataclasses.replace(state, **changed)
+
+    def _halt(self) -> None:
+        self.commands.append((0.0, 0.0))
+
+
+@pytest.mark.parametrize("field", ["x", "yaw", "linear"])
+def test_a_non_finite_state_stops_the_base_and_ends_the_episode(field: str) -> None:
+    # Prepare: a base whose odometry goes NaN on its third step
+    bridge = _FaultyOdometry(field, good=2)
+    with NavigationEnv(bridge, NavigationConfig(control_period=0.1), owns_bridge=True) as env:
+        env.reset(seed=0, options={"target": (5.0, 0.0)})
+        bridge.commands.clear()
+        # Execute: drive towards the target
+        results = [env.step(FORWARD) for _ in range(3)]
+    obs, reward, terminated, _, info = results[-1]
+    # Assert: the third step ended the episode as an interruption, the base got zero right
+    # after the bad state, and no NaN reached the observation
+    assert [r[3] for r in results] == [False, False, True]
+    assert not terminated and reward == 0.0
+    assert info["interruption"] == "feedback_invalid" and field in info["message"]
+    assert np.isfinite(obs).all()
+    assert bridge.commands[:3] == [(0.5, 0.0)] * 3
+    assert bridge.commands[3] == (0.0, 0.0)
+
+
+def test_the_end_of_a_step_budget_ends_the_episode_in_the_task() -> None:
+    # Prepare: a base far from its target; a budget of 5 steps (``train --steps``)
+    bridge = _FaultyOdometry("x", good=10**6)  # (never faulty: it records commands)
+    with NavigationEnv(bridge, NavigationConfig(control_period=0.1), owns_bridge=True) as env:
+        # Execute (play resets the task: its recovery halts the base first)
+        [record] = play(env, lambda obs: FORWARD, steps=5, seed=0)
+        commands = list(bridge.commands)
+    # Assert: the task recorded the episode's end and halted the base there
+    assert record.steps == 5 and record.truncated and record.outcome == "timeout"
+    assert commands == [(0.0, 0.0), *[(0.5, 0.0)] * 5, (0.0, 0.0)]
