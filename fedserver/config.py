@@ -532,6 +532,7 @@ def build_config(path: Path | None, overrides: Mapping[str, Any]) -> ServerConfi
             raise ValueError(f"{path}: [strategy]: {exc}") from exc
         raise
     check_sampling_strategy(config, strategy)
+    check_site_strategy(config, strategy)
     return config
 
 
@@ -554,6 +555,22 @@ def check_sampling_strategy(config: ServerConfig, strategy: Strategy) -> None:
             f"sample = {config.sample} robots per round is too few for strategy "
             f"{config.strategy!r}: its aggregator {aggregator!r} needs at least {needed} "
             "updates per round"
+        )
+
+
+def check_site_strategy(config: ServerConfig, strategy: Strategy) -> None:
+    """A site server (``upstream``) closes one round per upstream version and sends it as
+    one update, then takes no more until the next version: with an asynchronous strategy
+    (FedAsync, FedBuff) that round is its first ``buffer_size`` updates, and every other
+    robot's update until the next upstream version would be refused. So a site needs a
+    synchronous strategy; its *upstream* may be asynchronous."""
+    if config.upstream is not None and not strategy.synchronous:
+        raise ValueError(
+            f"strategy {config.strategy!r} is asynchronous; a site server (upstream) needs a "
+            "synchronous strategy (fedavg, median, ...): it closes one round of its robots "
+            "per upstream version and sends it as one update, so an asynchronous rule would "
+            "count its first buffer_size updates and refuse the rest. The upstream (global) "
+            "server may run an asynchronous strategy"
         )
 
 

@@ -57,7 +57,7 @@ import numpy.typing as npt
 
 from fedrl.errors import Refusal
 from fedrl.files import write_atomic
-from fedserver.config import UpstreamConfig
+from fedserver.config import UpstreamConfig, check_site_strategy
 from fedserver.logfmt import log_event
 from fedserver.store import read_tensors, write_tensors_atomic
 from fedserver.uplink import Uplink, UplinkCredentials, UplinkError, UpstreamModel, UpstreamRun
@@ -243,7 +243,9 @@ class Upstream:
     def attach(self, coordinator: Coordinator) -> None:
         """Make ``coordinator`` a site of the upstream: load the sealed aggregate and the
         upstream's number of rounds left by an earlier run of this site (call before
-        ``coordinator.start()``)."""
+        ``coordinator.start()``); refuses an asynchronous strategy (``ValueError``:
+        ``check_site_strategy``)."""
+        check_site_strategy(coordinator.config, coordinator.strategy)
         self._coordinator = coordinator
         coordinator.upstream = self
         rounds = self.files.load_rounds()

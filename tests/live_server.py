@@ -8,6 +8,7 @@ model. Tests of what a stranger can do build their clients by hand."""
 
 from __future__ import annotations
 
+import asyncio
 from collections import Counter
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
@@ -183,3 +184,23 @@ async def second_face(srv: LiveServer, interceptor: CountingInterceptor) -> Asyn
         yield f"127.0.0.1:{port}"
     finally:
         await server.stop(None)
+
+
+@asynccontextmanager
+async def running(config: ServerConfig) -> AsyncIterator[LiveServer]:
+    """A started :class:`LiveServer` of ``config``, stopped at the end of the block."""
+    srv = LiveServer(config)
+    await srv.start()
+    try:
+        yield srv
+    finally:
+        await srv.stop()
+
+
+async def until(check: Callable[[], object], what: str, timeout: float = 30.0) -> None:
+    """Poll ``check()`` every 50 ms until it is true; fail naming ``what`` after ``timeout``."""
+    for _ in range(int(timeout / 0.05)):
+        if check():
+            return
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")

@@ -12,8 +12,6 @@ import asyncio
 import json
 import logging
 import socket
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,8 @@ from typing import Any
 import numpy as np
 import pytest
 from fed_helpers import LiveServer, Model, make_model
+from live_server import running
+from live_server import until as _until
 
 from fedclient.client import FederationClient, StaleUpdateError
 from fedserver.cli import build_parser, config_from_args
@@ -84,16 +84,6 @@ def site_config(state: Path, upstream: LiveServer, site: str, **extra: Any) -> S
         upstream=link,
         **{"min_clients": len(SITES[site]), **WEIGHTED, **extra},
     )
-
-
-@asynccontextmanager
-async def running(config: ServerConfig) -> AsyncIterator[LiveServer]:
-    srv = LiveServer(config)
-    await srv.start()
-    try:
-        yield srv
-    finally:
-        await srv.stop()
 
 
 async def flat_run(state: Path, initial: Model, rounds: int) -> Model:
@@ -284,15 +274,6 @@ def test_a_site_takes_no_initial_model(tmp_path: Path) -> None:
         ServerConfig(
             initial_model=tmp_path / "init.npz", upstream=UpstreamConfig(address="127.0.0.1:1")
         )
-
-
-async def _until(check: Any, what: str, timeout: float = 30.0) -> None:
-    """Poll ``check()`` every 50 ms until it is true (bounded)."""
-    for _ in range(int(timeout / 0.05)):
-        if check():
-            return
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 async def restartable_global(

@@ -1,0 +1,102 @@
+"""Sites (``fedserver --upstream``) with what surrounds them: limits, robust and asynchronous
+strategies, the norm bound, deadlines and client sampling.
+
+Real gRPC on 127.0.0.1: a global server and site servers in-process, light robots that send
+fixed updates with fixed sample counts. Each test is a defect an outside review reproduced
+(the review's finding number is in the test's docstring).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fed_helpers import LiveServer, Model, make_model
+
+from fedclient.client import FederationClient
+from fedserver.config import ServerConfig, UpstreamConfig, build_config
+from fedserver.coordinator import Coordinator
+from fedserver.store import StateStore
+from fedserver.strategies import make_strategy
+from fedserver.upstream import Upstream
+
+WEIGHTED: dict[str, Any] = {"strategy": "fedavg", "strategy_params": {"weighted": True}}
+
+
+def delta(index: int, round_: int = 1) -> Model:
+    """The fixed change robot number ``index`` makes in round ``round_``."""
+    seed = 1000 * round_ + index
+    return {k: v * np.float32(0.5) for k, v in make_model(seed).items()}
+
+
+async def one_round(client: FederationClient, index: int, samples: int) -> None:
+    """Join, take the first version, push robot ``index``'s round-1 update on it."""
+    async with client:
+        await client.join()
+        model = await client.wait_for_model(-1, timeout=60)
+        weights = {k: v + delta(index)[k] for k, v in model.weights.items()}
+        await client.push(weights, base_version=model.version, num_samples=samples)
+
+
+def link(top: LiveServer, site: str) -> UpstreamConfig:
+    return UpstreamConfig(
+        address=top.target, token_file=top.token_file(site), poll=2.0, retry_max_delay=0.5
+    )
+
+
+def site(state: Path, top: LiveServer, name: str, **options: Any) -> ServerConfig:
+    """A site server of ``top`` (weighted FedAvg unless ``options`` say otherwise)."""
+    return ServerConfig(
+        state_dir=state / name,
+        listen="127.0.0.1:0",
+        upstream=link(top, name),
+        **{**WEIGHTED, **options},
+    )
+
+
+def events(caplog: pytest.LogCaptureFixture, name: str) -> list[dict[str, Any]]:
+    return [dict(getattr(r, "fedrl_fields", {})) for r in caplog.records if r.getMessage() == name]
+
+
+def model_of(server: LiveServer, version: int) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v, np.float64) for k, v in server.store.load_model(version).items()}
+
+
+def step(initial: Model, weights: dict[str, float], deltas: dict[str, Model]) -> Model:
+    """``initial`` plus the ``weights``-weighted mean of ``deltas``, in float64."""
+    total = sum(weights.values())
+    return {
+        k: initial[k].astype(np.float64)
+        + sum(w * deltas[s][k].astype(np.float64) for s, w in weights.items()) / total
+        for k in initial
+    }
+
+
+def assert_model(got: dict[str, np.ndarray], want: Model) -> None:
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-6, atol=1e-6)
+
+
+# -- an asynchronous strategy at a site (finding 8) -----------------------------------------------
+@pytest.mark.parametrize("strategy", ["fedasync", "fedbuff"])
+def test_a_site_refuses_an_asynchronous_strategy(tmp_path: Path, strategy: str) -> None:
+    """Finding 8: a site under FedAsync sealed after its first robot's update and refused its
+    other robots' updates until the next global version. It is refused at configuration
+    time, from flags as from code, with a message that says what to use instead."""
+    flags = {"strategy": strategy, "upstream": {"address": "127.0.0.1:1"}}
+    with pytest.raises(ValueError, match=r"asynchronous; a site server .* needs a synchronous"):
+        build_config(None, flags)
+    link_to = UpstreamConfig(address="127.0.0.1:1")
+    config = ServerConfig(state_dir=tmp_path, strategy=strategy, upstream=link_to)
+    store = StateStore(config.state_dir)
+    try:
+        coordinator = Coordinator(config, make_strategy(strategy, {}), store)
+        with pytest.raises(ValueError, match=r"The upstream .* may run an asynchronous"):
+            Upstream(link_to, config.state_dir).attach(coordinator)
+    finally:
+        store.close()
+    # (the same strategy without an upstream, and a synchronous one at a site, are fine)
+    assert build_config(None, {"strategy": strategy}).upstream is None
+    assert build_config(None, {**flags, "strategy": "median"}).upstream is not None
