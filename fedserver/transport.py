@@ -194,6 +194,7 @@ class FederationServicer(pb_grpc.FederationServicer):
                 strategy_config=strategy.client_config(),
                 max_upload_bytes=cfg.max_upload_bytes,
                 chunk_bytes=cfg.chunk_bytes,
+                max_num_samples=cfg.max_num_samples,
             ),
             global_version=version,
             rejoined=rejoined,

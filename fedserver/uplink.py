@@ -89,6 +89,9 @@ class UpstreamRun:
     strategy: str
     chunk_bytes: int
     global_version: int
+    max_num_samples: int | None = None
+    """The most ``num_samples`` one update may claim there; None: not announced (an
+    upstream from before ``RunConfig.max_num_samples``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -198,6 +201,7 @@ class Uplink:
             strategy=r.config.strategy,
             chunk_bytes=self.chunk_bytes,
             global_version=r.global_version,
+            max_num_samples=r.config.max_num_samples or None,
         )
 
     async def download(

@@ -13,10 +13,11 @@ versions come from:
    the ids of their updates are written to ``STATE/upstream/`` (fsynced) before anything else
    happens, and the site takes no more updates for that round;
 3. this module sends ``a`` upstream as one trained update on base ``v`` with
-   ``num_samples = n``, under an update id chosen when it was sealed, and long-polls for the
-   upstream's next version, which it publishes to its robots as its version ``v + 1``
-   (committing its robots' updates as applied to it, and only then removing the sealed
-   aggregate).
+   ``num_samples = n`` (at most the ``max_num_samples`` the upstream announced at join:
+   :meth:`Upstream._sendable_samples`), under an update id chosen when it was sealed, and
+   long-polls for the upstream's next version, which it publishes to its robots as its
+   version ``v + 1`` (committing its robots' updates as applied to it, and only then
+   removing the sealed aggregate).
 
 With sample-weighted FedAvg at both levels that is flat FedAvg: the site's delta is
 ``sum_i n_i d_i / n``, and the upstream's weighted mean of the sites' deltas is
@@ -434,6 +435,7 @@ class Upstream:
             rounds=run.rounds,
             strategy=run.strategy,
             mode="sync" if run.synchronous else "async",
+            max_num_samples=run.max_num_samples or "-",
         )
         if self.files.load_rounds() != run.rounds:  # (a restart knows them before contact)
             await asyncio.to_thread(self.files.save_rounds, run.rounds)
@@ -441,6 +443,7 @@ class Upstream:
     async def _push(self, uplink: Uplink, sealed: SiteAggregate) -> None:
         """Send the sealed aggregate (same id on every attempt); a refusal that says the
         upstream moved on drops it (the next version then replaces the round)."""
+        samples = self._sendable_samples(sealed)
         try:
             duplicate = await self._retrying(
                 "upload",
@@ -448,7 +451,7 @@ class Upstream:
                     update_id=sealed.update_id,
                     weights=sealed.arrays,
                     base_version=sealed.base_version,
-                    num_samples=sealed.num_samples,
+                    num_samples=samples,
                     metrics={"site_updates": float(len(sealed.applied))},
                     timeout=self.config.call_timeout,
                 ),
@@ -457,8 +460,9 @@ class Upstream:
         except UplinkError as exc:
             duplicate = exc.refusal is Refusal.DUPLICATE_UPDATE  # (then the round counted)
             if exc.refusal not in _GIVE_UP and exc.refusal is not Refusal.RUN_COMPLETE:
-                # an upstream that refuses the aggregate itself (tensors, num_samples over
-                # its max_num_samples): an operator's problem; retry slowly, said loudly
+                # an upstream that refuses the aggregate itself (its tensors; num_samples
+                # over a max_num_samples it did not announce): an operator's problem; retry
+                # slowly, said loudly
                 log_event(
                     log,
                     "site_aggregate_refused",
@@ -489,10 +493,31 @@ class Upstream:
             "site_aggregate_sent",
             update=sealed.update_id,
             base=sealed.base_version,
-            samples=sealed.num_samples,
+            samples=samples,
             robots=len(sealed.applied),
             duplicate=duplicate,
         )
+
+    def _sendable_samples(self, sealed: SiteAggregate) -> int:
+        """The weight to send ``sealed`` with: its samples, clamped to the upstream's
+        ``max_num_samples`` (logged). A site of robots that are each within their cap can sum
+        past the upstream's (10^6 at both by default); the upstream would refuse such an
+        aggregate at every resend, shutting the site, and a global round waiting for it, out
+        for good. Clamped, the site weighs less than its robots' claims, and the run goes on."""
+        cap = self._run.max_num_samples if self._run is not None else None
+        if cap is None or sealed.num_samples <= cap:
+            return sealed.num_samples
+        log_event(
+            log,
+            "site_samples_clamped",
+            level=logging.WARNING,
+            update=sealed.update_id,
+            samples=sealed.num_samples,
+            sent=cap,
+            note="the site's samples exceed the upstream's max_num_samples: sent with that "
+            "weight instead (raise --max-num-samples at the upstream to weigh the site fully)",
+        )
+        return cap
 
     async def _check_held(self, uplink: Uplink) -> None:
         """Between long-polls while an acknowledged aggregate waits: if the upstream no

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19\x66\x65\x64rl/v1/federation.proto\x12\x08\x66\x65\x64rl.v1\"8\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"s\n\x07Payload\x12%\n\x07tensors\x18\x01 \x03(\x0b\x32\x14.fedrl.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x02 \x01(\x04\x12\x10\n\x08\x63hecksum\x18\x03 \x01(\x0c\x12\x1a\n\x12\x63hecksum_algorithm\x18\x04 \x01(\t\"\x94\x01\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12=\n\x0c\x63\x61pabilities\x18\x02 \x03(\x0b\x32\'.fedrl.v1.JoinRequest.CapabilitiesEntry\x1a\x33\n\x11\x43\x61pabilitiesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xa8\x02\n\tRunConfig\x12\x10\n\x08strategy\x18\x01 \x01(\t\x12\x1c\n\x04mode\x18\x02 \x01(\x0e\x32\x0e.fedrl.v1.Mode\x12\x13\n\x0bmin_clients\x18\x03 \x01(\r\x12\x0e\n\x06rounds\x18\x04 \x01(\r\x12\x1e\n\x16round_deadline_seconds\x18\x05 \x01(\x01\x12@\n\x0fstrategy_config\x18\x06 \x03(\x0b\x32\'.fedrl.v1.RunConfig.StrategyConfigEntry\x12\x18\n\x10max_upload_bytes\x18\x07 \x01(\x04\x12\x13\n\x0b\x63hunk_bytes\x18\x08 \x01(\r\x1a\x35\n\x13StrategyConfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"]\n\x0cJoinResponse\x12#\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x13.fedrl.v1.RunConfig\x12\x16\n\x0eglobal_version\x18\x02 \x01(\x03\x12\x10\n\x08rejoined\x18\x03 \x01(\x08\"k\n\x0f\x44ownloadRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x15\n\rafter_version\x18\x02 \x01(\x03\x12\x14\n\x0cwait_seconds\x18\x03 \x01(\x01\x12\x18\n\x10only_if_selected\x18\x04 \x01(\x08\"g\n\x0bModelHeader\x12\x0f\n\x07version\x18\x01 \x01(\x03\x12\r\n\x05round\x18\x02 \x01(\r\x12\"\n\x07payload\x18\x03 \x01(\x0b\x32\x11.fedrl.v1.Payload\x12\x14\n\x0crun_complete\x18\x04 \x01(\x08\"R\n\x0bNotModified\x12\x17\n\x0f\x63urrent_version\x18\x01 \x01(\x03\x12\x14\n\x0crun_complete\x18\x02 \x01(\x08\x12\x14\n\x0cnot_selected\x18\x03 \x01(\x08\"\xaa\x01\n\nModelChunk\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.fedrl.v1.ModelHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12-\n\x0cnot_modified\x18\x03 \x01(\x0b\x32\x15.fedrl.v1.NotModifiedH\x00\x12,\n\x08uploaded\x18\x04 \x01(\x0b\x32\x18.fedrl.v1.UploadResponseH\x00\x42\x06\n\x04kind\"\xb6\x02\n\x0cUpdateHeader\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x11\n\tupdate_id\x18\x02 \x01(\t\x12\"\n\x04kind\x18\x03 \x01(\x0e\x32\x14.fedrl.v1.UpdateKind\x12\x14\n\x0c\x62\x61se_version\x18\x04 \x01(\x03\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12\x34\n\x07metrics\x18\x06 \x03(\x0b\x32#.fedrl.v1.UpdateHeader.MetricsEntry\x12\"\n\x07payload\x18\x07 \x01(\x0b\x32\x11.fedrl.v1.Payload\x12\'\n\x04next\x18\x08 \x01(\x0b\x32\x19.fedrl.v1.DownloadRequest\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"O\n\x0bUpdateChunk\x12(\n\x06header\x18\x01 \x01(\x0b\x32\x16.fedrl.v1.UpdateHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\x06\n\x04kind\"5\n\x0cUpdateChunks\x12%\n\x06\x63hunks\x18\x01 \x03(\x0b\x32\x15.fedrl.v1.UpdateChunk\"3\n\x0bModelChunks\x12$\n\x06\x63hunks\x18\x01 \x03(\x0b\x32\x14.fedrl.v1.ModelChunk\"[\n\x0eUploadResponse\x12\r\n\x05round\x18\x01 \x01(\r\x12\x16\n\x0eglobal_version\x18\x02 \x01(\x03\x12\x11\n\tduplicate\x18\x03 \x01(\x08\x12\x0f\n\x07message\x18\x04 \x01(\t\"\"\n\rStatusRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\xb7\x02\n\x0eStatusResponse\x12\x16\n\x0eglobal_version\x18\x01 \x01(\x03\x12\r\n\x05round\x18\x02 \x01(\r\x12#\n\x05state\x18\x03 \x01(\x0e\x32\x14.fedrl.v1.RoundState\x12\x1a\n\x12registered_clients\x18\x04 \x01(\r\x12\x17\n\x0fpending_updates\x18\x05 \x01(\r\x12\x1b\n\x13seconds_to_deadline\x18\x06 \x01(\x01\x12\x14\n\x0crounds_total\x18\x07 \x01(\r\x12\x15\n\rmissed_rounds\x18\x08 \x03(\r\x12\x1b\n\x13reported_this_round\x18\t \x01(\x08\x12\x12\n\nregistered\x18\n \x01(\x08\x12\x14\n\x0cnot_selected\x18\x0b \x01(\x08\x12\x13\n\x0b\x63ohort_size\x18\x0c \x01(\r\"1\n\x0cLeaveRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x0f\n\rLeaveResponse*I\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x14\n\x10MODE_SYNCHRONOUS\x10\x01\x12\x15\n\x11MODE_ASYNCHRONOUS\x10\x02*[\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x17\n\x13UPDATE_KIND_TRAINED\x10\x01\x12\x17\n\x13UPDATE_KIND_INITIAL\x10\x02*|\n\nRoundState\x12\x1b\n\x17ROUND_STATE_UNSPECIFIED\x10\x00\x12!\n\x1dROUND_STATE_WAITING_FOR_MODEL\x10\x01\x12\x14\n\x10ROUND_STATE_OPEN\x10\x02\x12\x18\n\x14ROUND_STATE_COMPLETE\x10\x03\x32\xc1\x03\n\nFederation\x12\x35\n\x04Join\x12\x15.fedrl.v1.JoinRequest\x1a\x16.fedrl.v1.JoinResponse\x12\x42\n\rDownloadModel\x12\x19.fedrl.v1.DownloadRequest\x1a\x14.fedrl.v1.ModelChunk0\x01\x12\x41\n\x0cUploadUpdate\x12\x15.fedrl.v1.UpdateChunk\x1a\x18.fedrl.v1.UploadResponse(\x01\x12;\n\x08\x45xchange\x12\x15.fedrl.v1.UpdateChunk\x1a\x14.fedrl.v1.ModelChunk(\x01\x30\x01\x12>\n\rExchangeSmall\x12\x16.fedrl.v1.UpdateChunks\x1a\x15.fedrl.v1.ModelChunks\x12>\n\tGetStatus\x12\x17.fedrl.v1.StatusRequest\x1a\x18.fedrl.v1.StatusResponse\x12\x38\n\x05Leave\x12\x16.fedrl.v1.LeaveRequest\x1a\x17.fedrl.v1.LeaveResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19\x66\x65\x64rl/v1/federation.proto\x12\x08\x66\x65\x64rl.v1\"8\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"s\n\x07Payload\x12%\n\x07tensors\x18\x01 \x03(\x0b\x32\x14.fedrl.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x02 \x01(\x04\x12\x10\n\x08\x63hecksum\x18\x03 \x01(\x0c\x12\x1a\n\x12\x63hecksum_algorithm\x18\x04 \x01(\t\"\x94\x01\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12=\n\x0c\x63\x61pabilities\x18\x02 \x03(\x0b\x32\'.fedrl.v1.JoinRequest.CapabilitiesEntry\x1a\x33\n\x11\x43\x61pabilitiesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xc1\x02\n\tRunConfig\x12\x10\n\x08strategy\x18\x01 \x01(\t\x12\x1c\n\x04mode\x18\x02 \x01(\x0e\x32\x0e.fedrl.v1.Mode\x12\x13\n\x0bmin_clients\x18\x03 \x01(\r\x12\x0e\n\x06rounds\x18\x04 \x01(\r\x12\x1e\n\x16round_deadline_seconds\x18\x05 \x01(\x01\x12@\n\x0fstrategy_config\x18\x06 \x03(\x0b\x32\'.fedrl.v1.RunConfig.StrategyConfigEntry\x12\x18\n\x10max_upload_bytes\x18\x07 \x01(\x04\x12\x13\n\x0b\x63hunk_bytes\x18\x08 \x01(\r\x12\x17\n\x0fmax_num_samples\x18\t \x01(\x04\x1a\x35\n\x13StrategyConfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"]\n\x0cJoinResponse\x12#\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x13.fedrl.v1.RunConfig\x12\x16\n\x0eglobal_version\x18\x02 \x01(\x03\x12\x10\n\x08rejoined\x18\x03 \x01(\x08\"k\n\x0f\x44ownloadRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x15\n\rafter_version\x18\x02 \x01(\x03\x12\x14\n\x0cwait_seconds\x18\x03 \x01(\x01\x12\x18\n\x10only_if_selected\x18\x04 \x01(\x08\"g\n\x0bModelHeader\x12\x0f\n\x07version\x18\x01 \x01(\x03\x12\r\n\x05round\x18\x02 \x01(\r\x12\"\n\x07payload\x18\x03 \x01(\x0b\x32\x11.fedrl.v1.Payload\x12\x14\n\x0crun_complete\x18\x04 \x01(\x08\"R\n\x0bNotModified\x12\x17\n\x0f\x63urrent_version\x18\x01 \x01(\x03\x12\x14\n\x0crun_complete\x18\x02 \x01(\x08\x12\x14\n\x0cnot_selected\x18\x03 \x01(\x08\"\xaa\x01\n\nModelChunk\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.fedrl.v1.ModelHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12-\n\x0cnot_modified\x18\x03 \x01(\x0b\x32\x15.fedrl.v1.NotModifiedH\x00\x12,\n\x08uploaded\x18\x04 \x01(\x0b\x32\x18.fedrl.v1.UploadResponseH\x00\x42\x06\n\x04kind\"\xb6\x02\n\x0cUpdateHeader\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x11\n\tupdate_id\x18\x02 \x01(\t\x12\"\n\x04kind\x18\x03 \x01(\x0e\x32\x14.fedrl.v1.UpdateKind\x12\x14\n\x0c\x62\x61se_version\x18\x04 \x01(\x03\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12\x34\n\x07metrics\x18\x06 \x03(\x0b\x32#.fedrl.v1.UpdateHeader.MetricsEntry\x12\"\n\x07payload\x18\x07 \x01(\x0b\x32\x11.fedrl.v1.Payload\x12\'\n\x04next\x18\x08 \x01(\x0b\x32\x19.fedrl.v1.DownloadRequest\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"O\n\x0bUpdateChunk\x12(\n\x06header\x18\x01 \x01(\x0b\x32\x16.fedrl.v1.UpdateHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\x06\n\x04kind\"5\n\x0cUpdateChunks\x12%\n\x06\x63hunks\x18\x01 \x03(\x0b\x32\x15.fedrl.v1.UpdateChunk\"3\n\x0bModelChunks\x12$\n\x06\x63hunks\x18\x01 \x03(\x0b\x32\x14.fedrl.v1.ModelChunk\"[\n\x0eUploadResponse\x12\r\n\x05round\x18\x01 \x01(\r\x12\x16\n\x0eglobal_version\x18\x02 \x01(\x03\x12\x11\n\tduplicate\x18\x03 \x01(\x08\x12\x0f\n\x07message\x18\x04 \x01(\t\"\"\n\rStatusRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\xb7\x02\n\x0eStatusResponse\x12\x16\n\x0eglobal_version\x18\x01 \x01(\x03\x12\r\n\x05round\x18\x02 \x01(\r\x12#\n\x05state\x18\x03 \x01(\x0e\x32\x14.fedrl.v1.RoundState\x12\x1a\n\x12registered_clients\x18\x04 \x01(\r\x12\x17\n\x0fpending_updates\x18\x05 \x01(\r\x12\x1b\n\x13seconds_to_deadline\x18\x06 \x01(\x01\x12\x14\n\x0crounds_total\x18\x07 \x01(\r\x12\x15\n\rmissed_rounds\x18\x08 \x03(\r\x12\x1b\n\x13reported_this_round\x18\t \x01(\x08\x12\x12\n\nregistered\x18\n \x01(\x08\x12\x14\n\x0cnot_selected\x18\x0b \x01(\x08\x12\x13\n\x0b\x63ohort_size\x18\x0c \x01(\r\"1\n\x0cLeaveRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x0f\n\rLeaveResponse*I\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x14\n\x10MODE_SYNCHRONOUS\x10\x01\x12\x15\n\x11MODE_ASYNCHRONOUS\x10\x02*[\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x17\n\x13UPDATE_KIND_TRAINED\x10\x01\x12\x17\n\x13UPDATE_KIND_INITIAL\x10\x02*|\n\nRoundState\x12\x1b\n\x17ROUND_STATE_UNSPECIFIED\x10\x00\x12!\n\x1dROUND_STATE_WAITING_FOR_MODEL\x10\x01\x12\x14\n\x10ROUND_STATE_OPEN\x10\x02\x12\x18\n\x14ROUND_STATE_COMPLETE\x10\x03\x32\xc1\x03\n\nFederation\x12\x35\n\x04Join\x12\x15.fedrl.v1.JoinRequest\x1a\x16.fedrl.v1.JoinResponse\x12\x42\n\rDownloadModel\x12\x19.fedrl.v1.DownloadRequest\x1a\x14.fedrl.v1.ModelChunk0\x01\x12\x41\n\x0cUploadUpdate\x12\x15.fedrl.v1.UpdateChunk\x1a\x18.fedrl.v1.UploadResponse(\x01\x12;\n\x08\x45xchange\x12\x15.fedrl.v1.UpdateChunk\x1a\x14.fedrl.v1.ModelChunk(\x01\x30\x01\x12>\n\rExchangeSmall\x12\x16.fedrl.v1.UpdateChunks\x1a\x15.fedrl.v1.ModelChunks\x12>\n\tGetStatus\x12\x17.fedrl.v1.StatusRequest\x1a\x18.fedrl.v1.StatusResponse\x12\x38\n\x05Leave\x12\x16.fedrl.v1.LeaveRequest\x1a\x17.fedrl.v1.LeaveResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,12 +37,12 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_RUNCONFIG_STRATEGYCONFIGENTRY']._serialized_options = b'8\001'
   _globals['_UPDATEHEADER_METRICSENTRY']._loaded_options = None
   _globals['_UPDATEHEADER_METRICSENTRY']._serialized_options = b'8\001'
-  _globals['_MODE']._serialized_start=2243
-  _globals['_MODE']._serialized_end=2316
-  _globals['_UPDATEKIND']._serialized_start=2318
-  _globals['_UPDATEKIND']._serialized_end=2409
-  _globals['_ROUNDSTATE']._serialized_start=2411
-  _globals['_ROUNDSTATE']._serialized_end=2535
+  _globals['_MODE']._serialized_start=2268
+  _globals['_MODE']._serialized_end=2341
+  _globals['_UPDATEKIND']._serialized_start=2343
+  _globals['_UPDATEKIND']._serialized_end=2434
+  _globals['_ROUNDSTATE']._serialized_start=2436
+  _globals['_ROUNDSTATE']._serialized_end=2560
   _globals['_TENSORSPEC']._serialized_start=39
   _globals['_TENSORSPEC']._serialized_end=95
   _globals['_PAYLOAD']._serialized_start=97
@@ -52,39 +52,39 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_JOINREQUEST_CAPABILITIESENTRY']._serialized_start=312
   _globals['_JOINREQUEST_CAPABILITIESENTRY']._serialized_end=363
   _globals['_RUNCONFIG']._serialized_start=366
-  _globals['_RUNCONFIG']._serialized_end=662
-  _globals['_RUNCONFIG_STRATEGYCONFIGENTRY']._serialized_start=609
-  _globals['_RUNCONFIG_STRATEGYCONFIGENTRY']._serialized_end=662
-  _globals['_JOINRESPONSE']._serialized_start=664
-  _globals['_JOINRESPONSE']._serialized_end=757
-  _globals['_DOWNLOADREQUEST']._serialized_start=759
-  _globals['_DOWNLOADREQUEST']._serialized_end=866
-  _globals['_MODELHEADER']._serialized_start=868
-  _globals['_MODELHEADER']._serialized_end=971
-  _globals['_NOTMODIFIED']._serialized_start=973
-  _globals['_NOTMODIFIED']._serialized_end=1055
-  _globals['_MODELCHUNK']._serialized_start=1058
-  _globals['_MODELCHUNK']._serialized_end=1228
-  _globals['_UPDATEHEADER']._serialized_start=1231
-  _globals['_UPDATEHEADER']._serialized_end=1541
-  _globals['_UPDATEHEADER_METRICSENTRY']._serialized_start=1495
-  _globals['_UPDATEHEADER_METRICSENTRY']._serialized_end=1541
-  _globals['_UPDATECHUNK']._serialized_start=1543
-  _globals['_UPDATECHUNK']._serialized_end=1622
-  _globals['_UPDATECHUNKS']._serialized_start=1624
-  _globals['_UPDATECHUNKS']._serialized_end=1677
-  _globals['_MODELCHUNKS']._serialized_start=1679
-  _globals['_MODELCHUNKS']._serialized_end=1730
-  _globals['_UPLOADRESPONSE']._serialized_start=1732
-  _globals['_UPLOADRESPONSE']._serialized_end=1823
-  _globals['_STATUSREQUEST']._serialized_start=1825
-  _globals['_STATUSREQUEST']._serialized_end=1859
-  _globals['_STATUSRESPONSE']._serialized_start=1862
-  _globals['_STATUSRESPONSE']._serialized_end=2173
-  _globals['_LEAVEREQUEST']._serialized_start=2175
-  _globals['_LEAVEREQUEST']._serialized_end=2224
-  _globals['_LEAVERESPONSE']._serialized_start=2226
-  _globals['_LEAVERESPONSE']._serialized_end=2241
-  _globals['_FEDERATION']._serialized_start=2538
-  _globals['_FEDERATION']._serialized_end=2987
+  _globals['_RUNCONFIG']._serialized_end=687
+  _globals['_RUNCONFIG_STRATEGYCONFIGENTRY']._serialized_start=634
+  _globals['_RUNCONFIG_STRATEGYCONFIGENTRY']._serialized_end=687
+  _globals['_JOINRESPONSE']._serialized_start=689
+  _globals['_JOINRESPONSE']._serialized_end=782
+  _globals['_DOWNLOADREQUEST']._serialized_start=784
+  _globals['_DOWNLOADREQUEST']._serialized_end=891
+  _globals['_MODELHEADER']._serialized_start=893
+  _globals['_MODELHEADER']._serialized_end=996
+  _globals['_NOTMODIFIED']._serialized_start=998
+  _globals['_NOTMODIFIED']._serialized_end=1080
+  _globals['_MODELCHUNK']._serialized_start=1083
+  _globals['_MODELCHUNK']._serialized_end=1253
+  _globals['_UPDATEHEADER']._serialized_start=1256
+  _globals['_UPDATEHEADER']._serialized_end=1566
+  _globals['_UPDATEHEADER_METRICSENTRY']._serialized_start=1520
+  _globals['_UPDATEHEADER_METRICSENTRY']._serialized_end=1566
+  _globals['_UPDATECHUNK']._serialized_start=1568
+  _globals['_UPDATECHUNK']._serialized_end=1647
+  _globals['_UPDATECHUNKS']._serialized_start=1649
+  _globals['_UPDATECHUNKS']._serialized_end=1702
+  _globals['_MODELCHUNKS']._serialized_start=1704
+  _globals['_MODELCHUNKS']._serialized_end=1755
+  _globals['_UPLOADRESPONSE']._serialized_start=1757
+  _globals['_UPLOADRESPONSE']._serialized_end=1848
+  _globals['_STATUSREQUEST']._serialized_start=1850
+  _globals['_STATUSREQUEST']._serialized_end=1884
+  _globals['_STATUSRESPONSE']._serialized_start=1887
+  _globals['_STATUSRESPONSE']._serialized_end=2198
+  _globals['_LEAVEREQUEST']._serialized_start=2200
+  _globals['_LEAVEREQUEST']._serialized_end=2249
+  _globals['_LEAVERESPONSE']._serialized_start=2251
+  _globals['_LEAVERESPONSE']._serialized_end=2266
+  _globals['_FEDERATION']._serialized_start=2563
+  _globals['_FEDERATION']._serialized_end=3012
 # @@protoc_insertion_point(module_scope)

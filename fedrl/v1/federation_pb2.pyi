@@ -74,7 +74,7 @@ class JoinRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ..., capabilities: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class RunConfig(_message.Message):
-    __slots__ = ("strategy", "mode", "min_clients", "rounds", "round_deadline_seconds", "strategy_config", "max_upload_bytes", "chunk_bytes")
+    __slots__ = ("strategy", "mode", "min_clients", "rounds", "round_deadline_seconds", "strategy_config", "max_upload_bytes", "chunk_bytes", "max_num_samples")
     class StrategyConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -90,6 +90,7 @@ class RunConfig(_message.Message):
     STRATEGY_CONFIG_FIELD_NUMBER: _ClassVar[int]
     MAX_UPLOAD_BYTES_FIELD_NUMBER: _ClassVar[int]
     CHUNK_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     strategy: str
     mode: Mode
     min_clients: int
@@ -98,7 +99,8 @@ class RunConfig(_message.Message):
     strategy_config: _containers.ScalarMap[str, float]
     max_upload_bytes: int
     chunk_bytes: int
-    def __init__(self, strategy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., min_clients: _Optional[int] = ..., rounds: _Optional[int] = ..., round_deadline_seconds: _Optional[float] = ..., strategy_config: _Optional[_Mapping[str, float]] = ..., max_upload_bytes: _Optional[int] = ..., chunk_bytes: _Optional[int] = ...) -> None: ...
+    max_num_samples: int
+    def __init__(self, strategy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., min_clients: _Optional[int] = ..., rounds: _Optional[int] = ..., round_deadline_seconds: _Optional[float] = ..., strategy_config: _Optional[_Mapping[str, float]] = ..., max_upload_bytes: _Optional[int] = ..., chunk_bytes: _Optional[int] = ..., max_num_samples: _Optional[int] = ...) -> None: ...
 
 class JoinResponse(_message.Message):
     __slots__ = ("config", "global_version", "rejoined")

@@ -8,12 +8,15 @@ fixed updates with fixed sample counts. Each test is a defect an outside review 
 
 from __future__ import annotations
 
+import asyncio
+import logging
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from fed_helpers import LiveServer, Model, make_model
+from live_server import running, until
 
 from fedclient.client import FederationClient
 from fedserver.config import ServerConfig, UpstreamConfig, build_config
@@ -100,3 +103,42 @@ def test_a_site_refuses_an_asynchronous_strategy(tmp_path: Path, strategy: str) 
     # (the same strategy without an upstream, and a synchronous one at a site, are fine)
     assert build_config(None, {"strategy": strategy}).upstream is None
     assert build_config(None, {**flags, "strategy": "median"}).upstream is not None
+
+
+# -- the upstream's max_num_samples (finding 1) ----------------------------------------------
+async def test_a_site_whose_samples_exceed_the_upstreams_cap_is_clamped_not_shut_out(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Finding 1: two robots within their site's cap (600,000 samples each, cap 10^6 at both
+    levels) summed past the global server's cap; the global refused the site's aggregate at
+    every resend and its round, waiting for both sites, never closed. The global announces
+    its cap at join and the site sends at most that (logged), so the round closes with the
+    site weighing exactly the cap."""
+    # Prepare: a global server waiting for 2 sites; site A's two robots claim 600,000 each
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=1, min_clients=2, **WEIGHTED
+    )
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        async with (
+            running(site(tmp_path, top, "site-a", min_clients=2)) as a,
+            running(site(tmp_path, top, "site-b", min_clients=1)) as b,
+        ):
+            # Execute
+            await asyncio.gather(
+                one_round(a.client("a1"), 0, 600_000),
+                one_round(a.client("a2"), 1, 600_000),
+                one_round(b.client("b1"), 2, 10),
+            )
+            await until(lambda: top.store.latest_version() == 1, "the global round to close")
+            v1 = model_of(top, 1)
+    # Assert: site A weighed the global cap, 10^6 (its robots' mean delta), site B 10
+    a_step = {k: (delta(0)[k] + delta(1)[k]) / 2 for k in initial}
+    assert_model(v1, step(initial, {"a": 1_000_000, "b": 10}, {"a": a_step, "b": delta(2)}))
+    clamped = events(caplog, "site_samples_clamped")
+    assert [(e["samples"], e["sent"]) for e in clamped] == [(1_200_000, 1_000_000)]
+    assert events(caplog, "site_aggregate_refused") == []
+    joined = events(caplog, "upstream_joined")
+    assert {e["max_num_samples"] for e in joined} == {1_000_000}
