@@ -1094,7 +1094,7 @@ class Coordinator:
             update_id=f"site-{uuid.uuid4().hex}",
             base_version=self._version,
             round=self.round,
-            num_samples=sum(p.record.num_samples for p in batch),
+            num_samples=self._site_samples(batch),
             applied=tuple(sorted(p.record.update_id for p in batch)),
             missed=tuple(missed),
             arrays=dict(arrays),
@@ -1118,12 +1118,29 @@ class Coordinator:
             base=agg.base_version,
             updates=len(batch),
             samples=agg.num_samples,
+            claimed=sum(p.record.num_samples for p in batch),
             missed=",".join(missed) or "-",
             update=agg.update_id,
             seconds=round(time.perf_counter() - started, 4),
             **self._round_figures,  # (fedserver.tracking: the round's scalars, step = round)
         )
         self.upstream.wake()
+
+    def _site_samples(self, batch: list[_Pending]) -> int:
+        """The weight a site's aggregate of ``batch`` goes upstream with.
+
+        A rule that weighs the robots by their ``num_samples`` (a weighted mean or geometric
+        median) counts them all: the sum, which makes weighted FedAvg at both levels flat
+        FedAvg. Every other rule (uniform mean, median, trimmed mean, Krum, Bulyan, ...)
+        ignores the claims inside the site, so the site does not forward them unchecked
+        either: each robot counts for at most the batch's lower median claim, which a
+        minority cannot move. A robot whose update the rule discarded can then no longer
+        decide how much its whole site weighs at the global server (SECURITY.md)."""
+        counts = sorted(p.record.num_samples for p in batch)
+        if getattr(getattr(self.strategy, "aggregator", None), "weighted", False):
+            return sum(counts)
+        median = counts[(len(counts) - 1) // 2]
+        return sum(min(c, median) for c in counts)
 
     def set_rounds(self, rounds: int) -> None:
         """A site runs as many rounds as its upstream (``Upstream.attach``, before start)."""

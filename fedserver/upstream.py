@@ -9,9 +9,11 @@ versions come from:
    versions are the upstream's, and so is its number of rounds);
 2. its robots' round closes under its own strategy and rules (deadline, ``min_clients``, norm
    bound); instead of publishing the result, the coordinator *seals* it: the site aggregate
-   ``a`` (the site's model built on ``v``), the total ``n`` of its robots' ``num_samples`` and
-   the ids of their updates are written to ``STATE/upstream/`` (fsynced) before anything else
-   happens, and the site takes no more updates for that round;
+   ``a`` (the site's model built on ``v``), its weight ``n`` (the total of its robots'
+   ``num_samples``; under a rule that does not weigh by samples, each capped at the round's
+   median, so that robots the rule discarded do not weigh the site) and the ids of their
+   updates are written to ``STATE/upstream/`` (fsynced) before anything else happens, and the
+   site takes no more updates for that round;
 3. this module sends ``a`` upstream as one trained update on base ``v`` with
    ``num_samples = n`` (at most the ``max_num_samples`` the upstream announced at join:
    :meth:`Upstream._sendable_samples`), under an update id chosen when it was sealed, and
@@ -88,7 +90,9 @@ class SiteAggregate:
     """The upstream (= site) version the round was built on."""
     round: int
     num_samples: int
-    """Sum of the robots' ``num_samples``: the aggregate's weight upstream."""
+    """The aggregate's weight upstream: the sum of the robots' ``num_samples``, each capped
+    at the round's median claim under a rule that does not weigh by samples
+    (``Coordinator._site_samples``)."""
     applied: tuple[str, ...]
     """Ids of the robots' updates folded into it (committed as applied to the next version)."""
     missed: tuple[str, ...]

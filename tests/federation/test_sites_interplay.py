@@ -142,3 +142,52 @@ async def test_a_site_whose_samples_exceed_the_upstreams_cap_is_clamped_not_shut
     assert events(caplog, "site_aggregate_refused") == []
     joined = events(caplog, "upstream_joined")
     assert {e["max_num_samples"] for e in joined} == {1_000_000}
+
+
+# -- a robust rule at a site (finding 2) ----------------------------------------------------------
+async def test_a_robust_site_does_not_forward_a_discarded_robots_sample_claim(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Finding 2: site A's median kept a Byzantine robot's delta (+100 everywhere) out of the
+    site's aggregate, but the site still reported the sum of all claims, the attacker's
+    999,000 included: site A outweighed site B 33,000 to 1 and B's robots were erased from
+    the global model. Under a rule that does not weigh by samples each robot now counts for
+    at most the round's lower median claim, so site A weighs 3 x 10, as site B does."""
+    # Prepare: site A (median) has two honest robots and the attacker, site B (weighted FedAvg)
+    # three honest robots, all honest ones claiming 10 samples; no norm bound anywhere
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    unbounded: dict[str, Any] = {"min_clients": 3, "norm_bound": 0.0}
+    global_cfg = ServerConfig(
+        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=1, min_clients=2,
+        norm_bound=0.0, **WEIGHTED,
+    )  # fmt: skip
+    async with running(global_cfg) as top:
+        await top.publish_initial(initial)
+        robust = {"strategy": "median", "strategy_params": {}}
+        a_cfg = site(tmp_path, top, "site-a", **robust, **unbounded)
+        async with running(a_cfg) as a, running(site(tmp_path, top, "site-b", **unbounded)) as b:
+
+            async def byzantine() -> None:
+                async with a.client("evil") as c:
+                    await c.join()
+                    m = await c.wait_for_model(-1, timeout=30)
+                    attack = np.float32(100)  # on every weight: the median discards it
+                    w = {k: np.asarray(v, np.float32) + attack for k, v in m.weights.items()}
+                    await c.push(w, base_version=m.version, num_samples=999_000)
+
+            # Execute
+            await asyncio.gather(
+                one_round(a.client("a1"), 0, 10), one_round(a.client("a2"), 1, 10), byzantine(),
+                *(one_round(b.client(f"b{i}"), 2 + i, 10) for i in range(3)),
+            )  # fmt: skip
+            await until(lambda: top.store.latest_version() == 1, "the global round to close")
+            v1 = model_of(top, 1)
+    # Assert: both sites weighed 30; A's step is the median of its three (the attacker's +100
+    # is the largest everywhere: the larger of the honest two), B's the mean of its three
+    sent = events(caplog, "site_aggregate_sent")
+    assert sorted(e["samples"] for e in sent) == [30, 30]
+    assert sorted(e["claimed"] for e in events(caplog, "site_round_closed")) == [30, 999_020]
+    a_step = {k: np.maximum(delta(0)[k], delta(1)[k]) for k in initial}
+    b_step = {k: np.mean([delta(2 + i)[k] for i in range(3)], axis=0) for k in initial}
+    assert_model(v1, step(initial, {"a": 30, "b": 30}, {"a": a_step, "b": b_step}))
