@@ -26,7 +26,8 @@ from the files past it.
 Updates are not trusted blindly: ``num_samples`` is capped (``max_num_samples``), and every
 delta longer than ``norm_bound`` times the lower median norm of the batch and of the last
 ``norm_bound_window`` accepted deltas is scaled down to that length before the strategy sees it
-(the lower median: a minority of robots, even one of two, cannot move it).
+(the lower median: a minority of robots, even one of two, cannot move it). The aggregates of
+site servers are bounded against their robots' norms only (:meth:`Coordinator._norm_bound`).
 """
 
 from __future__ import annotations
@@ -285,6 +286,9 @@ class Coordinator:
         """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
         self._grown_at: float | None = None
         """When the open round's cohort was last grown past its deadline (None: not yet)."""
+        self._sites: set[str] = set()
+        """Clients that joined as site servers (capability ``kind=site``): see
+        :meth:`_norm_bound`."""
         self.upstream: Upstream | None = None
         """Set by ``Upstream.attach``: this server is a site; its rounds close into a sealed
         aggregate for the upstream, and its versions come from :meth:`adopt`."""
@@ -354,6 +358,7 @@ class Coordinator:
         self._norms = [float(n) for n in json.loads(history)] if history else []
         clients = self.store.clients()
         self._active = {c.client_id for c in clients if c.active}
+        self._sites = {c.client_id for c in clients if c.capabilities.get("kind") == "site"}
         now = time.monotonic()
         self._seen = dict.fromkeys(self._active, now)  # a full timeout after a restart
         self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
@@ -525,6 +530,10 @@ class Coordinator:
             self._active.add(client_id)
             self._seen[client_id] = time.monotonic()
             self._missed.setdefault(client_id, [])
+            if capabilities.get("kind") == "site":
+                self._sites.add(client_id)
+            else:
+                self._sites.discard(client_id)
             self._gauge_clients()
             if self._sampler is not None:
                 self._set_unavailable(client_id, unavailable)
@@ -1359,7 +1368,9 @@ class Coordinator:
     def _aggregate(self, batch: list[_Pending]) -> _Outcome:
         """Run the strategy on the norm-bounded batch (worker thread); never raises for a
         batch the strategy cannot take, returns the reason instead."""
-        bound = self._norm_bound([p.norm for p in batch])
+        # (site aggregates neither set the bound nor are remembered for it: _norm_bound)
+        robots = [p for p in batch if p.record.client_id not in self._sites]
+        bound = self._norm_bound([p.norm for p in robots])
         try:
             # (from the pending records: a streamed batch never holds its deltas)
             self._round_figures = round_figures(
@@ -1379,7 +1390,7 @@ class Coordinator:
             return _Outcome(None, str(exc))
         if not all(np.isfinite(a).all() for a in out):
             return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
-        return _Outcome(out, "", [min(p.norm, bound) for p in batch if p.norm > 0])
+        return _Outcome(out, "", [min(p.norm, bound) for p in robots if p.norm > 0])
 
     def _aggregate_stream(self, batch: list[_Pending], bound: float) -> list[Any]:
         """The mean rule from the running sum: the updates folded in as they arrived, the
@@ -1404,7 +1415,17 @@ class Coordinator:
         return self.strategy.apply(self._weights, stream.mean(corrections()))
 
     def _norm_bound(self, norms: list[float]) -> float:
-        """The longest delta this batch may contribute (inf when the bound is off)."""
+        """The longest delta this batch may contribute (inf when the bound is off), from the
+        norms of its robots' updates, ``norms``, and the remembered ones.
+
+        The aggregates of site servers (clients that joined with ``kind=site``) are bounded
+        by it too but are not part of it: a site's aggregate is a mean of its robots'
+        (bounded) deltas, shorter the more robots it averages, so against the other sites'
+        norms (two sites: the lower median *is* the bigger site's) a small site was cut down
+        and the global model was no longer flat FedAvg. A global server of sites only thus
+        bounds nothing adaptively (``clip_norm`` still applies); one of sites and robots
+        bounds every update against its robots' norms, and a robot that claims to be a site
+        gains nothing but losing its say in the bound."""
         if not self.config.norm_bound:
             return math.inf
         # zero deltas (a learner still in its burn-in) say nothing about an update's scale

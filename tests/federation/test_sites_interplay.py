@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,31 @@ def link(top: LiveServer, site: str) -> UpstreamConfig:
     return UpstreamConfig(
         address=top.target, token_file=top.token_file(site), poll=2.0, retry_max_delay=0.5
     )
+
+
+def global_config(state: Path, **options: Any) -> ServerConfig:
+    """The global server: one round of weighted FedAvg waiting for two sites, unless
+    ``options`` say otherwise."""
+    return ServerConfig(
+        state_dir=state / "global",
+        listen="127.0.0.1:0",
+        **{"rounds": 1, "min_clients": 2, **WEIGHTED, **options},
+    )
+
+
+@asynccontextmanager
+async def two_sites(
+    state: Path, initial: Model, a: dict[str, Any], b: dict[str, Any], **options: Any
+) -> AsyncIterator[tuple[LiveServer, LiveServer, LiveServer]]:
+    """The global server (``global_config(state, **options)``) with ``initial`` published,
+    and its sites ``site-a`` and ``site-b`` (with options ``a`` and ``b``), all started."""
+    async with running(global_config(state, **options)) as top:
+        await top.publish_initial(initial)
+        async with (
+            running(site(state, top, "site-a", **a)) as site_a,
+            running(site(state, top, "site-b", **b)) as site_b,
+        ):
+            yield top, site_a, site_b
 
 
 def site(state: Path, top: LiveServer, name: str, **options: Any) -> ServerConfig:
@@ -117,23 +144,16 @@ async def test_a_site_whose_samples_exceed_the_upstreams_cap_is_clamped_not_shut
     # Prepare: a global server waiting for 2 sites; site A's two robots claim 600,000 each
     caplog.set_level(logging.INFO, logger="fedserver")
     initial = make_model(0)
-    global_cfg = ServerConfig(
-        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=1, min_clients=2, **WEIGHTED
-    )
-    async with running(global_cfg) as top:
-        await top.publish_initial(initial)
-        async with (
-            running(site(tmp_path, top, "site-a", min_clients=2)) as a,
-            running(site(tmp_path, top, "site-b", min_clients=1)) as b,
-        ):
-            # Execute
-            await asyncio.gather(
-                one_round(a.client("a1"), 0, 600_000),
-                one_round(a.client("a2"), 1, 600_000),
-                one_round(b.client("b1"), 2, 10),
-            )
-            await until(lambda: top.store.latest_version() == 1, "the global round to close")
-            v1 = model_of(top, 1)
+    async with two_sites(tmp_path, initial, {"min_clients": 2}, {"min_clients": 1}) as servers:
+        top, a, b = servers
+        # Execute
+        await asyncio.gather(
+            one_round(a.client("a1"), 0, 600_000),
+            one_round(a.client("a2"), 1, 600_000),
+            one_round(b.client("b1"), 2, 10),
+        )
+        await until(lambda: top.store.latest_version() == 1, "the global round to close")
+        v1 = model_of(top, 1)
     # Assert: site A weighed the global cap, 10^6 (its robots' mean delta), site B 10
     a_step = {k: (delta(0)[k] + delta(1)[k]) / 2 for k in initial}
     assert_model(v1, step(initial, {"a": 1_000_000, "b": 10}, {"a": a_step, "b": delta(2)}))
@@ -158,31 +178,24 @@ async def test_a_robust_site_does_not_forward_a_discarded_robots_sample_claim(
     caplog.set_level(logging.INFO, logger="fedserver")
     initial = make_model(0)
     unbounded: dict[str, Any] = {"min_clients": 3, "norm_bound": 0.0}
-    global_cfg = ServerConfig(
-        state_dir=tmp_path / "global", listen="127.0.0.1:0", rounds=1, min_clients=2,
-        norm_bound=0.0, **WEIGHTED,
-    )  # fmt: skip
-    async with running(global_cfg) as top:
-        await top.publish_initial(initial)
-        robust = {"strategy": "median", "strategy_params": {}}
-        a_cfg = site(tmp_path, top, "site-a", **robust, **unbounded)
-        async with running(a_cfg) as a, running(site(tmp_path, top, "site-b", **unbounded)) as b:
+    robust = {"strategy": "median", "strategy_params": {}, **unbounded}
+    async with two_sites(tmp_path, initial, robust, unbounded, norm_bound=0.0) as (top, a, b):
 
-            async def byzantine() -> None:
-                async with a.client("evil") as c:
-                    await c.join()
-                    m = await c.wait_for_model(-1, timeout=30)
-                    attack = np.float32(100)  # on every weight: the median discards it
-                    w = {k: np.asarray(v, np.float32) + attack for k, v in m.weights.items()}
-                    await c.push(w, base_version=m.version, num_samples=999_000)
+        async def byzantine() -> None:
+            async with a.client("evil") as c:
+                await c.join()
+                m = await c.wait_for_model(-1, timeout=30)
+                attack = np.float32(100)  # on every weight: the median discards it
+                w = {k: np.asarray(v, np.float32) + attack for k, v in m.weights.items()}
+                await c.push(w, base_version=m.version, num_samples=999_000)
 
-            # Execute
-            await asyncio.gather(
-                one_round(a.client("a1"), 0, 10), one_round(a.client("a2"), 1, 10), byzantine(),
-                *(one_round(b.client(f"b{i}"), 2 + i, 10) for i in range(3)),
-            )  # fmt: skip
-            await until(lambda: top.store.latest_version() == 1, "the global round to close")
-            v1 = model_of(top, 1)
+        # Execute
+        await asyncio.gather(
+            one_round(a.client("a1"), 0, 10), one_round(a.client("a2"), 1, 10), byzantine(),
+            *(one_round(b.client(f"b{i}"), 2 + i, 10) for i in range(3)),
+        )  # fmt: skip
+        await until(lambda: top.store.latest_version() == 1, "the global round to close")
+        v1 = model_of(top, 1)
     # Assert: both sites weighed 30; A's step is the median of its three (the attacker's +100
     # is the largest everywhere: the larger of the honest two), B's the mean of its three
     sent = events(caplog, "site_aggregate_sent")
@@ -191,3 +204,76 @@ async def test_a_robust_site_does_not_forward_a_discarded_robots_sample_claim(
     a_step = {k: np.maximum(delta(0)[k], delta(1)[k]) for k in initial}
     b_step = {k: np.mean([delta(2 + i)[k] for i in range(3)], axis=0) for k in initial}
     assert_model(v1, step(initial, {"a": 30, "b": 30}, {"a": a_step, "b": b_step}))
+
+
+# -- the global server's adaptive norm bound (finding 4) ------------------------------------------
+async def test_sites_of_different_sizes_give_the_flat_model_with_the_default_norm_bound(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Finding 4: the global server's default bound (3 x the lower median norm) cut site A's
+    aggregate (one robot) down against site B's (the mean of 12 robots: ~1/sqrt(12) as long),
+    so two sites were not the flat server of their 13 robots. Site aggregates no longer set
+    the bound, and at a global server of sites only nothing is bounded adaptively."""
+    # Prepare: the flat reference, one server of all 13 robots (defaults: norm_bound 3)
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    robots = {"a1": "site-a"} | {f"b{i}": "site-b" for i in range(1, 13)}
+    flat_cfg = ServerConfig(
+        state_dir=tmp_path / "flat", listen="127.0.0.1:0", rounds=1, min_clients=13, **WEIGHTED
+    )
+    async with running(flat_cfg) as flat:
+        await flat.publish_initial(initial)
+        await asyncio.gather(*(one_round(flat.client(r), i, 10) for i, r in enumerate(robots)))
+        await until(lambda: flat.store.latest_version() == 1, "the flat round")
+        flat_v1 = model_of(flat, 1)
+    # Execute: the same robots at two sites (1 and 12 robots), every bound at its default
+    async with two_sites(tmp_path, initial, {"min_clients": 1}, {"min_clients": 12}) as servers:
+        top, a, b = servers
+        at = {"site-a": a, "site-b": b}
+        await asyncio.gather(
+            *(one_round(at[s].client(r), i, 10) for i, (r, s) in enumerate(robots.items()))
+        )
+        await until(lambda: top.store.latest_version() == 1, "the global round", 60)
+        top_v1 = model_of(top, 1)
+    # Assert: the flat model, to float precision; nothing was bounded
+    assert_model(top_v1, flat_v1)
+    assert events(caplog, "update_bounded") == []
+
+
+async def test_a_robot_claiming_to_be_a_site_is_still_bounded_by_the_robots_norms(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The other side of finding 4's fix: ``kind=site`` is a capability the client sends, so
+    it must not buy a way round the bound. At a global server with robots, a client that
+    joins as a site is bounded against the robots' norms like any robot (it only loses its
+    own say in the bound): its 1000-fold delta is cut to 3 x the robots' lower median."""
+    # Prepare: three honest robots and a "site" that is a robot sending its delta x 1000
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    cfg = global_config(tmp_path, min_clients=4)
+    async with running(cfg) as top:
+        await top.publish_initial(initial)
+
+        async def fake_site() -> None:
+            async with top.client("fake-site", capabilities={"kind": "site"}) as c:
+                await c.join()
+                m = await c.wait_for_model(-1, timeout=30)
+                big = {
+                    k: np.asarray(v, np.float32) + np.float32(1000) * delta(3)[k]
+                    for k, v in m.weights.items()
+                }
+                await c.push(big, base_version=m.version, num_samples=10)
+
+        # Execute
+        await asyncio.gather(
+            *(one_round(top.client(f"r{i}"), i, 10) for i in range(3)), fake_site()
+        )
+        await until(lambda: top.store.latest_version() == 1, "the round")
+    # Assert: the fake site (only) was bounded, at 3 x the lower median of the robots' norms
+    norms = sorted(
+        float(np.sqrt(sum(np.sum(np.square(delta(i)[k], dtype=np.float64)) for k in initial)))
+        for i in range(3)
+    )
+    bounded = events(caplog, "update_bounded")
+    assert [e["client"] for e in bounded] == ["fake-site"]
+    assert float(bounded[0]["bound"]) == pytest.approx(3 * norms[1], rel=1e-4)
