@@ -169,6 +169,21 @@ class Status:
     """Clients sampled for the open round (0: no sampling)."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class UpstreamRound:
+    """What a site's upstream says of its open round (its ``GetStatus``), for the site's round
+    on the same version (``fedserver.upstream``)."""
+
+    selected: bool = True
+    """False: a sampling upstream left the site out of the round; the site's robots are told
+    ``not_selected`` (as a sampling server tells its left-out robots) and it takes no update,
+    until the upstream selects it (a place refilled) or publishes its next version."""
+    deadline: float | None = None
+    """``time.monotonic()`` by which the site's round closes at the latest, so that its
+    aggregate reaches the upstream before the upstream's own deadline (None: no limit but the
+    site's ``round_deadline``)."""
+
+
 @dataclass
 class _Pending:
     """An accepted update waiting for aggregation (its delta is computed only then)."""
@@ -286,6 +301,8 @@ class Coordinator:
         """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
         self._grown_at: float | None = None
         """When the open round's cohort was last grown past its deadline (None: not yet)."""
+        self._upstream_round = UpstreamRound()
+        """A site's view of its upstream's open round (:meth:`note_upstream_round`)."""
         self._sites: set[str] = set()
         """Clients that joined as site servers (capability ``kind=site``): see
         :meth:`_norm_bound`."""
@@ -741,7 +758,7 @@ class Coordinator:
             if self.run_complete
             else "open"
         )
-        remaining = self._round_opened + self.config.round_deadline - time.monotonic()
+        remaining = self._deadline() - time.monotonic()
         return Status(
             global_version=self._version,
             round=self.round,
@@ -759,13 +776,13 @@ class Coordinator:
 
     def left_out(self, client_id: str, version: int) -> bool:
         """Whether the round that ``version`` opens is sampled and its cohort (as it stands
-        now: places may still be refilled) leaves ``client_id`` out."""
-        return (
-            version == self._version
-            and self._cohort is not None
-            and bool(client_id)
-            and client_id not in self._cohort.members
-        )
+        now: places may still be refilled) leaves ``client_id`` out; at a site, also whether
+        the upstream left the whole site out of it."""
+        if version != self._version or not client_id:
+            return False
+        if not self._upstream_round.selected:
+            return True
+        return self._cohort is not None and client_id not in self._cohort.members
 
     # -- validation ---------------------------------------------------------------------------
     def _require_client(self, client_id: str) -> None:
@@ -786,6 +803,12 @@ class Coordinator:
             raise StaleUpdateError(
                 f"round {self.round} closed at this site (version {self._version}); its "
                 "aggregate is with the upstream server: download the next version"
+            )
+        if not self._upstream_round.selected:
+            raise StaleUpdateError(
+                f"this site was not selected by its upstream server for round {self.round} "
+                "(the upstream samples its sites, --sample): this update is not counted; wait "
+                "for the next version"
             )
 
     def _check_trained_header(self, header: UpdateHeader) -> None:
@@ -1008,6 +1031,8 @@ class Coordinator:
             return False
         if self.upstream is not None and self.upstream.sealed is not None:
             return False  # a site's closed round waits for the upstream's next version
+        if not self._upstream_round.selected:
+            return False  # (its updates from before it was told: dropped at the next version)
         if self._failed_batch is not None and self._failed_batch == frozenset(
             p.record.update_id for p in self._pending
         ):
@@ -1019,7 +1044,7 @@ class Coordinator:
         reported = self._by_client.keys()
         if len(reported) < self._needed:
             return False
-        overdue = time.monotonic() >= self._round_opened + self.config.round_deadline
+        overdue = time.monotonic() >= self._deadline()
         if self._cohort is not None:  # a sampled round waits for its (active) members only
             return overdue or self._cohort.members & self._active <= reported
         # (the subset test runs only once as many clients reported as are active)
@@ -1151,13 +1176,64 @@ class Coordinator:
         median = counts[(len(counts) - 1) // 2]
         return sum(min(c, median) for c in counts)
 
+    @property
+    def upstream_round(self) -> UpstreamRound:
+        """A site's view of its upstream's open round (defaults: selected, no deadline)."""
+        return self._upstream_round
+
+    def note_upstream_round(self, version: int, upstream_round: UpstreamRound) -> bool:
+        """What the upstream now says of the round ``version`` opens (``fedserver.upstream``
+        asks after joining, and while the site is left out); ignored, False, if this site is
+        no longer at ``version``."""
+        if version != self._version:
+            return False
+        if upstream_round != self._upstream_round:
+            self._set_upstream_round(upstream_round)
+        return True
+
+    def _set_upstream_round(self, upstream_round: UpstreamRound) -> None:
+        self._upstream_round = upstream_round
+        cut = upstream_round.deadline is not None and upstream_round.deadline < (
+            self._round_opened + self.config.round_deadline
+        )
+        if upstream_round.selected and not cut:
+            return
+        log_event(
+            log,
+            "upstream_round",
+            version=self._version,
+            selected=upstream_round.selected,
+            closes_in=round(upstream_round.deadline - time.monotonic(), 3)
+            if upstream_round.deadline is not None
+            else "-",
+            note="the upstream left this site out of the round: its robots wait"
+            if not upstream_round.selected
+            else "the round closes early enough to reach the upstream's deadline",
+        )
+
+    def _deadline(self) -> float:
+        """When the open round closes (``time.monotonic()``) with ``min_clients`` updates:
+        after ``round_deadline``, and at a site no later than its upstream's deadline allows
+        (``UpstreamRound.deadline``). A site's round opens when it adopts a version, after
+        the upstream's did: with its own deadline alone it closed after the upstream's round
+        had, and the upstream dropped the whole site's round for one straggling robot."""
+        own = self._round_opened + self.config.round_deadline
+        cap = self._upstream_round.deadline
+        return own if cap is None else min(own, cap)
+
     def set_rounds(self, rounds: int) -> None:
         """A site runs as many rounds as its upstream (``Upstream.attach``, before start)."""
         if rounds != self.config.rounds:
             self.config = replace(self.config, rounds=rounds)
 
     async def adopt(
-        self, version: int, arrays: Mapping[str, npt.NDArray[Any]], *, rounds: int, counted: bool
+        self,
+        version: int,
+        arrays: Mapping[str, npt.NDArray[Any]],
+        *,
+        rounds: int,
+        counted: bool,
+        upstream_round: UpstreamRound | None = None,
     ) -> bool:
         """Publish the upstream's ``version`` as this site's own (a site's only way to a new
         version); False if the site has it already.
@@ -1166,7 +1242,9 @@ class Coordinator:
         as applied to ``version`` when the upstream took the aggregate (``counted``), else
         dropped; so are, in synchronous mode, updates of an open round the upstream moved
         past. The sealed aggregate is removed only after the commit (a crash between: it is
-        older than the latest version at the next start, and dropped then)."""
+        older than the latest version at the next start, and dropped then).
+        ``upstream_round``: what the upstream said of the round ``version`` opens (asked
+        before publishing it, so no robot of a left-out site trains it); None: nothing."""
         async with self._lock:
             if version <= self._version:
                 return False
@@ -1239,6 +1317,7 @@ class Coordinator:
             self._commit_failed = False
             self._failed_batch = None
             self._round_opened = time.monotonic()
+            self._set_upstream_round(upstream_round or UpstreamRound())
             self._deadline_warned = False
             self._grown_at = None
             if self.metrics:
@@ -1478,7 +1557,7 @@ class Coordinator:
         """Close overdue rounds, retry failed commits, expire silent clients; wakes at least
         once a second, and survives any error of one pass (logged)."""
         while True:
-            remaining = self._round_opened + self.config.round_deadline - time.monotonic()
+            remaining = self._deadline() - time.monotonic()
             await asyncio.sleep(min(max(remaining, 0.05), 1.0))
             try:
                 await self._tick()
@@ -1494,7 +1573,7 @@ class Coordinator:
                 await self._maybe_aggregate()
         if not self.synchronous or self._version < 0 or self.run_complete:
             return
-        if time.monotonic() < self._round_opened + self.config.round_deadline:
+        if time.monotonic() < self._deadline():
             return
         async with self._lock:
             reported = self._by_client.keys()

@@ -15,6 +15,7 @@ otherwise ``refusal`` names the upstream's reason (``fedrl.errors.Refusal``).
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -107,6 +108,10 @@ class UpstreamStatus:
     complete: bool
     registered: bool
     reported_this_round: bool
+    not_selected: bool = False
+    """A sampling upstream's open round leaves this site out (it should not train it)."""
+    seconds_to_deadline: float = math.inf
+    """Until the upstream's round deadline (negative once past; inf: no rounds, asynchronous)."""
 
 
 @dataclass(frozen=True, kw_only=True, repr=False)
@@ -305,6 +310,8 @@ class Uplink:
             complete=r.state == pb.ROUND_STATE_COMPLETE,
             registered=r.registered,
             reported_this_round=r.reported_this_round,
+            not_selected=r.not_selected,
+            seconds_to_deadline=r.seconds_to_deadline,
         )
 
     async def leave(self, reason: str, timeout: float) -> None:

@@ -50,7 +50,9 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import random
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,7 +68,7 @@ from fedserver.store import read_tensors, write_tensors_atomic
 from fedserver.uplink import Uplink, UplinkCredentials, UplinkError, UpstreamModel, UpstreamRun
 
 if TYPE_CHECKING:
-    from fedserver.coordinator import Coordinator
+    from fedserver.coordinator import Coordinator, UpstreamRound
 
 log = logging.getLogger("fedserver")
 T = TypeVar("T")
@@ -343,6 +345,7 @@ class Upstream:
         publish it; until the upstream's run is complete (then leave it)."""
         coord = self._require()
         await self._join(uplink)
+        await self._refresh_round(uplink)  # (a restarted site: the round it is in)
         while True:
             self._wake.clear()  # (before the check: a seal from now on cuts the poll short)
             sealed = self._sealed
@@ -356,6 +359,8 @@ class Upstream:
                 model = await self._next_model(uplink, after, wait=self.config.poll)
             if model is None:
                 await self._check_held(uplink)
+                if not coord.upstream_round.selected:  # (a place refilled with this site?)
+                    await self._refresh_round(uplink)
                 continue
             if self._defers(model):
                 self._held = model
@@ -367,7 +372,9 @@ class Upstream:
                 )
                 continue
             self._held = None
-            await self._adopt(model)
+            # (asked before it is published: a left-out site's robots never start its round)
+            asked = None if model.run_complete else await self._round_of(uplink, model.version)
+            await self._adopt(model, asked)
             if model.run_complete:
                 with contextlib.suppress(UplinkError):
                     await uplink.leave("run complete", self.config.call_timeout)
@@ -546,14 +553,50 @@ class Upstream:
             )
             self._sent = None
 
-    async def _adopt(self, model: UpstreamModel) -> bool:
+    async def _round_of(self, uplink: Uplink, version: int) -> UpstreamRound | None:
+        """What the upstream says of the round that ``version`` opens, asked before the site
+        publishes it: whether it selected this site, and by when the site's aggregate
+        must leave to arrive before the upstream's deadline (that deadline less a margin of a
+        fifth of the time left, at most ``call_timeout``: the time one upload may take).
+        None: the upstream is past that version already, or its run is complete."""
+        from fedserver.coordinator import UpstreamRound
+
+        status = await self._retrying(
+            "status", lambda: uplink.status(self.config.call_timeout), uplink
+        )
+        if status.global_version != version or status.complete:
+            return None
+        left = status.seconds_to_deadline
+        deadline = None
+        if math.isfinite(left):
+            margin = min(self.config.call_timeout, max(left, 0.0) / 5)
+            deadline = time.monotonic() + left - margin
+        return UpstreamRound(selected=not status.not_selected, deadline=deadline)
+
+    async def _refresh_round(self, uplink: Uplink) -> None:
+        """Ask the upstream again about the round of the site's current version (after a
+        restart; while left out, in case a place was refilled with this site)."""
+        coord = self._require()
+        if coord.version < 0 or coord.run_complete:
+            return
+        upstream_round = await self._round_of(uplink, coord.version)
+        if upstream_round is not None:
+            coord.note_upstream_round(coord.version, upstream_round)
+
+    async def _adopt(self, model: UpstreamModel, upstream_round: UpstreamRound | None) -> bool:
         coord = self._require()
         run = self._run
         rounds = run.rounds if run is not None else coord.config.rounds
         sealed = self._sealed
         counted = self._counted and sealed is not None and self._sent == sealed.update_id
         adopting = asyncio.ensure_future(
-            coord.adopt(model.version, model.weights, rounds=rounds, counted=counted)
+            coord.adopt(
+                model.version,
+                model.weights,
+                rounds=rounds,
+                counted=counted,
+                upstream_round=upstream_round,
+            )
         )
         self._adopting = adopting
         try:

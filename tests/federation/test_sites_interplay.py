@@ -20,7 +20,7 @@ import pytest
 from fed_helpers import LiveServer, Model, make_model
 from live_server import running, until
 
-from fedclient.client import FederationClient
+from fedclient.client import FederationClient, StaleUpdateError
 from fedserver.config import ServerConfig, UpstreamConfig, build_config
 from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
@@ -277,3 +277,87 @@ async def test_a_robot_claiming_to_be_a_site_is_still_bounded_by_the_robots_norm
     bounded = events(caplog, "update_bounded")
     assert [e["client"] for e in bounded] == ["fake-site"]
     assert float(bounded[0]["bound"]) == pytest.approx(3 * norms[1], rel=1e-4)
+
+
+# -- deadlines (finding 5) ----------------------------------------------------------------------
+async def test_a_site_closes_its_round_in_time_for_the_upstreams_deadline(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Finding 5: with the same round deadline at site and global (here 2 s), site A's round,
+    which opens when A adopts the version (after the global's round opened), closed after the
+    global's had, so one silent robot at A dropped A's reporting robot too. A site now closes
+    its round no later than the upstream's deadline less a margin (GetStatus tells it)."""
+    # Prepare: global and sites close rounds 2 s after they open; site A has a robot that
+    # joins and never reports, site B one robot
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    options = {"min_clients": 1, "round_deadline": 2.0}
+    async with two_sites(tmp_path, initial, options, options, **options) as (top, a, b):
+        async with a.client("a-silent") as silent:
+            await silent.join()
+            # Execute
+            await asyncio.gather(one_round(a.client("a1"), 0, 10), one_round(b.client("b1"), 1, 10))
+            await until(lambda: top.store.latest_version() == 1, "the global round")
+            await until(lambda: a.store.latest_version() == 1, "site A to adopt version 1")
+        v1 = model_of(top, 1)
+    # Assert: version 1 is the mean of both sites' robots; A's robot's update was applied
+    assert_model(v1, step(initial, {"a1": 10, "b1": 10}, {"a1": delta(0), "b1": delta(1)}))
+    adopted = [e for e in events(caplog, "upstream_version") if e["version"] == 1]
+    assert {(e["applied"], e["dropped"]) for e in adopted} == {(1, 0)}
+    capped = [e for e in events(caplog, "upstream_round") if e["version"] == 0]
+    assert capped and all(e["selected"] and 0 < e["closes_in"] < 2.0 for e in capped)
+
+
+# -- a sampling global server (finding 9) -------------------------------------------------------
+async def _selected(client: FederationClient, selected: bool, timeout: float = 20.0) -> None:
+    for _ in range(int(timeout / 0.1)):
+        if (await client.status()).not_selected != selected:
+            return
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"{client.client_id} was never told selected={selected}")
+
+
+async def test_a_site_left_out_by_a_sampling_global_tells_its_robots_and_waits(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Finding 9: a site the global server's sampling (--sample 1) left out never asked, so
+    its robots trained the round, and the global refused the aggregate ("not selected"): all
+    that work was dropped every such round. The site now asks before serving a version, tells
+    its robots not_selected and takes no update; when a place is refilled with it (here the
+    selected site is removed by the operator) it notices and its robots train."""
+    # Prepare: the global server samples one of its two sites per round
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    cfg = global_config(tmp_path, min_clients=1, sample=1, sample_seed=1)
+    async with (
+        running(cfg) as top,
+        running(site(tmp_path, top, "site-a", min_clients=1)) as a,
+        running(site(tmp_path, top, "site-b", min_clients=1)) as b,
+    ):
+        await until(lambda: top.coordinator.status().registered_clients == 2, "both sites")
+        await top.publish_initial(initial)
+        chosen = "site-b" if top.coordinator.status("site-a").not_selected else "site-a"
+        left = b if chosen == "site-a" else a
+        async with left.client("r1") as robot:
+            # Execute: the left-out site's robot asks, and pushes all the same
+            await robot.join()
+            model = await robot.wait_for_model(-1, timeout=30)
+            told = (await robot.status()).not_selected
+            weights = {k: v + delta(0)[k] for k, v in model.weights.items()}
+            # (bounded: a push accepted by a left-out site long-polls for a version that the
+            # upstream, refusing the site's aggregate, is slow to make)
+            with pytest.raises(StaleUpdateError, match="not selected by its upstream"):
+                await asyncio.wait_for(robot.push(weights, base_version=0, num_samples=10), 20)
+            # the operator removes the chosen site: its place goes to the left-out one
+            await top.coordinator.leave(chosen, "operator")
+            await _selected(robot, True)
+            await asyncio.wait_for(robot.push(weights, base_version=0, num_samples=10), 30)
+            await until(lambda: top.store.latest_version() == 1, "the global round")
+            await until(lambda: left.store.latest_version() == 1, "the site to adopt v1")
+        v1 = model_of(top, 1)
+    # Assert: told to wait, then counted: version 1 is its robot's update
+    assert told
+    assert_model(v1, step(initial, {"r1": 10}, {"r1": delta(0)}))
+    adopted = [e for e in events(caplog, "upstream_version") if e["version"] == 1]
+    assert sum(e["dropped"] for e in adopted) == 0 and sum(e["applied"] for e in adopted) == 1
+    assert events(caplog, "site_aggregate_refused") == []
