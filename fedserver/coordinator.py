@@ -301,6 +301,8 @@ class Coordinator:
         """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
         self._grown_at: float | None = None
         """When the open round's cohort was last grown past its deadline (None: not yet)."""
+        self._buffer_warned = -2
+        """The version ``async_buffer_unreachable`` was last logged at (once per version)."""
         self._upstream_round = UpstreamRound()
         """A site's view of its upstream's open round (:meth:`note_upstream_round`)."""
         self._sites: set[str] = set()
@@ -1055,6 +1057,7 @@ class Coordinator:
         changed only once the new version is durable (see the module docstring)."""
         await self._refill_cohort()  # (a client left or expired: its place goes to another)
         if not self._ready():
+            self._warn_unfillable_buffer()
             return
         batch = list(self._pending)
         ids = frozenset(p.record.update_id for p in batch)
@@ -1107,6 +1110,35 @@ class Coordinator:
             self._remove_files(ids)
         await self._published(
             arrays, len(batch), reported, missed, time.perf_counter() - started, cohort
+        )
+
+    def _warn_unfillable_buffer(self) -> None:
+        """Warn (once per version) when an asynchronous buffer cannot fill: every active
+        client has an update pending, yet fewer than ``buffer_size``. A client has at most one
+        update per base version, so nothing is published until more clients join; with site
+        servers as clients (one aggregate per version each) that is for good. Not aggregated
+        anyway: at a fleet's start, while robots are still joining, the first updates would
+        then make versions of a batch far smaller than the operator asked for."""
+        pending = len(self._pending)
+        if (
+            self.synchronous
+            or self._buffer_warned == self._version
+            or not 0 < pending < self.strategy.buffer_size
+            or not self._active <= self._by_client.keys()
+        ):
+            return
+        self._buffer_warned = self._version
+        log_event(
+            log,
+            "async_buffer_unreachable",
+            level=logging.WARNING,
+            version=self._version,
+            pending=pending,
+            buffer_size=self.strategy.buffer_size,
+            active_clients=len(self._active),
+            note="every active client has an update pending and sends no other on this "
+            "version: nothing is published until more clients join; set buffer_size to at "
+            "most the number of clients (of site servers, at a global server of sites)",
         )
 
     async def _seal(

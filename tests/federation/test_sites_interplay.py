@@ -361,3 +361,36 @@ async def test_a_site_left_out_by_a_sampling_global_tells_its_robots_and_waits(
     adopted = [e for e in events(caplog, "upstream_version") if e["version"] == 1]
     assert sum(e["dropped"] for e in adopted) == 0 and sum(e["applied"] for e in adopted) == 1
     assert events(caplog, "site_aggregate_refused") == []
+
+
+# -- a FedBuff global server of fewer sites than its buffer (finding 10) -------------------------
+@pytest.mark.parametrize("buffer_size", [10, 2])
+async def test_a_fedbuff_global_warns_when_its_sites_cannot_fill_its_buffer(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, buffer_size: int
+) -> None:
+    """Finding 10: each site sends one aggregate per global version, so a FedBuff global
+    server with its default buffer of 10 and two sites never published, and said nothing.
+    It now warns (``async_buffer_unreachable``) once every active client has an update
+    pending; with a buffer of at most the number of sites it publishes, and does not warn."""
+    # Prepare: a FedBuff global server of two sites, one robot each
+    caplog.set_level(logging.INFO, logger="fedserver")
+    initial = make_model(0)
+    fedbuff = {"strategy": "fedbuff", "strategy_params": {"buffer_size": buffer_size}}
+    one = {"min_clients": 1}
+    async with two_sites(tmp_path, initial, one, one, **fedbuff) as (top, a, b):
+        # Execute
+        await asyncio.gather(one_round(a.client("a1"), 0, 10), one_round(b.client("b1"), 1, 10))
+        if buffer_size == 2:
+            await until(lambda: top.store.latest_version() == 1, "the buffer to fill")
+        else:
+            await until(lambda: events(caplog, "async_buffer_unreachable"), "the warning")
+        version = top.coordinator.version
+    # Assert
+    warned = events(caplog, "async_buffer_unreachable")
+    if buffer_size == 2:
+        assert version == 1 and warned == []
+    else:
+        assert version == 0
+        assert [(e["pending"], e["buffer_size"], e["active_clients"]) for e in warned] == [
+            (2, 10, 2)
+        ]
