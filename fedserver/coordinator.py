@@ -1195,9 +1195,9 @@ class Coordinator:
     def _site_samples(self, batch: list[_Pending]) -> int:
         """The weight a site's aggregate of ``batch`` goes upstream with.
 
-        A rule that weighs the robots by their ``num_samples`` (a weighted mean or geometric
-        median) counts them all: the sum, which makes weighted FedAvg at both levels flat
-        FedAvg. Every other rule (uniform mean, median, trimmed mean, Krum, Bulyan, ...)
+        A rule that weighs the robots by their ``num_samples`` (the weighted mean) counts
+        them all: the sum, which makes weighted FedAvg at both levels flat FedAvg. Every other
+        rule (uniform mean, median, trimmed mean, Krum, Bulyan, geometric median, ...)
         ignores the claims inside the site, so the site does not forward them unchecked
         either: each robot counts for at most the batch's lower median claim, which a
         minority cannot move. A robot whose update the rule discarded can then no longer
