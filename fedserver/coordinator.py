@@ -26,7 +26,8 @@ from the files past it.
 Updates are not trusted blindly: ``num_samples`` is capped (``max_num_samples``), and every
 delta longer than ``norm_bound`` times the lower median norm of the batch and of the last
 ``norm_bound_window`` accepted deltas is scaled down to that length before the strategy sees it
-(the lower median: a minority of robots, even one of two, cannot move it).
+(the lower median: a minority of robots, even one of two, cannot move it). The aggregates of
+site servers are bounded against their robots' norms only (:meth:`Coordinator._norm_bound`).
 """
 
 from __future__ import annotations
@@ -168,6 +169,21 @@ class Status:
     """Clients sampled for the open round (0: no sampling)."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class UpstreamRound:
+    """What a site's upstream says of its open round (its ``GetStatus``), for the site's round
+    on the same version (``fedserver.upstream``)."""
+
+    selected: bool = True
+    """False: a sampling upstream left the site out of the round; the site's robots are told
+    ``not_selected`` (as a sampling server tells its left-out robots) and it takes no update,
+    until the upstream selects it (a place refilled) or publishes its next version."""
+    deadline: float | None = None
+    """``time.monotonic()`` by which the site's round closes at the latest, so that its
+    aggregate reaches the upstream before the upstream's own deadline (None: no limit but the
+    site's ``round_deadline``)."""
+
+
 @dataclass
 class _Pending:
     """An accepted update waiting for aggregation (its delta is computed only then)."""
@@ -285,6 +301,13 @@ class Coordinator:
         """Client -> why it may not be sampled, from its capabilities (with sampling only)."""
         self._grown_at: float | None = None
         """When the open round's cohort was last grown past its deadline (None: not yet)."""
+        self._buffer_warned = -2
+        """The version ``async_buffer_unreachable`` was last logged at (once per version)."""
+        self._upstream_round = UpstreamRound()
+        """A site's view of its upstream's open round (:meth:`note_upstream_round`)."""
+        self._sites: set[str] = set()
+        """Clients that joined as site servers (capability ``kind=site``): see
+        :meth:`_norm_bound`."""
         self.upstream: Upstream | None = None
         """Set by ``Upstream.attach``: this server is a site; its rounds close into a sealed
         aggregate for the upstream, and its versions come from :meth:`adopt`."""
@@ -354,6 +377,7 @@ class Coordinator:
         self._norms = [float(n) for n in json.loads(history)] if history else []
         clients = self.store.clients()
         self._active = {c.client_id for c in clients if c.active}
+        self._sites = {c.client_id for c in clients if c.capabilities.get("kind") == "site"}
         now = time.monotonic()
         self._seen = dict.fromkeys(self._active, now)  # a full timeout after a restart
         self._missed = {c.client_id: self.store.missed_rounds(c.client_id) for c in clients}
@@ -525,6 +549,10 @@ class Coordinator:
             self._active.add(client_id)
             self._seen[client_id] = time.monotonic()
             self._missed.setdefault(client_id, [])
+            if capabilities.get("kind") == "site":
+                self._sites.add(client_id)
+            else:
+                self._sites.discard(client_id)
             self._gauge_clients()
             if self._sampler is not None:
                 self._set_unavailable(client_id, unavailable)
@@ -732,7 +760,7 @@ class Coordinator:
             if self.run_complete
             else "open"
         )
-        remaining = self._round_opened + self.config.round_deadline - time.monotonic()
+        remaining = self._deadline() - time.monotonic()
         return Status(
             global_version=self._version,
             round=self.round,
@@ -750,13 +778,13 @@ class Coordinator:
 
     def left_out(self, client_id: str, version: int) -> bool:
         """Whether the round that ``version`` opens is sampled and its cohort (as it stands
-        now: places may still be refilled) leaves ``client_id`` out."""
-        return (
-            version == self._version
-            and self._cohort is not None
-            and bool(client_id)
-            and client_id not in self._cohort.members
-        )
+        now: places may still be refilled) leaves ``client_id`` out; at a site, also whether
+        the upstream left the whole site out of it."""
+        if version != self._version or not client_id:
+            return False
+        if not self._upstream_round.selected:
+            return True
+        return self._cohort is not None and client_id not in self._cohort.members
 
     # -- validation ---------------------------------------------------------------------------
     def _require_client(self, client_id: str) -> None:
@@ -777,6 +805,12 @@ class Coordinator:
             raise StaleUpdateError(
                 f"round {self.round} closed at this site (version {self._version}); its "
                 "aggregate is with the upstream server: download the next version"
+            )
+        if not self._upstream_round.selected:
+            raise StaleUpdateError(
+                f"this site was not selected by its upstream server for round {self.round} "
+                "(the upstream samples its sites, --sample): this update is not counted; wait "
+                "for the next version"
             )
 
     def _check_trained_header(self, header: UpdateHeader) -> None:
@@ -999,6 +1033,8 @@ class Coordinator:
             return False
         if self.upstream is not None and self.upstream.sealed is not None:
             return False  # a site's closed round waits for the upstream's next version
+        if not self._upstream_round.selected:
+            return False  # (its updates from before it was told: dropped at the next version)
         if self._failed_batch is not None and self._failed_batch == frozenset(
             p.record.update_id for p in self._pending
         ):
@@ -1010,7 +1046,7 @@ class Coordinator:
         reported = self._by_client.keys()
         if len(reported) < self._needed:
             return False
-        overdue = time.monotonic() >= self._round_opened + self.config.round_deadline
+        overdue = time.monotonic() >= self._deadline()
         if self._cohort is not None:  # a sampled round waits for its (active) members only
             return overdue or self._cohort.members & self._active <= reported
         # (the subset test runs only once as many clients reported as are active)
@@ -1021,6 +1057,7 @@ class Coordinator:
         changed only once the new version is durable (see the module docstring)."""
         await self._refill_cohort()  # (a client left or expired: its place goes to another)
         if not self._ready():
+            self._warn_unfillable_buffer()
             return
         batch = list(self._pending)
         ids = frozenset(p.record.update_id for p in batch)
@@ -1075,6 +1112,35 @@ class Coordinator:
             arrays, len(batch), reported, missed, time.perf_counter() - started, cohort
         )
 
+    def _warn_unfillable_buffer(self) -> None:
+        """Warn (once per version) when an asynchronous buffer cannot fill: every active
+        client has an update pending, yet fewer than ``buffer_size``. A client has at most one
+        update per base version, so nothing is published until more clients join; with site
+        servers as clients (one aggregate per version each) that is for good. Not aggregated
+        anyway: at a fleet's start, while robots are still joining, the first updates would
+        then make versions of a batch far smaller than the operator asked for."""
+        pending = len(self._pending)
+        if (
+            self.synchronous
+            or self._buffer_warned == self._version
+            or not 0 < pending < self.strategy.buffer_size
+            or not self._active <= self._by_client.keys()
+        ):
+            return
+        self._buffer_warned = self._version
+        log_event(
+            log,
+            "async_buffer_unreachable",
+            level=logging.WARNING,
+            version=self._version,
+            pending=pending,
+            buffer_size=self.strategy.buffer_size,
+            active_clients=len(self._active),
+            note="every active client has an update pending and sends no other on this "
+            "version: nothing is published until more clients join; set buffer_size to at "
+            "most the number of clients (of site servers, at a global server of sites)",
+        )
+
     async def _seal(
         self,
         batch: list[_Pending],
@@ -1094,7 +1160,7 @@ class Coordinator:
             update_id=f"site-{uuid.uuid4().hex}",
             base_version=self._version,
             round=self.round,
-            num_samples=sum(p.record.num_samples for p in batch),
+            num_samples=self._site_samples(batch),
             applied=tuple(sorted(p.record.update_id for p in batch)),
             missed=tuple(missed),
             arrays=dict(arrays),
@@ -1118,6 +1184,7 @@ class Coordinator:
             base=agg.base_version,
             updates=len(batch),
             samples=agg.num_samples,
+            claimed=sum(p.record.num_samples for p in batch),
             missed=",".join(missed) or "-",
             update=agg.update_id,
             seconds=round(time.perf_counter() - started, 4),
@@ -1125,13 +1192,80 @@ class Coordinator:
         )
         self.upstream.wake()
 
+    def _site_samples(self, batch: list[_Pending]) -> int:
+        """The weight a site's aggregate of ``batch`` goes upstream with.
+
+        A rule that weighs the robots by their ``num_samples`` (the weighted mean) counts
+        them all: the sum, which makes weighted FedAvg at both levels flat FedAvg. Every other
+        rule (uniform mean, median, trimmed mean, Krum, Bulyan, geometric median, ...)
+        ignores the claims inside the site, so the site does not forward them unchecked
+        either: each robot counts for at most the batch's lower median claim, which a
+        minority cannot move. A robot whose update the rule discarded can then no longer
+        decide how much its whole site weighs at the global server (SECURITY.md)."""
+        counts = sorted(p.record.num_samples for p in batch)
+        if getattr(getattr(self.strategy, "aggregator", None), "weighted", False):
+            return sum(counts)
+        median = counts[(len(counts) - 1) // 2]
+        return sum(min(c, median) for c in counts)
+
+    @property
+    def upstream_round(self) -> UpstreamRound:
+        """A site's view of its upstream's open round (defaults: selected, no deadline)."""
+        return self._upstream_round
+
+    def note_upstream_round(self, version: int, upstream_round: UpstreamRound) -> bool:
+        """What the upstream now says of the round ``version`` opens (``fedserver.upstream``
+        asks after joining, and while the site is left out); ignored, False, if this site is
+        no longer at ``version``."""
+        if version != self._version:
+            return False
+        if upstream_round != self._upstream_round:
+            self._set_upstream_round(upstream_round)
+        return True
+
+    def _set_upstream_round(self, upstream_round: UpstreamRound) -> None:
+        self._upstream_round = upstream_round
+        cut = upstream_round.deadline is not None and upstream_round.deadline < (
+            self._round_opened + self.config.round_deadline
+        )
+        if upstream_round.selected and not cut:
+            return
+        log_event(
+            log,
+            "upstream_round",
+            version=self._version,
+            selected=upstream_round.selected,
+            closes_in=round(upstream_round.deadline - time.monotonic(), 3)
+            if upstream_round.deadline is not None
+            else "-",
+            note="the upstream left this site out of the round: its robots wait"
+            if not upstream_round.selected
+            else "the round closes early enough to reach the upstream's deadline",
+        )
+
+    def _deadline(self) -> float:
+        """When the open round closes (``time.monotonic()``) with ``min_clients`` updates:
+        after ``round_deadline``, and at a site no later than its upstream's deadline allows
+        (``UpstreamRound.deadline``). A site's round opens when it adopts a version, after
+        the upstream's did: with its own deadline alone it closed after the upstream's round
+        had, and the upstream dropped the whole site's round for one straggling robot."""
+        own = self._round_opened + self.config.round_deadline
+        cap = self._upstream_round.deadline
+        return own if cap is None else min(own, cap)
+
     def set_rounds(self, rounds: int) -> None:
         """A site runs as many rounds as its upstream (``Upstream.attach``, before start)."""
         if rounds != self.config.rounds:
             self.config = replace(self.config, rounds=rounds)
 
     async def adopt(
-        self, version: int, arrays: Mapping[str, npt.NDArray[Any]], *, rounds: int, counted: bool
+        self,
+        version: int,
+        arrays: Mapping[str, npt.NDArray[Any]],
+        *,
+        rounds: int,
+        counted: bool,
+        upstream_round: UpstreamRound | None = None,
     ) -> bool:
         """Publish the upstream's ``version`` as this site's own (a site's only way to a new
         version); False if the site has it already.
@@ -1140,7 +1274,9 @@ class Coordinator:
         as applied to ``version`` when the upstream took the aggregate (``counted``), else
         dropped; so are, in synchronous mode, updates of an open round the upstream moved
         past. The sealed aggregate is removed only after the commit (a crash between: it is
-        older than the latest version at the next start, and dropped then)."""
+        older than the latest version at the next start, and dropped then).
+        ``upstream_round``: what the upstream said of the round ``version`` opens (asked
+        before publishing it, so no robot of a left-out site trains it); None: nothing."""
         async with self._lock:
             if version <= self._version:
                 return False
@@ -1213,6 +1349,7 @@ class Coordinator:
             self._commit_failed = False
             self._failed_batch = None
             self._round_opened = time.monotonic()
+            self._set_upstream_round(upstream_round or UpstreamRound())
             self._deadline_warned = False
             self._grown_at = None
             if self.metrics:
@@ -1342,7 +1479,9 @@ class Coordinator:
     def _aggregate(self, batch: list[_Pending]) -> _Outcome:
         """Run the strategy on the norm-bounded batch (worker thread); never raises for a
         batch the strategy cannot take, returns the reason instead."""
-        bound = self._norm_bound([p.norm for p in batch])
+        # (site aggregates neither set the bound nor are remembered for it: _norm_bound)
+        robots = [p for p in batch if p.record.client_id not in self._sites]
+        bound = self._norm_bound([p.norm for p in robots])
         try:
             # (from the pending records: a streamed batch never holds its deltas)
             self._round_figures = round_figures(
@@ -1362,7 +1501,7 @@ class Coordinator:
             return _Outcome(None, str(exc))
         if not all(np.isfinite(a).all() for a in out):
             return _Outcome(None, f"strategy {self.config.strategy!r} produced NaN/Inf")
-        return _Outcome(out, "", [min(p.norm, bound) for p in batch if p.norm > 0])
+        return _Outcome(out, "", [min(p.norm, bound) for p in robots if p.norm > 0])
 
     def _aggregate_stream(self, batch: list[_Pending], bound: float) -> list[Any]:
         """The mean rule from the running sum: the updates folded in as they arrived, the
@@ -1387,7 +1526,17 @@ class Coordinator:
         return self.strategy.apply(self._weights, stream.mean(corrections()))
 
     def _norm_bound(self, norms: list[float]) -> float:
-        """The longest delta this batch may contribute (inf when the bound is off)."""
+        """The longest delta this batch may contribute (inf when the bound is off), from the
+        norms of its robots' updates, ``norms``, and the remembered ones.
+
+        The aggregates of site servers (clients that joined with ``kind=site``) are bounded
+        by it too but are not part of it: a site's aggregate is a mean of its robots'
+        (bounded) deltas, shorter the more robots it averages, so against the other sites'
+        norms (two sites: the lower median *is* the bigger site's) a small site was cut down
+        and the global model was no longer flat FedAvg. A global server of sites only thus
+        bounds nothing adaptively (``clip_norm`` still applies); one of sites and robots
+        bounds every update against its robots' norms, and a robot that claims to be a site
+        gains nothing but losing its say in the bound."""
         if not self.config.norm_bound:
             return math.inf
         # zero deltas (a learner still in its burn-in) say nothing about an update's scale
@@ -1440,7 +1589,7 @@ class Coordinator:
         """Close overdue rounds, retry failed commits, expire silent clients; wakes at least
         once a second, and survives any error of one pass (logged)."""
         while True:
-            remaining = self._round_opened + self.config.round_deadline - time.monotonic()
+            remaining = self._deadline() - time.monotonic()
             await asyncio.sleep(min(max(remaining, 0.05), 1.0))
             try:
                 await self._tick()
@@ -1456,7 +1605,7 @@ class Coordinator:
                 await self._maybe_aggregate()
         if not self.synchronous or self._version < 0 or self.run_complete:
             return
-        if time.monotonic() < self._round_opened + self.config.round_deadline:
+        if time.monotonic() < self._deadline():
             return
         async with self._lock:
             reported = self._by_client.keys()

@@ -15,6 +15,7 @@ otherwise ``refusal`` names the upstream's reason (``fedrl.errors.Refusal``).
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -89,6 +90,9 @@ class UpstreamRun:
     strategy: str
     chunk_bytes: int
     global_version: int
+    max_num_samples: int | None = None
+    """The most ``num_samples`` one update may claim there; None: not announced (an
+    upstream from before ``RunConfig.max_num_samples``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +108,10 @@ class UpstreamStatus:
     complete: bool
     registered: bool
     reported_this_round: bool
+    not_selected: bool = False
+    """A sampling upstream's open round leaves this site out (it should not train it)."""
+    seconds_to_deadline: float = math.inf
+    """Until the upstream's round deadline (negative once past; inf: no rounds, asynchronous)."""
 
 
 @dataclass(frozen=True, kw_only=True, repr=False)
@@ -198,6 +206,7 @@ class Uplink:
             strategy=r.config.strategy,
             chunk_bytes=self.chunk_bytes,
             global_version=r.global_version,
+            max_num_samples=r.config.max_num_samples or None,
         )
 
     async def download(
@@ -301,6 +310,8 @@ class Uplink:
             complete=r.state == pb.ROUND_STATE_COMPLETE,
             registered=r.registered,
             reported_this_round=r.reported_this_round,
+            not_selected=r.not_selected,
+            seconds_to_deadline=r.seconds_to_deadline,
         )
 
     async def leave(self, reason: str, timeout: float) -> None:

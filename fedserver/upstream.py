@@ -9,14 +9,17 @@ versions come from:
    versions are the upstream's, and so is its number of rounds);
 2. its robots' round closes under its own strategy and rules (deadline, ``min_clients``, norm
    bound); instead of publishing the result, the coordinator *seals* it: the site aggregate
-   ``a`` (the site's model built on ``v``), the total ``n`` of its robots' ``num_samples`` and
-   the ids of their updates are written to ``STATE/upstream/`` (fsynced) before anything else
-   happens, and the site takes no more updates for that round;
+   ``a`` (the site's model built on ``v``), its weight ``n`` (the total of its robots'
+   ``num_samples``; under a rule that does not weigh by samples, each capped at the round's
+   median, so that robots the rule discarded do not weigh the site) and the ids of their
+   updates are written to ``STATE/upstream/`` (fsynced) before anything else happens, and the
+   site takes no more updates for that round;
 3. this module sends ``a`` upstream as one trained update on base ``v`` with
-   ``num_samples = n``, under an update id chosen when it was sealed, and long-polls for the
-   upstream's next version, which it publishes to its robots as its version ``v + 1``
-   (committing its robots' updates as applied to it, and only then removing the sealed
-   aggregate).
+   ``num_samples = n`` (at most the ``max_num_samples`` the upstream announced at join:
+   :meth:`Upstream._sendable_samples`), under an update id chosen when it was sealed, and
+   long-polls for the upstream's next version, which it publishes to its robots as its
+   version ``v + 1`` (committing its robots' updates as applied to it, and only then
+   removing the sealed aggregate).
 
 With sample-weighted FedAvg at both levels that is flat FedAvg: the site's delta is
 ``sum_i n_i d_i / n``, and the upstream's weighted mean of the sites' deltas is
@@ -47,7 +50,9 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import random
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,13 +62,13 @@ import numpy.typing as npt
 
 from fedrl.errors import Refusal
 from fedrl.files import write_atomic
-from fedserver.config import UpstreamConfig
+from fedserver.config import UpstreamConfig, check_site_strategy
 from fedserver.logfmt import log_event
 from fedserver.store import read_tensors, write_tensors_atomic
 from fedserver.uplink import Uplink, UplinkCredentials, UplinkError, UpstreamModel, UpstreamRun
 
 if TYPE_CHECKING:
-    from fedserver.coordinator import Coordinator
+    from fedserver.coordinator import Coordinator, UpstreamRound
 
 log = logging.getLogger("fedserver")
 T = TypeVar("T")
@@ -87,7 +92,9 @@ class SiteAggregate:
     """The upstream (= site) version the round was built on."""
     round: int
     num_samples: int
-    """Sum of the robots' ``num_samples``: the aggregate's weight upstream."""
+    """The aggregate's weight upstream: the sum of the robots' ``num_samples``, each capped
+    at the round's median claim under a rule that does not weigh by samples
+    (``Coordinator._site_samples``)."""
     applied: tuple[str, ...]
     """Ids of the robots' updates folded into it (committed as applied to the next version)."""
     missed: tuple[str, ...]
@@ -243,7 +250,9 @@ class Upstream:
     def attach(self, coordinator: Coordinator) -> None:
         """Make ``coordinator`` a site of the upstream: load the sealed aggregate and the
         upstream's number of rounds left by an earlier run of this site (call before
-        ``coordinator.start()``)."""
+        ``coordinator.start()``); refuses an asynchronous strategy (``ValueError``:
+        ``check_site_strategy``)."""
+        check_site_strategy(coordinator.config, coordinator.strategy)
         self._coordinator = coordinator
         coordinator.upstream = self
         rounds = self.files.load_rounds()
@@ -336,6 +345,7 @@ class Upstream:
         publish it; until the upstream's run is complete (then leave it)."""
         coord = self._require()
         await self._join(uplink)
+        await self._refresh_round(uplink)  # (a restarted site: the round it is in)
         while True:
             self._wake.clear()  # (before the check: a seal from now on cuts the poll short)
             sealed = self._sealed
@@ -349,6 +359,8 @@ class Upstream:
                 model = await self._next_model(uplink, after, wait=self.config.poll)
             if model is None:
                 await self._check_held(uplink)
+                if not coord.upstream_round.selected:  # (a place refilled with this site?)
+                    await self._refresh_round(uplink)
                 continue
             if self._defers(model):
                 self._held = model
@@ -360,7 +372,9 @@ class Upstream:
                 )
                 continue
             self._held = None
-            await self._adopt(model)
+            # (asked before it is published: a left-out site's robots never start its round)
+            asked = None if model.run_complete else await self._round_of(uplink, model.version)
+            await self._adopt(model, asked)
             if model.run_complete:
                 with contextlib.suppress(UplinkError):
                     await uplink.leave("run complete", self.config.call_timeout)
@@ -432,6 +446,7 @@ class Upstream:
             rounds=run.rounds,
             strategy=run.strategy,
             mode="sync" if run.synchronous else "async",
+            max_num_samples=run.max_num_samples or "-",
         )
         if self.files.load_rounds() != run.rounds:  # (a restart knows them before contact)
             await asyncio.to_thread(self.files.save_rounds, run.rounds)
@@ -439,6 +454,7 @@ class Upstream:
     async def _push(self, uplink: Uplink, sealed: SiteAggregate) -> None:
         """Send the sealed aggregate (same id on every attempt); a refusal that says the
         upstream moved on drops it (the next version then replaces the round)."""
+        samples = self._sendable_samples(sealed)
         try:
             duplicate = await self._retrying(
                 "upload",
@@ -446,7 +462,7 @@ class Upstream:
                     update_id=sealed.update_id,
                     weights=sealed.arrays,
                     base_version=sealed.base_version,
-                    num_samples=sealed.num_samples,
+                    num_samples=samples,
                     metrics={"site_updates": float(len(sealed.applied))},
                     timeout=self.config.call_timeout,
                 ),
@@ -455,8 +471,9 @@ class Upstream:
         except UplinkError as exc:
             duplicate = exc.refusal is Refusal.DUPLICATE_UPDATE  # (then the round counted)
             if exc.refusal not in _GIVE_UP and exc.refusal is not Refusal.RUN_COMPLETE:
-                # an upstream that refuses the aggregate itself (tensors, num_samples over
-                # its max_num_samples): an operator's problem; retry slowly, said loudly
+                # an upstream that refuses the aggregate itself (its tensors; num_samples
+                # over a max_num_samples it did not announce): an operator's problem; retry
+                # slowly, said loudly
                 log_event(
                     log,
                     "site_aggregate_refused",
@@ -487,10 +504,31 @@ class Upstream:
             "site_aggregate_sent",
             update=sealed.update_id,
             base=sealed.base_version,
-            samples=sealed.num_samples,
+            samples=samples,
             robots=len(sealed.applied),
             duplicate=duplicate,
         )
+
+    def _sendable_samples(self, sealed: SiteAggregate) -> int:
+        """The weight to send ``sealed`` with: its samples, clamped to the upstream's
+        ``max_num_samples`` (logged). A site of robots that are each within their cap can sum
+        past the upstream's (10^6 at both by default); the upstream would refuse such an
+        aggregate at every resend, shutting the site, and a global round waiting for it, out
+        for good. Clamped, the site weighs less than its robots' claims, and the run goes on."""
+        cap = self._run.max_num_samples if self._run is not None else None
+        if cap is None or sealed.num_samples <= cap:
+            return sealed.num_samples
+        log_event(
+            log,
+            "site_samples_clamped",
+            level=logging.WARNING,
+            update=sealed.update_id,
+            samples=sealed.num_samples,
+            sent=cap,
+            note="the site's samples exceed the upstream's max_num_samples: sent with that "
+            "weight instead (raise --max-num-samples at the upstream to weigh the site fully)",
+        )
+        return cap
 
     async def _check_held(self, uplink: Uplink) -> None:
         """Between long-polls while an acknowledged aggregate waits: if the upstream no
@@ -515,14 +553,50 @@ class Upstream:
             )
             self._sent = None
 
-    async def _adopt(self, model: UpstreamModel) -> bool:
+    async def _round_of(self, uplink: Uplink, version: int) -> UpstreamRound | None:
+        """What the upstream says of the round that ``version`` opens, asked before the site
+        publishes it: whether it selected this site, and by when the site's aggregate
+        must leave to arrive before the upstream's deadline (that deadline less a margin of a
+        fifth of the time left, at most ``call_timeout``: the time one upload may take).
+        None: the upstream is past that version already, or its run is complete."""
+        from fedserver.coordinator import UpstreamRound
+
+        status = await self._retrying(
+            "status", lambda: uplink.status(self.config.call_timeout), uplink
+        )
+        if status.global_version != version or status.complete:
+            return None
+        left = status.seconds_to_deadline
+        deadline = None
+        if math.isfinite(left):
+            margin = min(self.config.call_timeout, max(left, 0.0) / 5)
+            deadline = time.monotonic() + left - margin
+        return UpstreamRound(selected=not status.not_selected, deadline=deadline)
+
+    async def _refresh_round(self, uplink: Uplink) -> None:
+        """Ask the upstream again about the round of the site's current version (after a
+        restart; while left out, in case a place was refilled with this site)."""
+        coord = self._require()
+        if coord.version < 0 or coord.run_complete:
+            return
+        upstream_round = await self._round_of(uplink, coord.version)
+        if upstream_round is not None:
+            coord.note_upstream_round(coord.version, upstream_round)
+
+    async def _adopt(self, model: UpstreamModel, upstream_round: UpstreamRound | None) -> bool:
         coord = self._require()
         run = self._run
         rounds = run.rounds if run is not None else coord.config.rounds
         sealed = self._sealed
         counted = self._counted and sealed is not None and self._sent == sealed.update_id
         adopting = asyncio.ensure_future(
-            coord.adopt(model.version, model.weights, rounds=rounds, counted=counted)
+            coord.adopt(
+                model.version,
+                model.weights,
+                rounds=rounds,
+                counted=counted,
+                upstream_round=upstream_round,
+            )
         )
         self._adopting = adopting
         try:
