@@ -17,8 +17,13 @@ spaces; the learner is rebuilt, given the weights, and its greedy policy (the le
 The file's metadata (ONNX ``metadata_props``; TorchScript extra file ``fedrl.json``) holds,
 as JSON: ``fedrl.observation_space``, ``fedrl.action_space``, ``fedrl.normalisation`` (what
 the graph applies to observations first, or null), ``fedrl.values``, ``fedrl.learner``,
-``fedrl.env`` and ``fedrl.task``. An ONNX file is checked with onnxruntime against torch on
-observations drawn from the observation space before it is kept.
+``fedrl.env`` and ``fedrl.task``.
+
+A model a robot would refuse from the server is not exported either: non-finite tensors, or
+non-finite outputs on :mod:`fedclient.model_check`'s probe observations (finite 1e30 weights
+give NaN Q-values, whose argmax is "forward" on every step), from the learner or from the
+policy module. An ONNX file is checked with onnxruntime against torch on observations drawn
+from the observation space before it is kept: its values must be finite and within 1e-5.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import torch
 from fedclient.config import RobotConfig
 from fedclient.learner import learner_config, make_learner
 from fedclient.learner.base import ExportedPolicy, PolicyExporter
+from fedclient.model_check import probe_observations, weights_problem
 from fedclient.model_io import load_model, load_model_card, model_card
 from fedclient.spaces import space_from
 from fedrl.files import write_atomic
@@ -48,18 +54,28 @@ VERIFY_TOLERANCE = 1e-5
 
 
 def exported_policy(card: dict[str, Any], model: Path) -> ExportedPolicy:
-    """The greedy policy of the model at ``model`` described by ``card``."""
+    """The greedy policy of the model at ``model`` described by ``card``; ``ValueError`` for
+    a model that is not fit to drive (the robot's own model check, then the policy module's
+    outputs on the same probe observations)."""
     options = dict(card["learner"])
     kind = options.pop("type")
     spaces = (space_from(card["observation_space"]), space_from(card["action_space"]))
     learner = make_learner(kind, learner_config(kind, options), *spaces)
-    try:
-        learner.set_weights(load_model(model))
-    except ValueError as exc:
-        raise ValueError(f"{model}: {exc}") from exc
+    probes = probe_observations(spaces[0])
+    problem = weights_problem(learner, load_model(model), probes)
+    if problem is not None:
+        raise ValueError(f"{model}: {problem}; not exported")
     if not isinstance(learner, PolicyExporter):
         raise ValueError(f"learner {kind!r} cannot export its policy (no export_policy)")
-    return learner.export_policy()
+    policy = learner.export_policy()
+    with torch.no_grad():
+        outputs = policy.module.eval()(torch.from_numpy(probes.astype(np.float32)))
+    if not all(bool(torch.isfinite(output).all()) for output in outputs):
+        raise ValueError(
+            f"{model}: its policy gives non-finite actions or values on probe observations; "
+            "not exported"
+        )
+    return policy
 
 
 def metadata(card: dict[str, Any], policy: ExportedPolicy) -> dict[str, str]:
@@ -166,16 +182,19 @@ def sample_observations(card: dict[str, Any], n: int, seed: int = 0) -> np.ndarr
 
 
 def _verify_onnx(data: bytes, module: torch.nn.Module, card: dict[str, Any]) -> None:
-    """onnxruntime's outputs must match torch's on observations from the space."""
+    """onnxruntime's values must be finite and match torch's on observations from the space
+    (written so that NaN fails: NaN - NaN compares as nothing)."""
     try:
         import onnxruntime
     except ImportError:  # the file is still valid ONNX (onnx.checker passed)
         return
     obs = sample_observations(card, VERIFY_OBSERVATIONS)
     session = onnxruntime.InferenceSession(data, providers=["CPUExecutionProvider"])
-    _, values = session.run(None, {"obs": obs})
+    (values,) = session.run(["values"], {"obs": obs})
     with torch.no_grad():
         expected = module(torch.from_numpy(obs))[1].numpy()
+    if not np.isfinite(values).all():
+        raise ValueError("the ONNX policy gives non-finite values on observations from its space")
     error = float(np.max(np.abs(values - expected)))
-    if error > VERIFY_TOLERANCE:
+    if not error <= VERIFY_TOLERANCE:
         raise ValueError(f"the ONNX policy differs from torch by {error:.2e} (> 1e-5)")

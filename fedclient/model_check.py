@@ -9,6 +9,11 @@ give NaN Q-values, and argmax then picks action 0, "forward", every step. Large 
 outputs still rank actions, so they are not refused: whether a model is any good is the
 aggregation's business (robust strategies), not this check's. A refused model is logged;
 the robot keeps its last good one.
+
+The same rule (:func:`weights_problem` on :func:`probe_observations`) guards the other ways a
+model reaches a base: ``fedclient export`` refuses such a model, ``fedclient eval --model``
+refuses to run it, and :class:`fedclient.onnx_policy.OnnxPolicy` runs an exported file on the
+probes before any bridge is built.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import copy
 from collections.abc import Mapping
 from typing import Any, Protocol, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
@@ -25,6 +31,7 @@ from fedclient.learner import make_learner
 from fedclient.learner.base import Env, Learner
 
 PROBES = 64
+"""Probe observations a model's outputs must be finite on."""
 
 
 @runtime_checkable
@@ -35,6 +42,32 @@ class OutputProbe(Protocol):
         """The raw outputs for a batch of observations."""
 
 
+def probe_observations(space: gym.Space[Any], seed: int = 0) -> npt.NDArray[Any]:
+    """:data:`PROBES` observations sampled from ``space`` with ``seed`` (on a copy: the
+    caller's space keeps its own random state), stacked as one batch."""
+    space = copy.deepcopy(space)
+    space.seed(seed)
+    return np.stack([np.asarray(space.sample()) for _ in range(PROBES)])
+
+
+def weights_problem(
+    learner: Learner, weights: Mapping[str, npt.NDArray[Any]], probes: npt.NDArray[Any]
+) -> str | None:
+    """Why ``weights`` must not drive a base, or None if they are fit; ``learner`` is given the
+    weights (so it holds them afterwards when they were fit)."""
+    for name, array in weights.items():
+        if np.asarray(array).dtype.kind != "f" or not np.isfinite(array).all():
+            return f"tensor {name!r} is not finite floating point"
+    try:
+        learner.set_weights(weights)
+    except (ValueError, TypeError, KeyError) as exc:
+        return str(exc)
+    probe = learner if isinstance(learner, OutputProbe) else None
+    if probe is not None and not np.isfinite(probe.outputs(probes)).all():
+        return "it gives non-finite outputs (Q-values, policy or value) on probe observations"
+    return None
+
+
 class ModelCheck:
     """Checks candidate weights on a scratch copy of the robot's learner."""
 
@@ -42,22 +75,10 @@ class ModelCheck:
         self._scratch = make_learner(
             cfg.learner_type, cfg.learner, env.observation_space, env.action_space
         )
-        space = copy.deepcopy(env.observation_space)  # (sampling must not touch the env's)
-        space.seed(seed)
-        self._probes = np.stack([np.asarray(space.sample()) for _ in range(PROBES)])
+        self._probes = probe_observations(env.observation_space, seed)
         self.expected_bytes = sum(w.nbytes for w in learner.get_weights().values())
         """Size of the robot's own model: a download may be at most twice this (float64)."""
 
     def problem(self, weights: Mapping[str, npt.NDArray[Any]]) -> str | None:
         """Why ``weights`` must not be used, or None if they are fit."""
-        for name, array in weights.items():
-            if np.asarray(array).dtype.kind != "f" or not np.isfinite(array).all():
-                return f"tensor {name!r} is not finite floating point"
-        try:
-            self._scratch.set_weights(weights)
-        except (ValueError, TypeError, KeyError) as exc:
-            return str(exc)
-        probe = self._scratch if isinstance(self._scratch, OutputProbe) else None
-        if probe is not None and not np.isfinite(probe.outputs(self._probes)).all():
-            return "it gives non-finite outputs (Q-values, policy or value) on probe observations"
-        return None
+        return weights_problem(self._scratch, weights, self._probes)

@@ -15,7 +15,7 @@ import torch
 from fedclient.cli import main
 from fedclient.config import parse_robot_config
 from fedclient.envs import make_env
-from fedclient.export import export, sample_observations
+from fedclient.export import _onnx_bytes, _verify_onnx, export, sample_observations
 from fedclient.learner import make_learner
 from fedclient.learner.base import PolicyExporter
 from fedclient.model_io import load_model_card, save_model, save_model_card
@@ -136,3 +136,33 @@ def test_the_command_line_and_its_errors(
     robot.write_text('[learner]\ntype = "ddqn"\nhidden_sizes = [8]\n')  # not this model
     assert main(["export", "--model", str(model), "--config", str(robot)]) == 2
     assert "model.npz: weights do not match the network" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_a_model_with_nan_outputs_is_not_exported(tmp_path: Path, fmt: str) -> None:
+    # Prepare: finite weights (x 1e30) that give NaN Q-values, whose argmax is "forward"
+    _, model, learner = _trained(tmp_path, "ddqn")
+    weights = {k: v * np.float32(1e30) for k, v in learner.get_weights().items()}
+    assert all(np.isfinite(w).all() for w in weights.values())
+    save_model(model, weights)
+    # Execute / Assert: refused as the robot refuses such a global model; no file written
+    with pytest.raises(ValueError, match=r"non-finite outputs .* on probe observations; not"):
+        export(model, fmt)
+    assert list(tmp_path.glob("policy.*")) == []
+
+
+class _NanValues(torch.nn.Module):
+    """A policy module whose values are NaN on every observation (as 1e30 weights give)."""
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        values = obs[:, :3] * float("nan")
+        return values.argmax(dim=-1), values
+
+
+def test_the_onnx_check_refuses_nan_values_that_torch_gives_too(tmp_path: Path) -> None:
+    card = load_model_card(_trained(tmp_path, "ddqn")[1].with_name("model.json"))
+    module = _NanValues()
+    data = _onnx_bytes(module, torch.zeros(1, 7), {})
+    # NaN in both: |NaN - NaN| is NaN, and NaN > 1e-5 is False
+    with pytest.raises(ValueError, match="non-finite values"):
+        _verify_onnx(data, module, card)
