@@ -210,9 +210,13 @@ def _cmd_run(args: argparse.Namespace) -> float:
 
 
 def _cmd_eval(args: argparse.Namespace) -> float:
+    """Evaluate a model file greedily on the robot, after the check a global model from the
+    server must pass (finite tensors that fit the learner, finite outputs on probes): a model
+    with NaN Q-values would otherwise drive "forward" on every step."""
     from fedclient.envs import make_env
     from fedclient.evaluation import run_evaluation
     from fedclient.learner import make_learner
+    from fedclient.model_check import ModelCheck
     from fedclient.model_io import load_model
 
     _positive("episodes", args.episodes)
@@ -222,6 +226,9 @@ def _cmd_eval(args: argparse.Namespace) -> float:
     try:
         space = (env.observation_space, env.action_space)
         learner = make_learner(cfg.learner_type, cfg.learner, *space)
+        problem = ModelCheck(cfg, env, learner, seed=cfg.robot.seed).problem(weights)
+        if problem is not None:
+            raise ValueError(f"{args.model}: {problem}; not evaluated")
         learner.set_weights(weights)
         summary = run_evaluation(
             cfg, learner, args.out, args.episodes or cfg.train.eval_episodes, env=env
