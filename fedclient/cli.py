@@ -6,6 +6,7 @@
     fedclient eval   --config ROBOT.toml --model FILE --episodes N --out DIR
     fedclient export --model DIR/model.npz --format onnx|torchscript [--out FILE]
     fedclient drive  --config ROBOT.toml --policy policy.onnx [--episodes N]   (no torch)
+                     [--allow-task-change]   (a policy trained for another [task]: logged)
     fedclient init-model --config ROBOT.toml --out init.npz    (for fedserver --initial-model)
 
 ``train`` and ``run`` take ``--tensorboard DIR`` (or ``[robot] tensorboard``): per-episode
@@ -82,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--policy", type=Path, required=True, help="a policy.onnx (fedclient export)")
     d.add_argument("--episodes", type=int, help="episodes to drive ([train].eval_episodes)")
     d.add_argument("--out", type=Path, help="where drive.jsonl is written ([robot].out)")
+    d.add_argument(
+        "--allow-task-change",
+        action="store_true",
+        help="drive a policy trained for other [task] speeds, period or observation (logged)",
+    )
 
     i = sub.add_parser(
         "init-model", help="write the learner's initial network (for fedserver --initial-model)"
@@ -256,7 +262,8 @@ def _cmd_drive(args: argparse.Namespace) -> float:
     _positive("episodes", args.episodes)
     cfg = _load_config(args, learner=False)
     out = args.out or cfg.out_dir
-    summary = drive(cfg, args.policy, args.episodes or cfg.train.eval_episodes, out)
+    episodes = args.episodes or cfg.train.eval_episodes
+    summary = drive(cfg, args.policy, episodes, out, allow_task_change=args.allow_task_change)
     report(summary, out, what="drive")
     return summary["mean_return"]
 

@@ -109,9 +109,13 @@ def test_drive_runs_where_torch_cannot_be_imported(tmp_path: Path, actions: str)
 def test_a_policy_for_another_task_is_refused(tmp_path: Path) -> None:
     policy, _ = _policy(_robot(tmp_path / "a", actions="continuous"))
     other = _robot(tmp_path / "b")  # discrete actions
-    done = subprocess.run(
-        [sys.executable, "-m", "fedclient.cli", "drive", "--config", str(other), "--policy",
-         str(policy)], capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    command = [sys.executable, "-m", "fedclient.cli", "drive", "--config", str(other),
+               "--policy", str(policy)]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "not trained for this robot's [task] (actions continuous -> discrete" in done.stderr
+    # --allow-task-change accepts other speeds, never spaces the graph cannot take
+    done = subprocess.run([*command, "--allow-task-change"], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
     assert done.returncode == 2
     assert "trained for the action space Box" in done.stderr and "Discrete(3)" in done.stderr

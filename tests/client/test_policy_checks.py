@@ -1,16 +1,17 @@
 """What a handed-over model or policy file must pass before it may move a base.
 
-``fedclient drive`` refuses a policy file whose graph does not fit its metadata, or that
-gives non-finite values (argmax of NaN is "forward") or actions outside its space, before the
-bridge is built; a step on which the graph gives NaN stops the drive. ``fedclient eval
---model`` runs the robot's model check first. The robot is the kinematic test bridge with its
-commands recorded: the tests assert that nothing moved.
+``fedclient drive`` refuses a policy file whose graph does not fit its metadata, that gives
+non-finite values (argmax of NaN is "forward") or actions outside its space, or that was
+trained for another task, before the bridge is built; a step on which the graph gives NaN
+stops the drive. ``fedclient eval --model`` runs the robot's model check first. The robot is
+the kinematic test bridge with its commands recorded: the tests assert that nothing moved.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Any, ClassVar
@@ -22,6 +23,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 import bridges
 from fedclient.cli import main
+from fedclient.drive import task_changes
 from fedclient.learner import learner_config, make_learner
 from fedclient.model_io import save_model
 from fedclient.onnx_policy import OnnxPolicy
@@ -288,3 +290,83 @@ def test_outputs_are_read_by_name_not_position(tmp_path: Path) -> None:
     assert policy(np.zeros(OBS, np.float32)) == 2
     actions, values = policy.outputs(np.zeros((4, OBS), np.float32))
     assert actions.tolist() == [2] * 4 and values.shape == (4, 3)
+
+
+# -- the task the policy was trained for (review finding 4) --------------------------------------
+
+
+def _trained_for(tmp_path: Path, **task: Any) -> Path:
+    recorded = dataclasses.asdict(NavigationConfig(**task))
+    return _affine(tmp_path / "other.onnx", [0.0, 1.0, 0.0], task=recorded)  # always LEFT
+
+
+def test_a_discrete_policy_for_other_speeds_or_period_is_refused(
+    robot: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the same Discrete(3) and observation space: only the recorded task tells them apart
+    policy = _trained_for(tmp_path, forward_speed=0.2, turn_speed=0.5, control_period=0.1)
+    assert _drive(robot, policy) == 2
+    err = capsys.readouterr().err
+    assert "not trained for this robot's [task]" in err
+    assert "control_period 0.1 -> 0.2; forward_speed 0.2 -> 0.5; turn_speed 0.5 -> 1.5" in err
+    assert "--allow-task-change" in err
+    assert RecordingBridge.built == []
+
+
+def test_allow_task_change_drives_it_and_says_so(
+    robot: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    policy = _trained_for(tmp_path, turn_speed=0.5)
+    with caplog.at_level(logging.WARNING, logger="fedclient.drive"):
+        assert _drive(robot, policy, "--allow-task-change", "--episodes", "1") == 0
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any("on another task: turn_speed 0.5 -> 1.5" in m for m in warned)
+    summary = json.loads((tmp_path / "out" / "drive_summary.json").read_text())
+    assert summary["task_changed"] == ["turn_speed 0.5 -> 1.5"]
+    assert _moved() and all(c == (0.0, 1.5) for c in _moved())  # the robot's turn speed
+
+
+def test_a_file_that_records_no_task_needs_the_flag(
+    robot: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    policy = _affine(tmp_path / "untold.onnx", [0.0, 1.0, 0.0])
+    model = onnx.load(str(policy))
+    for entry in model.metadata_props:
+        if entry.key == "fedrl.task":
+            entry.value = "null"  # as export writes for a Gymnasium environment's policy
+    onnx.save(model, str(policy))
+    assert _drive(robot, policy) == 2
+    assert "untold.onnx records no task (fedrl.task)" in capsys.readouterr().err
+    assert RecordingBridge.built == []
+    assert _drive(robot, policy, "--allow-task-change", "--episodes", "1") == 0
+    summary = json.loads((tmp_path / "out" / "drive_summary.json").read_text())
+    assert summary["task_changed"] == ["the file records no task"]
+
+
+def test_which_task_fields_count() -> None:
+    robot = NavigationConfig()
+    same = dataclasses.asdict(robot)
+    assert task_changes(same, robot) == []
+    # rewards, goal radius and spawn rules change what training saw, not what actions do
+    assert task_changes({**same, "goal_radius": 0.5, "step_reward": -0.1}, robot) == []
+    # reverse_speed and range_max matter only where continuous actions or rays use them
+    assert task_changes({**same, "reverse_speed": 0.3, "range_max": 5.0}, robot) == []
+    rays = NavigationConfig(range_rays=8)
+    assert task_changes({**dataclasses.asdict(rays), "range_max": 5.0}, rays) == [
+        "range_max 5.0 -> 2.0"
+    ]
+    continuous = NavigationConfig(actions="continuous")
+    assert task_changes({**dataclasses.asdict(continuous), "reverse_speed": 0.3}, continuous) == [
+        "reverse_speed 0.3 -> 0.0"
+    ]
+    # a field an older file lacks counts as its default; JSON's 4 is 4.0
+    older = {k: v for k, v in same.items() if k != "observe_velocity"}
+    assert task_changes({**older, "arena_size": 4}, robot) == []
+    assert task_changes(older, NavigationConfig(observe_velocity=True)) == [
+        "observe_velocity False -> True"
+    ]
+    other = {**same, "normalize_observations": True, "actions": "continuous"}
+    assert task_changes(other, robot) == [
+        "actions continuous -> discrete",
+        "normalize_observations True -> False",
+    ]
