@@ -6,6 +6,7 @@
     fedclient eval   --config ROBOT.toml --model FILE --episodes N --out DIR
     fedclient export --model DIR/model.npz --format onnx|torchscript [--out FILE]
     fedclient drive  --config ROBOT.toml --policy policy.onnx [--episodes N]   (no torch)
+                     [--allow-task-change]   (a policy trained for another [task]: logged)
     fedclient init-model --config ROBOT.toml --out init.npz    (for fedserver --initial-model)
 
 ``train`` and ``run`` take ``--tensorboard DIR`` (or ``[robot] tensorboard``): per-episode
@@ -82,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--policy", type=Path, required=True, help="a policy.onnx (fedclient export)")
     d.add_argument("--episodes", type=int, help="episodes to drive ([train].eval_episodes)")
     d.add_argument("--out", type=Path, help="where drive.jsonl is written ([robot].out)")
+    d.add_argument(
+        "--allow-task-change",
+        action="store_true",
+        help="drive a policy trained for other [task] speeds, period or observation (logged)",
+    )
 
     i = sub.add_parser(
         "init-model", help="write the learner's initial network (for fedserver --initial-model)"
@@ -210,9 +216,13 @@ def _cmd_run(args: argparse.Namespace) -> float:
 
 
 def _cmd_eval(args: argparse.Namespace) -> float:
+    """Evaluate a model file greedily on the robot, after the check a global model from the
+    server must pass (finite tensors that fit the learner, finite outputs on probes): a model
+    with NaN Q-values would otherwise drive "forward" on every step."""
     from fedclient.envs import make_env
     from fedclient.evaluation import run_evaluation
     from fedclient.learner import make_learner
+    from fedclient.model_check import ModelCheck
     from fedclient.model_io import load_model
 
     _positive("episodes", args.episodes)
@@ -222,6 +232,9 @@ def _cmd_eval(args: argparse.Namespace) -> float:
     try:
         space = (env.observation_space, env.action_space)
         learner = make_learner(cfg.learner_type, cfg.learner, *space)
+        problem = ModelCheck(cfg, env, learner, seed=cfg.robot.seed).problem(weights)
+        if problem is not None:
+            raise ValueError(f"{args.model}: {problem}; not evaluated")
         learner.set_weights(weights)
         summary = run_evaluation(
             cfg, learner, args.out, args.episodes or cfg.train.eval_episodes, env=env
@@ -249,7 +262,8 @@ def _cmd_drive(args: argparse.Namespace) -> float:
     _positive("episodes", args.episodes)
     cfg = _load_config(args, learner=False)
     out = args.out or cfg.out_dir
-    summary = drive(cfg, args.policy, args.episodes or cfg.train.eval_episodes, out)
+    episodes = args.episodes or cfg.train.eval_episodes
+    summary = drive(cfg, args.policy, episodes, out, allow_task_change=args.allow_task_change)
     report(summary, out, what="drive")
     return summary["mean_return"]
 
