@@ -16,7 +16,9 @@ must reach a target without colliding. By default this module implements exactly
 * **Reward**: ``+1`` when the goal is reached (distance <= ``goal_radius``), ``-1`` on a
   collision (contact with anything but the floor and the target), ``+0.1`` when the distance
   AND the absolute angle are both below their values at the episode's first step,
-  ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
+  ``-0.01`` otherwise. The distance must be below by more than ``progress_tolerance`` (1 cm),
+  so a turn in place, which leaves it equal but for wheel slip, earns ``-0.01`` whichever way
+  it turns. Goal takes precedence if both happen in one step (the order of the
   paper's piecewise definition).
 * **Termination** on goal or collision. The task sets no episode limit of its own: a
   ``TimeLimit`` wrapper truncates it (``fedclient.task.TimeLimit``, which calls
@@ -135,6 +137,14 @@ class NavigationConfig:
     progress_reference: str = "initial"
     """``initial``: compare the distance with its value at the first step (the paper's choice);
     ``previous``: with the previous step's (the variant the paper compared against)."""
+    progress_tolerance: float = 0.01
+    """Metres the distance must fall below its reference to count as progress (a deviation
+    from the paper, which compares strictly). A rotation in place leaves the distance equal in
+    the paper's kinematics, but a wheeled base slips: in the PyBullet arena one in-place turn
+    moves the base 0.1-2 mm (7 mm over 40 turns), and the sign of that slip depends on the
+    turn's direction, so a strict comparison paid +0.1 for turning left and -0.01 for the
+    mirror-image right turn. 0.01 m lies above that slip and is a tenth of the default forward
+    step (``forward_speed * control_period`` = 0.1 m), which it must stay below."""
     normalize_observations: bool = False
     """Scale positions by the arena half side, the angle by pi, the distance by the arena
     diagonal and ranges by ``range_max``, so every value lies in about [-1, 1]."""
@@ -170,6 +180,14 @@ class NavigationConfig:
         for key in ("goal_reward", "collision_reward", "progress_reward", "step_reward"):
             require(math.isfinite(getattr(self, key)), key, "must be finite", getattr(self, key))
         require_choice("progress_reference", self.progress_reference, ("initial", "previous"))
+        step = self.forward_speed * self.control_period
+        tolerance = self.progress_tolerance
+        require(
+            math.isfinite(tolerance) and 0.0 <= tolerance < step,
+            "progress_tolerance",
+            f"must be >= 0 and below the forward step ({step:g} m)",
+            tolerance,
+        )
         require(
             self.min_target_distance > self.goal_radius,
             "min_target_distance",
@@ -518,7 +536,7 @@ class NavigationEnv(gym.Env[Observation, Any]):
         if collided:
             return cfg.collision_reward
         reference = self._d0 if cfg.progress_reference == "initial" else self._d_prev
-        if distance < reference and angle < self._a0:
+        if distance < reference - cfg.progress_tolerance and angle < self._a0:
             return cfg.progress_reward
         return cfg.step_reward
 

@@ -124,12 +124,64 @@ def test_rotating_in_place_after_approaching_keeps_earning_with_initial_referenc
             d_prev, a0 = info0["distance"], abs(info0["angle"])
             for reward, _, _, info in steps:
                 ref = info0["distance"] if reference == "initial" else d_prev
-                better = info["distance"] < ref and abs(info["angle"]) < a0
+                closer = info["distance"] < ref - e.config.progress_tolerance
+                better = closer and abs(info["angle"]) < a0
                 assert reward == (0.1 if better else -0.01)
                 d_prev = info["distance"]
     rotations_initial = [r for r, *_ in results["initial"][6:]]
     assert rotations_initial == [0.1] * 4  # still closer than at the start, still aligned
     assert [r for r, *_ in results["initial"]] != [r for r, *_ in results["previous"]]
+
+
+_MIRRORED = {FORWARD: FORWARD, LEFT: RIGHT, RIGHT: LEFT}
+
+
+@pytest.mark.parametrize(
+    ("yaw", "target", "script"),
+    [
+        (0.0, (0.0, 1.5), [LEFT] * 3),  # target on the left, turn towards it
+        (0.0, (-1.5, 0.2), [LEFT] * 4),  # target behind, turn the long way round
+        (0.3, (1.2, 0.9), [RIGHT] * 2),  # turn away from it
+        (0.0, (1.0, 0.9), [LEFT] * 2 + [FORWARD] * 3),  # turn, then drive: real progress
+    ],
+)
+def test_a_motion_and_its_mirror_image_earn_the_same_rewards(
+    env: NavigationEnv, yaw: float, target: tuple[float, float], script: list[int]
+) -> None:
+    """Mirrored about the robot's x axis (y, yaw and the turn direction flipped), a motion's
+    distances and |angles| are the same in the paper's kinematics: so must be its rewards,
+    although the simulated base slips differently when it turns the other way."""
+    rewards = []
+    for side in (1.0, -1.0):
+        env.reset(
+            seed=0,
+            options={"robot_pose": (0.0, 0.0, side * yaw), "target": (target[0], side * target[1])},
+        )
+        actions = script if side > 0 else [_MIRRORED[a] for a in script]
+        rewards.append([r for r, *_ in _run(env, actions)])
+    assert rewards[0] == rewards[1]
+    assert len(rewards[0]) == len(script)
+
+
+def test_a_turn_in_place_earns_no_progress_either_way(env: NavigationEnv) -> None:
+    # One in-place turn towards the target, over random spawns: the distance is unchanged
+    # (but for wheel slip) and the paper's rule then pays the step reward, on both sides.
+    seen: dict[int, set[float]] = {LEFT: set(), RIGHT: set()}
+    for seed in range(30):
+        obs, _ = env.reset(seed=seed)
+        if abs(obs[4]) < 0.4:  # already roughly facing the target
+            continue
+        action = LEFT if obs[4] > 0 else RIGHT
+        seen[action].add(float(env.step(action)[1]))
+    assert seen[LEFT] == seen[RIGHT] == {PAPER.step_reward}
+
+
+def test_the_progress_tolerance_is_validated() -> None:
+    with pytest.raises(ValueError, match="progress_tolerance"):
+        NavigationConfig(progress_tolerance=0.1)  # the whole forward step (0.5 m/s x 0.2 s)
+    with pytest.raises(ValueError, match="progress_tolerance"):
+        NavigationConfig(progress_tolerance=-0.01)
+    assert NavigationConfig(progress_tolerance=0.0).progress_tolerance == 0.0
 
 
 def test_goal_takes_precedence_over_a_simultaneous_collision(env: NavigationEnv) -> None:
