@@ -35,6 +35,8 @@ through its own robot entry point, and are refused here with a message saying so
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +50,8 @@ from fedrl.ids import ID_RULE, is_valid_id
 from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import build_options, check_field_types, require, require_positive
 from fedrl.tomlfile import read_toml
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -194,6 +198,12 @@ class RobotConfig:
     source: Path | None = None
     """The file this came from (relative paths resolve against its directory)."""
 
+    def __post_init__(self) -> None:
+        problem = hovering_outweighs_goal(self.learner, self.task)
+        if problem:
+            where = f"{self.source}: " if self.source is not None else ""
+            log.warning("%s%s", where, problem)
+
     def credentials(self) -> ClientCredentials:
         """The robot's credentials (``[server]`` files, relative to this config file)."""
         return self.server.credentials(self.source.parent if self.source is not None else None)
@@ -218,6 +228,33 @@ class RobotConfig:
         if path.is_absolute() or self.source is None:
             return path
         return self.source.parent / path
+
+
+def hovering_outweighs_goal(learner: Any, task: NavigationConfig) -> str | None:
+    """Why this learner would rather hover near the target than reach it (None: it would not).
+
+    With the paper's first-step reference a robot that got closer and better aligned than at
+    its start earns ``progress_reward`` for every step it then spends turning back and forth,
+    and a time limit is a truncation the learner bootstraps past: to a learner discounting by
+    ``gamma`` that is worth ``progress_reward / (1 - gamma)``, against ``goal_reward`` once for
+    reaching the target. When hovering is worth as much, greedy policies learn to hover
+    (docs/RESULTS.md). A warning, not an error: the paper's own reward (+1, gamma 0.9) is such
+    a pair, and reproducing it is a legitimate experiment. Learners without a float ``gamma``
+    option are not judged.
+    """
+    gamma = getattr(learner, "gamma", None)
+    shaping = task.progress_reward
+    if not isinstance(gamma, float) or shaping <= 0 or task.progress_reference != "initial":
+        return None
+    hovering = math.inf if gamma >= 1.0 else shaping / (1.0 - gamma)
+    if hovering < task.goal_reward and not math.isclose(hovering, task.goal_reward):
+        return None  # (a tie in exact arithmetic, 0.1 / (1 - 0.99) = 10, is one)
+    return (
+        f"[learner] gamma = {gamma} and [task] progress_reward = {shaping} make hovering near "
+        f"the target worth {hovering:.3g} (progress_reward / (1 - gamma)), at least the "
+        f"goal_reward of {task.goal_reward}: policies learn not to reach the target. Lower "
+        "gamma or raise goal_reward (the DDQN defaults: gamma 0.95, goal_reward 10)"
+    )
 
 
 _SECTIONS: dict[str, type] = {

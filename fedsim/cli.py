@@ -32,7 +32,14 @@ from fedserver.sampling import SampleSpec, parse_sample
 from fedsim.backends import BACKENDS, RayOptions, open_backend
 from fedsim.hooks import ATTACKS
 from fedsim.launch import run_specs
-from fedsim.specs import PAPER_LEARNER, TUNED_LEARNER, TUNED_TASK, FleetSpec, paper_specs
+from fedsim.specs import (
+    PAPER_LEARNER,
+    PAPER_TASK,
+    TUNED_LEARNER,
+    TUNED_TASK,
+    FleetSpec,
+    paper_specs,
+)
 
 
 def _assignments(items: Sequence[str], flag: str, *, typed: bool = True) -> dict[str, Any]:
@@ -54,7 +61,7 @@ def _common(args: argparse.Namespace) -> dict[str, Any]:
             "--eval-max-steps is gone: the episode limit is one setting for training and "
             "evaluation alike, --max-episode-steps N"
         )
-    task = {} if args.paper_reward else dict(TUNED_TASK)
+    task = dict(PAPER_TASK if args.paper_reward else TUNED_TASK)
     learner = dict(PAPER_LEARNER if args.paper_reward else TUNED_LEARNER)
     task.update(_assignments(args.task, "--task"))
     learner.update(_assignments(args.learner, "--learner"))

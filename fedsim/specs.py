@@ -21,6 +21,9 @@ TUNED_TASK: dict[str, Any] = {"goal_reward": 10.0}
 hovering near the target for +0.1 a step (0.1 / (1 - gamma) >= 1 for gamma >= 0.9), so greedy
 policies learn to hover; a +10 goal makes reaching it the better plan (measured: 93% greedy
 success for one agent in 800 episodes, against 60-67% with the paper's reward)."""
+PAPER_TASK: dict[str, Any] = {"goal_reward": 1.0}
+"""fedsim's task settings with ``--paper-reward``: the paper's +1 goal, no longer the task's
+default (which is now fedsim's tuned +10)."""
 TUNED_LEARNER: dict[str, Any] = {"gamma": 0.95}
 """fedsim's learner settings unless ``--paper-reward`` (which uses the paper's gamma 0.9)."""
 PAPER_LEARNER: dict[str, Any] = {"gamma": 0.9}

@@ -1,7 +1,8 @@
 """The paper's navigation task as a Gymnasium environment, on top of any robot bridge.
 
 Gutierrez, Rincon and Julian (Electronics 2025, 14, 1323), sections 4.1 and 4.2: a mobile robot
-must reach a target without colliding. By default this module implements exactly that:
+must reach a target without colliding. By default this module implements that, with the two
+deviations listed under **Reward**:
 
 * **Observation** (7 values, float32): agent x, agent z (the bridge's ``y``: the ground plane),
   target x, target z, angle to target, distance to target, goal-reached flag. The angle is the
@@ -13,13 +14,21 @@ must reach a target without colliding. By default this module implements exactly
   action is instead a ``Box`` of two values, ``(linear, angular)`` in m/s and rad/s, within
   ``[-reverse_speed, forward_speed]`` and ``[-turn_speed, turn_speed]`` (both within the
   bridge's velocity limits, checked at construction); a value outside is clipped to the box.
-* **Reward**: ``+1`` when the goal is reached (distance <= ``goal_radius``), ``-1`` on a
-  collision (contact with anything but the floor and the target), ``+0.1`` when the distance
-  AND the absolute angle are both below their values at the episode's first step,
-  ``-0.01`` otherwise. The distance must be below by more than ``progress_tolerance`` (1 cm),
-  so a turn in place, which leaves it equal but for wheel slip, earns ``-0.01`` whichever way
-  it turns. Goal takes precedence if both happen in one step (the order of the
-  paper's piecewise definition).
+* **Reward**: the goal reward when the goal is reached (distance <= ``goal_radius``), ``-1``
+  on a collision (contact with anything but the floor and the target), ``+0.1`` when the
+  distance AND the absolute angle are both below their values at the episode's first step,
+  ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
+  paper's piecewise definition). Two deviations from the paper, both configurable:
+
+  - The goal is worth ``+10``, not ``+1`` (:meth:`NavigationConfig.paper` restores it).
+    Hovering near the target (turning back and forth once closer and better aligned than at
+    the start) earns ``+0.1`` a step, worth ``0.1 / (1 - gamma)`` to a learner: 1 or more for
+    any discount of 0.9 or more, so with ``+1`` greedy policies learn to hover
+    (docs/RESULTS.md: 0% greedy success with gamma 0.99, 60-67% with 0.8-0.9, 93% with
+    ``+10`` and 0.95).
+  - The distance must be below its reference by more than ``progress_tolerance`` (1 cm), so a
+    turn in place, which leaves it equal but for wheel slip, earns ``-0.01`` whichever way it
+    turns.
 * **Termination** on goal or collision. The task sets no episode limit of its own: a
   ``TimeLimit`` wrapper truncates it (``fedclient.task.TimeLimit``, which calls
   :meth:`NavigationEnv.truncate`; 200 steps unless configured, the paper's evaluation limit).
@@ -93,7 +102,8 @@ _PATH_SAMPLES = 81
 
 @dataclass(frozen=True, kw_only=True)
 class NavigationConfig:
-    """Every constant of the task (the ``[task]`` TOML section). Defaults are paper-like.
+    """Every constant of the task (the ``[task]`` TOML section). Defaults are the paper's but
+    for the goal reward (+10, see the module docstring); :meth:`paper` gives the paper's +1.
 
     The paper leaves its Unity constants unstated; the defaults make a 4 m arena in which a
     straight run between random spawn points takes ~20 forward steps and a half turn ~10
@@ -126,8 +136,10 @@ class NavigationConfig:
     path_margin: float = 0.15
     """With ``spawn_clear_path``: free width kept on each side of the robot's footprint along
     the straight way, metres (room for the heading error of a discrete rotation step)."""
-    goal_reward: float = 1.0
-    """Reward for reaching the goal (the paper: +1)."""
+    goal_reward: float = 10.0
+    """Reward for reaching the goal. The paper's +1 is worth less than hovering near the target
+    for ``progress_reward`` a step at the discounts that learn (see the module docstring);
+    +10 with the learner's gamma 0.95 is the pair measured to learn (docs/RESULTS.md)."""
     collision_reward: float = -1.0
     """Reward for a collision (the paper: -1)."""
     progress_reward: float = 0.1
@@ -194,6 +206,14 @@ class NavigationConfig:
             f"must exceed goal_radius ({self.goal_radius})",
             self.min_target_distance,
         )
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> NavigationConfig:
+        """The paper's reward (+1 goal), optionally with other fields changed. It keeps
+        ``progress_tolerance``: a strict comparison would not be the paper's rule on a base
+        that slips, but a bias between left and right turns."""
+        values: dict[str, Any] = {"goal_reward": 1.0, **overrides}
+        return cls(**values)
 
     @classmethod
     def from_mapping(cls, section: Mapping[str, object]) -> NavigationConfig:

@@ -121,3 +121,55 @@ def test_example_robots_differ_only_in_their_bridge() -> None:
     for kind in ("can", "agilex", "cia402"):
         _, _, profile = parse_options(dict(configs[kind].bridge_options))
         assert profile.name == {"can": "dbc"}.get(kind, kind)
+
+
+HOVER = "hovering near the target worth"
+
+
+def test_the_default_learner_and_task_prefer_the_goal(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Execute: a robot file with no [learner] or [task] section
+    with caplog.at_level("WARNING", logger="fedclient.config"):
+        cfg = load_robot_config(_write(tmp_path, '[robot]\nid = "r1"\n'))
+    # Assert: hovering (0.1 a step) is worth 0.1 / (1 - gamma) = 2, the goal 10
+    assert (cfg.learner.gamma, cfg.task.goal_reward, cfg.task.progress_reward) == (0.95, 10.0, 0.1)
+    assert cfg.task.progress_reward / (1 - cfg.learner.gamma) < cfg.task.goal_reward
+    assert HOVER not in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("learner", "task", "worth"),
+    [
+        ("gamma = 0.99", "goal_reward = 1.0", "10"),  # the old defaults: 0% greedy success
+        ("gamma = 0.9", "goal_reward = 1.0", "1"),  # the paper's: a tie is enough to hover
+        ("gamma = 0.99", "", "10"),  # exactly the default goal of 10
+        ('type = "ppo"', "", "10"),  # PPO's default gamma is 0.99
+        ("gamma = 1.0", "", "inf"),
+    ],
+)
+def test_a_learner_that_would_rather_hover_is_warned_of(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, learner: str, task: str, worth: str
+) -> None:
+    path = _write(tmp_path, f"[learner]\n{learner}\n[task]\n{task}\n")
+    with caplog.at_level("WARNING", logger="fedclient.config"):
+        load_robot_config(path)
+    assert f"{path}: " in caplog.text and f"{HOVER} {worth} " in caplog.text
+    assert "at least the goal_reward" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("learner", "task"),
+    [
+        ("gamma = 0.8", "goal_reward = 1.0"),  # hovering worth 0.5 < 1
+        ("gamma = 0.99", "goal_reward = 10.01"),
+        ("gamma = 0.99", 'goal_reward = 1.0\nprogress_reference = "previous"'),  # cannot hover
+        ("gamma = 0.99", "goal_reward = 1.0\nprogress_reward = 0.0"),
+    ],
+)
+def test_a_goal_worth_more_than_hovering_is_not_warned_of(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, learner: str, task: str
+) -> None:
+    with caplog.at_level("WARNING", logger="fedclient.config"):
+        load_robot_config(_write(tmp_path, f"[learner]\n{learner}\n[task]\n{task}\n"))
+    assert HOVER not in caplog.text

@@ -29,12 +29,12 @@ from fedclient.task.navigation import FORWARD, LEFT, RIGHT
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridges"))
 from kinematic import KinematicBridge
 
-PAPER = NavigationConfig()
+PAPER = NavigationConfig.paper()
 
 
 @pytest.fixture
 def env() -> Iterator[NavigationEnv]:
-    e = NavigationEnv()
+    e = NavigationEnv(config=PAPER)
     yield e
     e.close()
 
@@ -331,16 +331,22 @@ def test_different_seeds_give_different_spawns(env: NavigationEnv) -> None:
 # -- configuration -------------------------------------------------------------------------------
 
 
-def test_defaults_are_the_papers() -> None:
+def test_defaults_are_the_papers_but_the_goal_reward() -> None:
     c = NavigationConfig()
-    assert (c.goal_reward, c.collision_reward, c.progress_reward, c.step_reward) == (
-        1.0,
-        -1.0,
-        0.1,
-        -0.01,
-    )
-    assert c.progress_reference == "initial"
+    rewards = (c.goal_reward, c.collision_reward, c.progress_reward, c.step_reward)
+    assert rewards == (10.0, -1.0, 0.1, -0.01)
+    assert c.progress_reference == "initial" and c.progress_tolerance == 0.01
     assert not c.normalize_observations and c.range_rays == 0
+    paper = NavigationConfig.paper()
+    assert (paper.goal_reward, paper.collision_reward, paper.progress_reward) == (1.0, -1.0, 0.1)
+    assert paper.step_reward == -0.01
+    assert NavigationConfig.paper(arena_size=5.0).arena_size == 5.0
+
+
+def test_the_default_goal_reward_is_paid() -> None:
+    with NavigationEnv() as e:
+        e.reset(seed=0, options={"robot_pose": (0.0, 0.0, 0.0), "target": (1.0, 0.0)})
+        assert _run(e, [FORWARD] * 20)[-1][0] == 10.0
 
 
 def test_config_from_a_toml_section() -> None:

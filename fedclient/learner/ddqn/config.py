@@ -1,13 +1,16 @@
 """Learner configuration: one frozen dataclass, its validation, the paper's preset and epsilon.
 
 The defaults are chosen so that a run of the paper's size (800 episodes of at most 200 steps,
-i.e. at most 160,000 environment steps) actually learns. Where they differ from the paper's
-public code (available as ``DQNConfig.paper()``) the field docstring says so and why. The short
-version: that code waits 10,000 steps before its first update, syncs the target network every
-10,000 steps and decays epsilon by x0.9992 per episode, so after 800 episodes a robot still
-explores about half of the time (0.9992**800 = 0.53) and its target network has been refreshed
-at most 16 times. Our defaults start learning after 1,000 steps, refresh the target every
-1,000 steps and reach the exploration floor after roughly 600 episodes.
+i.e. at most 160,000 environment steps) learns the navigation task with that task's default
+reward (``NavigationConfig``: a +10 goal; measured in docs/RESULTS.md, 93% greedy success for
+one robot). With the paper's +1 goal no gamma of 0.9 or more learns to reach the target: see
+``gamma``. Where the defaults differ from the paper's public code (available as
+``DQNConfig.paper()``) the field docstring says so and why. The short version: that code waits
+10,000 steps before its first update, syncs the target network every 10,000 steps and decays
+epsilon by x0.9992 per episode, so after 800 episodes a robot still explores about half of the
+time (0.9992**800 = 0.53) and its target network has been refreshed at most 16 times. Our
+defaults start learning after 1,000 steps, refresh the target every 1,000 steps and reach the
+exploration floor after roughly 600 episodes.
 """
 
 from __future__ import annotations
@@ -37,12 +40,14 @@ class DQNConfig:
     hidden_sizes: tuple[int, ...] = PAPER_HIDDEN_SIZES
     """Widths of the hidden layers, each followed by a ReLU. Default: the paper's six layers."""
 
-    gamma: float = 0.99
-    """Discount factor in [0, 1]. The paper's code uses 0.9, a horizon of about 10 steps; with
-    episodes of up to 200 steps 0.99 (about 100 steps) lets the terminal +1 of reaching a goal
-    tens of steps away reach the first state. Note that with a per-step shaping reward r the
-    value of never finishing is about r / (1 - gamma): a task's shaping must stay small next to
-    its terminal reward for the chosen gamma."""
+    gamma: float = 0.95
+    """Discount factor in [0, 1]. The paper's code uses 0.9, a horizon of about 10 steps; 0.95
+    (about 20 steps, a straight run across the default arena) lets the goal reward of a target
+    tens of steps away reach the first state. With a per-step shaping reward r the value of
+    never finishing is about r / (1 - gamma), and it must stay below the goal's: the navigation
+    task pays +0.1 a step for hovering near the target, worth 2 at 0.95 against its default
+    +10 goal. (0.99 makes hovering worth 10: with the paper's +1 goal it learnt 0% greedy
+    success, docs/RESULTS.md; ``fedclient.config`` warns of such a pair.)"""
 
     learning_rate: float = 1e-3
     """Adam step size (the paper's 1e-3)."""
