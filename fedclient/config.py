@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fedclient.credentials import ClientCredentials
 from fedclient.learner.registry import DEFAULT_LEARNER, learner_config
 from fedclient.task import NavigationConfig
@@ -59,7 +61,8 @@ class RobotSection:
     id: str = "robot-0"
     """Client id at the federation server (the server's rule: ``fedrl.ids``)."""
     seed: int = 0
-    """Seed of the environment (spawns, layouts)."""
+    """Seed of the environment (spawns, layouts); each federated round's from it and the round
+    (:meth:`round_seed`)."""
     out: str = "runs/robot"
     """Output directory: model, logs, checkpoint (relative paths: to the config file)."""
     tensorboard: str | None = None
@@ -70,6 +73,16 @@ class RobotSection:
         check_field_types(self)
         require(is_valid_id(self.id), "id", f"must be {ID_RULE}", self.id)
         require(self.seed >= 0, "seed", "must be >= 0", self.seed)
+
+    def round_seed(self, round_: int) -> int:
+        """Seed of the first ``reset`` of federated round ``round_`` (1-based): ``seed`` itself
+        in round 1 (as ``fedclient train`` seeds its run), then a seed drawn from ``(seed,
+        round_)``. Every round is seeded, so its spawns and targets depend on these two only:
+        a robot restarted from its checkpoint at any round sees what it saw the first time,
+        where an unseeded reset would draw from OS entropy."""
+        if round_ == 1:
+            return self.seed
+        return int(np.random.SeedSequence((self.seed, round_)).generate_state(1)[0])
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -618,7 +618,7 @@ class FederatedRun:
             records = learner.train(
                 self.train_env,
                 episodes=cfg.train.episodes_per_round,
-                seed=cfg.robot.seed if round_ == 1 else None,
+                seed=cfg.robot.round_seed(round_),
                 on_episode=_watched(progress, self.log, round_, stop, interrupt),
             )
         except RoundInterrupted as interrupted:
