@@ -664,18 +664,20 @@ def run_federated(
 ) -> dict[str, float]:
     """``fedclient run``: the federated loop, then a greedy evaluation of the final model."""
     out.mkdir(parents=True, exist_ok=True)
-    learner_options = {"type": cfg.learner_type, **dataclasses.asdict(cfg.learner)}
-    (out / "run_config.json").write_text(
-        json.dumps(
-            {"robot": dataclasses.asdict(cfg.robot), "learner": learner_options},
-            indent=2,
-            default=str,
-        )
-    )
     env = make_env(cfg)
     loop: FederatedRun | None = None
     try:
         loop = FederatedRun(cfg, out, env, hooks)
+        # the options in effect: a resumed learner keeps its checkpoint's (it warned of others)
+        effective = getattr(loop.learner, "config", cfg.learner)
+        learner_options = {"type": cfg.learner_type, **dataclasses.asdict(effective)}
+        (out / "run_config.json").write_text(
+            json.dumps(
+                {"robot": dataclasses.asdict(cfg.robot), "learner": learner_options},
+                indent=2,
+                default=str,
+            )
+        )
         if loop.state.final_version is None:
             final = asyncio.run(loop.run())
             loop.learner.set_weights(final)

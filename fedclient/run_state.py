@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fedclient.learner.base import Learner
+from fedclient.learner.base import ConfigChanged, Learner
 from fedrl.files import write_atomic
 
 RUN_STATE = "run.json"
@@ -140,6 +140,8 @@ def restore_run(directory: Path, learner: Learner) -> RunState:
     saved = directory / _learner_name(directory, manifest)
     try:
         learner.restore(saved)
+    except ConfigChanged:  # (the robot file's fault, not the checkpoint's)
+        raise
     except Exception as exc:  # (a learner is a plugin: whatever its reader raises on bad bytes)
         raise _damaged(saved, directory, exc) from exc
     return state

@@ -21,7 +21,9 @@ one in a few lines of torch (a test runs it through the real federated loop).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+import dataclasses
+import logging
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -31,6 +33,8 @@ import numpy as np
 import numpy.typing as npt
 
 from fedrl.outcomes import rate, succeeded
+
+log = logging.getLogger(__name__)
 
 Weights = dict[str, npt.NDArray[np.float32]]
 """A model's parameters: name -> float32 array, in a fixed order (what the server averages)."""
@@ -210,3 +214,44 @@ def check_positive(name: str, value: int | None) -> None:
     """``value`` (if given) must be a positive integer."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+class ConfigChanged(ValueError):
+    """A restored learner state was saved with options that cannot change when a run resumes
+    (the network's shape): not damage, so the checkpoint is not to be moved away for it."""
+
+
+def check_restored_config(
+    configured: Any, restored: Any, *, fixed: Collection[str], where: Path
+) -> None:
+    """Compare the ``[learner]`` options a learner was built with (``configured``, the
+    robot's file) with those its saved state in ``where`` was made with (``restored``, which
+    the learner keeps: its optimiser, replay buffer and counters were made with them).
+
+    A difference in a ``fixed`` field (one that shapes the weights) is a
+    :class:`ConfigChanged`: the run's other models, the global ones included, have the saved
+    shape, and a model check built from the file would refuse every one of them. Any other
+    difference is logged as a warning naming the fields, so an edited file is not silently
+    ignored.
+    """
+    names = [f.name for f in dataclasses.fields(configured) if f.init]
+    changed = [n for n in names if getattr(configured, n) != getattr(restored, n, None)]
+    if not changed:
+        return
+    diffs = ", ".join(
+        f"{n} = {getattr(configured, n)!r} (saved: {getattr(restored, n, None)!r})" for n in changed
+    )
+    refused = [n for n in changed if n in fixed]
+    if refused:
+        raise ConfigChanged(
+            f"{where}: the [learner] option(s) {', '.join(refused)} cannot change when a run "
+            f"resumes (they shape the network its models share); configured {diffs}. Set "
+            "them back to the saved values, or move the checkpoint away to start this robot "
+            "afresh"
+        )
+    log.warning(
+        "%s: resuming with the [learner] options the checkpoint was saved with; the robot "
+        "file's differ and are not used: %s (run_config.json records the saved ones)",
+        where,
+        diffs,
+    )

@@ -4,6 +4,7 @@ would change its network."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,8 +14,11 @@ import pytest
 
 from fedclient.config import RobotConfig, parse_robot_config
 from fedclient.envs import make_env
-from fedclient.federated import FederatedRun
-from fedclient.learner.base import Env
+from fedclient.federated import FederatedRun, run_federated
+from fedclient.learner.base import ConfigChanged, Env
+from fedclient.learner.ddqn import DQNLearner
+from fedclient.model_io import save_model
+from fedclient.run_state import DamagedCheckpoint
 from fedclient.task import NavigationEnv
 
 Reset = tuple[int | None, tuple[float, ...]]
@@ -83,3 +87,64 @@ def test_round_seeds_depend_on_the_robot_seed_and_the_round() -> None:
     other = parse_robot_config({"robot": {"seed": 2}}).robot
     assert other.round_seed(5) != section.round_seed(5)
     assert section.round_seed(5) == _robot(Path("p")).robot.round_seed(5)
+
+
+def _completed_run(out: Path, env: Env) -> None:
+    """A robot in ``out`` whose run completed after one round (what ``fedclient run`` then
+    evaluates again without the server)."""
+    run = FederatedRun(_robot(out), out, env)
+    run._train_round(0, run.learner.get_weights(), 0.0)
+    run.final_version = 1
+    save_model(out / "model.npz", run.learner.get_weights())
+    run.record_completion()
+    run.log.close()
+
+
+def test_a_restart_names_the_edited_learner_options_it_does_not_use(
+    tmp_path: Path, env: Env, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Prepare: a completed run, its robot file then edited (learning rate, exploration floor)
+    out = tmp_path / "a"
+    _completed_run(out, env)
+    edited = _robot(out, learning_rate=1e-4, epsilon_end=0.2)
+    # Execute: `fedclient run` again
+    with caplog.at_level("WARNING", logger="fedclient.learner.base"):
+        run_federated(edited, out, 1)
+    # Assert: the warning names exactly the two edits and their saved values, and
+    # run_config.json records what the learner uses (the checkpoint's), not the file's
+    warnings = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
+    assert len(warnings) == 1
+    assert "learning_rate = 0.0001 (saved: 0.001)" in warnings[0]
+    assert "epsilon_end = 0.2 (saved: 0.05)" in warnings[0]
+    assert warnings[0].count(" = ") == 2
+    recorded = json.loads((out / "run_config.json").read_text())["learner"]
+    assert (recorded["learning_rate"], recorded["epsilon_end"]) == (1e-3, 0.05)
+    assert recorded["type"] == "ddqn"
+
+
+def test_a_restart_with_the_same_options_says_nothing(
+    tmp_path: Path, env: Env, caplog: pytest.LogCaptureFixture
+) -> None:
+    _completed_run(tmp_path / "a", env)
+    with caplog.at_level("WARNING", logger="fedclient.learner.base"):
+        FederatedRun(_robot(tmp_path / "a"), tmp_path / "a", env).log.close()
+    assert not caplog.records
+
+
+def test_a_restart_that_would_change_the_network_is_refused(tmp_path: Path, env: Env) -> None:
+    # Prepare: a completed run and its run_config.json
+    out = tmp_path / "a"
+    _completed_run(out, env)
+    run_federated(_robot(out), out, 1)
+    before = (out / "run_config.json").read_text()
+    # Execute / Assert: other hidden layers are refused, as the file's fault, not damage
+    with pytest.raises(ConfigChanged, match=r"hidden_sizes cannot change when a run resumes") as e:
+        run_federated(_robot(out, hidden_sizes=[32, 32]), out, 1)
+    assert not isinstance(e.value, DamagedCheckpoint)
+    assert "hidden_sizes = (32, 32) (saved: (128, 128, 64, 64, 32, 32))" in str(e.value)
+    assert (out / "run_config.json").read_text() == before
+    # the checkpoint is untouched: the original file still resumes it
+    again = FederatedRun(_robot(out), out, env)
+    again.log.close()
+    learner = again.learner
+    assert isinstance(learner, DQNLearner) and learner.config.hidden_sizes[0] == 128

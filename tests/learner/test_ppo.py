@@ -13,7 +13,7 @@ import torch
 from gymnasium import spaces
 
 from fedclient.learner import make_learner, mean_return, success_rate
-from fedclient.learner.base import Learner, PolicyExporter, ProximalLearner
+from fedclient.learner.base import ConfigChanged, Learner, PolicyExporter, ProximalLearner
 from fedclient.learner.episodes import Transition
 from fedclient.learner.ppo import PPOAgent, PPOConfig, PPOLearner, gae
 
@@ -231,6 +231,37 @@ def test_save_and_restore_continue_exactly(tmp_path: Path, corridor: Any) -> Non
         np.testing.assert_array_equal(resumed.get_weights()[name], value)
     with pytest.raises(ValueError, match="no PPO state"):
         resumed.restore(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize(
+    ("change", "refused"),
+    [
+        ({"hidden_sizes": (8,)}, "hidden_sizes"),
+        ({"normalize_observations": False}, "normalize_observations"),  # (obs_norm.* weights)
+    ],
+)
+def test_restoring_into_another_network_shape_is_refused(
+    tmp_path: Path, corridor: Any, change: dict[str, Any], refused: str
+) -> None:
+    PPOLearner(corridor.observation_space, corridor.action_space, SMALL).save(tmp_path)
+    other = PPOConfig(**{**SMALL.to_dict(), **change, "learning_rate": 1e-2})
+    learner = PPOLearner(corridor.observation_space, corridor.action_space, other)
+    with pytest.raises(ConfigChanged, match=rf"option\(s\) {refused} cannot change") as error:
+        learner.restore(tmp_path)
+    assert "learning_rate" not in str(error.value).split("configured")[0]  # only warned of
+    assert learner.config == other  # nothing of the saved state was taken
+
+
+def test_restoring_with_other_options_warns_and_keeps_the_saved_ones(
+    tmp_path: Path, corridor: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    PPOLearner(corridor.observation_space, corridor.action_space, SMALL).save(tmp_path)
+    other = PPOConfig(**{**SMALL.to_dict(), "entropy_coef": 0.01})
+    learner = PPOLearner(corridor.observation_space, corridor.action_space, other)
+    with caplog.at_level("WARNING", logger="fedclient.learner.base"):
+        learner.restore(tmp_path)
+    assert learner.config == SMALL
+    assert "entropy_coef = 0.01 (saved: 0.0)" in caplog.text
 
 
 def test_same_seed_same_run(corridor: Any) -> None:

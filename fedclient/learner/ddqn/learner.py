@@ -10,12 +10,22 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-from fedclient.learner.base import Env, EpisodeCallback, EpisodeRecord, ExportedPolicy, Weights
+from fedclient.learner.base import (
+    Env,
+    EpisodeCallback,
+    EpisodeRecord,
+    ExportedPolicy,
+    Weights,
+    check_restored_config,
+)
 from fedclient.learner.ddqn.agent import DQNAgent
 from fedclient.learner.ddqn.checkpoint import load_checkpoint, save_checkpoint
 from fedclient.learner.ddqn.config import DQNConfig
 from fedclient.learner.ddqn.loop import evaluate, train
 from fedclient.learner.ddqn.network import GreedyQPolicy
+
+SHAPE_FIELDS = ("hidden_sizes",)
+"""``DQNConfig`` fields that shape the Q-network's weights."""
 
 
 class DQNLearner:
@@ -23,7 +33,9 @@ class DQNLearner:
 
     Its update metric is the exploration rate (``epsilon``), logged with every episode too.
     Its saved state is a DDQN checkpoint (networks, optimiser, replay buffer, RNG, counters);
-    restoring it brings back the configuration it was saved with.
+    restoring it brings back the configuration it was saved with. Options configured
+    otherwise are named in a warning, and ``hidden_sizes`` may not differ (see
+    :func:`~fedclient.learner.base.check_restored_config`).
     """
 
     Config = DQNConfig
@@ -65,8 +77,15 @@ class DQNLearner:
     def save(self, directory: Path) -> None:
         save_checkpoint(self.agent, directory)
 
+    @property
+    def config(self) -> DQNConfig:
+        """The options in effect (after :meth:`restore`, those of the saved state)."""
+        return self.agent.config
+
     def restore(self, directory: Path) -> None:
-        self.agent = load_checkpoint(directory).agent
+        agent = load_checkpoint(directory).agent
+        check_restored_config(self.agent.config, agent.config, fixed=SHAPE_FIELDS, where=directory)
+        self.agent = agent
 
     def metrics(self) -> dict[str, float]:
         return {"epsilon": self.agent.epsilon}

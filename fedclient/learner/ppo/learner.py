@@ -4,7 +4,9 @@ Its saved state is two files in the directory it is given: ``ppo.json`` (configu
 counters, the shuffling RNG, the reward scale, the FedProx ``mu``) and ``ppo.pt`` (tensors
 only, loaded with ``weights_only=True``: the networks, the optimiser, the sampling generator,
 the normaliser's count and the FedProx anchor). Restoring brings back the configuration it was
-saved with. No rollout is ever saved: a ``train`` call ends by learning from what it collected.
+saved with (options configured otherwise are named in a warning; ``hidden_sizes`` and
+``normalize_observations`` may not differ). No rollout is ever saved: a ``train`` call ends by
+learning from what it collected.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from fedclient.learner.base import (
     Weights,
     check_budget,
     check_positive,
+    check_restored_config,
 )
 from fedclient.learner.episodes import play
 from fedclient.learner.ppo.agent import PPOAgent
@@ -35,6 +38,8 @@ from fedclient.learner.ppo.policy import GreedyPolicy
 from fedrl.files import write_atomic
 
 FORMAT_VERSION = 1
+SHAPE_FIELDS = ("hidden_sizes", "normalize_observations")
+"""``PPOConfig`` fields that shape the weights (the normalisation statistics are weights)."""
 
 
 class PPOLearner:
@@ -52,6 +57,11 @@ class PPOLearner:
     ) -> None:
         self.spaces = (observation_space, action_space)
         self.agent = PPOAgent(observation_space, action_space, config)
+
+    @property
+    def config(self) -> PPOConfig:
+        """The options in effect (after :meth:`restore`, those of the saved state)."""
+        return self.agent.config
 
     def get_weights(self) -> Weights:
         return self.agent.get_weights()
@@ -157,7 +167,9 @@ class PPOLearner:
             raise ValueError(f"{directory}: no PPO state ({exc.filename} not found)") from exc
         if manifest.get("format") != FORMAT_VERSION:
             raise ValueError(f"{directory}: unknown PPO state format {manifest.get('format')!r}")
-        agent = PPOAgent(*self.spaces, PPOConfig.from_mapping(manifest["config"]))
+        config = PPOConfig.from_mapping(manifest["config"])
+        check_restored_config(self.agent.config, config, fixed=SHAPE_FIELDS, where=directory)
+        agent = PPOAgent(*self.spaces, config)
         agent.net.load_state_dict(tensors["net"])
         agent.optimizer.load_state_dict(tensors["optimizer"])
         agent.generator.set_state(tensors["generator"])
