@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 from tb_helpers import scalars
 
-from fedclient.config import load_robot_config
+from fedclient.config import load_robot_config, parse_robot_config
+from fedsim.cli import _run_parser, _run_spec
 from fedsim.report import mean_ci, moving_average, wilson
 from fedsim.specs import FleetSpec, robot_args, robot_toml
 
@@ -133,6 +134,20 @@ def test_robot_files_give_each_agent_its_world_and_behaviour(tmp_path: Path) -> 
         path.write_text(text)
         cfg = load_robot_config(path)  # what a production robot's file may hold
         assert cfg.robot.id == f"agent-{i + 1}" and cfg.train.max_episode_steps is None
+
+
+@pytest.mark.parametrize(
+    ("flags", "goal", "gamma"),
+    [([], 10.0, 0.95), (["--paper-reward"], 1.0, 0.9)],
+)
+def test_the_paper_reward_flag_gives_the_papers_goal_not_the_default(
+    tmp_path: Path, flags: list[str], goal: float, gamma: float
+) -> None:
+    # The task's default goal is fedsim's tuned +10: --paper-reward must set +1 itself
+    args = _run_parser().parse_args(["--out", str(tmp_path), *flags])
+    spec = _run_spec(args)
+    cfg = parse_robot_config(tomllib.loads(robot_toml(spec, 0, tmp_path, 1234)))
+    assert (cfg.task.goal_reward, cfg.learner.gamma) == (goal, gamma)
 
 
 def test_fleet_spec_validation() -> None:
