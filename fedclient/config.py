@@ -211,12 +211,6 @@ class RobotConfig:
     source: Path | None = None
     """The file this came from (relative paths resolve against its directory)."""
 
-    def __post_init__(self) -> None:
-        problem = hovering_outweighs_goal(self.learner, self.task)
-        if problem:
-            where = f"{self.source}: " if self.source is not None else ""
-            log.warning("%s%s", where, problem)
-
     def credentials(self) -> ClientCredentials:
         """The robot's credentials (``[server]`` files, relative to this config file)."""
         return self.server.credentials(self.source.parent if self.source is not None else None)
@@ -328,6 +322,9 @@ def parse_robot_config(
         options = learner_config(learner_type, options, owner=f"{prefix}[learner]")
     task = build_options(NavigationConfig, tables["task"], owner=f"{prefix}[task]")
     bridge_type = _typed(tables["bridge"], "bridge", "sim", prefix)
+    problem = hovering_outweighs_goal(options, task)
+    if problem:  # (here, not in RobotConfig: a command-line override must not say it again)
+        log.warning("%s%s", prefix, problem)
     return RobotConfig(
         robot=sections["robot"],
         server=sections["server"],
