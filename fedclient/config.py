@@ -35,10 +35,14 @@ through its own robot entry point, and are refused here with a message saying so
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from fedclient.credentials import ClientCredentials
 from fedclient.learner.registry import DEFAULT_LEARNER, learner_config
@@ -49,13 +53,16 @@ from fedrl.netaddr import is_loopback, split_host_port
 from fedrl.options import build_options, check_field_types, require, require_positive
 from fedrl.tomlfile import read_toml
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True, kw_only=True)
 class RobotSection:
     id: str = "robot-0"
     """Client id at the federation server (the server's rule: ``fedrl.ids``)."""
     seed: int = 0
-    """Seed of the environment (spawns, layouts)."""
+    """Seed of the environment (spawns, layouts); each federated round's from it and the round
+    (:meth:`round_seed`)."""
     out: str = "runs/robot"
     """Output directory: model, logs, checkpoint (relative paths: to the config file)."""
     tensorboard: str | None = None
@@ -66,6 +73,16 @@ class RobotSection:
         check_field_types(self)
         require(is_valid_id(self.id), "id", f"must be {ID_RULE}", self.id)
         require(self.seed >= 0, "seed", "must be >= 0", self.seed)
+
+    def round_seed(self, round_: int) -> int:
+        """Seed of the first ``reset`` of federated round ``round_`` (1-based): ``seed`` itself
+        in round 1 (as ``fedclient train`` seeds its run), then a seed drawn from ``(seed,
+        round_)``. Every round is seeded, so its spawns and targets depend on these two only:
+        a robot restarted from its checkpoint at any round sees what it saw the first time,
+        where an unseeded reset would draw from OS entropy."""
+        if round_ == 1:
+            return self.seed
+        return int(np.random.SeedSequence((self.seed, round_)).generate_state(1)[0])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -220,6 +237,33 @@ class RobotConfig:
         return self.source.parent / path
 
 
+def hovering_outweighs_goal(learner: Any, task: NavigationConfig) -> str | None:
+    """Why this learner would rather hover near the target than reach it (None: it would not).
+
+    With the paper's first-step reference a robot that got closer and better aligned than at
+    its start earns ``progress_reward`` for every step it then spends turning back and forth,
+    and a time limit is a truncation the learner bootstraps past: to a learner discounting by
+    ``gamma`` that is worth ``progress_reward / (1 - gamma)``, against ``goal_reward`` once for
+    reaching the target. When hovering is worth as much, greedy policies learn to hover
+    (docs/RESULTS.md). A warning, not an error: the paper's own reward (+1, gamma 0.9) is such
+    a pair, and reproducing it is a legitimate experiment. Learners without a float ``gamma``
+    option are not judged.
+    """
+    gamma = getattr(learner, "gamma", None)
+    shaping = task.progress_reward
+    if not isinstance(gamma, float) or shaping <= 0 or task.progress_reference != "initial":
+        return None
+    hovering = math.inf if gamma >= 1.0 else shaping / (1.0 - gamma)
+    if hovering < task.goal_reward and not math.isclose(hovering, task.goal_reward):
+        return None  # (a tie in exact arithmetic, 0.1 / (1 - 0.99) = 10, is one)
+    return (
+        f"[learner] gamma = {gamma} and [task] progress_reward = {shaping} make hovering near "
+        f"the target worth {hovering:.3g} (progress_reward / (1 - gamma)), at least the "
+        f"goal_reward of {task.goal_reward}: policies learn not to reach the target. Lower "
+        "gamma or raise goal_reward (the DDQN defaults: gamma 0.95, goal_reward 10)"
+    )
+
+
 _SECTIONS: dict[str, type] = {
     "robot": RobotSection,
     "server": ServerSection,
@@ -278,6 +322,9 @@ def parse_robot_config(
         options = learner_config(learner_type, options, owner=f"{prefix}[learner]")
     task = build_options(NavigationConfig, tables["task"], owner=f"{prefix}[task]")
     bridge_type = _typed(tables["bridge"], "bridge", "sim", prefix)
+    problem = hovering_outweighs_goal(options, task)
+    if problem:  # (here, not in RobotConfig: a command-line override must not say it again)
+        log.warning("%s%s", prefix, problem)
     return RobotConfig(
         robot=sections["robot"],
         server=sections["server"],

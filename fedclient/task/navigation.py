@@ -1,7 +1,8 @@
 """The paper's navigation task as a Gymnasium environment, on top of any robot bridge.
 
 Gutierrez, Rincon and Julian (Electronics 2025, 14, 1323), sections 4.1 and 4.2: a mobile robot
-must reach a target without colliding. By default this module implements exactly that:
+must reach a target without colliding. By default this module implements that, with the two
+deviations listed under **Reward**:
 
 * **Observation** (7 values, float32): agent x, agent z (the bridge's ``y``: the ground plane),
   target x, target z, angle to target, distance to target, goal-reached flag. The angle is the
@@ -13,11 +14,21 @@ must reach a target without colliding. By default this module implements exactly
   action is instead a ``Box`` of two values, ``(linear, angular)`` in m/s and rad/s, within
   ``[-reverse_speed, forward_speed]`` and ``[-turn_speed, turn_speed]`` (both within the
   bridge's velocity limits, checked at construction); a value outside is clipped to the box.
-* **Reward**: ``+1`` when the goal is reached (distance <= ``goal_radius``), ``-1`` on a
-  collision (contact with anything but the floor and the target), ``+0.1`` when the distance
-  AND the absolute angle are both below their values at the episode's first step,
+* **Reward**: the goal reward when the goal is reached (distance <= ``goal_radius``), ``-1``
+  on a collision (contact with anything but the floor and the target), ``+0.1`` when the
+  distance AND the absolute angle are both below their values at the episode's first step,
   ``-0.01`` otherwise. Goal takes precedence if both happen in one step (the order of the
-  paper's piecewise definition).
+  paper's piecewise definition). Two deviations from the paper, both configurable:
+
+  - The goal is worth ``+10``, not ``+1`` (:meth:`NavigationConfig.paper` restores it).
+    Hovering near the target (turning back and forth once closer and better aligned than at
+    the start) earns ``+0.1`` a step, worth ``0.1 / (1 - gamma)`` to a learner: 1 or more for
+    any discount of 0.9 or more, so with ``+1`` greedy policies learn to hover
+    (docs/RESULTS.md: 0% greedy success with gamma 0.99, 60-67% with 0.8-0.9, 93% with
+    ``+10`` and 0.95).
+  - The distance must be below its reference by more than ``progress_tolerance`` (1 cm), so a
+    turn in place, which leaves it equal but for wheel slip, earns ``-0.01`` whichever way it
+    turns.
 * **Termination** on goal or collision. The task sets no episode limit of its own: a
   ``TimeLimit`` wrapper truncates it (``fedclient.task.TimeLimit``, which calls
   :meth:`NavigationEnv.truncate`; 200 steps unless configured, the paper's evaluation limit).
@@ -91,7 +102,8 @@ _PATH_SAMPLES = 81
 
 @dataclass(frozen=True, kw_only=True)
 class NavigationConfig:
-    """Every constant of the task (the ``[task]`` TOML section). Defaults are paper-like.
+    """Every constant of the task (the ``[task]`` TOML section). Defaults are the paper's but
+    for the goal reward (+10, see the module docstring); :meth:`paper` gives the paper's +1.
 
     The paper leaves its Unity constants unstated; the defaults make a 4 m arena in which a
     straight run between random spawn points takes ~20 forward steps and a half turn ~10
@@ -124,8 +136,10 @@ class NavigationConfig:
     path_margin: float = 0.15
     """With ``spawn_clear_path``: free width kept on each side of the robot's footprint along
     the straight way, metres (room for the heading error of a discrete rotation step)."""
-    goal_reward: float = 1.0
-    """Reward for reaching the goal (the paper: +1)."""
+    goal_reward: float = 10.0
+    """Reward for reaching the goal. The paper's +1 is worth less than hovering near the target
+    for ``progress_reward`` a step at the discounts that learn (see the module docstring);
+    +10 with the learner's gamma 0.95 is the pair measured to learn (docs/RESULTS.md)."""
     collision_reward: float = -1.0
     """Reward for a collision (the paper: -1)."""
     progress_reward: float = 0.1
@@ -135,6 +149,14 @@ class NavigationConfig:
     progress_reference: str = "initial"
     """``initial``: compare the distance with its value at the first step (the paper's choice);
     ``previous``: with the previous step's (the variant the paper compared against)."""
+    progress_tolerance: float = 0.01
+    """Metres the distance must fall below its reference to count as progress (a deviation
+    from the paper, which compares strictly). A rotation in place leaves the distance equal in
+    the paper's kinematics, but a wheeled base slips: in the PyBullet arena one in-place turn
+    moves the base 0.1-2 mm (7 mm over 40 turns), and the sign of that slip depends on the
+    turn's direction, so a strict comparison paid +0.1 for turning left and -0.01 for the
+    mirror-image right turn. 0.01 m lies above that slip and is a tenth of the default forward
+    step (``forward_speed * control_period`` = 0.1 m), which it must stay below."""
     normalize_observations: bool = False
     """Scale positions by the arena half side, the angle by pi, the distance by the arena
     diagonal and ranges by ``range_max``, so every value lies in about [-1, 1]."""
@@ -170,12 +192,28 @@ class NavigationConfig:
         for key in ("goal_reward", "collision_reward", "progress_reward", "step_reward"):
             require(math.isfinite(getattr(self, key)), key, "must be finite", getattr(self, key))
         require_choice("progress_reference", self.progress_reference, ("initial", "previous"))
+        step = self.forward_speed * self.control_period
+        tolerance = self.progress_tolerance
+        require(
+            math.isfinite(tolerance) and 0.0 <= tolerance < step,
+            "progress_tolerance",
+            f"must be >= 0 and below the forward step ({step:g} m)",
+            tolerance,
+        )
         require(
             self.min_target_distance > self.goal_radius,
             "min_target_distance",
             f"must exceed goal_radius ({self.goal_radius})",
             self.min_target_distance,
         )
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> NavigationConfig:
+        """The paper's reward (+1 goal), optionally with other fields changed. It keeps
+        ``progress_tolerance``: a strict comparison would not be the paper's rule on a base
+        that slips, but a bias between left and right turns."""
+        values: dict[str, Any] = {"goal_reward": 1.0, **overrides}
+        return cls(**values)
 
     @classmethod
     def from_mapping(cls, section: Mapping[str, object]) -> NavigationConfig:
@@ -518,7 +556,7 @@ class NavigationEnv(gym.Env[Observation, Any]):
         if collided:
             return cfg.collision_reward
         reference = self._d0 if cfg.progress_reference == "initial" else self._d_prev
-        if distance < reference and angle < self._a0:
+        if distance < reference - cfg.progress_tolerance and angle < self._a0:
             return cfg.progress_reward
         return cfg.step_reward
 
