@@ -128,8 +128,8 @@ class _Interruptible(gym.Wrapper[Any, Any, Any, Any]):
     ``interrupt`` is set (:class:`RoundInterrupted`). A stopping robot (SIGTERM, Ctrl-C)
     trains in a thread that cannot be cancelled: it must stop driving at its next step, not
     at the end of its episode (up to ``max_episode_steps`` control periods of exploring on).
-    The step in progress ends as usual; the bridge's own watchdog zeroes the base one control
-    period later, and closing the env stops it."""
+    The step in progress ends as usual; the refused one halts the base (in the training
+    thread, the one that drives it), and closing the env stops it."""
 
     def __init__(self, env: Env, interrupt: threading.Event) -> None:
         super().__init__(env)
@@ -147,6 +147,9 @@ class _Interruptible(gym.Wrapper[Any, Any, Any, Any]):
 
     def _check(self) -> None:
         if self._interrupt.is_set():
+            bridge = getattr(self.env.unwrapped, "bridge", None)
+            if bridge is not None:
+                bridge.halt()
             raise RoundInterrupted(())
 
 

@@ -27,11 +27,16 @@ class _TimedBridge(KinematicBridge):
     def __init__(self) -> None:
         super().__init__(period=PERIOD)
         self.steps: list[tuple[float, float, float]] = []
+        """(time, linear, angular) of every command: the steps' and the halts' zeros."""
 
     def _step(self, linear: float, angular: float, timeout: float | None) -> RobotState | None:
         time.sleep(self.period)
         self.steps.append((time.monotonic(), linear, angular))
         return super()._step(linear, angular, timeout)
+
+    def _halt(self) -> None:
+        self.steps.append((time.monotonic(), 0.0, 0.0))
+        super()._halt()
 
 
 class _Running:
@@ -78,10 +83,13 @@ def test_a_robot_stopping_mid_episode_stops_driving_at_its_next_step(tmp_path: P
         after = [s for s in bridge.steps if s[0] > stopped_at]
     finally:
         env.close()
-    # Assert: at most the step in progress ran after the stop; the round is not done, and
-    # none of its episodes is in train.jsonl (a restart trains it again)
+    # Assert: at most the step in progress ran after the stop, then the base got zero (from
+    # the training thread, not only at close); the round is not done, and none of its
+    # episodes is in train.jsonl (a restart trains it again)
+    moving = [s for s in after if s[1:] != (0.0, 0.0)]
     assert len(steps_before) >= 10
-    assert len(after) <= 1
+    assert len(moving) <= 1
+    assert after and after[-1][1:] == (0.0, 0.0) and len(after) <= 2
     assert run.state.round == 0
     log = tmp_path / "train.jsonl"
     assert not log.exists() or log.read_text().strip() == ""
