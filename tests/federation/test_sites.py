@@ -621,7 +621,9 @@ async def _global_back(
     top = LiveServer(global_cfg)
     await top.start()
     try:
-        await _until(lambda: site.store.latest_version() == 1, "the site to adopt version 1")
+        # (the coordinator's version, not the store's: memory follows the commit, and the
+        # store shows the version while its worker thread hands back)
+        await _until(lambda: site.coordinator.version == 1, "the site to adopt version 1")
     except BaseException:
         await top.stop()
         raise
