@@ -343,6 +343,11 @@ def test_a_wireless_estop_that_falls_silent_holds_the_base(
         rec.node.create_timer(0.05, lambda: sending[0] and estop.publish(Bool(data=False)))
         with base.bridge(estop_topic="estop_radio", estop_timeout=0.3) as bridge:
             rec.hears(bridge)
+            # (discovery can take longer than estop_timeout under load: the bridge then
+            # rightly holds the base until the radio's first message reaches it)
+            rec.wait_for(lambda _: estop.get_subscription_count() >= 1)
+            time.sleep(0.1)  # (two of its messages: any hold from before is released)
+            rec.wait_for(lambda _: bridge.status.state == "ok")
             bridge.step(0.3, 0.0)
             # Execute: its radio link drops while the base drives
             sending[0] = False
