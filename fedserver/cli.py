@@ -1,7 +1,8 @@
 """``fedserver``: run the federation server (and ``fedserver certs|robots ...``, see
 ``fedserver.admin``, to provision the fleet's credentials).
 
-Every flag has a TOML equivalent (``--config FILE``, see ``fedserver.config``); flags win.
+Every flag but ``--port-file``, ``--exit-when-done`` and ``--tensorboard`` has a TOML
+equivalent (``--config FILE``, see ``fedserver.config``); flags win.
 Stops gracefully on SIGINT/SIGTERM: the health service turns NOT_SERVING, in-flight calls get
 a grace period, and the state directory is left consistent (it always is, even after SIGKILL).
 """
