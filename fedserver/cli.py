@@ -26,11 +26,11 @@ from typing import Any
 from fedrl.files import write_atomic
 from fedrl.memory import tune_malloc
 from fedrl.options import parse_key_value
-from fedserver.config import ServerConfig, build_config
-from fedserver.coordinator import Coordinator
+from fedserver.config import FileOptionError, ServerConfig, build_config
+from fedserver.coordinator import Coordinator, load_initial_model
 from fedserver.logfmt import configure, log_event
 from fedserver.sampling import parse_sample
-from fedserver.store import StateStore
+from fedserver.store import Arrays, StateStore
 from fedserver.strategies import describe_strategies, make_strategy, parameter_help
 
 log = logging.getLogger("fedserver")
@@ -213,17 +213,39 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return build_config(args.config, overrides)
 
 
+def _option(args: argparse.Namespace, key: str) -> str:
+    """How the user gave ``key``: its flag, or its TOML key in the ``--config`` file."""
+    if getattr(args, key, None) is not None or args.config is None:
+        return "--" + key.replace("_", "-")
+    return f"{args.config}: [server]: {key}"
+
+
+def _file_error(args: argparse.Namespace, exc: FileOptionError) -> str:
+    return f"{_option(args, exc.key)} {exc.path}: {exc.reason}"
+
+
+def _check_files(args: argparse.Namespace, config: ServerConfig) -> Arrays | None:
+    """The initial model checked (and read) before the state directory is opened:
+    ``FileOptionError`` if it cannot be used."""
+    return None if config.initial_model is None else load_initial_model(config.initial_model)
+
+
 async def run(
-    config: ServerConfig, *, port_file: Path | None = None, exit_when_done: bool = False
+    config: ServerConfig,
+    *,
+    port_file: Path | None = None,
+    exit_when_done: bool = False,
+    initial_model: Arrays | None = None,
 ) -> None:
-    """Serve until SIGINT/SIGTERM (or, with ``exit_when_done``, until the run is finished)."""
+    """Serve until SIGINT/SIGTERM (or, with ``exit_when_done``, until the run is finished).
+    ``initial_model``: ``config.initial_model``'s arrays, if already read."""
     from fedserver.metrics import Metrics
     from fedserver.transport import serve
 
     strategy = make_strategy(config.strategy, config.strategy_params)
     metrics = Metrics(config.metrics_port) if config.metrics_port is not None else None
     store = StateStore(config.state_dir, sync_updates=config.sync_updates)
-    coordinator = Coordinator(config, strategy, store, metrics=metrics)
+    coordinator = Coordinator(config, strategy, store, metrics=metrics, initial_model=initial_model)
     upstream = None
     if config.upstream is not None:  # a site server (fedserver.upstream)
         from fedserver.upstream import Upstream
@@ -305,6 +327,11 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"fedserver: error: {exc}", file=sys.stderr)
             return 2
+    try:
+        initial_model = _check_files(args, config)
+    except FileOptionError as exc:
+        print(f"fedserver: error: {_file_error(args, exc)}", file=sys.stderr)
+        return 2
     configure(config.log_format)
     tracking = None
     if args.tensorboard is not None:  # per-round scalars from the log events (fedserver.tracking)
@@ -316,7 +343,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"fedserver: error: {exc}", file=sys.stderr)
             return 2
     try:
-        asyncio.run(run(config, port_file=args.port_file, exit_when_done=args.exit_when_done))
+        asyncio.run(
+            run(
+                config,
+                port_file=args.port_file,
+                exit_when_done=args.exit_when_done,
+                initial_model=initial_model,
+            )
+        )
     except (OSError, RuntimeError) as exc:
         print(f"fedserver: error: {exc}", file=sys.stderr)
         return 1

@@ -147,6 +147,17 @@ class Limits:
         )
 
 
+class FileOptionError(ValueError):
+    """A file an option names cannot be used: ``key`` is its ``ServerConfig`` field (the
+    command line shows the flag or the TOML key the user gave), ``reason`` what is wrong."""
+
+    def __init__(self, key: str, path: Path, reason: str) -> None:
+        super().__init__(f"{key} {path}: {reason}")
+        self.key = key
+        self.path = path
+        self.reason = reason
+
+
 @dataclass(frozen=True, kw_only=True)
 class UpstreamConfig:
     """The server this one is a *site* of (``--upstream HOST:PORT``, or ``[upstream]``).

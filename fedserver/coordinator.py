@@ -43,14 +43,15 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
 
-from fedrl.codec import PayloadMeta, TensorMeta, prepare, shown
+from fedrl.codec import PayloadMeta, TensorMeta, prepare, shown, validate_meta
 from fedrl.ids import ID_RULE, is_valid_id
-from fedserver.config import ServerConfig, check_sampling_strategy
+from fedserver.config import FileOptionError, ServerConfig, check_sampling_strategy
 from fedserver.errors import (
     DuplicateUpdateError,
     InvalidRequestError,
@@ -206,6 +207,39 @@ class _Outcome:
     """The batch's delta norms after the bound (remembered for later bounds)."""
 
 
+def load_initial_model(path: Path) -> Arrays:
+    """Read and check an ``initial_model`` file (``--initial-model``): its arrays, or
+    ``FileOptionError`` saying what is wrong. The command line calls it before it opens the
+    state directory, so a bad file changes nothing and is a configuration error."""
+    try:
+        arrays = read_npz(path)
+    except OSError as exc:
+        raise FileOptionError(
+            "initial_model", path, f"cannot read it: {exc.strerror or exc}"
+        ) from None
+    except ValueError as exc:
+        raise FileOptionError("initial_model", path, str(exc)) from None
+    if not arrays:
+        raise FileOptionError("initial_model", path, "the file holds no arrays")
+    try:
+        _check_model(arrays)
+        validate_meta(prepare(arrays)[0], max_bytes=1 << 62)  # (names, shapes: as committed)
+    except (InvalidUpdateError, ValueError) as exc:
+        raise FileOptionError("initial_model", path, str(exc)) from None
+    return arrays
+
+
+def _check_model(arrays: Arrays) -> None:
+    """Every tensor of a model is finite floating point (``InvalidUpdateError``)."""
+    for name, array in arrays.items():
+        if array.dtype.kind != "f":
+            raise InvalidUpdateError(
+                f"tensor {name!r} has dtype {array.dtype}: model tensors must be floating point"
+            )
+        if not np.isfinite(array).all():
+            raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf")
+
+
 class StrategyStateMismatchError(RuntimeError):
     """The state directory's strategy state belongs to another strategy (the message names
     the version, both strategies and how to proceed); nothing was changed."""
@@ -221,11 +255,15 @@ class Coordinator:
         store: StateStore,
         *,
         metrics: Metrics | None = None,
+        initial_model: Arrays | None = None,
     ) -> None:
         self.config = config
         self.strategy = strategy
         self.store = store
         self.metrics = metrics
+        self._initial = initial_model
+        """``config.initial_model``'s arrays if the caller read them (``load_initial_model``);
+        else read when needed: a fresh state directory, or none of its versions intact."""
         self._written_by: dict[str, Any] = {
             "strategy": config.strategy,
             "params": {k: str(v) for k, v in sorted(config.strategy_params.items())},
@@ -368,8 +406,7 @@ class Coordinator:
 
     def _load_state(self) -> None:
         if self.store.latest_version() is None and self.config.initial_model is not None:
-            arrays = read_npz(self.config.initial_model)
-            self._check_initial(arrays)
+            arrays = self._initial_model()
             self.store.commit_version(0, arrays, round_number=0)
             log_event(log, "initial_model", source=str(self.config.initial_model))
         self._load_model()
@@ -444,8 +481,7 @@ class Coordinator:
             self._site_recovered(latest, -1)
             return
         if self.config.initial_model is not None:
-            arrays = read_npz(self.config.initial_model)
-            self._check_initial(arrays)
+            arrays = self._initial_model()
             self.strategy.load_state_dict({})
             self._recover(latest, -1, arrays, {})
             return
@@ -859,13 +895,14 @@ class Coordinator:
             self._signed = header.meta.tensors
 
     def _check_initial(self, arrays: Arrays) -> None:
-        for name, array in arrays.items():
-            if array.dtype.kind != "f":
-                raise InvalidUpdateError(
-                    f"tensor {name!r} has dtype {array.dtype}: model tensors must be floating point"
-                )
-            if not np.isfinite(array).all():
-                raise InvalidUpdateError(f"tensor {name!r} contains NaN or Inf")
+        _check_model(arrays)
+
+    def _initial_model(self) -> Arrays:
+        """The ``initial_model`` file's arrays (read by the caller, or now), checked."""
+        if self._initial is None:
+            assert self.config.initial_model is not None
+            self._initial = load_initial_model(self.config.initial_model)
+        return self._initial
 
     def _accept(
         self, header: UpdateHeader, arrays: Arrays, written: TensorFileWriter | None

@@ -52,6 +52,8 @@ import struct
 import threading
 import time
 import weakref
+import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -385,9 +387,30 @@ def _parse_tensors(data: bytes, update_id: str | None = None) -> Arrays:
 
 
 def read_npz(path: Path) -> Arrays:
-    """Read a user-supplied ``.npz`` of named arrays (never unpickles; order preserved)."""
-    with np.load(path, allow_pickle=False) as data:
-        return {name: data[name] for name in data.files}
+    """Read a user-supplied ``.npz`` of named arrays (never unpickles; order preserved).
+
+    ``OSError`` if it cannot be read; ``ValueError`` saying why if it is not such a file (numpy's
+    own message for a text file speaks of pickled data, since it would be tried as a pickle)."""
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic == b"\x93NUMPY":
+        raise ValueError("a single .npy array, not an .npz of named arrays (numpy.savez)")
+    if magic[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):  # (what numpy.load takes for a zip)
+        raise ValueError("not an .npz file (numpy.savez writes one)")
+    arrays: Arrays = {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            for name in data.files:
+                try:
+                    array = data[name]
+                except ValueError as exc:  # an object array (pickled), or a malformed member
+                    raise ValueError(f"array {name!r} cannot be read: {exc}") from None
+                if not isinstance(array, np.ndarray):  # (a member that is no .npy: its bytes)
+                    raise ValueError(f"member {name!r} of the archive is not a .npy array")
+                arrays[name] = array
+    except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
+        raise ValueError(f"damaged .npz file ({exc})") from None
+    return arrays
 
 
 class StateStore:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import io
+import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
-from fedserver.cli import build_parser, config_from_args
+from fedserver.cli import build_parser, config_from_args, main
 from fedserver.config import ServerConfig, build_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -134,3 +138,54 @@ def test_security_keys_from_file_and_flags(tmp_path: Path) -> None:
 def test_bad_security_settings_are_clear_errors(tmp_path: Path, text: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         build_config(_toml(tmp_path, text), {})
+
+
+def _npy(array: np.ndarray[Any, Any]) -> bytes:
+    out = io.BytesIO()
+    np.save(out, array)
+    return out.getvalue()
+
+
+def _npz(path: Path, **arrays: object) -> Path:
+    np.savez(path, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+@pytest.mark.parametrize(
+    ("make", "reason"),
+    [
+        (lambda p: p.write_text("not a model\n"), r"not an \.npz file"),
+        (lambda p: None, "cannot read it: No such file or directory"),
+        (lambda p: _npz(p), "the file holds no arrays"),
+        (lambda p: _npz(p, w=np.array([np.nan], np.float32)), "tensor 'w' contains NaN or Inf"),
+        (lambda p: _npz(p, w=np.arange(3)), "tensor 'w' has dtype int64"),
+        (lambda p: _npz(p, w=np.array([{}], dtype=object)), "array 'w' cannot be read: Object"),
+        (lambda p: p.write_bytes(_npy(np.zeros(3, np.float32))), r"a single \.npy array"),
+    ],
+)
+def test_a_bad_initial_model_is_a_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], make: Any, reason: str
+) -> None:
+    # a file the server cannot start from: exit 2, naming the option and the reason, before
+    # the state directory is created (no traceback, no state left behind)
+    model = tmp_path / "init.npz"
+    make(model)
+    state = tmp_path / "state"
+    args = ["--listen", "127.0.0.1:0", "--state-dir", str(state), "--initial-model", str(model)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(
+        f"fedserver: error: --initial-model {re.escape(str(model))}: {reason}.*\n", err
+    )
+    assert not state.exists()
+
+
+def test_a_bad_initial_model_from_the_file_names_its_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _npz(tmp_path / "init.npz", w=np.array([np.inf], np.float32))
+    path = _toml(tmp_path, '[server]\ninitial_model = "init.npz"\n')
+    assert main(["--config", str(path), "--state-dir", str(tmp_path / "state")]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {path}: [server]: initial_model {tmp_path / 'init.npz'}: tensor 'w'" in err
+    assert not (tmp_path / "state").exists()
