@@ -225,8 +225,12 @@ def _file_error(args: argparse.Namespace, exc: FileOptionError) -> str:
 
 
 def _check_files(args: argparse.Namespace, config: ServerConfig) -> Arrays | None:
-    """The initial model checked (and read) before the state directory is opened:
-    ``FileOptionError`` if it cannot be used."""
+    """The TLS files and the initial model checked (the model read), before the state
+    directory is opened: ``FileOptionError`` if one cannot be used."""
+    if config.tls:
+        from fedserver.transport import check_tls_files
+
+        check_tls_files(config)
     return None if config.initial_model is None else load_initial_model(config.initial_model)
 
 

@@ -20,6 +20,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import ssl
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar, cast
@@ -44,7 +45,7 @@ from fedrl.wire import (
 )
 from fedserver import errors
 from fedserver.auth import Action, Authenticator, AuthMode, Identity, authorize, bearer_token
-from fedserver.config import ServerConfig
+from fedserver.config import FileOptionError, ServerConfig
 from fedserver.coordinator import Coordinator, ModelSnapshot, Status, UpdateHeader
 from fedserver.limits import CallLimiter, JoinLimiter, TransferQueue
 from fedserver.logfmt import LogBudget, log_event
@@ -749,9 +750,47 @@ def server_options(config: ServerConfig) -> list[tuple[str, int]]:
     ]
 
 
+def check_tls_files(config: ServerConfig) -> None:
+    """Check the server's certificate, its key and the client CA before binding, so that a
+    broken file is reported as that (``FileOptionError``) and not as a port gRPC could not
+    bind: each must be readable PEM, and the key the certificate's."""
+    if config.tls_cert is None or config.tls_key is None:
+        return
+    files = {"tls_cert": config.tls_cert, "tls_key": config.tls_key}
+    if config.client_ca is not None:
+        files["client_ca"] = config.client_ca
+    data = {}
+    for key, path in files.items():
+        try:
+            data[key] = path.read_bytes()
+        except OSError as exc:
+            raise FileOptionError(key, path, f"cannot read it: {exc.strerror or exc}") from None
+    for key in ("tls_cert", "client_ca"):
+        if key in data:
+            try:  # (parses every PEM certificate of the text; refuses one without any)
+                ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT).load_verify_locations(
+                    cadata=data[key].decode("latin-1")
+                )
+            except ssl.SSLError:
+                raise FileOptionError(key, files[key], "not a PEM certificate") from None
+    try:  # (a password callback: an encrypted key fails here rather than prompting)
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(
+            config.tls_cert, config.tls_key, password=lambda: b""
+        )
+    except ssl.SSLError as exc:
+        if exc.reason == "KEY_VALUES_MISMATCH":
+            raise FileOptionError(
+                "tls_key", config.tls_key, f"does not match the certificate {config.tls_cert}"
+            ) from None
+        raise FileOptionError(
+            "tls_key", config.tls_key, "not a PEM private key (or an encrypted one)"
+        ) from None
+
+
 def _server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
     if config.tls_cert is None or config.tls_key is None:
         return None
+    check_tls_files(config)
     try:
         chain = config.tls_cert.read_bytes()
         key = config.tls_key.read_bytes()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -29,7 +30,58 @@ from fedclient.transport import open_channel
 from fedrl.v1 import federation_pb2 as pb
 from fedserver.auth import CredentialDB
 from fedserver.certs import init_ca, issue_robot
+from fedserver.cli import main
 from fedserver.config import ServerConfig
+
+
+def test_a_broken_certificate_or_key_is_named_not_the_port(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Setup: a CA, its server certificate, a robot's (another key), a file that is no PEM
+    certs = tmp_path / "certs"
+    init_ca(certs, ["localhost", "127.0.0.1"])
+    robot = issue_robot(certs, "robot-1")
+    cert, key, ca = certs / "server.pem", certs / "server.key", certs / "ca.pem"
+    junk = tmp_path / "junk.pem"
+    junk.write_text("not a certificate\n")
+    state = tmp_path / "state"
+    cases = [
+        (["--tls-cert", junk, "--tls-key", key], f"--tls-cert {junk}: not a PEM certificate"),
+        (["--tls-cert", cert, "--tls-key", junk], f"--tls-key {junk}: not a PEM private key"),
+        (
+            ["--tls-cert", cert, "--tls-key", robot.key],
+            f"--tls-key {robot.key}: does not match the certificate {cert}",
+        ),
+        (
+            ["--tls-cert", cert, "--tls-key", key, "--client-ca", junk],
+            f"--client-ca {junk}: not a PEM certificate",
+        ),
+        (
+            ["--tls-cert", tmp_path / "gone.pem", "--tls-key", key],
+            f"--tls-cert {tmp_path / 'gone.pem'}: cannot read it: No such file or directory",
+        ),
+    ]
+    # Each: a config error (exit 2) naming the file and what is wrong with it, not the port
+    for flags, message in cases:
+        argv = ["--listen", "127.0.0.1:0", "--state-dir", str(state), *map(str, flags)]
+        assert main(argv) == 2, flags
+        err = capsys.readouterr().err
+        assert err.startswith(f"fedserver: error: {message}"), err
+        assert "cannot listen" not in err
+    assert not state.exists()
+    # With good files, a port that is taken is still reported as that
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = subprocess.run(
+            [sys.executable, "-m", "fedserver.cli", "--listen", f"127.0.0.1:{port}",
+             "--tls-cert", str(cert), "--tls-key", str(key), "--client-ca", str(ca),
+             "--state-dir", str(state)],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    assert result.returncode == 1, result.stderr
+    assert f"cannot listen on 127.0.0.1:{port} (address in use" in result.stderr
 
 
 def _quick(srv: Any, cid: str, creds: ClientCredentials) -> FederationClient:
