@@ -213,9 +213,9 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return build_config(args.config, overrides)
 
 
-def _option(args: argparse.Namespace, key: str) -> str:
+def _option(args: argparse.Namespace | None, key: str) -> str:
     """How the user gave ``key``: its flag, or its TOML key in the ``--config`` file."""
-    if getattr(args, key, None) is not None or args.config is None:
+    if args is None or getattr(args, key, None) is not None or args.config is None:
         return "--" + key.replace("_", "-")
     return f"{args.config}: [server]: {key}"
 
@@ -240,14 +240,24 @@ async def run(
     port_file: Path | None = None,
     exit_when_done: bool = False,
     initial_model: Arrays | None = None,
+    args: argparse.Namespace | None = None,
 ) -> None:
     """Serve until SIGINT/SIGTERM (or, with ``exit_when_done``, until the run is finished).
-    ``initial_model``: ``config.initial_model``'s arrays, if already read."""
+    ``initial_model``: ``config.initial_model``'s arrays, if already read; ``args``: the
+    command line, to name its options in errors."""
     from fedserver.metrics import Metrics
     from fedserver.transport import serve
 
     strategy = make_strategy(config.strategy, config.strategy_params)
-    metrics = Metrics(config.metrics_port) if config.metrics_port is not None else None
+    metrics = None
+    if config.metrics_port is not None:
+        try:
+            metrics = Metrics(config.metrics_port)
+        except OSError as exc:
+            raise OSError(
+                f"cannot listen on 127.0.0.1:{config.metrics_port} for "
+                f"{_option(args, 'metrics_port')} (address in use or not available)"
+            ) from exc
     store = StateStore(config.state_dir, sync_updates=config.sync_updates)
     coordinator = Coordinator(config, strategy, store, metrics=metrics, initial_model=initial_model)
     upstream = None
@@ -353,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
                 port_file=args.port_file,
                 exit_when_done=args.exit_when_done,
                 initial_model=initial_model,
+                args=args,
             )
         )
     except (OSError, RuntimeError) as exc:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -189,3 +190,18 @@ def test_a_bad_initial_model_from_the_file_names_its_key(
     err = capsys.readouterr().err
     assert f"error: {path}: [server]: initial_model {tmp_path / 'init.npz'}: tensor 'w'" in err
     assert not (tmp_path / "state").exists()
+
+
+def test_a_metrics_port_in_use_names_the_option(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = _fedserver(
+            "--listen", "127.0.0.1:0", "--metrics-port", str(port), "--state-dir", str(tmp_path)
+        )
+    assert result.returncode == 1, result.stderr
+    assert result.stderr == (
+        f"fedserver: error: cannot listen on 127.0.0.1:{port} for --metrics-port "
+        "(address in use or not available)\n"
+    )
