@@ -7,8 +7,9 @@
     fedserver robots list [--state-dir S]
 
 ``robots`` works on the state directory of a running server: changes take effect within a
-second. Tokens are printed once and stored only as a hash; a lost token is replaced by adding
-the robot again (the old token stops working).
+second. Only ``add`` creates a state directory; ``revoke`` and ``list`` refuse a path that
+holds none (a mistyped ``--state-dir``). Tokens are printed once and stored only as a hash;
+a lost token is replaced by adding the robot again (the old token stops working).
 """
 
 from __future__ import annotations
@@ -92,7 +93,8 @@ def _certs(args: argparse.Namespace) -> None:
 
 
 def _robots(args: argparse.Namespace) -> None:
-    db = CredentialDB(args.state_dir)
+    # (only `add` creates a state directory: the README's first step, before the server)
+    db = CredentialDB(args.state_dir, create=args.action == "add")
     try:
         if args.action == "add":
             token = db.add(args.id, "operator" if args.operator else "robot")
@@ -106,11 +108,17 @@ def _robots(args: argparse.Namespace) -> None:
                     f"fedserver: token of {args.id} written to {args.token_file}", file=sys.stderr
                 )
         elif args.action == "revoke":
-            db.revoke(args.id)
-            print(
-                f"fedserver: {args.id} revoked (a running server refuses it within a second)",
-                file=sys.stderr,
-            )
+            if db.revoke(args.id):
+                print(
+                    f"fedserver: {args.id} revoked (a running server refuses it within a second)",
+                    file=sys.stderr,
+                )
+            else:  # (kept: a certificate issued for it is refused; but a typo shows)
+                print(
+                    f"fedserver: {args.id} was not registered (no token, never joined); "
+                    "recorded as revoked: a certificate issued for it until now is refused",
+                    file=sys.stderr,
+                )
         else:
             _print_records(db)
     finally:

@@ -127,7 +127,14 @@ class CredentialDB:
     """The credential tables of a state directory's ``state.db`` (its own connection, so the
     ``robots`` commands can change them while the server runs)."""
 
-    def __init__(self, state_dir: Path) -> None:
+    def __init__(self, state_dir: Path, *, create: bool = True) -> None:
+        """``create=False``: refuse (``ValueError``) a directory without a ``state.db``,
+        rather than create one (an admin command given a mistyped ``--state-dir``)."""
+        if not create and not (state_dir / "state.db").is_file():
+            raise ValueError(
+                f"{state_dir} is not a state directory (no state.db): check --state-dir "
+                "(`fedserver robots add` or the server creates one)"
+            )
         state_dir.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(
             state_dir / "state.db", isolation_level=None, check_same_thread=False, timeout=30
@@ -163,13 +170,35 @@ class CredentialDB:
             raise
         return token
 
-    def revoke(self, identity: str) -> None:
-        """Refuse every credential of ``identity`` issued until now (token and certificates)."""
+    def revoke(self, identity: str) -> bool:
+        """Refuse every credential of ``identity`` issued until now (token and certificates).
+        An identity never registered is recorded as revoked too (a certificate issued for it
+        is refused); returns whether it was known: registered, or seen by the server."""
         check_identity(identity)
-        self._db.execute(
-            "INSERT INTO identities VALUES (?, 'robot', ?, ?) "
-            "ON CONFLICT(identity) DO UPDATE SET revoked = excluded.revoked",
-            (identity, time.time(), time.time()),
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            known = self._db.execute(
+                "SELECT 1 FROM identities WHERE identity = ?", (identity,)
+            ).fetchone() is not None or self._has_joined(identity)
+            self._db.execute(
+                "INSERT INTO identities VALUES (?, 'robot', ?, ?) "
+                "ON CONFLICT(identity) DO UPDATE SET revoked = excluded.revoked",
+                (identity, time.time(), time.time()),
+            )
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        return known
+
+    def _has_joined(self, identity: str) -> bool:
+        """Whether the server's client registry (if the state has one) knows ``identity``."""
+        has_clients = self._db.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'clients'"
+        ).fetchone()
+        return bool(has_clients) and (
+            self._db.execute("SELECT 1 FROM clients WHERE client_id = ?", (identity,)).fetchone()
+            is not None
         )
 
     def records(self) -> list[IdentityRecord]:

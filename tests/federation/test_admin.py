@@ -16,6 +16,7 @@ from fedserver.admin import main
 from fedserver.auth import Authenticator, CredentialDB, _Snapshot, hash_token
 from fedserver.certs import parse_peer_certificate
 from fedserver.errors import PermissionDeniedError, UnauthenticatedError
+from fedserver.store import StateStore
 
 
 def test_certs_init_and_robot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -84,6 +85,45 @@ def test_bad_ids_are_refused_by_the_command(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert result.returncode == 2 and "identity '../x' is invalid" in result.stderr
+
+
+def test_revoking_an_unknown_id_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    state = str(tmp_path / "state")
+    assert main(["robots", "add", "robot-1", "--state-dir", state]) == 0
+    capsys.readouterr()
+    assert main(["robots", "revoke", "robot-1", "--state-dir", state]) == 0
+    assert "robot-1 revoked" in capsys.readouterr().err
+    # a typo (or a certificate-only robot never seen): still recorded, but not a plain "revoked"
+    assert main(["robots", "revoke", "robot-9", "--state-dir", state]) == 0
+    err = capsys.readouterr().err
+    assert "robot-9 was not registered" in err and "recorded as revoked" in err
+    assert "robot-9 revoked" not in err
+    # a robot the server registered (a certificate's, never `robots add`ed) is known
+    store = StateStore(Path(state))
+    store.upsert_client("cert-robot", {})
+    store.close()
+    assert main(["robots", "revoke", "cert-robot", "--state-dir", state]) == 0
+    assert "cert-robot revoked" in capsys.readouterr().err
+    assert main(["robots", "list", "--state-dir", state]) == 0
+    rows = {line.split()[0]: line.split()[2] for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows == {"cert-robot": "revoked", "robot-1": "revoked", "robot-9": "revoked"}
+
+
+def test_admin_commands_do_not_create_a_mistyped_state_dir(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    typo = tmp_path / "stat"
+    for argv in (["robots", "list"], ["robots", "revoke", "robot-1"]):
+        assert main([*argv, "--state-dir", str(typo)]) == 2
+        err = capsys.readouterr().err
+        assert f"error: {typo} is not a state directory" in err
+        assert not typo.exists()
+    # an existing directory that holds no state is not made one either
+    assert main(["robots", "list", "--state-dir", str(tmp_path)]) == 2
+    assert not (tmp_path / "state.db").exists()
+    # `robots add` creates one: the README's first step, before the server ever ran
+    assert main(["robots", "add", "robot-1", "--state-dir", str(typo)]) == 0
+    assert main(["robots", "list", "--state-dir", str(typo)]) == 0
 
 
 class _CountingDB(CredentialDB):
