@@ -91,13 +91,40 @@ def _initial_model(spec: FleetSpec, out: Path) -> Path:
     )
     server.mkdir(parents=True, exist_ok=True)
     config.write_text(robot_toml(sim, 0, out, 0))
-    subprocess.run(
+    result = subprocess.run(
         [sys.executable, "-m", "fedclient.cli", "init-model", "--config", str(config), "--out",
          str(init)],
-        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         env={**os.environ, **CHILD_ENV},
     )  # fmt: skip
+    if result.returncode != 0:
+        raise _init_model_error(result.returncode, result.stderr, config)
     return init
+
+
+_FLAGS = {"[task]": "--task", "[learner]": "--learner", "[bridge]": "--bridge"}
+"""The robot file's sections as the fedsim options that fill them."""
+
+
+def _init_model_error(code: int, stderr: str, config: Path) -> Exception:
+    """``fedclient init-model``'s failure as fedsim reports it: its message, the section of
+    the robot file fedsim wrote named as the option it came from (``--learner: unknown
+    option 'gama'``); a bad option (its exit status 2) is a ``ValueError`` (fedsim's usage
+    error), anything else a ``RuntimeError``."""
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    marker = "fedclient: error: "
+    errors = [line.partition(marker)[2] for line in lines if marker in line]
+    message = errors[-1] if errors else (lines[-1] if lines else f"exit status {code}")
+    message = message.removeprefix(f"{config}: ")
+    for section, flag in _FLAGS.items():
+        if message.startswith(section):
+            message = flag + message.removeprefix(section)
+            break
+    else:
+        message = f"the robots' options: {message}"
+    if code == 2:
+        return ValueError(message)
+    return RuntimeError(f"fedclient init-model failed ({message}); its file: {config}")
 
 
 def _certificates(directory: Path, host: str) -> Path:

@@ -116,6 +116,10 @@ class FleetSpec:
                 raise ValueError(
                     f"--sample ({self.sample}) must not exceed --agents ({self.agents})"
                 )
+        from fedclient.task import NavigationConfig
+        from fedrl.options import build_options
+
+        build_options(NavigationConfig, self.task, owner="--task")  # (before anything starts)
         if self.attack not in ATTACKS[1:]:
             raise ValueError(
                 f"--attack must be one of {', '.join(ATTACKS[1:])}, got {self.attack!r}"

@@ -16,7 +16,7 @@ import pytest
 from tb_helpers import scalars
 
 from fedclient.config import load_robot_config, parse_robot_config
-from fedsim.cli import _run_parser, _run_spec
+from fedsim.cli import _run_parser, _run_spec, main
 from fedsim.report import mean_ci, moving_average, wilson
 from fedsim.specs import FleetSpec, robot_args, robot_toml
 
@@ -169,6 +169,36 @@ def test_fleet_spec_validation() -> None:
         FleetSpec(name="x", sample=2, federated=False)
     with pytest.raises(ValueError, match="fraction in"):
         FleetSpec(name="x", sample=1.5)
+
+
+def test_a_misspelled_task_key_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"^--task: unknown option 'goal_rewrd'; known"):
+        FleetSpec(name="x", task={"goal_rewrd": 3})
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "shown"),
+    [
+        ("--task", "goal_rewrd=3", "--task: unknown option 'goal_rewrd'"),
+        ("--learner", "gama=0.9", "--learner: unknown option 'gama'"),
+        ("--bridge", "layuot=x", "unknown option 'layuot'"),
+    ],
+)
+def test_a_misspelled_option_is_a_usage_error_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, shown: str
+) -> None:
+    # Execute: a federated run whose robots' options have a typo (the learner's and the
+    # bridge's are found by fedclient init-model, the task's before it)
+    out = tmp_path / "run"
+    argv = ["--agents", "2", "--episodes", "2", "--round-every", "1", "--eval-episodes", "1",
+            "--out", str(out), flag, value]  # fmt: skip
+    code = main(argv)
+    # Assert: a usage error naming the option, no traceback, no server started
+    err = capsys.readouterr().err
+    assert code == 2, err
+    line = next(line for line in err.splitlines() if line.startswith("fedsim: error: "))
+    assert shown in line and "Traceback" not in err
+    assert not (out / "server" / "state").exists()
 
 
 def test_a_sampled_fleet_closes_rounds_on_its_cohort() -> None:
