@@ -11,7 +11,9 @@ answers a repeat with the original acknowledgement, so an update is never counte
 when the first reply was lost. If the server answers that it does not know this client (its
 registry was reset, or the robot was silent long enough to expire), the client joins again
 once and retries. A busy server (a limit reached) or one whose disk failed is retried the
-same way; a refused credential is not.
+same way; a refused credential is not, nor a server certificate that does not verify (for
+another name than the address, or from another CA: :class:`CertificateError`). gRPC's reason
+for a failure is logged the first time and whenever it changes.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import asyncio
 import contextlib
 import logging
 import random
+import re
 import time
 import uuid
 from collections.abc import Awaitable, Callable, Mapping
@@ -32,6 +35,7 @@ import numpy.typing as npt
 from fedclient.credentials import ClientCredentials
 from fedclient.transport import (
     AuthenticationError,
+    CertificateError,
     DuplicateUpdateError,
     FederationClientError,
     GlobalModel,
@@ -55,6 +59,7 @@ from fedrl.wire import SMALL_EXCHANGE_BYTES
 
 __all__ = [
     "AuthenticationError",
+    "CertificateError",
     "ClientCredentials",
     "DuplicateUpdateError",
     "FederationClient",
@@ -78,6 +83,13 @@ __all__ = [
 
 log = logging.getLogger("fedclient")
 T = TypeVar("T")
+_UNVERIFIED = re.compile(
+    r"hostname verification check failed|certificate[ _]verify[ _]failed", re.IGNORECASE
+)
+"""gRPC's words for a server certificate the robot does not accept (BoringSSL's and OpenSSL's
+spelling); one outside its validity period is not matched: a robot whose clock is not yet
+set (a boot without a real-time clock) is retried until it is."""
+_VALIDITY = re.compile(r"not yet valid|expired", re.IGNORECASE)
 DEFAULT_MAX_MODEL_BYTES = 1 << 30
 """Largest global model a client accepts unless told its expected size (1 GiB)."""
 
@@ -354,6 +366,7 @@ class FederationClient:
         delay = self.retry.initial
         rejoined = False
         attempt = 0
+        reason = ""
         while True:
             attempt += 1
             try:
@@ -366,6 +379,7 @@ class FederationClient:
                 await self.join()
                 continue
             except (TransportError, RetryLaterError) as exc:  # not now: back off and retry
+                self._refuse_unverified(what, exc)
                 elapsed = time.monotonic() - started
                 if elapsed + delay > self.retry.max_elapsed:
                     raise TransportError(
@@ -374,6 +388,20 @@ class FederationClient:
                         f"over {elapsed:.1f} s: {exc}",
                     ) from exc
                 sleep = delay * self._rng.uniform(1 - self.retry.jitter, 1 + self.retry.jitter)
-                log.info("%s failed (%s); retry %d in %.2f s", what, exc.code.name, attempt, sleep)
+                # gRPC's reason the first time and when it changes, else only the code
+                said = str(exc) if str(exc) != reason else exc.code.name
+                reason = str(exc)
+                log.info("%s failed (%s); retry %d in %.2f s", what, said, attempt, sleep)
                 await asyncio.sleep(sleep)
                 delay = min(delay * self.retry.factor, self.retry.max_delay)
+
+    def _refuse_unverified(self, what: str, exc: FederationClientError) -> None:
+        """Raise :class:`CertificateError` if ``exc`` is the server's certificate refused."""
+        text = str(exc)
+        unverified = _UNVERIFIED.search(text) and not _VALIDITY.search(text)
+        if isinstance(exc, TransportError) and unverified:
+            raise CertificateError(
+                f"{what} to {self.target}: the server's TLS certificate does not verify "
+                f"({text}); it must name the host of the address the robot uses and be "
+                "signed by the CA of [server] tls_ca"
+            ) from exc

@@ -79,6 +79,11 @@ class TransportError(FederationClientError):
         self.code = code
 
 
+class CertificateError(FederationClientError):
+    """The server's TLS certificate does not verify (issued for another name than the address
+    the robot uses, or not signed by the CA it trusts): no retry can fix it."""
+
+
 class RejectedError(FederationClientError):
     """The server refused the request; the message says why and what to do.
 

@@ -20,9 +20,11 @@ from sec_helpers import assert_model, call
 
 from fedclient.client import (
     AuthenticationError,
+    CertificateError,
     ClientCredentials,
     FederationClient,
     PermissionDeniedError,
+    RetryPolicy,
     TransportError,
 )
 from fedclient.transport import open_channel
@@ -104,6 +106,73 @@ async def test_tls_with_tokens(server_factory: Any, fleet_ca: Path) -> None:
                 await c.close()
     assert info.global_version == -1
     assert plain.value.code == grpc.StatusCode.UNAVAILABLE  # no TLS handshake: no service
+
+
+@pytest.mark.parametrize(
+    ("names", "other_ca", "reason"),
+    [
+        (["localhost"], False, "Hostname Verification Check failed"),
+        (["127.0.0.1"], True, "CERTIFICATE_VERIFY_FAILED"),
+    ],
+)
+async def test_a_server_certificate_that_does_not_verify_stops_the_join_naming_it(
+    server_factory: Any,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    names: list[str],
+    other_ca: bool,
+    reason: str,
+) -> None:
+    # Prepare: the server's certificate is for another name than the robot uses (127.0.0.1),
+    # or the robot trusts another CA
+    certs, robot_ca = tmp_path / "certs", tmp_path / "robot-ca"
+    init_ca(certs, names, force=True)
+    if other_ca:
+        init_ca(robot_ca, ["127.0.0.1"], force=True)
+    caplog.set_level(logging.INFO, logger="fedclient")
+    async with server_factory(tls_cert=certs / "server.pem", tls_key=certs / "server.key") as srv:
+        creds = ClientCredentials(
+            tls_ca=((robot_ca if other_ca else certs) / "ca.pem").read_bytes(),
+            token=srv.token("r1"),
+        )
+        retry = RetryPolicy(initial=0.05, max_delay=0.1, max_elapsed=20)
+        client = FederationClient(srv.target, "r1", credentials=creds, retry=retry)
+        started = time.monotonic()
+        # Execute
+        try:
+            with pytest.raises(CertificateError) as refused:
+                await client.join()
+        finally:
+            await client.close()
+    # Assert: no retry fixes it: stopped at once, naming the address and the reason
+    assert time.monotonic() - started < 10
+    message = str(refused.value)
+    assert srv.target in message and reason in message and "tls_ca" in message
+
+
+async def test_a_tls_server_not_up_yet_is_retried_and_the_reason_logged_once(
+    fleet_ca: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import socket
+
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        target = f"127.0.0.1:{sock.getsockname()[1]}"
+    caplog.set_level(logging.INFO, logger="fedclient")
+    creds = ClientCredentials(tls_ca=(fleet_ca / "ca.pem").read_bytes(), token="t")
+    retry = RetryPolicy(initial=0.05, max_delay=0.1, max_elapsed=1.0)
+    client = FederationClient(target, "r1", credentials=creds, retry=retry)
+    try:
+        with pytest.raises(TransportError) as failed:
+            await client.join()
+    finally:
+        await client.close()
+    assert not isinstance(failed.value, CertificateError) and "attempts" in str(failed.value)
+    retries = [r.getMessage() for r in caplog.records if "retry" in r.getMessage()]
+    assert len(retries) > 2
+    # gRPC's reason on the first failure, not repeated while it stays the same
+    assert "Connection refused" in retries[0]
+    assert not any("Connection refused" in line for line in retries[1:])
 
 
 async def test_mtls_identity_is_the_certificate_subject(
