@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
@@ -56,6 +57,27 @@ def test_train_on_any_gymnasium_env_prints_mean_return_last(tmp_path: Path) -> N
         assert model["policy.hidden1.weight"].shape == (64, 4)
     card = json.loads((tmp_path / "cp" / "model.json").read_text())
     assert card["env"] == "CartPole-v1" and card["learner"]["type"] == "ppo"
+
+
+@pytest.mark.parametrize(
+    ("env_id", "budget"),
+    [("fedrl/Navigation-v0", ("--episodes", "1"))],
+)
+def test_train_env_presets_are_not_warned_of_hovering(
+    tmp_path: Path, env_id: str, budget: tuple[str, str]
+) -> None:
+    # Execute: the navigation task's preset
+    result = fedclient(
+        *("train", "--env", env_id, *budget, "--eval-episodes", "1"),
+        *("--out", str(tmp_path / "run")),
+        cwd=tmp_path,
+    )
+    # Assert: the navigation preset is a pair that reaches the goal (fedsim's gamma 0.95)
+    assert result.returncode == 0, result.stderr
+    assert "hovering near the target" not in result.stderr
+    if env_id == "fedrl/Navigation-v0":
+        card = json.loads((tmp_path / "run" / "model.json").read_text())
+        assert card["learner"]["type"] == "ppo" and card["learner"]["gamma"] == 0.95
 
 
 def test_train_env_takes_box_actions_and_another_learner(tmp_path: Path) -> None:
