@@ -156,9 +156,13 @@ def _gym_env(env_id: str, args: argparse.Namespace) -> tuple[RobotConfig, Env, P
     robot: dict[str, object] = {"id": env_id.replace("/", "_")}
     if args.seed is not None:
         robot["seed"] = learner["seed"] = args.seed
-    cfg = parse_robot_config({"robot": robot, "learner": learner})
+    from fedclient.task import NAVIGATION_ID
+
+    # (the hovering check judges a learner against the navigation task's rewards only)
+    navigation = env_id == NAVIGATION_ID
+    cfg = parse_robot_config({"robot": robot, "learner": learner}, navigation=navigation)
     if args.learner_config is not None:
-        given = load_robot_config(args.learner_config)
+        given = load_robot_config(args.learner_config, navigation=navigation)
         cfg = replace(
             cfg, learner_type=given.learner_type, learner=given.learner, train=given.train
         )

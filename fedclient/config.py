@@ -302,11 +302,17 @@ def _typed(section: dict[str, Any], what: str, default: str, prefix: str) -> str
 
 
 def parse_robot_config(
-    data: Mapping[str, Any], source: Path | None = None, *, learner: bool = True
+    data: Mapping[str, Any],
+    source: Path | None = None,
+    *,
+    learner: bool = True,
+    navigation: bool = True,
 ) -> RobotConfig:
     """Validate a parsed TOML document (see the module docstring). ``learner=False`` leaves
     the ``[learner]`` options unvalidated (``RobotConfig.learner`` is then their raw mapping):
-    ``fedclient drive`` runs an exported policy and imports no learner (nor torch)."""
+    ``fedclient drive`` runs an exported policy and imports no learner (nor torch).
+    ``navigation=False``: the learner trains on another environment (``fedclient train
+    --env``), so it is not judged against the navigation task's rewards."""
     prefix = f"{source}: " if source is not None else ""
     unknown = sorted(set(data) - set(_ALL_SECTIONS))
     if unknown:
@@ -322,7 +328,7 @@ def parse_robot_config(
         options = learner_config(learner_type, options, owner=f"{prefix}[learner]")
     task = build_options(NavigationConfig, tables["task"], owner=f"{prefix}[task]")
     bridge_type = _typed(tables["bridge"], "bridge", "sim", prefix)
-    problem = hovering_outweighs_goal(options, task)
+    problem = hovering_outweighs_goal(options, task) if navigation else None
     if problem:  # (here, not in RobotConfig: a command-line override must not say it again)
         log.warning("%s%s", prefix, problem)
     return RobotConfig(
@@ -338,7 +344,8 @@ def parse_robot_config(
     )
 
 
-def load_robot_config(path: Path, *, learner: bool = True) -> RobotConfig:
-    """Read and validate a robot TOML file (``learner``: see :func:`parse_robot_config`)."""
+def load_robot_config(path: Path, *, learner: bool = True, navigation: bool = True) -> RobotConfig:
+    """Read and validate a robot TOML file (``learner``, ``navigation``: see
+    :func:`parse_robot_config`)."""
     data = read_toml(path)
-    return parse_robot_config(data, source=path, learner=learner)
+    return parse_robot_config(data, source=path, learner=learner, navigation=navigation)

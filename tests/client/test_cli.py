@@ -61,18 +61,19 @@ def test_train_on_any_gymnasium_env_prints_mean_return_last(tmp_path: Path) -> N
 
 @pytest.mark.parametrize(
     ("env_id", "budget"),
-    [("fedrl/Navigation-v0", ("--episodes", "1"))],
+    [("MountainCar-v0", ("--steps", "300")), ("fedrl/Navigation-v0", ("--episodes", "1"))],
 )
 def test_train_env_presets_are_not_warned_of_hovering(
     tmp_path: Path, env_id: str, budget: tuple[str, str]
 ) -> None:
-    # Execute: the navigation task's preset
+    # Execute: an id without a preset (PPO's defaults, gamma 0.99) and the navigation task's
     result = fedclient(
         *("train", "--env", env_id, *budget, "--eval-episodes", "1"),
         *("--out", str(tmp_path / "run")),
         cwd=tmp_path,
     )
-    # Assert: the navigation preset is a pair that reaches the goal (fedsim's gamma 0.95)
+    # Assert: the hovering check judges a navigation learner only, and the navigation
+    # preset is a pair that reaches the goal (fedsim's gamma 0.95)
     assert result.returncode == 0, result.stderr
     assert "hovering near the target" not in result.stderr
     if env_id == "fedrl/Navigation-v0":
