@@ -39,7 +39,7 @@ import torch
 
 from fedclient.config import RobotConfig
 from fedclient.learner import learner_config, make_learner
-from fedclient.learner.base import ExportedPolicy, PolicyExporter
+from fedclient.learner.base import ExportedPolicy, PolicyExporter, Weights
 from fedclient.model_check import probe_observations, weights_problem
 from fedclient.model_io import load_model, load_model_card, model_card
 from fedclient.spaces import space_from
@@ -53,16 +53,19 @@ VERIFY_OBSERVATIONS = 256
 VERIFY_TOLERANCE = 1e-5
 
 
-def exported_policy(card: dict[str, Any], model: Path) -> ExportedPolicy:
-    """The greedy policy of the model at ``model`` described by ``card``; ``ValueError`` for
-    a model that is not fit to drive (the robot's own model check, then the policy module's
-    outputs on the same probe observations)."""
+def exported_policy(
+    card: dict[str, Any], model: Path, weights: Weights | None = None
+) -> ExportedPolicy:
+    """The greedy policy of the model at ``model`` (its ``weights`` if already read)
+    described by ``card``; ``ValueError`` for a model that is not fit to drive (the robot's
+    own model check, then the policy module's outputs on the same probe observations)."""
     options = dict(card["learner"])
     kind = options.pop("type")
     spaces = (space_from(card["observation_space"]), space_from(card["action_space"]))
     learner = make_learner(kind, learner_config(kind, options), *spaces)
     probes = probe_observations(spaces[0])
-    problem = weights_problem(learner, load_model(model), probes)
+    weights = load_model(model) if weights is None else weights
+    problem = weights_problem(learner, weights, probes)
     if problem is not None:
         raise ValueError(f"{model}: {problem}; not exported")
     if not isinstance(learner, PolicyExporter):
@@ -106,8 +109,9 @@ def export(
     of ``model.json`` (from ``--config``)."""
     if fmt not in FORMATS:
         raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    weights = load_model(model)  # (first: a missing model is named, not its missing card)
     card = env_card if env_card is not None else load_model_card(model.with_name("model.json"))
-    policy = exported_policy(card, model)
+    policy = exported_policy(card, model, weights)
     out = out if out is not None else model.with_name("policy" + SUFFIX[fmt])
     module = policy.module.eval()
     example = torch.zeros(1, int(np.prod(card["observation_space"]["shape"])))

@@ -127,6 +127,10 @@ def test_the_command_line_and_its_errors(
     _, model, _ = _trained(tmp_path, "ddqn")
     assert main(["export", "--model", str(model), "--out", str(tmp_path / "a.onnx")]) == 0
     assert capsys.readouterr().out.strip().splitlines()[-1] == str(tmp_path / "a.onnx")
+    missing = tmp_path / "other" / "nonexist.npz"  # the model file is named, not its card
+    assert main(["export", "--model", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert f"{missing}: cannot read model" in err and "model card" not in err
     (tmp_path / "model.json").unlink()
     assert main(["export", "--model", str(model)]) == 2
     assert "model.json: cannot read the model card" in capsys.readouterr().err
