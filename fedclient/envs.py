@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from fedclient.config import RobotConfig
 from fedclient.learner.base import Env
 
@@ -13,13 +15,29 @@ def make_env(cfg: RobotConfig) -> Env:
     from fedclient.task import MAX_EPISODE_STEPS, NavigationEnv, TimeLimit
 
     if cfg.bridge_type == "sim":
-        env = NavigationEnv(config=cfg.task, bridge_options=dict(cfg.bridge_options))
+        try:
+            env = NavigationEnv(config=cfg.task, bridge_options=dict(cfg.bridge_options))
+        except ValueError as exc:  # (the task's own checks name their [task] keys)
+            if cfg.source is None or not str(exc).startswith("bridge "):
+                raise
+            raise _from_file(cfg.source, exc) from exc
     else:
         from bridges import make_bridge
 
-        bridge = make_bridge(cfg.bridge_type, **cfg.bridge_options)
+        try:
+            bridge = make_bridge(cfg.bridge_type, **cfg.bridge_options)
+        except ValueError as exc:
+            if cfg.source is None:
+                raise
+            raise _from_file(cfg.source, exc) from exc
         env = NavigationEnv(bridge, config=cfg.task, owns_bridge=True)
     return TimeLimit(env, cfg.train.max_episode_steps or MAX_EPISODE_STEPS)
+
+
+def _from_file(source: Path, exc: ValueError) -> ValueError:
+    """A bridge's option error, naming the robot file and its ``[bridge]`` section: the
+    bridge checks its options only when it is built (its module may need rclpy, pybullet)."""
+    return ValueError(f"{source}: [bridge]: {exc}")
 
 
 def make_gym_env(env_id: str, max_episode_steps: int | None = None) -> Env:

@@ -141,6 +141,15 @@ def test_bad_config_exits_2_naming_the_key(tmp_path: Path) -> None:
     result = fedclient("train", "--config", str(config), cwd=tmp_path)
     assert result.returncode == 2
     assert "turn_sped" in result.stderr and str(config) in result.stderr
+
+
+def test_a_bad_bridge_option_names_the_file_and_section(tmp_path: Path) -> None:
+    # (the [bridge] options are checked by the bridge when it is built)
+    config = _robot(tmp_path, '[bridge]\ntype = "sim"\nlayuot = "maze"\n')
+    result = fedclient("train", "--config", str(config), cwd=tmp_path)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()[-1]
+    assert error.startswith(f"fedclient: error: {config}: [bridge]: ") and "'layuot'" in error
     assert result.stdout == ""
 
 

@@ -181,7 +181,7 @@ def test_a_misspelled_task_key_is_refused_before_anything_starts(tmp_path: Path)
     [
         ("--task", "goal_rewrd=3", "--task: unknown option 'goal_rewrd'"),
         ("--learner", "gama=0.9", "--learner: unknown option 'gama'"),
-        ("--bridge", "layuot=x", "unknown option 'layuot'"),
+        ("--bridge", "layuot=x", "--bridge: bridge 'sim': unknown option 'layuot'"),
     ],
 )
 def test_a_misspelled_option_is_a_usage_error_naming_it(
