@@ -88,8 +88,23 @@ def _bridge_type(items: Sequence[str]) -> str:
     return names[0] if names else "sim"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fedsim", description=__doc__.splitlines()[0])
+_MODES = """other modes:
+  fedsim paper --out DIR [--seeds N] [options]
+      the paper's protocol: a robot alone, then 2 and 3 federated (fedsim paper --help)
+  fedsim report RESULTS_DIR
+      (re)write the report of a results directory (fedsim report --help)"""
+
+
+def build_parser(
+    prog: str = "fedsim", description: str = __doc__.splitlines()[0], epilog: str | None = None
+) -> argparse.ArgumentParser:
+    """The options of a fleet (``fedsim paper``'s; the run mode adds its own)."""
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description=description,
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", type=Path, required=True, help="results directory")
     p.add_argument("--episodes", type=int, default=800, help="training episodes per agent")
     p.add_argument("--round-every", type=int, default=200, help="episodes per federation round")
@@ -203,8 +218,27 @@ def _sample(text: str) -> SampleSpec:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _paper_parser() -> argparse.ArgumentParser:
+    return build_parser(
+        "fedsim paper",
+        "The paper's protocol: a robot trained alone, then 2 and 3 robots federated with "
+        "FedAvg,\nrepeated for --seeds seeds from --seed; each configuration in a directory of "
+        "--out,\nand the report of them all.",
+    )
+
+
+def _report_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fedsim report",
+        description="(Re)write the report of a fedsim results directory: summary.json, "
+        "report.md and figures/.",
+    )
+    p.add_argument("results", metavar="RESULTS_DIR", type=Path, help="a fedsim --out directory")
+    return p
+
+
 def _run_parser() -> argparse.ArgumentParser:
-    p = build_parser()
+    p = build_parser(epilog=_MODES)
     p.add_argument("--agents", type=int, default=3, help="number of robots")
     p.add_argument(
         "--strategy", default="fedavg", help="server strategy (fedserver --list-strategies)"
@@ -290,13 +324,12 @@ def main(argv: list[str] | None = None) -> int:
         if mode == "report":
             from fedsim.report import write_report
 
-            if len(argv) != 1:
-                raise ValueError("usage: fedsim report RESULTS_DIR")
-            write_report(Path(argv[0]))
-            print(Path(argv[0]) / "report.md")
+            results = _report_parser().parse_args(argv).results
+            write_report(results)
+            print(results / "report.md")
             return 0
         if mode == "paper":
-            args = build_parser().parse_args(argv)
+            args = _paper_parser().parse_args(argv)
             batches = paper_specs(_common(args), args.seed, args.seeds)
         else:
             args = _run_parser().parse_args(argv)

@@ -201,6 +201,34 @@ def test_a_misspelled_option_is_a_usage_error_naming_it(
     assert not (out / "server" / "state").exists()
 
 
+@pytest.mark.parametrize(
+    ("argv", "usage", "mentions"),
+    [
+        (["--help"], "usage: fedsim [-h]", ("fedsim paper --help", "fedsim report --help")),
+        (["paper", "--help"], "usage: fedsim paper [-h]", ("--seeds",)),
+        (["report", "--help"], "usage: fedsim report [-h]", ("RESULTS_DIR",)),
+    ],
+)
+def test_every_mode_has_its_help(
+    capsys: pytest.CaptureFixture[str], argv: list[str], usage: str, mentions: tuple[str, ...]
+) -> None:
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    out = capsys.readouterr().out
+    assert done.value.code == 0 and out.startswith(usage)
+    assert all(text in out for text in mentions)
+
+
+def test_the_report_mode_takes_one_results_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["report", str(tmp_path)]) == 2  # (no fedsim.json: refused, as before)
+    assert "fedsim: error: " in capsys.readouterr().err
+    with pytest.raises(SystemExit) as done:
+        main(["report"])
+    assert done.value.code == 2 and "RESULTS_DIR" in capsys.readouterr().err
+
+
 def test_a_sampled_fleet_closes_rounds_on_its_cohort() -> None:
     from fedsim.launch import server_args
 
