@@ -35,6 +35,7 @@ from fedsim.launch import run_specs
 from fedsim.specs import (
     PAPER_LEARNER,
     PAPER_TASK,
+    STANDIN_OPTIONS,
     TUNED_LEARNER,
     TUNED_TASK,
     FleetSpec,
@@ -145,8 +146,8 @@ def build_parser(
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="with --bridge ros2: an option of the stand-in robots (latency, accel, "
-        "angular_accel, odom_noise, odom_drift, robot, cmd_timeout; repeatable)",
+        help="with --bridge ros2: an option of the stand-in robots "
+        f"({', '.join(STANDIN_OPTIONS)}; repeatable)",
     )
     p.add_argument(
         "--paper-reward",

@@ -219,6 +219,17 @@ def test_every_mode_has_its_help(
     assert all(text in out for text in mentions)
 
 
+def test_the_standin_help_lists_every_accepted_option(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from fedsim.specs import STANDIN_OPTIONS
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())  # (unwrapped)
+    assert f"({', '.join(STANDIN_OPTIONS)}; repeatable)" in out
+
+
 def test_the_report_mode_takes_one_results_directory(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
