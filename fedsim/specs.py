@@ -71,7 +71,9 @@ class FleetSpec:
     standin: dict[str, Any] = field(default_factory=dict)
     """With ``ros2``: options of the stand-in robots (``latency``, ``accel``,
     ``angular_accel``, ``odom_noise``, ``odom_drift``, ``robot``, ``cmd_timeout``, and
-    ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use)."""
+    ``pose_rate`` / ``pose_noise``: a localisation fix the robots then use, ``operator``:
+    seconds after which a stand-in operator carries a stuck base free, 2 by default, 0 for
+    none; ``STANDIN_OPTIONS``)."""
     sample: SampleSpec | None = None
     """Client sampling (``fedserver --sample``): each round trains this many of the agents
     (an integer) or this fraction of them, drawn with the fleet's seed; None: every agent."""
