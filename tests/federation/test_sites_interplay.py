@@ -283,15 +283,17 @@ async def test_a_robot_claiming_to_be_a_site_is_still_bounded_by_the_robots_norm
 async def test_a_site_closes_its_round_in_time_for_the_upstreams_deadline(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """Finding 5: with the same round deadline at site and global (here 2 s), site A's round,
+    """Finding 5: with the same round deadline at site and global (here 8 s), site A's round,
     which opens when A adopts the version (after the global's round opened), closed after the
     global's had, so one silent robot at A dropped A's reporting robot too. A site now closes
     its round no later than the upstream's deadline less a margin (GetStatus tells it)."""
-    # Prepare: global and sites close rounds 2 s after they open; site A has a robot that
-    # joins and never reports, site B one robot
+    # Prepare: global and sites close rounds 8 s after they open; site A has a robot that
+    # joins and never reports, site B one robot. (The global's round opens at the initial
+    # publish, before the sites and robots are up: under load 2 s left A no time to upload.)
     caplog.set_level(logging.INFO, logger="fedserver")
     initial = make_model(0)
-    options = {"min_clients": 1, "round_deadline": 2.0}
+    deadline = 8.0
+    options = {"min_clients": 1, "round_deadline": deadline}
     async with two_sites(tmp_path, initial, options, options, **options) as (top, a, b):
         async with a.client("a-silent") as silent:
             await silent.join()
@@ -305,7 +307,7 @@ async def test_a_site_closes_its_round_in_time_for_the_upstreams_deadline(
     adopted = [e for e in events(caplog, "upstream_version") if e["version"] == 1]
     assert {(e["applied"], e["dropped"]) for e in adopted} == {(1, 0)}
     capped = [e for e in events(caplog, "upstream_round") if e["version"] == 0]
-    assert capped and all(e["selected"] and 0 < e["closes_in"] < 2.0 for e in capped)
+    assert capped and all(e["selected"] and 0 < e["closes_in"] < deadline for e in capped)
 
 
 # -- a sampling global server (finding 9) -------------------------------------------------------
