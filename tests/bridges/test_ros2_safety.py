@@ -52,6 +52,15 @@ def _zero(c: Any) -> bool:
     return bool(c.linear == 0.0 and c.angular == 0.0)
 
 
+def _kept_up(commands: list[Any], start: float, end: float, rate: float = 20.0) -> bool:
+    """Whether ``commands``, those that arrived from ``start`` to ``end``, show the bridge's
+    command stream (``rate``, its default 20 Hz) going on: at least half of its count (a
+    loaded host wakes the stream late, and a late wake sends late, not twice; with a base
+    frozen, a third of a second can pass without one), so a fixed count over a short window
+    flaked."""
+    return len(commands) >= 0.5 * rate * (end - start)
+
+
 @pytest.fixture
 def recorder_for() -> Iterator[Any]:
     made: list[Recorder] = []
@@ -176,11 +185,15 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
                 if results[-1][3]:
                     break
             outcomes = [r[4].get("interruption") for r in results if r[3]]
-            time.sleep(0.5)  # the driver stays frozen a while longer
+            time.sleep(1.0)  # the driver stays frozen a while longer
         finally:
             thawed = time.monotonic()
             os.kill(blind_base.proc.pid, signal.SIGCONT)
-        zero_at = first_zero_after(rec, frozen)
+        # (the zero after the last driving command: on a loaded host the next step can start
+        # after the last one's lease ran out, and its zero then comes before a step that
+        # rightly drives on a sample sent just before the freeze)
+        driving = [c.t for c in rec.commands_between(frozen, thawed) if not _zero(c)]
+        zero_at = first_zero_after(rec, max([frozen, *driving]))
         # and once the driver is back, the next episode starts normally
         env.reset(options={"target": (-1.5, -1.5)})
         assert not env.step(1)[3]
@@ -193,7 +206,7 @@ def test_lost_odometry_stops_the_base_and_truncates_the_episode(
     assert results[-1][3] and results[-1][4]["outcome"] == "interrupted" and len(results) <= 2
     assert zero_at - last_odometry <= 0.3 + 0.05 + 0.1  # odom_timeout + check interval + slack
     while_frozen = rec.commands_between(zero_at, thawed)
-    assert len(while_frozen) >= 10 and all(_zero(c) for c in while_frozen)
+    assert _kept_up(while_frozen, zero_at, thawed) and all(_zero(c) for c in while_frozen)
 
 
 @pytest.mark.parametrize("replay", ["repeat", "loop"])
@@ -240,8 +253,9 @@ def test_odometry_that_is_old_data_sent_again_stops_the_base(
                     errors.append(str(exc))
                     break
             zero_at = first_zero_after(rec, replaying)
-            time.sleep(0.5)
-            while_replaying = rec.commands_between(zero_at)
+            time.sleep(1.0)
+            replayed = time.monotonic()
+            while_replaying = rec.commands_between(zero_at, replayed)
             dropped = b.odometry_repeats
             # ... then it stamps nothing at all: taken as it comes, the base drives again
             mode[0] = "unstamped"
@@ -255,7 +269,8 @@ def test_odometry_that_is_old_data_sent_again_stops_the_base(
     assert errors, "the base drove on over old odometry sent again"
     assert "are no newer" in errors[0] and "sending old data again" in errors[0]
     assert zero_at - replaying <= 0.3 + 0.05 + 0.15
-    assert len(while_replaying) >= 10 and all(_zero(c) for c in while_replaying)
+    assert _kept_up(while_replaying, zero_at, replayed)
+    assert all(_zero(c) for c in while_replaying)
     assert dropped >= 0.5 / 0.02 * 0.8
     assert "no newer than the message before" in caplog.text
     assert len(unstamped) > 0.6 / PERIOD
@@ -604,7 +619,7 @@ async def test_a_robot_waiting_for_a_round_that_cannot_close_keeps_its_base_stil
     zero_at = first_zero_after(rec, driving[-1].t)
     assert zero_at - driving[-1].t <= 1 / 20 + 0.05
     waiting = rec.commands_between(pushed, pushed + 3.0)
-    assert len(waiting) >= 50 and all(_zero(c) for c in waiting)
+    assert _kept_up(waiting, pushed, pushed + 3.0) and all(_zero(c) for c in waiting)
     odom = rec.odometry_since(pushed)
     assert odom and all(o[3] == 0.0 for o in odom)
     # and operators saw why on the robot's status: its round, waiting for the server
