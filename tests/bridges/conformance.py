@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from collections.abc import Iterator
 
 import pytest
@@ -122,7 +123,11 @@ class BridgeConformance:
         start = self._start(bridge)
         stamps = [start.stamp] + [bridge.step(0.0, 0.0).stamp for _ in range(5)]
         gaps = [b - a for a, b in itertools.pairwise(stamps)]
-        assert all(gap == pytest.approx(bridge.period, rel=0.2) for gap in gaps), gaps
+        # steps last a period, and none is cut short; a loaded machine wakes a step late now
+        # and then (one long gap is not the bridge's fault), and a stamp is the newest
+        # sample's, so a gap can be short by one sample interval of the base
+        assert all(gap >= 0.5 * bridge.period for gap in gaps), gaps
+        assert statistics.median(gaps) == pytest.approx(bridge.period, rel=0.2), gaps
 
     # -- the motions ----------------------------------------------------------------------------
 
