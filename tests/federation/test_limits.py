@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from typing import Any
 
 import grpc
@@ -267,11 +269,21 @@ async def test_downloads_past_the_send_budget_wait_their_turn_in_order() -> None
 
 @pytest.mark.parametrize("wait", [10.0, 0.3])
 async def test_an_upload_past_the_upload_memory_waits_its_turn_then_is_refused(
-    server_factory: Any, wait: float
+    server_factory: Any, wait: float, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Prepare: room for one 1 MiB upload; "first" sends half of its update and holds it
     model = {"w": np.zeros(1 << 18, np.float32)}
     limits = Limits(upload_memory_mb=1.5, upload_queue_wait=wait)
+    holding = asyncio.Event()  # set once an upload holds the upload memory
+    hold_within = TransferQueue.hold_within
+
+    @asynccontextmanager
+    async def noted(queue: TransferQueue, *args: Any) -> AsyncIterator[None]:
+        async with hold_within(queue, *args):
+            holding.set()
+            yield
+
+    monkeypatch.setattr(TransferQueue, "hold_within", noted)
     async with server_factory(rounds=2, min_clients=2, limits=limits) as srv:
         await srv.publish_initial(model)
         for name in ("first", "second"):
@@ -293,11 +305,15 @@ async def test_an_upload_past_the_upload_memory_waits_its_turn_then_is_refused(
                 return await stub.UploadUpdate(held(name), metadata=srv.metadata(name), timeout=30)
 
             first = asyncio.create_task(upload("first"))
-            await asyncio.sleep(0.3)  # (its header is in: it holds the upload memory)
+            # (a fixed 0.3 s was not always enough under load for its header to get in)
+            await asyncio.wait_for(holding.wait(), 30)
             # Execute: a second upload arrives while the memory is taken
             started = time.monotonic()
             second = asyncio.create_task(upload("second"))
-            await asyncio.sleep(wait + 0.5 if wait < 1 else 0.5)
+            if wait < 1:  # refused while the first still holds it (bounded)
+                await asyncio.wait({second}, timeout=wait + 10)
+            else:
+                await asyncio.sleep(0.5)
             waiting = not second.done()
             release.set()
             first_result = await first
