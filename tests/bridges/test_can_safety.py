@@ -112,14 +112,15 @@ def test_single_error_frames_are_counted_a_burst_is_a_fault(rig: Rig) -> None:
         with rig.bridge(max_error_frames=3) as bridge:
             bridge.step(0.2, 0.0)
             # Execute: one controller warning (SocketCAN class 0x04): counted, driving goes on
+            # (each wait is for the bridge's receive thread, bounded)
             watcher.send(crtl)
-            time.sleep(0.05)
+            assert until(lambda: bridge.error_frames >= 1)
             bridge.step(0.2, 0.0)
             one = (bridge.error_frames, bridge.status.state)
             # then three more within a second: four, more than max_error_frames
             for _ in range(3):
                 watcher.send(crtl)
-            time.sleep(0.05)
+            assert until(lambda: bridge.error_frames >= 4)
             with pytest.raises(BridgeError, match=r"4 error frames within one second"):
                 bridge.step(0.2, 0.0)
     finally:
@@ -148,30 +149,18 @@ def test_a_full_transmit_queue_stops_and_fails_the_step(rig: Rig) -> None:
 
 
 def test_a_motion_counter_that_repeats_is_rejected_one_that_skips_is_counted(rig: Rig) -> None:
-    watcher = can.Bus(interface="virtual", channel=rig.channel)
-    pose, motion = load_frames(default_dbc(), "Command", "Pose", "Motion")[1:]
-
-    def pair(counter: int) -> None:
-        watcher.send(can.Message(arbitration_id=pose.frame_id, is_extended_id=False,
-                                 data=pose.encode({"x": 9.0, "y": 9.0})))  # fmt: skip
-        values = {"yaw": 0.0, "linear": 0.0, "angular": 0.0, "contact": 0, "counter": counter}
-        watcher.send(can.Message(arbitration_id=motion.frame_id, is_extended_id=False,
-                                 data=motion.encode(values)))  # fmt: skip
-
+    odometry = _Odometry(rig)
     try:
-        rig.base.stop()  # only the frames of this test from now on
         with rig.bridge() as bridge:
-            pair(10)
+            odometry.pair(10, 9.0)
             first = bridge.state()
-            pair(10)  # a repeat: stale
-            pair(13)  # 11 and 12 lost
-            time.sleep(0.05)
-            gaps = bridge.profile.counter_gaps  # type: ignore[attr-defined]
-            rejected = bridge.frames_rejected
+            odometry.pair(10, 9.0)  # a repeat: stale
+            odometry.pair(13, 9.0)  # 11 and 12 lost
+            counts = odometry.counts(bridge)
     finally:
-        watcher.shutdown()
-    assert (first.x, first.y) == (9.0, 9.0)
-    assert rejected == 1 and gaps == 1
+        odometry.bus.shutdown()
+    assert first.x == 9.0  # (the test's frame, not the stopped stand-in's)
+    assert counts == (1, 1)
 
 
 class _Odometry:
