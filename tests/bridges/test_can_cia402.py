@@ -99,10 +99,17 @@ def _sdo_download(frames: list[can.Message], node: int, index: int) -> bytes:
     raise AssertionError(f"no SDO download of 0x{index:04X} to node {node}")
 
 
+def _recorded(rig: Rig) -> set[tuple[int, bytes]]:
+    return {(m.arbitration_id, bytes(m.data)) for _, m in list(rig.frames)}
+
+
 def test_the_bridge_configures_enables_and_drives_with_those_bytes() -> None:
+    # 0.5 m/s straight: each wheel 0.5 / (2 pi 0.1 m) rev/s x 10 (gear) x 4096 counts
+    # = 32594.9 -> 32595 counts/s; the right motor is mirrored (-1)
+    driving = {(0x201, bytes.fromhex("0F00 537F0000")), (0x202, bytes.fromhex("0F00 AD80FFFF"))}
     with rig_on("cia402") as rig, rig.bridge() as bridge:
         bridge.step(0.5, 0.0)
-        time.sleep(0.05)
+        until(lambda: driving <= _recorded(rig))  # (the recorder's thread, bounded)
         frames = [m for _, m in list(rig.frames)]
     # NMT (COB-ID 0): enter pre-operational 0x80, then start 0x01, per node
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
@@ -116,11 +123,8 @@ def test_the_bridge_configures_enables_and_drives_with_those_bytes() -> None:
         assert _sdo_download(frames, node, 0x605A) == bytes.fromhex("2B 5A60 00 02000000")
     # SYNC: COB-ID 0x080, no data
     assert any(m.arbitration_id == 0x80 and len(m.data) == 0 for m in frames)
-    # 0.5 m/s straight: each wheel 0.5 / (2 pi 0.1 m) rev/s x 10 (gear) x 4096 counts
-    # = 32594.9 -> 32595 counts/s; the right motor is mirrored (-1)
     rpdo = {(m.arbitration_id, bytes(m.data)) for m in frames}
-    assert (0x201, bytes.fromhex("0F00 537F0000")) in rpdo
-    assert (0x202, bytes.fromhex("0F00 AD80FFFF")) in rpdo
+    assert driving <= rpdo
 
 
 # -- the bridge on the stand-in ----------------------------------------------------------------
@@ -139,10 +143,14 @@ def test_a_faulted_drive_is_reset_at_start_and_close_disables_both() -> None:
         with rig.bridge() as bridge:
             started = [d.state for d in rig.base.drives]
             bridge.step(0.2, 0.0)
-        time.sleep(0.05)
-        closed = [(d.state, d.node.nmt.state) for d in rig.base.drives]
+
+        def closed() -> list[tuple[str, str]]:
+            return [(d.state, d.node.nmt.state) for d in rig.base.drives]
+
+        until(lambda: closed() == [(ds402.READY, "PRE-OPERATIONAL")] * 2)  # (their threads)
+        after_close = closed()
     assert started == [ds402.OPERATION_ENABLED, ds402.OPERATION_ENABLED]
-    assert closed == [(ds402.READY, "PRE-OPERATIONAL")] * 2
+    assert after_close == [(ds402.READY, "PRE-OPERATIONAL")] * 2
 
 
 def test_a_drive_fault_stops_the_base_and_fails_every_step() -> None:
