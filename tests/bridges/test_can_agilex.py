@@ -14,7 +14,7 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import can
-from can_rig import PERIOD, rig_on
+from can_rig import PERIOD, rig_on, until
 from conformance import BridgeConformance
 
 from bridges import BridgeError
@@ -87,6 +87,7 @@ def test_the_standin_ignores_motion_until_can_mode_and_stops_after_its_own_timeo
         for _ in range(10):  # 0.2 s of commands in standby
             bus.send(motion)
             time.sleep(0.02)
+        until(lambda: base.ignored >= 10)  # (the stand-in's thread takes them in its time)
         standby_x, ignored = base.state.x, base.ignored
         bus.send(can.Message(arbitration_id=0x421, data=ax.encode_mode_select(),
                              is_extended_id=False))  # fmt: skip
@@ -96,15 +97,16 @@ def test_the_standin_ignores_motion_until_can_mode_and_stops_after_its_own_timeo
         last = time.monotonic()
         time.sleep(0.3)
         still_moving = base.state.linear
-        time.sleep(0.4)
-        stopped = base.state.linear
+        # (its timeout counts from when its thread took the last command: bounded)
+        stopped = until(lambda: base.state.linear == 0.0)
+        stopped_after = time.monotonic() - last
     finally:
         base.stop()
         bus.shutdown()
     assert standby_x == 0.0 and ignored == 10
     assert base.mode == ax.MODE_CAN
-    assert still_moving == pytest.approx(0.5) and stopped == 0.0
-    assert time.monotonic() - last > 0.5
+    assert still_moving == pytest.approx(0.5) and stopped
+    assert stopped_after > 0.5 - 0.05  # (the last command was sent 20 ms before ``last``)
 
 
 def test_an_estop_holds_the_base_and_the_next_episode_waits_for_its_release() -> None:
