@@ -70,11 +70,16 @@ def test_a_robot_stopping_mid_episode_stops_driving_at_its_next_step(tmp_path: P
         training = asyncio.create_task(
             run._train_watched(_Running(), 0, run.learner.get_weights(), 0.0)  # type: ignore[arg-type]
         )
-        await asyncio.sleep(1.0)  # (mid-episode: 20 of its 200 steps)
-        stopped_at = time.monotonic()
-        training.cancel()  # what SIGTERM's exception or Ctrl-C does to the round
-        with contextlib.suppress(asyncio.CancelledError):
-            await training
+        try:  # mid-episode: 10 of its 200 steps (counted: the thread may be slow to start)
+            deadline = time.monotonic() + 30
+            while len(bridge.steps) < 10 and not training.done():
+                assert time.monotonic() < deadline, "the robot never drove"
+                await asyncio.sleep(0.01)
+        finally:
+            stopped_at = time.monotonic()
+            training.cancel()  # what SIGTERM's exception or Ctrl-C does to the round
+            with contextlib.suppress(asyncio.CancelledError):
+                await training
 
     # Execute (asyncio.run waits for the training thread before it returns)
     try:
