@@ -108,6 +108,11 @@ def test_the_first_state_waits_until_the_base_hears_the_bridge(
         # had time to discover (a new endpoint is matched in milliseconds, a new participant
         # can take seconds); not spun, DDS matches it all the same
         with Ros2Bridge(namespace=rec.node.get_namespace(), period=PERIOD) as bridge:
+            # (discovery first, bounded: under load it could outlast the bridge's 3 s grace,
+            # which starts with the first odometry, and the 1.5 s below; the odometry's
+            # subscribers are the recorder's own and the bridge's)
+            rec.wait_for(lambda _: odom.get_subscription_count() >= 2, timeout=30)
+            rec.wait_for(lambda _: "listener" in bridge._node.get_node_names(), timeout=30)
 
             def read() -> None:
                 bridge.state()
@@ -116,8 +121,8 @@ def test_the_first_state_waits_until_the_base_hears_the_bridge(
             reader = threading.Thread(target=read)
             reader.start()
             time.sleep(1.5)
+            subscribed = time.monotonic()  # (before: it can be matched, and heard, within)
             listener.create_subscription(Twist, "cmd_vel", lambda _msg: None, 10)
-            subscribed = time.monotonic()
             reader.join(timeout=30)
     finally:
         context.try_shutdown()
