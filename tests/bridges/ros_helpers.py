@@ -195,6 +195,12 @@ class Recorder:
         bridge.state()  # starts the bridge's command stream (zero until someone drives)
         self.wait_for(lambda r: len(r.commands) >= 1, timeout)
 
+    def estop_heard(self, timeout: float = 30.0) -> None:
+        """Wait until this recorder's e-stop publisher is matched to a subscription (the
+        bridge's): a press published before would reach it only once discovery is done, so
+        a test that times the halt from the press must not press before."""
+        self.wait_for(lambda r: r._estop.get_subscription_count() >= 1, timeout)
+
     def close(self) -> None:
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()

@@ -308,6 +308,7 @@ def test_emergency_stop_holds_the_base_and_the_next_episode_waits_for_release(
     rec = recorder_for(blind_base)
     with blind_base.bridge(estop_topic="estop") as bridge:
         rec.hears(bridge)
+        rec.estop_heard()
         statuses: list[BridgeStatus] = []
         bridge.add_status_listener(statuses.append)
         env = _task(bridge, max_steps=100)
