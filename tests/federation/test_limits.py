@@ -304,6 +304,7 @@ async def test_an_upload_past_the_upload_memory_waits_its_turn_then_is_refused(
             async def upload(name: str) -> Any:
                 return await stub.UploadUpdate(held(name), metadata=srv.metadata(name), timeout=30)
 
+            holding.clear()  # (the initial model's upload held it too)
             first = asyncio.create_task(upload("first"))
             # (a fixed 0.3 s was not always enough under load for its header to get in)
             await asyncio.wait_for(holding.wait(), 30)
