@@ -37,8 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--host",
         action="append",
         default=[],
-        help="a DNS name or IP the robots reach the server by (repeatable; default: "
-        "localhost, 127.0.0.1, ::1 and this host's name)",
+        help="a DNS name or IP the robots reach the server by (repeatable; replaces the "
+        "default: localhost, 127.0.0.1, ::1 and this host's name; a robot's [server] address "
+        "must use one of them)",
     )
     init.add_argument("--force", action="store_true", help="replace an existing CA")
     robot = csub.add_parser("robot", help="issue a robot's certificate (CN = its id)")
