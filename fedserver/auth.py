@@ -22,12 +22,13 @@ microsecond per call.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import secrets
 import sqlite3
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -153,8 +154,7 @@ class CredentialDB:
             raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
         token = TOKEN_PREFIX + secrets.token_urlsafe(32)
         now = time.time()
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
+        with self._transaction():
             self._db.execute(
                 "INSERT INTO identities VALUES (?, ?, ?, NULL) "
                 "ON CONFLICT(identity) DO UPDATE SET role = excluded.role",
@@ -164,10 +164,6 @@ class CredentialDB:
             self._db.execute(
                 "INSERT INTO tokens VALUES (?, ?, ?)", (hash_token(token), identity, now)
             )
-            self._db.execute("COMMIT")
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
         return token
 
     def revoke(self, identity: str) -> bool:
@@ -175,8 +171,7 @@ class CredentialDB:
         An identity never registered is recorded as revoked too (a certificate issued for it
         is refused); returns whether it was known: registered, or seen by the server."""
         check_identity(identity)
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
+        with self._transaction():
             known = self._db.execute(
                 "SELECT 1 FROM identities WHERE identity = ?", (identity,)
             ).fetchone() is not None or self._has_joined(identity)
@@ -185,26 +180,37 @@ class CredentialDB:
                 "ON CONFLICT(identity) DO UPDATE SET revoked = excluded.revoked",
                 (identity, time.time(), time.time()),
             )
+        return known
+
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """A ``with`` block as one write transaction (BEGIN IMMEDIATE ... COMMIT/ROLLBACK)."""
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
             self._db.execute("COMMIT")
         except BaseException:
             self._db.execute("ROLLBACK")
             raise
-        return known
+
+    def _has_clients(self) -> bool:
+        """Whether the state has the server's client registry (it has once a server ran)."""
+        return (
+            self._db.execute(
+                "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'clients'"
+            ).fetchone()
+            is not None
+        )
 
     def _has_joined(self, identity: str) -> bool:
         """Whether the server's client registry (if the state has one) knows ``identity``."""
-        has_clients = self._db.execute(
-            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'clients'"
-        ).fetchone()
-        return bool(has_clients) and (
+        return self._has_clients() and (
             self._db.execute("SELECT 1 FROM clients WHERE client_id = ?", (identity,)).fetchone()
             is not None
         )
 
     def records(self) -> list[IdentityRecord]:
-        has_clients = self._db.execute(
-            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'clients'"
-        ).fetchone()
+        has_clients = self._has_clients()
         seen = "(SELECT last_seen FROM clients c WHERE c.client_id = i.identity)"
         rows = self._db.execute(
             "SELECT identity, role, created, revoked, "
