@@ -413,8 +413,10 @@ class Upstream:
             for task in (download, woken):
                 if not task.done():
                     task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await asyncio.gather(download, woken, return_exceptions=True)
+            # (asyncio.wait, not a gather with CancelledError suppressed: that also swallowed
+            # this task's own cancellation when close() came while it waited here, after the
+            # download had finished, and the loop went on: close() then waited for ever)
+            await asyncio.wait({download, woken})
         if download.cancelled():
             return None
         result = download.result()
