@@ -28,6 +28,7 @@ from fed_helpers import LiveServer, make_model
 from fedclient.client import FederationClient, GlobalModel, RetryPolicy
 from fedrl.wire import SMALL_EXCHANGE_BYTES
 from fedserver.config import ServerConfig, UpstreamConfig
+from fedserver.upstream import Upstream
 
 WEIGHTED: dict[str, Any] = {"strategy": "fedavg", "strategy_params": {"weighted": True}}
 FAILED_ATTEMPTS = 6
@@ -262,3 +263,36 @@ async def test_closing_a_site_while_it_commits_a_version_waits_for_the_commit(
         await top.stop()
     # Assert: close() returned after the commit, and the site is at v1 with its round done
     assert seen == (True, 1, None)
+
+
+async def test_a_site_closed_just_after_a_download_stops_its_long_poll(tmp_path: Path) -> None:
+    # Prepare: a site link whose download answers at once ("nothing newer"), and whose wake
+    # event, when the long-poll's cleanup cancels it, cancels the long-poll's own task: the
+    # moment close() came in the CI run that hung (the download done, the cleanup waiting)
+    token = tmp_path / "site.token"
+    token.write_text("fedrl_site_token\n")
+    upstream = Upstream(UpstreamConfig(address="127.0.0.1:1", token_file=token), tmp_path)
+    poll: asyncio.Task[Any] | None = None
+
+    class Link:
+        async def download(self, after: int, wait: float, timeout: float, max_bytes: int) -> int:
+            return after
+
+    class Wake:
+        def clear(self) -> None:
+            pass
+
+        async def wait(self) -> None:
+            try:
+                await asyncio.Event().wait()
+            except asyncio.CancelledError:
+                assert poll is not None
+                poll.cancel()  # (close() cancelling the site's task, right now)
+                raise
+
+    upstream._wake = Wake()  # type: ignore[assignment]
+    # Execute
+    poll = asyncio.create_task(upstream._next_model(Link(), 3, wait=5.0))  # type: ignore[arg-type]
+    await asyncio.wait({poll}, timeout=5)
+    # Assert: the cancellation went through (it was swallowed, and the site's loop went on)
+    assert poll.done() and poll.cancelled()
