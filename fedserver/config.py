@@ -55,6 +55,10 @@ from fedserver.strategies import Strategy, make_strategy
 
 _MB = 1 << 20
 AUTH_MODES = ("mtls", "token", "none")
+MIN_UPLOAD_WINDOW_MB = 1 / 16
+"""Smallest fixed upload window (64 KiB, HTTP/2's default)."""
+MAX_UPLOAD_WINDOW_MB = 1024.0
+"""Largest fixed upload window (HTTP/2's limit is 2 GiB - 1 byte)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,8 +83,17 @@ class Limits:
     upload_memory_mb: float = 1024.0
     """Receive buffers of all uploads in flight together; an upload beyond it waits its turn
     (first come, first served), at most ``upload_queue_wait``. (gRPC's own receive buffers
-    come on top and are not bounded by it: 1,000 robots uploading 4 MB at once peaked at
-    ~6 GiB, BENCHMARKS.md.)"""
+    come on top: ``upload_window_mb`` bounds them.)"""
+    upload_window_mb: float = 1.0
+    """HTTP/2 receive window of each stream: what a robot may send ahead of what the server
+    has read. gRPC's own receive buffers hold at most about this per upload in flight, a
+    waiting one included. A window moves at most ``window / round-trip time`` per upload:
+    1 MiB is ~100 MB/s to a robot 10 ms away, more than Wi-Fi carries.
+
+    0: gRPC grows each connection's window from its bandwidth-delay estimate (its BDP probe),
+    up to 16 MiB a stream and with nothing bounding the total: 1,000 robots uploading 4 MB
+    at once then held ~4 GiB in gRPC's buffers (BENCHMARKS.md). Use 0 for a server whose
+    uploads come over long fast links (the global server of sites across a WAN)."""
     upload_queue_wait: float = 10.0
     """Longest an upload waits for room in ``upload_memory_mb``; then it is refused
     (``RESOURCE_EXHAUSTED``) and the robot retries later."""
@@ -135,10 +148,19 @@ class Limits:
         check_field_types(self)
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "upload_window_mb":
+                continue
             if isinstance(value, int):
                 require(value >= 1, f.name, "must be a positive integer", value)
             else:
                 require_positive(f.name, value)
+        window = self.upload_window_mb
+        require(
+            window == 0 or MIN_UPLOAD_WINDOW_MB <= window <= MAX_UPLOAD_WINDOW_MB,
+            "upload_window_mb",
+            f"must be 0 (grown by gRPC) or {MIN_UPLOAD_WINDOW_MB:g} to {MAX_UPLOAD_WINDOW_MB:g}",
+            window,
+        )
         require(
             self.keepalive_time >= self.min_ping_interval,
             "keepalive_time",

@@ -747,7 +747,17 @@ def server_options(config: ServerConfig) -> list[tuple[str, int]]:
         ("grpc.max_connection_idle_ms", int(lim.connection_idle * ms)),
         ("grpc.max_connection_age_ms", int(lim.connection_age * ms)),
         ("grpc.max_connection_age_grace_ms", int(lim.connection_age_grace * ms)),
+        *upload_window_options(lim.upload_window_mb),
     ]
+
+
+def upload_window_options(window_mb: float) -> list[tuple[str, int]]:
+    """The options that fix each stream's receive window at ``window_mb`` (0: none, gRPC's
+    BDP probe grows it). gRPC takes a fixed window from ``lookahead_bytes`` only with the
+    probe off; the probe would otherwise raise it to 16 MiB per stream whatever the memory."""
+    if window_mb == 0:
+        return []
+    return [("grpc.http2.bdp_probe", 0), ("grpc.http2.lookahead_bytes", int(window_mb * (1 << 20)))]
 
 
 def check_tls_files(config: ServerConfig) -> None:
