@@ -252,6 +252,11 @@ def main() -> None:
         choices=("fedavg", "transfer", "rounds"),
         help="run one of the three measurements",
     )
+    parser.add_argument(
+        "--server-config",
+        metavar="TOML",
+        help="transfer: start the server with --config TOML (e.g. [limits] upload_window_mb = 0)",
+    )
     args = parser.parse_args()
     tune_malloc()  # this process is the robots: as the fedclient and fedsim.robot commands do
     run = {args.only} if args.only else {"fedavg", "transfer", "rounds"}
@@ -272,7 +277,9 @@ def main() -> None:
         ]
         if Path("/dev/shm").is_dir():
             ways.append(("/dev/shm", "state dir on tmpfs (transport)", ()))
+        config = ("--config", args.server_config) if args.server_config else ()
         for root, label, extra in ways:
+            extra = (*extra, *config)
             asyncio.run(bench_transfer(params, repeats, root, label, *extra))
             asyncio.run(bench_steady(params, 5, 2 if q else 4, root, *extra))
     if "rounds" in run:

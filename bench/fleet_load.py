@@ -203,6 +203,8 @@ def run_fleet(args: argparse.Namespace) -> int:
             tokens = dict(provision_tokens(state, ids))
             tokens.pop(OPERATOR)
         extra = ["--sync-updates"] if args.sync_updates else []
+        if args.server_config:
+            extra += ["--config", str(Path(args.server_config).resolve())]
         if args.auth == "none":
             extra += ["--auth", "none"]
         server = ServerProcess(
@@ -409,6 +411,11 @@ def main() -> int:
     p.add_argument("--auth", choices=["token", "none"], default="token")
     p.add_argument("--sync-updates", action="store_true", help="fsync each update (not grouped)")
     p.add_argument("--state-root", help="put the state dir under this directory (e.g. /dev/shm)")
+    p.add_argument(
+        "--server-config",
+        metavar="TOML",
+        help="start the server with --config TOML (e.g. [limits] upload_window_mb = 0)",
+    )
     p.add_argument("--json", help="also write the raw figures here")
     p.add_argument(
         "--separate",
