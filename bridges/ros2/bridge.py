@@ -18,11 +18,14 @@ of :mod:`bridges.realtime`; a real robot cannot teleport, so ``reset`` raises
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 from bridges.base import BridgeError, RobotState
@@ -101,6 +104,32 @@ def _profile(spec: QosSpec) -> QoSProfile:
     )
 
 
+PUBLICATION_MODE_VARIABLE = "RMW_FASTRTPS_PUBLICATION_MODE"
+
+
+@contextlib.contextmanager
+def asynchronous_publication() -> Iterator[None]:
+    """Within it, a new DDS participant of rmw_fastrtps publishes asynchronously, unless the
+    environment already sets :data:`PUBLICATION_MODE_VARIABLE` (the user's choice is kept);
+    the environment is as it was afterwards.
+
+    In rmw_fastrtps's default (synchronous) mode ``publish()`` sends in the caller's thread,
+    through Fast DDS's shared-memory transport to the readers on the same host. A reader's
+    process stopped (SIGSTOP, a debugger, a hung driver) while it holds that transport's lock
+    between processes blocks every ``publish()`` to the topic for ~1 s at a time, and the
+    healthy readers get nothing meanwhile: measured, 5 of 60 freezes stalled the bridge's
+    ``cmd_vel`` for 1.0-1.2 s, its zero included, and 0 of 60 in asynchronous mode (a Fast DDS
+    thread sends; ``publish()`` only queues). Other processes need nothing set."""
+    if PUBLICATION_MODE_VARIABLE in os.environ:
+        yield
+        return
+    os.environ[PUBLICATION_MODE_VARIABLE] = "ASYNCHRONOUS"
+    try:
+        yield
+    finally:
+        os.environ.pop(PUBLICATION_MODE_VARIABLE, None)
+
+
 class Ros2Bridge(RealtimeBridge):
     """A real (or simulated) base behind ROS 2 topics. Options: :class:`Ros2Config`."""
 
@@ -115,14 +144,15 @@ class Ros2Bridge(RealtimeBridge):
         except Exception as exc:  # rclpy's argument errors are RCLError / ValueError
             raise ValueError(f"bridge 'ros2': bad ROS arguments {config.ros_args}: {exc}") from exc
         try:
-            self._node = rclpy.create_node(
-                config.node_name,
-                namespace=config.namespace or None,
-                context=self._context,
-                parameter_overrides=(
-                    [Parameter("use_sim_time", value=True)] if config.use_sim_time else None
-                ),
-            )
+            with asynchronous_publication():  # (the participant is made with the first node)
+                self._node = rclpy.create_node(
+                    config.node_name,
+                    namespace=config.namespace or None,
+                    context=self._context,
+                    parameter_overrides=(
+                        [Parameter("use_sim_time", value=True)] if config.use_sim_time else None
+                    ),
+                )
             config = self._with_parameters(config)
             super().__init__(config)
             self.config = config

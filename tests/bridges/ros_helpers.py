@@ -31,13 +31,6 @@ from bridges.ros2 import Ros2Bridge
 from bridges.ros2.bridge import _TWIST_TYPES
 
 ENV = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "PYTHONUNBUFFERED": "1"}
-FROZEN_PEER_TRANSPORT = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-"""For a test that freezes a DDS process (SIGSTOP): Fast DDS's shared-memory transport then
-delays delivery to the *other* readers of a topic by up to a few seconds (until it gives up
-on the frozen reader's port), so a recorder would see the bridge's zero late although the
-bridge published it on time. Over UDP on loopback (what separate hosts use anyway) the frozen
-reader's full socket costs the others nothing. The test's process and its base must both use
-it (set it in ``os.environ`` before they start; :class:`Base` passes it on)."""
 PERIOD = 0.1
 _names = itertools.count()
 
@@ -48,12 +41,11 @@ class Base:
     def __init__(self, tmp_path: Path, *args: str) -> None:
         self.namespace = f"/fedrl_test_{os.getpid()}_{next(_names)}"
         self.log = tmp_path / f"{self.namespace.strip('/')}.log"
-        transport = {k: os.environ[k] for k in FROZEN_PEER_TRANSPORT if k in os.environ}
         with open(self.log, "wb") as fh:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "bridges.ros2.sim_base", "--namespace", self.namespace,
                  "--rate", "100", *args],
-                env={**ENV, **transport}, stdout=fh, stderr=subprocess.STDOUT,
+                env=ENV, stdout=fh, stderr=subprocess.STDOUT,
             )  # fmt: skip
 
     def bridge(self, *, heard: bool = True, **options: Any) -> Ros2Bridge:

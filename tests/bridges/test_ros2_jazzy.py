@@ -29,7 +29,7 @@ import rclpy.parameter_client
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
+from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Bool
 
@@ -319,12 +319,9 @@ def test_scan_ranges_from_an_offset_laser() -> None:
 
 
 def test_simulated_time_follows_the_clock_and_a_stopped_clock_stops_the_base(
-    tmp_path: Path, recorders: list[Recorder], monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, recorders: list[Recorder]
 ) -> None:
-    # Prepare: the PyBullet arena behind ROS 2, publishing its own clock, in lockstep (DDS
-    # over UDP: the test freezes it, see FROZEN_PEER_TRANSPORT)
-    for key, value in FROZEN_PEER_TRANSPORT.items():
-        monkeypatch.setenv(key, value)
+    # Prepare: the PyBullet arena behind ROS 2, publishing its own clock, in lockstep
     base = Base(
         tmp_path, "--world", "pybullet", "--clock", "--clock-topic", "clock_sim",
         "--cmd-vel-type", "twist_stamped",

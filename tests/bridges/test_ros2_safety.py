@@ -29,7 +29,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 pytest.importorskip("rclpy")
 
 from nav_msgs.msg import Odometry
-from ros_helpers import ENV, FROZEN_PEER_TRANSPORT, PERIOD, Base, Recorder, first_zero_after
+from ros_helpers import ENV, PERIOD, Base, Recorder, first_zero_after
 from std_msgs.msg import Bool
 
 from bridges import (
@@ -76,11 +76,8 @@ def recorder_for() -> Iterator[Any]:
 
 
 @pytest.fixture
-def blind_base(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Base]:
-    """A base 0.3 m from touching the +x wall of a 4 m square, its own timeout off; DDS over
-    UDP, as a test may freeze it (``FROZEN_PEER_TRANSPORT``)."""
-    for key, value in FROZEN_PEER_TRANSPORT.items():
-        monkeypatch.setenv(key, value)
+def blind_base(tmp_path: Path) -> Iterator[Base]:
+    """A base 0.3 m from touching the +x wall of a 4 m square, its own timeout off."""
     b = Base(tmp_path, "--cmd-timeout", "0", "--start", "1.5,0,0")
     yield b
     b.stop()
