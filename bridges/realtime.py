@@ -20,6 +20,19 @@ that command is **zero** whenever nobody is driving:
 * any exception in a step, and :meth:`~bridges.RobotBridge.close` (SIGINT / SIGTERM close the
   bridge through ``fedclient``): zero.
 
+**No blocking I/O under the stream's lock.** The stream's rules run under one lock
+(``self._cond``) that the receive thread, the steps and the watchdog share; the command they
+decide is put on the wire by a sender thread of the bridge's own, outside that lock. Sending
+can block (rclpy's ``publish`` with Fast DDS's shared-memory transport waits a second or two
+on a subscriber that is frozen holding a lock of the transport), and a send under the lock
+would freeze odometry, the emergency stop, the steps and the watchdog's zero with it. The
+stream hands each command to the sender in a one-slot mailbox: a newer command replaces one
+not sent yet, so after a stall the base gets the newest command at once, never a backlog.
+``close`` waits (up to :data:`_ZERO_WAIT`) for its zero to go out before it releases the
+transport; ``halt`` waits up to a control period (a send that blocks must not hold up the end
+of an episode or a failed step for longer); the watchdog's zeros only hand theirs over. A zero
+not sent by then still goes out next: only a newer command can replace it.
+
 A process that is SIGKILLed sends nothing more: the base's own command timeout is then the
 only thing that stops it, which is why it must be switched on (README, "Running on a real ROS 2
 robot").
@@ -76,6 +89,9 @@ _STALL_STEPS = 3
 stalled against something and is given up."""
 _WAIT_LOG_EVERY = 10.0
 """Seconds between the log lines of a wait for an operator or an emergency stop to clear."""
+_ZERO_WAIT = 2.0
+"""Seconds ``close`` waits (wall clock) for its zero command to be on the wire before it logs
+that it is not and releases the transport (a send that blocks: "No blocking I/O" above)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,10 +174,10 @@ class RealtimeConfig:
 
 
 class RealtimeBridge(RobotBridge):
-    """Base class: subclasses put commands on the wire (:meth:`_send`), turn an odometry sample
-    into a state (:meth:`_to_state`), call :meth:`_odometry_arrived`, :meth:`_note_contact`
-    and :meth:`_note_estop` from their receive thread, and call :meth:`_start_stream` once
-    their transport is up (the end of their ``__init__``)."""
+    """Base class: subclasses put commands on the wire (:meth:`_send`, on the sender thread),
+    turn an odometry sample into a state (:meth:`_to_state`), call :meth:`_odometry_arrived`,
+    :meth:`_note_contact` and :meth:`_note_estop` from their receive thread, and call
+    :meth:`_start_stream` once their transport is up (the end of their ``__init__``)."""
 
     can_reset = False
 
@@ -201,12 +217,26 @@ class RealtimeBridge(RobotBridge):
         self._clock_epoch = 0
         """Counts the clock's jumps back (:meth:`_clock_went_back`)."""
         self._clock_jump = ""
-        self._on_wire = _ZERO
+        self._handed = _ZERO
+        """The command last handed to the sender (sent, or about to be): the stream sends a
+        change of command at once, and the same command again at ``command_rate``."""
         self._next_send = -math.inf
         self._stopping = False
         self._stream: threading.Thread | None = None
         self._fault: BaseException | None = None
+        # the sender (see _sender_loop): the mailbox and the sequence numbers under self._cond
+        self._sender: threading.Thread | None = None
+        self._mailbox: tuple[float, float] | None = None
+        """The command handed over and not taken by the sender yet (one slot: newest wins)."""
+        self._handed_seq = 0
+        """Counts the commands handed to the sender (those replaced in the mailbox too)."""
+        self._settled_seq = 0
+        """The ``_handed_seq`` of the newest command the sender has finished sending (or
+        failed to): every command handed over up to it is on the wire or replaced."""
+        self._on_wire = _ZERO
+        """The command the sender last put on the wire (a send that succeeded)."""
         self._sends = 0
+        """Sends that succeeded (:attr:`commands_sent`)."""
         # emergency stop and operator status
         self._estop = False
         self._estop_presses = 0
@@ -327,7 +357,9 @@ class RealtimeBridge(RobotBridge):
 
     @abstractmethod
     def _send(self, linear: float, angular: float) -> None:
-        """Put one velocity command on the wire (called with the stream's lock held)."""
+        """Put one velocity command on the wire. Called only from the bridge's sender thread,
+        one call at a time, without the stream's lock (it may block, and may raise: a failure
+        latches the ``fault`` status and fails the next step)."""
 
     @abstractmethod
     def _to_state(self, sample: Any, collided: bool) -> RobotState:
@@ -340,13 +372,18 @@ class RealtimeBridge(RobotBridge):
     # -- the command stream ----------------------------------------------------------------------
 
     def _start_stream(self) -> None:
-        """Start re-sending the command in force (zero until a step says otherwise)."""
+        """Start re-sending the command in force (zero until a step says otherwise), and the
+        sender thread that puts it on the wire."""
         with self._cond:
             if self._stream is not None:
                 return
+            self._sender = threading.Thread(
+                target=self._sender_loop, name=f"{self.name}-sender", daemon=True
+            )
             self._stream = threading.Thread(
                 target=self._stream_loop, name=f"{self.name}-commands", daemon=True
             )
+        self._sender.start()
         self._stream.start()
 
     def _effective(self, now: float) -> tuple[float, float]:
@@ -374,21 +411,66 @@ class RealtimeBridge(RobotBridge):
         """Subclass hook: a sensor the observation needs that is missing or stale (lock held)."""
         return None
 
-    def _transmit(self, command: tuple[float, float], now: float) -> None:
-        """Put ``command`` on the wire (lock held); a failure is kept for the next step."""
+    def _transmit(self, command: tuple[float, float], now: float) -> int | None:
+        """Hand ``command`` to the sender to put on the wire (lock held; it does not wait for
+        the send). It replaces a command not sent yet. Returns its sequence number for
+        :meth:`_await_sent` (``None``: the bridge is closing and sends nothing more)."""
         if self._stopping:
-            return
+            return None
         self._next_send = now + 1.0 / self._rt.command_rate
-        try:
-            self._send(*command)
-        except Exception as exc:
-            if self._fault is None:
-                log.error("bridge %s: cannot send commands: %s", self.name, exc)
-                self._fault = exc
-                self._set_status_locked("fault", f"cannot send commands: {exc}")
+        self._handed = self._mailbox = command
+        self._handed_seq += 1
+        self._cond.notify_all()
+        return self._handed_seq
+
+    def _sender_loop(self) -> None:
+        """The sender thread: put each command handed over on the wire, in the order handed,
+        outside the lock (a send that blocks holds up nothing but the sends after it). A
+        failure is kept for the next step, as the ``fault`` status. It ends once the bridge
+        is closing and the last command handed over (close's zero) went out."""
+        while True:
+            with self._cond:
+                while self._mailbox is None and not self._stopping:
+                    self._cond.wait()
+                if self._mailbox is None:
+                    return
+                command, seq = self._mailbox, self._handed_seq
+                self._mailbox = None
+            problem: Exception | None = None
+            try:
+                self._send(*command)
+            except Exception as exc:
+                problem = exc
+            with self._cond:
+                if problem is None:
+                    self._on_wire = command
+                    self._sends += 1
+                elif self._fault is None:
+                    log.error("bridge %s: cannot send commands: %s", self.name, problem)
+                    self._fault = problem
+                    self._set_status_locked("fault", f"cannot send commands: {problem}")
+                self._settled_seq = seq
+                self._cond.notify_all()  # (a step ends on a fault; halt and close wait)
+
+    def _await_sent(self, seq: int | None, timeout: float, what: str) -> None:
+        """Wait (lock not held) up to ``timeout`` wall-clock seconds for the sender to finish
+        with command ``seq`` (``what``'s zero) or a newer one; log when it does not in time."""
+        if seq is None:
             return
-        self._on_wire = command
-        self._sends += 1
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._settled_seq < seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    log.warning(
+                        "bridge %s: the zero command of %s is not on the wire after %.2f s "
+                        "(sending blocks); it goes out as soon as the transport takes it",
+                        self.name,
+                        what,
+                        timeout,
+                    )
+                    return
+                self._cond.wait(remaining)
 
     def _stream_loop(self) -> None:
         with self._cond:
@@ -397,7 +479,7 @@ class RealtimeBridge(RobotBridge):
                 command = self._effective(now)
                 due = now >= self._next_send - _EPSILON  # (a simulated clock's rounding)
                 resend = due and not self._waiting_for_step(now)
-                if command != self._on_wire or resend:
+                if command != self._handed or resend:
                     self._transmit(command, now)
                 wake = self._next_send  # staleness is checked at least this often
                 if self._lease > now:
@@ -411,10 +493,13 @@ class RealtimeBridge(RobotBridge):
         return self._lockstep and self._wanted != _ZERO and now >= self._step_end - _EPSILON
 
     def _halt(self) -> None:
+        """Zero at once; returns once it is on the wire, or after a control period of a send
+        that blocks (a step that fails halts: it must not wait for the transport any longer)."""
         with self._cond:
             self._wanted, self._lease = _ZERO, -math.inf
-            self._transmit(_ZERO, self._now())
+            seq = self._transmit(_ZERO, self._now())
             self._cond.notify_all()
+        self._await_sent(seq, self.period, "halt")
 
     # -- status ----------------------------------------------------------------------------------
 
@@ -552,13 +637,18 @@ class RealtimeBridge(RobotBridge):
         return state
 
     def _close(self) -> None:
+        self._start_stream()  # (the sender sends the zero, also for a bridge that never ran)
         with self._cond:
             self._wanted, self._lease = _ZERO, -math.inf
-            self._transmit(_ZERO, self._now())  # leave the base stopped
+            seq = self._transmit(_ZERO, self._now())  # leave the base stopped
             self._stopping = True
             self._cond.notify_all()
-        if self._stream is not None and self._stream is not threading.current_thread():
+        self._await_sent(seq, _ZERO_WAIT, "close")
+        here = threading.current_thread()
+        if self._stream is not None and self._stream is not here:
             self._stream.join(timeout=2.0)
+        if self._sender is not None and self._sender is not here:
+            self._sender.join(timeout=0.5)  # (it is done, unless a send blocks: logged above)
         self._shutdown()
 
     @abstractmethod
