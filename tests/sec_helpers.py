@@ -2,19 +2,39 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator, Sequence
+from contextlib import asynccontextmanager
 from typing import Any
 
 import grpc
 import numpy as np
+import pytest
 from fed_helpers import Model
 
 from fedrl.codec import iter_chunks, prepare
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import meta_to_pb
+from fedserver.limits import TransferQueue
 
 Metadata = Sequence[tuple[str, str]] | None
+
+
+def note_transfer_memory_held(monkeypatch: pytest.MonkeyPatch) -> asyncio.Event:
+    """An event set whenever a transfer takes room in a ``TransferQueue`` (an upload holds the
+    upload memory): a test waits on it instead of guessing how long a header takes to get in."""
+    holding = asyncio.Event()
+    hold_within = TransferQueue.hold_within
+
+    @asynccontextmanager
+    async def noted(queue: TransferQueue, *args: Any) -> AsyncIterator[None]:
+        async with hold_within(queue, *args):
+            holding.set()
+            yield
+
+    monkeypatch.setattr(TransferQueue, "hold_within", noted)
+    return holding
 
 
 def upload_messages(model: Model, chunk: int = 256, **fields: Any) -> list[pb.UpdateChunk]:

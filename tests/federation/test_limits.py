@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from typing import Any
 
 import grpc
@@ -15,7 +13,7 @@ import numpy as np
 import pytest
 from faultproxy import FaultProxy
 from fed_helpers import Model, make_model
-from sec_helpers import upload_messages
+from sec_helpers import note_transfer_memory_held, upload_messages
 
 from fedclient.client import FederationClient, PermissionDeniedError
 from fedrl.v1 import federation_pb2 as pb
@@ -274,16 +272,7 @@ async def test_an_upload_past_the_upload_memory_waits_its_turn_then_is_refused(
     # Prepare: room for one 1 MiB upload; "first" sends half of its update and holds it
     model = {"w": np.zeros(1 << 18, np.float32)}
     limits = Limits(upload_memory_mb=1.5, upload_queue_wait=wait)
-    holding = asyncio.Event()  # set once an upload holds the upload memory
-    hold_within = TransferQueue.hold_within
-
-    @asynccontextmanager
-    async def noted(queue: TransferQueue, *args: Any) -> AsyncIterator[None]:
-        async with hold_within(queue, *args):
-            holding.set()
-            yield
-
-    monkeypatch.setattr(TransferQueue, "hold_within", noted)
+    holding = note_transfer_memory_held(monkeypatch)  # set once an upload holds the memory
     async with server_factory(rounds=2, min_clients=2, limits=limits) as srv:
         await srv.publish_initial(model)
         for name in ("first", "second"):

@@ -6,16 +6,14 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from typing import Any
 
 import numpy as np
 import pytest
-from sec_helpers import upload_messages
+from sec_helpers import note_transfer_memory_held, upload_messages
 
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedserver.config import Limits, ServerConfig
-from fedserver.limits import TransferQueue
 from fedserver.transport import server_options
 
 _MIB = 1 << 20
@@ -30,16 +28,7 @@ async def test_a_waiting_upload_sends_no_more_than_the_window_ahead(
     # "second" waits in the queue and the server reads none of its data
     model = {"w": np.zeros(4 << 20, np.float32)}
     limits = Limits(upload_memory_mb=20, upload_queue_wait=30, upload_window_mb=window_mb)
-    holding = asyncio.Event()
-    hold_within = TransferQueue.hold_within
-
-    @asynccontextmanager
-    async def noted(queue: TransferQueue, *args: Any) -> AsyncIterator[None]:
-        async with hold_within(queue, *args):
-            holding.set()
-            yield
-
-    monkeypatch.setattr(TransferQueue, "hold_within", noted)
+    holding = note_transfer_memory_held(monkeypatch)  # set once an upload holds the memory
     async with server_factory(rounds=2, min_clients=2, limits=limits) as srv:
         await srv.publish_initial(model)
         for name in ("first", "second"):
