@@ -15,7 +15,9 @@
 
 Robots authenticate with tokens (the server's default); the operator uploads the initial model.
 
-Run: ``python bench/bench_federation.py [--quick] [--only fedavg|transfer|rounds]``.
+Run: ``python bench/bench_federation.py [--quick] [--only fedavg|transfer|rounds]
+[--tmpfs DIR]``. The tmpfs way uses ``/dev/shm`` unless ``--tmpfs`` names another; its
+mount's ``huge=`` option is printed with it (README: a tmpfs state dir wants huge pages).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from benchlib import (
 
 from fedclient.client import FederationClient
 from fedrl.memory import tune_malloc
+from fedserver.mounts import mount_of
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -257,6 +260,13 @@ def main() -> None:
         metavar="TOML",
         help="transfer: start the server with --config TOML (e.g. [limits] upload_window_mb = 0)",
     )
+    parser.add_argument(
+        "--tmpfs",
+        metavar="DIR",
+        default="/dev/shm",
+        help="transfer: the tmpfs for the third way (default /dev/shm; e.g. one mounted with "
+        "-o huge=within_size)",
+    )
     args = parser.parse_args()
     tune_malloc()  # this process is the robots: as the fedclient and fedsim.robot commands do
     run = {args.only} if args.only else {"fedavg", "transfer", "rounds"}
@@ -275,8 +285,9 @@ def main() -> None:
             (None, "state dir on disk, group commit (default)", ()),
             (None, "state dir on disk, --sync-updates", ("--sync-updates",)),
         ]
-        if Path("/dev/shm").is_dir():
-            ways.append(("/dev/shm", "state dir on tmpfs (transport)", ()))
+        if Path(args.tmpfs).is_dir():
+            label = f"state dir on tmpfs (transport), {_describe(args.tmpfs)}"
+            ways.append((args.tmpfs, label, ()))
         config = ("--config", args.server_config) if args.server_config else ()
         for root, label, extra in ways:
             extra = (*extra, *config)
@@ -287,6 +298,13 @@ def main() -> None:
             bench_rounds(clients_n=10, params=100_000 if q else 1_000_000, rounds=3 if q else 10)
         )
     print(machine_speed())
+
+
+def _describe(path: str) -> str:
+    """``tmpfs at /dev/shm, huge=never``: whether the tmpfs keeps its files in 4 KiB pages
+    decides much of an upload's time (fedserver.mounts)."""
+    mount = mount_of(path)
+    return mount.describe() if mount else path
 
 
 if __name__ == "__main__":

@@ -20,7 +20,13 @@ This prints both, for 4 KiB pages and for transparent huge pages, and the settin
 them. (On the VM of 2026-12-17 a 4 KiB fault cost ~4 us either way; huge pages cost a sixth
 of that when reused at once, and more than 4 KiB pages when the host had taken them back.)
 
-    python bench/bench_machine.py [--mb 40] [--repeats 5] [--idle 3]
+With ``--files DIR ...`` it also times what an update's file costs in each directory: a new
+file written in 1 MiB writes (as the server writes an upload), the same file overwritten (a
+spare file reused), and the file mapped and read once (the coordinator's pass). A tmpfs in
+4 KiB pages (the default ``huge=never``, as ``/dev/shm``) was the slowest of ext4, that and a
+tmpfs mounted with ``huge=within_size`` on 2026-12-18 (fedserver/mounts.py).
+
+    python bench/bench_machine.py [--mb 40] [--repeats 5] [--idle 3] [--files DIR ...]
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from fedserver.mounts import mount_of
 
 _PAGE = mmap.PAGESIZE
 
@@ -103,6 +111,36 @@ def loopback_round_trip(n: int = 20_000) -> float:
     return elapsed / n * 1e6
 
 
+def file_costs(directory: Path, nbytes: int, repeats: int) -> tuple[float, float, float]:
+    """Median seconds to write a new ``nbytes`` file in 1 MiB writes, to overwrite it, and
+    to map it and read it once, in ``directory``."""
+    chunk = os.urandom(min(1 << 20, nbytes))
+    path = directory / f".bench-machine-{os.getpid()}"
+    new: list[float] = []
+    again: list[float] = []
+    read: list[float] = []
+    try:
+        for _ in range(repeats):
+            path.unlink(missing_ok=True)
+            for times in (new, again):
+                start = time.perf_counter()
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+                try:
+                    for _ in range(nbytes // len(chunk)):
+                        os.write(fd, chunk)
+                    times.append(time.perf_counter() - start)
+                    if times is again:
+                        start = time.perf_counter()
+                        with mmap.mmap(fd, 0, access=mmap.ACCESS_READ) as m:
+                            np.frombuffer(m, dtype=np.uint64).sum()  # one pass (wrapping)
+                        read.append(time.perf_counter() - start)
+                finally:
+                    os.close(fd)
+    finally:
+        path.unlink(missing_ok=True)
+    return statistics.median(new), statistics.median(again), statistics.median(read)
+
+
 def _setting(path: str) -> str:
     try:
         return Path(path).read_text().strip()
@@ -120,7 +158,18 @@ def main() -> None:
         default=3.0,
         help="seconds the memory stays freed before a 'fresh' run",
     )
+    parser.add_argument(
+        "--files",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="DIR",
+        help="also time a --mb file written, overwritten and read back in each DIR",
+    )
     args = parser.parse_args()
+    for directory in args.files:
+        if not directory.is_dir():
+            parser.error(f"--files: {directory} is not a directory")
     nbytes = args.mb << 20
     print(
         f"machine: {platform.machine()} {os.cpu_count()} cores, kernel {platform.release()}; "
@@ -161,6 +210,16 @@ def main() -> None:
                 f"  {'huge pages' if huge else '4 KiB pages'}, {label:20s} "
                 f"{statistics.median(per):7.1f} ({min(per):.1f}-{max(per):.1f})"
             )
+    if args.files:
+        print(f"\nA {args.mb} MiB file, {args.repeats} times each, median ms")
+    for directory in args.files:
+        mount = mount_of(directory)
+        new, again, read = file_costs(directory, nbytes, args.repeats)
+        print(
+            f"  {directory!s:24s} ({mount.describe() if mount else '?'}): "
+            f"written new {new * 1e3:.1f}, overwritten {again * 1e3:.1f}, "
+            f"mapped and read {read * 1e3:.1f}"
+        )
 
 
 if __name__ == "__main__":

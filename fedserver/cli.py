@@ -30,6 +30,7 @@ from fedrl.options import parse_key_value
 from fedserver.config import FileOptionError, ServerConfig, build_config
 from fedserver.coordinator import Coordinator, load_initial_model
 from fedserver.logfmt import configure, log_event
+from fedserver.mounts import mount_of
 from fedserver.sampling import parse_sample
 from fedserver.store import Arrays, StateStore
 from fedserver.strategies import describe_strategies, make_strategy, parameter_help
@@ -235,6 +236,22 @@ def _check_files(args: argparse.Namespace, config: ServerConfig) -> Arrays | Non
     return None if config.initial_model is None else load_initial_model(config.initial_model)
 
 
+def _note_small_pages(state_dir: str | os.PathLike[str]) -> None:
+    """Say so when the state dir is a tmpfs in 4 KiB pages: every update's file then costs
+    ~2x what it does on ext4 and ~4x what it does on a tmpfs with huge pages
+    (:mod:`fedserver.mounts`)."""
+    mount = mount_of(state_dir)
+    if mount is not None and mount.small_pages:
+        log_event(
+            log,
+            "state_dir_small_pages",
+            state_dir=str(state_dir),
+            mount=mount.describe(),
+            note="a tmpfs in 4 KiB pages makes each update's file slower to write and read "
+            "than on ext4; mount it with -o huge=within_size (see the README)",
+        )
+
+
 async def run(
     config: ServerConfig,
     *,
@@ -260,6 +277,7 @@ async def run(
                 f"{_option(args, 'metrics_port')} (address in use or not available)"
             ) from exc
     store = StateStore(config.state_dir, sync_updates=config.sync_updates)
+    _note_small_pages(config.state_dir)
     coordinator = Coordinator(config, strategy, store, metrics=metrics, initial_model=initial_model)
     upstream = None
     if config.upstream is not None:  # a site server (fedserver.upstream)
