@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from fedrl.pem import tls_file_problem
+
 
 @dataclass(frozen=True, kw_only=True, repr=False)
 class ClientCredentials:
@@ -52,12 +54,18 @@ class ClientCredentials:
         tls_server_name: str | None = None,
         token_file: Path | None = None,
     ) -> ClientCredentials:
-        """Read the named files; errors name the file."""
+        """Read the named files; errors name the file, and a TLS file that is no PEM (or a
+        key that is not the certificate's) is one too, not a connection that never comes up."""
         token = _read(token_file)
+        ca, cert, key = _read(tls_ca), _read(tls_cert), _read(tls_key)
+        problem = tls_file_problem(ca=tls_ca, cert=tls_cert, key=tls_key)
+        if problem is not None:
+            role, path, reason = problem
+            raise ValueError(f"tls_{role} {path}: {reason}")
         return cls(
-            tls_ca=_read(tls_ca),
-            tls_cert=_read(tls_cert),
-            tls_key=_read(tls_key),
+            tls_ca=ca,
+            tls_cert=cert,
+            tls_key=key,
             tls_server_name=tls_server_name,
             token=None if token is None else token.decode().strip(),
         )

@@ -226,7 +226,7 @@ def _file_error(args: argparse.Namespace, exc: FileOptionError) -> str:
     return f"{_option(args, exc.key)} {exc.path}: {exc.reason}"
 
 
-def _check_files(args: argparse.Namespace, config: ServerConfig) -> Arrays | None:
+def _check_files(config: ServerConfig) -> Arrays | None:
     """The TLS files and the initial model checked (the model read), before the state
     directory is opened: ``FileOptionError`` if one cannot be used."""
     if config.tls:
@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"fedserver: error: {exc}", file=sys.stderr)
             return 2
     try:
-        initial_model = _check_files(args, config)
+        initial_model = _check_files(config)
     except FileOptionError as exc:
         print(f"fedserver: error: {_file_error(args, exc)}", file=sys.stderr)
         return 2

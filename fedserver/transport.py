@@ -20,7 +20,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import ssl
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar, cast
@@ -30,6 +29,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
 from fedrl.codec import Assembler, PayloadError, iter_chunk_parts, validate_meta
+from fedrl.pem import tls_file_problem
 from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
@@ -763,38 +763,19 @@ def upload_window_options(window_mb: float) -> list[tuple[str, int]]:
 def check_tls_files(config: ServerConfig) -> None:
     """Check the server's certificate, its key and the client CA before binding, so that a
     broken file is reported as that (``FileOptionError``) and not as a port gRPC could not
-    bind: each must be readable PEM, and the key the certificate's."""
+    bind: each must be readable PEM, and the key the certificate's (:mod:`fedrl.pem`)."""
     if config.tls_cert is None or config.tls_key is None:
         return
-    files = {"tls_cert": config.tls_cert, "tls_key": config.tls_key}
-    if config.client_ca is not None:
-        files["client_ca"] = config.client_ca
-    data = {}
-    for key, path in files.items():
-        try:
-            data[key] = path.read_bytes()
-        except OSError as exc:
-            raise FileOptionError(key, path, f"cannot read it: {exc.strerror or exc}") from None
-    for key in ("tls_cert", "client_ca"):
-        if key in data:
-            try:  # (parses every PEM certificate of the text; refuses one without any)
-                ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT).load_verify_locations(
-                    cadata=data[key].decode("latin-1")
-                )
-            except ssl.SSLError:
-                raise FileOptionError(key, files[key], "not a PEM certificate") from None
-    try:  # (a password callback: an encrypted key fails here rather than prompting)
-        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(
-            config.tls_cert, config.tls_key, password=lambda: b""
-        )
-    except ssl.SSLError as exc:
-        if exc.reason == "KEY_VALUES_MISMATCH":
-            raise FileOptionError(
-                "tls_key", config.tls_key, f"does not match the certificate {config.tls_cert}"
-            ) from None
-        raise FileOptionError(
-            "tls_key", config.tls_key, "not a PEM private key (or an encrypted one)"
-        ) from None
+    problem = tls_file_problem(
+        ca=config.client_ca, cert=config.tls_cert, key=config.tls_key, server=True
+    )
+    if problem is not None:
+        role, path, reason = problem
+        raise FileOptionError(_TLS_KEYS[role], path, reason)
+
+
+_TLS_KEYS = {"ca": "client_ca", "cert": "tls_cert", "key": "tls_key"}
+"""The server's option for each of :func:`fedrl.pem.tls_file_problem`'s roles."""
 
 
 def _server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:

@@ -62,6 +62,7 @@ import numpy.typing as npt
 
 from fedrl.errors import Refusal
 from fedrl.files import write_atomic
+from fedrl.pem import tls_file_problem
 from fedserver.config import UpstreamConfig, check_site_strategy
 from fedserver.logfmt import log_event
 from fedserver.store import read_tensors, write_tensors_atomic
@@ -204,10 +205,16 @@ def read_credentials(config: UpstreamConfig) -> UplinkCredentials:
     text = None if token is None else token.decode().strip()
     if text is not None and (not text or any(c.isspace() for c in text)):
         raise ValueError(f"{config.token_file}: the upstream token is empty or has whitespace")
+    ca, cert, key = read(config.tls_ca), read(config.tls_cert), read(config.tls_key)
+    # (PEM checked here: gRPC would only find a broken one at each handshake, and retry)
+    problem = tls_file_problem(ca=config.tls_ca, cert=config.tls_cert, key=config.tls_key)
+    if problem is not None:
+        role, path, reason = problem
+        raise ValueError(f"upstream tls_{role} {path}: {reason}")
     return UplinkCredentials(
-        tls_ca=read(config.tls_ca),
-        tls_cert=read(config.tls_cert),
-        tls_key=read(config.tls_key),
+        tls_ca=ca,
+        tls_cert=cert,
+        tls_key=key,
         tls_server_name=config.tls_server_name,
         token=text,
     )
