@@ -33,6 +33,16 @@ transport; ``halt`` waits up to a control period (a send that blocks must not ho
 of an episode or a failed step for longer); the watchdog's zeros only hand theirs over. A zero
 not sent by then still goes out next: only a newer command can replace it.
 
+Status listeners (:meth:`RealtimeBridge.add_status_listener`) are kept off that lock the same
+way: a status change is only recorded under it, and a status thread of the bridge's own calls
+the listeners, one change at a time and in order, without it. A listener may block (the
+``ros2`` bridge publishes each change on ``status_topic``, a DDS publish that can block like a
+command's; a user's may do anything): it holds up nothing but the listeners' calls after it. At
+most :data:`_STATUS_BACKLOG` changes wait for a listener that blocks; older ones are dropped
+(logged), so one stuck for good cannot grow the backlog without bound. ``close`` gives the
+listeners the changes still pending (it waits up to :data:`_STATUS_WAIT`, then logs what it
+drops) before it releases the transport.
+
 A process that is SIGKILLed sends nothing more: the base's own command timeout is then the
 only thing that stops it, which is why it must be switched on (README, "Running on a real ROS 2
 robot").
@@ -59,6 +69,7 @@ import math
 import threading
 import time
 from abc import abstractmethod
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -92,6 +103,12 @@ _WAIT_LOG_EVERY = 10.0
 _ZERO_WAIT = 2.0
 """Seconds ``close`` waits (wall clock) for its zero command to be on the wire before it logs
 that it is not and releases the transport (a send that blocks: "No blocking I/O" above)."""
+_STATUS_BACKLOG = 100
+"""Status changes kept for the listeners while one of them blocks; when more come, the oldest
+are dropped (and counted in the log): the newest are what an operator needs."""
+_STATUS_WAIT = 1.0
+"""Seconds ``close`` waits (wall clock) for the status listeners to be given the changes still
+pending; it then logs what they missed, and drops it."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -241,8 +258,20 @@ class RealtimeBridge(RobotBridge):
         self._estop = False
         self._estop_presses = 0
         self._status = BridgeStatus(state="ok")
-        self._status_listeners: list[Callable[[BridgeStatus], None]] = []
         self._recovering = False
+        # the status thread (see _status_loop): all under self._status_cond, which may be taken
+        # with self._cond held (never the other way round); listeners run under neither
+        self._status_cond = threading.Condition(threading.Lock())
+        self._status_listeners: list[Callable[[BridgeStatus], None]] = []
+        self._status_thread: threading.Thread | None = None
+        self._status_backlog: deque[BridgeStatus] = deque()
+        """The status changes not given to the listeners yet, oldest first."""
+        self._status_dropped = 0
+        """Changes dropped from a full backlog since the status thread last logged it."""
+        self._status_closing = False
+        """``close`` is giving the listeners the last changes: the status thread then ends."""
+        self._status_ended = False
+        """``close`` is done with the listeners: no change is recorded for them any more."""
 
     @property
     def robot_radius(self) -> float:
@@ -265,8 +294,22 @@ class RealtimeBridge(RobotBridge):
         return self._sends
 
     def add_status_listener(self, listener: Callable[[BridgeStatus], None]) -> None:
-        """Call ``listener(status)`` (from whichever thread changes it) on every status change."""
-        self._status_listeners.append(listener)
+        """Call ``listener(status)`` on every status change from now on, in the order of the
+        changes.
+
+        Listeners are called from the bridge's status thread (``<name>-status``), one call at a
+        time, never from the thread that changed the status and never under the lock of the
+        bridge's safety rules: a listener may block (publish, log, write) without delaying a
+        step, an emergency stop or the lost-odometry stop, only the listeners' calls after it
+        (the other listeners' for the same change too). The bridge's :attr:`status` may have
+        changed again by the time a listener runs: use its argument. While a listener blocks,
+        at most :data:`_STATUS_BACKLOG` (100) changes wait for it (the oldest are dropped,
+        logged). ``close`` gives the listeners the changes still pending, waiting up to
+        :data:`_STATUS_WAIT` (1 s) for them; none is called after ``close`` returns, unless one
+        was still blocked then (it is logged; the changes it has not got are dropped). An
+        exception in a listener is logged and ignored."""
+        with self._status_cond:
+            self._status_listeners.append(listener)
 
     # -- called by the receive thread ------------------------------------------------------------
 
@@ -377,12 +420,16 @@ class RealtimeBridge(RobotBridge):
         with self._cond:
             if self._stream is not None:
                 return
+            self._status_thread = threading.Thread(
+                target=self._status_loop, name=f"{self.name}-status", daemon=True
+            )
             self._sender = threading.Thread(
                 target=self._sender_loop, name=f"{self.name}-sender", daemon=True
             )
             self._stream = threading.Thread(
                 target=self._stream_loop, name=f"{self.name}-commands", daemon=True
             )
+        self._status_thread.start()
         self._sender.start()
         self._stream.start()
 
@@ -508,15 +555,70 @@ class RealtimeBridge(RobotBridge):
             self._set_status_locked(state, detail)
 
     def _set_status_locked(self, state: str, detail: str = "") -> None:
+        """Change the status (lock held) and hand the change to the status thread, which
+        calls the listeners without the lock (:meth:`_status_loop`)."""
         new = BridgeStatus(state=state, detail=detail)
         if new == self._status:
             return
         self._status = new
-        for listener in self._status_listeners:
-            try:
-                listener(new)
-            except Exception:  # an operator display must never stop the robot
-                log.exception("bridge %s: status listener failed", self.name)
+        with self._status_cond:
+            if self._status_ended:
+                return
+            if len(self._status_backlog) >= _STATUS_BACKLOG:
+                self._status_backlog.popleft()  # (a listener blocks: keep the newest)
+                self._status_dropped += 1
+            self._status_backlog.append(new)
+            self._status_cond.notify_all()
+
+    def _status_loop(self) -> None:
+        """The status thread: give each status change to every listener, in the order of the
+        changes, without any of the bridge's locks (a listener that blocks holds up nothing
+        but the calls after it). It ends once the bridge is closing and no change is left."""
+        while True:
+            with self._status_cond:
+                while not self._status_backlog and not self._status_closing:
+                    self._status_cond.wait()
+                if not self._status_backlog:
+                    return
+                status = self._status_backlog.popleft()
+                dropped, self._status_dropped = self._status_dropped, 0
+                listeners = tuple(self._status_listeners)
+            if dropped:
+                log.warning(
+                    "bridge %s: a status listener blocked: the %d oldest status change(s) "
+                    "waiting for it were dropped (the newest %d kept)",
+                    self.name,
+                    dropped,
+                    _STATUS_BACKLOG,
+                )
+            for listener in listeners:
+                try:
+                    listener(status)
+                except Exception:  # an operator display must never stop the robot
+                    log.exception("bridge %s: status listener failed", self.name)
+
+    def _stop_status(self) -> None:
+        """Let the status thread give the listeners the changes still pending and end; wait
+        up to :data:`_STATUS_WAIT` for it (lock not held), then drop what is left, logged."""
+        with self._status_cond:
+            self._status_closing = True
+            self._status_cond.notify_all()
+        thread = self._status_thread
+        if thread is None or thread is threading.current_thread():
+            return  # (a listener that closes the bridge: its thread goes on once it returns)
+        thread.join(timeout=_STATUS_WAIT)
+        with self._status_cond:
+            self._status_ended = True
+            left = len(self._status_backlog)
+            self._status_backlog.clear()
+        if thread.is_alive():
+            log.warning(
+                "bridge %s: a status listener still blocks after %.1f s at close; %d status "
+                "change(s) it has not got are dropped",
+                self.name,
+                _STATUS_WAIT,
+                left,
+            )
 
     # -- RobotBridge hooks -----------------------------------------------------------------------
 
@@ -649,6 +751,9 @@ class RealtimeBridge(RobotBridge):
             self._stream.join(timeout=2.0)
         if self._sender is not None and self._sender is not here:
             self._sender.join(timeout=0.5)  # (it is done, unless a send blocks: logged above)
+        # the status changes until now reach the listeners before the transport is released
+        # (the ros2 bridge's last, STALE status then comes after them)
+        self._stop_status()
         self._shutdown()
 
     @abstractmethod

@@ -28,7 +28,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from bridges.base import BridgeError, RobotState
+from bridges.base import BridgeError, BridgeStatus, RobotState
 from bridges.geometry import Pose2D, ray_angles, wrap_angle, yaw_from_quaternion
 from bridges.options import build_options
 from bridges.realtime import RealtimeBridge
@@ -45,6 +45,7 @@ try:
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.clock import Clock
     from rclpy.clock_type import ClockType
+    from rclpy.duration import Duration
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
@@ -78,6 +79,9 @@ _LOG_EVERY = 500
 _UNHEARD_GRACE = 3.0
 """Seconds from a bridge's first motion command before it warns that nothing subscribes to
 ``cmd_vel`` (DDS discovery of a base can take a second or two, longer on a loaded host)."""
+_STATUS_ACK_WAIT = 0.5
+"""Seconds ``close`` waits for the status subscribers to acknowledge the last, STALE status
+(reliable ``status_qos``) before it destroys the node (a frozen subscriber never does)."""
 
 
 def _seconds(stamp: tuple[int, int]) -> float:
@@ -231,8 +235,9 @@ class Ros2Bridge(RealtimeBridge):
                 DiagnosticArray, config.status_topic, _profile(config.qos("status_qos"))
             )
             steady = Clock(clock_type=ClockType.STEADY_TIME)
-            node.create_timer(config.status_period, self._publish_status, clock=steady)
-            self.add_status_listener(lambda _status: self._publish_status())
+            # (a lambda: a newer rclpy passes a TimerInfo to a callback that takes an argument)
+            node.create_timer(config.status_period, lambda: self._publish_status(), clock=steady)
+            self.add_status_listener(self._publish_status)  # (on the bridge's status thread)
         self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
         self._executor.add_node(node)
         self._spinner = threading.Thread(
@@ -589,10 +594,13 @@ class Ros2Bridge(RealtimeBridge):
 
     # -- operator status -------------------------------------------------------------------------
 
-    def _publish_status(self) -> None:
+    def _publish_status(self, status: BridgeStatus | None = None) -> None:
+        """Publish ``status`` (a change, from the status thread) or, by default, the status
+        now (the periodic timer; the last, STALE one at shutdown)."""
         if self._status_pub is None or not self._context.ok():
             return
-        status = self.status
+        if status is None:
+            status = self.status
         level = _LEVELS.get(status.state)
         if level is None:
             level = DiagnosticStatus.WARN if status.state in _WARN else DiagnosticStatus.ERROR
@@ -625,6 +633,13 @@ class Ros2Bridge(RealtimeBridge):
 
     def _shutdown(self) -> None:
         self._publish_status()  # a last, STALE one: operators see the bridge went away
+        if self._status_pub is not None:
+            # publish() only queued it (asynchronous mode): give it a moment to be delivered
+            # before the participant goes; measured, about 1 close in 4 lost it otherwise
+            try:
+                self._status_pub.wait_for_all_acked(Duration(seconds=_STATUS_ACK_WAIT))
+            except Exception as exc:  # a status message must never stop the robot
+                log.debug("last status not acknowledged: %s", exc)
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._context.try_shutdown()
