@@ -79,9 +79,15 @@ _LOG_EVERY = 500
 _UNHEARD_GRACE = 3.0
 """Seconds from a bridge's first motion command before it warns that nothing subscribes to
 ``cmd_vel`` (DDS discovery of a base can take a second or two, longer on a loaded host)."""
-_STATUS_ACK_WAIT = 0.5
-"""Seconds ``close`` waits for the status subscribers to acknowledge the last, STALE status
-(reliable ``status_qos``) before it destroys the node (a frozen subscriber never does)."""
+_DELIVERY_WAIT = 0.3
+"""Seconds ``close`` gives its last zero command and its last (STALE) status to go out before
+it destroys the node. In asynchronous mode ``publish()`` only queues, and a participant
+destroyed meanwhile drops what its sending thread has not sent yet: measured (2026-12-18,
+status topic off), 1 close in 30 left the base's last command the driving one, and with the
+status topic on the STALE status was lost in about 1 close in 4. The wait ends early once
+every matched subscriber acknowledged (or none is matched); a reliable subscriber of Fast DDS
+usually acknowledges only at the writer's next heartbeat (~2.4 s here), so with one the wait
+usually runs its length. The sending thread sends within a millisecond or so."""
 
 
 def _seconds(stamp: tuple[int, int]) -> float:
@@ -633,13 +639,17 @@ class Ros2Bridge(RealtimeBridge):
 
     def _shutdown(self) -> None:
         self._publish_status()  # a last, STALE one: operators see the bridge went away
-        if self._status_pub is not None:
-            # publish() only queued it (asynchronous mode): give it a moment to be delivered
-            # before the participant goes; measured, about 1 close in 4 lost it otherwise
+        # publish() only queued it, and the last zero before it (asynchronous mode): let both go
+        # out before the participant does (_DELIVERY_WAIT)
+        deadline = time.monotonic() + _DELIVERY_WAIT
+        for publisher in (self._pub, self._status_pub):
+            left = deadline - time.monotonic()
+            if publisher is None or left <= 0:  # (a negative timeout waits forever)
+                continue
             try:
-                self._status_pub.wait_for_all_acked(Duration(seconds=_STATUS_ACK_WAIT))
-            except Exception as exc:  # a status message must never stop the robot
-                log.debug("last status not acknowledged: %s", exc)
+                publisher.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+            except Exception as exc:  # closing must go on
+                log.debug("bridge %s: delivery not confirmed: %s", self.name, exc)
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()
         self._context.try_shutdown()

@@ -118,6 +118,29 @@ def test_command_stream_rate_and_zero_when_nobody_drives(
     assert max(o[1] for o in odom) - min(o[1] for o in odom) < 1e-9
 
 
+def test_closing_a_bridge_while_the_base_drives_leaves_it_stopped(
+    blind_base: Base, recorder_for: Any
+) -> None:
+    # The bridge's participant publishes asynchronously (publish() only queues): a close that
+    # destroyed it at once could drop the last zero, and the base, its own timeout off, turned
+    # on (seen 1 close in ~90 with the status topic off). Closes alternate with and without it.
+    rec = recorder_for(blind_base)
+    for i in range(6):
+        turn = 0.5 if i % 2 else -0.5  # (in place: the wall 0.3 m away is never reached)
+        with blind_base.bridge(status_topic="" if i % 2 else "/diagnostics") as bridge:
+            started = time.monotonic()
+            while not any(c.angular == turn for c in rec.commands_between(started)):
+                assert time.monotonic() - started < 30, "the recorder never heard the bridge"
+                bridge.step(0.0, turn)  # (until this bridge's commands reach the recorder)
+            bridge.step(0.0, turn)
+            closing = time.monotonic()
+        # Assert: the last command the base got, right after the close, is a zero
+        time.sleep(0.4)
+        commands = rec.commands_between(started)
+        assert _zero(commands[-1]), (i, commands[-3:])
+        assert any(_zero(c) for c in rec.commands_between(closing)), i
+
+
 def test_zero_at_every_episode_end_and_no_episode_starts_in_contact(
     blind_base: Base, recorder_for: Any
 ) -> None:
