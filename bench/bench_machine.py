@@ -22,9 +22,9 @@ of that when reused at once, and more than 4 KiB pages when the host had taken t
 
 With ``--files DIR ...`` it also times what an update's file costs in each directory: a new
 file written in 1 MiB writes (as the server writes an upload), the same file overwritten (a
-spare file reused), and the file mapped and read once (the coordinator's pass). A tmpfs in
-4 KiB pages (the default ``huge=never``, as ``/dev/shm``) was the slowest of ext4, that and a
-tmpfs mounted with ``huge=within_size`` on 2026-12-18 (fedserver/mounts.py).
+spare file reused), and the file mapped and read once (the coordinator's pass). On
+2026-12-18 a tmpfs in 4 KiB pages (the default ``huge=never``, as ``/dev/shm``) was slower
+than ext4, and a tmpfs mounted with ``huge=within_size`` the fastest (fedserver/mounts.py).
 
     python bench/bench_machine.py [--mb 40] [--repeats 5] [--idle 3] [--files DIR ...]
 """
