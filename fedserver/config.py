@@ -104,12 +104,14 @@ class Limits:
     """Accepted updates waiting for aggregation kept in memory; past it they stay on disk only
     (they always are on disk) and are read back when the round closes.
 
-    This bounds what is held *between* arrivals, not the peak when a round closes. The plain
-    mean streams and needs about one model more. A batch rule (median, trimmed mean, Krum,
-    Bulyan, geomed, centered clipping, FedAsync) reads every update of the batch back and
-    builds its delta: about 2 x n x model bytes at close (n updates; a norm-bounded or stale
-    FedBuff update adds a copy), e.g. 8 GB for 1,000 robots x 4 MB with ``median``. Size the
-    host for that, or keep robust rounds to fewer robots (``min_clients``, ``--sample``)."""
+    The plain mean streams and needs about one model more. A batch rule (median, trimmed
+    mean, Krum, Bulyan, geomed, centered clipping) closes its round in a few models more too:
+    it maps the updates past the budget from their files (page cache, which the kernel takes
+    back under pressure, not process memory) and computes each delta a column block at a time
+    as the rule reads it (``fedserver.strategies.lazy``), where it used to read the updates
+    back and build every delta (2 x n x model bytes: 8 GB for 1,000 robots x 4 MB). Measured:
+    a ``median`` round of ten 4 MB updates allocated < 6 models at close, 22 before
+    (``tests/federation/test_robust_close_memory.py``)."""
     stream_idle_timeout: float = 30.0
     """An upload that sends nothing for this long is cut (slow-loris), its file deleted."""
     upload_timeout: float = 900.0

@@ -20,8 +20,9 @@ With a mean rule (FedAvg's and FedBuff's default ``aggregator = "mean"``) each a
 is folded into a running sum as it arrives and not kept in memory (its file keeps it): a round
 holds one copy of the model whatever the number of robots, and closes without a pass over its
 updates. The norm bound below is applied at close by a correction term per bounded update.
-Robust rules take the whole batch, held in memory up to ``pending_memory_mb`` and read back
-from the files past it.
+Robust rules take the whole batch, held in memory up to ``pending_memory_mb`` and mapped from
+the files past it; their deltas are computed a column block at a time as the rule reads them
+(``fedserver.strategies.lazy``), so their close, too, holds a few models, not n.
 
 Updates are not trusted blindly: ``num_samples`` is capped (``max_num_samples``), and every
 delta longer than ``norm_bound`` times the lower median norm of the batch and of the last
@@ -82,6 +83,7 @@ from fedserver.strategies import (
     clip_update_norm,
     global_norm,
 )
+from fedserver.strategies.lazy import as_arrays, lazy_delta, lazy_sum
 from fedserver.tracking import round_figures
 
 if TYPE_CHECKING:
@@ -1548,7 +1550,7 @@ class Coordinator:
         if stream is None or stream.ids != {p.record.update_id for p in batch}:
             stream = RunningMean(self._weights)  # after a restart, or an update was dropped
             for p in batch:
-                weights = p.weights or self._ordered(self.store.load_update(p.record))
+                weights = p.weights or self._ordered(self.store.map_update(p.record))
                 self._fold(stream, p.record, weights, self._base_weights(p.record.base_version))
             self._stream = stream
 
@@ -1556,7 +1558,7 @@ class Coordinator:
             for p in batch:
                 if p.norm > bound:
                     _log_bounded(p, bound)
-                    weights = p.weights or self._ordered(self.store.load_update(p.record))
+                    weights = p.weights or self._ordered(self.store.map_update(p.record))
                     coeff = self._stream_weights(p.record)[0] * (bound / p.norm - 1.0)
                     yield weights, self._base_weights(p.record.base_version), coeff
 
@@ -1877,18 +1879,24 @@ class Coordinator:
 
     def _client_update(self, pending: _Pending, bound: float) -> ClientUpdate:
         """The strategy's view of one update, its delta scaled down to ``bound`` if longer
-        (a spilled update is read back from its file here)."""
+        (a spilled update is mapped from its file here).
+
+        The delta (and a bounded update's weights) is lazy (``fedserver.strategies.lazy``):
+        the rules read it a column block at a time, each block computed as it is read, so a
+        batch of n updates costs blocks at close, not n deltas (nor n copies of the spilled
+        updates: their files are mapped, not read)."""
         record = pending.record
         weights = pending.weights
         if weights is None:
-            weights = self._ordered(self.store.load_update(record))
+            weights = self._ordered(self.store.map_update(record))
         base = self._base_weights(record.base_version)
-        delta = [w - b for w, b in zip(weights, base, strict=True)]
+        lazy = [lazy_delta(w, b) for w, b in zip(weights, base, strict=True)]
         if pending.norm > bound:
             scale = bound / pending.norm
-            delta = [d * np.asarray(scale, dtype=d.dtype) for d in delta]
-            weights = [(b + d).astype(b.dtype) for b, d in zip(base, delta, strict=True)]
+            lazy = [d.times(np.asarray(scale, dtype=d.dtype)) for d in lazy]
+            weights = as_arrays([lazy_sum(b, d) for b, d in zip(base, lazy, strict=True)])
             _log_bounded(pending, bound)
+        delta = as_arrays(lazy)
         return ClientUpdate(
             client_id=record.client_id,
             weights=weights,

@@ -349,8 +349,31 @@ def read_tensors(path: Path, *, update_id: str | None = None) -> Arrays:
         raise CorruptFileError(f"{path}: {exc}") from None
 
 
-def _parse_tensors(data: bytes, update_id: str | None = None) -> Arrays:
-    magic = data[: len(_MAGIC)]
+def map_tensors(path: Path, *, update_id: str | None = None) -> tuple[Arrays, mmap.mmap | None]:
+    """:func:`read_tensors`, the arrays mapped read-only from the file instead of read into
+    memory (its pages are page cache, which the kernel can take back); returns the arrays
+    and the mapping they are views of (None for a file too short to map: then read)."""
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size <= len(_MAGIC):
+            return read_tensors(path, update_id=update_id), None
+        mapped = mmap.mmap(fh.fileno(), size, flags=mmap.MAP_SHARED, prot=mmap.PROT_READ)
+    return _parse_mapped(path, mapped, update_id), mapped
+
+
+def _parse_mapped(path: Path, mapped: mmap.mmap, update_id: str | None) -> Arrays:
+    try:
+        return _parse_tensors(memoryview(mapped), update_id, copy=False)
+    except CorruptFileError as exc:
+        raise CorruptFileError(f"{path}: {exc}") from None
+
+
+def _parse_tensors(
+    data: bytes | memoryview, update_id: str | None = None, *, copy: bool = True
+) -> Arrays:
+    """The arrays of a tensor file's bytes: copies (writable) if ``copy``, else views of
+    ``data``."""
+    magic = bytes(data[: len(_MAGIC)])
     if magic not in (_MAGIC, _MAGIC_V1):
         raise CorruptFileError("not a fedrl tensor file")
     v2 = magic == _MAGIC
@@ -360,8 +383,8 @@ def _parse_tensors(data: bytes, update_id: str | None = None) -> Arrays:
     (length,) = struct.unpack_from("<Q", data, len(_MAGIC))
     if length > min(_MAX_HEADER, len(data) - start):
         raise CorruptFileError("truncated or damaged header")
-    header = data[start : start + length]
-    if v2 and xxhash.xxh3_128_digest(header) != data[start - _DIGEST : start]:
+    header = bytes(data[start : start + length])
+    if v2 and xxhash.xxh3_128_digest(header) != bytes(data[start - _DIGEST : start]):
         raise CorruptFileError("header checksum mismatch")
     try:
         parsed: Any = json.loads(header)
@@ -383,7 +406,7 @@ def _parse_tensors(data: bytes, update_id: str | None = None) -> Arrays:
         raise CorruptFileError(f"size does not match its header (truncated file?): {exc}") from None
     if v2 and xxhash.xxh3_128_digest(body) != checksum:
         raise CorruptFileError("data checksum mismatch (the file was damaged)")
-    return decode(meta, bytearray(body))
+    return decode(meta, bytearray(body) if copy else body)
 
 
 def read_npz(path: Path) -> Arrays:
@@ -836,6 +859,21 @@ class StateStore:
 
     def load_update(self, record: UpdateRecord) -> Arrays:
         return read_tensors(self._update_path(record.update_id), update_id=record.update_id)
+
+    def map_update(self, record: UpdateRecord) -> Arrays:
+        """:meth:`load_update`, the arrays mapped read-only from the file (no copy in memory;
+        see :func:`map_tensors`). While any of them lives, :meth:`remove_update_files` does
+        not recycle the file as a spare (an overwrite would show through the mapping)."""
+        update_id = record.update_id
+        path = self._update_path(update_id)
+        size, ref = self._written.get(update_id, (-1, None))
+        live = ref() if ref is not None else None
+        if live is not None:  # (still mapped since its upload: one mapping to track)
+            return _parse_mapped(path, live, update_id)
+        arrays, mapped = map_tensors(path, update_id=update_id)
+        if size >= 0 and mapped is not None:
+            self._written[update_id] = (size, weakref.ref(mapped))
+        return arrays
 
     def discard_updates(self, update_ids: Iterable[str]) -> None:
         """Drop pending updates that can no longer be used (marked applied to version -1).

@@ -320,7 +320,8 @@ def centered_clip(
         raise ValueError(f"iters must be >= 1, got {iters}")
     check_batch(deltas)
     n = len(deltas)
-    start = center if center is not None else [np.zeros_like(t) for t in deltas[0]]
+    # (np.zeros, not zeros_like: a lazy delta would be computed whole for its shape)
+    start = center if center is not None else [np.zeros(t.shape, t.dtype) for t in deltas[0]]
     points = [*deltas, start]
     gram = gram_matrix(points, centre=start)  # v stays near the start: keep rounding small there
     coeffs: F64 = np.zeros(n + 1)

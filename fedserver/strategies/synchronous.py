@@ -17,12 +17,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 
 from fedserver.strategies.aggregators import Aggregator, Mean
 from fedserver.strategies.base import AggregationError, Array, ClientUpdate, Strategy, Weights
+from fedserver.strategies.lazy import LazyTensor
 from fedserver.strategies.optimisers import SGD, OptState, ServerOptimiser
 from fedserver.strategies.params import check_params, component, param
 from fedserver.strategies.staleness import ConstantStaleness, StalenessFunction
@@ -57,9 +58,15 @@ def proximal_config(mu: float) -> dict[str, float]:
 
 
 def _scaled(delta: Weights, factor: float) -> Weights:
+    """``delta * factor`` in its dtypes; a lazy delta stays lazy (``fedserver.strategies.lazy``)."""
     if factor == 1.0:
         return delta
-    return [np.multiply(t, factor).astype(t.dtype, copy=False) for t in delta]
+    return [
+        cast(Array, t.times(factor))
+        if isinstance(t, LazyTensor)
+        else np.multiply(t, factor).astype(t.dtype, copy=False)
+        for t in delta
+    ]
 
 
 class PseudoGradientStrategy(Strategy):

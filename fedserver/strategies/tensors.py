@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
 
 from fedserver.strategies.base import AggregationError, Array, Weights
+from fedserver.strategies.lazy import LazyTensor
 
 BLOCK_BYTES = 1 << 19
 """Target size of one per-update slice of a column block (fits in L2 with its accumulator)."""
@@ -93,7 +95,11 @@ def result_dtype(tensor: Array) -> np.dtype[np.floating]:
 
 
 def _flat(tensor: Array) -> Array:
-    """Contiguous 1-D view of a tensor (copies only if it was not contiguous)."""
+    """Contiguous 1-D view of a tensor (copies only if it was not contiguous); a
+    :class:`~fedserver.strategies.lazy.LazyTensor` stays lazy (its slices are computed when
+    read: every reader here takes slices)."""
+    if isinstance(tensor, LazyTensor):
+        return cast(Array, tensor.flat())
     return np.ascontiguousarray(tensor).reshape(-1)
 
 
