@@ -24,8 +24,9 @@ import numpy as np
 
 from fedserver.strategies.base import Array
 
-Part = Callable[[int, int], Array]
-"""``part(start, stop)``: elements ``start:stop`` of the tensor's flat form, a new array."""
+Part = Callable[[int, int, Array | None], Array]
+"""``part(start, stop, out)``: elements ``start:stop`` of the tensor's flat form, written into
+``out`` (of the tensor's dtype and that size) and returned, or into a new array if None."""
 
 
 class LazyTensor:
@@ -59,22 +60,30 @@ class LazyTensor:
     def __getitem__(self, key: Any) -> Array:
         if self.ndim == 1 and isinstance(key, slice) and key.step in (None, 1):
             start, stop, _ = key.indices(self.size)
-            return self._part(start, max(start, stop))
+            return self._part(start, max(start, stop), None)
         whole: Array = np.asarray(self)[key]
         return whole
 
+    def read_into(self, start: int, out: Array) -> None:
+        """``out[...] = flat()[start:start + out.size]``, computed in ``out`` itself if it is
+        of this dtype (no temporary: what ``column_blocks`` does for each row of a block)."""
+        if out.dtype == self.dtype and out.ndim == 1:
+            self._part(start, start + out.size, out)
+        else:
+            out[...] = self._part(start, start + out.size, None)
+
     def __array__(self, dtype: Any = None, copy: bool | None = None) -> Array:
-        whole = self._part(0, self.size).reshape(self.shape)
+        whole = self._part(0, self.size, None).reshape(self.shape)
         return whole if dtype is None else whole.astype(dtype, copy=False)
 
     def times(self, factor: float | Array) -> LazyTensor:
         """``self * factor`` in this dtype (a Python float or a 0-d array of this dtype)."""
         part = self._part
 
-        def scaled(start: int, stop: int) -> Array:
-            out = part(start, stop)
-            np.multiply(out, factor, out=out)
-            return out
+        def scaled(start: int, stop: int, out: Array | None) -> Array:
+            result = part(start, stop, out)
+            np.multiply(result, factor, out=result)
+            return result
 
         return LazyTensor(self.shape, self.dtype, scaled)
 
@@ -85,8 +94,8 @@ def lazy_delta(weights: Array, base: Array) -> LazyTensor:
     if w.size != b.size:
         raise ValueError(f"a tensor of {w.size} elements minus one of {b.size}")
 
-    def part(start: int, stop: int) -> Array:
-        return np.subtract(w[start:stop], b[start:stop])
+    def part(start: int, stop: int, out: Array | None) -> Array:
+        return np.subtract(w[start:stop], b[start:stop], out=out)
 
     return LazyTensor(weights.shape, np.result_type(weights, base), part)
 
@@ -96,8 +105,12 @@ def lazy_sum(base: Array, delta: LazyTensor) -> LazyTensor:
     b = base.reshape(-1)
     flat = delta.flat()
 
-    def part(start: int, stop: int) -> Array:
-        return np.add(b[start:stop], flat[start:stop]).astype(base.dtype, copy=False)
+    def part(start: int, stop: int, out: Array | None) -> Array:
+        result = np.add(b[start:stop], flat[start:stop]).astype(base.dtype, copy=False)
+        if out is None:
+            return result
+        out[...] = result
+        return out
 
     return LazyTensor(base.shape, base.dtype, part)
 

@@ -196,7 +196,10 @@ def column_blocks(
             width = min(step, template.size - start)
             block = buffer[:, :width]
             for i, flat in enumerate(flats):
-                block[i] = flat[start : start + width]
+                if isinstance(flat, LazyTensor):
+                    flat.read_into(start, block[i])
+                else:
+                    block[i] = flat[start : start + width]
             yield block
 
 

@@ -42,6 +42,12 @@ def test_a_lazy_delta_is_the_eager_expression_bit_for_bit(dtype: type) -> None:
     for start, stop in [(0, 1), (5, 300), (299, 1073), (1000, 5000), (40, 40)]:
         np.testing.assert_array_equal(_bits(flat[start:stop]), _bits(eager.reshape(-1)[start:stop]))
     np.testing.assert_array_equal(_bits(lazy[3]), _bits(eager[3]))  # (other keys: computed whole)
+    row = np.empty(50, dtype)  # into a block's row: in place, or cast from another dtype
+    lazy.read_into(700, row)
+    np.testing.assert_array_equal(_bits(row), _bits(eager.reshape(-1)[700:750]))
+    wide = np.empty(50, np.float64)
+    lazy.read_into(700, wide)
+    np.testing.assert_array_equal(wide, eager.reshape(-1)[700:750].astype(np.float64))
     assert len(lazy) == 37
     np.testing.assert_array_equal(_bits(w), _bits(w0))  # the inputs are only read
     np.testing.assert_array_equal(_bits(b), _bits(b0))
