@@ -101,6 +101,9 @@ class ServerProcess:
             self.proc.kill()
             raise RuntimeError("fedserver did not start")
         self.peak_rss = 0
+        self.peak_anon = 0
+        """Peak of the server's anonymous resident memory (RssAnon, sampled): its own
+        allocations, without the page cache of the files it maps."""
         self.cpu_seconds = 0.0
         """User + system CPU time of the server so far (sampled with the memory)."""
         self.cpu_samples: list[tuple[float, float]] = []
@@ -116,6 +119,8 @@ class ServerProcess:
                     for line in fh:
                         if line.startswith("VmHWM:"):
                             self.peak_rss = max(self.peak_rss, int(line.split()[1]) << 10)
+                        elif line.startswith("RssAnon:"):
+                            self.peak_anon = max(self.peak_anon, int(line.split()[1]) << 10)
                 with open(f"/proc/{self.proc.pid}/stat") as fh:
                     fields = fh.read().rsplit(")", 1)[1].split()
                 self.cpu_seconds = (int(fields[11]) + int(fields[12])) / tick

@@ -256,7 +256,10 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"  upload latency       median {statistics.median(uploads) * 1e3:6.0f} ms  "
         f"p95 {np.percentile(uploads, 95) * 1e3:.0f} ms"
     )
-    print(f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB")
+    print(
+        f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB  (anonymous, sampled every "
+        f"0.2 s: {server.peak_anon / 2**20:.0f} MiB; the rest is mapped files)"
+    )
     shown = ", ".join(f"{n} {name}" for name, n in refused.most_common()) or "none"
     print(f"  calls refused        {shown} (the robots retried them)")
     per_round = server.cpu_between(stamps[1], stamps[-1]) / max(1, len(stamps) - 2)
@@ -277,6 +280,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         Path(args.json).write_text(
             json.dumps(
                 {"rounds": rounds, "uploads": uploads, "peak_rss": server.peak_rss,
+                 "peak_anon": server.peak_anon,
                  "cpu": server.cpu_seconds, "cpu_per_round": per_round, "wall": wall,
                  "lost": missing,
                  "complete": complete, "bytes_per_round": moved}
