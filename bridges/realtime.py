@@ -272,6 +272,10 @@ class RealtimeBridge(RobotBridge):
         """``close`` is giving the listeners the last changes: the status thread then ends."""
         self._status_ended = False
         """``close`` is done with the listeners: no change is recorded for them any more."""
+        self._status_delivering = threading.Lock()
+        """Held by the status thread while it calls the listeners, and by
+        :meth:`_with_settled_status`: what is published the one way is never out of order with
+        what is published the other."""
 
     @property
     def robot_radius(self) -> float:
@@ -591,11 +595,33 @@ class RealtimeBridge(RobotBridge):
                     dropped,
                     _STATUS_BACKLOG,
                 )
-            for listener in listeners:
-                try:
-                    listener(status)
-                except Exception:  # an operator display must never stop the robot
-                    log.exception("bridge %s: status listener failed", self.name)
+            with self._status_delivering:
+                for listener in listeners:
+                    try:
+                        listener(status)
+                    except Exception:  # an operator display must never stop the robot
+                        log.exception("bridge %s: status listener failed", self.name)
+
+    def _with_settled_status(self, publish: Callable[[BridgeStatus], None]) -> bool:
+        """Call ``publish(status now)`` if the listeners have had every change (none waits and
+        none is being delivered), and return True; else return False at once.
+
+        For a periodic republish of the status (the ``ros2`` bridge's every ``status_period``)
+        beside the listeners' change-by-change one: while a listener is behind, the status now
+        is newer than changes it has not got yet, and publishing it would show subscribers the
+        statuses out of order. The call is serialised with the status thread's deliveries, so a
+        change recorded meanwhile is delivered after it."""
+        if not self._status_delivering.acquire(blocking=False):
+            return False
+        try:
+            with self._status_cond:
+                if self._status_backlog or self._status_ended:
+                    return False
+                status = self._status  # (no change waits: the listeners have had this one)
+            publish(status)
+            return True
+        finally:
+            self._status_delivering.release()
 
     def _stop_status(self) -> None:
         """Let the status thread give the listeners the changes still pending and end; wait

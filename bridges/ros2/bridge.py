@@ -242,7 +242,13 @@ class Ros2Bridge(RealtimeBridge):
             )
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             # (a lambda: a newer rclpy passes a TimerInfo to a callback that takes an argument)
-            node.create_timer(config.status_period, lambda: self._publish_status(), clock=steady)
+            # (the status now, unless a change is still on its way to subscribers: it would
+            # overtake it, _with_settled_status)
+            node.create_timer(
+                config.status_period,
+                lambda: self._with_settled_status(self._publish_status),
+                clock=steady,
+            )
             self.add_status_listener(self._publish_status)  # (on the bridge's status thread)
         self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
         self._executor.add_node(node)

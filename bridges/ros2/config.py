@@ -133,7 +133,9 @@ class Ros2Config(RealtimeConfig):
     """``diagnostic_msgs/DiagnosticArray`` for operators: the bridge's state and the robot's
     federation state (run, round, model version, episode, recent success); empty: none."""
     status_period: float = 1.0
-    """Seconds between status messages (one is also sent on every change)."""
+    """Seconds between status messages (one is also sent on every change, in order: while a
+    change waits for a status listener that blocks, the periodic message is skipped, as it
+    would overtake the change)."""
     cmd_vel_qos: str = "default"
     """QoS of the command publisher (reliable, as drivers expect)."""
     odom_qos: str = "sensor_data"

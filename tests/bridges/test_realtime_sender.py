@@ -391,3 +391,30 @@ def test_a_stuck_status_listener_gets_the_newest_changes_and_a_count_of_the_rest
         changes += [BridgeStatus(state="ok"), BridgeStatus(state="estop", detail=f"press {i}")]
     assert listener.got == changes[:1] + changes[-_STATUS_BACKLOG:]
     assert "the 10 oldest status change(s) waiting for it were dropped" in caplog.text
+
+
+def test_the_status_now_is_not_republished_ahead_of_changes_a_listener_has_not_got(
+    bridge: _Stalling,
+) -> None:
+    # Prepare: a listener that blocks on the first change (as the ros2 bridge's publish can,
+    # behind a frozen subscriber); its periodic republish goes through _with_settled_status
+    bridge.state()
+    listener = _Listener()
+    bridge.add_status_listener(listener)
+    republished: list[BridgeStatus] = []
+    # Execute: three changes, the listener blocked on the first; a republish meanwhile, and
+    # again once it has had them all
+    bridge._note_estop(True)
+    assert listener.entered.wait(2.0)
+    bridge._note_estop(False)
+    bridge._note_fault("the base reports a drive fault")
+    while_behind = bridge._with_settled_status(republished.append)
+    listener.release()
+    listener.wait_for(3)
+    settled = bridge._with_settled_status(republished.append)
+    # Assert: nothing was republished while the listener was behind (the status then, "fault",
+    # would have reached subscribers ahead of "ok" and "fault"); once it had every change, the
+    # status now was
+    assert not while_behind and settled
+    assert listener.states() == ["estop", "ok", "fault"]
+    assert [s.state for s in republished] == ["fault"]

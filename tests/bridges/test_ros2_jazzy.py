@@ -394,6 +394,58 @@ def test_operators_see_the_bridge_and_the_robot_on_diagnostics(
     assert by_state["ok"].hardware_id == base.namespace
 
 
+def test_the_periodic_status_never_overtakes_a_change_on_its_way(
+    base: Base, recorders: list[Recorder]
+) -> None:
+    # Prepare: a status listener of the operator's own that blocks on the first change, as a
+    # slow display or log might: the changes after it wait on the bridge's status thread
+    rec = Recorder(base.namespace)
+    recorders.append(rec)
+    entered, release = threading.Event(), threading.Event()
+
+    def slow_display(status: Any) -> None:
+        if not entered.is_set():
+            entered.set()
+            release.wait(3.0)
+
+    with base.bridge(status_topic="status", status_period=0.1, estop_topic="estop") as bridge:
+        rec.wait_for(lambda r: any(_value(s, "state") == "ok" for s in r.statuses))
+        bridge.add_status_listener(slow_display)
+        # Execute: estop, release, estop (the display blocks on the first); the periodic
+        # status ticks meanwhile; then the display returns
+        for engaged, state in ((True, "estop"), (False, "ok"), (True, "estop")):
+            rec.estop(engaged)
+            deadline = time.monotonic() + 5.0
+            while bridge.status.state != state and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert bridge.status.state == state
+        assert entered.wait(2.0)
+        time.sleep(0.2)  # (the first estop, published before the display blocked, arrives)
+        before = len(rec.statuses)
+        time.sleep(0.5)  # (five periods of the status timer)
+        during = len(rec.statuses) - before
+        release.set()
+        rec.wait_for(lambda r: len(_collapsed(r.statuses)) >= 4)
+        time.sleep(0.3)
+        seen = _collapsed(rec.statuses)
+    # Assert: while "ok" and the second "estop" waited, nothing was published (before, the
+    # timer published the status then every period, so subscribers saw the second estop
+    # ahead of "ok": ok, estop, estop, ok, estop, the stop seemingly released after it was
+    # engaged again); then the changes, in order
+    assert during == 0, during
+    assert seen == ["ok", "estop", "ok", "estop"], seen
+
+
+def _collapsed(statuses: list[Any]) -> list[str]:
+    """The states published, runs of the same one as one (the periodic ticks), "closed" out."""
+    out: list[str] = []
+    for s in statuses:
+        state = _value(s, "state")
+        if state and state != "closed" and (not out or out[-1] != state):
+            out.append(state)
+    return out
+
+
 def _value(status: Any, key: str) -> str | None:
     return next((kv.value for kv in status.values if kv.key == key), None)
 
