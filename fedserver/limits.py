@@ -153,14 +153,18 @@ class TransferQueue:
     async def hold_within(self, nbytes: int, wait: float, what: str) -> AsyncIterator[None]:
         """:meth:`hold`, waiting at most ``wait`` seconds for room; past that the caller is
         refused (``ServerBusyError``: retry later), ``what`` naming the budget."""
-        try:
-            async with asyncio.timeout(wait):
-                await self.acquire(nbytes)
-        except TimeoutError:
-            raise ServerBusyError(
-                f"{what} is full ({self.used / _MB:.0f} of {self.limit / _MB:.0f} MiB in use, "
-                f"{len(self._waiters)} waiting) and stayed full for {wait:g} s; retry in a moment"
-            ) from None
+        if not self._waiters and self._fits(nbytes):  # (room now: no timer armed and
+            self.used += nbytes  # cancelled, for every upload of a 1,000-robot round)
+        else:
+            try:
+                async with asyncio.timeout(wait):
+                    await self.acquire(nbytes)
+            except TimeoutError:
+                raise ServerBusyError(
+                    f"{what} is full ({self.used / _MB:.0f} of {self.limit / _MB:.0f} MiB in "
+                    f"use, {len(self._waiters)} waiting) and stayed full for {wait:g} s; retry "
+                    "in a moment"
+                ) from None
         try:
             yield
         finally:
