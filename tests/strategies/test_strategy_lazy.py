@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from fedserver.strategies import ClientUpdate, make_strategy
@@ -19,7 +20,7 @@ def _bits(a: Any) -> np.ndarray:
 
 
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
-def test_a_lazy_delta_is_the_eager_expression_bit_for_bit(dtype: type) -> None:
+def test_a_lazy_delta_is_the_eager_expression_bit_for_bit(dtype: npt.DTypeLike) -> None:
     # Prepare: weights and base of an odd shape; the server's expressions: the delta, scaled
     # to a norm bound (a 0-d array of the dtype), then by a staleness factor (a Python float)
     rng = np.random.default_rng(3)
