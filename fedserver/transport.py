@@ -141,15 +141,18 @@ class FederationServicer(pb_grpc.FederationServicer):
         )
 
     def _identify(self, context: grpc.aio.ServicerContext[Any, Any]) -> Identity:
-        token = None
-        for key, value in context.invocation_metadata() or ():
-            if key == "authorization":
-                token = bearer_token(value if isinstance(value, str) else value.decode())
+        token = _token_in(context.invocation_metadata())
         pem = None
         if self.auth.mode == "mtls":
             certs = context.auth_context().get("x509_pem_cert") or [b""]
             pem = next(iter(certs))
         return self.auth.identify(token, pem)
+
+    def gate(self) -> grpc.aio.ServerInterceptor | None:
+        """What refuses a stranger when its call's headers arrive, for a server of bearer
+        tokens (None for the other modes: an mTLS stranger opens no stream, and mode
+        ``none`` has no strangers). See :class:`_StrangerGate`."""
+        return _StrangerGate(self) if self.auth.mode == "token" else None
 
     def _caller(
         self,
@@ -596,6 +599,55 @@ def _status_to_pb(s: Status) -> pb.StatusResponse:
     )
 
 
+def _token_in(metadata: Any) -> str | None:
+    """The bearer token in a call's metadata (None if it sent none)."""
+    token = None
+    for key, value in metadata or ():
+        if key == "authorization":
+            token = bearer_token(value if isinstance(value, str) else value.decode())
+    return token
+
+
+class _StrangerGate(grpc.aio.ServerInterceptor):  # type: ignore[misc]
+    """Token authentication at a call's headers, before gRPC reads any request.
+
+    The handlers authenticate every call themselves, but gRPC runs a unary-request handler
+    (every method but the uploads) only once the whole request has arrived. Without this
+    gate a stranger could open calls and send nothing: each held one of the server's
+    ``max_concurrent_rpcs`` slots until its connection's maximum age, or made gRPC keep a
+    request it sent one byte short of complete, up to the message limit. A call without a
+    valid token is answered here, through the handlers' refusal path (its status, its
+    bounded log line, its metric), by a streaming handler that never reads its request: the
+    call ends at once. A call with one goes on to its handler, which checks it again
+    (microseconds) and authorises it. Only the federation service is gated: health checks
+    stay open to anyone."""
+
+    def __init__(self, servicer: FederationServicer) -> None:
+        self._servicer = servicer
+        self._prefix = f"/{SERVICE_NAME}/"
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
+        if handler_call_details.method.startswith(self._prefix):
+            token = _token_in(handler_call_details.invocation_metadata)
+            try:
+                self._servicer.auth.identify(token, None)
+            except errors.FederationError as exc:
+                return self._refusal(exc)
+        return await continuation(handler_call_details)
+
+    def _refusal(self, exc: errors.FederationError) -> grpc.RpcMethodHandler:
+        servicer = self._servicer
+
+        async def refuse(requests: Any, context: grpc.aio.ServicerContext[Any, Any]) -> None:
+            await servicer._abort(context, exc)
+
+        return grpc.stream_stream_rpc_method_handler(refuse)
+
+
 class RunningServer:
     """A started gRPC server with its health service; ``await stop()`` shuts it down."""
 
@@ -873,11 +925,13 @@ async def serve(
     config = coordinator.config
     listen = listen or config.listen
     auth = authenticator or make_authenticator(config)
+    servicer = FederationServicer(coordinator, auth, metrics)
+    gate = servicer.gate()
     server = grpc.aio.server(
         options=server_options(config),
         maximum_concurrent_rpcs=config.limits.max_concurrent_rpcs,
+        interceptors=None if gate is None else [gate],
     )
-    servicer = FederationServicer(coordinator, auth, metrics)
     add_federation_servicer(servicer, server)
     health = _CheckOnlyHealth()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)

@@ -76,7 +76,8 @@ def test_a_header_of_too_many_tensors_is_refused_as_it_is_read() -> None:
 async def test_requests_that_do_not_parse_are_refused_without_a_traceback(
     server_factory: Any, caplog: pytest.LogCaptureFixture
 ) -> None:
-    # Prepare: a server at version 0 and a robot; a stranger with no credential
+    # Prepare: a server at version 0 and a robot; the same robot's credential on raw calls
+    # (a stranger's are refused before they are parsed: test_stranger_gate.py)
     async with server_factory(rounds=2, min_clients=1) as srv:
         await srv.publish_initial(make_model(0))
         robot = srv.client("r")
@@ -87,7 +88,7 @@ async def test_requests_that_do_not_parse_are_refused_without_a_traceback(
             async with srv.channel() as channel:
                 for method, raw in (("ExchangeSmall", BOMB), ("Join", b"\xff\xff\xff")):
                     with pytest.raises(grpc.aio.AioRpcError) as info:
-                        await _raw(channel, method)(raw, timeout=30)
+                        await _raw(channel, method)(raw, timeout=30, metadata=srv.metadata("r"))
                     codes.append(info.value.code())
             # the server still serves the robot's exchange
             _, following = await robot.push_and_pull(
