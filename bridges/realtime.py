@@ -33,6 +33,13 @@ transport; ``halt`` waits up to a control period (a send that blocks must not ho
 of an episode or a failed step for longer); the watchdog's zeros only hand theirs over. A zero
 not sent by then still goes out next: only a newer command can replace it.
 
+**The status** (:attr:`~bridges.RobotBridge.status`, and what listeners are given) shows the
+gravest condition that holds: a latched fault over everything (it lasts until close), then
+an engaged emergency stop over the rest. An emergency stop's release shows again what it
+covered if that still holds (an operator still needed, odometry lost and not driven since, a
+recovery going on), else ``ok``: an operator never reads ``ok`` over a fault or a wait for
+them.
+
 Status listeners (:meth:`RealtimeBridge.add_status_listener`) are kept off that lock the same
 way: a status change is only recorded under it, and a status thread of the bridge's own calls
 the listeners, one change at a time and in order, without it. A listener may block (the
@@ -106,6 +113,9 @@ that it is not and releases the transport (a send that blocks: "No blocking I/O"
 _STATUS_BACKLOG = 100
 """Status changes kept for the listeners while one of them blocks; when more come, the oldest
 are dropped (and counted in the log): the newest are what an operator needs."""
+_RESUMED_AFTER_ESTOP = frozenset({"feedback_lost", "recovering", "operator_needed"})
+"""States an emergency stop covers that its release shows again: conditions that last past it
+(each is set again, or cleared, by what it waits for). Any other comes back as ``ok``."""
 _STATUS_WAIT = 1.0
 """Seconds ``close`` waits (wall clock) for the status listeners to be given the changes still
 pending; it then logs what they missed, and drops it."""
@@ -258,6 +268,9 @@ class RealtimeBridge(RobotBridge):
         self._estop = False
         self._estop_presses = 0
         self._status = BridgeStatus(state="ok")
+        self._under_estop = self._status
+        """What the status would be without the emergency stop engaged (lock held): what its
+        release shows again, if it is a condition that still holds (_RESUMED_AFTER_ESTOP)."""
         self._recovering = False
         # the status thread (see _status_loop): all under self._status_cond, which may be taken
         # with self._cond held (never the other way round); listeners run under neither
@@ -354,17 +367,26 @@ class RealtimeBridge(RobotBridge):
         with self._cond:
             if engaged == self._estop:
                 return
-            self._estop = engaged
             if engaged:
+                self._under_estop = self._status
+                self._estop = True
                 self._estop_presses += 1
                 self._wanted, self._lease = _ZERO, -math.inf
+                self._set_status_locked("estop", why)
+            else:
+                self._estop = False
+                # what the stop covered and still holds comes back (an operator still needed,
+                # odometry lost and not driven since, a recovery going on), not "ok" over it
+                under = self._under_estop
+                if under.state in _RESUMED_AFTER_ESTOP:
+                    self._set_status_locked(under.state, under.detail)
+                else:
+                    self._set_status_locked("ok")
             self._cond.notify_all()
         if engaged:
             log.warning("bridge %s: %s: the base is held still", self.name, why)
-            self._set_status("estop", why)
         else:
             log.warning("bridge %s: emergency stop released", self.name)
-            self._set_status("ok")
 
     # -- the bridge's clock -----------------------------------------------------------------------
 
@@ -560,7 +582,17 @@ class RealtimeBridge(RobotBridge):
 
     def _set_status_locked(self, state: str, detail: str = "") -> None:
         """Change the status (lock held) and hand the change to the status thread, which
-        calls the listeners without the lock (:meth:`_status_loop`)."""
+        calls the listeners without the lock (:meth:`_status_loop`).
+
+        The status shows the gravest condition that holds: a latched fault (it needs a person
+        and lasts until close) over everything, then an engaged emergency stop over the rest.
+        A change to a lesser state while a graver one holds is not shown; under an emergency
+        stop it is kept for the release (:meth:`_note_estop`)."""
+        if self._fault is not None and state != "fault":
+            return
+        if self._estop and state not in ("estop", "fault"):
+            self._under_estop = BridgeStatus(state=state, detail=detail)
+            return
         new = BridgeStatus(state=state, detail=detail)
         if new == self._status:
             return
@@ -690,8 +722,9 @@ class RealtimeBridge(RobotBridge):
             message = f"bridge {self.name!r}: {problem}: the base was stopped"
             self._set_status("feedback_lost", message)
             raise FeedbackLostError(message)
-        if self._status.state == "feedback_lost":
-            self._set_status("ok")
+        with self._cond:  # (read and changed at once: another thread may change it between)
+            if self._status.state == "feedback_lost":
+                self._set_status_locked("ok")
         self._check_fence(state)
         return state
 

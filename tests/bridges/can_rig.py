@@ -16,6 +16,7 @@ from typing import Any
 
 import can
 
+from bridges import BridgeStatus
 from bridges.real_robot import CanBridge, default_dbc
 from bridges.real_robot import agilex as ax
 from bridges.real_robot.dbc import decode, load_frames
@@ -166,3 +167,22 @@ def rig_on(kind: str, **base_options: Any) -> Iterator[Rig]:
         base.stop()
         watcher.shutdown()
         base_bus.shutdown()
+
+
+@contextlib.contextmanager
+def stuck_in_a_gap(kind: str) -> Iterator[tuple[Rig, CanBridge, list[BridgeStatus]]]:
+    """``kind``'s base, 0.8 m wide, in a 0.9 m gap between a box and the wall, driven into the
+    wall, its bridge set up not to turn while it recovers (backing off always ends against the
+    box: recovery needs an operator, who has ``operator_wait`` = 20 s); with the bridge's
+    status changes from the first step on."""
+    with (
+        rig_on(kind, layout="default", start=(1.55, 0.8, 0.0), radius=0.4) as rig,
+        rig.bridge(
+            layout="default", robot_radius=0.4, recovery_turn=0.0, operator_wait=20.0
+        ) as bridge,
+    ):
+        statuses: list[BridgeStatus] = []
+        bridge.add_status_listener(statuses.append)
+        for _ in range(5):
+            bridge.step(0.3, 0.0)  # into the wall
+        yield rig, bridge, statuses

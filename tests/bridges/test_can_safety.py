@@ -18,9 +18,9 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import can
-from can_rig import PERIOD, Rig, rig_on, until
+from can_rig import PERIOD, Rig, rig_on, stuck_in_a_gap, until
 
-from bridges import BridgeError, BridgeStatus
+from bridges import BridgeError
 from bridges.real_robot import default_dbc
 from bridges.real_robot.dbc import DbcProfile, load_frames
 from fedclient.task import NavigationEnv, TimeLimit
@@ -63,18 +63,8 @@ def test_recovery_backs_away_from_a_box_before_the_next_episode() -> None:
 
 
 def test_a_stuck_base_waits_for_an_operator_and_goes_on_once_cleared() -> None:
-    # Prepare: a 0.8 m wide base in a 0.9 m gap between a box and the wall, set up not to turn
-    # while recovering: backing off always ends against the box
-    with (
-        rig_on("dbc", layout="default", start=(1.55, 0.8, 0.0), radius=0.4) as rig,
-        rig.bridge(
-            layout="default", robot_radius=0.4, recovery_turn=0.0, operator_wait=20.0
-        ) as bridge,
-    ):
-        statuses: list[BridgeStatus] = []
-        bridge.add_status_listener(statuses.append)
-        for _ in range(5):
-            bridge.step(0.3, 0.0)  # into the wall
+    # Prepare: a base stuck in a gap that backing off cannot get it out of
+    with stuck_in_a_gap("dbc") as (rig, bridge, statuses):
         assert rig.base.state.touching
         done = threading.Event()
         result: list[Any] = []
