@@ -40,7 +40,10 @@ that version opens did not select it (``not_selected``), it trains nothing and w
 next version (re-asking every 20 s: a place may free up), then asks again.
 Its update would not count anyway (the server refuses it as stale). What the robot reports
 about its availability (docked, battery) comes from ``[server] capabilities_file``
-(``fedclient.availability``), re-read before each round and while it waits.
+(``fedclient.availability``), re-read before each round and while it waits. A sampled round
+that drew the robot while that file says it is docked or not available (it changed since the
+last report, which ``REPORT_INTERVAL`` held back) is not trained either: the robot reports it
+as soon as it may, and the server gives the place to another robot.
 """
 
 from __future__ import annotations
@@ -98,6 +101,7 @@ from fedclient.run_state import (
     update_file,
 )
 from fedclient.tracking import TrainingLog
+from fedrl.availability import unavailable_reason
 
 log = logging.getLogger("fedclient")
 _SELECTION_POLL = 20.0
@@ -217,6 +221,8 @@ class FederatedRun:
         """The capabilities file's entries last read well (``fedclient.availability``)."""
         self._facts_error = ""
         self._reported_at = -math.inf
+        self._drawn_while_unavailable: int | None = None
+        """The version whose round drew this robot while unavailable, last logged (once each)."""
 
     def client(self) -> FederationClient:
         s = self.cfg.server
@@ -531,6 +537,8 @@ class FederatedRun:
             target = held.version if held is not None else known
             if not status.not_selected and current >= target:
                 if held is not None and current == held.version:
+                    if status.cohort_size and await self._unavailable_though_drawn(client, current):
+                        continue  # (reported, or waiting to: the server takes it out)
                     return held
                 # selected for a version not held (a newer one, or the left-out one's round
                 # refilled with this robot)
@@ -560,6 +568,33 @@ class FederatedRun:
                 held = answer
                 known = max(known, held.version)
         return held
+
+    async def _unavailable_though_drawn(self, client: FederationClient, version: int) -> bool:
+        """A sampled round drew this robot: whether its capabilities file says now that it
+        is docked or not available (the server drew it on what it reported before). If so,
+        it reports that as soon as ``REPORT_INTERVAL`` allows (waiting for it here) and
+        returns True: it must not drive for this round, and the server gives the place to
+        another robot once the report arrives. The battery is the server's to judge (its
+        ``min_battery``); a value the server would refuse is left to it as well."""
+        try:
+            why = unavailable_reason(self._capabilities(), 0.0)
+        except ValueError:
+            return False
+        if why is None:
+            return False
+        if self._drawn_while_unavailable != version:
+            self._drawn_while_unavailable = version
+            log.warning(  # (in synchronous mode version v opens round v + 1)
+                "round %d: drawn while the capabilities file says %s: not training; "
+                "reporting it to the server",
+                version + 1,
+                why,
+            )
+            self._tell_operators(f"{why}: not training")
+        wait = REPORT_INTERVAL - (time.monotonic() - self._reported_at)
+        await asyncio.sleep(max(wait, self.cfg.server.status_poll))
+        await self._report_changes(client)
+        return True
 
     async def _finish(
         self, client: FederationClient, version: int, weights: Mapping[str, Any]

@@ -46,15 +46,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Collection, Iterable, Mapping, Set
+from collections.abc import Collection, Iterable, Set
 from dataclasses import dataclass
 from fractions import Fraction
 
-AVAILABLE_KEY = "available"
-DOCKED_KEY = "docked"
-BATTERY_KEY = "battery"
-_TRUE = ("true", "yes", "1")
-_FALSE = ("false", "no", "0")
+# (the keys and the rule the module text names, shared with the robot side)
+from fedrl.availability import AVAILABLE_KEY as AVAILABLE_KEY
+from fedrl.availability import BATTERY_KEY as BATTERY_KEY
+from fedrl.availability import DOCKED_KEY as DOCKED_KEY
+from fedrl.availability import unavailable_reason as unavailable_reason
 
 SampleSpec = int | float
 """A number of robots (``int`` >= 1) or a fraction of the available ones (``float`` in (0, 1])."""
@@ -117,38 +117,6 @@ def select(candidates: Iterable[str], size: int, *, seed: int, round_number: int
     replacement, the same for the same ``(seed, round_number)``; in draw order."""
     ranked = sorted(set(candidates), key=lambda c: (selection_key(seed, round_number, c), c))
     return ranked[: max(size, 0)]
-
-
-def _flag(key: str, value: str) -> bool:
-    text = value.strip().lower()
-    if text in _TRUE:
-        return True
-    if text in _FALSE:
-        return False
-    raise ValueError(f"capability {key!r} must be true or false, got {value[:40]!r}")
-
-
-def unavailable_reason(capabilities: Mapping[str, str], min_battery: float) -> str | None:
-    """Why a robot reporting ``capabilities`` may not be sampled (None: it may). Raises
-    ``ValueError`` for a value of a documented key that means nothing (see the module)."""
-    if AVAILABLE_KEY in capabilities and not _flag(AVAILABLE_KEY, capabilities[AVAILABLE_KEY]):
-        return "available=false"
-    if DOCKED_KEY in capabilities and _flag(DOCKED_KEY, capabilities[DOCKED_KEY]):
-        return "docked"
-    if BATTERY_KEY in capabilities:
-        raw = capabilities[BATTERY_KEY]
-        try:
-            level = float(raw)
-        except ValueError:
-            level = math.nan
-        if not (math.isfinite(level) and 0 <= level <= 1):
-            raise ValueError(
-                f"capability {BATTERY_KEY!r} is the state of charge as a fraction in [0, 1] "
-                f"(e.g. 0.85), got {raw[:40]!r}"
-            )
-        if level < min_battery:
-            return f"battery {level:g} < min_battery {min_battery:g}"
-    return None
 
 
 @dataclass(frozen=True)

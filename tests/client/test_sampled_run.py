@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,14 @@ def _robot(tmp_path: Path, srv: Any, **server: Any) -> Any:
             "learner": {"burn_in": 64},
         }
     )
+
+
+def _trained_updates(srv: Any) -> list[tuple[str, int]]:
+    """(robot, base version) of every trained update the server took in, sorted."""
+    rows = srv.store._db.execute(
+        "SELECT client_id, base_version FROM updates WHERE base_version >= 0"
+    ).fetchall()
+    return sorted((str(c), int(v)) for c, v in rows)
 
 
 @pytest.mark.asyncio
@@ -234,13 +243,71 @@ async def test_a_robot_the_next_round_leaves_out_is_sent_no_weights_of_it(
         finally:
             env.close()
             await x.close()
-        rows = srv.store._db.execute(
-            "SELECT client_id, base_version FROM updates WHERE base_version >= 0"
-        ).fetchall()
+        rows = _trained_updates(srv)
         v3 = srv.store.load_model(3)
     # Assert: r trained on versions 0 and 2; version 1's weights went to x alone
-    assert sorted(rows) == [("r", 0), ("r", 2), ("x", 1)]
+    assert rows == [("r", 0), ("r", 2), ("x", 1)]
     assert [v for c, v in weights_sent if c == "r"] == [0, 2, 3]
     assert ("x", 1) in weights_sent
     for name, array in v3.items():
+        np.testing.assert_array_equal(final[name], array)
+
+
+@pytest.mark.asyncio
+async def test_a_robot_drawn_after_it_docked_trains_nothing_and_says_so(
+    tmp_path: Path,
+    server_factory: Any,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # Prepare: 1 of r and x per round, round 1 drawn r. r joins undocked, then docks just
+    # after a report (the rate limit holds the next one back; 3 s here instead of 10)
+    monkeypatch.setattr("fedclient.federated.REPORT_INTERVAL", 3.0)
+    seed = next(s for s in range(1000) if select("rx", 1, seed=s, round_number=1) == ["r"])
+    state = tmp_path / "r-state.toml"
+    state.write_text("docked = false\n")
+    async with server_factory(rounds=1, min_clients=1, sample=1, sample_seed=seed) as srv:
+        cfg = _robot(tmp_path, srv, capabilities_file=str(state))
+        x = srv.client("x")
+        await x.join()
+        env: Any = make_env(cfg)
+        try:
+            run = FederatedRun(cfg, tmp_path / "r", env)
+            with caplog.at_level(logging.INFO, logger="fedclient"):
+                task = asyncio.create_task(run.run())
+                for _ in range(300):  # both registered before round 1 opens (bounded: 30 s)
+                    if srv.coordinator.status().registered_clients == 2:
+                        break
+                    await asyncio.sleep(0.1)
+                state.write_text("docked = true\n")
+                run._reported_at = time.monotonic()
+                # Execute: round 1 opens with r drawn, on what it reported
+                await srv.publish_initial(run.learner.get_weights())
+                drawn = srv.coordinator.status().cohort_size
+                for _ in range(300):  # until the server gives r's place to x (bounded: 30 s)
+                    seen = await x.status()
+                    if seen.state == "complete" or not seen.not_selected:
+                        break
+                    await asyncio.sleep(0.1)
+                if seen.state != "complete":
+                    v0 = await x.wait_for_model(-1, timeout=10)
+                    await x.push(v0.weights, base_version=0, num_samples=10)
+                final = await asyncio.wait_for(task, 60)
+        finally:
+            env.close()
+            await x.close()
+        rows = _trained_updates(srv)
+        v1 = srv.store.load_model(1)
+        stored = {c.client_id: c.capabilities for c in srv.store.clients()}
+    # Assert: r drove no episode for the round; it reported the dock, and x took its place
+    assert drawn == 1
+    assert rows == [("x", 0)]
+    assert run.state.round == 0
+    assert stored["r"]["docked"] == "true"
+    said = [m.getMessage() for m in caplog.records if "drawn while" in m.getMessage()]
+    assert said == [
+        "round 1: drawn while the capabilities file says docked: not training; "
+        "reporting it to the server"
+    ]
+    for name, array in v1.items():
         np.testing.assert_array_equal(final[name], array)
