@@ -637,13 +637,21 @@ class _StrangerGate(grpc.aio.ServerInterceptor):  # type: ignore[misc]
                 self._servicer.auth.identify(token, None)
             except errors.FederationError as exc:
                 return self._refusal(exc)
+            except Exception:  # (the credential database failing: as a handler would say)
+                log.exception("internal_error")
+                return self._refusal(None)
         return await continuation(handler_call_details)
 
-    def _refusal(self, exc: errors.FederationError) -> grpc.RpcMethodHandler:
+    def _refusal(self, exc: errors.FederationError | None) -> grpc.RpcMethodHandler:
+        """A handler that refuses the call with ``exc`` (None: INTERNAL, logged already)
+        without reading its request."""
         servicer = self._servicer
 
         async def refuse(requests: Any, context: grpc.aio.ServicerContext[Any, Any]) -> None:
-            await servicer._abort(context, exc)
+            if exc is None:
+                await context.abort(grpc.StatusCode.INTERNAL, "internal server error (logged)")
+            else:
+                await servicer._abort(context, exc)
 
         return grpc.stream_stream_rpc_method_handler(refuse)
 

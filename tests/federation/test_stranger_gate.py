@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import sqlite3
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -15,6 +16,7 @@ from fed_helpers import make_model
 from sec_helpers import call
 
 from fedrl.v1 import federation_pb2 as pb
+from fedserver.auth import Authenticator
 from fedserver.config import Limits
 
 UNAUTHENTICATED = grpc.StatusCode.UNAUTHENTICATED
@@ -115,3 +117,25 @@ async def test_a_robot_with_its_token_is_let_through_to_its_request(server_facto
             code = await join.code()
     assert code == grpc.StatusCode.OK
     assert len(answers) == 1 and answers[0].config.rounds == 2
+
+
+async def test_a_credential_database_that_fails_is_an_internal_error_logged(
+    server_factory: Any, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def failing(self: Any, token: str | None, peer_cert: bytes | None) -> Any:
+        raise sqlite3.OperationalError("disk I/O error")
+
+    caplog.set_level(logging.ERROR, logger="fedserver")
+    async with server_factory(rounds=2) as srv:
+        robot = srv.metadata("robot-a")
+        async with srv.channel() as channel:
+            monkeypatch.setattr(Authenticator, "identify", failing)
+            code = await call(channel, "GetStatus", pb.StatusRequest(client_id="robot-a"), robot)
+            monkeypatch.undo()
+            after = await call(channel, "GetStatus", pb.StatusRequest(client_id="robot-a"), robot)
+    # Assert: answered as a handler answers what it did not expect, with the traceback logged
+    assert code == grpc.StatusCode.INTERNAL
+    logged = [r for r in caplog.records if r.getMessage() == "internal_error"]
+    assert len(logged) == 1 and logged[0].exc_info is not None
+    assert "disk I/O error" in str(logged[0].exc_info[1])
+    assert after == grpc.StatusCode.OK
