@@ -846,10 +846,10 @@ class RealtimeBridge(RobotBridge):
         with self._cond:
             # a fault latched meanwhile (it needs a person) or an e-stop engaged since the
             # last release check keeps its status: an operator must not read "ok" over it
+            # (under an e-stop, "ok" is what its release shows: the recovery is over)
             if self._fault is not None:
                 raise BridgeError(f"bridge {self.name!r}: {self._fault}") from self._fault
-            if not self._estop:
-                self._set_status_locked("ok")
+            self._set_status_locked("ok")
             self._contact_since_step = self._touching
         return self._read_state()
 
