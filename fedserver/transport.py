@@ -802,7 +802,7 @@ def server_options(config: ServerConfig) -> list[tuple[str, int]]:
         ("grpc.keepalive_time_ms", int(lim.keepalive_time * ms)),
         ("grpc.keepalive_timeout_ms", int(lim.keepalive_timeout * ms)),
         ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.min_recv_ping_interval_without_data_ms", int(lim.min_ping_interval * ms)),
+        ("grpc.http2.min_ping_interval_without_data_ms", int(lim.min_ping_interval * ms)),
         ("grpc.http2.max_ping_strikes", 3),
         ("grpc.max_connection_idle_ms", int(lim.connection_idle * ms)),
         ("grpc.max_connection_age_ms", int(lim.connection_age * ms)),
