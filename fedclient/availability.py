@@ -9,14 +9,14 @@ them from a small TOML file that whatever knows writes, for example::
     docked = true
     battery = 0.15      # state of charge, a fraction in [0, 1]
 
-The loop re-reads the file before each round and while it waits, and joins the server again
-when what it says changed (at most once per :data:`REPORT_INTERVAL` seconds, under the server's
-per-robot join limit). A sampled round that draws the robot while the file says it is docked
-or not available (the server drew it on what it had reported) is not trained: the robot
-reports the change as soon as it may, and the server gives its place to another robot.
-Write the file atomically (a temporary file renamed over it); a file that
-cannot be parsed is logged and the values reported last stay in force. A missing file reports
-nothing (the robot counts as available).
+The loop re-reads the file before each round and every second while it waits for the
+server, and joins the server again when what it says changed (at most once per
+:data:`REPORT_INTERVAL` seconds, under the server's per-robot join limit). A sampled round
+that draws the robot while the file says it is docked or not available (the server drew it
+on what it had reported) is not trained: the robot reports the change as soon as it may, and
+the server gives its place to another robot. Write the file atomically (a temporary file
+renamed over it); a file that cannot be parsed is logged and the values reported last stay
+in force. A missing file reports nothing (the robot counts as available).
 """
 
 from __future__ import annotations

@@ -37,10 +37,12 @@ goes straight to the final model. The episodes it did are still logged in ``trai
 A server that samples its robots (``fedserver --sample``) trains each synchronous round with a
 cohort of them. Before it trains on a version, the robot asks the server's status; if the round
 that version opens did not select it (``not_selected``), it trains nothing and waits for the
-next version (re-asking every 20 s: a place may free up), then asks again.
-Its update would not count anyway (the server refuses it as stale). What the robot reports
+next version, then asks again. If a place in the round frees up meanwhile and goes to it (a
+member docked or left), the server ends its wait at once and sends it the version. Its update
+would not count anyway (the server refuses it as stale). What the robot reports
 about its availability (docked, battery) comes from ``[server] capabilities_file``
-(``fedclient.availability``), re-read before each round and while it waits. A sampled round
+(``fedclient.availability``), re-read before each round and every second while it waits
+(``CAPABILITIES_CHECK``), so a robot that leaves its dock can be drawn at once. A sampled round
 that drew the robot while that file says it is docked or not available (it changed since the
 last report, which ``REPORT_INTERVAL`` held back) is not trained either: the robot reports it
 as soon as it may, and the server gives the place to another robot.
@@ -106,8 +108,11 @@ from fedrl.availability import unavailable_reason
 log = logging.getLogger("fedclient")
 _SELECTION_POLL = 20.0
 """Seconds a robot left out of a sampled round long-polls for the next version before it asks
-again whether a place in the round freed up (and re-reads its capabilities file): a thousand
-waiting robots cost the server a hundred small calls a second, not a thousand."""
+the server's status again: a thousand waiting robots cost the server a hundred small calls a
+second, not a thousand. (A place freed up for it ends the long-poll at once.)"""
+CAPABILITIES_CHECK = 1.0
+"""Seconds between two reads of the capabilities file while a long-poll waits (a change is
+reported at once, within ``REPORT_INTERVAL``)."""
 
 
 class RoundAbandoned(Exception):
@@ -509,13 +514,29 @@ class FederatedRun:
             self._sent = None
             self._settled(pending)
 
-    @staticmethod
     async def _pull(
-        client: FederationClient, after: int, wait: float, sampled: bool
+        self, client: FederationClient, after: int, wait: float, sampled: bool
     ) -> GlobalModel | LeftOut | None:
+        """One long-poll (``pull_if_selected`` if ``sampled``), the capabilities file read
+        every ``CAPABILITIES_CHECK`` seconds meanwhile and a change reported: a robot that
+        leaves its dock while it waits becomes available to the server then, not at the end
+        of a 20 s long-poll."""
         if sampled:
-            return await client.pull_if_selected(after, wait=wait)
-        return await client.pull(after, wait=wait)
+            call = client.pull_if_selected(after, wait=wait)
+        else:
+            call = client.pull(after, wait=wait)
+        if self.cfg.capabilities_path is None:
+            return await call
+        pull = asyncio.ensure_future(call)
+        try:
+            while not (await asyncio.wait({pull}, timeout=CAPABILITIES_CHECK))[0]:
+                await self._report_changes(client)
+            return pull.result()
+        finally:
+            if not pull.done():
+                pull.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await pull
 
     async def _await_selection(
         self, client: FederationClient, model: GlobalModel | LeftOut
@@ -560,7 +581,7 @@ class FederatedRun:
                     self._tell_operators("not selected: waiting", model_version=current)
             # the next version's weights only if its round selects this robot (or it is the
             # final model): robots left out download nothing
-            answer = await client.pull_if_selected(known, wait=_SELECTION_POLL)
+            answer = await self._pull(client, known, _SELECTION_POLL, True)
             await self._report_changes(client)
             if isinstance(answer, LeftOut):
                 known = answer.version

@@ -273,7 +273,11 @@ class Coordinator:
         }
         """Stored with every version's strategy state: who wrote it (checked at start)."""
         self._lock = asyncio.Lock()
-        self._changed = asyncio.Condition()
+        self._next: asyncio.Future[None] | None = None
+        """Done when the next version is published (or the server closes): what long-polls
+        wait on; made when the first one waits."""
+        self._selection_waits: dict[str, set[asyncio.Future[None]]] = {}
+        """Long-polls of robots the open round leaves out, by robot: done when it takes them in."""
         self._version = -1
         self._names: list[str] = []
         self._weights: list[npt.NDArray[np.floating]] = []
@@ -403,8 +407,7 @@ class Coordinator:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._timer
             self._timer = None
-        async with self._changed:
-            self._changed.notify_all()
+        self._wake_waiters()
 
     def _load_state(self) -> None:
         if self.store.latest_version() is None and self.config.initial_model is not None:
@@ -673,24 +676,65 @@ class Coordinator:
             await self._maybe_aggregate()
             return True
 
-    async def wait_for_version(self, after_version: int, timeout: float) -> ModelSnapshot | None:
-        """The current snapshot once its version exceeds ``after_version`` (None on timeout)."""
+    async def wait_for_version(
+        self, after_version: int, timeout: float, *, selected: str = ""
+    ) -> ModelSnapshot | None:
+        """The current snapshot once its version exceeds ``after_version`` (None on timeout).
+
+        ``selected``: the robot asks only for a version whose round selects it
+        (``only_if_selected``). If the round that ``after_version`` opens leaves it out when the
+        call starts, the call also ends, with that version, as soon as the round takes it in
+        (a member's place refilled with it, the site selected by its upstream): a robot waiting
+        out a long-poll would hold the round up for as long."""
         # (NaN waits not at all, anything over max_wait is capped; the value is the client's)
         timeout = 0.0 if math.isnan(timeout) else min(max(timeout, 0.0), self.config.max_wait)
 
-        def ready() -> bool:
+        def newer() -> bool:
             return self._snapshot is not None and (
                 self._snapshot.version > after_version or self.run_complete
             )
 
-        if ready():
+        if newer():
             return self._snapshot
-        async with self._changed:
+        watch = bool(selected) and self.left_out(selected, after_version)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while (remaining := deadline - loop.time()) > 0:
+            if self._next is None:
+                self._next = loop.create_future()
+            waits: set[asyncio.Future[None]] = {self._next}
+            if watch:
+                picked: asyncio.Future[None] = loop.create_future()
+                self._selection_waits.setdefault(selected, set()).add(picked)
+                waits.add(picked)
             try:
-                await asyncio.wait_for(self._changed.wait_for(ready), timeout)
-            except TimeoutError:
-                return None
-        return self._snapshot
+                await asyncio.wait(waits, timeout=remaining, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                if watch:
+                    left = self._selection_waits.get(selected)
+                    if left is not None:
+                        left.discard(picked)
+                        if not left:
+                            del self._selection_waits[selected]
+            if newer():
+                return self._snapshot
+            if watch and not self.left_out(selected, after_version):
+                return self._snapshot  # (still version after_version: the round took it in)
+        return None
+
+    def _wake_waiters(self) -> None:
+        """End the long-polls' wait: a version was published (or the server closes)."""
+        woken, self._next = self._next, None
+        if woken is not None and not woken.done():
+            woken.set_result(None)
+
+    def _wake_selected(self) -> None:
+        """End the wait of left-out robots' long-polls whose robot the open round now takes
+        in (its cohort or the upstream's round changed)."""
+        for client_id in [c for c in self._selection_waits if not self.left_out(c, self._version)]:
+            for woken in self._selection_waits.pop(client_id):
+                if not woken.done():
+                    woken.set_result(None)
 
     @property
     def updates_saved(self) -> int:
@@ -1264,6 +1308,7 @@ class Coordinator:
 
     def _set_upstream_round(self, upstream_round: UpstreamRound) -> None:
         self._upstream_round = upstream_round
+        self._wake_selected()
         cut = upstream_round.deadline is not None and upstream_round.deadline < (
             self._round_opened + self.config.round_deadline
         )
@@ -1600,8 +1645,7 @@ class Coordinator:
         task.add_done_callback(self._cleanup.discard)
 
     async def _publish(self) -> None:
-        async with self._changed:
-            self._changed.notify_all()
+        self._wake_waiters()
         self._checkpoint_soon()
 
     def _checkpoint_soon(self) -> None:
@@ -1768,6 +1812,7 @@ class Coordinator:
         if cohort is not None and await self._save_cohort(cohort):
             self._cohort = cohort
             self._log_cohort("cohort_changed", cohort)
+            self._wake_selected()
 
     async def _save_cohort(self, cohort: Cohort) -> bool:
         """Store the open round's changed cohort; False (logged) if the disk refused it."""
@@ -1799,6 +1844,7 @@ class Coordinator:
         added = sorted(cohort.members - self._cohort.members)
         self._cohort = cohort
         self._grown_at = now
+        self._wake_selected()
         log_event(
             log,
             "cohort_grown",

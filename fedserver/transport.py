@@ -254,7 +254,11 @@ class FederationServicer(pb_grpc.FederationServicer):
     ) -> ModelSnapshot | pb.ModelChunk:
         """What a download of ``request`` answers (after its long-poll): the version to
         send, or the NotModified message that stands for it."""
-        snapshot = await self.coord.wait_for_version(request.after_version, request.wait_seconds)
+        snapshot = await self.coord.wait_for_version(
+            request.after_version,
+            request.wait_seconds,
+            selected=client_id if request.only_if_selected else "",
+        )
         if snapshot is None:
             return pb.ModelChunk(
                 not_modified=pb.NotModified(

@@ -5,9 +5,11 @@ from its capabilities file."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import contextvars
 import logging
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 from fedclient.availability import read_capabilities
-from fedclient.client import GlobalModel, LeftOut
+from fedclient.client import FederationClient, GlobalModel, LeftOut
 from fedclient.config import parse_robot_config
 from fedclient.envs import make_env
 from fedclient.federated import FederatedRun
@@ -38,6 +40,36 @@ def _robot(tmp_path: Path, srv: Any, **server: Any) -> Any:
             "learner": {"burn_in": 64},
         }
     )
+
+
+@contextlib.asynccontextmanager
+async def _beside_x(
+    tmp_path: Path, srv: Any, capabilities: str
+) -> AsyncIterator[tuple[FederatedRun, Path, FederationClient]]:
+    """Robot r's federated loop, its capabilities file first saying ``capabilities``, and a
+    light robot x joined beside it: (run, the file, x)."""
+    state = tmp_path / "r-state.toml"
+    state.write_text(capabilities)
+    cfg = _robot(tmp_path, srv, capabilities_file=str(state))
+    x = srv.client("x")
+    await x.join()
+    env: Any = make_env(cfg)
+    try:
+        yield FederatedRun(cfg, tmp_path / "r", env), state, x
+    finally:
+        env.close()
+        await x.close()
+
+
+async def _started(run: FederatedRun, srv: Any) -> asyncio.Task[Any]:
+    """``run.run()`` as a task, once its robot has joined the server beside one other
+    (bounded: 30 s)."""
+    task = asyncio.create_task(run.run())
+    for _ in range(300):
+        if srv.coordinator.status().registered_clients == 2:
+            break
+        await asyncio.sleep(0.1)
+    return task
 
 
 def _trained_updates(srv: Any) -> list[tuple[str, int]]:
@@ -226,11 +258,7 @@ async def test_a_robot_the_next_round_leaves_out_is_sent_no_weights_of_it(
         env: Any = make_env(cfg)
         try:
             run = FederatedRun(cfg, tmp_path / "r", env)
-            task = asyncio.create_task(run.run())
-            for _ in range(300):  # both registered before round 1 opens (bounded: 30 s)
-                if srv.coordinator.status().registered_clients == 2:
-                    break
-                await asyncio.sleep(0.1)
+            task = await _started(run, srv)  # (both registered before round 1 opens)
             await srv.publish_initial(run.learner.get_weights())
             # Execute: r trains round 1 and learns with its upload that round 2 is x's
             for _ in range(600):
@@ -264,21 +292,10 @@ async def test_a_robot_drawn_after_it_docked_trains_nothing_and_says_so(
     # after a report (the rate limit holds the next one back; 3 s here instead of 10)
     monkeypatch.setattr("fedclient.federated.REPORT_INTERVAL", 3.0)
     seed = next(s for s in range(1000) if select("rx", 1, seed=s, round_number=1) == ["r"])
-    state = tmp_path / "r-state.toml"
-    state.write_text("docked = false\n")
     async with server_factory(rounds=1, min_clients=1, sample=1, sample_seed=seed) as srv:
-        cfg = _robot(tmp_path, srv, capabilities_file=str(state))
-        x = srv.client("x")
-        await x.join()
-        env: Any = make_env(cfg)
-        try:
-            run = FederatedRun(cfg, tmp_path / "r", env)
+        async with _beside_x(tmp_path, srv, "docked = false\n") as (run, state, x):
             with caplog.at_level(logging.INFO, logger="fedclient"):
-                task = asyncio.create_task(run.run())
-                for _ in range(300):  # both registered before round 1 opens (bounded: 30 s)
-                    if srv.coordinator.status().registered_clients == 2:
-                        break
-                    await asyncio.sleep(0.1)
+                task = await _started(run, srv)  # (both registered before round 1 opens)
                 state.write_text("docked = true\n")
                 run._reported_at = time.monotonic()
                 # Execute: round 1 opens with r drawn, on what it reported
@@ -293,9 +310,6 @@ async def test_a_robot_drawn_after_it_docked_trains_nothing_and_says_so(
                     v0 = await x.wait_for_model(-1, timeout=10)
                     await x.push(v0.weights, base_version=0, num_samples=10)
                 final = await asyncio.wait_for(task, 60)
-        finally:
-            env.close()
-            await x.close()
         rows = _trained_updates(srv)
         v1 = srv.store.load_model(1)
         stored = {c.client_id: c.capabilities for c in srv.store.clients()}
@@ -309,5 +323,50 @@ async def test_a_robot_drawn_after_it_docked_trains_nothing_and_says_so(
         "round 1: drawn while the capabilities file says docked: not training; "
         "reporting it to the server"
     ]
+    for name, array in v1.items():
+        np.testing.assert_array_equal(final[name], array)
+
+
+@pytest.mark.asyncio
+async def test_a_robot_that_leaves_its_dock_while_it_waits_takes_the_free_place_at_once(
+    tmp_path: Path,
+    server_factory: Any,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # Prepare: 2 robots per round; r starts docked, so round 1 opens with x and a free place.
+    # r's long-polls last 300 s here (20 s in use): only its checks of the file while it
+    # waits, and the server ending its wait, can bring it into the round sooner
+    monkeypatch.setattr("fedclient.federated._SELECTION_POLL", 300.0)
+    async with server_factory(rounds=1, min_clients=1, sample=2, max_wait=300.0) as srv:
+        async with _beside_x(tmp_path, srv, "docked = true\n") as (run, state, x):
+            with caplog.at_level(logging.INFO, logger="fedclient"):
+                task = await _started(run, srv)  # (both registered before round 1 opens)
+                await srv.publish_initial(run.learner.get_weights())
+                for _ in range(300):  # until r says it waits (bounded: 30 s)
+                    if any("not selected" in m.getMessage() for m in caplog.records):
+                        break
+                    await asyncio.sleep(0.1)
+                await asyncio.sleep(0.5)  # (r's long-poll is on the server)
+                # Execute: r leaves its dock (its dock monitor rewrites the file)
+                state.write_text("docked = false\n")
+                for _ in range(600):  # until r's update for round 1 is in (bounded: 60 s)
+                    if ("r", 0) in _trained_updates(srv) or task.done():
+                        break
+                    await asyncio.sleep(0.1)
+                trained = _trained_updates(srv)
+                v0 = await x.wait_for_model(-1, timeout=10)
+                await x.push(v0.weights, base_version=0, num_samples=10)
+                final = await asyncio.wait_for(task, 60)
+        rows = _trained_updates(srv)
+        v1 = srv.store.load_model(1)
+    # Assert: r reported the undocking while it waited and trained round 1 in the place it
+    # freed up, instead of waiting out its long-poll
+    assert trained == [("r", 0)]
+    assert rows == [("r", 0), ("x", 0)]
+    reports = [
+        m.getMessage() for m in caplog.records if "reporting to the server" in m.getMessage()
+    ]
+    assert reports == ["reporting to the server: {'docked': 'false'}"]
     for name, array in v1.items():
         np.testing.assert_array_equal(final[name], array)

@@ -376,3 +376,47 @@ async def test_a_member_docking_closes_a_round_the_others_completed(server_facto
             await c.close()
     # Assert: the round closed with a's update when b docked, not at its 600 s deadline
     assert final.version == 1
+
+
+async def test_a_robot_a_freed_place_takes_in_is_sent_the_version_at_once(
+    server_factory: Any,
+) -> None:
+    # Prepare: 1 of a, b, c per round; the draw picks a. b and c are left out and wait in
+    # long-polls of 60 s for a version whose round selects them; a member waits for version 1
+    seed = next(s for s in range(1000) if select("abc", 1, seed=s, round_number=1) == ["a"])
+    async with server_factory(rounds=1, min_clients=1, sample=1, sample_seed=seed) as srv:
+        clients = {n: srv.client(n) for n in "abc"}
+        for c in clients.values():
+            await c.join()
+        await srv.publish_initial(make_model(0))
+        told = {n: await clients[n].pull_if_selected(-1) for n in "bc"}
+        waits = {n: asyncio.create_task(clients[n].pull_if_selected(0, wait=60)) for n in "bc"}
+        member = asyncio.create_task(clients["a"].pull_if_selected(0, wait=60))
+        for _ in range(100):  # until b's and c's long-polls wait on the server (bounded: 10 s)
+            if sum(len(w) for w in getattr(srv.coordinator, "_selection_waits", {}).values()) == 2:
+                break
+            await asyncio.sleep(0.1)
+        # Execute: a docks before reporting; its place goes to the next of the draw
+        await clients["a"].report({"docked": "true"})
+        done, _ = await asyncio.wait(set(waits.values()), timeout=10)
+        status = {n: await clients[n].status() for n in "bc"}
+        await asyncio.sleep(0.5)
+        still = {n: not t.done() for n, t in waits.items()}
+        member_waits = not member.done()
+        (taken,) = [n for n in "bc" if not status[n].not_selected]
+        chosen = waits[taken].result() if waits[taken].done() else None
+        for task in [*waits.values(), member]:
+            task.cancel()
+        await asyncio.gather(*waits.values(), member, return_exceptions=True)
+        for c in clients.values():
+            await c.close()
+    # Assert: the robot taken in got version 0's weights within seconds, not after its 60 s;
+    # the one still left out, and the member waiting for the next version, still waited
+    assert all(isinstance(t, LeftOut) and t.version == 0 for t in told.values()), told
+    assert len(done) == 1
+    assert isinstance(chosen, GlobalModel) and chosen.version == 0 and not chosen.run_complete
+    for name, array in make_model(0).items():
+        np.testing.assert_array_equal(chosen.weights[name], array)
+    (other,) = set("bc") - {taken}
+    assert status[other].not_selected and still[other]
+    assert member_waits
