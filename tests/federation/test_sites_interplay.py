@@ -20,7 +20,7 @@ import pytest
 from fed_helpers import LiveServer, Model, make_model
 from live_server import running, until
 
-from fedclient.client import FederationClient, StaleUpdateError
+from fedclient.client import FederationClient, GlobalModel, StaleUpdateError
 from fedserver.config import ServerConfig, UpstreamConfig, build_config
 from fedserver.coordinator import Coordinator
 from fedserver.store import StateStore
@@ -326,7 +326,8 @@ async def test_a_site_left_out_by_a_sampling_global_tells_its_robots_and_waits(
     its robots trained the round, and the global refused the aggregate ("not selected"): all
     that work was dropped every such round. The site now asks before serving a version, tells
     its robots not_selected and takes no update; when a place is refilled with it (here the
-    selected site is removed by the operator) it notices and its robots train."""
+    selected site is removed by the operator) it notices, ends its robots' long-polls with the
+    version, and they train."""
     # Prepare: the global server samples one of its two sites per round
     caplog.set_level(logging.INFO, logger="fedserver")
     initial = make_model(0)
@@ -350,15 +351,21 @@ async def test_a_site_left_out_by_a_sampling_global_tells_its_robots_and_waits(
             # upstream, refusing the site's aggregate, is slow to make)
             with pytest.raises(StaleUpdateError, match="not selected by its upstream"):
                 await asyncio.wait_for(robot.push(weights, base_version=0, num_samples=10), 20)
-            # the operator removes the chosen site: its place goes to the left-out one
+            # the operator removes the chosen site: its place goes to the left-out one, and
+            # the robot's long-poll for a version that selects it ends with version 0
+            waiting = asyncio.create_task(robot.pull_if_selected(0, wait=60))
+            await asyncio.sleep(0.5)  # (the long-poll is on the site)
             await top.coordinator.leave(chosen, "operator")
+            taken_in = await asyncio.wait_for(waiting, 20)
             await _selected(robot, True)
             await asyncio.wait_for(robot.push(weights, base_version=0, num_samples=10), 30)
             await until(lambda: top.store.latest_version() == 1, "the global round")
             await until(lambda: left.store.latest_version() == 1, "the site to adopt v1")
         v1 = model_of(top, 1)
-    # Assert: told to wait, then counted: version 1 is its robot's update
+    # Assert: told to wait, then sent version 0 once taken in, then counted: version 1 is
+    # its robot's update
     assert told
+    assert isinstance(taken_in, GlobalModel) and taken_in.version == 0
     assert_model(v1, step(initial, {"r1": 10}, {"r1": delta(0)}))
     adopted = [e for e in events(caplog, "upstream_version") if e["version"] == 1]
     assert sum(e["dropped"] for e in adopted) == 0 and sum(e["applied"] for e in adopted) == 1
