@@ -46,16 +46,15 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
-    MAX_MESSAGE_BYTES,
     SMALL_EXCHANGE_BYTES,
     chunk_list_parser,
     chunk_list_parts,
     chunk_parser,
+    client_channel_options,
     data_chunk_parts,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
-    reconnect_options,
     serialize_chunk,
 )
 
@@ -277,18 +276,8 @@ def open_channel(
 ) -> grpc.aio.Channel:
     """A channel to ``target``: TLS if ``credentials`` carry a CA, with keepalive pings; after
     an outage it tries to connect again at most ``reconnect_max_delay`` seconds apart (the
-    retry policy's ``max_delay``: ``fedrl.wire.reconnect_options``)."""
-    options: list[tuple[str, Any]] = [
-        # one client, one connection: robots simulated in one process do not share a socket
-        ("grpc.use_local_subchannel_pool", 1),
-        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-        ("grpc.keepalive_time_ms", int(keepalive * 1000)),
-        ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
-        ("grpc.keepalive_permit_without_calls", 0),
-        ("grpc.http2.max_pings_without_data", 0),
-        *reconnect_options(reconnect_max_delay),
-    ]
+    retry policy's ``max_delay``: ``fedrl.wire.client_channel_options``)."""
+    options: list[tuple[str, Any]] = [*client_channel_options(keepalive, reconnect_max_delay)]
     if credentials is None or not credentials.tls:
         return grpc.aio.insecure_channel(target, options=options)
     if credentials.tls_server_name:

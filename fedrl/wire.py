@@ -29,6 +29,24 @@ MAX_MESSAGE_BYTES = 16 << 20
 """gRPC message size limit of both sides: chunks are ~1 MiB; this leaves room for headers."""
 
 
+def client_channel_options(keepalive: float, reconnect_max_delay: float) -> list[tuple[str, int]]:
+    """The options of a channel to a federation server, a robot's or a site's to its
+    upstream: a connection of its own (robots simulated in one process do not share a
+    socket), this package's message limit, keepalive pings every ``keepalive`` seconds while
+    a call is open (a half-open link fails the call instead of waiting out its deadline; the
+    server allows one every ``[limits] min_ping_interval``), and :func:`reconnect_options`."""
+    return [
+        ("grpc.use_local_subchannel_pool", 1),
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.keepalive_time_ms", int(keepalive * 1000)),
+        ("grpc.keepalive_timeout_ms", int(min(keepalive, 10.0) * 1000)),
+        ("grpc.keepalive_permit_without_calls", 0),
+        ("grpc.http2.max_pings_without_data", 0),
+        *reconnect_options(reconnect_max_delay),
+    ]
+
+
 def reconnect_options(max_delay: float) -> list[tuple[str, int]]:
     """Channel options that keep gRPC's own reconnect backoff within ``max_delay`` seconds.
 

@@ -36,12 +36,11 @@ from fedrl.v1 import federation_pb2 as pb
 from fedrl.v1 import federation_pb2_grpc as pb_grpc
 from fedrl.wire import (
     ERROR_METADATA_KEY,
-    MAX_MESSAGE_BYTES,
     chunk_parser,
+    client_channel_options,
     encode_data_chunk,
     meta_from_pb,
     meta_to_pb,
-    reconnect_options,
     serialize_chunk,
 )
 
@@ -152,16 +151,7 @@ class Uplink:
         self.chunk_bytes = 1 << 20
         token = credentials.token
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
-        options: list[tuple[str, Any]] = [
-            ("grpc.use_local_subchannel_pool", 1),
-            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.keepalive_time_ms", 30_000),
-            ("grpc.keepalive_timeout_ms", 10_000),
-            ("grpc.keepalive_permit_without_calls", 0),
-            ("grpc.http2.max_pings_without_data", 0),
-            *reconnect_options(retry_max_delay),
-        ]
+        options: list[tuple[str, Any]] = [*client_channel_options(30.0, retry_max_delay)]
         if credentials.tls_ca is None:
             self._channel = grpc.aio.insecure_channel(target, options=options)
         else:
