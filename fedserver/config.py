@@ -123,7 +123,11 @@ class Limits:
     keepalive_timeout: float = 20.0
     """A connection whose ping is unanswered this long is closed (half-open peers)."""
     min_ping_interval: float = 10.0
-    """Clients may ping at most this often (robots ping every 30 s); more is abuse."""
+    """Clients may ping at most this often (robots and sites ping every 30 s during a call);
+    more is abuse: after three pings sooner than this with nothing sent to the client in
+    between, the server ends the connection (GOAWAY ``too_many_pings``). Over 30 s, a robot's
+    call on which the server sends nothing for four pings is cut (a long-poll under a
+    ``max_wait`` over 90 s)."""
     connection_idle: float = 300.0
     """A connection with no call for this long is closed (robots reconnect transparently)."""
     connection_age: float = 3600.0
