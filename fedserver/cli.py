@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fedrl.files import write_atomic
-from fedrl.memory import tune_malloc
+from fedrl.memory import tune_gc, tune_malloc
 from fedrl.options import parse_key_value
 from fedserver.config import FileOptionError, ServerConfig, build_config
 from fedserver.coordinator import Coordinator, load_initial_model
@@ -290,6 +290,7 @@ async def run(
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     await coordinator.start()
+    tune_gc()  # (fedrl.memory: what is loaded now frozen, the collector's passes spaced out)
 
     def ready(port: int) -> None:
         log_event(
