@@ -6,7 +6,12 @@ from typing import Any
 
 
 class Metrics:
-    """The server's counters and gauges, served on 127.0.0.1:PORT when enabled."""
+    """The server's counters and gauges, served on 127.0.0.1:PORT when enabled.
+
+    A registry of its own (the default) also carries prometheus-client's process, platform
+    and collector figures: ``process_cpu_seconds_total``, ``process_resident_memory_bytes``,
+    open file descriptors, ``python_gc_collections_total`` per generation (what a fleet's
+    server spends, and whether ``fedrl.memory.tune_gc`` took)."""
 
     def __init__(self, port: int | None = None, registry: Any = None) -> None:
         try:
@@ -17,6 +22,10 @@ class Metrics:
             ) from exc
         self.registry = registry or prom.CollectorRegistry()
         r = self.registry
+        if registry is None:
+            prom.ProcessCollector(registry=r)
+            prom.PlatformCollector(registry=r)
+            prom.GCCollector(registry=r)
         self.version = prom.Gauge(
             "fedrl_global_version", "Current global model version", registry=r
         )

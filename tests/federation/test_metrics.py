@@ -1,4 +1,5 @@
-"""The Prometheus endpoint (--metrics-port) reports versions, clients, updates and bytes."""
+"""The Prometheus endpoint (--metrics-port) reports versions, clients, updates and bytes, and
+the server process's CPU, memory and collector passes."""
 
 from __future__ import annotations
 
@@ -73,3 +74,8 @@ async def test_metrics_follow_a_round(tmp_path: Path) -> None:
     assert values["fedrl_bytes_sent_total"] >= nbytes  # at least one download of version 1
     assert values['fedrl_requests_rejected_total{code="FAILED_PRECONDITION"}'] == 1
     assert values["fedrl_aggregation_seconds_count"] == 1
+    # ... and what the server process spends
+    assert values["process_cpu_seconds_total"] > 0
+    assert values["process_resident_memory_bytes"] > 10 * 2**20
+    assert values["process_open_fds"] > 0
+    assert {f'python_gc_collections_total{{generation="{g}"}}' for g in "012"} <= set(values)
