@@ -21,17 +21,17 @@ start. A program that
 embeds ``FederationClient`` may call it too. ``FEDRL_MALLOC_TUNING=0`` turns it off.
 
 :func:`tune_gc` is for the server only. Every gRPC call leaves reference cycles behind (its
-coroutines, futures and gRPC's own call state), and with 1,000 robots about 2,500 such
-objects are alive at any time. CPython's collector, at its default thresholds (700, 10,
-10), then ran ~820 young, 75 middle and 6 full passes in 8 rounds of the paper's network, the
-full ones 60-90 ms each: 1.3-1.8 s of the server's ~27 s of CPU (``bench/fleet_load.py
---robots 1000``, BENCHMARKS.md). The server calls it once its state is loaded: what it holds
-then (modules, configuration, the loaded state) is frozen out of every later pass, and the
-passes are spaced out (:data:`GC_THRESHOLDS`), which halves the collector's time. Cycles are
-still collected, only in larger batches: the server's peak memory did not change, with 133
-kB or 4 MB models. The robots' processes are left alone: theirs make few cycles (their
-collector took 1-2 % of their CPU, its full passes only while the learner's libraries were
-imported). ``FEDRL_GC_TUNING=0`` turns it off.
+coroutines, futures and gRPC's own call state). With 1,000 robots CPython's collector, at
+its default thresholds (700, 10, 10), ran ~820 young, 75 middle and 6 full passes in 8
+rounds of the paper's network, the full ones 60-90 ms each: 1.1-1.8 s of the server's 22-34
+s of CPU (``bench/fleet_load.py --robots 1000``, BENCHMARKS.md). The server calls it once
+its state is loaded: what it holds then (modules, configuration, the loaded state) is
+frozen out of every later pass, and the passes are spaced out (:data:`GC_THRESHOLDS`),
+which halves the collector's time. Cycles are still collected, only in larger batches: the
+server's peak memory stayed within ~2 % with 133 kB and 4 MB models. The robots' processes
+are left alone: theirs make few cycles (their collector took 1-2 % of their CPU, its full
+passes only while the learner's libraries were imported). ``FEDRL_GC_TUNING=0`` turns it
+off.
 """
 
 from __future__ import annotations
