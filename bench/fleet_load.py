@@ -13,7 +13,13 @@ model has the paper's Q-network shape unless ``--params`` asks for a flat one of
     python bench/fleet_load.py --robots 200 --processes 4 --rounds 5
     python bench/fleet_load.py --robots 1000 --train 0 --rounds 6     # federation overhead only
     python bench/fleet_load.py --robots 200 --auth none        # the same without tokens
+    python bench/fleet_load.py --robots 1000 --train 0 --rounds 6 --kill-in-round 3
     python bench/fleet_load.py --auth-cost                     # per-call cost of auth
+
+``--kill-in-round K`` SIGKILLs the server once half the robots' updates of round K are
+accepted, restarts it on the same port and state dir, and reports how long round K took
+and whether an update acknowledged before the crash was lost (the group commit's promise at
+fleet scale: the update files are written, not synced, when acknowledged).
 
 ``--auth-cost`` measures what authentication adds to one call: sequential GetStatus calls
 of one client, and the same from 50 concurrent clients, against servers with ``--auth
@@ -28,6 +34,7 @@ import itertools
 import json
 import os
 import resource
+import socket
 import statistics
 import subprocess
 import sys
@@ -35,6 +42,7 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +84,7 @@ async def _robot(
         call_timeout=120,
         small_exchange_bytes=SMALL_EXCHANGE_BYTES if small else 0,
     )
-    acked, uploads, downloads = [], [], []
+    acked, acked_at, uploads, downloads = [], [], [], []
     async with client:
         await client.join()
         held = -1
@@ -111,8 +119,15 @@ async def _robot(
                 )
             uploads.append(time.perf_counter() - t0)
             acked.append(uid)
+            acked_at.append(time.time())
             held = model.version
-    return {"acked": acked, "uploads": uploads, "downloads": downloads, "final": model.version}
+    return {
+        "acked": acked,
+        "acked_at": acked_at,
+        "uploads": uploads,
+        "downloads": downloads,
+        "final": model.version,
+    }
 
 
 async def _worker(spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -159,6 +174,46 @@ def _start_workers(
     return procs
 
 
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass
+class Crash:
+    """When the server was killed, and after how much of the round."""
+
+    workers_started: float
+    killed: float = 0.0
+    accepted: int = 0
+    serving: float = 0.0
+
+
+def _crash(
+    server: ServerProcess, workers: list[subprocess.Popen[bytes]], round_no: int, robots: int
+) -> Crash:
+    """SIGKILL ``server`` once half the robots' updates of round ``round_no`` are accepted
+    (from its log); return when it is dead."""
+    crash = Crash(workers_started=time.time())
+    wanted = max(1, robots // 2)
+    deadline = time.monotonic() + 3600
+    while time.monotonic() < deadline:
+        accepted = sum(1 for e in server.events("update_accepted") if e.get("round") == round_no)
+        if accepted >= wanted:
+            break
+        if server.proc.poll() is not None or any(w.poll() is not None for w in workers):
+            raise SystemExit(f"the run ended before round {round_no} was half done")
+        time.sleep(0.05)
+    else:
+        raise SystemExit(f"round {round_no} was not half done in an hour")
+    server.proc.kill()
+    crash.killed = time.time()
+    server.proc.wait(timeout=60)
+    crash.accepted = sum(1 for e in server.events("update_accepted") if e.get("round") == round_no)
+    return crash
+
+
 def _lost(state_dir: Path, acked: set[str], rounds: int, robots: int) -> tuple[int, bool]:
     """(acknowledged updates not folded into a version, every version has every robot)."""
     store = StateStore(state_dir)
@@ -188,6 +243,8 @@ def _mode(args: argparse.Namespace) -> str:
 
 
 def run_fleet(args: argparse.Namespace) -> int:
+    if args.kill_in_round is not None and not 1 <= args.kill_in_round <= args.rounds:
+        raise SystemExit(f"--kill-in-round must be a round of the run (1..{args.rounds})")
     ids = [f"robot-{i:04d}" for i in range(args.robots)]
     speed_before = machine_speed()
     with tempfile.TemporaryDirectory(dir=args.state_root) as tmp:
@@ -207,15 +264,26 @@ def run_fleet(args: argparse.Namespace) -> int:
             extra += ["--config", str(Path(args.server_config).resolve())]
         if args.auth == "none":
             extra += ["--auth", "none"]
-        server = ServerProcess(
-            workdir, "--rounds", str(args.rounds), "--min-clients", str(args.robots),
+        if args.kill_in_round:  # (the restarted server must be where the robots call)
+            extra += ["--listen", f"127.0.0.1:{_free_port()}"]
+        server_args = [
+            "--rounds", str(args.rounds), "--min-clients", str(args.robots),
             "--round-deadline", "3600", "--initial-model", str(init), "--exit-when-done",
-            *extra, state_dir=state,
-        )  # fmt: skip
+            *extra,
+        ]  # fmt: skip
+        server = ServerProcess(workdir, *server_args, state_dir=state)
         started = time.perf_counter()
         workers = _start_workers(
             server.target, tokens, args.processes, args.train, workdir, _mode(args)
         )
+        servers = [server]
+        crash: Crash | None = None
+        if args.kill_in_round:
+            crash = _crash(server, workers, args.kill_in_round, args.robots)
+            (workdir / "restarted").mkdir()
+            server = ServerProcess(workdir / "restarted", *server_args, state_dir=state)
+            crash.serving = time.time()
+            servers.append(server)
         results: list[dict[str, Any]] = []
         for w in workers:
             if w.wait(timeout=3600) != 0:
@@ -224,12 +292,23 @@ def run_fleet(args: argparse.Namespace) -> int:
             results += json.loads((workdir / f"worker{p}.out.json").read_text())
         wall = time.perf_counter() - started
         server.wait(timeout=120)
-        aggregated = server.events("aggregated")
-        refused = Counter(e.get("error", "?") for e in server.events("request_rejected"))
+        aggregated = [e for s in servers for e in s.events("aggregated")]
+        refused = Counter(
+            e.get("error", "?") for s in servers for e in s.events("request_rejected")
+        )
         acked = {uid for r in results for uid in r["acked"]}
         missing, complete = _lost(state, acked, args.rounds, args.robots)
     stamps = [e["ts"] for e in aggregated]
     rounds = [b - a for a, b in itertools.pairwise(stamps)]
+    killed_round = None
+    if crash is not None and len(stamps) >= args.kill_in_round:  # (its version's stamp)
+        k = args.kill_in_round - 1
+        killed_round = (stamps[k - 1] if k else crash.workers_started, stamps[k])
+        if k:
+            del rounds[k - 1]  # (not one of the rounds the figures below are of)
+    peak_rss = max(s.peak_rss for s in servers)
+    peak_anon = max(s.peak_anon for s in servers)
+    cpu_seconds = sum(s.cpu_seconds for s in servers)
     uploads = [u for r in results for u in r["uploads"]]
     nbytes = sum(a.nbytes for a in model.values())
     moved = 2 * nbytes * args.robots  # every robot downloads and uploads the model once
@@ -257,21 +336,41 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"p95 {np.percentile(uploads, 95) * 1e3:.0f} ms"
     )
     print(
-        f"  server peak RSS      {server.peak_rss / 2**20:8.0f} MiB  (anonymous, sampled every "
-        f"0.2 s: {server.peak_anon / 2**20:.0f} MiB; the rest is mapped files)"
+        f"  server peak RSS      {peak_rss / 2**20:8.0f} MiB  (anonymous, sampled every "
+        f"0.2 s: {peak_anon / 2**20:.0f} MiB; the rest is mapped files)"
     )
     shown = ", ".join(f"{n} {name}" for name, n in refused.most_common()) or "none"
     print(f"  calls refused        {shown} (the robots retried them)")
-    per_round = server.cpu_between(stamps[1], stamps[-1]) / max(1, len(stamps) - 2)
+    per_round = sum(s.cpu_between(stamps[1], stamps[-1]) for s in servers) / max(1, len(stamps) - 2)
     robots_cpu = sum(r.get("process_cpu", 0.0) for r in results)
     print(
         f"  server CPU           {per_round:8.2f} s per round (rounds 2..{args.rounds}); "
-        f"{server.cpu_seconds:.1f} s in all, joins included"
+        f"{cpu_seconds:.1f} s in all, joins included"
     )
     print(
         f"  robots' CPU          {robots_cpu / args.rounds:8.2f} s per round on average "
         f"(all {args.processes} processes; joins included, imports not)"
     )
+    if crash is not None:
+        base = f"-v{args.kill_in_round - 1}"  # (round K's updates are built on version K-1)
+        before = sum(
+            1
+            for r in results
+            for uid, at in zip(r["acked"], r["acked_at"], strict=True)
+            if uid.endswith(base) and at < crash.killed
+        )
+        print(
+            f"  SIGKILL in round {args.kill_in_round}  after {crash.accepted} of its updates were "
+            f"accepted ({before} of them acknowledged); serving again "
+            f"{crash.serving - crash.killed:.2f} s later"
+        )
+        if killed_round is not None:
+            start, end = killed_round
+            print(
+                f"  round {args.kill_in_round}'s version    "
+                f"{end - crash.killed:8.2f} s after the kill (the round took {end - start:.2f} s "
+                "in all; not in the round times above)"
+            )
     print(
         f"  versions published   {len(aggregated)} of {args.rounds}; acknowledged updates "
         f"{len(acked)}; lost {missing}; every version has all {args.robots}: {complete}"
@@ -279,9 +378,9 @@ def run_fleet(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(
             json.dumps(
-                {"rounds": rounds, "uploads": uploads, "peak_rss": server.peak_rss,
-                 "peak_anon": server.peak_anon,
-                 "cpu": server.cpu_seconds, "cpu_per_round": per_round, "wall": wall,
+                {"rounds": rounds, "uploads": uploads, "peak_rss": peak_rss,
+                 "peak_anon": peak_anon,
+                 "cpu": cpu_seconds, "cpu_per_round": per_round, "wall": wall,
                  "lost": missing,
                  "complete": complete, "bytes_per_round": moved}
             )
@@ -421,6 +520,12 @@ def main() -> int:
         help="start the server with --config TOML (e.g. [limits] upload_window_mb = 0)",
     )
     p.add_argument("--json", help="also write the raw figures here")
+    p.add_argument(
+        "--kill-in-round",
+        type=int,
+        metavar="K",
+        help="SIGKILL the server when half of round K's updates are in, and restart it",
+    )
     p.add_argument(
         "--separate",
         action="store_true",
