@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import platform
 import subprocess
@@ -39,15 +40,20 @@ glibc = pytest.mark.skipif(
 )
 
 
-def _bursts(**env: str) -> tuple[str, int]:
-    out = subprocess.run(
-        [sys.executable, "-c", _BURSTS],
+def _python(script: str, **env: str) -> str:
+    """What ``script`` prints, run in a fresh interpreter with ``env`` added."""
+    return subprocess.run(
+        [sys.executable, "-c", script],
         env={**os.environ, **env},
         capture_output=True,
         text=True,
         check=True,
         timeout=60,
-    ).stdout.split()
+    ).stdout
+
+
+def _bursts(**env: str) -> tuple[str, int]:
+    out = _python(_BURSTS, **env).split()
     return out[0], int(out[1])
 
 
@@ -117,17 +123,7 @@ print(json.dumps({
 
 
 def _collector(**env: str) -> dict[str, Any]:
-    import json
-
-    out = subprocess.run(
-        [sys.executable, "-c", _COLLECTOR],
-        env={**os.environ, **env},
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    ).stdout
-    return dict(json.loads(out))
+    return dict(json.loads(_python(_COLLECTOR, **env)))
 
 
 def test_tuning_the_collector_freezes_what_is_held_and_still_frees_later_cycles() -> None:
