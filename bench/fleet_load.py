@@ -198,8 +198,17 @@ def _crash(
     crash = Crash(workers_started=time.time())
     wanted = max(1, robots // 2)
     deadline = time.monotonic() + 3600
+    accepted, offset, tag = 0, 0, b'"update_accepted"'
     while time.monotonic() < deadline:
-        accepted = sum(1 for e in server.events("update_accepted") if e.get("round") == round_no)
+        with open(server.log, "rb") as log:  # (the new complete lines only: little CPU taken)
+            log.seek(offset)
+            lines = log.read().split(b"\n")[:-1]
+        offset += sum(len(line) + 1 for line in lines)
+        accepted += sum(
+            1
+            for line in lines
+            if line.startswith(b"{") and tag in line and json.loads(line).get("round") == round_no
+        )
         if accepted >= wanted:
             break
         if server.proc.poll() is not None or any(w.poll() is not None for w in workers):
