@@ -39,6 +39,27 @@ def machine_speed() -> str:
     )
 
 
+def cpu_ticks() -> list[int]:
+    """The machine's CPU time so far, in clock ticks, from ``/proc/stat``: user, nice, system,
+    idle, iowait, irq, softirq, steal (empty where there is no ``/proc/stat``)."""
+    try:
+        with open("/proc/stat") as fh:
+            return [int(v) for v in fh.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return []
+
+
+def cpu_share(before: list[int], after: list[int]) -> str:
+    """How the machine's CPU time went between two :func:`cpu_ticks`: what the hypervisor
+    took (steal: a vCPU waiting for the host) and what was idle. A benchmark slower than its
+    twin with steal in it was slowed from outside the VM."""
+    spent = [b - a for a, b in zip(before, after, strict=False)]
+    total = sum(spent)
+    if len(spent) < 8 or total <= 0:
+        return "CPU share unknown (no /proc/stat)"
+    return f"steal {100 * spent[7] / total:.1f} %, idle {100 * (spent[3] + spent[4]) / total:.1f} %"
+
+
 def mlp_model(layers: tuple[int, ...] = PAPER_LAYERS, seed: int = 0) -> dict[str, np.ndarray]:
     """Float32 weights shaped like an MLP with these layer widths."""
     rng = np.random.default_rng(seed)

@@ -50,6 +50,8 @@ import numpy as np
 from benchlib import (
     OPERATOR,
     ServerProcess,
+    cpu_share,
+    cpu_ticks,
     flat_model,
     machine_speed,
     mlp_model,
@@ -256,6 +258,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         raise SystemExit(f"--kill-in-round must be a round of the run (1..{args.rounds})")
     ids = [f"robot-{i:04d}" for i in range(args.robots)]
     speed_before = machine_speed()
+    ticks_before = cpu_ticks()
     with tempfile.TemporaryDirectory(dir=args.state_root) as tmp:
         workdir = Path(tmp)
         state = workdir / "state"
@@ -300,6 +303,7 @@ def run_fleet(args: argparse.Namespace) -> int:
         for p in range(args.processes):  # (a file: a library's stray print cannot corrupt it)
             results += json.loads((workdir / f"worker{p}.out.json").read_text())
         wall = time.perf_counter() - started
+        ticks_after = cpu_ticks()
         server.wait(timeout=120)
         aggregated = [e for s in servers for e in s.events("aggregated")]
         refused = Counter(
@@ -329,7 +333,10 @@ def run_fleet(args: argparse.Namespace) -> int:
         f"{_MODES[_mode(args)]}"
     )
     print(f"  before: {speed_before}\n  after:  {machine_speed()}")
-    print(f"  wall time            {wall:8.1f} s")
+    print(
+        f"  wall time            {wall:8.1f} s  (the machine's CPU time meanwhile: "
+        f"{cpu_share(ticks_before, ticks_after)})"
+    )
     if rounds:
         p50, p99 = np.percentile(rounds, 50), np.percentile(rounds, 99)
         print(
