@@ -200,18 +200,24 @@ def _crash(
     crash = Crash(workers_started=time.time())
     wanted = max(1, robots // 2)
     deadline = time.monotonic() + 3600
-    accepted, offset, tag = 0, 0, b'"update_accepted"'
-    while time.monotonic() < deadline:
-        with open(server.log, "rb") as log:  # (the new complete lines only: little CPU taken)
+    offset, tag = 0, b'"update_accepted"'
+
+    def newly_accepted() -> int:
+        """Round ``round_no``'s acceptances in the log's complete lines not read yet."""
+        nonlocal offset
+        with open(server.log, "rb") as log:  # (only the new lines: little CPU taken)
             log.seek(offset)
             lines = log.read().split(b"\n")[:-1]
         offset += sum(len(line) + 1 for line in lines)
-        accepted += sum(
+        return sum(
             1
             for line in lines
             if line.startswith(b"{") and tag in line and json.loads(line).get("round") == round_no
         )
-        if accepted >= wanted:
+
+    while time.monotonic() < deadline:
+        crash.accepted += newly_accepted()
+        if crash.accepted >= wanted:
             break
         if server.proc.poll() is not None or any(w.poll() is not None for w in workers):
             raise SystemExit(f"the run ended before round {round_no} was half done")
@@ -221,7 +227,7 @@ def _crash(
     server.proc.kill()
     crash.killed = time.time()
     server.proc.wait(timeout=60)
-    crash.accepted = sum(1 for e in server.events("update_accepted") if e.get("round") == round_no)
+    crash.accepted += newly_accepted()  # (those logged before it died)
     return crash
 
 
